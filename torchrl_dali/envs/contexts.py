@@ -1,0 +1,320 @@
+"""Physical contexts of the contextual DeepMind Control tasks.
+
+A *context* is a mapping from feature name to value, e.g.
+``{"gravity": 9.81, "string_length": 0.3}``, complete for its task. This
+module holds what the paper (Table 4) and the reference protocol say about
+each feature, the training sets (``single_0``, ``single_1``, ``double``), the
+84-context evaluation grid and the Interpolate / Extrapolate / Mixed labels.
+It is pure Python and NumPy: nothing here touches MuJoCo.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+__all__ = [
+    "ContextFeature",
+    "ContextSet",
+    "TASKS",
+    "CONTEXT_SET_NAMES",
+    "REGIMES",
+    "task_features",
+    "feature_names",
+    "default_context",
+    "validate_context",
+    "regime",
+    "normalize_context",
+]
+
+REGIMES = ("interpolate", "extrapolate", "mixed")
+CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
+
+
+@dataclass(frozen=True)
+class ContextFeature:
+    """One physical context feature and its ranges.
+
+    Attributes:
+        name: key of the feature, e.g. ``"gravity"``.
+        default: the value of the unmodified dm_control task.
+        train: closed training / interpolation range ``(low, high)``.
+        extrapolate: closed outer bounds of the extrapolation range; the range
+            itself is ``[extrapolate[0], train[0]) ∪ (train[1], extrapolate[1]]``.
+        lower_bound: smallest physical value.
+        lower_bound_inclusive: whether ``lower_bound`` itself is allowed
+            (actuator strength 0 switches motors off; gravity 0 or a string of
+            length 0 is not a physical setting of these tasks).
+        grid_interpolate: evaluation values inside ``train`` (reference protocol).
+        grid_extrapolate: evaluation values outside ``train``.
+        grid_coarse: the values used in the two-factor product of the grid.
+    """
+
+    name: str
+    default: float
+    train: tuple[float, float]
+    extrapolate: tuple[float, float]
+    lower_bound: float
+    lower_bound_inclusive: bool
+    grid_interpolate: tuple[float, ...]
+    grid_extrapolate: tuple[float, ...]
+    grid_coarse: tuple[float, ...]
+
+    @property
+    def grid_values(self) -> tuple[float, ...]:
+        """The single-factor sweep: interpolate and extrapolate values, sorted."""
+        return tuple(sorted(self.grid_interpolate + self.grid_extrapolate))
+
+    def in_train_range(self, value: float) -> bool:
+        return self.train[0] <= value <= self.train[1]
+
+    def check(self, value: float) -> float:
+        """Returns ``value`` as a float, or raises if it is not physical."""
+        try:
+            value = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"context feature {self.name!r} must be a number, got {value!r}"
+            ) from None
+        ok = math.isfinite(value) and (
+            value >= self.lower_bound
+            if self.lower_bound_inclusive
+            else value > self.lower_bound
+        )
+        if not ok:
+            relation = ">=" if self.lower_bound_inclusive else ">"
+            raise ValueError(
+                f"non-physical value {value!r} for context feature {self.name!r}: "
+                f"it must be finite and {relation} {self.lower_bound}"
+            )
+        return value
+
+
+GRAVITY = ContextFeature(
+    name="gravity",
+    default=9.81,
+    train=(4.9, 14.7),
+    extrapolate=(0.98, 19.6),
+    lower_bound=0.0,
+    lower_bound_inclusive=False,
+    grid_interpolate=(4.9, 7.35, 9.81, 12.25, 14.7),
+    grid_extrapolate=(0.98, 1.715, 2.45, 3.185, 3.92, 15.68, 16.66, 17.64, 18.62, 19.6),
+    grid_coarse=(4.9, 14.7, 0.98, 2.45, 3.92, 15.68, 17.64, 19.6),
+)
+STRING_LENGTH = ContextFeature(
+    name="string_length",
+    default=0.3,
+    train=(0.15, 0.45),
+    extrapolate=(0.03, 0.6),
+    lower_bound=0.0,
+    lower_bound_inclusive=False,
+    grid_interpolate=(0.15, 0.225, 0.3, 0.375, 0.45),
+    grid_extrapolate=(0.03, 0.06, 0.09, 0.12, 0.48, 0.51, 0.54, 0.57, 0.6),
+    grid_coarse=(0.15, 0.45, 0.03, 0.09, 0.48, 0.54, 0.6),
+)
+ACTUATOR_STRENGTH = ContextFeature(
+    name="actuator_strength",
+    default=1.0,
+    train=(0.5, 1.5),
+    extrapolate=(0.1, 2.0),
+    lower_bound=0.0,
+    lower_bound_inclusive=True,
+    grid_interpolate=(0.5, 0.75, 1.0, 1.25, 1.5),
+    grid_extrapolate=(0.1, 0.2, 0.3, 0.4, 1.6, 1.7, 1.8, 1.9, 2.0),
+    grid_coarse=(0.5, 1.5, 0.1, 0.3, 1.6, 1.8, 2.0),
+)
+
+#: The contextual tasks, ``"<domain>-<task>"``, and their features in order.
+TASKS: dict[str, tuple[ContextFeature, ...]] = {
+    "ball_in_cup-catch": (GRAVITY, STRING_LENGTH),
+    "walker-walk": (GRAVITY, ACTUATOR_STRENGTH),
+    "quadruped-walk": (GRAVITY, ACTUATOR_STRENGTH),
+}
+
+
+def task_features(task: str) -> tuple[ContextFeature, ...]:
+    """The context features of ``task``, in their canonical order."""
+    try:
+        return TASKS[task]
+    except KeyError:
+        raise ValueError(
+            f"unknown task {task!r}; allowed tasks are {sorted(TASKS)}"
+        ) from None
+
+
+def feature_names(task: str) -> tuple[str, ...]:
+    return tuple(f.name for f in task_features(task))
+
+
+def default_context(task: str) -> dict[str, float]:
+    return {f.name: f.default for f in task_features(task)}
+
+
+def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float]:
+    """Checks a (possibly partial) context and completes it with defaults.
+
+    Raises:
+        ValueError: a feature the task does not have, or a non-physical value.
+    """
+    features = task_features(task)
+    allowed = [f.name for f in features]
+    unknown = [name for name in context if name not in allowed]
+    if unknown:
+        raise ValueError(
+            f"context features {unknown} do not exist for task {task!r}; "
+            f"allowed features are {allowed}"
+        )
+    return {f.name: f.check(context.get(f.name, f.default)) for f in features}
+
+
+def regime(task: str, context: Mapping[str, float]) -> str:
+    """Labels a context ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
+
+    Interpolate: every feature lies in its training range. Mixed: two features
+    differ from their defaults and exactly one of them lies outside its
+    training range. Extrapolate: everything else (a single-factor sweep out of
+    range, or both factors out of range).
+    """
+    features = task_features(task)
+    context = validate_context(task, context)
+    out = [f for f in features if not f.in_train_range(context[f.name])]
+    varied = [f for f in features if not math.isclose(context[f.name], f.default)]
+    if not out:
+        return "interpolate"
+    if len(out) == 1 and len(varied) >= 2:
+        return "mixed"
+    return "extrapolate"
+
+
+def normalize_context(task: str, values: torch.Tensor) -> torch.Tensor:
+    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over
+    the training ranges (values outside the range map outside ``[-1, 1]``)."""
+    features = task_features(task)
+    if values.shape[-1] != len(features):
+        raise ValueError(
+            f"expected {len(features)} context features for {task!r} "
+            f"({[f.name for f in features]}), got a last dimension of {values.shape[-1]}"
+        )
+    low = values.new_tensor([f.train[0] for f in features])
+    high = values.new_tensor([f.train[1] for f in features])
+    return 2 * (values - low) / (high - low) - 1
+
+
+class ContextSet(Sequence):
+    """An ordered, validated list of complete contexts for one task.
+
+    Build one from a name (:meth:`from_name`), from the reference evaluation
+    grid (:meth:`evaluation_grid`) or from your own list of (possibly
+    partial) mappings; missing features take their default value.
+
+    Args:
+        task: the task, e.g. ``"ball_in_cup-catch"``.
+        contexts: mappings from feature name to value.
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> cs = ContextSet("walker-walk", [{"gravity": 3.0}, {"actuator_strength": 1.2}])
+        >>> cs[0]
+        {'gravity': 3.0, 'actuator_strength': 1.0}
+        >>> cs.regimes
+        ('extrapolate', 'interpolate')
+        >>> len(ContextSet.from_name("ball_in_cup-catch", "double", seed=0))
+        100
+        >>> ContextSet.evaluation_grid("ball_in_cup-catch").regime_counts()
+        {'interpolate': 13, 'extrapolate': 49, 'mixed': 22}
+    """
+
+    def __init__(self, task: str, contexts: Iterable[Mapping[str, float]]):
+        self.task = task
+        self.features = task_features(task)
+        self._contexts = tuple(validate_context(task, c) for c in contexts)
+        if not self._contexts:
+            raise ValueError(f"a context set for {task!r} needs at least one context")
+
+    @classmethod
+    def from_name(
+        cls, task: str, name: str, *, num_contexts: int = 100, seed: int = 0
+    ) -> ContextSet:
+        """One of the paper's settings.
+
+        ``"default"``: the unmodified task. ``"single_0"`` / ``"single_1"``:
+        ``num_contexts`` values of the first / second feature drawn uniformly
+        from its training range, the other feature at its default.
+        ``"double"``: ``num_contexts`` pairs drawn uniformly from the product
+        of the training ranges. ``"evaluation"``: :meth:`evaluation_grid`.
+        Draws use ``numpy.random.default_rng(seed)``, so a set is reproducible.
+        """
+        features = task_features(task)
+        if name == "default":
+            return cls(task, [{}])
+        if name == "evaluation":
+            return cls.evaluation_grid(task)
+        varied = {"single_0": features[:1], "single_1": features[1:2], "double": features}
+        if name not in varied:
+            raise ValueError(
+                f"unknown context set {name!r}; allowed names are {list(CONTEXT_SET_NAMES)}"
+            )
+        if num_contexts < 1:
+            raise ValueError(f"num_contexts must be >= 1, got {num_contexts}")
+        rng = np.random.default_rng(seed)
+        draws = {f.name: rng.uniform(*f.train, size=num_contexts) for f in varied[name]}
+        return cls(task, [{k: float(v[i]) for k, v in draws.items()} for i in range(num_contexts)])
+
+    @classmethod
+    def evaluation_grid(cls, task: str) -> ContextSet:
+        """The reference protocol's grid (84 contexts for two-factor tasks).
+
+        The first feature's sweep (its interpolate and extrapolate values, the
+        default included, the other feature at default), the second feature's
+        sweep without its default, then the product of both coarse value sets.
+        """
+        first, second = task_features(task)
+        contexts = [{first.name: v} for v in first.grid_values]
+        contexts += [{second.name: v} for v in second.grid_values if v != second.default]
+        contexts += [
+            {first.name: a, second.name: b}
+            for a in first.grid_coarse
+            for b in second.grid_coarse
+        ]
+        return cls(task, contexts)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.features)
+
+    @property
+    def regimes(self) -> tuple[str, ...]:
+        return tuple(regime(self.task, c) for c in self._contexts)
+
+    def regime_counts(self) -> dict[str, int]:
+        labels = self.regimes
+        return {r: labels.count(r) for r in REGIMES}
+
+    def as_tensor(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """The contexts as a ``[len(self), n_features]`` tensor."""
+        return torch.tensor([[c[n] for n in self.names] for c in self._contexts], dtype=dtype)
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return ContextSet(self.task, self._contexts[index])
+        return dict(self._contexts[index])
+
+    def __len__(self) -> int:
+        return len(self._contexts)
+
+    def __iter__(self) -> Iterator[dict[str, float]]:
+        return (dict(c) for c in self._contexts)
+
+    def __eq__(self, other) -> bool:
+        return (
+            isinstance(other, ContextSet)
+            and other.task == self.task
+            and other._contexts == self._contexts
+        )
+
+    def __repr__(self) -> str:
+        return f"ContextSet(task={self.task!r}, num_contexts={len(self)}, features={list(self.names)})"

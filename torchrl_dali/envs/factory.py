@@ -1,0 +1,133 @@
+"""``make_env``: a ready contextual DeepMind Control environment."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    DoubleToFloat,
+    ExcludeTransform,
+    InitTracker,
+    RewardSum,
+    StepCounter,
+    ToTensorImage,
+    TransformedEnv,
+)
+from torchrl.envs.libs.dm_control import DMControlWrapper
+
+from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_features
+from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
+
+__all__ = ["make_env", "MODALITIES"]
+
+MODALITIES = ("featurized", "pixels")
+# DreamerV3's cameras for the DeepMind Control suite.
+_CAMERAS = {"quadruped": 2}
+
+ContextsLike = str | ContextSet | Iterable[Mapping[str, float]]
+
+
+def make_env(
+    task: str,
+    *,
+    modality: str = "featurized",
+    contexts: ContextsLike = "default",
+    seed: int | None = None,
+    action_repeat: int = 2,
+    order: str = "cycle",
+    observe_context: bool = False,
+    image_size: int = 64,
+    fast_render: bool = True,
+    context_seed: int = 0,
+) -> TransformedEnv:
+    """Builds a contextual dm_control environment as a TorchRL ``TransformedEnv``.
+
+    The output holds, at reset and at every step, ``"observation"`` (float32
+    state vector, featurized) or ``"pixels"`` (float32 ``[3, H, W]`` in
+    ``[0, 1]``, rendered directly at ``image_size`` once per agent step),
+    ``("context", <name>)`` (the ground truth, not part of the observation),
+    ``"is_init"``, ``"step_count"`` and ``"episode_reward"``.
+
+    Args:
+        task: ``"ball_in_cup-catch"``, ``"walker-walk"`` or ``"quadruped-walk"``.
+        modality: ``"featurized"`` or ``"pixels"``.
+        contexts: a set name (``"default"``, ``"single_0"``, ``"single_1"``,
+            ``"double"``, ``"evaluation"``), a :class:`ContextSet`, or a list of
+            (possibly partial) context mappings.
+        seed: seeds the task (initial states) and the context draws; ``None``
+            leaves them unseeded. ``env.set_seed`` reseeds both.
+        action_repeat: physics control steps per agent step (rewards summed).
+        order: how contexts are drawn at reset, see :class:`ContextTransform`.
+        observe_context: append the ground-truth context to ``"observation"``
+            (featurized only), for context-aware agents that read it there.
+        image_size: side of the square frames (pixels only).
+        fast_render: no multisampling, shadows or reflections (pixels only).
+        context_seed: seed of the sampled context sets (``single_*``, ``double``).
+
+    Raises:
+        ValueError: unknown task, modality, set name, order or context feature,
+            or a non-physical context value, before anything is built.
+
+    Examples:
+        >>> from torchrl_dali.envs import make_env
+        >>> env = make_env("ball_in_cup-catch", contexts="double", seed=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "observation"].shape, td["next", "observation"].dtype
+        (torch.Size([3, 8]), torch.float32)
+        >>> sorted(td["context"].keys())
+        ['gravity', 'string_length']
+    """
+    task_features(task)  # validates the task name
+    if modality not in MODALITIES:
+        raise ValueError(f"unknown modality {modality!r}; allowed modalities are {list(MODALITIES)}")
+    if order not in CONTEXT_ORDERS:
+        raise ValueError(f"unknown context order {order!r}; allowed orders are {list(CONTEXT_ORDERS)}")
+    if not isinstance(action_repeat, int) or action_repeat < 1:
+        raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
+    if observe_context and modality != "featurized":
+        raise ValueError("observe_context=True needs modality='featurized'")
+    contexts = _as_context_set(task, contexts, context_seed)
+
+    from dm_control import suite
+
+    domain, task_name = task.split("-")
+    dm_env = suite.load(domain, task_name, task_kwargs={"random": seed})
+    base = DMControlWrapper(dm_env, frame_skip=action_repeat)
+    state_keys = list(base.observation_spec.keys())
+    context_keys = [("context", name) for name in contexts.names]
+
+    transforms = [ContextTransform(contexts, order=order)]
+    if modality == "featurized":
+        cat_keys = state_keys + (context_keys if observe_context else [])
+        transforms += [
+            CatTensors(cat_keys, out_key="observation", del_keys=False, sort=False),
+            ExcludeTransform(*state_keys),
+        ]
+    else:
+        camera = _CAMERAS.get(domain, 0)
+        transforms += [
+            RenderPixels(image_size, image_size, camera_id=camera, fast=fast_render),
+            ExcludeTransform(*state_keys),
+            ToTensorImage(in_keys=["pixels"]),
+        ]
+    transforms += [DoubleToFloat(), InitTracker(), StepCounter(), RewardSum()]
+    env = TransformedEnv(base, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def _as_context_set(task: str, contexts: ContextsLike, seed: int) -> ContextSet:
+    if isinstance(contexts, ContextSet):
+        if contexts.task != task:
+            raise ValueError(f"the context set is for task {contexts.task!r}, not {task!r}")
+        return contexts
+    if isinstance(contexts, str):
+        if contexts not in CONTEXT_SET_NAMES:
+            raise ValueError(
+                f"unknown context set {contexts!r}; allowed names are {list(CONTEXT_SET_NAMES)}"
+            )
+        return ContextSet.from_name(task, contexts, seed=seed)
+    return ContextSet(task, contexts)
