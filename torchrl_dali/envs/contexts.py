@@ -77,13 +77,9 @@ class ContextFeature:
         try:
             value = float(value)
         except (TypeError, ValueError):
-            raise ValueError(
-                f"context feature {self.name!r} must be a number, got {value!r}"
-            ) from None
+            raise ValueError(f"context feature {self.name!r} must be a number, got {value!r}") from None
         ok = math.isfinite(value) and (
-            value >= self.lower_bound
-            if self.lower_bound_inclusive
-            else value > self.lower_bound
+            value >= self.lower_bound if self.lower_bound_inclusive else value > self.lower_bound
         )
         if not ok:
             relation = ">=" if self.lower_bound_inclusive else ">"
@@ -141,9 +137,7 @@ def task_features(task: str) -> tuple[ContextFeature, ...]:
     try:
         return TASKS[task]
     except KeyError:
-        raise ValueError(
-            f"unknown task {task!r}; allowed tasks are {sorted(TASKS)}"
-        ) from None
+        raise ValueError(f"unknown task {task!r}; allowed tasks are {sorted(TASKS)}") from None
 
 
 def feature_names(task: str) -> tuple[str, ...]:
@@ -164,10 +158,7 @@ def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float
     allowed = [f.name for f in features]
     unknown = [name for name in context if name not in allowed]
     if unknown:
-        raise ValueError(
-            f"context features {unknown} do not exist for task {task!r}; "
-            f"allowed features are {allowed}"
-        )
+        raise ValueError(f"context features {unknown} do not exist for task {task!r}; allowed features are {allowed}")
     return {f.name: f.check(context.get(f.name, f.default)) for f in features}
 
 
@@ -236,9 +227,7 @@ class ContextSet(Sequence):
             raise ValueError(f"a context set for {task!r} needs at least one context")
 
     @classmethod
-    def from_name(
-        cls, task: str, name: str, *, num_contexts: int = 100, seed: int = 0
-    ) -> ContextSet:
+    def from_name(cls, task: str, name: str, *, num_contexts: int = 100, seed: int = 0) -> ContextSet:
         """One of the paper's settings.
 
         ``"default"``: the unmodified task. ``"single_0"`` / ``"single_1"``:
@@ -255,9 +244,7 @@ class ContextSet(Sequence):
             return cls.evaluation_grid(task)
         varied = {"single_0": features[:1], "single_1": features[1:2], "double": features}
         if name not in varied:
-            raise ValueError(
-                f"unknown context set {name!r}; allowed names are {list(CONTEXT_SET_NAMES)}"
-            )
+            raise ValueError(f"unknown context set {name!r}; allowed names are {list(CONTEXT_SET_NAMES)}")
         if num_contexts < 1:
             raise ValueError(f"num_contexts must be >= 1, got {num_contexts}")
         rng = np.random.default_rng(seed)
@@ -275,11 +262,7 @@ class ContextSet(Sequence):
         first, second = task_features(task)
         contexts = [{first.name: v} for v in first.grid_values]
         contexts += [{second.name: v} for v in second.grid_values if v != second.default]
-        contexts += [
-            {first.name: a, second.name: b}
-            for a in first.grid_coarse
-            for b in second.grid_coarse
-        ]
+        contexts += [{first.name: a, second.name: b} for a in first.grid_coarse for b in second.grid_coarse]
         return cls(task, contexts)
 
     @property
@@ -310,11 +293,7 @@ class ContextSet(Sequence):
         return (dict(c) for c in self._contexts)
 
     def __eq__(self, other) -> bool:
-        return (
-            isinstance(other, ContextSet)
-            and other.task == self.task
-            and other._contexts == self._contexts
-        )
+        return isinstance(other, ContextSet) and other.task == self.task and other._contexts == self._contexts
 
     def __repr__(self) -> str:
         return f"ContextSet(task={self.task!r}, num_contexts={len(self)}, features={list(self.names)})"

@@ -126,8 +126,6 @@ def _as_context_set(task: str, contexts: ContextsLike, seed: int) -> ContextSet:
         return contexts
     if isinstance(contexts, str):
         if contexts not in CONTEXT_SET_NAMES:
-            raise ValueError(
-                f"unknown context set {contexts!r}; allowed names are {list(CONTEXT_SET_NAMES)}"
-            )
+            raise ValueError(f"unknown context set {contexts!r}; allowed names are {list(CONTEXT_SET_NAMES)}")
         return ContextSet.from_name(task, contexts, seed=seed)
     return ContextSet(task, contexts)

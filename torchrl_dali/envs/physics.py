@@ -54,7 +54,7 @@ class ContextualPhysics:
         >>> setter.apply({"gravity": 3.0, "actuator_strength": 2.0})
         >>> float(env.physics.model.opt.gravity[2])
         -3.0
-        >>> env.physics.named.model.actuator_gear["right_hip", 0]
+        >>> float(env.physics.named.model.actuator_gear["right_hip", 0])
         200.0
     """
 

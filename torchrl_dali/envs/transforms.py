@@ -64,8 +64,7 @@ class ContextTransform(Transform):
         >>> from torchrl_dali.envs import ContextSet, ContextTransform
         >>> contexts = ContextSet("walker-walk", [{"gravity": 3.0}, {"gravity": 15.0}])
         >>> env = TransformedEnv(DMControlEnv("walker", "walk"), ContextTransform(contexts))
-        >>> env.set_seed(0)
-        0
+        >>> _ = env.set_seed(0)
         >>> td = env.reset()
         >>> float(td["context", "gravity"]) in (3.0, 15.0)
         True
@@ -121,7 +120,7 @@ class ContextTransform(Transform):
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self._index is None:
             raise RuntimeError("ContextTransform: the environment must be reset before it is stepped")
-        for name, value in zip(self.contexts.names, self._current):
+        for name, value in zip(self.contexts.names, self._current, strict=True):
             tensordict.set(("context", name), value)
         return tensordict
 
@@ -142,7 +141,10 @@ class ContextTransform(Transform):
         return observation_spec
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(task={self.contexts.task!r}, num_contexts={len(self.contexts)}, order={self.order!r})"
+        return (
+            f"{type(self).__name__}(task={self.contexts.task!r}, "
+            f"num_contexts={len(self.contexts)}, order={self.order!r})"
+        )
 
 
 class RenderPixels(Transform):

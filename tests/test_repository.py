@@ -1,0 +1,33 @@
+"""The README's promises: two Quickstart commands, and CI runs the test one."""
+
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def quickstart_commands():
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    return [block.strip() for block in re.findall(r"```bash\n(.*?)```", section, flags=re.S)]
+
+
+def test_quickstart_has_exactly_two_commands():
+    commands = quickstart_commands()
+    assert len(commands) == 2
+    assert all("\n" not in command for command in commands)
+    main_job, tests = commands
+    assert main_job.startswith("pip install") and "python examples/" in main_job
+    assert "pytest" in tests and '".[test]"' in tests
+
+
+def test_ci_runs_the_readme_test_command():
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    test_command = quickstart_commands()[1]
+    assert test_command in ci
+    assert ci[-1] == test_command, "the test command must be the last thing CI runs"
+
+
+def test_main_job_script_exists():
+    script = quickstart_commands()[0].split("python ", 1)[1].split()[0]
+    assert (ROOT / script).is_file()
