@@ -95,6 +95,8 @@ def test_training_sets(task):
         mid = sum(varied.train) / 2
         assert 30 < sum(v < mid for v in values) < 70
     assert set(double.regimes) == {"interpolate"}
+    # the sets are independent draws, not the same stream reused
+    assert not {c[first.name] for c in double} & {c[first.name] for c in single_0}
     assert len({c[first.name] for c in double}) == len({c[second.name] for c in double}) == 100
 
 

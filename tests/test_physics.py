@@ -225,3 +225,15 @@ def test_uniform_order_draws_with_replacement():
     drawn = [env.reset()["context", "gravity"].item() for _ in range(30)]
     assert set(drawn) == {2.0, 4.0, 6.0}
     assert any(drawn[i : i + 3].count(drawn[i]) > 1 for i in range(27))
+
+
+def test_apply_keeps_the_simulation_state():
+    env = suite.load("ball_in_cup", "catch", task_kwargs={"random": 0})
+    setter = ContextualPhysics(env, "ball_in_cup-catch")
+    env.reset()
+    for _ in range(20):
+        env.step(np.full(2, 0.7))
+    state = env.physics.get_state().copy()
+    setter.apply({"gravity": 5.0, "string_length": 0.2})
+    np.testing.assert_array_equal(env.physics.get_state(), state)
+    assert env.physics.model.opt.gravity[2] == -5.0

@@ -235,7 +235,8 @@ class ContextSet(Sequence):
         from its training range, the other feature at its default.
         ``"double"``: ``num_contexts`` pairs drawn uniformly from the product
         of the training ranges. ``"evaluation"``: :meth:`evaluation_grid`.
-        Draws use ``numpy.random.default_rng(seed)``, so a set is reproducible.
+        Draws use ``numpy.random.default_rng([seed, <index of name>])``: a set
+        is reproducible, and the three sampled sets are independent.
         """
         features = task_features(task)
         if name == "default":
@@ -247,7 +248,8 @@ class ContextSet(Sequence):
             raise ValueError(f"unknown context set {name!r}; allowed names are {list(CONTEXT_SET_NAMES)}")
         if num_contexts < 1:
             raise ValueError(f"num_contexts must be >= 1, got {num_contexts}")
-        rng = np.random.default_rng(seed)
+        # One stream per set name, so the sets are independent draws.
+        rng = np.random.default_rng([seed, CONTEXT_SET_NAMES.index(name)])
         draws = {f.name: rng.uniform(*f.train, size=num_contexts) for f in varied[name]}
         return cls(task, [{k: float(v[i]) for k, v in draws.items()} for i in range(num_contexts)])
 

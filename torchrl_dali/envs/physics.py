@@ -2,7 +2,7 @@
 
 This is the only code in the package that touches MuJoCo. CARL rebuilds the
 model from rewritten XML on every context change; we change the compiled
-model in place (about a thousand times cheaper, see
+model in place (thousands of times cheaper, see
 ``benchmarks/bench_envs.py``) and then let MuJoCo recompute the constants it
 derives at compile time, so the result equals a model compiled from the
 edited XML (``tests/test_physics.py`` checks this field by field):
@@ -74,7 +74,9 @@ class ContextualPhysics:
     def apply(self, context: Mapping[str, float]) -> None:
         """Writes ``context`` (missing features: default) into the model.
 
-        Everything is validated before anything is written.
+        Everything is validated before anything is written. The simulation
+        state (positions, velocities, actuator activations) is kept, so a
+        context can also change mid-episode.
         """
         context = validate_context(self.task, context)
         model = self._physics.model.ptr
@@ -86,7 +88,11 @@ class ContextualPhysics:
             model.tendon_range[self._string, 1] = length
             model.body_pos[self._ball] = self._ball_pos0
             model.body_pos[self._ball, 2] += self._length0 - length
+        # mj_setConst uses the data as scratch space: keep the simulation state.
+        state = self._physics.get_state()
         mujoco.mj_setConst(model, self._physics.data.ptr)
+        self._physics.set_state(state)
+        self._physics.forward()
         if "string_length" in context:
             # The compiler sets a tendon's spring rest length to its length at
             # qpos0; mj_setConst recomputes the length but not the rest length.

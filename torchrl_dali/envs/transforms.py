@@ -46,9 +46,9 @@ class ContextTransform(Transform):
 
     Random draws use the dm_control task's random state, which
     ``env.set_seed(seed)`` replaces: the same seed replays the same context
-    sequence and initial states, and the workers of a ``ParallelEnv`` (seeded
-    ``seed``, ``seed + 1``, ...) each get their own sequence. Reseeding restarts
-    the sequence.
+    sequence and initial states, and the workers of a ``ParallelEnv`` (worker
+    0 seeded ``seed``, each next worker the next seed of TorchRL's seed chain)
+    each get their own sequence. Reseeding restarts the sequence.
 
     The transform must sit directly on a (non-batched) dm_control env; build
     ``ParallelEnv(n, lambda: make_env(...))`` to run several, each worker with
