@@ -80,6 +80,13 @@ def test_regime_rule():
 
 
 @pytest.mark.parametrize("task", TWO_FACTOR_TASKS)
+def test_regimes_survive_float32_round_trips(task):
+    grid = ContextSet.evaluation_grid(task)
+    as_float32 = [{k: float(torch.tensor(v, dtype=torch.float32)) for k, v in c.items()} for c in grid]
+    assert [regime(task, c) for c in as_float32] == list(grid.regimes)
+
+
+@pytest.mark.parametrize("task", TWO_FACTOR_TASKS)
 def test_training_sets(task):
     first, second = task_features(task)
     single_0 = ContextSet.from_name(task, "single_0", seed=3)

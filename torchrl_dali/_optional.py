@@ -11,6 +11,8 @@ EXTRAS = {
     "rliable": "eval",
     "matplotlib": "eval",
     "sklearn": "eval",
+    "pandas": "eval",
+    "scipy": "eval",
 }
 
 

@@ -32,6 +32,7 @@ __all__ = [
 ]
 
 REGIMES = ("interpolate", "extrapolate", "mixed")
+_TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
 CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
 
 
@@ -70,7 +71,12 @@ class ContextFeature:
         return tuple(sorted(self.grid_interpolate + self.grid_extrapolate))
 
     def in_train_range(self, value: float) -> bool:
-        return self.train[0] <= value <= self.train[1]
+        low, high = self.train
+        # tolerant to float32 round trips of the range ends (the env writes float32)
+        return low - _TOLERANCE * abs(low) <= value <= high + _TOLERANCE * abs(high)
+
+    def is_default(self, value: float) -> bool:
+        return math.isclose(value, self.default, rel_tol=_TOLERANCE)
 
     def check(self, value: float) -> float:
         """Returns ``value`` as a float, or raises if it is not physical."""
@@ -173,7 +179,7 @@ def regime(task: str, context: Mapping[str, float]) -> str:
     features = task_features(task)
     context = validate_context(task, context)
     out = [f for f in features if not f.in_train_range(context[f.name])]
-    varied = [f for f in features if not math.isclose(context[f.name], f.default)]
+    varied = [f for f in features if not f.is_default(context[f.name])]
     if not out:
         return "interpolate"
     if len(out) == 1 and len(varied) >= 2:
