@@ -109,6 +109,18 @@ class ContextTransform(Transform):
             self._queue = list(range(n)) if self.order == "sequential" else rng.permutation(n).tolist()
         return self._queue.pop(0)
 
+    def draw_state(self) -> dict:
+        """Where the context sequence stands: the pending draws of this pass,
+        and whether the next reset restarts the sequence (new or reseeded env).
+        With the task's random state, it fixes what the next reset draws."""
+        restart = self._rng is None or self._rng is not _dm_control_env(self).task.random
+        return {"queue": list(self._queue), "restart": restart}
+
+    def load_draw_state(self, state: dict) -> None:
+        """Restores :meth:`draw_state` (after the task's random state is restored)."""
+        self._queue = [int(i) for i in state["queue"]]
+        self._rng = None if state["restart"] else _dm_control_env(self).task.random
+
     # Transform hooks ---------------------------------------------------------
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
         self._index = self._next_index()
