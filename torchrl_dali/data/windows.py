@@ -1,0 +1,185 @@
+"""Context windows: the K-token histories the context encoder reads.
+
+A token is ``[o_τ, a_{τ-1}]``: the observation and the action that led to it
+(zeros at an episode start). The window ending at ``t`` holds the tokens
+``t-K+1 .. t`` in order, the last slot being ``t``; slots before the latest
+episode start ``<= t`` (or before the start of the stored sequence) are zeros,
+so a window never spans two episodes (Algorithm 1 pads with zeros).
+
+Training builds all windows of a stored ``[..., T]`` sequence at once
+(:func:`context_tokens` + :func:`sliding_windows`); acting keeps one window per
+environment and updates it step by step (:func:`online_token` +
+:func:`push_token`). Both give the same windows for the same trajectory, so the
+``ĉ_t`` a policy computed online equals the one a loss recomputes.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["context_tokens", "online_token", "sliding_windows", "push_token"]
+
+
+def _check_is_init(is_init: Tensor, batch_time: torch.Size, what: str) -> Tensor:
+    expected = tuple(batch_time) + (1,)
+    if tuple(is_init.shape) != expected:
+        raise ValueError(
+            f"is_init must have shape {expected} (the {what} shape with a trailing 1), got {tuple(is_init.shape)}"
+        )
+    return is_init.bool()
+
+
+def context_tokens(observation: Tensor, action: Tensor, is_init: Tensor) -> Tensor:
+    """Tokens ``[o_t, a_{t-1}]`` of stored sequences.
+
+    ``td[t]`` of a TorchRL trajectory holds ``o_t`` and the action ``a_t``
+    taken at ``o_t``; the token of step ``t`` pairs ``o_t`` with the previous
+    action, which is zero at ``t == 0`` and wherever ``is_init[t]``.
+
+    Args:
+        observation: ``[..., T, Do]``.
+        action: ``[..., T, Da]``.
+        is_init: ``[..., T, 1]`` (bool), first step of an episode.
+
+    Returns:
+        ``[..., T, Do + Da]``.
+
+    Raises:
+        ValueError: mismatched leading shapes or an ``is_init`` that is not ``[..., T, 1]``.
+
+    Examples:
+        >>> import torch
+        >>> obs = torch.arange(3.0).reshape(3, 1)
+        >>> act = 10 + torch.arange(3.0).reshape(3, 1)
+        >>> context_tokens(obs, act, torch.tensor([[True], [False], [False]]))
+        tensor([[ 0.,  0.],
+                [ 1., 10.],
+                [ 2., 11.]])
+    """
+    if observation.dim() < 2 or action.dim() < 2:
+        raise ValueError(
+            f"observation and action need a time and a feature dimension, got shapes "
+            f"{tuple(observation.shape)} and {tuple(action.shape)}"
+        )
+    if observation.shape[:-1] != action.shape[:-1]:
+        raise ValueError(
+            f"observation {tuple(observation.shape)} and action {tuple(action.shape)} must share "
+            f"their leading [..., T] dimensions"
+        )
+    is_init = _check_is_init(is_init, observation.shape[:-1], "observation")
+    prev_action = torch.cat([torch.zeros_like(action[..., :1, :]), action[..., :-1, :]], dim=-2)
+    prev_action = torch.where(is_init, torch.zeros_like(prev_action), prev_action)
+    return torch.cat([observation, prev_action.to(observation.dtype)], dim=-1)
+
+
+def online_token(observation: Tensor, prev_action: Tensor, is_init: Tensor) -> Tensor:
+    """The token of one acting step: ``[o_t, a_{t-1}]``, the action zeroed where ``is_init``.
+
+    Args:
+        observation: ``[..., Do]``, the current observation ``o_t``.
+        prev_action: ``[..., Da]``, the action taken at the previous step
+            (any value at an episode start: it is replaced by zeros).
+        is_init: ``[..., 1]`` (bool).
+
+    Returns:
+        ``[..., Do + Da]``.
+
+    Examples:
+        >>> import torch
+        >>> online_token(torch.ones(2, 1), torch.full((2, 1), 5.0), torch.tensor([[True], [False]]))
+        tensor([[1., 0.],
+                [1., 5.]])
+    """
+    if observation.shape[:-1] != prev_action.shape[:-1]:
+        raise ValueError(
+            f"observation {tuple(observation.shape)} and prev_action {tuple(prev_action.shape)} "
+            f"must share their leading dimensions"
+        )
+    is_init = _check_is_init(is_init, observation.shape[:-1], "observation")
+    prev_action = torch.where(is_init, torch.zeros_like(prev_action), prev_action)
+    return torch.cat([observation, prev_action.to(observation.dtype)], dim=-1)
+
+
+def sliding_windows(tokens: Tensor, is_init: Tensor, window: int, *, return_mask: bool = False):
+    """All K-token windows of stored sequences, one per time step.
+
+    Vectorised (``unfold`` + mask); memory is ``[..., T, K, D]``.
+
+    Args:
+        tokens: ``[..., T, D]``.
+        is_init: ``[..., T, 1]`` (bool).
+        window: ``K >= 1``.
+        return_mask: also return the ``[..., T, K]`` bool mask of the slots
+            that hold a real token (``True``) rather than zero padding.
+
+    Returns:
+        ``[..., T, K, D]``: entry ``[..., t, j, :]`` is the token of step
+        ``t - K + 1 + j`` if that step lies in the same episode as ``t`` and in
+        the sequence, else zeros. With ``return_mask``: ``(windows, mask)``.
+
+    Examples:
+        >>> import torch
+        >>> tokens = torch.arange(1.0, 5.0).reshape(4, 1)
+        >>> is_init = torch.tensor([[False], [False], [True], [False]])
+        >>> sliding_windows(tokens, is_init, 3)[..., 0]
+        tensor([[0., 0., 1.],
+                [0., 1., 2.],
+                [0., 0., 3.],
+                [0., 3., 4.]])
+    """
+    if not isinstance(window, int) or isinstance(window, bool) or window < 1:
+        raise ValueError(f"window must be a positive integer, got {window!r}")
+    if tokens.dim() < 2:
+        raise ValueError(f"tokens need a time and a feature dimension, got shape {tuple(tokens.shape)}")
+    is_init = _check_is_init(is_init, tokens.shape[:-1], "tokens")
+    T = tokens.shape[-2]
+    # Zero-pad K-1 steps before the sequence start, then take every length-K slice.
+    pad = tokens.new_zeros(tokens.shape[:-2] + (window - 1, tokens.shape[-1]))
+    padded = torch.cat([pad, tokens], dim=-2)
+    windows = padded.unfold(-2, window, 1).transpose(-1, -2)  # [..., T, K, D]
+    # Latest episode start <= t (0 if none: the sequence start bounds the window anyway).
+    steps = torch.arange(T, device=tokens.device)
+    starts = torch.where(is_init.squeeze(-1), steps, torch.zeros_like(steps))
+    last_start = starts.cummax(dim=-1).values  # [..., T]
+    slot_time = steps[:, None] - (window - 1) + torch.arange(window, device=tokens.device)  # [T, K]
+    mask = slot_time >= last_start[..., None]  # [..., T, K]
+    windows = torch.where(mask[..., None], windows, torch.zeros((), dtype=tokens.dtype, device=tokens.device))
+    if return_mask:
+        return windows, mask
+    return windows
+
+
+def push_token(window: Tensor, token: Tensor, is_init: Tensor) -> Tensor:
+    """The acting update of a window: reset where ``is_init``, drop the oldest slot, append ``token``.
+
+    A pure function (no hidden state): keep the window in the tensordict and
+    pass it back in. Pushing a stored trajectory's tokens one by one from a
+    zero window reproduces :func:`sliding_windows` exactly.
+
+    Args:
+        window: ``[..., K, D]``.
+        token: ``[..., D]``.
+        is_init: ``[..., 1]`` (bool).
+
+    Returns:
+        ``[..., K, D]``, the window ending at the new token.
+
+    Examples:
+        >>> import torch
+        >>> w = torch.zeros(1, 3, 1)
+        >>> w = push_token(w, torch.ones(1, 1), torch.tensor([[False]]))
+        >>> w = push_token(w, torch.full((1, 1), 2.0), torch.tensor([[False]]))
+        >>> w[0, :, 0]
+        tensor([0., 1., 2.])
+        >>> push_token(w, torch.full((1, 1), 3.0), torch.tensor([[True]]))[0, :, 0]
+        tensor([0., 0., 3.])
+    """
+    if window.dim() < 2 or window.shape[:-2] != token.shape[:-1] or window.shape[-1] != token.shape[-1]:
+        raise ValueError(
+            f"window must be [..., K, D] and token [..., D] with the same leading dimensions and D, "
+            f"got {tuple(window.shape)} and {tuple(token.shape)}"
+        )
+    is_init = _check_is_init(is_init, token.shape[:-1], "token")
+    window = torch.where(is_init[..., None], torch.zeros_like(window), window)
+    return torch.cat([window[..., 1:, :], token[..., None, :].to(window.dtype)], dim=-2)

@@ -1,0 +1,290 @@
+"""Context identifiability: does the 8-d ``ĉ`` linearly encode the hidden physics?
+
+The paper's central claim is that L_FD makes ``ĉ`` carry the context. This
+module measures it: collect random-policy episodes under known contexts
+(:func:`collect_random_episodes`), train the encoder and forward model with
+L_FD alone (:func:`train_forward_dynamics`), then fit a closed-form ridge
+probe from ``ĉ`` to the normalised ground truth on training contexts
+(:func:`ridge_probe`) and score it on held-out contexts (:func:`r2_score`,
+:func:`identifiability_scores`). Probe ``ĉ`` itself, not the encoder's
+hidden features: the 256-d pooled features of an *untrained* encoder already
+predict the context well, so only the 8-d output shows what L_FD taught.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+from torch import Tensor, nn
+
+from torchrl_dali.data.windows import context_tokens, sliding_windows
+from torchrl_dali.envs import ContextSet, make_env, normalize_context
+from torchrl_dali.objectives.functional import forward_dynamics_loss
+
+__all__ = [
+    "LinearProbe",
+    "ridge_probe",
+    "r2_score",
+    "collect_random_episodes",
+    "episode_windows",
+    "encode_episodes",
+    "train_forward_dynamics",
+    "identifiability_scores",
+]
+
+
+@dataclass
+class LinearProbe:
+    """``targets ≈ features @ weight + bias``."""
+
+    weight: Tensor  # [F, P]
+    bias: Tensor  # [P]
+
+    def __call__(self, features: Tensor) -> Tensor:
+        return features.to(self.weight.dtype) @ self.weight + self.bias
+
+
+def ridge_probe(features: Tensor, targets: Tensor, l2: float = 1e-3) -> LinearProbe:
+    """Closed-form ridge regression (float64), the penalty scaled to standardised features.
+
+    Minimises ``mean ||y - x W - b||² + l2 * ||W diag(std_x)||²``: features
+    are centred and scaled before the solve so ``l2`` does not depend on
+    their units; the bias is not penalised.
+
+    Args:
+        features: ``[N, F]``.
+        targets: ``[N, P]``.
+        l2: ridge penalty, ``>= 0``.
+
+    Examples:
+        >>> import torch
+        >>> x = torch.randn(100, 3, generator=torch.Generator().manual_seed(0))
+        >>> y = x @ torch.tensor([[1.0], [2.0], [-1.0]]) + 0.5
+        >>> probe = ridge_probe(x, y, l2=0.0)
+        >>> torch.allclose(probe(x), y.double(), atol=1e-6)
+        True
+    """
+    if features.dim() != 2 or targets.dim() != 2 or features.shape[0] != targets.shape[0]:
+        raise ValueError(
+            f"expected features [N, F] and targets [N, P] with the same N, got {tuple(features.shape)} "
+            f"and {tuple(targets.shape)}"
+        )
+    if l2 < 0:
+        raise ValueError(f"l2 must be >= 0, got {l2!r}")
+    x, y = features.detach().double(), targets.detach().double()
+    x_mean, y_mean = x.mean(0), y.mean(0)
+    x_std = x.std(0, unbiased=False).clamp_min(1e-12)
+    xs = (x - x_mean) / x_std
+    gram = xs.T @ xs / len(xs) + l2 * torch.eye(xs.shape[1], dtype=xs.dtype)
+    w = torch.linalg.lstsq(gram, xs.T @ (y - y_mean) / len(xs)).solution  # [F, P], robust if singular
+    weight = w / x_std[:, None]
+    return LinearProbe(weight=weight, bias=y_mean - x_mean @ weight)
+
+
+def r2_score(prediction: Tensor, target: Tensor) -> Tensor:
+    """Coefficient of determination per output column, ``[P]`` (1 is perfect, 0 is the mean, < 0 worse).
+
+    Examples:
+        >>> import torch
+        >>> r2_score(torch.tensor([[1.0], [2.0], [3.0]]), torch.tensor([[1.0], [2.0], [4.0]]))
+        tensor([0.7857], dtype=torch.float64)
+    """
+    if prediction.shape != target.shape or prediction.dim() != 2:
+        raise ValueError(
+            f"expected prediction and target of the same [N, P] shape, got {tuple(prediction.shape)} "
+            f"and {tuple(target.shape)}"
+        )
+    p, t = prediction.double(), target.double()
+    ss_res = (t - p).pow(2).sum(0)
+    ss_tot = (t - t.mean(0)).pow(2).sum(0).clamp_min(1e-12)
+    return 1.0 - ss_res / ss_tot
+
+
+def collect_random_episodes(
+    task: str,
+    contexts: ContextSet,
+    *,
+    episodes_per_context: int = 1,
+    max_steps: int = 500,
+    seed: int = 0,
+    action_repeat: int = 2,
+) -> TensorDict:
+    """Uniform-random-action episodes, ``episodes_per_context`` under every context of the set.
+
+    Returns:
+        A ``[E, max_steps]`` TensorDict (``E = len(contexts) * episodes_per_context``,
+        contexts cycled in order) with ``"observation"``, ``"action"``,
+        ``"is_init"``, ``("next", "observation")`` and ``"context_value"``
+        (the raw ground truth in the set's feature order, ``[E, max_steps, n_features]``).
+    """
+    env = make_env(task, contexts=contexts, seed=seed, order="sequential", action_repeat=action_repeat)
+    spec = env.action_spec
+    low, high = spec.space.low, spec.space.high
+    generator = torch.Generator().manual_seed(seed)
+
+    def policy(td):
+        td["action"] = low + (high - low) * torch.rand(low.shape, generator=generator)
+        return td
+
+    episodes = []
+    for _ in range(len(contexts) * episodes_per_context):
+        td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
+        value = torch.cat([td["context", name] for name in contexts.names], dim=-1)
+        episodes.append(
+            TensorDict(
+                {
+                    "observation": td["observation"],
+                    "action": td["action"],
+                    "is_init": td["is_init"],
+                    ("next", "observation"): td["next", "observation"],
+                    "context_value": value,
+                },
+                batch_size=td.batch_size,
+            )
+        )
+    env.close()
+    return torch.stack(episodes)
+
+
+def episode_windows(episodes: TensorDict, window: int) -> Tensor:
+    """All windows of stored episodes, ``[E, T, K, D]`` (:func:`sliding_windows` on their tokens)."""
+    tokens = context_tokens(episodes["observation"], episodes["action"], episodes["is_init"])
+    return sliding_windows(tokens, episodes["is_init"], window)
+
+
+@torch.no_grad()
+def encode_episodes(encoder: nn.Module, windows: Tensor, chunk: int = 4096) -> Tensor:
+    """``ĉ`` for every window ``[..., K, D]`` (no gradient, in chunks), ``[..., context_dim]``."""
+    flat = windows.reshape(-1, *windows.shape[-2:])
+    out = torch.cat([encoder(flat[i : i + chunk]) for i in range(0, len(flat), chunk)])
+    return out.reshape(*windows.shape[:-2], -1)
+
+
+def train_forward_dynamics(
+    encoder: nn.Module,
+    forward_model: nn.Module,
+    episodes: TensorDict,
+    *,
+    window: int = 64,
+    steps: int = 1000,
+    batch_size: int = 64,
+    lr: float = 1e-3,
+    grad_clip: float = 100.0,
+    seed: int = 0,
+    max_seconds: float | None = None,
+    callback: Callable[[int, float], None] | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+) -> list[float]:
+    """Trains ``g_φ`` and ``f^w_φ`` with L_FD alone on random windows of stored episodes.
+
+    Each step draws ``batch_size`` (episode, step) pairs uniformly, encodes
+    the window ending there and regresses the standardised delta
+    ``o_{t+1} - o_t`` (the moving statistics of the encoder's tokens and of
+    the forward model are updated from each batch's newest tokens and
+    transitions). Stops after ``steps`` or ``max_seconds``.
+
+    Args:
+        encoder: the context encoder ``g_φ``.
+        forward_model: the :class:`~torchrl_dali.modules.forward_model.ForwardModel`.
+        episodes: ``[E, T]`` episodes of :func:`collect_random_episodes`.
+        window: the window length ``K``.
+        steps: most gradient steps.
+        batch_size: windows per step.
+        lr: Adam learning rate (ignored when ``optimizer`` is given).
+        grad_clip: gradient-norm clip.
+        seed: seed of the batch draws.
+        max_seconds: wall-clock budget.
+        callback: called as ``callback(step, loss)`` after every step.
+        optimizer: an optimizer over both modules' parameters, to continue
+            an earlier call's training (a fresh Adam otherwise).
+
+    Returns:
+        The loss of every step taken.
+    """
+    tokens = context_tokens(episodes["observation"], episodes["action"], episodes["is_init"])
+    windows = sliding_windows(tokens, episodes["is_init"], window)  # [E, T, K, D]
+    obs, act = episodes["observation"], episodes["action"]
+    delta = episodes["next", "observation"] - obs
+    E, T = obs.shape[:2]
+    params = list(encoder.parameters()) + list(forward_model.parameters())
+    optim = torch.optim.Adam(params, lr=lr) if optimizer is None else optimizer
+    generator = torch.Generator().manual_seed(seed)
+    encoder.train()
+    forward_model.train()
+    losses: list[float] = []
+    start = time.perf_counter()
+    for step in range(steps):
+        e = torch.randint(E, (batch_size,), generator=generator)
+        t = torch.randint(T, (batch_size,), generator=generator)
+        encoder.update_statistics(tokens[e, t])
+        forward_model.update_statistics(delta[e, t], observation=obs[e, t])
+        context = encoder(windows[e, t])
+        prediction = forward_model(obs[e, t], act[e, t], context)
+        loss = forward_dynamics_loss(prediction, forward_model.standardize_delta(delta[e, t]))
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, grad_clip)
+        optim.step()
+        losses.append(float(loss.detach()))
+        if callback is not None:
+            callback(step, losses[-1])
+        if max_seconds is not None and time.perf_counter() - start > max_seconds:
+            break
+    encoder.eval()
+    forward_model.eval()
+    return losses
+
+
+def identifiability_scores(
+    encoder: nn.Module,
+    task: str,
+    train_episodes: TensorDict,
+    eval_episodes: Mapping[str, TensorDict],
+    *,
+    window: int = 64,
+    l2: float = 1e-3,
+    full_windows: bool = True,
+    stride: int = 1,
+) -> dict[str, dict[str, Tensor]]:
+    """Fits the ridge probe ``ĉ -> normalised context`` on ``train_episodes`` and scores it elsewhere.
+
+    The probe is fit per window; ``"episode"`` scores apply it to each
+    episode's mean ``ĉ`` (equal to averaging the per-window predictions,
+    the probe being linear).
+
+    Args:
+        encoder: the context encoder (its 8-d output is probed).
+        task: the task, for :func:`~torchrl_dali.envs.normalize_context`.
+        train_episodes: ``[E, T]`` episodes of :func:`collect_random_episodes` to fit on.
+        eval_episodes: name -> episodes to score (e.g. ``"interpolate"``, ``"extrapolate"``).
+        window: the window length ``K``.
+        l2: ridge penalty.
+        full_windows: use only windows ending at ``t >= K - 1`` (no padding).
+        stride: use every ``stride``-th of those windows (cheaper).
+
+    Returns:
+        ``{name: {"window": R² [n_features], "episode": R² [n_features]}}``,
+        ``"train"`` included.
+    """
+
+    first = window - 1 if full_windows else 0
+
+    def features(episodes):
+        windows = episode_windows(episodes, window)[:, first::stride]
+        c = encode_episodes(encoder, windows)  # [E, T', C]
+        y = normalize_context(task, episodes["context_value"][:, first::stride])  # [E, T', F]
+        return c, y
+
+    c_train, y_train = features(train_episodes)
+    probe = ridge_probe(c_train.reshape(-1, c_train.shape[-1]), y_train.reshape(-1, y_train.shape[-1]), l2=l2)
+    scores = {}
+    for name, episodes in {"train": train_episodes, **eval_episodes}.items():
+        c, y = (c_train, y_train) if name == "train" else features(episodes)
+        per_window = r2_score(probe(c.reshape(-1, c.shape[-1])), y.reshape(-1, y.shape[-1]))
+        per_episode = r2_score(probe(c.mean(1)), y[:, 0])
+        scores[name] = {"window": per_window, "episode": per_episode}
+    return scores

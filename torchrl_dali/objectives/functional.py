@@ -1,0 +1,120 @@
+"""Pure tensor maths of DALI's context losses (paper, Eqs. 1-2, Algorithms 2 and 4).
+
+Reduction: each term is the squared L2 norm over the feature dimension
+(``feature_reduction="sum"``, the paper's ``||.||_2^2``; ``"mean"`` divides it
+by the number of features), then a mean over every leading (batch / time)
+entry, optionally masked (the ``1/B`` of Algorithms 2 and 4).
+"""
+
+from __future__ import annotations
+
+from torch import Tensor
+
+__all__ = ["forward_dynamics_loss", "cross_modal_loss", "masked_mean"]
+
+_FEATURE_REDUCTIONS = ("sum", "mean")
+
+
+def masked_mean(values: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean of ``values`` (``[...]``) over the entries where ``mask`` (``[...]`` or ``[..., 1]``) is true.
+
+    An all-false mask gives 0 (not NaN).
+
+    Examples:
+        >>> import torch
+        >>> masked_mean(torch.tensor([1.0, 2.0, 9.0]), torch.tensor([True, True, False]))
+        tensor(1.5000)
+    """
+    if mask is None:
+        return values.mean()
+    if mask.shape != values.shape and mask.shape == values.shape + (1,):
+        mask = mask.squeeze(-1)
+    if mask.shape != values.shape:
+        raise ValueError(f"mask shape {tuple(mask.shape)} does not match the loss entries {tuple(values.shape)}")
+    weight = mask.to(values.dtype)
+    return (values * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def _squared_norm(error: Tensor, feature_reduction: str) -> Tensor:
+    if feature_reduction not in _FEATURE_REDUCTIONS:
+        raise ValueError(
+            f"unknown feature_reduction {feature_reduction!r}; allowed values are {list(_FEATURE_REDUCTIONS)}"
+        )
+    squared = error.pow(2)
+    return squared.sum(-1) if feature_reduction == "sum" else squared.mean(-1)
+
+
+def forward_dynamics_loss(
+    prediction: Tensor,
+    target: Tensor,
+    mask: Tensor | None = None,
+    *,
+    feature_reduction: str = "sum",
+) -> Tensor:
+    """L_FD = E ||target - prediction||², Eq. 1.
+
+    The target is data and is detached here (for pixels it is the world
+    model's embedding, from which θ must get no gradient). Standardising it
+    (e.g. :meth:`ForwardModel.standardize_delta`) is the caller's job.
+
+    Args:
+        prediction: ``[..., D]``, ``f^w_φ(o_t, a_t, ĉ_t)``.
+        target: ``[..., D]``.
+        mask: optional ``[...]`` bool, the entries to average.
+        feature_reduction: ``"sum"`` (squared L2 norm) or ``"mean"`` over D.
+
+    Returns:
+        A scalar.
+
+    Examples:
+        >>> import torch
+        >>> forward_dynamics_loss(torch.zeros(2, 3), torch.ones(2, 3))
+        tensor(3.)
+    """
+    if prediction.shape != target.shape:
+        raise ValueError(
+            f"prediction {tuple(prediction.shape)} and target {tuple(target.shape)} must have the same shape"
+        )
+    return masked_mean(_squared_norm(target.detach() - prediction, feature_reduction), mask)
+
+
+def cross_modal_loss(
+    context: Tensor,
+    latent: Tensor,
+    maps,
+    mask: Tensor | None = None,
+    *,
+    feature_reduction: str = "sum",
+) -> tuple[Tensor, Tensor]:
+    """L_cross's two terms, Eq. 2: ``(E||z - W_z ĉ||², E||ĉ - W_ĉ z||²)``.
+
+    ``z`` is detached inside both terms (θ gets nothing from context
+    learning); ``ĉ`` and both maps get gradients, as in Algorithms 2 and 4.
+
+    Args:
+        context: ``[..., context_dim]``, ``ĉ_t``.
+        latent: ``[..., latent_dim]``, the flattened one-hot posterior sample ``z_t``.
+        maps: a :class:`~torchrl_dali.modules.cross_modal.CrossModalMaps`
+            (anything with ``to_latent`` and ``to_context``).
+        mask: optional ``[...]`` bool, the entries to average.
+        feature_reduction: ``"sum"`` (squared L2 norm) or ``"mean"`` over features.
+
+    Returns:
+        ``(loss_z, loss_c)``, two scalars.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_dali.modules.cross_modal import CrossModalMaps
+        >>> maps = CrossModalMaps(context_dim=2, latent_dim=4)
+        >>> loss_z, loss_c = cross_modal_loss(torch.randn(5, 2), torch.randn(5, 4), maps)
+        >>> loss_z.shape, loss_c.shape
+        (torch.Size([]), torch.Size([]))
+    """
+    if context.shape[:-1] != latent.shape[:-1]:
+        raise ValueError(
+            f"context {tuple(context.shape)} and latent {tuple(latent.shape)} must share their leading dimensions"
+        )
+    latent = latent.detach()
+    loss_z = masked_mean(_squared_norm(latent - maps.to_latent(context), feature_reduction), mask)
+    loss_c = masked_mean(_squared_norm(context - maps.to_context(latent), feature_reduction), mask)
+    return loss_z, loss_c
