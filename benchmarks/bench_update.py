@@ -1,0 +1,373 @@
+"""Cost of one full update (world model + context + actor + value, optimizer steps included).
+
+Prints, for featurized walker-walk sizes (observation 24, action 6):
+
+1. parameter counts of the seven variants at the ``small`` preset (paper: 15.73M
+   Dreamer-DR vs 16.45M DALI-S, Appendix C);
+2. ``small`` preset, batch 16 x sequence 64 (K = 64): time and peak memory of
+   one update for Dreamer-DR with TorchRL's own DreamerV3 losses
+   (``DreamerV3ModelLoss``, ``DreamerV3ActorLoss`` imagining through
+   ``DreamerEnv``, ``DreamerV3ValueLoss``), Dreamer-DR through this package's
+   losses and each DALI variant, with ratios (goal: DALI-S-χ <= 1.15x Dreamer-DR).
+   The configurations run interleaved (the machine is shared: each round sees
+   the same load), best of the timed rounds. Memory (CPU: no allocator peak
+   counter): the activations autograd saves for the backward of one update
+   (unique storages, parameters excluded), and parameters + gradients + Adam moments;
+3. ``tiny`` preset: updates per second at batch 16 x sequence 64 and 16 x 16,
+   the time split of one update and the heaviest operators;
+4. optionally (``--compile SECONDS``), ``Agent.compile("steps")`` (one
+   world-model rollout step and one imagination step compiled) and
+   ``Agent.compile("update")`` (the whole forward + backward), each in a
+   subprocess bounded to ``SECONDS``: the compiling update's time and the speed-up.
+
+Run with ``OMP_NUM_THREADS=1 python benchmarks/bench_update.py`` (about 5
+minutes on a 2-core CPU, longer when it is shared; ``--repeats 1`` or
+``--quick``, which skips the small-preset timings, for less).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import torch
+from tensordict import TensorDict
+
+OBS, ACT = 24, 6
+SMALL_CONFIGS = ["torchrl-dreamer", "dreamer-dr", "dali-s", "dali-s-x", "dali-d", "dali-d-x"]
+PAPER_PARAMS = {"dreamer-dr": 15.73e6, "dali-s": 16.45e6}
+
+
+def synthetic_sample(batch: int, time_steps: int, seed: int = 0) -> TensorDict:
+    """Random featurized walker sequences with one episode boundary in the middle."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, time_steps + 1, OBS, generator=g)
+    next_obs = obs[:, 1:].clone()
+    is_init = torch.zeros(batch, time_steps, 1, dtype=torch.bool)
+    done = torch.zeros(batch, time_steps, 1, dtype=torch.bool)
+    mid = time_steps // 2
+    is_init[:, mid] = True
+    done[:, mid - 1] = True
+    context = {
+        "gravity": torch.full((batch, time_steps, 1), 9.81),
+        "actuator_strength": torch.ones(batch, time_steps, 1),
+    }
+    return TensorDict(
+        {
+            "observation": obs[:, :-1],
+            "action": torch.rand(batch, time_steps, ACT, generator=g) * 2 - 1,
+            "is_init": is_init,
+            "context": context,
+            "next": {
+                "observation": next_obs,
+                "reward": torch.rand(batch, time_steps, 1, generator=g),
+                "done": done,
+                "terminated": torch.zeros(batch, time_steps, 1, dtype=torch.bool),
+                "context": dict(context),
+            },
+        },
+        [batch, time_steps],
+    )
+
+
+def _env():
+    from torchrl_dali.envs import make_env
+
+    return make_env("walker-walk")
+
+
+class Update:
+    """One full update of a configuration (``torchrl-dreamer`` or a variant name)."""
+
+    def __init__(self, config: str, size: str, window: int = 64):
+        from torchrl.objectives import DreamerV3ModelLoss
+
+        from torchrl_dali.agent import make_agent, make_torchrl_actor_loss
+
+        variant = "dreamer-dr" if config == "torchrl-dreamer" else config
+        self.agent = make_agent(variant, _env(), size=size, window=window)
+        self.optimizer = self.agent.optimizer()
+        self.torchrl = config == "torchrl-dreamer"
+        if self.torchrl:
+            agent = self.agent
+            self.model_loss = DreamerV3ModelLoss(
+                agent.world_model,
+                kl_mode="separate",
+                lambda_dynamic=agent.config.lambda_dynamic,
+                lambda_representation=agent.config.lambda_representation,
+                unimix=agent.config.unimix,
+                free_bits=agent.config.free_bits,
+                lambda_continue=1.0,
+                num_reward_bins=agent.size.num_bins,
+            )
+            self.model_loss.set_keys(pixels="observation", reco_pixels=agent.world_model.reco_key)
+            self.actor_loss = make_torchrl_actor_loss(agent)
+
+    def sample_length(self, sequence_length: int) -> int:
+        return sequence_length if self.torchrl else self.agent.sample_length(sequence_length)
+
+    def losses(self, sample):
+        if not self.torchrl:
+            return self.agent.losses(sample)
+        sample = sample.copy()
+        size = self.agent.size
+        sample.set("state", torch.zeros(*sample.shape, size.state_dim))
+        sample.set("belief", torch.zeros(*sample.shape, size.deter))
+        model, out = self.model_loss(sample)
+        start = TensorDict(
+            {
+                "state": out["next", "state"].detach().reshape(-1, size.state_dim),
+                "belief": out["next", "belief"].detach().reshape(-1, size.deter),
+            },
+            [out.numel()],
+        )
+        actor, imagined = self.actor_loss(start)
+        value, _ = self.agent.value_loss(imagined.detach())
+        return model.apply(lambda v: v.reshape(())).update(actor).update(value)
+
+    def __call__(self, sample):
+        losses = self.losses(sample)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.agent.clip_gradients()
+        self.optimizer.step()
+        self.agent.target_updater.step()
+        return losses
+
+
+def saved_activation_mb(update: Update, sample) -> float:
+    """Memory autograd holds for the backward of one update: unique saved storages, parameters excluded."""
+    params = {p.untyped_storage().data_ptr() for ps in update.agent.param_groups.values() for p in ps}
+    storages: dict[int, int] = {}
+
+    def pack(tensor):
+        storage = tensor.untyped_storage()
+        if storage.data_ptr() not in params:
+            storages[storage.data_ptr()] = storage.nbytes()
+        return tensor
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda tensor: tensor):
+        losses = update.losses(sample)
+    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+    total.backward()
+    update.optimizer.zero_grad(set_to_none=True)
+    return sum(storages.values()) / 2**20
+
+
+def state_mb(update: Update) -> float:
+    """Parameters, gradients and Adam's two moments."""
+    params = [p for ps in update.agent.param_groups.values() for p in ps]
+    return 4 * sum(p.numel() * p.element_size() for p in params) / 2**20
+
+
+def _spawn(args: list[str], timeout: float | None = None) -> dict | None:
+    cmd = [sys.executable, os.path.abspath(__file__), *args]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=True).stdout
+    except subprocess.TimeoutExpired:
+        return None
+    except subprocess.CalledProcessError as error:
+        raise RuntimeError(f"worker {args} failed:\n{error.stderr[-3000:]}") from None
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def parameter_counts() -> None:
+    from torchrl_dali.agent import make_agent
+    from torchrl_dali.modules.variants import VARIANTS
+
+    print("== parameters, small preset, featurized walker (obs 24, action 6) ==")
+    print(
+        f"{'variant':<11} {'total':>9} {'world model':>12} {'context':>9} {'actor':>9} {'critic':>9}"
+        f" {'+slow critic':>13} {'paper':>7}"
+    )
+    env = _env()
+    for name in VARIANTS:
+        agent = make_agent(name, env, size="small")
+        n = {k: sum(p.numel() for p in ps) for k, ps in agent.param_groups.items()}
+        total = sum(n.values())
+        paper = PAPER_PARAMS.get(name)
+        print(
+            f"{name:<11} {total / 1e6:8.2f}M {n['world_model'] / 1e6:11.2f}M {n['context'] / 1e6:8.2f}M "
+            f"{n['actor'] / 1e6:8.2f}M {n['critic'] / 1e6:8.2f}M {(total + n['critic']) / 1e6:12.2f}M "
+            f"{(f'{paper / 1e6:.2f}M' if paper else ''):>7}"
+        )
+
+
+def small_timings(repeats: int) -> None:
+    print("\n== one update, small preset, batch 16 x sequence 64, K = 64 (eager, 1 thread) ==")
+    print("   (configurations interleaved, best of the timed rounds after a warm-up forward + backward)")
+    updates, samples = {}, {}
+    for config in SMALL_CONFIGS:
+        torch.manual_seed(0)
+        updates[config] = Update(config, "small")
+        samples[config] = synthetic_sample(16, updates[config].sample_length(64))
+    memory = {
+        config: (saved_activation_mb(updates[config], samples[config]), state_mb(updates[config]))
+        for config in SMALL_CONFIGS
+    }
+    times = {config: [] for config in SMALL_CONFIGS}  # the memory pass above was the warm-up
+    for _ in range(repeats):
+        for config in SMALL_CONFIGS:
+            t0 = time.perf_counter()
+            updates[config](samples[config])
+            times[config].append(time.perf_counter() - t0)
+    best = {config: min(times[config]) for config in SMALL_CONFIGS}
+    print(
+        f"{'config':<16} {'T':>4} {'s/update':>9} {'x torchrl':>10} {'x dreamer-dr':>13} "
+        f"{'activations MB':>15} {'x':>5} {'params+grads+Adam MB':>21}"
+    )
+    for config in SMALL_CONFIGS:
+        activations, state = memory[config]
+        print(
+            f"{config:<16} {samples[config].shape[-1]:>4} {best[config]:9.2f} "
+            f"{best[config] / best['torchrl-dreamer']:10.2f} {best[config] / best['dreamer-dr']:13.2f} "
+            f"{activations:15.0f} {activations / memory['dreamer-dr'][0]:5.2f} {state:21.0f}"
+        )
+    print(
+        "   every timed round (s): "
+        + "; ".join(f"{c} " + " ".join(f"{t:.1f}" for t in times[c]) for c in SMALL_CONFIGS)
+    )
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"   peak resident memory of this process so far: {peak:.0f} MB")
+
+
+def _time_updates(update: Update, sample, repeats: int) -> float:
+    update(sample)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        update(sample)
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def tiny_timings(repeats: int) -> None:
+    print("\n== tiny preset (about 0.2M parameters), eager, 1 thread ==")
+    for length in (64, 16):
+        line = []
+        for config in ("torchrl-dreamer", "dreamer-dr", "dali-s", "dali-s-x", "dali-d-x"):
+            torch.manual_seed(0)
+            update = Update(config, "tiny")
+            sample = synthetic_sample(16, update.sample_length(length))
+            line.append(f"{config} {1 / _time_updates(update, sample, repeats):5.2f}")
+        print(f"  updates/s, batch 16 x {length:>2}: " + " | ".join(line), flush=True)
+    phases("dali-s-x")
+
+
+def phases(config: str) -> None:
+    """Where the time of one tiny update goes (batch 16 x 64)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.manual_seed(0)
+    update = Update(config, "tiny")
+    agent = update.agent
+    sample = synthetic_sample(16, update.sample_length(64))
+    update(sample)
+    clock = {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        clock[name] = clock.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    for _ in range(2):
+        losses, out = timed("world model + context: forward", lambda: agent.world_model_loss(sample))
+        total = sum(v for k, v in losses.items() if k.startswith("loss_")).sum()
+        timed("world model + context: backward", total.backward)
+        start = agent.actor_loss.start_states(out)
+        actor, imagined = timed("actor: imagination + loss", lambda start=start: agent.actor_loss(start))
+        timed("actor: backward", actor["loss_actor"].backward)
+        value, _ = timed("value: loss", lambda imagined=imagined: agent.value_loss(imagined.detach()))
+        timed("value: backward", value["loss_value"].backward)
+        timed(
+            "optimizer + slow critic",
+            lambda: (agent.clip_gradients(), update.optimizer.step(), agent.target_updater.step()),
+        )
+    whole = sum(clock.values())
+    print(f"  time split of one {config} update (tiny, 16 x 64): {whole / 2:.3f} s")
+    for name, seconds in clock.items():
+        print(f"    {name:<34} {seconds / 2:6.3f} s  {100 * seconds / whole:5.1f}%")
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        update(sample)
+    table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12)
+    print("  heaviest operators of one update (torch.profiler, self CPU time):")
+    print("\n".join("    " + line for line in table.splitlines()))
+
+
+def compile_worker(config: str, length: int, scope: str) -> dict:
+    torch.manual_seed(0)
+    update = Update(config, "tiny")
+    sample = synthetic_sample(16, update.sample_length(length))
+    eager = _time_updates(update, sample, 3)
+    update.agent.compile(scope)
+    t0 = time.perf_counter()
+    update.agent.update(sample, update.optimizer)
+    compile_seconds = time.perf_counter() - t0
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        update.agent.update(sample, update.optimizer)
+        times.append(time.perf_counter() - t0)
+    return {"config": config, "eager": eager, "compiled": min(times), "compile_seconds": compile_seconds}
+
+
+def compile_timings(budget: float) -> None:
+    print(f"\n== torch.compile (tiny, batch 16 x 64), each run bounded to {budget:.0f} s ==")
+    for scope in ("steps", "update"):
+        for config in ("dreamer-dr", "dali-s-x"):
+            t0 = time.perf_counter()
+            row = _spawn(["--compile-worker", config, "--scope", scope, "--length", "64"], timeout=budget)
+            if row is None:
+                print(f"  {scope:<6} {config:<11} did not finish compiling within {time.perf_counter() - t0:.0f} s")
+                continue
+            print(
+                f"  {scope:<6} {config:<11} first (compiling) update {row['compile_seconds']:6.1f} s   eager "
+                f"{row['eager']:.3f} s   compiled {row['compiled']:.3f} s   speed-up "
+                f"{row['eager'] / row['compiled']:.2f}x",
+                flush=True,
+            )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="skip the small-preset timings")
+    parser.add_argument("--repeats", type=int, default=2, help="timed small-preset updates after the warm-up")
+    parser.add_argument(
+        "--compile",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="also time torch.compile, bounding each configuration to SECONDS (0: skip)",
+    )
+    parser.add_argument("--compile-worker", help=argparse.SUPPRESS)
+    parser.add_argument("--scope", default="steps", help=argparse.SUPPRESS)
+    parser.add_argument("--length", type=int, default=64, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.compile_worker:
+        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope)))
+        return
+    print(
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
+        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}"
+    )
+    t0 = time.perf_counter()
+    parameter_counts()
+    if not args.quick:
+        small_timings(args.repeats)
+    tiny_timings(repeats=3)
+    if args.compile:
+        compile_timings(args.compile)
+    else:
+        print("\n(torch.compile skipped: pass --compile SECONDS)")
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

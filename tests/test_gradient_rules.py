@@ -1,0 +1,208 @@
+"""The gradient stops of Algorithms 1-4, checked loss by loss and parameter group by parameter group.
+
+Each loss term is backpropagated alone; a group "gets a gradient" when some of
+its parameters have a non-zero gradient, and "gets none" when every gradient
+is ``None`` or exactly zero.
+"""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_dali.agent import make_agent
+from torchrl_dali.envs import make_env
+from torchrl_dali.modules.variants import VARIANTS
+
+OBS, ACT, K, L, B = 24, 6, 6, 8, 3
+NAMES = ("gravity", "actuator_strength")
+WORLD_MODEL_TERMS = (
+    "loss_model_reco",
+    "loss_model_reward",
+    "loss_model_continue",
+    "loss_model_dynamic",
+    "loss_model_representation",
+)
+
+
+def synthetic_sample(batch: int, time: int, boundary: int | None = None, seed: int = 0) -> TensorDict:
+    """Random featurized walker-like sequences ``[batch, time]``; an episode ends at ``boundary - 1``."""
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, time + 1, OBS, generator=g)
+    next_obs = obs[:, 1:].clone()
+    is_init = torch.zeros(batch, time, 1, dtype=torch.bool)
+    done = torch.zeros(batch, time, 1, dtype=torch.bool)
+    gravity = torch.full((batch, time, 1), 7.0)
+    if boundary is not None:
+        is_init[:, boundary] = True
+        done[:, boundary - 1] = True
+        next_obs[:, boundary - 1] = torch.randn(batch, OBS, generator=g)  # the terminal observation
+        gravity[:, boundary:] = 12.0
+    td = TensorDict(
+        {
+            "observation": obs[:, :-1],
+            "action": torch.rand(batch, time, ACT, generator=g) * 2 - 1,
+            "is_init": is_init,
+            "context": {"gravity": gravity, "actuator_strength": torch.full((batch, time, 1), 0.8)},
+            "next": {
+                "observation": next_obs,
+                "reward": torch.rand(batch, time, 1, generator=g),
+                "done": done,
+                "terminated": torch.zeros(batch, time, 1, dtype=torch.bool),
+                "context": {"gravity": gravity.clone(), "actuator_strength": torch.full((batch, time, 1), 0.8)},
+            },
+        },
+        [batch, time],
+    )
+    return td
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("walker-walk")
+
+
+def _norms(params):
+    return [0.0 if p.grad is None else float(p.grad.abs().sum()) for p in params]
+
+
+def _gets(params) -> bool:
+    return any(n > 0 for n in _norms(params))
+
+
+def _gets_none(params) -> bool:
+    return all(n == 0 for n in _norms(params))
+
+
+def _zero(agent):
+    for params in agent.param_groups.values():
+        for p in params:
+            p.grad = None
+
+
+def _check(agent, losses, term, gets, none):
+    _zero(agent)
+    losses[term].backward(retain_graph=True)
+    for group in gets:
+        assert _gets(agent.param_groups[group]), f"{agent.variant.name}: {term} must train {group}"
+    for group in none:
+        assert _gets_none(agent.param_groups[group]), f"{agent.variant.name}: {term} must not touch {group}"
+
+
+def _agent_and_losses(name, env, **overrides):
+    torch.manual_seed(0)
+    agent = make_agent(name, env, size="tiny", window=K, horizon=4, **overrides)
+    sample = synthetic_sample(B, agent.sample_length(L), boundary=5)
+    return agent, sample, agent.losses(sample)
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_world_model_terms_train_theta_only(name, env):
+    agent, _, losses = _agent_and_losses(name, env)
+    for term in WORLD_MODEL_TERMS:
+        _check(agent, losses, term, gets=["world_model"], none=["context", "actor", "critic"])
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_behaviour_losses_change_neither_theta_nor_phi(name, env):
+    agent, _, losses = _agent_and_losses(name, env)
+    _check(agent, losses, "loss_actor", gets=["actor"], none=["world_model", "context", "critic"])
+    _check(agent, losses, "loss_value", gets=["critic"], none=["world_model", "context", "actor"])
+
+
+@pytest.mark.parametrize("name", ["dali-s", "dali-d"])
+@pytest.mark.parametrize("fd_targets", ["all", "end"])
+def test_forward_dynamics_trains_encoder_and_forward_model_only(name, fd_targets, env):
+    agent, _, losses = _agent_and_losses(name, env, fd_targets=fd_targets)
+    assert "loss_cross_z" not in losses.keys()  # λ_cross = 0: no unroll, no cross-modal term
+    _check(agent, losses, "loss_forward_dynamics", gets=["context"], none=["world_model", "actor", "critic"])
+    assert _gets(agent.context.encoder.parameters()) and _gets(agent.forward_model.parameters())
+
+
+@pytest.mark.parametrize("name", ["dali-s-x", "dali-d-x"])
+@pytest.mark.parametrize("history", [None, "reuse"])
+def test_cross_modal_trains_encoder_and_maps_only(name, history, env):
+    overrides = {}
+    if history == "reuse":  # the world-model pass starts K steps before the segment end: its z is reused
+        overrides["history"] = K - 2
+    torch.manual_seed(0)
+    agent = make_agent(name, env, size="tiny", window=K, horizon=4, **overrides)
+    T = max(agent.sample_length(L), 2 * K - 1) if history is None else (K - 2) + K + 1
+    losses = agent.losses(synthetic_sample(B, T, boundary=5))
+    maps = agent.cross_maps
+    _check(agent, losses, "loss_cross_z", gets=["context"], none=["world_model", "actor", "critic"])
+    assert _gets(agent.context.encoder.parameters()) and _gets(maps.w_z.parameters())
+    assert _gets_none(maps.w_c.parameters()) and _gets_none(agent.forward_model.parameters())
+    _check(agent, losses, "loss_cross_context", gets=["context"], none=["world_model", "actor", "critic"])
+    assert _gets(agent.context.encoder.parameters()) and _gets(maps.w_c.parameters())
+    assert _gets_none(maps.w_z.parameters())
+    _check(agent, losses, "loss_forward_dynamics", gets=["context"], none=["world_model", "actor", "critic"])
+    assert _gets_none(maps.parameters())
+
+
+def test_groups_are_disjoint_and_cover_every_trainable_parameter(env):
+    for name in VARIANTS:
+        agent = make_agent(name, env, size="tiny", window=K)
+        ids = [id(p) for params in agent.param_groups.values() for p in params]
+        assert len(ids) == len(set(ids)), name
+        trainable = {
+            id(p)
+            for module in (agent.world_model_loss, agent.actor_loss, agent.value_loss)
+            for p in module.parameters()
+            if p.requires_grad
+        }
+        assert trainable == set(ids), name
+
+
+def test_the_unroll_equals_the_world_model_pass_when_they_start_together(env):
+    """With history = T - 1 - K the world-model pass is the segment's unroll: same posterior logits."""
+    torch.manual_seed(0)
+    agent = make_agent("dali-s-x", env, size="tiny", window=K, history=K - 2)
+    loss = agent.world_model_loss
+    T = (K - 2) + K + 1
+    sample = synthetic_sample(B, T, boundary=3)
+    torch.manual_seed(7)  # the rollouts draw their categorical samples first thing: same stream
+    _, output = loss(sample)
+    contexts = loss.context_embeddings(sample, start=T - 1 - K)[:, :K]
+    torch.manual_seed(7)
+    unrolled = loss.unroll_segment(sample, contexts)
+    for key in [("next", "posterior_logits"), ("next", "prior_logits"), ("next", "state"), ("next", "belief")]:
+        torch.testing.assert_close(unrolled[key], output[key][:, :K])
+    # ... down to the posterior sample z_t of the segment end that L_cross aligns ĉ_t with.
+    torch.testing.assert_close(unrolled["next", "state"][:, -1], output["next", "state"][:, K - 1])
+
+
+class _PixelEnvSpecs:
+    """Just the specs make_agent reads, for a 64x64 pixel walker (no rendering in this test)."""
+
+    def __init__(self):
+        from torchrl.data import Bounded, Composite, Unbounded
+
+        self.batch_size = torch.Size([])
+        self.observation_spec = Composite(pixels=Unbounded((3, 64, 64)))
+        self.action_spec = Bounded(-1.0, 1.0, (ACT,))
+
+
+def test_pixel_context_reads_the_detached_cnn_embedding():
+    torch.manual_seed(0)
+    agent = make_agent("dali-s-x", _PixelEnvSpecs(), size="tiny", window=4, horizon=2)
+    wm = agent.world_model
+    assert wm.pixels and agent.context.token_dim == wm.embed_dim + ACT
+    assert agent.forward_model.obs_dim == wm.embed_dim  # L_FD predicts the next embedding
+    T = agent.sample_length(4)
+    g = torch.Generator().manual_seed(0)
+    sample = synthetic_sample(2, T, boundary=3)
+    frames = torch.rand(2, T + 1, 3, 64, 64, generator=g)
+    sample.set("pixels", frames[:, :-1])
+    sample.set(("next", "pixels"), frames[:, 1:])
+    losses = agent.losses(sample)
+    for term in ("loss_forward_dynamics", "loss_cross_z", "loss_cross_context"):
+        _check(agent, losses, term, gets=["context"], none=["world_model", "actor", "critic"])
+    _check(agent, losses, "loss_model_reco", gets=["world_model"], none=["context", "actor", "critic"])
+    assert _gets(wm.nets.encoder.parameters())  # the CNN learns from the world-model losses only
+    # The acting policy pushes the same detached embedding into its window.
+    td = TensorDict({"pixels": frames[0, :1], "is_init": torch.ones(1, 1, dtype=torch.bool)}, [1])
+    td.update(agent.policy.primer_spec().zero((1,)))
+    with torch.no_grad():
+        out = agent.policy(td)
+        embedding = wm.embed(frames[0, :1])
+    torch.testing.assert_close(out["next", "context_window"][0, -1, : wm.embed_dim], embedding[0])

@@ -1,0 +1,431 @@
+"""``make_agent``: the modules, losses and parameter groups of one of the seven variants.
+
+>>> from torchrl_dali.agent import make_agent
+>>> from torchrl_dali.envs import make_env
+>>> agent = make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=8)
+>>> sorted(agent.param_groups)
+['actor', 'context', 'critic', 'world_model']
+>>> agent.sample_length(16)  # 7 steps of window history before 16 world-model steps
+23
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.objectives import DreamerV3ValueLoss, SoftUpdate
+from torchrl.objectives.utils import ValueEstimators
+
+from torchrl_dali.envs.transforms import ContextTransform
+from torchrl_dali.modules.actor_critic import make_actor, make_critic
+from torchrl_dali.modules.context_encoder import ContextEncoder
+from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
+from torchrl_dali.modules.cross_modal import CrossModalMaps
+from torchrl_dali.modules.forward_model import ForwardModel
+from torchrl_dali.modules.policy import ContextPolicy
+from torchrl_dali.modules.presets import ModelSize, get_preset
+from torchrl_dali.modules.variants import Variant, get_variant
+from torchrl_dali.modules.world_model import ContextWorldModel
+from torchrl_dali.objectives.behaviour import DALIActorLoss
+from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
+
+__all__ = ["AgentConfig", "Agent", "make_agent", "make_torchrl_actor_loss"]
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Hyper-parameters (DreamerV3 paper values unless noted; every field is a ``make_agent`` override).
+
+    Context (DALI, paper Appendix C): ``context_dim`` 8, ``encoder_hidden`` 256,
+    ``forward_hidden`` 128 x ``forward_layers`` 2 (``None``: the size preset's
+    ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
+    the variant's 0 or 1), ``history`` / ``fd_targets`` (``None``: the loss's
+    defaults, see :class:`DALIWorldModelLoss`). World model: ``unimix`` 0.01,
+    ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
+    Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
+    ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
+    continuous actions), ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1.
+    Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
+    given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
+    1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
+    """
+
+    context_dim: int = 8
+    encoder_hidden: int | None = None
+    forward_hidden: int | None = None
+    forward_layers: int = 2
+    lambda_cross: float | None = None
+    history: int | None = None
+    fd_targets: str | None = None
+    unimix: float = 0.01
+    free_bits: float = 1.0
+    lambda_dynamic: float = 0.5
+    lambda_representation: float = 0.1
+    horizon: int = 15
+    gamma: float = 1 - 1 / 333
+    lmbda: float = 0.95
+    entropy_bonus: float = 3e-4
+    use_reinforce: bool = False
+    slow_critic_tau: float = 0.02
+    slow_critic_regularization: float = 1.0
+    lr_world_model: float = 1e-4
+    lr_context: float = 1e-4
+    lr_actor: float = 3e-5
+    lr_critic: float = 3e-5
+    eps_model: float = 1e-8
+    eps_behaviour: float = 1e-5
+    clip_model: float = 1000.0
+    clip_behaviour: float = 100.0
+    task: str | None = None
+
+
+@dataclass
+class Agent:
+    """Everything one variant trains and acts with (see :func:`make_agent`).
+
+    Attributes:
+        variant, config, size: what was built.
+        world_model: the :class:`ContextWorldModel` (θ).
+        context: the context source (``None``, :class:`GroundTruthContext`, :class:`InferredContext`).
+        forward_model, cross_maps: DALI's ``f^w_φ`` and ``W_z, W_ĉ`` (or ``None``).
+        actor, critic: the behaviour networks.
+        policy: the acting :class:`ContextPolicy` (a TensorDictModule for collectors).
+        world_model_loss: :class:`DALIWorldModelLoss` (world model + context losses).
+        actor_loss: :class:`DALIActorLoss`; value_loss: TorchRL's ``DreamerV3ValueLoss``.
+        target_updater: the slow critic's ``SoftUpdate``.
+        param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint).
+        learning_rates: the learning rate of each group.
+    """
+
+    variant: Variant
+    config: AgentConfig
+    size: ModelSize
+    world_model: ContextWorldModel
+    context: nn.Module | None
+    forward_model: nn.Module | None
+    cross_maps: nn.Module | None
+    actor: TensorDictModuleBase
+    critic: TensorDictModuleBase
+    policy: ContextPolicy
+    world_model_loss: DALIWorldModelLoss
+    actor_loss: DALIActorLoss
+    value_loss: DreamerV3ValueLoss
+    target_updater: SoftUpdate
+    param_groups: dict[str, list[nn.Parameter]] = field(default_factory=dict)
+    learning_rates: dict[str, float] = field(default_factory=dict)
+    _forward_backward_fn: object = field(default=None, repr=False)
+
+    def primer(self):
+        """The :class:`~torchrl.envs.transforms.TensorDictPrimer` of the policy's recurrent entries."""
+        return self.policy.primer()
+
+    def prime_env(self, env: EnvBase) -> TransformedEnv:
+        """``env`` with the primer appended (what a collector for :attr:`policy` needs).
+
+        A :class:`~torchrl.envs.TransformedEnv` gets the primer appended in place (and is returned).
+        """
+        if isinstance(env, TransformedEnv):
+            env.append_transform(self.primer())
+            return env
+        return TransformedEnv(env, self.primer())
+
+    def sample_length(self, sequence_length: int) -> int:
+        """Replay slice length for ``sequence_length`` world-model steps (adds the window history)."""
+        return self.world_model_loss.min_length(sequence_length)
+
+    def optimizer(self, optimizer_class=torch.optim.Adam, **kwargs) -> torch.optim.Optimizer:
+        """One optimizer with the four parameter groups and their learning rates / eps."""
+        c = self.config
+        eps = {"world_model": c.eps_model, "context": c.eps_model, "actor": c.eps_behaviour, "critic": c.eps_behaviour}
+        groups = [
+            {"params": params, "lr": self.learning_rates[name], "eps": eps[name], "name": name}
+            for name, params in self.param_groups.items()
+            if params
+        ]
+        return optimizer_class(groups, **kwargs)
+
+    def clip_gradients(self) -> None:
+        """Clips each group's gradient norm (DreamerV3: 1000 for the model, 100 for actor and critic)."""
+        c = self.config
+        for name, params in self.param_groups.items():
+            if params:
+                limit = c.clip_model if name in ("world_model", "context") else c.clip_behaviour
+                torch.nn.utils.clip_grad_norm_(params, limit)
+
+    def losses(self, sample: TensorDictBase) -> TensorDictBase:
+        """All losses of one update (world model, context, actor, value) on a replay sample ``[B, T]``."""
+        wm_losses, output = self.world_model_loss(sample)
+        actor_losses, imagined = self.actor_loss(self.actor_loss.start_states(output))
+        value_losses, _ = self.value_loss(imagined.detach())
+        result = wm_losses.apply(lambda v: v.reshape(()))
+        return result.update(actor_losses).update(value_losses)
+
+    def forward_backward(self, sample: TensorDictBase) -> TensorDictBase:
+        """Every loss and one backward of their sum (the losses touch disjoint parameter groups)."""
+        losses = self.losses(sample)
+        total = sum(value for key, value in losses.items() if key.startswith("loss_"))
+        total.backward()
+        return losses.detach()
+
+    def update(self, sample: TensorDictBase, optimizer: torch.optim.Optimizer) -> TensorDictBase:
+        """One full update: :meth:`forward_backward`, gradient clipping, optimizer step, slow-critic update."""
+        optimizer.zero_grad(set_to_none=True)
+        losses = (self._forward_backward_fn or self.forward_backward)(sample)
+        self.clip_gradients()
+        optimizer.step()
+        self.target_updater.step()
+        return losses
+
+    def compile(self, scope: str = "steps", **compile_kwargs) -> None:
+        """Opt-in :func:`torch.compile` (eager by default).
+
+        Args:
+            scope: ``"steps"`` compiles one step of the world-model rollout
+                (TorchRL's ``compile_rollout("step")``) and one imagination step
+                (:meth:`DALIActorLoss.compile_imagination`): quick to compile;
+                ``"update"`` compiles the whole :meth:`forward_backward` (faster,
+                but it took minutes to compile on a 2-core CPU).
+            **compile_kwargs: forwarded to :func:`torch.compile`.
+        """
+        if scope == "steps":
+            self.world_model.rollout.compile_rollout("step", **compile_kwargs)
+            self.actor_loss.compile_imagination(**compile_kwargs)
+        elif scope == "update":
+            self._forward_backward_fn = torch.compile(self.forward_backward, **compile_kwargs)
+        else:
+            raise ValueError(f"unknown compile scope {scope!r}; allowed scopes are ['steps', 'update']")
+
+
+def _find_task(env: EnvBase) -> str | None:
+    while isinstance(env, TransformedEnv):
+        transforms = getattr(env.transform, "transforms", [env.transform])
+        for transform in transforms:
+            if isinstance(transform, ContextTransform):
+                return transform.contexts.task
+        env = env.base_env
+    return None
+
+
+def _spec_shape(spec, batch_dims: int) -> tuple[int, ...]:
+    return tuple(spec.shape[batch_dims:])
+
+
+def make_agent(
+    variant: str | Variant, env: EnvBase, size: str | ModelSize = "small", window: int = 64, **overrides
+) -> Agent:
+    """Builds the world model, context pieces, actor, critic, acting policy and losses of a variant.
+
+    Args:
+        variant: one of ``dreamer-dr``, ``crssm-s``, ``crssm-d``, ``dali-s``,
+            ``dali-s-x``, ``dali-d``, ``dali-d-x``.
+        env: the environment (e.g. :func:`torchrl_dali.envs.make_env`); its specs
+            give the observation (``"observation"``: featurized, ``"pixels"``)
+            and action sizes, its :class:`ContextTransform` the task of cRSSM.
+        size: ``"small"`` (the paper's), ``"tiny"`` or a :class:`ModelSize`.
+        window: the context history ``K``.
+        **overrides: :class:`AgentConfig` fields.
+
+    Raises:
+        ValueError: unknown variant, size or override; a cRSSM variant whose task cannot be found.
+    """
+    variant = get_variant(variant)
+    fields = {f.name for f in dataclasses.fields(AgentConfig)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown make_agent overrides {unknown}; allowed overrides are {sorted(fields)}")
+    config = AgentConfig(**overrides)
+    size = get_preset(size)
+    batch_dims = len(env.batch_size)
+    spec = env.observation_spec
+    if "observation" in spec.keys():
+        obs_key = "observation"
+    elif "pixels" in spec.keys():
+        obs_key = "pixels"
+    else:
+        raise ValueError(f"the env has neither an 'observation' nor a 'pixels' entry: {list(spec.keys())}")
+    obs_shape = _spec_shape(spec[obs_key], batch_dims)
+    action_spec = env.action_spec
+    action_dim = action_spec.shape[-1]
+    low = high = None
+    if hasattr(action_spec, "space") and hasattr(action_spec.space, "low"):
+        low = action_spec.space.low.reshape(-1, action_dim)[0].float()
+        high = action_spec.space.high.reshape(-1, action_dim)[0].float()
+
+    context = None
+    if variant.source == "ground_truth":
+        task = config.task or _find_task(env)
+        if task is None:
+            raise ValueError(
+                f"variant {variant.name!r} normalises the ground-truth context over the task's training range: "
+                f"pass task=... (the env has no ContextTransform to read it from)"
+            )
+        context = GroundTruthContext(task, variant.name)
+    if variant.source == "ground_truth":
+        context_dim = context.dim
+    else:
+        context_dim = config.context_dim if variant.learns_context else 0
+    world_model = ContextWorldModel(
+        obs_shape,
+        action_dim,
+        size=size,
+        integration=variant.integration,
+        context_dim=context_dim,
+        obs_key=obs_key,
+        unimix=config.unimix,
+    )
+    forward_model = cross_maps = None
+    if variant.learns_context:
+        token_features = world_model.embed_dim if world_model.pixels else obs_shape[0]
+        encoder = ContextEncoder(
+            token_features + action_dim,
+            config.context_dim,
+            config.encoder_hidden or size.context_hidden,
+            max_window=max(256, window),
+        )
+        context = InferredContext(encoder, window)
+        forward_model = ForwardModel(
+            token_features,
+            action_dim,
+            config.context_dim,
+            config.forward_hidden or size.forward_hidden,
+            config.forward_layers,
+        )
+    lambda_cross = variant.lambda_cross if config.lambda_cross is None else config.lambda_cross
+    if variant.learns_context and lambda_cross:
+        cross_maps = CrossModalMaps(config.context_dim, size.state_dim)
+
+    context_key = "context_embedding" if variant.deep else None
+    behaviour_in = size.feature_dim + (context_dim if variant.deep else 0)
+    actor = make_actor(behaviour_in, action_dim, hidden=size.hidden, layers=size.layers, context_key=context_key)
+    critic = make_critic(
+        behaviour_in, hidden=size.hidden, layers=size.layers, num_bins=size.num_bins, context_key=context_key
+    )
+    policy = ContextPolicy(world_model, actor, context, obs_key=obs_key, action_low=low, action_high=high)
+
+    wm_loss = DALIWorldModelLoss(
+        world_model,
+        context=context,
+        forward_model=forward_model,
+        cross_maps=cross_maps,
+        lambda_cross=lambda_cross if variant.learns_context else 0.0,
+        history=config.history,
+        fd_targets=config.fd_targets,
+        variant=variant.name,
+        kl_mode="separate",
+        lambda_dynamic=config.lambda_dynamic,
+        lambda_representation=config.lambda_representation,
+        unimix=config.unimix,
+        free_bits=config.free_bits,
+        lambda_continue=1.0,
+        num_reward_bins=size.num_bins,
+        reco_symlog=not world_model.pixels,
+    )
+    wm_loss.set_keys(pixels=obs_key, reco_pixels=world_model.reco_key, observation=obs_key)
+    actor_loss = DALIActorLoss(
+        actor,
+        critic,
+        world_model,
+        imagination_horizon=config.horizon,
+        entropy_bonus=config.entropy_bonus,
+        use_reinforce=config.use_reinforce,
+    )
+    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=config.gamma, lmbda=config.lmbda)
+    value_loss = DreamerV3ValueLoss(
+        critic,
+        value_loss="two_hot",
+        num_value_bins=size.num_bins,
+        actor_loss=actor_loss,
+        slow_critic_regularization=config.slow_critic_regularization,
+    )
+    target_updater = SoftUpdate(value_loss, tau=config.slow_critic_tau)
+
+    context_params = []
+    for module in (context, forward_model, cross_maps):
+        if module is not None:
+            context_params += list(module.parameters())
+    param_groups = {
+        "world_model": list(world_model.parameters()),
+        "context": context_params,
+        "actor": list(actor.parameters()),
+        "critic": [p for p in value_loss.parameters() if p.requires_grad],
+    }
+    learning_rates = {
+        "world_model": config.lr_world_model,
+        "context": config.lr_context,
+        "actor": config.lr_actor,
+        "critic": config.lr_critic,
+    }
+    return Agent(
+        variant=variant,
+        config=config,
+        size=size,
+        world_model=world_model,
+        context=context,
+        forward_model=forward_model,
+        cross_maps=cross_maps,
+        actor=actor,
+        critic=critic,
+        policy=policy,
+        world_model_loss=wm_loss,
+        actor_loss=actor_loss,
+        value_loss=value_loss,
+        target_updater=target_updater,
+        param_groups=param_groups,
+        learning_rates=learning_rates,
+    )
+
+
+def make_torchrl_actor_loss(agent: Agent):
+    """TorchRL's own DreamerV3 actor loss (imagination through ``DreamerEnv``) on a Dreamer-DR agent's modules.
+
+    The wiring of TorchRL's DreamerV3 recipe: a :class:`~torchrl.envs.model_based.DreamerEnv` over the
+    prior and the reward head, the continue head as continuation model. Used as the reference that
+    :class:`DALIActorLoss` reproduces, and as the baseline of ``benchmarks/bench_update.py``.
+
+    Raises:
+        ValueError: the agent integrates a context (TorchRL's actor loss keeps only state and belief).
+    """
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.data import Bounded, Composite, Unbounded
+    from torchrl.envs.model_based.dreamer import DreamerEnv
+    from torchrl.modules import WorldModelWrapper
+    from torchrl.objectives import DreamerV3ActorLoss
+
+    if agent.variant.uses_context:
+        raise ValueError(f"TorchRL's DreamerV3ActorLoss cannot carry a context; variant {agent.variant.name!r} has one")
+    wm, c = agent.world_model, agent.config
+    transition = TensorDictModule(
+        wm.nets.prior, in_keys=["state", "belief", "action"], out_keys=["_", "state", "belief"]
+    )
+    reward = TensorDictSequential(
+        TensorDictModule(wm.nets.reward, in_keys=["state", "belief"], out_keys=["reward_logits"]),
+        TensorDictModule(wm.nets.reward_decoder, in_keys=["reward_logits"], out_keys=["reward"]),
+    )
+    continuation = TensorDictSequential(
+        TensorDictModule(wm.nets.cont, in_keys=["state", "belief"], out_keys=["continue_logits"]),
+        TensorDictModule(torch.sigmoid, in_keys=["continue_logits"], out_keys=["continuation"]),
+    )
+    mb_env = DreamerEnv(
+        WorldModelWrapper(transition, reward), prior_shape=(wm.size.state_dim,), belief_shape=(wm.size.deter,)
+    )
+    mb_env.observation_spec = Composite(state=Unbounded(wm.size.state_dim), belief=Unbounded(wm.size.deter))
+    mb_env.state_spec = mb_env.observation_spec.clone()
+    mb_env.action_spec = Bounded(-1.0, 1.0, (wm.action_dim,))
+    mb_env.reward_spec = Unbounded((1,))
+    loss = DreamerV3ActorLoss(
+        agent.actor,
+        agent.critic,
+        mb_env,
+        continuation_model=continuation,
+        imagination_horizon=c.horizon,
+        entropy_bonus=c.entropy_bonus,
+        use_reinforce=c.use_reinforce,
+    )
+    loss.make_value_estimator(ValueEstimators.TDLambda, gamma=c.gamma, lmbda=c.lmbda)
+    return loss

@@ -1,0 +1,100 @@
+"""Network sizes of the DreamerV3 world model and actor-critic.
+
+``"small"`` is DreamerV3's *small* model (Hafner et al. 2023, Table B.1), the
+size the DALI paper uses (Appendix C): a 512-unit block-GRU recurrent state,
+512-unit 2-layer MLPs, 32 categoricals with 32 classes and a CNN of depth 32.
+``"tiny"`` keeps every piece but shrinks it, the context encoder and forward
+model included, for tests and CPU runs (about 0.2M parameters for Dreamer-DR on
+featurized walker, critic and slow critic included).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+__all__ = ["ModelSize", "PRESETS", "get_preset"]
+
+
+@dataclass(frozen=True)
+class ModelSize:
+    """Sizes of one DreamerV3 model.
+
+    Attributes:
+        deter: width of the deterministic state ``h`` (block-GRU hidden size).
+        hidden: width of every MLP layer and of the GRU input projections.
+        layers: hidden layers of the encoder, decoder, reward, continue,
+            actor and critic MLPs and of the prior predictor.
+        stoch: number of categorical latents in ``z``.
+        classes: classes per categorical latent.
+        cnn_depth: base channel count of the image encoder / decoder.
+        blocks: blocks of the block GRU (``deter`` must be divisible by it).
+        dyn_layers: block-linear layers inside the GRU.
+        posterior_layers: hidden layers of the posterior (representation) MLP.
+        num_bins: two-hot bins of the reward and value heads.
+        context_hidden: width of DALI's context encoder (paper: 256).
+        forward_hidden: width of DALI's forward model (paper: 128).
+    """
+
+    deter: int
+    hidden: int
+    layers: int
+    stoch: int
+    classes: int
+    cnn_depth: int
+    blocks: int = 8
+    dyn_layers: int = 1
+    posterior_layers: int = 1
+    num_bins: int = 255
+    context_hidden: int = 256
+    forward_hidden: int = 128
+
+    @property
+    def state_dim(self) -> int:
+        """Size of the flattened one-hot stochastic state ``z``."""
+        return self.stoch * self.classes
+
+    @property
+    def feature_dim(self) -> int:
+        """Size of the model state ``s = [z, h]``."""
+        return self.state_dim + self.deter
+
+
+PRESETS: dict[str, ModelSize] = {
+    "small": ModelSize(deter=512, hidden=512, layers=2, stoch=32, classes=32, cnn_depth=32),
+    "tiny": ModelSize(
+        deter=64, hidden=64, layers=2, stoch=8, classes=8, cnn_depth=8, blocks=4, context_hidden=32, forward_hidden=32
+    ),
+}
+
+
+def get_preset(size: str | ModelSize, **overrides) -> ModelSize:
+    """The :class:`ModelSize` named ``size`` (or ``size`` itself), with overrides.
+
+    Args:
+        size: ``"small"``, ``"tiny"`` or a :class:`ModelSize`.
+        **overrides: fields of :class:`ModelSize` to replace.
+
+    Raises:
+        ValueError: unknown preset name or field, or a ``deter`` not divisible by ``blocks``.
+
+    Examples:
+        >>> get_preset("small").feature_dim
+        1536
+        >>> get_preset("tiny", deter=32).deter
+        32
+    """
+    if isinstance(size, ModelSize):
+        preset = size
+    elif size in PRESETS:
+        preset = PRESETS[size]
+    else:
+        raise ValueError(f"unknown size preset {size!r}; allowed presets are {sorted(PRESETS)}")
+    fields = {f.name for f in dataclasses.fields(ModelSize)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown ModelSize fields {unknown}; allowed fields are {sorted(fields)}")
+    preset = dataclasses.replace(preset, **overrides)
+    if preset.deter % preset.blocks:
+        raise ValueError(f"deter={preset.deter} must be divisible by blocks={preset.blocks}")
+    return preset

@@ -1,0 +1,318 @@
+"""The context-conditioned DreamerV3 world model, built from TorchRL's DreamerV3 pieces.
+
+One class covers the seven variants: the context (``ĉ`` for DALI, the
+normalised ground truth for cRSSM, nothing for Dreamer-DR) is read from one
+key, ``("next", "context_embedding")`` by default, and enters
+
+- nowhere (``integration="none"``): the model *is* TorchRL's DreamerV3 world
+  model (its encoder, :class:`~torchrl.modules.RSSMPriorV3`,
+  :class:`~torchrl.modules.RSSMPosteriorV3`, :class:`~torchrl.modules.RSSMRolloutV3`,
+  DreamerV3 MLP / image heads, two-hot reward);
+- the posterior only (``"shallow"``): ``q(z_t | h_t, o_t, c_t)``, by
+  concatenating the context to the observation embedding; TorchRL's posterior
+  and rollout are used unchanged;
+- the recurrence and the heads (``"deep"``): ``h_t = f(h_{t-1}, z_{t-1},
+  a_{t-1}, c_t)`` (:class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMPriorV3`)
+  and the reward, continue and decoder inputs ``[z_t, h_t, c_t]``.
+
+The context is detached where it enters (the first module of the sequence
+replaces it by a detached copy, and the deep GRU detaches it again): world-model
+losses never train the context encoder.
+
+Key layout (TorchRL's): entry ``t`` of a sequence holds ``o_t``, ``a_t`` and
+under ``"next"`` the latent of ``o_{t+1}``: ``("next", "state")`` (``z``),
+``("next", "belief")`` (``h``), the prior / posterior logits, the
+reconstruction, ``("next", "reward_logits")``, ``("next", "reward")`` and
+``("next", "continue_pred")``. The context of that latent is the context of
+``o_{t+1}``, hence ``("next", "context_embedding")``.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules import (
+    DreamerV3ImageDecoder,
+    DreamerV3ImageEncoder,
+    DreamerV3MLP,
+    RSSMPosteriorV3,
+    RSSMPriorV3,
+    RSSMRolloutV3,
+    SymExpTwoHot,
+)
+from torchrl.objectives import symexp, symlog
+
+from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3
+from torchrl_dali.modules.presets import ModelSize, get_preset
+
+__all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS"]
+
+INTEGRATIONS = ("none", "shallow", "deep")
+_CNN_MULTS = (2, 3, 4, 4)
+
+
+class SymlogMLPEncoder(nn.Module):
+    """DreamerV3's vector encoder: ``MLP(symlog(o))``, the last hidden activation as embedding.
+
+    Examples:
+        >>> import torch
+        >>> SymlogMLPEncoder(5, hidden=16, layers=2)(torch.randn(3, 5)).shape
+        torch.Size([3, 16])
+    """
+
+    def __init__(self, obs_dim: int, hidden: int, layers: int, norm_eps: float = 1e-4):
+        super().__init__()
+        self.mlp = DreamerV3MLP(obs_dim, None, depth=layers, num_cells=hidden, norm_eps=norm_eps)
+        self.out_features = hidden
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.mlp(symlog(observation))
+
+
+def _detach(value: torch.Tensor) -> torch.Tensor:
+    return value.detach()
+
+
+def _concat_detached(embedding: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    return torch.cat([embedding, context.detach().to(embedding.dtype)], -1)
+
+
+def _to_float(value: torch.Tensor) -> torch.Tensor:
+    return value.float()
+
+
+class ContextWorldModel(TensorDictSequential):
+    """DreamerV3 world model (TorchRL pieces) with an optional context input.
+
+    A :class:`~tensordict.nn.TensorDictSequential`, so it drops into
+    :class:`~torchrl.objectives.DreamerV3ModelLoss` (with
+    ``set_keys(pixels=obs_key, reco_pixels=model.reco_key)``). The networks are
+    also reachable as plain modules under :attr:`nets` (``encoder``, ``prior``,
+    ``posterior``, ``decoder``, ``reward``, ``reward_decoder``, ``cont``) for
+    the acting policy and for imagination.
+
+    Args:
+        obs_shape: ``(D,)`` (featurized: symlog-MLP encoder, MLP decoder with
+            symexp output) or ``(3, H, W)`` (pixels: DreamerV3 CNNs).
+        action_dim: size of the action.
+        size: a preset name (``"small"``, ``"tiny"``) or a :class:`ModelSize`.
+        integration: ``"none"``, ``"shallow"`` or ``"deep"``.
+        context_dim: size of the context (0 iff ``integration="none"``).
+        obs_key: observation key (read under ``"next"``).
+        context_key: context key (read under ``"next"``).
+        action_key: action key (root).
+        reset_key: episode-start key (root), where the rollout zeroes ``z``, ``h`` and ``a``.
+        unimix: uniform mixture of the categorical latents (DreamerV3: 0.01).
+        norm_eps: RMSNorm epsilon.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> wm = ContextWorldModel((5,), 2, size="tiny", integration="deep", context_dim=3)
+        >>> td = TensorDict({
+        ...     "state": torch.zeros(2, 4, wm.size.state_dim), "belief": torch.zeros(2, 4, wm.size.deter),
+        ...     "action": torch.randn(2, 4, 2), "is_init": torch.zeros(2, 4, 1, dtype=torch.bool),
+        ...     "next": {"observation": torch.randn(2, 4, 5), "context_embedding": torch.randn(2, 4, 3)},
+        ... }, [2, 4])
+        >>> out = wm(td)
+        >>> out["next", "reco_observation"].shape, out["next", "reward"].shape
+        (torch.Size([2, 4, 5]), torch.Size([2, 4, 1]))
+    """
+
+    def __init__(
+        self,
+        obs_shape: tuple[int, ...],
+        action_dim: int,
+        *,
+        size: str | ModelSize = "tiny",
+        integration: str = "none",
+        context_dim: int = 0,
+        obs_key: NestedKey = "observation",
+        context_key: NestedKey = "context_embedding",
+        action_key: NestedKey = "action",
+        reset_key: NestedKey = "is_init",
+        unimix: float = 0.01,
+        norm_eps: float = 1e-4,
+    ):
+        if integration not in INTEGRATIONS:
+            raise ValueError(f"unknown integration {integration!r}; allowed values are {list(INTEGRATIONS)}")
+        if (integration == "none") != (context_dim == 0):
+            raise ValueError(
+                f"context_dim must be 0 for integration='none' and positive otherwise, "
+                f"got context_dim={context_dim} with integration={integration!r}"
+            )
+        obs_shape = tuple(obs_shape)
+        if len(obs_shape) not in (1, 3):
+            raise ValueError(f"obs_shape must be (D,) or (C, H, W), got {obs_shape}")
+        size = get_preset(size)
+        pixels = len(obs_shape) == 3
+        deep, shallow = integration == "deep", integration == "shallow"
+        nxt = lambda key: ("next",) + (key if isinstance(key, tuple) else (key,))  # noqa: E731
+        ctx = nxt(context_key)
+
+        # Encoder -------------------------------------------------------------
+        if pixels:
+            encoder = DreamerV3ImageEncoder(obs_shape[0], depth=size.cnn_depth, mults=_CNN_MULTS, norm_eps=norm_eps)
+            embed_dim = encoder.output_features(obs_shape)
+        else:
+            encoder = SymlogMLPEncoder(obs_shape[0], size.hidden, size.layers, norm_eps)
+            embed_dim = encoder.out_features
+        posterior_in = embed_dim + (context_dim if shallow else 0)
+
+        # RSSM -----------------------------------------------------------------
+        rssm_kwargs = dict(
+            hidden_dim=size.hidden,
+            rnn_hidden_dim=size.deter,
+            num_categoricals=size.stoch,
+            num_classes=size.classes,
+            action_dim=action_dim,
+            num_blocks=size.blocks,
+            num_layers=size.dyn_layers,
+            prior_num_layers=size.layers,
+            norm_eps=norm_eps,
+            unimix=unimix,
+        )
+        if deep:
+            prior = ContextRSSMPriorV3(context_dim=context_dim, **rssm_kwargs)
+        else:
+            prior = RSSMPriorV3(action_shape=(action_dim,), recurrent_model="block_gru", **rssm_kwargs)
+        posterior = RSSMPosteriorV3(
+            hidden_dim=size.hidden,
+            num_categoricals=size.stoch,
+            num_classes=size.classes,
+            rnn_hidden_dim=size.deter,
+            obs_embed_dim=posterior_in,
+            use_rms_norm=True,
+            num_layers=size.posterior_layers,
+            norm_eps=norm_eps,
+            unimix=unimix,
+        )
+
+        # Heads: [z, h] (+ c for deep) -----------------------------------------
+        head_in = size.feature_dim + (context_dim if deep else 0)
+        if pixels:
+            blocks = 8 if head_in % 8 == 0 else 1
+            decoder = DreamerV3ImageDecoder(
+                head_in, obs_shape, depth=size.cnn_depth, mults=_CNN_MULTS, num_blocks=blocks, norm_eps=norm_eps
+            )
+        else:
+            decoder = DreamerV3MLP(head_in, obs_shape[0], depth=size.layers, num_cells=size.hidden, norm_eps=norm_eps)
+        reward = DreamerV3MLP(
+            head_in, size.num_bins, depth=size.layers, num_cells=size.hidden, outscale=0.0, norm_eps=norm_eps
+        )
+        reward_decoder = SymExpTwoHot(size.num_bins)
+        cont = DreamerV3MLP(head_in, 1, depth=size.layers, num_cells=size.hidden, norm_eps=norm_eps)
+
+        # TensorDict wiring ----------------------------------------------------
+        obs_next = nxt(obs_key)
+        head_keys = [("next", "state"), ("next", "belief")] + ([ctx] if deep else [])
+        modules = []
+        if integration != "none":
+            modules.append(TensorDictModule(_detach, in_keys=[ctx], out_keys=[ctx]))
+        if shallow:
+            modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "obs_embedding")]))
+            modules.append(
+                TensorDictModule(
+                    _concat_detached,
+                    in_keys=[("next", "obs_embedding"), ctx],
+                    out_keys=[("next", "encoded_latents")],
+                )
+            )
+        else:
+            modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "encoded_latents")]))
+        prior_keys = ["state", "belief", action_key] + ([ctx] if deep else [])
+        prior_module = TensorDictModule(
+            prior, in_keys=prior_keys, out_keys=[("next", "prior_logits"), ("next", "state"), ("next", "belief")]
+        )
+        posterior_module = TensorDictModule(
+            posterior,
+            in_keys=[("next", "belief"), ("next", "encoded_latents")],
+            out_keys=[("next", "posterior_logits"), ("next", "state")],
+        )
+        if deep:
+            rollout = ContextRSSMRolloutV3(
+                prior_module, posterior_module, reset_key=reset_key, action_key=action_key, context_key=ctx
+            )
+        else:
+            rollout = RSSMRolloutV3(prior_module, posterior_module, reset_key=reset_key, action_key=action_key)
+        modules.append(rollout)
+        latent_modules = list(modules)
+        if pixels:
+            reco_key = "reco_pixels"
+            modules.append(TensorDictModule(decoder, in_keys=head_keys, out_keys=[("next", reco_key)]))
+        else:
+            reco_key = "reco_observation"
+            modules += [
+                TensorDictModule(decoder, in_keys=head_keys, out_keys=[("next", "reco_symlog_observation")]),
+                TensorDictModule(symexp, in_keys=[("next", "reco_symlog_observation")], out_keys=[("next", reco_key)]),
+            ]
+        modules += [
+            TensorDictModule(reward, in_keys=head_keys, out_keys=[("next", "reward_logits")]),
+            TensorDictModule(_to_float, in_keys=[("next", "reward_logits")], out_keys=[("next", "reward_logits")]),
+            TensorDictModule(reward_decoder, in_keys=[("next", "reward_logits")], out_keys=[("next", "reward")]),
+            TensorDictModule(cont, in_keys=head_keys, out_keys=[("next", "continue_pred")]),
+        ]
+        super().__init__(*modules)
+
+        # Plain attributes (not registered twice as submodules).
+        self.size = size
+        self.integration = integration
+        self.context_dim = context_dim
+        self.action_dim = action_dim
+        self.obs_shape = obs_shape
+        self.pixels = pixels
+        self.embed_dim = embed_dim
+        self.obs_key = obs_key
+        self.context_key = context_key
+        self.reco_key = reco_key
+        self.__dict__["nets"] = SimpleNamespace(
+            encoder=encoder,
+            prior=prior,
+            posterior=posterior,
+            decoder=decoder,
+            reward=reward,
+            reward_decoder=reward_decoder,
+            cont=cont,
+        )
+        self.__dict__["latent_model"] = TensorDictSequential(*latent_modules)
+        self.__dict__["rollout"] = rollout
+
+    # Tensor-level helpers (acting policy, imagination, context unroll) -------
+    @property
+    def deep(self) -> bool:
+        return self.integration == "deep"
+
+    @property
+    def shallow(self) -> bool:
+        return self.integration == "shallow"
+
+    def embed(self, observation: torch.Tensor) -> torch.Tensor:
+        """The observation embedding ``e(o)`` (what the posterior reads, before any context)."""
+        return self.nets.encoder(observation)
+
+    def posterior_input(self, embedding: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
+        """``[e(o), c]`` for shallow integration, ``e(o)`` otherwise."""
+        return _concat_detached(embedding, context) if self.shallow else embedding
+
+    def transition(self, state, belief, action, context=None):
+        """One prior step ``(z, h, a[, c]) -> (prior_logits, z', h')`` (a straight-through sample)."""
+        if self.deep:
+            return self.nets.prior(state, belief, action, context)
+        return self.nets.prior(state, belief, action)
+
+    def update_belief(self, state, belief, action, context=None):
+        """The recurrence only, ``h' = f(h, z, a[, c])`` (the acting path: no prior sample)."""
+        if self.deep:
+            return self.nets.prior._update_belief(state, belief, action, context)
+        return self.nets.prior._update_belief(state, belief, action)
+
+    def head_inputs(self, state, belief, context=None) -> tuple[torch.Tensor, ...]:
+        """The inputs of the reward / continue / decoder heads: ``(z, h[, c])``."""
+        return (state, belief, context.detach()) if self.deep else (state, belief)
+
+    def extra_repr(self) -> str:
+        return f"integration={self.integration!r}, context_dim={self.context_dim}, pixels={self.pixels}"
