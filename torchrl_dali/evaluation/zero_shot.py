@@ -1,0 +1,171 @@
+"""Zero-shot evaluation: run a policy deterministically for N episodes in each of a set of contexts.
+
+The contexts are usually a few of the task's evaluation grid
+(:meth:`ContextSet.evaluation_grid`), picked per regime by :func:`select_contexts`;
+:func:`evaluate` builds one env with ``make_env(..., contexts=..., order="sequential")``
+(each context repeated ``episodes`` times in a row), rolls out one episode per reset and
+returns one :class:`ContextResult` per context; :func:`summarize` averages per regime.
+Acting is deterministic (the actor's mode); the world model's latent is still sampled,
+from a torch generator seeded by ``seed`` inside :func:`torch.random.fork_rng`, so the
+evaluation neither depends on nor changes the caller's random stream.
+
+>>> from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts, summarize
+>>> contexts = select_contexts("walker-walk", per_regime=1)
+>>> contexts.regimes
+('interpolate', 'extrapolate')
+>>> results = evaluate("random", "walker-walk", contexts, episodes=1, max_episode_steps=20)
+>>> [(r.regime, len(r.returns)) for r in results]
+[('interpolate', 1), ('extrapolate', 1)]
+>>> sorted(summarize(results))
+['extrapolate', 'interpolate']
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torchrl.envs import StepCounter
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import RandomPolicy
+
+from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs.contexts import REGIMES, regime
+
+__all__ = ["ContextResult", "select_contexts", "evaluate", "summarize", "format_summary"]
+
+_DMC_CONTROL_STEPS = 1000
+
+
+@dataclass
+class ContextResult:
+    """The returns of one context.
+
+    Attributes:
+        context: the full context (feature -> value).
+        regime: ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
+        returns: one undiscounted return per episode.
+    """
+
+    context: dict[str, float]
+    regime: str
+    returns: list[float] = field(default_factory=list)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns)) if self.returns else float("nan")
+
+
+def select_contexts(
+    task: str, per_regime: int = 2, regimes: Sequence[str] = ("interpolate", "extrapolate")
+) -> ContextSet:
+    """``per_regime`` contexts of each regime of the task's evaluation grid, spread evenly over its list.
+
+    Raises:
+        ValueError: an unknown regime or ``per_regime < 1``.
+    """
+    if per_regime < 1:
+        raise ValueError(f"per_regime must be >= 1, got {per_regime}")
+    grid = ContextSet.evaluation_grid(task)
+    chosen = []
+    for name in regimes:
+        if name not in REGIMES:
+            raise ValueError(f"unknown regime {name!r}; allowed regimes are {list(REGIMES)}")
+        members = [c for c, r in zip(grid, grid.regimes, strict=True) if r == name]
+        picks = np.unique(np.linspace(0, len(members) - 1, min(per_regime, len(members))).round().astype(int))
+        chosen += [members[i] for i in picks]
+    return ContextSet(task, chosen)
+
+
+def evaluate(
+    policy,
+    task: str,
+    contexts: ContextSet | Iterable[Mapping[str, float]] | str,
+    *,
+    episodes: int = 1,
+    modality: str = "featurized",
+    action_repeat: int = 2,
+    max_episode_steps: int | None = None,
+    seed: int = 0,
+    primer=None,
+    deterministic: bool = True,
+) -> list[ContextResult]:
+    """Returns of ``policy`` over ``episodes`` episodes per context.
+
+    Args:
+        policy: an :class:`~torchrl_dali.agent.Agent` (its ``policy`` and ``primer()``), a TorchRL
+            policy (pass its ``primer`` if it is recurrent), or ``"random"`` (uniform actions).
+        task: the task.
+        contexts: a :class:`ContextSet`, a list of (partial) contexts or a set name.
+        episodes: episodes per context.
+        modality, action_repeat: as for :func:`~torchrl_dali.envs.make_env` (as in training).
+        max_episode_steps: truncate episodes (``None``: the task's full episode).
+        seed: seeds the env (initial states) and the latent sampling.
+        primer: the recurrent policy's :class:`~torchrl.envs.transforms.TensorDictPrimer`.
+        deterministic: act with the actor's mode (``False``: sample).
+
+    Raises:
+        ValueError: ``episodes < 1`` (and whatever ``make_env`` rejects).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not isinstance(contexts, ContextSet):
+        contexts = ContextSet.from_name(task, contexts) if isinstance(contexts, str) else ContextSet(task, contexts)
+    if hasattr(policy, "policy") and hasattr(policy, "primer"):  # an Agent
+        policy, primer = policy.policy, policy.primer()
+    repeated = ContextSet(task, [c for c in contexts for _ in range(episodes)])
+    env = make_env(
+        task, modality=modality, contexts=repeated, order="sequential", seed=seed, action_repeat=action_repeat
+    )
+    if max_episode_steps is not None:
+        for transform in env.transform:
+            if isinstance(transform, StepCounter):
+                transform.max_steps = max_episode_steps
+    if primer is not None:
+        env.append_transform(primer)
+    if isinstance(policy, str):
+        if policy != "random":
+            raise ValueError(f"unknown policy {policy!r}: pass a policy, an Agent or 'random'")
+        policy = RandomPolicy(env.action_spec)
+    steps = math.ceil(_DMC_CONTROL_STEPS / action_repeat) + 1
+    if max_episode_steps is not None:
+        steps = min(steps, max_episode_steps + 1)
+    results = [ContextResult(dict(c), regime(task, c)) for c in contexts]
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    try:
+        with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
+            torch.manual_seed(seed)
+            for i in range(len(repeated)):
+                episode = env.rollout(steps, policy, break_when_any_done=True)
+                results[i // episodes].returns.append(float(episode["next", "reward"].sum()))
+    finally:
+        env.close()
+    return results
+
+
+def summarize(results: Sequence[ContextResult]) -> dict[str, dict[str, float]]:
+    """Per regime: ``{"mean": mean of the per-context means, "contexts": n, "episodes": m}``."""
+    summary = {}
+    for name in REGIMES:
+        members = [r for r in results if r.regime == name]
+        if members:
+            summary[name] = {
+                "mean": float(np.mean([r.mean for r in members])),
+                "contexts": len(members),
+                "episodes": sum(len(r.returns) for r in members),
+            }
+    return summary
+
+
+def format_summary(results: Sequence[ContextResult], title: str = "zero-shot returns") -> str:
+    """A small text table: one line per context, then one per regime."""
+    lines = [title]
+    for r in results:
+        context = ", ".join(f"{k}={v:g}" for k, v in r.context.items())
+        lines.append(f"  {r.regime:<12} {context:<40} return {r.mean:8.1f}  ({len(r.returns)} episodes)")
+    for name, s in summarize(results).items():
+        lines.append(f"  {name:<12} mean over {s['contexts']} contexts: {s['mean']:8.1f}")
+    return "\n".join(lines)

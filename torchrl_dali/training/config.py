@@ -1,0 +1,493 @@
+"""Every hyper-parameter of a training run in one dataclass, with presets per model size and task.
+
+:func:`make_config` builds a :class:`TrainConfig` in layers, each overriding the one before:
+
+1. the dataclass defaults: the paper's setting (DreamerV3 *small*, batch 16 x 64,
+   train ratio 512, imagination horizon 15, ``K = 64``, action repeat 2);
+2. the task: 200K env steps for ``ball_in_cup-catch``, 500K for ``walker-walk`` and ``quadruped-walk``;
+3. the preset: ``"paper"`` (nothing more), ``"cpu"`` (a tiny model and a few thousand steps,
+   minutes on a laptop CPU), ``"test"`` (a micro model and 40-step episodes, seconds);
+4. ``overrides``: ``{"batch_size": 8, "agent.lr_context": 3e-4, "model.deter": 128}`` or the
+   command line's ``["batch_size=8", ...]``.
+
+The variant's own switches (context source, integration, λ_cross) come from
+:func:`torchrl_dali.modules.variants.get_variant`; the world-model sizes are a
+:class:`~torchrl_dali.modules.presets.ModelSize` under ``model.*``, and the
+loss / optimiser settings an :class:`~torchrl_dali.agent.AgentConfig` under ``agent.*``.
+
+Everything is validated before any work starts: an unknown variant, task, preset
+or key raises a ``ValueError`` that names it and lists what is allowed.
+
+>>> from torchrl_dali.training.config import make_config
+>>> cfg = make_config("dali-s-x", "walker-walk", preset="cpu", overrides=["batch_size=8", "agent.horizon=10"])
+>>> cfg.batch_size, cfg.agent.horizon, cfg.model.deter, cfg.total_steps
+(8, 10, 64, 2500)
+>>> cfg.updates_per_env_step  # train_ratio / (batch_size * sequence_length)
+1.0
+>>> make_config("dali-s-x", "walker-walk", overrides=["batch_sise=8"])
+Traceback (most recent call last):
+...
+ValueError: unknown config key 'batch_sise'; allowed keys are ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from torchrl_dali.agent import AgentConfig
+from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, task_features
+from torchrl_dali.envs.factory import MODALITIES
+from torchrl_dali.modules.presets import ModelSize, get_preset
+from torchrl_dali.modules.variants import get_variant
+
+__all__ = [
+    "TrainConfig",
+    "PRESETS",
+    "TASK_STEPS",
+    "LOGGERS",
+    "make_config",
+    "parse_overrides",
+    "apply_overrides",
+    "DMC_CONTROL_STEPS",
+]
+
+#: Control steps of a DeepMind Control episode (all tasks here: 1000).
+DMC_CONTROL_STEPS = 1000
+#: Env steps of a full training run per task (the paper's budgets; quadruped as walker).
+TASK_STEPS = {"ball_in_cup-catch": 200_000, "walker-walk": 500_000, "quadruped-walk": 500_000}
+LOGGERS = ("csv", "tensorboard", "wandb", "none")
+REPLAY_STORAGES = ("memory", "memmap")
+#: Keys that may change when a run is resumed (everything else must match the saved config).
+RESUMABLE_KEYS = frozenset(
+    {
+        "total_steps",
+        "eval_every",
+        "eval_episodes",
+        "eval_contexts",
+        "log_every",
+        "checkpoint_every",
+        "progress",
+        "logger",
+        "wandb_project",
+        "wandb_online",
+        "zero_shot_per_regime",
+        "zero_shot_episodes",
+    }
+)
+
+
+@dataclass
+class TrainConfig:
+    """All settings of one run (env steps count agent steps, i.e. after the action repeat).
+
+    Experiment:
+        variant, task, modality (``featurized`` / ``pixels``), contexts (training set name:
+        ``default``, ``single_0``, ``single_1``, ``double``), context_seed (seed of the sampled
+        set), seed (env, initial states, context draws, network init, sampling), preset (recorded).
+    Environment:
+        action_repeat (2); max_episode_steps (``None``: the task's 1000 control steps /
+        action_repeat; set it to truncate episodes, e.g. in tests).
+    Model:
+        model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64),
+        agent (:class:`AgentConfig`: context sizes, KL / behaviour settings, learning rates
+        incl. the context encoder's ``lr_context`` = α_g, gradient clips).
+    Schedule (Algorithm 1):
+        total_steps (``None``: per task, :data:`TASK_STEPS`), prefill_episodes (``S`` random-policy
+        seed episodes, 5), frames_per_batch (env steps between two update phases; ``None``: the
+        largest divisor of the episode length up to 100), batch_size (``B`` = 16),
+        sequence_length (``L`` = 64 world-model steps; a replay slice adds the K - 1 steps of
+        window history, :meth:`Agent.sample_length`), train_ratio (replayed world-model steps per
+        env step, 512: ``train_ratio / (B * L)`` updates per env step), pretrain_updates (an
+        extra burst right after the prefill, 0).
+    Replay:
+        replay_capacity (``None``: total_steps, nothing is ever overwritten),
+        replay_storage (``memory``: ``LazyTensorStorage``; ``memmap``: ``LazyMemmapStorage``
+        under the run directory, for long runs).
+    Evaluation:
+        eval_every (env steps between evaluations on the training contexts; 0: never),
+        eval_episodes (per context), eval_contexts (how many training contexts),
+        zero_shot_per_regime / zero_shot_episodes (the final zero-shot evaluation of
+        ``examples/train.py``: contexts per regime of the evaluation grid, episodes each).
+    Logging and checkpoints:
+        logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project,
+        wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
+        checkpoint_every (env steps; 0: only at the end), progress (progress bar), device.
+    """
+
+    variant: str = "dali-s-x"
+    task: str = "ball_in_cup-catch"
+    modality: str = "featurized"
+    contexts: str = "double"
+    context_seed: int = 0
+    seed: int = 0
+    preset: str = "paper"
+    action_repeat: int = 2
+    max_episode_steps: int | None = None
+    model: ModelSize = field(default_factory=lambda: get_preset("small"))
+    window: int = 64
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    total_steps: int | None = None
+    prefill_episodes: int = 5
+    frames_per_batch: int | None = None
+    batch_size: int = 16
+    sequence_length: int = 64
+    train_ratio: float = 512.0
+    pretrain_updates: int = 0
+    replay_capacity: int | None = None
+    replay_storage: str = "memory"
+    eval_every: int = 10_000
+    eval_episodes: int = 1
+    eval_contexts: int = 5
+    zero_shot_per_regime: int = 3
+    zero_shot_episodes: int = 2
+    logger: str = "csv"
+    wandb_project: str = "torchrl_dali"
+    wandb_online: bool = False
+    log_every: int = 2_000
+    checkpoint_every: int = 10_000
+    progress: bool = True
+    device: str = "cpu"
+
+    # ------------------------------------------------------------ derived values
+    @property
+    def episode_length(self) -> int:
+        """Env steps of one episode (the task's time limit, or ``max_episode_steps``)."""
+        full = math.ceil(DMC_CONTROL_STEPS / self.action_repeat)
+        return full if self.max_episode_steps is None else min(full, self.max_episode_steps)
+
+    @property
+    def prefill_steps(self) -> int:
+        """Env steps of the random-policy seed episodes."""
+        return self.prefill_episodes * self.episode_length
+
+    @property
+    def updates_per_env_step(self) -> float:
+        """``train_ratio / (batch_size * sequence_length)`` (paper: 512 / (16 * 64) = 0.5)."""
+        return self.train_ratio / (self.batch_size * self.sequence_length)
+
+    # ------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-friendly nested dict (``model`` and ``agent`` as dicts)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (validated).
+
+        Raises:
+            ValueError: an unknown key at any level.
+        """
+        data = dict(data)
+        _check_keys("config key", data, cls)
+        model = data.pop("model", None)
+        agent = data.pop("agent", None)
+        config = cls(**data)
+        if model is not None:
+            _check_keys("model key", model, ModelSize)
+            config.model = ModelSize(**model)
+        if agent is not None:
+            _check_keys("agent key", agent, AgentConfig)
+            config.agent = AgentConfig(**agent)
+        return config.validate()
+
+    def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
+        """``{dotted key: (self's value, other's value)}`` where the two configs differ."""
+        mine, theirs = _flatten(self.to_dict()), _flatten(other.to_dict())
+        keys = sorted(set(mine) | set(theirs))
+        return {k: (mine.get(k), theirs.get(k)) for k in keys if mine.get(k) != theirs.get(k)}
+
+    # ------------------------------------------------------------ validation
+    def validate(self) -> TrainConfig:
+        """Checks every value (names, ranges, divisibility); returns ``self``.
+
+        Raises:
+            ValueError: the first bad value, with what is allowed.
+        """
+        get_variant(self.variant)
+        task_features(self.task)
+        _choice("modality", self.modality, MODALITIES)
+        _choice("contexts", self.contexts, CONTEXT_SET_NAMES)
+        _choice("logger", self.logger, LOGGERS)
+        _choice("replay_storage", self.replay_storage, REPLAY_STORAGES)
+        if self.preset not in PRESETS:
+            _choice("preset", self.preset, tuple(PRESETS))
+        for name in (
+            "action_repeat",
+            "window",
+            "batch_size",
+            "sequence_length",
+            "prefill_episodes",
+            "eval_episodes",
+            "eval_contexts",
+        ):
+            _positive_int(name, getattr(self, name))
+        for name in ("max_episode_steps", "frames_per_batch", "total_steps", "replay_capacity"):
+            if getattr(self, name) is not None:
+                _positive_int(name, getattr(self, name))
+        for name in (
+            "seed",
+            "context_seed",
+            "pretrain_updates",
+            "eval_every",
+            "log_every",
+            "checkpoint_every",
+            "zero_shot_per_regime",
+            "zero_shot_episodes",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if not isinstance(self.train_ratio, (int, float)) or not self.train_ratio > 0:
+            raise ValueError(f"train_ratio must be a positive number, got {self.train_ratio!r}")
+        if not isinstance(self.model, ModelSize):
+            raise ValueError(f"model must be a ModelSize, got {type(self.model).__name__}")
+        get_preset(self.model)  # deter divisible by blocks
+        if not isinstance(self.agent, AgentConfig):
+            raise ValueError(f"agent must be an AgentConfig, got {type(self.agent).__name__}")
+        import torch
+
+        try:
+            torch.device(self.device)
+        except RuntimeError as error:
+            raise ValueError(f"invalid device {self.device!r}: {error}") from None
+        if self.total_steps is None:
+            self.total_steps = TASK_STEPS[self.task]
+        if self.frames_per_batch is None:
+            self.frames_per_batch = max(
+                d for d in range(1, min(100, self.episode_length) + 1) if self.episode_length % d == 0
+            )
+        episode = self.episode_length
+        if episode % self.frames_per_batch:
+            raise ValueError(
+                f"frames_per_batch={self.frames_per_batch} must divide the episode length {episode} "
+                f"(checkpoints and the prefill end on episode boundaries)"
+            )
+        if self.total_steps % episode:
+            raise ValueError(f"total_steps={self.total_steps} must be a multiple of the episode length {episode}")
+        if self.total_steps <= self.prefill_steps:
+            raise ValueError(
+                f"total_steps={self.total_steps} must exceed the prefill of {self.prefill_episodes} episodes "
+                f"({self.prefill_steps} steps)"
+            )
+        if self.replay_capacity is not None and self.replay_capacity < self.prefill_steps:
+            raise ValueError(
+                f"replay_capacity={self.replay_capacity} cannot hold the {self.prefill_steps} prefill steps"
+            )
+        return self
+
+
+# ---------------------------------------------------------------- presets
+def _paper(task: str) -> dict[str, Any]:
+    return {}
+
+
+def _cpu(task: str) -> dict[str, Any]:
+    # A tiny model and a short run: minutes on a laptop CPU (examples/train.py --preset cpu).
+    return {
+        "model": get_preset("tiny"),
+        "window": 32,
+        "agent.encoder_hidden": 64,
+        "agent.lr_world_model": 3e-4,
+        "agent.lr_context": 3e-4,
+        "agent.lr_actor": 1e-4,
+        "agent.lr_critic": 1e-4,
+        "batch_size": 16,
+        "sequence_length": 32,
+        "train_ratio": 256.0,
+        "total_steps": 2_500,
+        "prefill_episodes": 2,
+        "frames_per_batch": 100,
+        "eval_every": 0,
+        "eval_contexts": 2,
+        "log_every": 500,
+        "checkpoint_every": 1_000,
+        "zero_shot_per_regime": 2,
+        "zero_shot_episodes": 1,
+    }
+
+
+def _test(task: str) -> dict[str, Any]:
+    # A micro model on 40-step episodes: a few seconds per run (tests).
+    return {
+        "model": get_preset("tiny", deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, blocks=4, num_bins=41),
+        "window": 4,
+        "agent.encoder_hidden": 16,
+        "agent.forward_hidden": 16,
+        "agent.horizon": 5,
+        "agent.lr_world_model": 1e-3,
+        "agent.lr_context": 1e-3,
+        "agent.lr_actor": 1e-3,
+        "agent.lr_critic": 1e-3,
+        "max_episode_steps": 40,
+        "batch_size": 4,
+        "sequence_length": 8,
+        "train_ratio": 16.0,
+        "total_steps": 200,
+        "prefill_episodes": 1,
+        "frames_per_batch": 20,
+        "eval_every": 0,
+        "eval_contexts": 1,
+        "log_every": 40,
+        "checkpoint_every": 80,
+        "logger": "none",
+        "progress": False,
+        "zero_shot_per_regime": 1,
+        "zero_shot_episodes": 1,
+    }
+
+
+#: preset name -> function of the task giving overrides.
+PRESETS: dict[str, Callable[[str], dict[str, Any]]] = {"paper": _paper, "cpu": _cpu, "test": _test}
+
+
+# ---------------------------------------------------------------- building
+def make_config(
+    variant: str = "dali-s-x",
+    task: str = "ball_in_cup-catch",
+    *,
+    modality: str = "featurized",
+    contexts: str = "double",
+    preset: str = "paper",
+    seed: int = 0,
+    overrides: Mapping[str, Any] | Sequence[str] | None = None,
+) -> TrainConfig:
+    """The validated config of a run: defaults, then task, preset, the arguments and ``overrides``.
+
+    Args:
+        variant, task, modality, contexts, seed: as in :class:`TrainConfig`.
+        preset: ``"paper"``, ``"cpu"`` or ``"test"``.
+        overrides: ``{"dotted.key": value}`` or ``["dotted.key=value", ...]`` (values parsed from
+            text by the field's type: ``none``, ``true`` / ``false``, numbers).
+
+    Raises:
+        ValueError: unknown variant, task, preset, modality, context set or key, or a bad value.
+    """
+    get_variant(variant)
+    task_features(task)
+    if preset not in PRESETS:
+        _choice("preset", preset, tuple(PRESETS))
+    if overrides is None:
+        overrides = {}
+    elif not isinstance(overrides, Mapping):
+        overrides = parse_overrides(overrides)
+    config = TrainConfig(variant=variant, task=task, modality=modality, contexts=contexts, seed=seed, preset=preset)
+    layers = [PRESETS[preset](task), dict(overrides)]
+    for layer in layers:
+        for key, value in layer.items():
+            _set(config, key, value)
+    return config.validate()
+
+
+def apply_overrides(config: TrainConfig, overrides: Mapping[str, Any] | Sequence[str]) -> TrainConfig:
+    """``config`` with ``overrides`` applied (in place) and validated (see :func:`make_config`)."""
+    if not isinstance(overrides, Mapping):
+        overrides = parse_overrides(overrides)
+    for key, value in overrides.items():
+        _set(config, key, value)
+    return config.validate()
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["a=1", "agent.horizon=10"]`` -> ``{"a": "1", "agent.horizon": "10"}`` (values parsed later).
+
+    Raises:
+        ValueError: an item without ``=``.
+    """
+    result = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like key=value (e.g. batch_size=8)")
+        key, value = item.split("=", 1)
+        result[key.strip()] = value.strip()
+    return result
+
+
+def _set(config: TrainConfig, key: str, value: Any) -> None:
+    """Sets a (dotted) key, parsing text values by the field's type."""
+    if key in ("model", "agent") and not isinstance(value, str):
+        setattr(config, key, value)
+        return
+    if "." in key:
+        head, name = key.split(".", 1)
+        targets = {"model": ModelSize, "agent": AgentConfig}
+        if head not in targets:
+            _unknown("config key", key, TrainConfig)
+        cls = targets[head]
+        hints = typing.get_type_hints(cls)
+        if name not in hints or name not in {f.name for f in dataclasses.fields(cls)}:
+            _unknown(f"{head} key", name, cls, prefix=f"{head}.")
+        parsed = _parse(key, value, hints[name])
+        setattr(config, head, dataclasses.replace(getattr(config, head), **{name: parsed}))
+        return
+    hints = typing.get_type_hints(TrainConfig)
+    if key not in {f.name for f in dataclasses.fields(TrainConfig)}:
+        _unknown("config key", key, TrainConfig)
+    setattr(config, key, _parse(key, value, hints[key]))
+
+
+def _parse(key: str, value: Any, hint: Any) -> Any:
+    if not isinstance(value, str):
+        return value
+    args = typing.get_args(hint) or (hint,)
+    text = value.strip()
+    if type(None) in args and text.lower() in ("none", "null"):
+        return None
+    for kind in args:
+        if kind is bool:
+            if text.lower() in ("true", "1", "yes", "on"):
+                return True
+            if text.lower() in ("false", "0", "no", "off"):
+                return False
+        elif kind is int:
+            try:
+                return int(text.replace("_", ""))
+            except ValueError:
+                continue
+        elif kind is float:
+            try:
+                return float(text)
+            except ValueError:
+                continue
+        elif kind is str:
+            return text
+    names = [getattr(a, "__name__", str(a)) for a in args]
+    raise ValueError(f"cannot parse {key}={value!r}: expected {' or '.join(names)}")
+
+
+def _unknown(what: str, key: str, cls, prefix: str = "") -> None:
+    allowed = [prefix + f.name for f in dataclasses.fields(cls)]
+    if cls is TrainConfig:
+        allowed += ["model.<field>", "agent.<field>"]
+    raise ValueError(f"unknown {what} {key!r}; allowed keys are {allowed}")
+
+
+def _check_keys(what: str, data: Mapping[str, Any], cls) -> None:
+    fields = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in fields:
+            _unknown(what, key, cls)
+
+
+def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
+    if value not in allowed:
+        raise ValueError(f"unknown {name} {value!r}; allowed values are {list(allowed)}")
+
+
+def _positive_int(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat = {}
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[prefix + key] = value
+    return flat

@@ -1,0 +1,149 @@
+"""What a resumed run needs to replay the environment and the random streams exactly.
+
+A checkpoint is taken only at an episode boundary (see :mod:`torchrl_dali.training.loop`).
+By then the collector has already reset the env for the next episode: that reset
+drew the next context (``ContextTransform``) and the initial state (dm_control's
+task) from the task's random state. :class:`ResetSnapshot` records that random
+state and the context queue *just before* every reset; restoring it into a
+freshly built env (:func:`restore_draw_state`) before the new collector's first
+reset makes that reset draw the same context and initial state. The physics
+needs nothing else: a dm_control reset clears the simulation, and contexts are
+applied relative to the unmodified model.
+
+>>> from torchrl_dali.envs import make_env
+>>> env = make_env("walker-walk", contexts="double", seed=0)
+>>> env.append_transform(ResetSnapshot())  # doctest: +ELLIPSIS
+TransformedEnv(...)
+>>> _ = env.reset(); first = env.reset()
+>>> state = env.transform[-1].snapshot  # taken before the second reset
+>>> other = make_env("walker-walk", contexts="double", seed=123)
+>>> restore_draw_state(other, state)
+>>> again = other.reset()
+>>> bool((again["observation"] == first["observation"]).all())
+True
+>>> float(again["context", "gravity"]) == float(first["context", "gravity"])
+True
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase, Transform, TransformedEnv
+
+from torchrl_dali.envs.transforms import ContextTransform
+
+__all__ = [
+    "ResetSnapshot",
+    "draw_state",
+    "restore_draw_state",
+    "capture_rng",
+    "restore_rng",
+    "preserve_rng",
+    "find_transform",
+]
+
+
+def find_transform(env: EnvBase, kind: type) -> Transform | None:
+    """The first transform of type ``kind`` in ``env``'s transforms (nested envs included), or ``None``."""
+    while isinstance(env, TransformedEnv):
+        transforms = getattr(env.transform, "transforms", [env.transform])
+        for transform in transforms:
+            if isinstance(transform, kind):
+                return transform
+        env = env.base_env
+    return None
+
+
+def _base(env: EnvBase):
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    task = getattr(getattr(env, "_env", None), "task", None)
+    if task is None:
+        raise TypeError(f"expected a (transformed) dm_control env, got {type(env).__name__}")
+    return task
+
+
+def _np_state(state: tuple) -> dict[str, Any]:
+    name, keys, pos, has_gauss, cached = state
+    return {
+        "name": name,
+        "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached_gaussian": float(cached),
+    }
+
+
+def _np_tuple(state: dict[str, Any]) -> tuple:
+    keys = state["keys"].numpy().astype(np.uint32)
+    return (state["name"], keys, state["pos"], state["has_gauss"], state["cached_gaussian"])
+
+
+def draw_state(env: EnvBase) -> dict[str, Any]:
+    """The state the next reset draws from: the task's random state and the context queue."""
+    task = _base(env)
+    contexts = find_transform(env, ContextTransform)
+    state = {"random": _np_state(task.random.get_state()), "queue": [], "restart": True}
+    if contexts is not None:
+        state.update(contexts.draw_state())
+    return state
+
+
+def restore_draw_state(env: EnvBase, state: dict[str, Any]) -> None:
+    """Makes ``env``'s next reset draw exactly what the recorded one drew (same context, same initial state)."""
+    task = _base(env)
+    task.random.set_state(_np_tuple(state["random"]))
+    contexts = find_transform(env, ContextTransform)
+    if contexts is not None:
+        contexts.load_draw_state(state)
+
+
+class ResetSnapshot(Transform):
+    """Records :func:`draw_state` before every reset (append it last: resets preprocess outermost first).
+
+    Attributes:
+        snapshot: the state recorded before the latest reset (``None`` before the first).
+    """
+
+    def __init__(self):
+        super().__init__(in_keys=[], out_keys=[])
+        self.snapshot: dict[str, Any] | None = None
+
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        env = self.container
+        if env is None:
+            raise RuntimeError("ResetSnapshot must be part of a TransformedEnv")
+        self.snapshot = draw_state(env)
+        return tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+
+def capture_rng() -> dict[str, Any]:
+    """The global torch, numpy and Python random states (``torch.load(weights_only=True)``-safe)."""
+    return {"torch": torch.get_rng_state(), "numpy": _np_state(np.random.get_state()), "python": random.getstate()}
+
+
+def restore_rng(state: dict[str, Any]) -> None:
+    """Restores what :func:`capture_rng` recorded."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(_np_tuple(state["numpy"]))
+    python = state["python"]
+    random.setstate((python[0], tuple(python[1]), python[2]))
+
+
+@contextlib.contextmanager
+def preserve_rng():
+    """Runs a block (e.g. an evaluation) without changing the global random streams."""
+    state = capture_rng()
+    try:
+        yield
+    finally:
+        restore_rng(state)

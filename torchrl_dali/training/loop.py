@@ -1,0 +1,548 @@
+"""The training loop of Algorithm 1 on TorchRL parts, with exact checkpoint / resume.
+
+:class:`Training` wires, for a :class:`~torchrl_dali.training.config.TrainConfig`:
+
+- the env (:func:`~torchrl_dali.envs.make_env`, primed with the policy's recurrent entries)
+  and a TorchRL :class:`~torchrl.collectors.Collector` (0.15's name for
+  ``SyncDataCollector``) driven by the agent's context-inferring policy; its first
+  ``prefill_episodes`` episodes use a random policy (``init_random_frames``);
+- the sequence replay buffer (:mod:`torchrl_dali.training.replay`);
+- the agent's losses and one Adam optimiser with a parameter group per module
+  (world model, context encoder + forward model + cross maps at their own
+  learning rate α_g, actor, critic), gradient clipping per group and the slow critic
+  (:meth:`Agent.update`);
+- the train-ratio schedule: after each collected batch, TorchRL's
+  :class:`~torchrl.trainers.algorithms.DreamerV3UpdateRatio` grants
+  ``train_ratio / (B * L)`` updates per env step collected since the prefill (the
+  fractional remainder carries over);
+- logging, periodic evaluation on training contexts, a progress display, NaN / inf
+  detection, and checkpoints.
+
+**Resume semantics.** A checkpoint is written only at the end of a collected batch
+that ends an episode (``frames_per_batch`` divides the episode length, so every few
+batches do). It holds the models, optimiser, schedule, counters, logging
+accumulators, the global random states, the replay contents (incremental chunks,
+:mod:`torchrl_dali.training.checkpoint`) and the env's *draw state*: the task random
+state and context queue as they were just before the reset that opened the next
+episode (:mod:`torchrl_dali.training.env_state`). Resuming builds everything afresh,
+loads that state, restores the draw state so that the new collector's first reset
+opens the very same episode (same context, same initial state), then restores the
+random states: the resumed run continues the interrupted one step for step (same
+buffer, same samples, same losses on one CPU thread), no collected step is lost and no
+episode is counted twice. The steps collected after the last checkpoint by a killed
+process are collected again, identically. Checkpointing the in-progress episode
+instead (physics state, step counter, the policy's recurrent state and window, the
+collector's carried tensordict) would touch far more private state for no gain,
+and marking it truncated would make the resumed run differ from the uninterrupted one.
+
+>>> import tempfile
+>>> from torchrl_dali.training.config import make_config
+>>> cfg = make_config("dreamer-dr", "walker-walk", preset="test", overrides=["total_steps=80"])
+>>> run = Training(cfg, tempfile.mkdtemp())
+>>> summary = run.run()
+>>> summary["env_steps"], summary["updates"] > 0, run.checkpoints.exists()
+(80, True, True)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import random
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs import StepCounter
+from torchrl.envs.utils import ExplorationType
+from torchrl.trainers.algorithms import DreamerV3UpdateRatio
+
+from torchrl_dali.agent import Agent, make_agent
+from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.evaluation.zero_shot import evaluate
+from torchrl_dali.training.checkpoint import CheckpointManager
+from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
+from torchrl_dali.training.env_state import (
+    ResetSnapshot,
+    capture_rng,
+    find_transform,
+    preserve_rng,
+    restore_draw_state,
+    restore_rng,
+)
+from torchrl_dali.training.loggers import Progress, make_logger, truncate_csv_logs
+from torchrl_dali.training.replay import from_storage, make_replay_buffer, stored_keys, to_storage
+
+__all__ = ["Training", "Counters", "NonFiniteLossError", "build_env", "build_agent"]
+
+#: The losses shown on the progress bar (when present).
+MAIN_LOSSES = ("loss_model_reco", "loss_model_reward", "loss_forward_dynamics", "loss_actor", "loss_value")
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss became NaN or inf; training stopped before writing another checkpoint.
+
+    Attributes:
+        loss: the loss's name (e.g. ``"loss_model_reco"``).
+        update: the update (1-based, over the whole run) that produced it.
+        env_steps: env steps collected when it happened.
+        checkpoint_steps: env steps of the last good checkpoint (``None``: none written yet).
+    """
+
+    def __init__(
+        self, loss: str, value: float, update: int, env_steps: int, checkpoint_steps: int | None, checkpoint_path: Path
+    ):
+        self.loss, self.value, self.update, self.env_steps = loss, value, update, env_steps
+        self.checkpoint_steps = checkpoint_steps
+        kept = (
+            f"the last good checkpoint ({checkpoint_path}, env step {checkpoint_steps}) is kept: "
+            f"resume from it with --resume after fixing the cause (e.g. a lower learning rate)"
+            if checkpoint_steps is not None
+            else "no checkpoint had been written yet"
+        )
+        super().__init__(f"{loss} is {value} at update {update} (env step {env_steps}); training stopped, {kept}")
+
+
+@dataclass
+class Counters:
+    """Progress of a run (saved in checkpoints)."""
+
+    env_steps: int = 0
+    updates: int = 0
+    episodes: int = 0
+    last_return: float | None = None
+    next_log: int = 0
+    next_eval: int = 0
+    next_checkpoint: int = 0
+    elapsed: float = 0.0  # wall-clock seconds over all sessions, up to the last checkpoint
+    checkpoint_steps: int | None = None
+
+
+def build_env(config: TrainConfig, seed: int | None = None):
+    """The training env of ``config`` (``make_env`` plus the episode truncation of ``max_episode_steps``)."""
+    env = make_env(
+        config.task,
+        modality=config.modality,
+        contexts=config.contexts,
+        seed=config.seed if seed is None else seed,
+        action_repeat=config.action_repeat,
+        context_seed=config.context_seed,
+    )
+    if config.max_episode_steps is not None:
+        find_transform(env, StepCounter).max_steps = config.max_episode_steps
+    return env
+
+
+def build_agent(config: TrainConfig, env) -> Agent:
+    """``make_agent`` with the config's variant, model size, window and agent settings."""
+    overrides = dataclasses.asdict(config.agent)
+    return make_agent(config.variant, env, size=config.model, window=config.window, **overrides)
+
+
+class Training:
+    """One training run (see the module docstring for what it wires and how it resumes).
+
+    Args:
+        config: the run's :class:`TrainConfig`.
+        run_dir: where ``config.json``, ``checkpoints/``, ``logs/`` (and a memmap replay) go.
+        resume: continue the run saved in ``run_dir`` (its config must match ``config`` except
+            :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`, e.g. ``total_steps``).
+        record_losses: keep every update's losses in :attr:`loss_history` (tests).
+
+    Raises:
+        FileNotFoundError: ``resume`` without a checkpoint in ``run_dir``.
+        FileExistsError: a fresh run in a directory that holds a checkpoint.
+        ValueError: a bad config, a config that differs from the saved one, or episodes
+            shorter than a replay slice.
+        ImportError: the configured logger's backend is not installed.
+    """
+
+    def __init__(
+        self, config: TrainConfig, run_dir: str | os.PathLike, *, resume: bool = False, record_losses: bool = False
+    ):
+        self.config = config.validate()
+        cfg = self.config
+        self.run_dir = Path(run_dir)
+        self.checkpoints = CheckpointManager(self.run_dir / "checkpoints")
+        state = None
+        if resume:
+            state = self.checkpoints.load()
+            saved = TrainConfig.from_dict(state["config"])
+            changed = {k: v for k, v in saved.differences(cfg).items() if k not in RESUMABLE_KEYS}
+            if changed:
+                raise ValueError(
+                    f"cannot resume {self.run_dir} with another config; differing keys (saved, given): {changed}. "
+                    f"Only {sorted(RESUMABLE_KEYS)} may change on resume"
+                )
+        elif self.checkpoints.exists():
+            raise FileExistsError(
+                f"{self.run_dir} already holds a checkpoint: resume it (--resume) or pick another run directory"
+            )
+        self.counters = Counters(
+            next_log=cfg.log_every, next_eval=cfg.eval_every or 0, next_checkpoint=cfg.checkpoint_every
+        )
+        if state is not None:
+            self.counters = Counters(**state["counters"])
+            if cfg.logger == "csv":
+                truncate_csv_logs(self.run_dir, self.counters.env_steps)
+        saved_id = (state or {}).get("logger", {}).get("run_id")
+        self._run_id = saved_id or f"{self.run_dir.name}-{os.getpid()}-{int(time.time())}"
+        self.logger = make_logger(
+            cfg.logger,
+            self.run_dir,
+            config=cfg.to_dict(),
+            project=cfg.wandb_project,
+            online=cfg.wandb_online,
+            run_id=self._run_id,
+        )
+
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        random.seed(cfg.seed)
+        self.device = torch.device(cfg.device)
+        env = build_env(cfg)
+        self.agent = build_agent(cfg, env)
+        self.env = self.agent.prime_env(env)
+        self.snapshot = ResetSnapshot()
+        self.env.append_transform(self.snapshot)
+        self.modules = nn.ModuleDict(
+            {
+                "world_model_loss": self.agent.world_model_loss,
+                "actor_loss": self.agent.actor_loss,
+                "value_loss": self.agent.value_loss,
+            }
+        ).to(self.device)
+        self.agent.policy.to(self.device)
+        self.sample_length = self.agent.sample_length(cfg.sequence_length)
+        if cfg.episode_length < self.sample_length:
+            raise ValueError(
+                f"episodes of {cfg.episode_length} steps are shorter than a replay slice of {self.sample_length} "
+                f"steps (sequence_length={cfg.sequence_length} plus the variant's window history): lower "
+                f"sequence_length or window, or raise max_episode_steps"
+            )
+        self.optimizer = self.agent.optimizer()
+        self.schedule = DreamerV3UpdateRatio(cfg.updates_per_env_step)
+        obs_key = self.agent.policy.obs_key
+        context_names = ContextSet.from_name(cfg.task, "default").names
+        self.keys = stored_keys(obs_key, context_names)
+        self.replay = make_replay_buffer(
+            sample_length=self.sample_length,
+            batch_size=cfg.batch_size,
+            capacity=cfg.replay_capacity or cfg.total_steps,
+            storage=cfg.replay_storage,
+            scratch_dir=self.run_dir / "replay_storage",
+        )
+        self.pending: list[TensorDictBase] = []  # stored steps since the last checkpoint
+        self.loss_keys: list[str] | None = None
+        self._loss_sum: torch.Tensor | None = None
+        self._loss_count = 0
+        self.loss_history: list[torch.Tensor] | None = [] if record_losses else None
+        self.eval_history: list[tuple[int, float]] = []
+        self._rng: dict[str, Any] | None = None  # to restore after building the collector
+        self._collected = False
+        self._stop_requested = False
+        self._mid_episode = False
+        #: wall seconds per phase of the loop in this process (collect, store, update, log_eval, checkpoint)
+        self.timings = dict.fromkeys(("collect", "store", "update", "log_eval", "checkpoint"), 0.0)
+        if state is not None:
+            self._load(state)
+        self._write_config()
+
+    # ------------------------------------------------------------------ state
+    def _write_config(self) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        tmp = self.run_dir / ".config.json.tmp"
+        tmp.write_text(json.dumps(self.config.to_dict(), indent=2, default=str))
+        os.replace(tmp, self.run_dir / "config.json")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a checkpoint holds except the replay steps (those go to chunks)."""
+        return {
+            "config": self.config.to_dict(),
+            "counters": dataclasses.asdict(self.counters),
+            "modules": self.modules.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "schedule": self.schedule.state_dict(),
+            "rng": capture_rng(),
+            "env": self.snapshot.snapshot,
+            "log": {"keys": self.loss_keys, "sum": self._loss_sum, "count": self._loss_count},
+            "eval_history": [list(e) for e in self.eval_history],
+            "logger": {"run_id": self._run_id},
+        }
+
+    def _load(self, state: dict[str, Any]) -> None:
+        self.modules.load_state_dict(state["modules"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.schedule.load_state_dict(state["schedule"])
+        for chunk in self.checkpoints.replay_chunks(state):
+            self.replay.extend(chunk)
+        if len(self.replay) != state["replay"]["count"] and not self.config.replay_capacity:
+            raise RuntimeError(
+                f"replay restored {len(self.replay)} steps, the checkpoint lists {state['replay']['count']}"
+            )
+        if state["env"] is not None:
+            restore_draw_state(self.env, state["env"])
+            self._collected = False
+        log = state["log"]
+        self.loss_keys, self._loss_sum, self._loss_count = log["keys"], log["sum"], log["count"]
+        self.eval_history = [tuple(e) for e in state["eval_history"]]
+        self._rng = state["rng"]
+
+    def save(self) -> Path:
+        """Writes a checkpoint (call at an episode boundary only: :meth:`run` does)."""
+        self.counters.checkpoint_steps = self.counters.env_steps
+        self.counters.elapsed += time.monotonic() - self._session_start
+        self._session_start = time.monotonic()
+        path = self.checkpoints.save(self.state_dict(), self.pending)
+        self.pending = []
+        return path
+
+    # ------------------------------------------------------------------ loop
+    def _make_collector(self) -> Collector:
+        cfg, c = self.config, self.counters
+        if self._collected and self.snapshot.snapshot is not None:
+            # A previous run() left the env reset into the next episode: the new collector resets it
+            # again, so make that reset draw the same episode.
+            restore_draw_state(self.env, self.snapshot.snapshot)
+        rng = self._rng if self._rng is not None else capture_rng()
+        prefill = max(0, cfg.prefill_steps - c.env_steps)
+        collector = Collector(
+            self.env,
+            self.agent.policy,
+            frames_per_batch=cfg.frames_per_batch,
+            total_frames=cfg.total_steps - c.env_steps,
+            init_random_frames=prefill or None,
+            exploration_type=ExplorationType.RANDOM,
+            policy_device=self.device,
+            env_device="cpu",
+            storing_device="cpu",
+        )
+        restore_rng(rng)  # building the collector (a reset, a policy probe) must not move the streams
+        self._rng = None
+        self._collected = True
+        return collector
+
+    def run(
+        self, max_env_steps: int | None = None, *, time_limit: float | None = None, handle_signals: bool = False
+    ) -> dict[str, Any]:
+        """Collects and trains until ``total_steps`` (or ``max_env_steps``, at an episode boundary).
+
+        Args:
+            max_env_steps: stop (with a checkpoint) at the first episode boundary at or after this many
+                env steps; ``None``: run to ``total_steps``.
+            time_limit: stop after the collected batch during which this many seconds have passed, at
+                once (a checkpoint is written only if that batch ends an episode; the last one stays
+                valid otherwise). For time-budgeted benchmarks.
+            handle_signals: on SIGINT / SIGTERM, finish up to the next episode boundary, checkpoint and
+                return (a second signal interrupts at once, keeping the last checkpoint).
+
+        Returns:
+            A summary: ``env_steps``, ``updates``, ``episodes``, ``last_return``, ``finished``,
+            ``stopped``, ``eval_history``, ``elapsed`` (seconds).
+
+        Raises:
+            NonFiniteLossError: a loss became NaN or inf (no checkpoint is written after it).
+        """
+        cfg, c = self.config, self.counters
+        self._session_start = time.monotonic()
+        deadline = None if time_limit is None else time.monotonic() + time_limit
+        if self._mid_episode:
+            raise RuntimeError(
+                "this run stopped mid-episode (time_limit): continue from its last checkpoint with "
+                "Training(config, run_dir, resume=True)"
+            )
+        if c.env_steps >= cfg.total_steps:
+            return self.summary(stopped=False)
+        previous_handlers = self._install_signals() if handle_signals else None
+        progress = Progress(cfg.total_steps, c.env_steps, enabled=cfg.progress)
+        collector = self._make_collector()
+        stopped = False
+        timings = self.timings
+        clock = time.perf_counter
+        try:
+            batch_start = clock()
+            for data in collector:
+                t_collected = clock()
+                at_boundary = self._observe(data)
+                t_stored = clock()
+                n_updates = 0
+                if c.env_steps >= cfg.prefill_steps:
+                    n_updates = self.schedule(c.env_steps) + (cfg.pretrain_updates if c.updates == 0 else 0)
+                    self._train(n_updates)
+                t_updated = clock()
+                self._maybe_log(progress, n_updates, t_updated - t_stored, t_updated - batch_start)
+                self._maybe_evaluate(progress)
+                t_logged = clock()
+                stop = self._stop_requested or (max_env_steps is not None and c.env_steps >= max_env_steps)
+                end = c.env_steps >= cfg.total_steps
+                if at_boundary and (end or stop or (cfg.checkpoint_every and c.env_steps >= c.next_checkpoint)):
+                    self.save()
+                    c.next_checkpoint = c.env_steps + cfg.checkpoint_every
+                t_saved = clock()
+                spans = {
+                    "collect": (batch_start, t_collected),
+                    "store": (t_collected, t_stored),
+                    "update": (t_stored, t_updated),
+                    "log_eval": (t_updated, t_logged),
+                    "checkpoint": (t_logged, t_saved),
+                }
+                for phase, (begin, finish) in spans.items():
+                    timings[phase] += finish - begin
+                batch_start = t_saved
+                if at_boundary and stop and not end:
+                    stopped = True
+                    break
+                if deadline is not None and time.monotonic() >= deadline and not end:
+                    stopped = True
+                    self._mid_episode = not at_boundary
+                    break
+        finally:
+            collector.shutdown(close_env=False)
+            progress.close()
+            if previous_handlers is not None:
+                for sig, handler in previous_handlers.items():
+                    signal.signal(sig, handler)
+        return self.summary(stopped=stopped)
+
+    def summary(self, stopped: bool = False) -> dict[str, Any]:
+        c = self.counters
+        return {
+            "env_steps": c.env_steps,
+            "updates": c.updates,
+            "episodes": c.episodes,
+            "last_return": c.last_return,
+            "finished": c.env_steps >= self.config.total_steps,
+            "stopped": stopped,
+            "eval_history": list(self.eval_history),
+            "elapsed": c.elapsed,
+        }
+
+    def _observe(self, data: TensorDictBase) -> bool:
+        """Counts the batch's steps and finished episodes, stores the steps; ``True`` if it ends an episode."""
+        c = self.counters
+        start = c.env_steps
+        c.env_steps += data.numel()
+        done = data.get(("next", "done")).reshape(-1)
+        ends = done.nonzero().squeeze(-1).tolist()
+        if ends:
+            returns = data.get(("next", "episode_reward")).reshape(-1)[ends].tolist()
+            for i, value in zip(ends, returns, strict=True):
+                c.episodes += 1
+                c.last_return = float(value)
+                if self.logger is not None:
+                    self.logger.log_scalar("train/episode_return", float(value), step=start + i + 1)
+        stored = to_storage(data, self.keys)
+        self.replay.extend(stored)
+        self.pending.append(stored)
+        return bool(done[-1])
+
+    def _train(self, n: int) -> None:
+        """``n`` updates; one finiteness check over all their losses."""
+        if n <= 0:
+            return
+        rows = []
+        for _ in range(n):
+            sample = from_storage(self.replay.sample()).to(self.device)
+            losses = self.agent.update(sample, self.optimizer)
+            if self.loss_keys is None:
+                self.loss_keys = [k for k in losses.keys() if k.startswith("loss_")]
+            rows.append(torch.stack([losses.get(k).reshape(()) for k in self.loss_keys]))
+        stacked = torch.stack(rows).cpu()
+        if not torch.isfinite(stacked).all():
+            bad = (~torch.isfinite(stacked)).nonzero()[0].tolist()
+            raise NonFiniteLossError(
+                self.loss_keys[bad[1]],
+                float(stacked[bad[0], bad[1]]),
+                self.counters.updates + bad[0] + 1,
+                self.counters.env_steps,
+                self.counters.checkpoint_steps,
+                self.checkpoints.state_path,
+            )
+        self.counters.updates += n
+        total = stacked.sum(0)
+        self._loss_sum = total if self._loss_sum is None else self._loss_sum + total
+        self._loss_count += n
+        self._last_losses = stacked.mean(0)
+        if self.loss_history is not None:
+            self.loss_history.append(stacked)
+
+    def _maybe_log(self, progress: Progress, n_updates: int, update_time: float, batch_time: float) -> None:
+        cfg, c = self.config, self.counters
+        fields: dict[str, Any] = {"upd": c.updates}
+        if n_updates and update_time > 0:
+            fields["upd/s"] = n_updates / update_time
+        if c.last_return is not None:
+            fields["return"] = c.last_return
+        last = getattr(self, "_last_losses", None)
+        if last is not None and self.loss_keys is not None:
+            values = dict(zip(self.loss_keys, last.tolist(), strict=True))
+            for key in MAIN_LOSSES:
+                if key in values:
+                    fields[key.removeprefix("loss_")] = values[key]
+        progress.update(c.env_steps, fields)
+        if c.env_steps < c.next_log:
+            return
+        c.next_log = c.env_steps + cfg.log_every
+        if self.logger is None:
+            return
+        log = self.logger.log_scalar
+        log("train/updates", c.updates, step=c.env_steps)
+        log("train/episodes", c.episodes, step=c.env_steps)
+        if batch_time > 0:
+            log("train/env_steps_per_s", cfg.frames_per_batch / batch_time, step=c.env_steps)
+        if "upd/s" in fields:
+            log("train/updates_per_s", fields["upd/s"], step=c.env_steps)
+        if self._loss_count:
+            for key, value in zip(self.loss_keys, (self._loss_sum / self._loss_count).tolist(), strict=True):
+                log(f"train/{key}", value, step=c.env_steps)
+            self._loss_sum, self._loss_count = None, 0
+
+    def _maybe_evaluate(self, progress: Progress) -> None:
+        cfg, c = self.config, self.counters
+        if not cfg.eval_every or c.env_steps < c.next_eval or c.env_steps < cfg.prefill_steps:
+            return  # (nothing to see during the random prefill)
+        c.next_eval = c.env_steps + cfg.eval_every
+        mean = self.evaluate_training_contexts()
+        self.eval_history.append((c.env_steps, mean))
+        if self.logger is not None:
+            self.logger.log_scalar("eval/return", mean, step=c.env_steps)
+        progress.write(
+            f"[eval] env step {c.env_steps}: mean return {mean:.1f} over {cfg.eval_contexts} training contexts"
+        )
+
+    def evaluate_training_contexts(self) -> float:
+        """Mean deterministic return on the first ``eval_contexts`` training contexts (random streams untouched)."""
+        cfg = self.config
+        contexts = ContextSet.from_name(cfg.task, cfg.contexts, seed=cfg.context_seed)[: cfg.eval_contexts]
+        with preserve_rng():
+            results = evaluate(
+                self.agent,
+                cfg.task,
+                contexts,
+                episodes=cfg.eval_episodes,
+                modality=cfg.modality,
+                action_repeat=cfg.action_repeat,
+                max_episode_steps=cfg.max_episode_steps,
+                seed=cfg.seed + 10_000,
+            )
+        return float(np.mean([r.mean for r in results]))
+
+    def _install_signals(self) -> dict:
+        previous = {}
+
+        def handler(signum, frame):
+            if self._stop_requested:
+                raise KeyboardInterrupt
+            self._stop_requested = True
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+        return previous

@@ -1,0 +1,128 @@
+"""The replay buffer of sequences: TorchRL's ``TensorDictReplayBuffer`` + ``SliceSampler``.
+
+- **What is stored**: only what the losses read (:func:`stored_keys`): the observation,
+  the action, ``is_init``, the ground-truth context and, under ``"next"``, the next
+  observation, reward, ``done`` / ``terminated`` / ``truncated`` and context. The
+  policy's recurrent entries (``state``, ``belief``, the K-token ``context_window``)
+  are dropped: the world-model loss restarts ``h`` and ``z`` at zero and rebuilds
+  every window from the stored observations and actions. Pixels are stored as
+  ``uint8`` (exact: the env's frames are ``k / 255``) and turned back into floats on
+  sampling.
+- **Slices**: ``SliceSampler(slice_len=T)`` with ``end_key=("next", "done")`` and
+  ``strict_length=True``: a slice never crosses an episode end (nor a truncation) and
+  is never shorter than ``T = agent.sample_length(L)`` (L world-model steps after the
+  K - 1 steps of window history).
+- **``init_key=None``**: the sampler's default (``"is_init"``) marks every slice start
+  as an episode start. The models here reset where ``is_init`` is set (the RSSM rollout
+  also zeroes the action there) and zero-pad windows before an episode start: a
+  mid-episode slice start marked ``is_init`` would cut the action of the first
+  world-model step. The loss zeroes ``h`` and ``z`` at the first world-model step
+  itself, and the window history lies *inside* the slice, so the stored, true
+  episode starts are exactly what the models need.
+- **Storage**: ``LazyTensorStorage`` (memory) or ``LazyMemmapStorage`` (files under the
+  run directory, for long runs), both with ``output_layout="batch_time"`` samples ``[B, T]``.
+
+>>> import torch
+>>> from tensordict import TensorDict
+>>> rb = make_replay_buffer(sample_length=4, batch_size=2, capacity=100)
+>>> episode = TensorDict({"observation": torch.arange(10.0).unsqueeze(-1), "action": torch.zeros(10, 1),
+...     "is_init": torch.arange(10).eq(0).unsqueeze(-1),
+...     "next": {"observation": torch.arange(1.0, 11.0).unsqueeze(-1), "reward": torch.zeros(10, 1),
+...              "done": torch.arange(10).eq(9).unsqueeze(-1), "terminated": torch.zeros(10, 1, dtype=torch.bool),
+...              "truncated": torch.arange(10).eq(9).unsqueeze(-1)}}, [10])
+>>> _ = rb.extend(torch.cat([episode, episode]))
+>>> sample = rb.sample()
+>>> sample.shape
+torch.Size([2, 4])
+>>> bool((sample["observation"].diff(dim=1) == 1).all())  # consecutive steps of one episode
+True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+__all__ = ["stored_keys", "make_replay_buffer", "to_storage", "from_storage", "PIXEL_KEYS"]
+
+PIXEL_KEYS = ("pixels", ("next", "pixels"))
+
+
+def stored_keys(obs_key: NestedKey = "observation", context_names: Sequence[str] = ()) -> list[NestedKey]:
+    """The entries a replay buffer keeps for the losses of every variant."""
+    keys: list[NestedKey] = [
+        obs_key,
+        "action",
+        "is_init",
+        ("next", obs_key),
+        ("next", "reward"),
+        ("next", "done"),
+        ("next", "terminated"),
+        ("next", "truncated"),
+    ]
+    for name in context_names:
+        keys += [("context", name), ("next", "context", name)]
+    return keys
+
+
+def to_storage(batch: TensorDictBase, keys: Sequence[NestedKey]) -> TensorDictBase:
+    """The stored view of collected steps: ``keys`` only, pixels as ``uint8``."""
+    data = batch.select(*keys)
+    for key in PIXEL_KEYS:
+        value = data.get(key, None)
+        if value is not None and value.is_floating_point():
+            data.set(key, value.mul(255).round_().to(torch.uint8))
+    return data
+
+
+def from_storage(sample: TensorDictBase) -> TensorDictBase:
+    """Undoes :func:`to_storage`'s pixel encoding (``uint8 -> float32 / 255``), in place."""
+    for key in PIXEL_KEYS:
+        value = sample.get(key, None)
+        if value is not None and value.dtype == torch.uint8:
+            sample.set(key, value.float().div_(255))
+    return sample
+
+
+def make_replay_buffer(
+    *,
+    sample_length: int,
+    batch_size: int,
+    capacity: int,
+    storage: str = "memory",
+    scratch_dir: str | Path | None = None,
+) -> TensorDictReplayBuffer:
+    """A sequence replay buffer whose ``sample()`` returns ``[batch_size, sample_length]`` slices.
+
+    Args:
+        sample_length: steps per slice (``agent.sample_length(L)``).
+        batch_size: slices per sample (``B``).
+        capacity: steps the storage holds.
+        storage: ``"memory"`` or ``"memmap"`` (then ``scratch_dir`` holds the files).
+        scratch_dir: directory of the memory-mapped storage.
+
+    Raises:
+        ValueError: unknown storage, or ``"memmap"`` without ``scratch_dir``.
+    """
+    if storage == "memory":
+        store = LazyTensorStorage(capacity)
+    elif storage == "memmap":
+        if scratch_dir is None:
+            raise ValueError("storage='memmap' needs a scratch_dir for its files")
+        store = LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), existsok=True)
+    else:
+        raise ValueError(f"unknown replay storage {storage!r}; allowed values are ['memory', 'memmap']")
+    sampler = SliceSampler(
+        slice_len=sample_length,
+        end_key=("next", "done"),
+        traj_key=None,
+        strict_length=True,
+        init_key=None,
+        output_layout="batch_time",
+    )
+    return TensorDictReplayBuffer(storage=store, sampler=sampler, batch_size=batch_size * sample_length)
