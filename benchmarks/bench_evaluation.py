@@ -1,0 +1,233 @@
+"""Zero-shot evaluation throughput: episodes/s over an evaluation grid, serial env vs ``ParallelEnv``.
+
+The zero-shot protocol runs every context of the 84-context grid for 50
+episodes per seed and variant: 4,200 full episodes (500 agent steps each with
+action repeat 2) per trained agent and modality. This script measures how fast
+that goes for one policy:
+
+- ``serial``: one ``make_env(task, contexts=<the contexts>, order="sequential")``
+  rolled out with ``break_when_any_done=False`` (the env resets itself; every
+  episode has the same length, so episode ``i`` runs context ``i``);
+- ``parallel-N``: ``ParallelEnv`` with ``N`` workers, the contexts split into
+  ``N`` contiguous shards (worker ``w`` runs shard ``w`` sequentially, seed
+  ``seed + w``); the policy acts on the ``[N]`` batch once per step.
+
+Each case is timed in ``--repeats`` rounds, interleaved, after a warm-up
+episode; the table gives the median episodes/s, agent steps/s and the speed-up
+over serial, plus the ``ParallelEnv`` start-up time (process spawn, paid once
+per evaluation). Each case also checks that every requested context was run
+exactly ``--episodes`` times, and every episode becomes a row of the results
+table (:func:`torchrl_dali.evaluation.scores.result_row`; ``--out`` writes them
+to a :class:`~torchrl_dali.evaluation.scores.ResultsLog`).
+
+Policies: ``random`` (uniform actions: env cost only) and ``untrained`` (an
+untrained agent of ``--variant``, ``size="tiny"`` by default: env + network
+cost, the shape of a real evaluation). ``load_policy`` is the place to plug a
+trained checkpoint in once the training side's checkpoint format exists.
+
+Run (about a minute on 2 shared cores with the defaults)::
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py
+    OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py --policy untrained --variant dali-s --workers 2 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+import time
+
+import torchrl_dali.envs  # noqa: F401  (sets MUJOCO_GL before dm_control loads)
+
+# isort: split
+import numpy as np
+import torch
+from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import RandomPolicy
+
+from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.evaluation.scores import ResultsLog, result_row
+
+DMC_CONTROL_STEPS = 1000
+
+
+def pick_contexts(task: str, count: int) -> ContextSet:
+    """``count`` contexts spread evenly over the evaluation grid (all 84 with ``count >= 84``)."""
+    grid = ContextSet.evaluation_grid(task)
+    picks = np.unique(np.linspace(0, len(grid) - 1, min(count, len(grid))).round().astype(int))
+    return ContextSet(task, [grid[int(i)] for i in picks])
+
+
+def _key(context) -> tuple:
+    return tuple(round(float(v), 4) for v in context.values())  # grid values have <= 4 decimals; envs give float32
+
+
+def grid_index(task: str) -> dict[tuple, int]:
+    grid = ContextSet.evaluation_grid(task)
+    return {_key(c): i for i, c in enumerate(grid)}
+
+
+def build_env(task, modality, contexts, seed, action_repeat, max_steps):
+    env = make_env(
+        task, modality=modality, contexts=contexts, order="sequential", seed=seed, action_repeat=action_repeat
+    )
+    if max_steps is not None:
+        for transform in env.transform:
+            if isinstance(transform, StepCounter):
+                transform.max_steps = max_steps
+    return env
+
+
+def load_policy(args, env):
+    """``(policy, primer)`` acting on ``env`` (single or batched). Extend here for trained checkpoints."""
+    if args.policy == "random":
+        return RandomPolicy(env.action_spec), None
+    if args.policy == "untrained":
+        from torchrl_dali.agent import make_agent
+
+        agent = make_agent(args.variant, env, size=args.size, window=args.window)
+        return agent.policy, agent.primer()
+    raise ValueError(f"unknown policy {args.policy!r}; allowed: random, untrained (checkpoints: extend load_policy)")
+
+
+class Case:
+    """One way of running the evaluation: builds its env once, runs all episodes on each call."""
+
+    def __init__(self, name, args, contexts: ContextSet, workers: int):
+        self.name, self.args, self.contexts, self.workers = name, args, contexts, workers
+        self.episode_steps = args.max_steps or DMC_CONTROL_STEPS // args.action_repeat
+        reps = [c for c in contexts for _ in range(args.episodes)]
+        start = time.perf_counter()
+        if workers == 0:
+            self.env = build_env(
+                args.task, args.modality, ContextSet(args.task, reps), args.seed, args.action_repeat, args.max_steps
+            )
+            self.rounds = len(reps)
+        else:
+            if len(reps) % workers:
+                raise ValueError(f"{len(reps)} episodes do not split evenly over {workers} workers")
+            per = len(reps) // workers
+            shards = [ContextSet(args.task, reps[w * per : (w + 1) * per]) for w in range(workers)]
+            factories = [
+                functools.partial(
+                    build_env, args.task, args.modality, shard, args.seed + w, args.action_repeat, args.max_steps
+                )
+                for w, shard in enumerate(shards)
+            ]
+            # one thread in the main process: it only batches the workers' outputs and runs the policy
+            self.env = ParallelEnv(workers, factories, num_threads=args.main_threads)
+            self.rounds = per
+        self.policy, primer = load_policy(args, self.env)
+        if primer is not None:
+            self.env = TransformedEnv(self.env, primer)
+        self.env.reset()
+        self.startup = time.perf_counter() - start
+        self.rows: list[dict] = []
+
+    def run(self, record: bool = False) -> None:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = self.env.rollout(
+                self.rounds * self.episode_steps, self.policy, break_when_any_done=False, auto_reset=True
+            )
+        if record:
+            self.rows = self.episode_rows(td)
+
+    def episode_rows(self, td) -> list[dict]:
+        args, names = self.args, self.contexts.names
+        index, grid = grid_index(args.task), ContextSet.evaluation_grid(args.task)
+        done = td["next", "done"].squeeze(-1)
+        if done.dim() == 1:
+            done, td = done[None], td[None]
+        rows, seen = [], {}
+        for w in range(done.shape[0]):
+            for t in done[w].nonzero().squeeze(-1).tolist():
+                i = index[_key({n: td[w, t]["context", n] for n in names})]
+                seen[i] = seen.get(i, -1) + 1  # the episode's index under its context
+                rows.append(
+                    result_row(
+                        variant=args.policy if args.policy == "random" else args.variant,
+                        seed=args.seed,
+                        task=args.task,
+                        modality=args.modality,
+                        context=grid[i],
+                        context_index=i,  # the grid's exact values
+                        episode=seen[i],
+                        episode_return=float(td[w, t]["next", "episode_reward"]),
+                        case=self.name,
+                    )
+                )
+        return rows
+
+    def close(self):
+        self.env.close()
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="walker-walk")
+    parser.add_argument("--modality", default="featurized", choices=["featurized", "pixels"])
+    parser.add_argument("--contexts", type=int, default=4, help="contexts spread over the grid (84: all)")
+    parser.add_argument("--episodes", type=int, default=1, help="episodes per context")
+    parser.add_argument("--workers", type=int, nargs="+", default=[2], help="ParallelEnv sizes to compare")
+    parser.add_argument("--max-steps", type=int, default=None, help="truncate episodes (default: full, 500)")
+    parser.add_argument("--action-repeat", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--policy", default="random", choices=["random", "untrained"])
+    parser.add_argument("--variant", default="dali-s")
+    parser.add_argument("--size", default="tiny")
+    parser.add_argument("--window", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--main-threads", type=int, default=1, help="torch threads of the ParallelEnv main process")
+    parser.add_argument("--out", default=None, help="write the episodes of the last round to this .jsonl log")
+    args = parser.parse_args()
+
+    contexts = pick_contexts(args.task, args.contexts)
+    cases = [Case("serial", args, contexts, 0)] + [Case(f"parallel-{w}", args, contexts, w) for w in args.workers]
+    for case in cases:  # warm-up: one full pass, and the rows checked
+        case.run(record=True)
+        counts = {}
+        for row in case.rows:
+            counts[row["context_index"]] = counts.get(row["context_index"], 0) + 1
+        expected = {grid_index(args.task)[_key(c)]: args.episodes for c in contexts}
+        if counts != expected:
+            raise RuntimeError(f"{case.name}: episodes per context {counts}, expected {expected}")
+    times = {case.name: [] for case in cases}
+    for _ in range(args.repeats):
+        for case in cases:
+            start = time.perf_counter()
+            case.run(record=case is cases[0] and args.out is not None)
+            times[case.name].append(time.perf_counter() - start)
+
+    episodes = len(contexts) * args.episodes
+    steps = episodes * cases[0].episode_steps
+    print(
+        f"zero-shot evaluation throughput: {args.task} ({args.modality}), policy {args.policy}"
+        f"{'' if args.policy == 'random' else f' ({args.variant}, {args.size})'}, {len(contexts)} contexts x "
+        f"{args.episodes} episodes of {cases[0].episode_steps} agent steps, torch threads "
+        f"{torch.get_num_threads()}, median of {args.repeats}"
+    )
+    print(f"{'case':<12} {'start-up s':>10} {'s / pass':>9} {'episodes/s':>11} {'steps/s':>9} {'speed-up':>9}")
+    serial = statistics.median(times["serial"])
+    for case in cases:
+        t = statistics.median(times[case.name])
+        print(
+            f"{case.name:<12} {case.startup:>10.2f} {t:>9.2f} {episodes / t:>11.2f} {steps / t:>9.0f} "
+            f"{serial / t:>8.2f}x"
+        )
+    best = steps / min(statistics.median(v) for v in times.values())
+    full = 84 * 50 * (DMC_CONTROL_STEPS // args.action_repeat) / best
+    print(
+        f"the full protocol (84 contexts x 50 full episodes) at the best steps/s: {full / 60:.0f} min per agent, "
+        f"seed and modality"
+    )
+    if args.out:
+        ResultsLog(args.out).append(cases[0].rows)
+        print(f"wrote {len(cases[0].rows)} rows to {args.out}")
+    for case in cases:
+        case.close()
+
+
+if __name__ == "__main__":
+    main()

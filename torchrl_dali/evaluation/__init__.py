@@ -1,0 +1,46 @@
+"""Zero-shot evaluation, rliable reports, identifiability probes and counterfactuals.
+
+The statistics and plots need the ``eval`` extra (``pip install "torchrl-dali[eval]"``);
+they import it lazily, so this package imports without it.
+"""
+
+from torchrl_dali.evaluation.aggregate import iqm_report, poi_report
+from torchrl_dali.evaluation.counterfactual import CounterfactualProtocol, rank_dimensions, world_model_imagination
+from torchrl_dali.evaluation.identifiability import plot_probe, probe_context
+from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
+from torchrl_dali.evaluation.probe import r2_score, ridge_probe
+from torchrl_dali.evaluation.scores import (
+    ResultsLog,
+    episode_rows,
+    normalize_scores,
+    read_results,
+    result_row,
+    results_table,
+    write_results,
+)
+from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts
+
+__all__ = [
+    "CounterfactualProtocol",
+    "ResultsLog",
+    "episode_rows",
+    "evaluate",
+    "iqm_report",
+    "normalize_scores",
+    "plot_heatmaps",
+    "plot_iqm",
+    "plot_learning_curves",
+    "plot_poi",
+    "plot_probe",
+    "poi_report",
+    "probe_context",
+    "r2_score",
+    "rank_dimensions",
+    "read_results",
+    "result_row",
+    "results_table",
+    "ridge_probe",
+    "select_contexts",
+    "world_model_imagination",
+    "write_results",
+]

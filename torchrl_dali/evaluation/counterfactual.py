@@ -1,0 +1,612 @@
+"""Counterfactual analysis of the context embedding (paper §5.3 and Appendix E).
+
+Which dimensions of ``ĉ`` change what the world model imagines? For each
+dimension ``j``:
+
+1. ``Δ_j = multiple * σ(ĉ_j)`` (standard deviation over the dataset of start states);
+2. imagine ``H`` steps from every start state under ``ĉ`` and under
+   ``ĉ + Δ_j e_j`` (same start states, same random numbers, same actions:
+   zeros or the policy's), decode them: ``N`` original and ``N`` counterfactual
+   trajectories;
+3. train an ensemble classifier (SVM, MLP, AdaBoost on standardised inputs;
+   soft voting: the average of their probabilities) to tell counterfactual
+   (label 1) from original (label 0) trajectories; the out-of-fold
+   probabilities of a stratified 5-fold cross-validation give the AUC. The
+   folds keep each start state's two trajectories together (the paper does
+   not say; split apart, an inert dimension scores an AUC far *below* 0.5,
+   see :func:`cross_validated_probabilities`);
+4. a bootstrap of the pooled predictions (500 resamples of start states, each
+   with its two trajectories) gives the AUC's confidence interval; dimensions are ranked by AUC, and paired
+   permutation tests (1000 iterations) between the top-ranked dimensions ask
+   whether their AUC gap is larger than chance.
+
+The analysis only needs a :class:`CounterfactualProtocol`: an imagination
+function ``imagine(start, context) -> [N, H, *obs]``, the start states it
+accepts and their inferred ``ĉ``. :func:`world_model_imagination` builds that
+function from a :class:`~torchrl_dali.modules.world_model.ContextWorldModel`.
+
+Every repetition count (folds, bootstrap resamples, permutations, classifier
+sizes) is an argument; the defaults are the paper's.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchrl_dali._optional import require
+
+__all__ = [
+    "CounterfactualProtocol",
+    "CounterfactualReport",
+    "perturbation_scales",
+    "imagine_pair",
+    "make_classifier",
+    "cross_validated_probabilities",
+    "roc_auc",
+    "bootstrap_auc",
+    "auc_permutation_test",
+    "rank_dimensions",
+    "plot_auc",
+    "plot_trajectories",
+    "plot_frame_strip",
+    "world_model_imagination",
+]
+
+ImagineFn = Callable[[Any, Tensor], Tensor]
+
+
+@dataclass
+class CounterfactualProtocol:
+    """What the analysis needs from a model.
+
+    Attributes:
+        imagine: ``imagine(start, context) -> [N, H, *obs]``: decoded imagined
+            observations from the ``N`` start states under the context
+            embeddings ``context`` ``[N, d]``. It must use the same random
+            numbers (and actions) on every call, so that original and
+            counterfactual differ only through the context.
+        start: the start states, in whatever form ``imagine`` accepts.
+        context: ``[N, d]`` the inferred ``ĉ`` of the start states.
+    """
+
+    imagine: ImagineFn
+    start: Any
+    context: Tensor
+
+    def __post_init__(self):
+        if not callable(self.imagine):
+            raise TypeError(f"imagine must be callable, got {type(self.imagine).__name__}")
+        self.context = torch.as_tensor(self.context)
+        if self.context.dim() != 2 or len(self.context) < 2:
+            raise ValueError(f"context must be [N >= 2, d], got shape {tuple(self.context.shape)}")
+
+    @property
+    def num_dims(self) -> int:
+        return self.context.shape[1]
+
+
+def perturbation_scales(context: Tensor, multiple: float = 1.0) -> Tensor:
+    """``Δ_j = multiple * σ(ĉ_j)`` over the dataset (population standard deviation), ``[d]``.
+
+    Examples:
+        >>> perturbation_scales(torch.tensor([[0.0, 1.0], [2.0, 1.0]]), multiple=2.0).tolist()
+        [2.0, 0.0]
+    """
+    return multiple * torch.as_tensor(context).double().std(0, unbiased=False)
+
+
+@torch.no_grad()
+def imagine_pair(
+    protocol: CounterfactualProtocol, dim: int, delta: float, original: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """The original trajectories and those with ``ĉ_dim`` shifted by ``delta``, both ``[N, H, *obs]``."""
+    if not 0 <= dim < protocol.num_dims:
+        raise ValueError(f"dim must be in [0, {protocol.num_dims}), got {dim}")
+    context = protocol.context
+    if original is None:
+        original = protocol.imagine(protocol.start, context)
+    shifted = context.clone()
+    shifted[:, dim] += torch.as_tensor(delta, dtype=shifted.dtype)
+    counterfactual = protocol.imagine(protocol.start, shifted)
+    original, counterfactual = torch.as_tensor(original), torch.as_tensor(counterfactual)
+    if original.shape != counterfactual.shape or original.dim() < 3 or len(original) != len(context):
+        raise ValueError(
+            f"imagine must return [N={len(context)}, H, *obs] for both contexts, got {tuple(original.shape)} and "
+            f"{tuple(counterfactual.shape)}"
+        )
+    return original, counterfactual
+
+
+def make_classifier(
+    seed: int = 0,
+    *,
+    svm: bool = True,
+    mlp: bool = True,
+    adaboost: bool = True,
+    mlp_hidden: Sequence[int] = (64,),
+    mlp_iterations: int = 300,
+    adaboost_estimators: int = 50,
+):
+    """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting (mean probability).
+
+    Examples:
+        >>> clf = make_classifier(0, svm=False, adaboost=False)
+        >>> [name for name, _ in clf.steps]
+        ['standardscaler', 'votingclassifier']
+    """
+    ensemble, calibration = require("sklearn.ensemble"), require("sklearn.calibration")
+    svm_mod, nn_mod = require("sklearn.svm"), require("sklearn.neural_network")
+    pipeline, preprocessing = require("sklearn.pipeline"), require("sklearn.preprocessing")
+    members = []
+    if svm:
+        # Platt-scaled SVM probabilities (what SVC(probability=True), deprecated in scikit-learn 1.9, computes)
+        members.append(("svm", calibration.CalibratedClassifierCV(svm_mod.SVC(random_state=seed), ensemble=False)))
+    if mlp:
+        members.append(("mlp", nn_mod.MLPClassifier(tuple(mlp_hidden), max_iter=mlp_iterations, random_state=seed)))
+    if adaboost:
+        members.append(("adaboost", ensemble.AdaBoostClassifier(n_estimators=adaboost_estimators, random_state=seed)))
+    if not members:
+        raise ValueError("the ensemble needs at least one of svm, mlp, adaboost")
+    return pipeline.make_pipeline(preprocessing.StandardScaler(), ensemble.VotingClassifier(members, voting="soft"))
+
+
+def cross_validated_probabilities(x, y, *, folds: int = 5, seed: int = 0, classifier=None, groups=None) -> np.ndarray:
+    """Out-of-fold ``P(label = 1)`` of every sample from stratified ``folds``-fold cross-validation.
+
+    ``groups`` (e.g. the start-state index of each trajectory) keeps each
+    group in one fold (``StratifiedGroupKFold``). The counterfactual analysis
+    needs it: an original and its counterfactual share their start state (and
+    are identical when the dimension does nothing); split across folds, the
+    classifier would memorise the training twin's label and score the test
+    twin *wrong*, pushing the AUC of an inert dimension well below 0.5.
+    """
+    model_selection = require("sklearn.model_selection")
+    exceptions = require("sklearn.exceptions")
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y)
+    classifier = make_classifier(seed) if classifier is None else classifier
+    if groups is None:
+        cv = model_selection.StratifiedKFold(n_splits=folds, shuffle=True, random_state=seed)
+    else:
+        cv = model_selection.StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", exceptions.ConvergenceWarning)
+        proba = model_selection.cross_val_predict(classifier, x, y, cv=cv, method="predict_proba", groups=groups)
+    return proba[:, 1]
+
+
+def _ranks(scores: np.ndarray) -> np.ndarray:
+    return require("scipy.stats").rankdata(scores, axis=-1)
+
+
+def roc_auc(y, scores) -> np.ndarray | float:
+    """Area under the ROC curve (Mann-Whitney; ties count half); ``scores`` may be ``[..., M]`` (batched).
+
+    Examples:
+        >>> roc_auc([0, 0, 1, 1], [0.1, 0.4, 0.35, 0.8])
+        0.75
+    """
+    y = np.asarray(y).astype(bool)
+    scores = np.asarray(scores, dtype=np.float64)
+    n1, n0 = int(y.sum()), int((~y).sum())
+    if n1 == 0 or n0 == 0:
+        raise ValueError("the AUC needs samples of both labels")
+    auc = (_ranks(scores)[..., y].sum(-1) - n1 * (n1 + 1) / 2) / (n1 * n0)
+    return float(auc) if np.ndim(auc) == 0 else auc
+
+
+def bootstrap_auc(
+    y, scores, *, resamples: int = 500, confidence: float = 0.95, seed: int = 0, groups=None
+) -> tuple[float, float]:
+    """Percentile CI of the AUC from a bootstrap that keeps both classes' sizes.
+
+    Without ``groups`` the samples of each label are resampled separately;
+    with ``groups`` (every group holding the same labels, e.g. one original
+    and its counterfactual) whole groups are resampled, as the two
+    trajectories of one start state are not independent.
+    """
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    y = np.asarray(y).astype(bool)
+    scores = np.asarray(scores, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    if groups is None:
+        pos, neg = np.flatnonzero(y), np.flatnonzero(~y)
+        index = np.concatenate([rng.choice(pos, (resamples, len(pos))), rng.choice(neg, (resamples, len(neg)))], 1)
+        labels = np.concatenate([np.ones(len(pos), bool), np.zeros(len(neg), bool)])
+    else:
+        groups = np.asarray(groups)
+        order = np.lexsort((y, groups))  # by group, then label
+        _, sizes = np.unique(groups, return_counts=True)
+        if len(set(sizes.tolist())) != 1:
+            raise ValueError("bootstrap groups must all have the same size")
+        members = order.reshape(len(sizes), sizes[0])  # [G, m]
+        pattern = y[members]
+        if not (pattern == pattern[:1]).all():
+            raise ValueError("bootstrap groups must all hold the same labels (e.g. one original, one counterfactual)")
+        picked = rng.integers(0, len(members), (resamples, len(members)))
+        index = members[picked].reshape(resamples, -1)
+        labels = np.tile(pattern[0], len(members))
+    aucs = roc_auc(labels, scores[index])
+    alpha = (1 - confidence) / 2
+    low, high = np.quantile(aucs, [alpha, 1 - alpha])
+    return float(low), float(high)
+
+
+def auc_permutation_test(y, scores_a, scores_b, *, iterations: int = 1000, seed: int = 0) -> tuple[float, float]:
+    """Paired permutation test of ``AUC_a - AUC_b`` on the same samples (two-sided).
+
+    Both classifiers scored the same ``M`` samples (the same start states;
+    label 1 for counterfactuals). Scores are first turned into within-classifier
+    ranks (the AUC only depends on ranks), then under the null hypothesis
+    ("the two dimensions are equally detectable") each sample's pair of ranks
+    is exchangeable: each permutation swaps them with probability 1/2.
+
+    Returns:
+        ``(observed AUC gap, p-value)``, the p-value ``(1 + #{|null gap| >= |gap|}) / (1 + iterations)``.
+    """
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    y = np.asarray(y).astype(bool)
+    a, b = _ranks(np.asarray(scores_a, dtype=np.float64)), _ranks(np.asarray(scores_b, dtype=np.float64))
+    if a.shape != b.shape or a.shape != y.shape:
+        raise ValueError(f"scores and labels must have the same shape, got {a.shape}, {b.shape}, {y.shape}")
+    observed = roc_auc(y, a) - roc_auc(y, b)
+    swap = np.random.default_rng(seed).random((iterations, len(y))) < 0.5
+    null = roc_auc(y, np.where(swap, b, a)) - roc_auc(y, np.where(swap, a, b))
+    p_value = (1 + np.sum(np.abs(null) >= abs(observed) - 1e-12)) / (1 + iterations)
+    return float(observed), float(p_value)
+
+
+@dataclass
+class CounterfactualReport:
+    """What :func:`rank_dimensions` measured.
+
+    Attributes:
+        table: DataFrame ``multiple, dim, delta, auc, ci_low, ci_high, rank`` (rank 1: highest AUC per multiple).
+        tests: DataFrame ``multiple, dim_a, dim_b, auc_gap, p_value`` between the top-ranked dimensions.
+        probabilities: ``(multiple, dim)`` -> out-of-fold probabilities ``[2N]`` (first N: originals).
+        labels: ``[2N]`` the labels (0 original, 1 counterfactual).
+    """
+
+    table: object
+    tests: object
+    probabilities: dict[tuple[float, int], np.ndarray] = field(default_factory=dict)
+    labels: np.ndarray | None = None
+
+    def ranking(self, multiple: float | None = None) -> list[int]:
+        """The dimensions by decreasing AUC (for ``multiple``, default: the only / first one)."""
+        t = self.table
+        multiple = t["multiple"].iloc[0] if multiple is None else multiple
+        return t[t["multiple"] == multiple].sort_values("rank")["dim"].astype(int).tolist()
+
+
+def _flatten(trajectories: Tensor) -> np.ndarray:
+    return trajectories.detach().double().reshape(len(trajectories), -1).cpu().numpy()
+
+
+def rank_dimensions(
+    protocol: CounterfactualProtocol,
+    *,
+    dims: Iterable[int] | None = None,
+    multiples: Sequence[float] = (1.0,),
+    folds: int = 5,
+    bootstrap: int = 500,
+    permutations: int = 1000,
+    top: int = 3,
+    confidence: float = 0.95,
+    seed: int = 0,
+    classifier: Callable[[], Any] | None = None,
+    featurize: Callable[[Tensor], Tensor] | None = None,
+) -> CounterfactualReport:
+    """Ranks the dimensions of ``ĉ`` by how detectable their perturbation is in imagination.
+
+    Args:
+        protocol: the imagination function, start states and their ``ĉ``.
+        dims: the dimensions to test (default: all).
+        multiples: ``Δ_j = multiple * σ(ĉ_j)``; the analysis runs once per multiple.
+        folds: stratified cross-validation folds (paper: 5).
+        bootstrap: bootstrap resamples of the AUC CI (paper: 500).
+        permutations: iterations of each permutation test (paper: 1000).
+        top: permutation tests between every pair of the ``top`` best dimensions.
+        confidence: CI coverage.
+        seed: seeds the folds, classifiers, bootstrap and permutations.
+        classifier: a factory returning a fresh scikit-learn classifier with
+            ``predict_proba`` (default: :func:`make_classifier` ``(seed)``).
+        featurize: maps trajectories ``[N, H, *obs]`` to classifier inputs
+            (default: flatten; for pixels, e.g. downsample first).
+
+    Returns:
+        A :class:`CounterfactualReport`.
+
+    Examples:
+        >>> def imagine(start, c):  # dimension 0 sets the slope of a line, dimension 1 does nothing
+        ...     return (start[:, None, None] + c[:, :1, None] * torch.arange(8.0)[None, :, None]).float()
+        >>> g = torch.Generator().manual_seed(0)
+        >>> protocol = CounterfactualProtocol(imagine, torch.randn(40, generator=g), torch.randn(40, 2, generator=g))
+        >>> report = rank_dimensions(protocol, multiples=(3.0,), folds=3, bootstrap=50, permutations=50, top=2,
+        ...                          classifier=lambda: make_classifier(0, svm=False, mlp=False))
+        >>> report.ranking(), bool(report.table.set_index("dim").loc[0, "auc"] > 0.9)
+        ([0, 1], True)
+    """
+    pd = require("pandas")
+    dims = list(range(protocol.num_dims)) if dims is None else [int(d) for d in dims]
+    if not dims:
+        raise ValueError("dims must not be empty")
+    bad = [d for d in dims if not 0 <= d < protocol.num_dims]
+    if bad:
+        raise ValueError(f"dims {bad} are out of range for a {protocol.num_dims}-d context")
+    if folds < 2:
+        raise ValueError(f"folds must be >= 2, got {folds}")
+    if not multiples:
+        raise ValueError("multiples must not be empty")
+    featurize = featurize or (lambda t: t)
+    with torch.no_grad():
+        original = torch.as_tensor(protocol.imagine(protocol.start, protocol.context))
+    n = len(protocol.context)
+    labels = np.concatenate([np.zeros(n, dtype=np.int64), np.ones(n, dtype=np.int64)])
+    groups = np.concatenate([np.arange(n), np.arange(n)])  # a trajectory and its counterfactual share a fold
+    x_original = _flatten(featurize(original))
+    rows, tests, probabilities = [], [], {}
+    for multiple in multiples:
+        scales = perturbation_scales(protocol.context, multiple)
+        aucs = {}
+        for dim in dims:
+            delta = float(scales[dim])
+            _, counterfactual = imagine_pair(protocol, dim, delta, original=original)
+            x = np.concatenate([x_original, _flatten(featurize(counterfactual))])
+            clf = classifier() if classifier is not None else make_classifier(seed)
+            p = cross_validated_probabilities(x, labels, folds=folds, seed=seed, classifier=clf, groups=groups)
+            probabilities[(multiple, dim)] = p
+            aucs[dim] = roc_auc(labels, p)
+            low, high = bootstrap_auc(
+                labels, p, resamples=bootstrap, confidence=confidence, seed=seed + dim, groups=groups
+            )
+            rows.append(dict(multiple=multiple, dim=dim, delta=delta, auc=aucs[dim], ci_low=low, ci_high=high))
+        order = sorted(dims, key=lambda d: (-aucs[d], d))
+        for row in rows[-len(dims) :]:
+            row["rank"] = order.index(row["dim"]) + 1
+        best = order[: max(2, top)]
+        for i, a in enumerate(best):
+            for b in best[i + 1 :]:
+                gap, p_value = auc_permutation_test(
+                    labels,
+                    probabilities[(multiple, a)],
+                    probabilities[(multiple, b)],
+                    iterations=permutations,
+                    seed=seed,
+                )
+                tests.append(dict(multiple=multiple, dim_a=a, dim_b=b, auc_gap=gap, p_value=p_value))
+    columns = ["multiple", "dim_a", "dim_b", "auc_gap", "p_value"]
+    return CounterfactualReport(pd.DataFrame(rows), pd.DataFrame(tests, columns=columns), probabilities, labels)
+
+
+# Plots -------------------------------------------------------------------------------------------------------------
+
+
+def plot_auc(
+    report: CounterfactualReport,
+    path: str | os.PathLike,
+    *,
+    multiple: float | None = None,
+    names: Sequence[str] | None = None,
+    title: str | None = None,
+) -> Path:
+    """AUC ± CI per dimension (the paper's Figure 6), the chance level 0.5 dashed, sorted by dimension."""
+    from torchrl_dali.evaluation.plots import new_figure, save_figure
+
+    t = report.table
+    multiple = t["multiple"].iloc[0] if multiple is None else multiple
+    t = t[t["multiple"] == multiple].sort_values("dim")
+    if t.empty:
+        raise ValueError(f"the report has no rows for multiple {multiple}")
+    labels = list(names) if names is not None else [f"ĉ{int(d)}" for d in t["dim"]]
+    fig, axes = new_figure(1, 1, figsize=(0.6 * len(t) + 2.5, 3.2))
+    ax = axes[0, 0]
+    err = np.stack([t["auc"] - t["ci_low"], t["ci_high"] - t["auc"]]).clip(min=0)
+    best = int(t.loc[t["rank"].idxmin(), "dim"])
+    colors = ["#D55E00" if int(d) == best else "#0072B2" for d in t["dim"]]
+    ax.bar(range(len(t)), t["auc"], yerr=err, color=colors, capsize=3)
+    ax.axhline(0.5, color="grey", linestyle="--", linewidth=1)
+    ax.set_xticks(range(len(t)))
+    ax.set_xticklabels(labels)
+    ax.set_ylim(0.0, 1.0)
+    ax.set_ylabel("AUC (95% CI)")
+    ax.set_title(title or f"counterfactual detectability, Δ = {multiple:g} σ")
+    ax.grid(axis="y", alpha=0.3)
+    return save_figure(fig, path)
+
+
+def plot_trajectories(
+    original,
+    counterfactual,
+    path: str | os.PathLike,
+    *,
+    variables: Sequence[int],
+    names: Sequence[str] | None = None,
+    title: str | None = None,
+) -> Path:
+    """Decoded state variables over the horizon, original vs counterfactual (one panel per variable).
+
+    Args:
+        original, counterfactual: ``[H, D]`` one imagined trajectory each.
+        path: the ``.png`` to write.
+        variables: indices into ``D`` to show (e.g. the ball's z position and velocity).
+        names: their labels.
+    """
+    from torchrl_dali.evaluation.plots import new_figure, save_figure
+
+    original, counterfactual = np.asarray(original, dtype=float), np.asarray(counterfactual, dtype=float)
+    if original.shape != counterfactual.shape or original.ndim != 2:
+        raise ValueError(f"expected two [H, D] trajectories, got {original.shape} and {counterfactual.shape}")
+    variables = list(variables)
+    bad = [v for v in variables if not 0 <= v < original.shape[1]]
+    if bad or not variables:
+        raise ValueError(f"variables must be indices in [0, {original.shape[1]}), got {variables}")
+    names = list(names) if names is not None else [f"o[{v}]" for v in variables]
+    fig, axes = new_figure(1, len(variables), figsize=(3.6 * len(variables), 3.0))
+    for ax, v, name in zip(axes[0], variables, names, strict=True):
+        ax.plot(original[:, v], color="#0072B2", label="original")
+        ax.plot(counterfactual[:, v], color="#E69F00", label="counterfactual")
+        ax.set_xlabel("imagined step")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(frameon=False, fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+def _as_images(frames) -> np.ndarray:
+    frames = np.asarray(frames, dtype=float)
+    if frames.ndim != 4:
+        raise ValueError(f"expected frames [H, C, h, w] or [H, h, w, C], got shape {frames.shape}")
+    if frames.shape[1] in (1, 3) and frames.shape[-1] not in (1, 3):
+        frames = frames.transpose(0, 2, 3, 1)
+    if frames.max() > 1.5:  # 0-255 images
+        frames = frames / 255.0
+    return frames.clip(0.0, 1.0)
+
+
+def plot_frame_strip(
+    original, counterfactual, path: str | os.PathLike, *, every: int = 5, title: str | None = None
+) -> Path:
+    """Rows original, counterfactual and ``|difference|`` of imagined frames every ``every`` steps.
+
+    Args:
+        original, counterfactual: ``[H, C, h, w]`` (or ``[H, h, w, C]``) decoded frames in ``[0, 1]`` (or 0-255).
+        path: the ``.png`` to write.
+        every: the step between shown frames (paper: 5).
+    """
+    from torchrl_dali.evaluation.plots import new_figure, save_figure
+
+    a, b = _as_images(original), _as_images(counterfactual)
+    if a.shape != b.shape:
+        raise ValueError(f"original and counterfactual frames differ in shape: {a.shape} vs {b.shape}")
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    steps = list(range(0, len(a), every))
+    diff = np.abs(a - b)
+    diff = diff / max(float(diff.max()), 1e-12)
+    fig, axes = new_figure(3, len(steps), figsize=(0.9 * len(steps) + 0.8, 3.1))
+    for row, (images, label) in enumerate(((a, "original"), (b, "counterfactual"), (diff, "|difference|"))):
+        for col, t in enumerate(steps):
+            ax = axes[row, col]
+            image = images[t]
+            ax.imshow(image[..., 0] if image.shape[-1] == 1 else image, cmap="gray" if image.shape[-1] == 1 else None)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if row == 2:
+                ax.set_xlabel(str(t), fontsize=7)
+        axes[row, 0].set_ylabel(label, fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+# World-model adapter -------------------------------------------------------------------------------------------
+
+
+def _one_hot_mode(logits: Tensor) -> Tensor:
+    mode = torch.nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
+    return mode.reshape(*logits.shape[:-2], -1)
+
+
+def world_model_imagination(
+    world_model, *, horizon: int = 64, actor=None, latent: str = "sample", seed: int | None = 0
+) -> ImagineFn:
+    """The imagination function of a :class:`~torchrl_dali.modules.world_model.ContextWorldModel`.
+
+    ``imagine(start, context)`` takes start states ``start`` (a TensorDict or
+    mapping with ``"belief"`` ``h_t`` ``[N, deter]`` and the real observation
+    ``o_t`` under the model's ``obs_key``, ``[N, *obs]``) and ``ĉ`` ``[N, d]``,
+    and returns the decoded observations ``ô_t ... ô_{t+H-1}`` ``[N, H, *obs]``:
+
+    - ``z_t ~ q(z | h_t, e(o_t)[, ĉ])``: the start observation is encoded under
+      the given context (for shallow integration this is where ``ĉ`` acts);
+    - ``h_{τ+1}, z_{τ+1} ~ p(· | h_τ, z_τ, a_τ[, ĉ])`` for ``H - 1`` steps, with
+      zero actions (``actor=None``, the paper's Ball-in-Cup setting) or the
+      actor's deterministic actions (Walker);
+    - ``ô_τ = decoder(z_τ, h_τ[, ĉ])`` (symexp for featurized observations;
+      pixel decoders give images around ``[0, 1]``).
+
+    Latents are sampled with the same random numbers on every call (``seed``;
+    ``None``: the global generator, not reproducible), so original and
+    counterfactual differ only where the context changes the logits;
+    ``latent="mode"`` takes the most likely class instead.
+
+    Args:
+        world_model: the (trained) world model; used in eval mode, without gradients.
+        horizon: ``H`` (paper: 64 for the figures).
+        actor: ``None`` (zero actions) or the actor (a TensorDictModule reading
+            ``"state"``, ``"belief"`` and, deep, ``"context_embedding"``).
+        latent: ``"sample"`` or ``"mode"``.
+        seed: the seed of the latent samples.
+
+    Examples:
+        >>> from torchrl_dali.modules.world_model import ContextWorldModel
+        >>> wm = ContextWorldModel((5,), 2, size="tiny", integration="shallow", context_dim=3)
+        >>> imagine = world_model_imagination(wm, horizon=6)
+        >>> start = {"belief": torch.zeros(4, wm.size.deter), "observation": torch.randn(4, 5)}
+        >>> c = torch.randn(4, 3)
+        >>> out = imagine(start, c)
+        >>> out.shape, bool(torch.equal(out, imagine(start, c)))  # the same random numbers on every call
+        (torch.Size([4, 6, 5]), True)
+    """
+    if latent not in ("sample", "mode"):
+        raise ValueError(f"latent must be 'sample' or 'mode', got {latent!r}")
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.objectives import symexp
+
+    wm = world_model
+    uses_context = wm.integration != "none"
+
+    def decode(state, belief, context):
+        out = wm.nets.decoder(*wm.head_inputs(state, belief, context))
+        return out if wm.pixels else symexp(out)
+
+    def act(state, belief, context):
+        if actor is None:
+            return state.new_zeros(*state.shape[:-1], wm.action_dim)
+        td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
+        if wm.deep:
+            td.set(wm.context_key, context)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return actor(td).get("action")
+
+    @torch.no_grad()
+    def imagine(start, context: Tensor) -> Tensor:
+        belief = start["belief"]
+        observation = start[wm.obs_key]
+        context = context.to(belief.device, torch.float32) if uses_context else None
+        devices = [belief.device] if belief.device.type == "cuda" else []
+        training = wm.training
+        wm.eval()
+        try:
+            with torch.random.fork_rng(devices=devices, enabled=seed is not None):
+                if seed is not None:
+                    torch.manual_seed(seed)
+                logits, state = wm.nets.posterior(belief, wm.posterior_input(wm.embed(observation), context))
+                state = _one_hot_mode(logits) if latent == "mode" else state
+                frames = [decode(state, belief, context)]
+                for _ in range(horizon - 1):
+                    action = act(state, belief, context)
+                    logits, state, belief = wm.transition(state, belief, action, context)
+                    state = _one_hot_mode(logits) if latent == "mode" else state
+                    frames.append(decode(state, belief, context))
+        finally:
+            wm.train(training)
+        return torch.stack(frames, 1)
+
+    return imagine

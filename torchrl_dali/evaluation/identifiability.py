@@ -1,0 +1,371 @@
+"""Context identifiability of collected features: a linear probe from any per-step features to the physics.
+
+Beyond the paper: how much of the hidden context can be read *linearly* from
+an agent's per-step representation (``ĉ_t`` for DALI, the belief ``h_t`` for
+Dreamer-DR, any ``[N, D]`` tensor), on contexts the probe never saw? The
+probe (:func:`~torchrl_dali.evaluation.probe.ridge_probe`, closed-form ridge)
+maps the features to the ground-truth context normalised over the training
+ranges (:func:`~torchrl_dali.envs.normalize_context`); it is fit on rows of
+training-range (Interpolate) contexts and scored with R²
+(:func:`~torchrl_dali.evaluation.probe.r2_score`) per factor
+
+- on held-out Interpolate contexts and on Extrapolate (and Mixed) contexts,
+- per window (every row) and averaged per episode (the probe applied to the
+  episode's mean feature, i.e. the mean of its per-window predictions),
+- as a function of the step within the episode (how fast the context becomes
+  readable), and of the window length ``K`` when features for several ``K``
+  are given.
+
+An R² on a subset where a factor does not vary (its target variance is 0) is
+undefined and reported as NaN.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from torchrl_dali._optional import require
+from torchrl_dali.envs.contexts import REGIMES, feature_names, normalize_context
+from torchrl_dali.evaluation.probe import LinearProbe, r2_score, ridge_probe
+
+__all__ = ["ProbeReport", "probe_context", "plot_probe"]
+
+
+@dataclass
+class ProbeReport:
+    """What :func:`probe_context` measured.
+
+    Attributes:
+        scores: DataFrame ``window, split, level, factor, r2, num_samples``;
+            ``split`` is ``"fit"`` or an evaluation regime, ``level``
+            ``"window"`` or ``"episode"``, ``factor`` a feature name or ``"mean"``
+            (the mean over factors).
+        by_step: DataFrame ``window, split, step_low, step_high, factor, r2,
+            num_samples`` (per-window R² of the rows whose step is in
+            ``[step_low, step_high)``).
+        probes: window -> the fitted :class:`LinearProbe`.
+        fit_contexts, heldout_contexts: the distinct (raw) Interpolate contexts fit on / held out.
+    """
+
+    scores: object
+    by_step: object
+    probes: dict[int, LinearProbe] = field(default_factory=dict)
+    fit_contexts: Tensor | None = None
+    heldout_contexts: Tensor | None = None
+
+    def r2(self, split: str, level: str = "window", factor: str = "mean", window: int | None = None) -> float:
+        """One R² of :attr:`scores` (``window``: the only one, or the given ``K``)."""
+        s = self.scores
+        windows = sorted(s["window"].unique())
+        window = windows[-1] if window is None and len(windows) == 1 else window
+        if window is None:
+            raise ValueError(f"the report has windows {windows}: pass window=...")
+        hit = s[(s["window"] == window) & (s["split"] == split) & (s["level"] == level) & (s["factor"] == factor)]
+        if hit.empty:
+            raise KeyError(
+                f"no score for split={split!r}, level={level!r}, factor={factor!r}, window={window}; splits are "
+                f"{sorted(s['split'].unique())}, factors {sorted(s['factor'].unique())}"
+            )
+        return float(hit["r2"].iloc[0])
+
+
+def _as_tensor(value, name: str, dtype=None) -> Tensor:
+    tensor = value if isinstance(value, Tensor) else torch.as_tensor(np.asarray(value))
+    return tensor.to(dtype) if dtype is not None else tensor
+
+
+def _r2(prediction: Tensor, target: Tensor) -> Tensor:
+    r2 = r2_score(prediction, target)
+    constant = target.double().var(0, unbiased=False) < 1e-12
+    return torch.where(constant | (len(target) < 2), torch.full_like(r2, float("nan")), r2)
+
+
+def _split_interpolate(contexts: Tensor, interpolate: Tensor, holdout: float, seed: int):
+    """Holds out a fraction of the distinct Interpolate contexts."""
+    distinct, inverse = torch.unique(contexts[interpolate].double().round(decimals=9), dim=0, return_inverse=True)
+    if len(distinct) < 2:
+        raise ValueError(
+            f"the automatic split needs at least 2 distinct Interpolate contexts, got {len(distinct)}: "
+            f"pass fit=... (a boolean mask of the rows to fit on)"
+        )
+    n_out = min(max(1, round(holdout * len(distinct))), len(distinct) - 1)
+    order = torch.randperm(len(distinct), generator=torch.Generator().manual_seed(seed))
+    held = torch.zeros(len(distinct), dtype=torch.bool)
+    held[order[:n_out]] = True
+    fit = torch.zeros(len(contexts), dtype=torch.bool)
+    fit[interpolate] = ~held[inverse]
+    return fit, distinct[~held], distinct[held]
+
+
+def _episode_means(inverse: Tensor, num_episodes: int, values: Tensor) -> Tensor:
+    sums = values.new_zeros(num_episodes, values.shape[1]).index_add_(0, inverse, values)
+    counts = values.new_zeros(num_episodes).index_add_(0, inverse, torch.ones_like(values[:, 0]))
+    return sums / counts[:, None]
+
+
+def _step_edges(step: Tensor, step_bins) -> list[int]:
+    if step_bins is None:
+        return []
+    if isinstance(step_bins, int):
+        if step_bins < 1:
+            raise ValueError(f"step_bins must be >= 1, got {step_bins}")
+        top = int(step.max()) + 1
+        edges = np.unique(np.linspace(0, top, step_bins + 1).round().astype(int))
+        return edges.tolist()
+    edges = sorted(int(e) for e in step_bins)
+    if len(edges) < 2:
+        raise ValueError(f"step_bins as edges needs at least 2 values, got {step_bins}")
+    return edges
+
+
+def probe_context(
+    features: Tensor | Mapping[int, Tensor],
+    contexts: Tensor,
+    *,
+    episode: Tensor,
+    step: Tensor,
+    regime: Sequence[str],
+    task: str | None = None,
+    factor_names: Sequence[str] | None = None,
+    fit: Tensor | None = None,
+    holdout: float = 0.3,
+    seed: int = 0,
+    l2: float = 1e-3,
+    step_bins: int | Sequence[int] | None = 8,
+) -> ProbeReport:
+    """Fits the ridge probe features -> normalised context on Interpolate rows and scores it elsewhere.
+
+    Args:
+        features: ``[N, D]`` per-step features, or ``{K: [N, D]}`` for several
+            window lengths (same rows in the same order).
+        contexts: ``[N, F]`` raw ground-truth contexts (normalised with
+            ``task``'s training ranges), or already normalised if ``task`` is ``None``.
+        episode: ``[N]`` episode ids (a context is constant within an episode).
+        step: ``[N]`` step of each row within its episode.
+        regime: ``N`` labels, ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
+        task: the task (factor names and normalisation); ``None``: ``contexts``
+            are used as they are.
+        factor_names: names of the ``F`` factors (default: the task's, or ``factor_0``...).
+        fit: ``[N]`` bool, the rows to fit on (all Interpolate). Default: the
+            Interpolate rows outside a held-out ``holdout`` fraction of the
+            distinct Interpolate contexts (drawn with ``seed``).
+        holdout: fraction of Interpolate contexts held out by the default split.
+        seed: seed of that split.
+        l2: ridge penalty (on standardised features).
+        step_bins: number of equal step bins over ``[0, max step]``, or bin edges, or ``None``.
+
+    Returns:
+        A :class:`ProbeReport`; evaluation rows are the rows not fit on,
+        grouped by regime (Interpolate: held-out contexts).
+
+    Raises:
+        ValueError: mismatched lengths, unknown regimes, fit rows outside
+            Interpolate, a context or regime that changes within an episode.
+
+    Examples:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> c = torch.rand(40, 2, generator=g) * 2 - 1                       # 40 episodes, normalised contexts
+        >>> regime = ["interpolate"] * 30 + ["extrapolate"] * 10
+        >>> c[30:] *= 2                                                     # outside [-1, 1]
+        >>> ctx = c.repeat_interleave(5, 0)                                  # 5 steps per episode
+        >>> feats = torch.cat([ctx @ torch.randn(2, 6, generator=g), torch.randn(200, 2, generator=g)], 1)
+        >>> report = probe_context(feats, ctx, episode=torch.arange(40).repeat_interleave(5),
+        ...                        step=torch.arange(5).repeat(40), regime=[r for r in regime for _ in range(5)])
+        >>> round(report.r2("extrapolate"), 3), round(report.r2("interpolate", level="episode"), 3)
+        (1.0, 1.0)
+    """
+    pd = require("pandas")
+    feature_sets = dict(features) if isinstance(features, Mapping) else {0: features}
+    if not feature_sets:
+        raise ValueError("no features given")
+    contexts = _as_tensor(contexts, "contexts", torch.float64)
+    if contexts.dim() != 2:
+        raise ValueError(f"contexts must be [N, F], got shape {tuple(contexts.shape)}")
+    n, num_factors = contexts.shape
+    episode = _as_tensor(episode, "episode").long().reshape(-1)
+    step = _as_tensor(step, "step").long().reshape(-1)
+    regime = np.asarray(list(regime), dtype=object)
+    for name, value in (("episode", episode), ("step", step), ("regime", regime)):
+        if len(value) != n:
+            raise ValueError(f"{name} has {len(value)} entries, contexts {n}: one per row")
+    unknown = sorted(set(regime.tolist()) - set(REGIMES))
+    if unknown:
+        raise ValueError(f"unknown regime labels {unknown}; allowed labels are {list(REGIMES)}")
+    for k, f in feature_sets.items():
+        if f.dim() != 2 or len(f) != n:
+            raise ValueError(f"features (window {k}) must be [N={n}, D], got shape {tuple(f.shape)}")
+    if task is not None:
+        names = list(feature_names(task))
+        if num_factors != len(names):
+            raise ValueError(f"task {task!r} has {len(names)} context features {names}, contexts have {num_factors}")
+        target = normalize_context(task, contexts)
+    else:
+        names = [f"factor_{i}" for i in range(num_factors)]
+        target = contexts
+    if factor_names is not None:
+        if len(factor_names) != num_factors:
+            raise ValueError(f"factor_names has {len(factor_names)} names for {num_factors} factors")
+        names = list(factor_names)
+
+    # one context and one regime per episode
+    episodes, inverse = torch.unique(episode, return_inverse=True)
+    first = torch.full((len(episodes),), n, dtype=torch.long).scatter_reduce(0, inverse, torch.arange(n), "amin")
+    changed = (contexts - contexts[first][inverse]).abs().sum(1) > 1e-9
+    if changed.any():
+        raise ValueError(f"the context changes within episode {int(episode[changed][0])}: one context per episode")
+    if (regime != regime[first.numpy()][inverse.numpy()]).any():
+        raise ValueError("the regime label changes within an episode")
+
+    interpolate = torch.as_tensor(regime == "interpolate")
+    if fit is None:
+        fit, fit_contexts, heldout = _split_interpolate(contexts, interpolate, holdout, seed)
+    else:
+        fit = _as_tensor(fit, "fit").bool().reshape(-1)
+        if len(fit) != n:
+            raise ValueError(f"fit has {len(fit)} entries, contexts {n}")
+        outside = sorted(set(regime[fit.numpy()].tolist()) - {"interpolate"})
+        if outside:
+            raise ValueError(f"the probe is fit on training-range contexts only, but fit selects {outside} rows")
+        fit_contexts = torch.unique(contexts[fit].round(decimals=9), dim=0)
+        heldout = torch.unique(contexts[interpolate & ~fit].round(decimals=9), dim=0)
+    if int(fit.sum()) < 2:
+        raise ValueError(f"the probe needs at least 2 rows to fit on, got {int(fit.sum())}")
+
+    splits = {"fit": fit}
+    for r in REGIMES:
+        mask = torch.as_tensor(regime == r) & ~fit
+        if mask.any():
+            splits[r] = mask
+    edges = _step_edges(step, step_bins)
+
+    score_rows, step_rows, probes = [], [], {}
+    for window, feats in feature_sets.items():
+        x = feats.detach().double()
+        probe = ridge_probe(x[fit], target[fit], l2=l2)
+        probes[window] = probe
+        prediction = probe(x)
+        for split, mask in splits.items():
+            rows = mask.nonzero().squeeze(1)
+            ep_ids, ep_inv = torch.unique(episode[rows], return_inverse=True)
+            ep_x, ep_y = _episode_means(ep_inv, len(ep_ids), x[rows]), _episode_means(ep_inv, len(ep_ids), target[rows])
+            for level, r2, count in (
+                ("window", _r2(prediction[rows], target[rows]), len(rows)),
+                ("episode", _r2(probe(ep_x), ep_y), len(ep_ids)),
+            ):
+                for name, value in zip(names, r2.tolist(), strict=True):
+                    score_rows.append(
+                        dict(window=window, split=split, level=level, factor=name, r2=value, num_samples=count)
+                    )
+                score_rows.append(
+                    dict(
+                        window=window,
+                        split=split,
+                        level=level,
+                        factor="mean",
+                        r2=float(np.nanmean(r2.numpy())) if np.isfinite(r2.numpy()).any() else np.nan,
+                        num_samples=count,
+                    )
+                )
+            for low, high in zip(edges[:-1], edges[1:], strict=True):
+                in_bin = rows[(step[rows] >= low) & (step[rows] < high)]
+                if len(in_bin) == 0:
+                    continue
+                r2 = _r2(prediction[in_bin], target[in_bin])
+                finite = np.isfinite(r2.numpy())
+                for name, value in [
+                    *zip(names, r2.tolist(), strict=True),
+                    ("mean", float(np.nanmean(r2.numpy())) if finite.any() else np.nan),
+                ]:
+                    step_rows.append(
+                        dict(
+                            window=window,
+                            split=split,
+                            step_low=low,
+                            step_high=high,
+                            factor=name,
+                            r2=value,
+                            num_samples=len(in_bin),
+                        )
+                    )
+    return ProbeReport(pd.DataFrame(score_rows), pd.DataFrame(step_rows), probes, fit_contexts, heldout)
+
+
+def plot_probe(
+    report: ProbeReport, path: str | os.PathLike, *, window: int | None = None, title: str | None = None
+) -> Path:
+    """Probe figure: per-factor R² by split (window and episode level), R² vs step, and R² vs K if several.
+
+    Args:
+        report: :func:`probe_context`'s report.
+        path: the ``.png`` to write.
+        window: the ``K`` of the first two panels (default: the largest).
+    """
+    from torchrl_dali.evaluation.plots import new_figure, save_figure
+
+    scores, by_step = report.scores, report.by_step
+    windows = sorted(scores["window"].unique())
+    window = windows[-1] if window is None else window
+    if window not in windows:
+        raise ValueError(f"the report has windows {windows}, not {window}")
+    splits = [s for s in ["fit", *REGIMES] if s in set(scores["split"])]
+    factors = [f for f in dict.fromkeys(scores["factor"]) if f != "mean"]
+    panels = 3 if len(windows) > 1 else 2
+    fig, axes = new_figure(1, panels, figsize=(4.6 * panels, 3.6))
+    ax = axes[0, 0]
+    part = scores[scores["window"] == window]
+    width = 0.8 / (2 * len(splits))
+    for k, split in enumerate(splits):
+        for m, level in enumerate(("window", "episode")):
+            values = [
+                part[(part["split"] == split) & (part["level"] == level) & (part["factor"] == f)]["r2"].iloc[0]
+                for f in factors
+            ]
+            offset = (2 * k + m) * width - 0.4 + width / 2
+            ax.bar(
+                np.arange(len(factors)) + offset,
+                values,
+                width,
+                label=f"{split} ({level})",
+                alpha=1.0 if level == "episode" else 0.55,
+                color=f"C{k}",
+            )
+    ax.set_xticks(range(len(factors)))
+    ax.set_xticklabels(factors)
+    ax.set_ylabel("R²")
+    ax.set_ylim(min(-0.1, float(np.nanmin(part["r2"])) if part["r2"].notna().any() else 0.0), 1.05)
+    ax.axhline(0, color="black", linewidth=0.8)
+    ax.legend(fontsize=6, frameon=False, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2)
+    ax.set_title(f"probe R² per factor (K={window})")
+    ax = axes[0, 1]
+    steps = by_step[(by_step["window"] == window) & (by_step["factor"] == "mean")]
+    for k, split in enumerate(splits):
+        s = steps[steps["split"] == split]
+        ax.plot((s["step_low"] + s["step_high"]) / 2, s["r2"], marker="o", color=f"C{k}", label=split)
+    ax.set_xlabel("step within the episode")
+    ax.set_ylabel("R² (mean over factors)")
+    ax.legend(fontsize=7, frameon=False)
+    ax.set_title("R² vs step")
+    if panels == 3:
+        ax = axes[0, 2]
+        for k, split in enumerate(splits):
+            s = scores[(scores["split"] == split) & (scores["factor"] == "mean") & (scores["level"] == "window")]
+            ax.plot(s["window"], s["r2"], marker="o", color=f"C{k}", label=split)
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(windows)
+        ax.set_xticklabels([str(w) for w in windows])
+        ax.set_xlabel("window K")
+        ax.set_ylabel("R² (per window, mean over factors)")
+        ax.legend(fontsize=7, frameon=False)
+        ax.set_title("R² vs K")
+    for a in axes[0]:
+        a.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, y=1.04)
+    return save_figure(fig, path)
