@@ -269,6 +269,24 @@ def _prepare(table):
     return table if isinstance(table, pd.DataFrame) else results_table(table)
 
 
+def _score_matrices(table, groups, variants, score, context_columns, incomplete) -> dict:
+    """``score_matrix`` of every (task, modality, regime) group and variant, keyed ``(t, m, r, v)``."""
+    return {
+        (t, m, r, v): score_matrix(
+            table,
+            variant=v,
+            task=t,
+            modality=m,
+            regime=r,
+            score=score,
+            context_columns=context_columns,
+            incomplete=incomplete,
+        )
+        for (t, m, r) in groups
+        for v in variants
+    }
+
+
 def iqm_report(
     table,
     *,
@@ -331,20 +349,9 @@ def iqm_report(
     tasks, modalities = _as_list(tasks, "tasks"), _as_list(modalities, "modalities")
     groups, regimes = _groups(table, tasks, modalities, regimes)
     check_report_request(table, variants=variants, regimes=regimes, tasks=tasks, modalities=modalities, score=score)
-    matrices = {
-        (t, m, r, v): score_matrix(
-            table,
-            variant=v,
-            task=t,
-            modality=m,
-            regime=r,
-            score=score,
-            context_columns=context_columns,
-            incomplete=incomplete,
-        )[0]
-        for (t, m, r) in groups
-        for v in variants
-    }  # every matrix is built (and checked) before the first bootstrap
+    # every matrix is built (and checked) before the first bootstrap
+    built = _score_matrices(table, groups, variants, score, context_columns, incomplete)
+    matrices = {key: matrix for key, (matrix, _, _) in built.items()}
 
     def func(scores):
         return np.array([METRICS[name](scores) for name in metrics])
@@ -430,23 +437,11 @@ def poi_report(
     groups, regimes = _groups(table, tasks, modalities, regimes)
     variants = list(dict.fromkeys(v for p in pairs for v in p))
     check_report_request(table, variants=variants, regimes=regimes, tasks=tasks, modalities=modalities, score=score)
+    built = _score_matrices(table, groups, variants, score, context_columns, incomplete)
     jobs = []
     for t, m, r in groups:
-        built = {
-            v: score_matrix(
-                table,
-                variant=v,
-                task=t,
-                modality=m,
-                regime=r,
-                score=score,
-                context_columns=context_columns,
-                incomplete=incomplete,
-            )
-            for v in variants
-        }
         for x, y in pairs:
-            (mx, _, cx), (my, _, cy) = built[x], built[y]
+            (mx, _, cx), (my, _, cy) = built[t, m, r, x], built[t, m, r, y]
             if cx != cy:
                 if incomplete == "drop":
                     common = [c for c in cx if c in set(cy)]

@@ -141,10 +141,8 @@ class ContextPolicy(TensorDictModuleBase):
         tensordict.set("belief", belief)
         tensordict = self.actor(tensordict)
         action = tensordict.get("action")
-        if self.action_low is not None:
-            action = torch.maximum(action, self.action_low.to(action))
-        if self.action_high is not None:
-            action = torch.minimum(action, self.action_high.to(action))
+        if self.action_low is not None or self.action_high is not None:
+            action = action.clamp(self.action_low, self.action_high)
         tensordict.set("action", action)
         tensordict.set(("next", "state"), state)
         tensordict.set(("next", "belief"), belief)
