@@ -4,6 +4,7 @@
     python examples/train.py --variant dreamer-dr --task walker-walk --contexts single_0 \\
         --set batch_size=8 --set agent.lr_context=3e-4
     python examples/train.py --run-dir runs/my_run --resume          # continue a killed run
+    python examples/train.py --preset cpu --set num_envs=2 --set total_steps=3000   # two envs in lockstep
 
 Every hyper-parameter lives in ``torchrl_dali.training.config.TrainConfig``; ``--preset``
 picks a size (``paper``: DreamerV3 small with the paper's schedule; ``cpu``: a tiny model,
@@ -113,7 +114,10 @@ def main(argv=None) -> int:
     start = time.monotonic()
     try:
         training = Training(config, run_dir, resume=args.resume)
-        summary = training.run(handle_signals=True)
+        try:
+            summary = training.run(handle_signals=True)
+        finally:
+            training.close()  # (the worker processes of --set env_backend=parallel)
     except (ValueError, FileExistsError, FileNotFoundError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

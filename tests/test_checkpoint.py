@@ -22,26 +22,31 @@ def _storage(run):
     return run.replay.storage[: len(run.replay)]
 
 
-def test_resume_continues_the_uninterrupted_run(tmp_path):
-    cfg = make_config("dali-s-x", "walker-walk", preset="test", overrides=["total_steps=200", "checkpoint_every=40"])
+@pytest.mark.parametrize(("num_envs", "total", "stop"), [(1, 200, 80), (2, 240, 160)])
+def test_resume_continues_the_uninterrupted_run(tmp_path, num_envs, total, stop):
+    overrides = [f"total_steps={total}", "checkpoint_every=40", f"num_envs={num_envs}"]
+    cfg = make_config("dali-s-x", "walker-walk", preset="test", overrides=overrides)
     straight = Training(cfg, tmp_path / "straight", record_losses=True)
     straight.run()
 
     interrupted = Training(cfg, tmp_path / "resumed", record_losses=True)
-    first = interrupted.run(max_env_steps=80)  # a kill right after the checkpoint at step 80
-    assert first["stopped"] and first["env_steps"] == 80
+    first = interrupted.run(max_env_steps=stop)  # a kill right after the checkpoint at step `stop`
+    assert first["stopped"] and first["env_steps"] == stop
     losses_before = list(interrupted.loss_history)
     del interrupted  # a fresh process state from here on: everything is rebuilt from the run directory
     torch.manual_seed(999)
     resumed = Training(cfg, tmp_path / "resumed", resume=True, record_losses=True)
-    assert resumed.counters.env_steps == 80 and len(resumed.replay) == 80
+    assert resumed.counters.env_steps == stop and len(resumed.replay) == stop
+    assert len(resumed.checkpoints.load()["env"]) == num_envs  # one draw state per env
     resumed.run()
+    assert resumed.counters.episodes == total // 40
+    assert resumed.counters.next_episode == (total // 40 if num_envs > 1 else 0)  # episode ids (several envs)
 
     assert resumed.counters == straight.counters.__class__(
         **{**straight.counters.__dict__, "elapsed": resumed.counters.elapsed}
     )
     a, b = _storage(straight), _storage(resumed)
-    assert len(a) == len(b) == 200
+    assert len(a) == len(b) == total
     for key in a.keys(True, True):
         assert torch.equal(a[key], b[key]), key
     assert torch.equal(torch.cat(straight.loss_history), torch.cat(losses_before + resumed.loss_history))
@@ -116,7 +121,7 @@ def test_nan_loss_stops_with_its_name_and_keeps_the_last_checkpoint(tmp_path):
     assert all(torch.isfinite(v).all() for v in state["modules"].values() if v.is_floating_point())
 
 
-def _train(run_dir, *extra):
+def _train(run_dir, *extra, num_envs=1):
     command = [
         sys.executable,
         str(ROOT / "examples" / "train.py"),
@@ -136,6 +141,8 @@ def _train(run_dir, *extra):
         "checkpoint_every=40",
         "--set",
         "zero_shot_per_regime=0",
+        "--set",
+        f"num_envs={num_envs}",
         *extra,
     ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -143,11 +150,12 @@ def _train(run_dir, *extra):
 
 
 @pytest.mark.slow
-def test_a_killed_process_resumes_to_the_same_run(tmp_path):
-    straight = _train(tmp_path / "straight")
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_a_killed_process_resumes_to_the_same_run(tmp_path, num_envs):
+    straight = _train(tmp_path / "straight", num_envs=num_envs)
     assert straight.wait(timeout=300) == 0, straight.stdout.read()
 
-    victim = _train(tmp_path / "killed")
+    victim = _train(tmp_path / "killed", num_envs=num_envs)
     state = tmp_path / "killed" / "checkpoints" / "state.pt"
     deadline = time.time() + 300
     while not state.exists() and time.time() < deadline:
@@ -156,14 +164,14 @@ def test_a_killed_process_resumes_to_the_same_run(tmp_path):
     victim.send_signal(signal.SIGKILL)
     victim.wait(timeout=60)
     # Ctrl-C on the resumed run: it stops at the next episode boundary, with a checkpoint.
-    interrupted = _train(tmp_path / "killed", "--resume")
+    interrupted = _train(tmp_path / "killed", "--resume", num_envs=num_envs)
     committed = state.stat().st_mtime_ns
     while state.stat().st_mtime_ns == committed and time.time() < deadline:  # training again
         time.sleep(0.05)
     interrupted.send_signal(signal.SIGINT)
     out = interrupted.communicate(timeout=300)[0]
     assert interrupted.returncode == 0 and "stopped at a checkpoint" in out, out
-    finished = _train(tmp_path / "killed", "--resume")
+    finished = _train(tmp_path / "killed", "--resume", num_envs=num_envs)
     out = finished.communicate(timeout=300)[0]
     assert finished.returncode == 0 and "400 env steps" in out, out
 
@@ -176,4 +184,5 @@ def test_a_killed_process_resumes_to_the_same_run(tmp_path):
     assert a["replay"]["count"] == b["replay"]["count"] == 400
     rows = (tmp_path / "killed" / "logs" / "scalars" / "train" / "episode_return.csv").read_text().splitlines()
     steps = [int(r.split(",")[0]) for r in rows]
-    assert steps == list(range(40, 401, 40))  # every episode logged once
+    # every episode logged once (with 2 envs, two episodes end together every 80 env steps)
+    assert steps == [s for s in range(40 * num_envs, 401, 40 * num_envs) for _ in range(num_envs)]

@@ -62,6 +62,9 @@ DMC_CONTROL_STEPS = 1000
 TASK_STEPS = {"ball_in_cup-catch": 200_000, "walker-walk": 500_000, "quadruped-walk": 500_000}
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
 REPLAY_STORAGES = ("memory", "memmap")
+#: How ``num_envs > 1`` envs run: in turn in this process (TorchRL ``SerialEnv``) or one worker process each
+#: (``ParallelEnv``); both feed one batched policy through one ``Collector`` and give the same data.
+ENV_BACKENDS = ("serial", "parallel")
 #: Keys that may change when a run is resumed (everything else must match the saved config).
 RESUMABLE_KEYS = frozenset(
     {
@@ -77,6 +80,7 @@ RESUMABLE_KEYS = frozenset(
         "wandb_online",
         "zero_shot_per_regime",
         "zero_shot_episodes",
+        "env_backend",
     }
 )
 
@@ -91,15 +95,21 @@ class TrainConfig:
         set), seed (env, initial states, context draws, network init, sampling), preset (recorded).
     Environment:
         action_repeat (2); max_episode_steps (``None``: the task's 1000 control steps /
-        action_repeat; set it to truncate episodes, e.g. in tests).
+        action_repeat; set it to truncate episodes, e.g. in tests); num_envs (envs collected from
+        in lockstep by one batched policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from
+        ``(seed, i)``); env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
+        ``ParallelEnv``, one worker process per env; used when ``num_envs > 1``, may change on resume).
     Model:
         model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64),
         agent (:class:`AgentConfig`: context sizes, KL / behaviour settings, learning rates
         incl. the context encoder's ``lr_context`` = α_g, gradient clips).
     Schedule (Algorithm 1):
-        total_steps (``None``: per task, :data:`TASK_STEPS`), prefill_episodes (``S`` random-policy
-        seed episodes, 5), frames_per_batch (env steps between two update phases; ``None``: the
-        largest divisor of the episode length up to 100), batch_size (``B`` = 16),
+        total_steps (``None``: per task, :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes),
+        prefill_episodes (``S`` random-policy seed episodes, 5; with several envs rounded up to a
+        multiple of ``num_envs``), frames_per_batch (env steps of all envs between two update phases;
+        ``None``: ``num_envs`` times the largest divisor of the episode length up to 100; each env
+        collects ``frames_per_batch / num_envs`` steps, which must divide the episode length),
+        batch_size (``B`` = 16),
         sequence_length (``L`` = 64 world-model steps; a replay slice adds the K - 1 steps of
         window history, :meth:`Agent.sample_length`), train_ratio (replayed world-model steps per
         env step, 512: ``train_ratio / (B * L)`` updates per env step), pretrain_updates (an
@@ -128,6 +138,8 @@ class TrainConfig:
     preset: str = "paper"
     action_repeat: int = 2
     max_episode_steps: int | None = None
+    num_envs: int = 1
+    env_backend: str = "serial"
     model: ModelSize = field(default_factory=lambda: get_preset("small"))
     window: int = 64
     agent: AgentConfig = field(default_factory=AgentConfig)
@@ -162,8 +174,8 @@ class TrainConfig:
 
     @property
     def prefill_steps(self) -> int:
-        """Env steps of the random-policy seed episodes."""
-        return self.prefill_episodes * self.episode_length
+        """Env steps of the random-policy seed episodes (whole rounds of ``num_envs`` episodes)."""
+        return -(-self.prefill_episodes // self.num_envs) * self.num_envs * self.episode_length
 
     @property
     def updates_per_env_step(self) -> float:
@@ -214,10 +226,12 @@ class TrainConfig:
         _choice("contexts", self.contexts, CONTEXT_SET_NAMES)
         _choice("logger", self.logger, LOGGERS)
         _choice("replay_storage", self.replay_storage, REPLAY_STORAGES)
+        _choice("env_backend", self.env_backend, ENV_BACKENDS)
         if self.preset not in PRESETS:
             _choice("preset", self.preset, tuple(PRESETS))
         for name in (
             "action_repeat",
+            "num_envs",
             "window",
             "batch_size",
             "sequence_length",
@@ -257,18 +271,26 @@ class TrainConfig:
             raise ValueError(f"invalid device {self.device!r}: {error}") from None
         if self.total_steps is None:
             self.total_steps = TASK_STEPS[self.task]
+        n = self.num_envs
         if self.frames_per_batch is None:
-            self.frames_per_batch = max(
+            self.frames_per_batch = n * max(
                 d for d in range(1, min(100, self.episode_length) + 1) if self.episode_length % d == 0
             )
         episode = self.episode_length
-        if episode % self.frames_per_batch:
+        if self.frames_per_batch % n:
             raise ValueError(
-                f"frames_per_batch={self.frames_per_batch} must divide the episode length {episode} "
+                f"frames_per_batch={self.frames_per_batch} must be a multiple of num_envs={n} "
+                f"(each env collects frames_per_batch / num_envs steps per batch)"
+            )
+        if episode % (self.frames_per_batch // n):
+            per_env = "" if n == 1 else f" / num_envs={n} = {self.frames_per_batch // n}"
+            raise ValueError(
+                f"frames_per_batch={self.frames_per_batch}{per_env} must divide the episode length {episode} "
                 f"(checkpoints and the prefill end on episode boundaries)"
             )
-        if self.total_steps % episode:
-            raise ValueError(f"total_steps={self.total_steps} must be a multiple of the episode length {episode}")
+        if self.total_steps % (n * episode):
+            what = f"the episode length {episode}" if n == 1 else f"num_envs={n} episodes of {episode} steps"
+            raise ValueError(f"total_steps={self.total_steps} must be a multiple of {what}")
         if self.total_steps <= self.prefill_steps:
             raise ValueError(
                 f"total_steps={self.total_steps} must exceed the prefill of {self.prefill_episodes} episodes "

@@ -10,6 +10,11 @@ reset makes that reset draw the same context and initial state. The physics
 needs nothing else: a dm_control reset clears the simulation, and contexts are
 applied relative to the unmodified model.
 
+With several envs (TorchRL ``SerialEnv`` / ``ParallelEnv``), each sub-env is a
+:class:`DrawStateEnv`: its own ``ResetSnapshot``, read and restored through the
+batched env's method dispatch (:func:`draw_snapshots`, :func:`restore_draw_snapshots`),
+which reaches the envs of ``ParallelEnv`` workers in their processes too.
+
 >>> from torchrl_dali.envs import make_env
 >>> env = make_env("walker-walk", contexts="double", seed=0)
 >>> env.append_transform(ResetSnapshot())  # doctest: +ELLIPSIS
@@ -35,11 +40,15 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, Transform, TransformedEnv
+from torchrl.envs.batched_envs import BatchedEnvBase
 
 from torchrl_dali.envs.transforms import ContextTransform
 
 __all__ = [
     "ResetSnapshot",
+    "DrawStateEnv",
+    "draw_snapshots",
+    "restore_draw_snapshots",
     "draw_state",
     "restore_draw_state",
     "capture_rng",
@@ -124,6 +133,54 @@ class ResetSnapshot(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return tensordict_reset
+
+
+class DrawStateEnv(TransformedEnv):
+    """``env`` with a :class:`ResetSnapshot` outermost, and methods a batched env can dispatch to its workers.
+
+    Example:
+        >>> from torchrl.envs import SerialEnv
+        >>> from torchrl_dali.envs import make_env
+        >>> envs = SerialEnv(2, [lambda s=s: DrawStateEnv(make_env("ball_in_cup-catch", seed=s)) for s in (0, 1)])
+        >>> _ = envs.reset()
+        >>> second = envs.reset()
+        >>> states = draw_snapshots(envs)  # one per env, taken before the latest reset
+        >>> restore_draw_snapshots(envs, states)
+        >>> bool((envs.reset()["observation"] == second["observation"]).all())
+        True
+        >>> envs.close()
+    """
+
+    def __init__(self, env: EnvBase, *args, **kwargs):
+        # (TransformedEnv methods such as clone() rebuild with (env, transform))
+        super().__init__(env, *(args or (ResetSnapshot(),)), **kwargs)
+
+    def draw_snapshot(self) -> dict[str, Any] | None:
+        """The draw state recorded before this env's latest reset (``None`` before the first)."""
+        return find_transform(self, ResetSnapshot).snapshot
+
+    def load_draw_snapshot(self, state: dict[str, Any]) -> None:
+        """Makes the next reset draw what the recorded one drew (:func:`restore_draw_state`)."""
+        restore_draw_state(self, state)
+
+
+def draw_snapshots(env: BatchedEnvBase) -> list[dict[str, Any] | None]:
+    """Every sub-env's :meth:`DrawStateEnv.draw_snapshot`, in env order."""
+    return list(env.draw_snapshot())
+
+
+def restore_draw_snapshots(env: BatchedEnvBase, states: list[dict[str, Any]]) -> None:
+    """Restores each sub-env's draw state (the batched env is started if needed).
+
+    Raises:
+        ValueError: not one state per env.
+    """
+    if len(states) != env.num_workers:
+        raise ValueError(f"got {len(states)} draw states for {env.num_workers} envs")
+    if env.is_closed:
+        env.start()
+    for index, state in enumerate(states):
+        env[index].load_draw_snapshot(state)
 
 
 def capture_rng() -> dict[str, Any]:

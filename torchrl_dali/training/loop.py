@@ -2,10 +2,11 @@
 
 :class:`Training` wires, for a :class:`~torchrl_dali.training.config.TrainConfig`:
 
-- the env (:func:`~torchrl_dali.envs.make_env`, primed with the policy's recurrent entries)
-  and a TorchRL :class:`~torchrl.collectors.Collector` (0.15's name for
-  ``SyncDataCollector``) driven by the agent's context-inferring policy; its first
-  ``prefill_episodes`` episodes use a random policy (``init_random_frames``);
+- the env (:func:`~torchrl_dali.envs.make_env`, primed with the policy's recurrent entries;
+  with ``num_envs > 1``, a TorchRL ``SerialEnv`` or ``ParallelEnv`` of them, each with its own
+  seed, :func:`build_training_env`) and a TorchRL :class:`~torchrl.collectors.Collector` (0.15's
+  name for ``SyncDataCollector``) driven by the agent's context-inferring policy, batched over
+  the envs; its first ``prefill_episodes`` episodes use a random policy (``init_random_frames``);
 - the sequence replay buffer (:mod:`torchrl_dali.training.replay`);
 - the agent's losses and one Adam optimiser with a parameter group per module
   (world model, context encoder + forward model + cross maps at their own
@@ -24,7 +25,9 @@ batches do). It holds the models, optimiser, schedule, counters, logging
 accumulators, the global random states, the replay contents (incremental chunks,
 :mod:`torchrl_dali.training.checkpoint`) and the env's *draw state*: the task random
 state and context queue as they were just before the reset that opened the next
-episode (:mod:`torchrl_dali.training.env_state`). Resuming builds everything afresh,
+episode (:mod:`torchrl_dali.training.env_state`), one per env. With several envs the
+episodes run in lockstep (dm_control episodes have a fixed length and no terminal
+states), so a batch that ends an episode ends one in every env. Resuming builds everything afresh,
 loads that state, restores the draw state so that the new collector's first reset
 opens the very same episode (same context, same initial state), then restores the
 random states: the resumed run continues the interrupted one step for step (same
@@ -47,11 +50,13 @@ and marking it truncated would make the resumed run differ from the uninterrupte
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import random
 import signal
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -61,7 +66,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.envs import StepCounter
+from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.trainers.algorithms import DreamerV3UpdateRatio
 
@@ -71,17 +76,20 @@ from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.checkpoint import CheckpointManager
 from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
 from torchrl_dali.training.env_state import (
+    DrawStateEnv,
     ResetSnapshot,
     capture_rng,
+    draw_snapshots,
     find_transform,
     preserve_rng,
+    restore_draw_snapshots,
     restore_draw_state,
     restore_rng,
 )
 from torchrl_dali.training.loggers import Progress, make_logger, truncate_csv_logs
 from torchrl_dali.training.replay import from_storage, make_replay_buffer, stored_keys, to_storage
 
-__all__ = ["Training", "Counters", "NonFiniteLossError", "build_env", "build_agent"]
+__all__ = ["Training", "Counters", "NonFiniteLossError", "build_env", "build_agent", "build_training_env", "env_seeds"]
 
 #: The losses shown on the progress bar (when present).
 MAIN_LOSSES = ("loss_model_reco", "loss_model_reward", "loss_forward_dynamics", "loss_actor", "loss_value")
@@ -124,6 +132,7 @@ class Counters:
     next_checkpoint: int = 0
     elapsed: float = 0.0  # wall-clock seconds over all sessions, up to the last checkpoint
     checkpoint_steps: int | None = None
+    next_episode: int = 0  # the next replay episode id (num_envs > 1)
 
 
 def build_env(config: TrainConfig, seed: int | None = None):
@@ -139,6 +148,26 @@ def build_env(config: TrainConfig, seed: int | None = None):
     if config.max_episode_steps is not None:
         find_transform(env, StepCounter).max_steps = config.max_episode_steps
     return env
+
+
+def env_seeds(config: TrainConfig) -> list[int]:
+    """The seed of each of the ``num_envs`` envs: ``seed`` for env 0 (the single-env run's env), then
+    independent streams derived from ``(seed, i)`` (no overlap with the envs of runs with other seeds)."""
+    derived = [int(np.random.SeedSequence([config.seed, i]).generate_state(1)[0]) for i in range(1, config.num_envs)]
+    return [config.seed, *derived]
+
+
+def _draw_state_env(config: TrainConfig, seed: int) -> DrawStateEnv:
+    return DrawStateEnv(build_env(config, seed=seed))
+
+
+def build_training_env(config: TrainConfig):
+    """The ``num_envs`` training envs as one TorchRL batched env (``SerialEnv`` or ``ParallelEnv``,
+    ``env_backend``) of :class:`~torchrl_dali.training.env_state.DrawStateEnv`, seeded by :func:`env_seeds`
+    (for ``num_envs == 1``, :class:`Training` drives :func:`build_env` directly)."""
+    backend = {"serial": SerialEnv, "parallel": ParallelEnv}[config.env_backend]
+    makers = [functools.partial(_draw_state_env, config, seed) for seed in env_seeds(config)]
+    return backend(config.num_envs, makers)
 
 
 def build_agent(config: TrainConfig, env) -> Agent:
@@ -210,9 +239,17 @@ class Training:
         self.device = torch.device(cfg.device)
         env = build_env(cfg)
         self.agent = build_agent(cfg, env)
-        self.env = self.agent.prime_env(env)
-        self.snapshot = ResetSnapshot()
-        self.env.append_transform(self.snapshot)
+        self.snapshot: ResetSnapshot | None = None
+        if cfg.num_envs == 1:
+            self.env = self.agent.prime_env(env)
+            self.snapshot = ResetSnapshot()
+            self.env.append_transform(self.snapshot)
+        else:  # the single env above only gave the agent its specs
+            env.close()
+            primer = self.agent.primer()
+            primer.expand_specs = True  # the policy's entries, per env of the batch
+            self.env = TransformedEnv(build_training_env(cfg), primer)
+        self._episode_ids = torch.full((cfg.num_envs,), -1, dtype=torch.long)  # each env's current episode
         self.modules = nn.ModuleDict(
             {
                 "world_model_loss": self.agent.world_model_loss,
@@ -232,13 +269,15 @@ class Training:
         self.schedule = DreamerV3UpdateRatio(cfg.updates_per_env_step)
         obs_key = self.agent.policy.obs_key
         context_names = ContextSet.from_name(cfg.task, "default").names
-        self.keys = stored_keys(obs_key, context_names)
+        interleaved = cfg.num_envs > 1  # the envs' episodes interleave in the storage
+        self.keys = stored_keys(obs_key, context_names, episode_keys=interleaved)
         self.replay = make_replay_buffer(
             sample_length=self.sample_length,
             batch_size=cfg.batch_size,
             capacity=cfg.replay_capacity or cfg.total_steps,
             storage=cfg.replay_storage,
             scratch_dir=self.run_dir / "replay_storage",
+            interleaved=interleaved,
         )
         self.pending: list[TensorDictBase] = []  # stored steps since the last checkpoint
         self.loss_keys: list[str] | None = None
@@ -250,6 +289,7 @@ class Training:
         self._collected = False
         self._stop_requested = False
         self._mid_episode = False
+        self._warned_lockstep = False
         #: wall seconds per phase of the loop in this process (collect, store, update, log_eval, checkpoint)
         self.timings = dict.fromkeys(("collect", "store", "update", "log_eval", "checkpoint"), 0.0)
         if state is not None:
@@ -272,7 +312,7 @@ class Training:
             "optimizer": self.optimizer.state_dict(),
             "schedule": self.schedule.state_dict(),
             "rng": capture_rng(),
-            "env": self.snapshot.snapshot,
+            "env": self._draw_states(),
             "log": {"keys": self.loss_keys, "sum": self._loss_sum, "count": self._loss_count},
             "eval_history": [list(e) for e in self.eval_history],
             "logger": {"run_id": self._run_id},
@@ -288,8 +328,15 @@ class Training:
             raise RuntimeError(
                 f"replay restored {len(self.replay)} steps, the checkpoint lists {state['replay']['count']}"
             )
-        if state["env"] is not None:
-            restore_draw_state(self.env, state["env"])
+        envs = state["env"]
+        if isinstance(envs, dict):  # (checkpoints of single-env runs before num_envs existed)
+            envs = [envs]
+        if envs is not None and all(e is not None for e in envs):
+            if len(envs) != self.config.num_envs:
+                raise ValueError(
+                    f"the checkpoint holds the draw states of {len(envs)} envs, not {self.config.num_envs}"
+                )
+            self._restore_draw_states(envs)
             self._collected = False
         log = state["log"]
         self.loss_keys, self._loss_sum, self._loss_count = log["keys"], log["sum"], log["count"]
@@ -305,13 +352,34 @@ class Training:
         self.pending = []
         return path
 
+    def _draw_states(self) -> list[dict[str, Any] | None] | None:
+        """Each env's draw state before its latest reset (``None``: not reset yet)."""
+        if self.snapshot is not None:
+            return None if self.snapshot.snapshot is None else [self.snapshot.snapshot]
+        if self.env.base_env.is_closed:
+            return None
+        states = draw_snapshots(self.env.base_env)
+        return None if any(s is None for s in states) else states
+
+    def _restore_draw_states(self, states: list[dict[str, Any]]) -> None:
+        if self.snapshot is not None:
+            restore_draw_state(self.env, states[0])
+        else:
+            restore_draw_snapshots(self.env.base_env, states)
+
+    def close(self) -> None:
+        """Closes the envs (stops the worker processes of ``env_backend="parallel"``)."""
+        if not self.env.is_closed:
+            self.env.close()
+
     # ------------------------------------------------------------------ loop
     def _make_collector(self) -> Collector:
         cfg, c = self.config, self.counters
-        if self._collected and self.snapshot.snapshot is not None:
-            # A previous run() left the env reset into the next episode: the new collector resets it
-            # again, so make that reset draw the same episode.
-            restore_draw_state(self.env, self.snapshot.snapshot)
+        states = self._draw_states() if self._collected else None
+        if states is not None:
+            # A previous run() left the envs reset into their next episodes: the new collector resets them
+            # again, so make that reset draw the same episodes.
+            self._restore_draw_states(states)
         rng = self._rng if self._rng is not None else capture_rng()
         prefill = max(0, cfg.prefill_steps - c.env_steps)
         collector = Collector(
@@ -426,23 +494,55 @@ class Training:
         }
 
     def _observe(self, data: TensorDictBase) -> bool:
-        """Counts the batch's steps and finished episodes, stores the steps; ``True`` if it ends an episode."""
+        """Counts the batch's steps and finished episodes, stores the steps; ``True`` if it ends an episode
+        (in every env)."""
         c = self.counters
+        n = self.config.num_envs
         start = c.env_steps
         c.env_steps += data.numel()
-        done = data.get(("next", "done")).reshape(-1)
-        ends = done.nonzero().squeeze(-1).tolist()
+        done = data.get(("next", "done")).reshape(n, -1)
+        ends = done.t().nonzero().tolist()  # (time, env), in the order the episodes ended
         if ends:
-            returns = data.get(("next", "episode_reward")).reshape(-1)[ends].tolist()
-            for i, value in zip(ends, returns, strict=True):
+            returns = data.get(("next", "episode_reward")).reshape(n, -1)
+            for t, i in ends:
+                value = float(returns[i, t])
                 c.episodes += 1
-                c.last_return = float(value)
-                if self.logger is not None:
-                    self.logger.log_scalar("train/episode_return", float(value), step=start + i + 1)
-        stored = to_storage(data, self.keys)
+                c.last_return = value
+                if self.logger is not None:  # the env step counts every env's steps up to time t
+                    self.logger.log_scalar("train/episode_return", value, step=start + (t + 1) * n)
+        if n > 1:
+            data = data.reshape(n, -1)
+            data.set("episode", self._episode_ids_of(data))
+            stored = to_storage(data, self.keys).reshape(-1)  # env by env: [env 0's steps, env 1's, ...]
+        else:
+            stored = to_storage(data, self.keys)
         self.replay.extend(stored)
         self.pending.append(stored)
-        return bool(done[-1])
+        last = done[:, -1]
+        if last.any() and not last.all() and not self._warned_lockstep:
+            self._warned_lockstep = True
+            warnings.warn(
+                "the envs left lockstep (an episode ended in some envs only): checkpoints wait for a batch that "
+                "ends an episode in every env",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return bool(last.all())
+
+    def _episode_ids_of(self, data: TensorDictBase) -> torch.Tensor:
+        """A run-wide unique id per episode, for every step of ``data`` ``[num_envs, T]``: episodes get
+        consecutive ids in the order they start (time, then env), continuing the previous batch's."""
+        c = self.counters
+        starts = data.get("is_init").reshape(data.shape).t().nonzero()  # (time, env)
+        ids = torch.full(data.shape, -1, dtype=torch.long)
+        ids[starts[:, 1], starts[:, 0]] = c.next_episode + torch.arange(len(starts))
+        c.next_episode += len(starts)
+        ids[:, 0] = torch.where(ids[:, 0] >= 0, ids[:, 0], self._episode_ids)
+        ids = ids.cummax(dim=1).values  # ids grow in time: forward-fill each episode's id
+        if (ids < 0).any():
+            raise RuntimeError("a collected batch continues an episode this run never saw start")
+        self._episode_ids = ids[:, -1].clone()
+        return ids
 
     def _train(self, n: int) -> None:
         """``n`` updates; one finiteness check over all their losses."""

@@ -12,6 +12,15 @@
   ``strict_length=True``: a slice never crosses an episode end (nor a truncation) and
   is never shorter than ``T = agent.sample_length(L)`` (L world-model steps after the
   K - 1 steps of window history).
+- **Several envs** (``interleaved=True``): a batch of ``N`` envs is stored env by env, so
+  the steps of one episode are not contiguous in the storage and ``done`` flags alone
+  would glue the end of one env's chunk to the start of another's. The loop then stores
+  a run-wide unique ``"episode"`` id and the ``"step_count"`` of every step, and the
+  sampler runs in TorchRL's ``fragmented`` mode (``traj_key="episode"``,
+  ``step_key="step_count"``): a slice is ``T`` consecutive steps of one episode of one env,
+  wherever they lie in the storage (its packing is a function of the stored ids, so
+  samples do not depend on the write history: a resumed run samples what the
+  uninterrupted one does).
 - **``init_key=None``**: the sampler's default (``"is_init"``) marks every slice start
   as an episode start. The models here reset where ``is_init`` is set (the RSSM rollout
   also zeroes the action there) and zero-pad windows before an episode start: a
@@ -53,8 +62,11 @@ __all__ = ["stored_keys", "make_replay_buffer", "to_storage", "from_storage", "P
 PIXEL_KEYS = ("pixels", ("next", "pixels"))
 
 
-def stored_keys(obs_key: NestedKey = "observation", context_names: Sequence[str] = ()) -> list[NestedKey]:
-    """The entries a replay buffer keeps for the losses of every variant."""
+def stored_keys(
+    obs_key: NestedKey = "observation", context_names: Sequence[str] = (), *, episode_keys: bool = False
+) -> list[NestedKey]:
+    """The entries a replay buffer keeps for the losses of every variant (``episode_keys``: also the
+    ``"episode"`` id and ``"step_count"`` that an ``interleaved`` buffer samples by)."""
     keys: list[NestedKey] = [
         obs_key,
         "action",
@@ -67,6 +79,8 @@ def stored_keys(obs_key: NestedKey = "observation", context_names: Sequence[str]
     ]
     for name in context_names:
         keys += [("context", name), ("next", "context", name)]
+    if episode_keys:
+        keys += ["episode", "step_count"]
     return keys
 
 
@@ -96,6 +110,7 @@ def make_replay_buffer(
     capacity: int,
     storage: str = "memory",
     scratch_dir: str | Path | None = None,
+    interleaved: bool = False,
 ) -> TensorDictReplayBuffer:
     """A sequence replay buffer whose ``sample()`` returns ``[batch_size, sample_length]`` slices.
 
@@ -105,6 +120,8 @@ def make_replay_buffer(
         capacity: steps the storage holds.
         storage: ``"memory"`` or ``"memmap"`` (then ``scratch_dir`` holds the files).
         scratch_dir: directory of the memory-mapped storage.
+        interleaved: episodes are not contiguous in the storage (several envs): slice by the stored
+            ``"episode"`` ids and ``"step_count"`` (``SliceSampler(fragmented=True)``) instead of ``done``.
 
     Raises:
         ValueError: unknown storage, or ``"memmap"`` without ``scratch_dir``.
@@ -117,12 +134,12 @@ def make_replay_buffer(
         store = LazyMemmapStorage(capacity, scratch_dir=str(scratch_dir), existsok=True)
     else:
         raise ValueError(f"unknown replay storage {storage!r}; allowed values are ['memory', 'memmap']")
+    episodes = (
+        {"traj_key": "episode", "step_key": "step_count", "fragmented": True}
+        if interleaved
+        else {"end_key": ("next", "done"), "traj_key": None}
+    )
     sampler = SliceSampler(
-        slice_len=sample_length,
-        end_key=("next", "done"),
-        traj_key=None,
-        strict_length=True,
-        init_key=None,
-        output_layout="batch_time",
+        slice_len=sample_length, **episodes, strict_length=True, init_key=None, output_layout="batch_time"
     )
     return TensorDictReplayBuffer(storage=store, sampler=sampler, batch_size=batch_size * sample_length)
