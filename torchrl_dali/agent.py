@@ -50,7 +50,10 @@ class AgentConfig:
     ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
     ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
-    continuous actions), ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1.
+    continuous actions), ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1,
+    ``imagination_starts`` ``None`` (imagine from every posterior state of the
+    replay sample, as DreamerV3; an integer: from a random subset of that many,
+    drawn anew at each update: cheaper, not in the paper).
     Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
     given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
     1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
@@ -74,6 +77,7 @@ class AgentConfig:
     use_reinforce: bool = False
     slow_critic_tau: float = 0.02
     slow_critic_regularization: float = 1.0
+    imagination_starts: int | None = None
     lr_world_model: float = 1e-4
     lr_context: float = 1e-4
     lr_actor: float = 3e-5
@@ -334,6 +338,7 @@ def make_agent(
         imagination_horizon=config.horizon,
         entropy_bonus=config.entropy_bonus,
         use_reinforce=config.use_reinforce,
+        imagination_starts=config.imagination_starts,
     )
     actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=config.gamma, lmbda=config.lmbda)
     value_loss = DreamerV3ValueLoss(

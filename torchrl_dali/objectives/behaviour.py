@@ -110,6 +110,12 @@ class DALIActorLoss(DreamerV3ActorLoss):
         world_model: the :class:`ContextWorldModel` whose prior, reward and continue heads imagine.
         imagination_horizon: the horizon ``H`` (DreamerV3: 15).
         use_continuation: weight returns by the predicted continuation (DreamerV3: yes).
+        imagination_starts: how many start states :meth:`start_states` keeps:
+            ``None`` (DreamerV3, the paper) keeps every posterior state of the
+            replay sample, an integer ``n`` a random subset of ``n`` of them
+            (without replacement, drawn anew at each call; all of them when
+            the sample has fewer). Behaviour learning costs about in
+            proportion to the number of starts.
         **kwargs: :class:`~torchrl.objectives.DreamerV3ActorLoss` keywords
             (``use_reinforce``, ``entropy_bonus``, ``return_normalization*``, ...).
 
@@ -150,12 +156,18 @@ class DALIActorLoss(DreamerV3ActorLoss):
         *,
         imagination_horizon: int = 15,
         use_continuation: bool = True,
+        imagination_starts: int | None = None,
         **kwargs,
     ):
+        if imagination_starts is not None and (
+            isinstance(imagination_starts, bool) or not isinstance(imagination_starts, int) or imagination_starts < 1
+        ):
+            raise ValueError(f"imagination_starts must be None or a positive integer, got {imagination_starts!r}")
         imagination = Imagination(world_model, use_continuation)
         super().__init__(actor_model, value_model, imagination, imagination_horizon=imagination_horizon, **kwargs)
         self.deep = world_model.deep
         self.use_continuation = use_continuation
+        self.imagination_starts = imagination_starts
         self._step_fn = None
         if world_model.integration != "none":
             self.set_keys(context_embedding=world_model.context_key)
@@ -165,13 +177,20 @@ class DALIActorLoss(DreamerV3ActorLoss):
         return self.model_based_env
 
     def start_states(self, world_model_output: TensorDictBase) -> TensorDictBase:
-        """The flattened, detached posterior states of a world-model pass, as imagination starts."""
+        """The flattened, detached posterior states of a world-model pass, as imagination starts.
+
+        All of them, or a random subset of :attr:`imagination_starts` (without replacement).
+        """
         keys = self.tensor_keys
         selected = [("next", keys.state), ("next", keys.belief)]
         if self.deep:
             selected.append(("next", keys.context_embedding))
-        start = world_model_output.select(*selected).get("next").detach()
-        return start.reshape(-1)
+        start = world_model_output.select(*selected).get("next").detach().reshape(-1)
+        count = self.imagination_starts
+        if count is not None and count < start.numel():
+            index = torch.randperm(start.numel(), device=start.device)[:count]
+            start = start[index]
+        return start
 
     def _imagine_step(self, state, belief, context):
         """One imagined step: the actor's sample at ``(z, h[, c])``, then the prior's ``(z', h')``."""

@@ -318,6 +318,7 @@ def _cpu(task: str) -> dict[str, Any]:
         "agent.lr_context": 3e-4,
         "agent.lr_actor": 1e-4,
         "agent.lr_critic": 1e-4,
+        "agent.imagination_starts": 128,  # of the 16 x 32 posterior states: ~1.9x faster updates
         "batch_size": 16,
         "sequence_length": 32,
         "train_ratio": 256.0,
