@@ -25,16 +25,25 @@ untrained agent of ``--variant``, ``size="tiny"`` by default: env + network
 cost, the shape of a real evaluation). ``load_policy`` is the place to plug a
 trained checkpoint in once the training side's checkpoint format exists.
 
+``--pool N [N ...]`` instead times :func:`torchrl_dali.evaluation.grid_evaluation.evaluate_runs`
+(what ``examples/evaluate.py`` runs: one env per context, per-episode seeds, rows appended to a
+resumable log) serially and with a process pool of ``N`` workers, on the same contexts and
+episodes, for the random policy or a trained run (``--run PATH``); the pool's time includes its
+start-up (spawned workers import torch and load the run). It checks the pool wrote the serial
+rows and prints the ratio.
+
 Run (about a minute on 2 shared cores with the defaults)::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py
     OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py --policy untrained --variant dali-s --workers 2 4
+    OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py --pool 2 --contexts 8 --episodes 2 --max-steps 100
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import os
 import statistics
 import time
 
@@ -164,6 +173,42 @@ class Case:
         self.env.close()
 
 
+def bench_pool(args) -> None:
+    """Serial vs process-pool ``evaluate_runs`` on the same plan; prints episodes/s and the ratio."""
+    import tempfile
+
+    from torchrl_dali.evaluation.grid_evaluation import evaluate_runs
+
+    contexts = pick_contexts(args.task, args.contexts)
+    runs = [args.run] if args.run else []
+    kwargs = dict(
+        task=args.task,
+        contexts=contexts,
+        episodes=args.episodes,
+        max_episode_steps=args.max_steps,
+        action_repeat=args.action_repeat,
+        random_policy=not runs,
+    )
+    times, tables = {}, {}
+    for workers in [1, *args.pool]:
+        with tempfile.TemporaryDirectory() as out:
+            start = time.perf_counter()
+            result = evaluate_runs(runs, out, workers=workers, **kwargs)
+            times[workers] = time.perf_counter() - start
+            tables[workers] = result.table.sort_values(["variant", "context_index", "episode"])["return"].tolist()
+    episodes = len(tables[1])
+    steps = episodes * (args.max_steps or DMC_CONTROL_STEPS // args.action_repeat)
+    print(
+        f"evaluate_runs throughput: {args.task}, {'run ' + args.run if runs else 'random policy'}, "
+        f"{len(contexts)} contexts x {args.episodes} episodes of {steps // episodes} agent steps, "
+        f"{os.cpu_count()} CPUs"
+    )
+    print(f"{'workers':<8} {'s total':>8} {'episodes/s':>11} {'steps/s':>9} {'vs serial':>10}  same rows")
+    for workers, t in times.items():
+        same = tables[workers] == tables[1]
+        print(f"{workers:<8} {t:>8.2f} {episodes / t:>11.2f} {steps / t:>9.0f} {times[1] / t:>9.2f}x  {same}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="walker-walk")
@@ -181,7 +226,12 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--main-threads", type=int, default=1, help="torch threads of the ParallelEnv main process")
     parser.add_argument("--out", default=None, help="write the episodes of the last round to this .jsonl log")
+    parser.add_argument("--pool", type=int, nargs="+", default=None, help="time evaluate_runs with N workers")
+    parser.add_argument("--run", default=None, help="--pool: a trained run directory (default: random policy)")
     args = parser.parse_args()
+    if args.pool:
+        bench_pool(args)
+        return
 
     contexts = pick_contexts(args.task, args.contexts)
     cases = [Case("serial", args, contexts, 0)] + [Case(f"parallel-{w}", args, contexts, w) for w in args.workers]

@@ -1,0 +1,199 @@
+"""The counterfactual analysis (paper §5.3, Appendix E) of a trained checkpoint.
+
+:func:`counterfactual_starts` picks real start states from evaluation episodes
+(:class:`~torchrl_dali.evaluation.agent_rollouts.AgentRollouts`): every ``stride`` steps
+from ``first_step`` on (default ``K - 1``: the context window is full), the recurrent state
+``h_t``, the observation ``o_t`` and the ``ĉ_t`` the policy inferred there.
+:func:`analyse_counterfactuals` imagines ``H`` steps from them under ``ĉ`` and under
+``ĉ + Δ e_j`` (``Δ = multiple · σ(ĉ_j)`` over the start states) with the trained world
+model (:func:`~torchrl_dali.evaluation.counterfactual.world_model_imagination`: zero
+actions, or the trained actor's), decodes them, runs the classifier protocol
+(:func:`~torchrl_dali.evaluation.counterfactual.rank_dimensions`) and draws the figures:
+AUC per dimension, decoded state variables of the top dimension (original vs
+counterfactual; :data:`STATE_VARIABLES`) and, for pixel models, a frame strip.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from torchrl_dali.evaluation.counterfactual import (
+    CounterfactualProtocol,
+    CounterfactualReport,
+    imagine_pair,
+    perturbation_scales,
+    plot_auc,
+    plot_frame_strip,
+    plot_trajectories,
+    rank_dimensions,
+    world_model_imagination,
+)
+
+__all__ = [
+    "STATE_VARIABLES",
+    "CounterfactualAnalysis",
+    "CounterfactualStarts",
+    "counterfactual_starts",
+    "analyse_counterfactuals",
+]
+
+#: Featurized observation indices worth plotting, per task (dm_control's observation order).
+STATE_VARIABLES: dict[str, dict[str, int]] = {
+    "ball_in_cup-catch": {"ball z": 3, "ball z velocity": 7},  # position (cup x, z, ball x, z), velocity
+    "walker-walk": {"torso height": 14, "torso x velocity": 15},  # orientations (14), height, velocity (9)
+    "quadruped-walk": {"observation 0": 0, "observation 1": 1},
+}
+
+
+@dataclass
+class CounterfactualStarts:
+    """Start states: ``start`` (``{"belief": [N, deter], obs_key: [N, *obs]}``), ``context`` ``[N, d]``."""
+
+    start: dict[str, Tensor]
+    context: Tensor
+    episode: Tensor
+    step: Tensor
+
+
+def counterfactual_starts(rollouts, obs_key: str, *, first_step: int | None = None, stride: int = 10):
+    """Start states every ``stride`` steps from ``first_step`` (default: the window's ``K - 1``) of every episode.
+
+    Raises:
+        ValueError: no context embedding (Dreamer-DR), no observations kept, or no step selected.
+    """
+    if rollouts.context_embedding is None:
+        raise ValueError(f"variant {rollouts.variant!r} has no context embedding to perturb")
+    if rollouts.observation is None:
+        raise ValueError("the rollouts kept no observations: collect them with keep_observations=True")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    first = (rollouts.window - 1 if rollouts.window else 0) if first_step is None else first_step
+    first = min(first, rollouts.num_steps - 1)
+    steps = torch.arange(first, rollouts.num_steps, stride)
+    if len(steps) == 0:
+        raise ValueError(f"no start step: first_step={first} with episodes of {rollouts.num_steps} steps")
+    e = rollouts.num_episodes
+    pick = (slice(None), steps)
+    start = {
+        "belief": rollouts.belief[pick].reshape(-1, rollouts.belief.shape[-1]),
+        obs_key: rollouts.observation[pick].reshape(-1, *rollouts.observation.shape[2:]),
+    }
+    context = rollouts.context_embedding[pick].reshape(-1, rollouts.context_embedding.shape[-1])
+    return CounterfactualStarts(start, context, torch.arange(e).repeat_interleave(len(steps)), steps.repeat(e))
+
+
+@dataclass
+class CounterfactualAnalysis:
+    """The classifier report, the start states and the written figures."""
+
+    report: CounterfactualReport
+    starts: CounterfactualStarts
+    files: dict[str, Path] = field(default_factory=dict)
+
+
+def _downsample(frames: Tensor) -> Tensor:
+    """Pixel trajectories ``[N, H, C, h, w]`` -> 16 x 16 frames (the classifier's input size stays small)."""
+    n, h = frames.shape[:2]
+    flat = frames.reshape(n * h, *frames.shape[2:]).float()
+    small = torch.nn.functional.adaptive_avg_pool2d(flat, 16)
+    return small.reshape(n, h, -1)
+
+
+def analyse_counterfactuals(
+    run,
+    rollouts,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    horizon: int = 64,
+    actions: str = "zero",
+    multiples=(1.0,),
+    first_step: int | None = None,
+    stride: int = 10,
+    folds: int = 5,
+    bootstrap: int = 500,
+    permutations: int = 1000,
+    top: int = 3,
+    seed: int = 0,
+    classifier=None,
+    variables: dict[str, int] | None = None,
+) -> CounterfactualAnalysis:
+    """Counterfactual imagination and classification for every dimension of ``ĉ`` (see the module docstring).
+
+    Args:
+        run: the :class:`~torchrl_dali.evaluation.runs.LoadedRun` whose world model imagines.
+        rollouts: its evaluation rollouts (with observations).
+        out_dir: where ``counterfactual.csv``, ``counterfactual_tests.csv`` and the figures go (``None``: nothing).
+        horizon: imagined steps ``H`` (paper: 64).
+        actions: ``"zero"`` (the paper's Ball-in-Cup setting) or ``"policy"`` (the actor's, Walker).
+        multiples: ``Δ / σ(ĉ_j)`` values.
+        first_step, stride: start states (:func:`counterfactual_starts`).
+        folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
+        variables: ``{name: observation index}`` to plot (default :data:`STATE_VARIABLES` of the task).
+
+    Raises:
+        ValueError: bad ``actions``, no context, fewer than ``2 * folds`` start states.
+    """
+    if actions not in ("zero", "policy"):
+        raise ValueError(f"actions must be 'zero' or 'policy', got {actions!r}")
+    agent = run.agent
+    wm = agent.world_model
+    starts = counterfactual_starts(rollouts, wm.obs_key, first_step=first_step, stride=stride)
+    if len(starts.context) < 2 * folds:
+        raise ValueError(
+            f"{len(starts.context)} start states are too few for {folds}-fold cross-validation: collect more "
+            f"episodes or lower stride"
+        )
+    imagine = world_model_imagination(
+        wm, horizon=horizon, actor=agent.actor if actions == "policy" else None, seed=seed
+    )
+    protocol = CounterfactualProtocol(imagine, starts.start, starts.context)
+    featurize = _downsample if wm.pixels else None
+    report = rank_dimensions(
+        protocol,
+        multiples=tuple(multiples),
+        folds=folds,
+        bootstrap=bootstrap,
+        permutations=permutations,
+        top=top,
+        seed=seed,
+        classifier=classifier,
+        featurize=featurize,
+    )
+    files: dict[str, Path] = {}
+    if out_dir is not None:
+        out = Path(out_dir)
+        figures = out / "figures"
+        figures.mkdir(parents=True, exist_ok=True)
+        report.table.to_csv(out / "counterfactual.csv", index=False)
+        report.tests.to_csv(out / "counterfactual_tests.csv", index=False)
+        files["table"], files["tests"] = out / "counterfactual.csv", out / "counterfactual_tests.csv"
+        for multiple in multiples:
+            files[f"auc_{multiple:g}"] = plot_auc(
+                report, figures / f"counterfactual_auc_{multiple:g}.png", multiple=multiple
+            )
+        best = report.ranking()[0]
+        delta = float(perturbation_scales(starts.context, multiples[0])[best])
+        original, counterfactual = imagine_pair(protocol, best, delta)
+        sample = int((counterfactual - original).flatten(1).abs().sum(1).argmax())  # the most affected start
+        title = f"ĉ{best} + {multiples[0]:g} σ ({run.label}, start {sample})"
+        if wm.pixels:
+            files["frames"] = plot_frame_strip(
+                original[sample], counterfactual[sample], figures / "counterfactual_frames.png", every=5, title=title
+            )
+        else:
+            chosen = variables or STATE_VARIABLES.get(rollouts.task, {"observation 0": 0})
+            chosen = {k: v for k, v in chosen.items() if v < original.shape[-1]}
+            files["trajectories"] = plot_trajectories(
+                original[sample],
+                counterfactual[sample],
+                figures / "counterfactual_trajectories.png",
+                variables=list(chosen.values()),
+                names=list(chosen),
+                title=title,
+            )
+    return CounterfactualAnalysis(report, starts, files)

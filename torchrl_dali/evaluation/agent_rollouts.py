@@ -1,0 +1,204 @@
+"""What a trained agent computes along evaluation episodes: ``ĉ_t``, ``h_t``, tokens and observations per step.
+
+:func:`collect_agent_rollouts` runs the agent's acting policy (deterministic actions, as in
+the zero-shot evaluation, episodes seeded by
+:func:`~torchrl_dali.evaluation.grid_evaluation.episode_seed`) for ``episodes`` episodes under
+each context and keeps, per step, the context embedding ``ĉ_t`` the policy acted with (DALI:
+the encoder on the K-token window; cRSSM: the normalised ground truth), the recurrent state
+``h_t`` (every variant), the newest context token ``[o_t, a_{t-1}]`` (DALI; for pixels the
+CNN embedding), the observation, the ground-truth context, the episode and step indices and
+the regime. :meth:`AgentRollouts.reencode` recomputes ``ĉ_t`` from the stored tokens with
+any window ``K' <= K`` (the encoder's positional embedding counts slots from the window end,
+so it reads shorter windows with the same weights): with ``K' = K`` it gives back the
+policy's own ``ĉ_t``.
+
+>>> import tempfile
+>>> from torchrl_dali.envs import ContextSet
+>>> from torchrl_dali.evaluation.runs import load_run
+>>> from torchrl_dali.training import Training, make_config
+>>> run_dir = tempfile.mkdtemp()
+>>> _ = Training(make_config("dali-s", "ball_in_cup-catch", preset="test"), run_dir).run()
+>>> rollouts = collect_agent_rollouts(load_run(run_dir), ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))
+>>> rollouts.context_embedding.shape, rollouts.belief.shape, rollouts.regime[:1]
+(torch.Size([2, 40, 8]), torch.Size([2, 40, 32]), ['interpolate'])
+>>> bool(torch.allclose(rollouts.reencode(4), rollouts.context_embedding, atol=1e-5))
+True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from torchrl_dali.envs import ContextSet
+from torchrl_dali.envs.contexts import normalize_context
+
+__all__ = ["AgentRollouts", "collect_agent_rollouts"]
+
+
+@dataclass
+class AgentRollouts:
+    """Per-step tensors of ``E`` episodes of ``T`` steps (episode ``e`` ran ``contexts[e]``).
+
+    Attributes:
+        task, variant: what ran.
+        contexts: ``[E, F]`` raw ground-truth contexts; regime: ``E`` labels.
+        context_index: ``E`` indices of the contexts in the given set (or grid).
+        context_embedding: ``[E, T, d]`` ``ĉ_t`` (``None``: no context, Dreamer-DR).
+        belief: ``[E, T, deter]`` ``h_t``.
+        tokens: ``[E, T, token_dim]`` the newest window token (``None`` unless DALI).
+        is_init: ``[E, T, 1]``.
+        observation: ``[E, T, *obs]`` (``None`` if not kept).
+        returns: ``[E]`` episode returns.
+        encoder: the context encoder (for :meth:`reencode`), window: its trained ``K``.
+    """
+
+    task: str
+    variant: str
+    contexts: Tensor
+    regime: list[str]
+    context_index: list[int]
+    context_embedding: Tensor | None
+    belief: Tensor
+    tokens: Tensor | None
+    is_init: Tensor
+    observation: Tensor | None
+    returns: Tensor
+    encoder: object = None
+    window: int | None = None
+
+    @property
+    def num_episodes(self) -> int:
+        return self.belief.shape[0]
+
+    @property
+    def num_steps(self) -> int:
+        return self.belief.shape[1]
+
+    @torch.no_grad()
+    def reencode(self, window: int) -> Tensor:
+        """``ĉ_t`` ``[E, T, d]`` from the stored tokens with a ``window``-token history.
+
+        Raises:
+            ValueError: no encoder (not a DALI variant) or ``window`` outside ``[1, K]``.
+        """
+        from torchrl_dali.data.windows import sliding_windows
+
+        if self.encoder is None or self.tokens is None:
+            raise ValueError(f"variant {self.variant!r} infers no context: there are no tokens to re-encode")
+        if not isinstance(window, int) or not 1 <= window <= self.window:
+            raise ValueError(f"window must be an integer in [1, {self.window}] (the trained K), got {window!r}")
+        windows = sliding_windows(self.tokens, self.is_init, window)
+        return self.encoder(windows)
+
+    def flat(self, values: Tensor) -> Tensor:
+        """``[E, T, D]`` -> ``[E * T, D]``."""
+        return values.reshape(-1, values.shape[-1])
+
+    def row_labels(self) -> dict[str, object]:
+        """Per-row (``E * T``) ``contexts``, ``episode``, ``step`` and ``regime`` for the probe."""
+        e, t = self.num_episodes, self.num_steps
+        return {
+            "contexts": self.contexts.repeat_interleave(t, 0),
+            "episode": torch.arange(e).repeat_interleave(t),
+            "step": torch.arange(t).repeat(e),
+            "regime": [r for r in self.regime for _ in range(t)],
+        }
+
+    def normalized_contexts(self) -> Tensor:
+        return normalize_context(self.task, self.contexts.double())
+
+
+@torch.no_grad()
+def collect_agent_rollouts(
+    run,
+    contexts: ContextSet,
+    *,
+    episodes: int = 1,
+    max_episode_steps: int | str | None = "run",
+    seed: int = 0,
+    keep_observations: bool = True,
+    context_indices: Sequence[int] | None = None,
+) -> AgentRollouts:
+    """Runs a trained agent's acting policy and keeps what it computes (see the module docstring).
+
+    Args:
+        run: a :class:`~torchrl_dali.evaluation.runs.LoadedRun`.
+        contexts: the contexts (each run ``episodes`` times).
+        episodes: episodes per context.
+        max_episode_steps: ``"run"`` (the run's training setting), ``None`` (full episodes) or a number.
+        seed: the evaluation seed (episodes are seeded as in :func:`evaluate_runs`).
+        keep_observations: keep ``o_t`` (needed for counterfactual start states; large for pixels).
+        context_indices: the contexts' indices for seeding (default: positions in ``contexts``).
+
+    Raises:
+        ValueError: ``episodes < 1``.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_dali.evaluation.grid_evaluation import _build_env, episode_seed
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    config, agent = run.config, run.agent
+    task = config.task
+    if max_episode_steps == "run":
+        max_episode_steps = config.max_episode_steps
+    policy = agent.policy
+    indices = list(context_indices) if context_indices is not None else list(range(len(contexts)))
+    steps = -(-1000 // config.action_repeat) + 1
+    if max_episode_steps is not None:
+        steps = min(steps, max_episode_steps + 1)
+    keep: dict[str, list[Tensor]] = {"belief": [], "is_init": [], "returns": []}
+    has_context = policy.context is not None
+    for name, wanted in (("context", has_context), ("tokens", policy.inferred), ("observation", keep_observations)):
+        if wanted:
+            keep[name] = []
+    raw, labels, ids = [], [], []
+    regimes = contexts.regimes
+    for index, context, label in zip(indices, contexts, regimes, strict=True):
+        env = _build_env(task, config.modality, context, config.action_repeat, max_episode_steps, seed, agent.primer())
+        try:
+            for episode in range(episodes):
+                s = episode_seed(seed, index, episode)
+                env.set_seed(s)
+                with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
+                    torch.manual_seed(s)
+                    td = env.rollout(steps, policy, break_when_any_done=True)
+                keep["belief"].append(td["belief"])
+                keep["is_init"].append(td["is_init"])
+                keep["returns"].append(td["next", "reward"].sum())
+                if has_context:
+                    keep["context"].append(td[policy.context_key])
+                if policy.inferred:
+                    keep["tokens"].append(td["next", policy.window_key][:, -1])
+                if keep_observations:
+                    keep["observation"].append(td[policy.obs_key])
+                raw.append([context[n] for n in contexts.names])
+                labels.append(label)
+                ids.append(index)
+        finally:
+            env.close()
+    lengths = {len(b) for b in keep["belief"]}
+    if len(lengths) > 1:
+        raise ValueError(f"episodes of different lengths {sorted(lengths)}: cannot stack them")
+    stacked = {k: torch.stack(v) for k, v in keep.items()}
+    context_module = policy.context if policy.inferred else None
+    return AgentRollouts(
+        task=task,
+        variant=config.variant,
+        contexts=torch.tensor(raw, dtype=torch.float64),
+        regime=labels,
+        context_index=ids,
+        context_embedding=stacked.get("context"),
+        belief=stacked["belief"],
+        tokens=stacked.get("tokens"),
+        is_init=stacked["is_init"],
+        observation=stacked.get("observation"),
+        returns=stacked["returns"].reshape(-1),
+        encoder=context_module.encoder if context_module is not None else None,
+        window=context_module.window if context_module is not None else None,
+    )

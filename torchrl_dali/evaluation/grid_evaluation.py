@@ -1,0 +1,504 @@
+"""Zero-shot evaluation of trained runs over a context grid: resumable, optionally over a process pool.
+
+:func:`evaluate_runs` takes trained runs (paths or :class:`~torchrl_dali.evaluation.runs.LoadedRun`),
+validates everything first (every checkpoint loads and fits the asked task / modality,
+the contexts are physical, the output folder holds no evaluation of another plan), then
+runs each run, and the uniform-random policy that the normalisation needs, for
+``episodes`` episodes under every context, and writes
+
+- ``<out>/results.jsonl``: one row per episode, appended and flushed as episodes finish
+  (:class:`~torchrl_dali.evaluation.scores.ResultsLog`); rerunning with the same ``out``
+  skips the episodes already there and continues;
+- ``<out>/plan.json``: the task, contexts, episode length and seed (a rerun with another
+  plan is refused rather than mixed in);
+- ``<out>/results.csv`` and ``results.json`` at the end: the table with
+  ``random_return``, ``reference_return`` and ``normalized_score``.
+
+**Seeding.** Episode ``e`` under context ``i`` runs from env seed and latent-sampling seed
+``episode_seed(seed, i, e)``, whatever process runs it and in whatever order: all variants
+(and the random policy) see the same initial states, an interrupted and resumed evaluation
+gives the rows an uninterrupted one gives, and a pool gives the serial rows.
+
+**Parallelism.** ``workers > 1`` runs jobs (one run, one context, up to ``chunk`` episodes)
+in a ``spawn`` process pool; each worker loads the runs itself, builds its own envs, uses
+one torch thread, and sends the returns back to the main process, the only writer.
+Whether it pays off depends on free cores (``benchmarks/bench_evaluation.py``).
+
+>>> import tempfile
+>>> from torchrl_dali.envs import ContextSet
+>>> out = tempfile.mkdtemp()
+>>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
+>>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
+>>> sorted(result.table["regime"]), result.ran
+(['extrapolate', 'interpolate'], 2)
+>>> evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5).ran  # resumed
+0
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
+from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
+from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
+
+__all__ = [
+    "EvaluationPlan",
+    "EvaluationResult",
+    "load_contexts",
+    "context_indices_of",
+    "quick_contexts",
+    "episode_seed",
+    "run_episodes",
+    "evaluate_runs",
+]
+
+DMC_CONTROL_STEPS = 1000
+LOG_FILE, PLAN_FILE = "results.jsonl", "plan.json"
+_KEY = ("variant", "seed", "modality", "context_index", "episode")
+
+
+def quick_contexts(task: str, per_regime: int = 2) -> ContextSet:
+    """``per_regime`` contexts of each regime (Interpolate, Extrapolate, Mixed) of the evaluation grid."""
+    from torchrl_dali.evaluation.zero_shot import select_contexts
+
+    return select_contexts(task, per_regime, REGIMES)
+
+
+def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Mapping[str, float]] | None) -> ContextSet:
+    """The contexts to evaluate: a :class:`ContextSet`, a list of (partial) contexts, a set name
+    (``"evaluation"``, the 84-context grid, by default; ``"quick"``: 2 per regime) or a ``.json``
+    (a list of ``{feature: value}``) / ``.csv`` (one column per feature) file.
+
+    Raises:
+        ValueError: an unknown name or feature, a non-physical value (naming the file and the value),
+            an empty or unreadable file.
+    """
+    if spec is None:
+        return ContextSet.evaluation_grid(task)
+    if isinstance(spec, ContextSet):
+        if spec.task != task:
+            raise ValueError(f"the contexts are for task {spec.task!r}, the evaluation for {task!r}")
+        return spec
+    if isinstance(spec, str) and spec == "quick":
+        return quick_contexts(task)
+    if isinstance(spec, str) and spec in CONTEXT_SET_NAMES:
+        return ContextSet.from_name(task, spec)
+    if isinstance(spec, (str, os.PathLike)):
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(
+                f"contexts {str(spec)!r}: neither a context set name ({list(CONTEXT_SET_NAMES) + ['quick']}) "
+                f"nor an existing .json / .csv file"
+            )
+        try:
+            if path.suffix == ".json":
+                data = json.loads(path.read_text())
+                data = data.get("contexts", data) if isinstance(data, dict) else data
+            elif path.suffix == ".csv":
+                with path.open() as f:
+                    data = [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+            else:
+                raise ValueError(f"unknown file type {path.suffix!r}; use .json or .csv")
+            if not isinstance(data, list) or not all(isinstance(c, dict) for c in data):
+                raise ValueError("expected a list of {feature: value} objects")
+            return ContextSet(task, data)
+        except (ValueError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path}: bad context grid: {error}") from None
+    return ContextSet(task, list(spec))
+
+
+def episode_seed(seed: int, context_index: int, episode: int) -> int:
+    """The env / latent seed of episode ``episode`` under context ``context_index`` (order independent)."""
+    return int(np.random.SeedSequence([int(seed), int(context_index), int(episode)]).generate_state(1)[0] >> 1)
+
+
+@dataclass(frozen=True)
+class EvaluationPlan:
+    """What one evaluation runs (saved as ``plan.json``; a resumed evaluation must have the same plan)."""
+
+    task: str
+    contexts: tuple[dict[str, float], ...]
+    context_indices: tuple[int, ...]
+    episodes: int
+    max_episode_steps: int | None
+    action_repeat: int
+    seed: int
+
+    #: fields that may differ when an evaluation is resumed
+    RESUMABLE = ("episodes",)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "contexts": [dict(c) for c in self.contexts],
+            "context_indices": list(self.context_indices),
+            "episodes": self.episodes,
+            "max_episode_steps": self.max_episode_steps,
+            "action_repeat": self.action_repeat,
+            "seed": self.seed,
+        }
+
+    @property
+    def regimes(self) -> list[str]:
+        return list(ContextSet(self.task, self.contexts).regimes)
+
+    def check_resume(self, path: Path) -> None:
+        """Raises if ``path`` (a saved plan) describes another evaluation."""
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path}: unreadable evaluation plan ({error}); remove it or use another --out") from None
+        mine = self.to_dict()
+        differ = {k: (saved.get(k), v) for k, v in mine.items() if k not in self.RESUMABLE and saved.get(k) != v}
+        if differ:
+            shown = {
+                k: (s if k != "contexts" else f"{len(s or [])} contexts", m if k != "contexts" else f"{len(m)}")
+                for k, (s, m) in differ.items()
+            }
+            raise ValueError(
+                f"{path} holds an evaluation with another plan (saved, asked): {shown}; pass another output "
+                f"folder, or the same settings to resume it"
+            )
+
+
+@dataclass
+class EvaluationResult:
+    """The outcome of :func:`evaluate_runs`.
+
+    Attributes:
+        table: every row of the log, normalised when random rows exist (a DataFrame).
+        log: the :class:`ResultsLog`.
+        plan: the :class:`EvaluationPlan`.
+        ran: episodes run by this call (0: everything was already there).
+        files: ``{"jsonl", "csv", "json", "plan"}`` paths.
+    """
+
+    table: Any
+    log: ResultsLog
+    plan: EvaluationPlan
+    ran: int
+    files: dict[str, Path]
+
+
+def _build_env(task, modality, context, action_repeat, max_episode_steps, seed, primer=None):
+    from torchrl.envs import StepCounter
+
+    env = make_env(
+        task, modality=modality, contexts=ContextSet(task, [context]), seed=seed, action_repeat=action_repeat
+    )
+    if max_episode_steps is not None:
+        for transform in env.transform:
+            if isinstance(transform, StepCounter):
+                transform.max_steps = max_episode_steps
+    if primer is not None:
+        env.append_transform(primer)
+    return env
+
+
+def run_episodes(
+    policy,
+    *,
+    task: str,
+    modality: str,
+    context: Mapping[str, float],
+    context_index: int,
+    episodes: Sequence[int],
+    action_repeat: int = 2,
+    max_episode_steps: int | None = None,
+    seed: int = 0,
+    primer=None,
+):
+    """Yields ``(episode, return)`` for each episode index, each seeded by :func:`episode_seed`.
+
+    Args:
+        policy: a TorchRL policy (pass the recurrent policy's ``primer``), or ``"random"``.
+        task, modality, context, action_repeat, max_episode_steps: the env (``make_env``).
+        context_index: the context's index (part of the episode seed).
+        episodes: the episode indices to run.
+        seed: the evaluation's seed.
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl.modules import RandomPolicy
+
+    env = _build_env(task, modality, context, action_repeat, max_episode_steps, seed, primer)
+    if isinstance(policy, str):
+        if policy != RANDOM_VARIANT:
+            raise ValueError(f"unknown policy {policy!r}: pass a policy or 'random'")
+        policy = RandomPolicy(env.action_spec)
+    steps = math.ceil(DMC_CONTROL_STEPS / action_repeat) + 1
+    if max_episode_steps is not None:
+        steps = min(steps, max_episode_steps + 1)
+    try:
+        for episode in episodes:
+            s = episode_seed(seed, context_index, episode)
+            env.set_seed(s)
+            with (
+                torch.random.fork_rng(devices=[]),
+                torch.no_grad(),
+                set_exploration_type(ExplorationType.DETERMINISTIC),
+            ):
+                torch.manual_seed(s)
+                rollout = env.rollout(steps, policy, break_when_any_done=True)
+            yield episode, float(rollout["next", "reward"].sum())
+    finally:
+        env.close()
+
+
+# ---------------------------------------------------------------------------------------------- jobs
+
+
+@dataclass(frozen=True)
+class _Source:
+    """What a job evaluates: a run (path + label + expected task / modality) or the random policy."""
+
+    label: str
+    seed: int
+    modality: str
+    path: str | None  # None: the random policy
+
+
+@dataclass(frozen=True)
+class _Job:
+    source: _Source
+    context_index: int
+    context: tuple[tuple[str, float], ...]
+    episodes: tuple[int, ...]
+
+
+_WORKER_RUNS: dict[str, LoadedRun] = {}
+
+
+def _policy_of(source: _Source, runs: Mapping[str, LoadedRun]):
+    if source.path is None:
+        return RANDOM_VARIANT, None
+    run = runs.get(source.path)
+    if run is None:
+        run = runs[source.path] = load_run(source.path, modality=source.modality)
+    return run.agent.policy, run.agent.primer()
+
+
+def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun]):
+    policy, primer = _policy_of(job.source, runs)
+    yield from run_episodes(
+        policy,
+        task=plan.task,
+        modality=job.source.modality,
+        context=dict(job.context),
+        context_index=job.context_index,
+        episodes=job.episodes,
+        action_repeat=plan.action_repeat,
+        max_episode_steps=plan.max_episode_steps,
+        seed=plan.seed,
+        primer=primer,
+    )
+
+
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+
+
+def _run_job_in_worker(args) -> tuple[_Job, list[tuple[int, float]]]:
+    job, plan = args
+    return job, list(_job_returns(job, plan, _WORKER_RUNS))
+
+
+def _rows(job: _Job, plan: EvaluationPlan, returns) -> list[dict]:
+    return [
+        result_row(
+            variant=job.source.label,
+            seed=job.source.seed,
+            task=plan.task,
+            modality=job.source.modality,
+            context=dict(job.context),
+            context_index=job.context_index,
+            episode=episode,
+            episode_return=value,
+        )
+        for episode, value in returns
+    ]
+
+
+def context_indices_of(task: str, contexts: ContextSet) -> tuple[int, ...]:
+    """Grid indices when every context is on the evaluation grid (heat-maps, pooling), else positions."""
+    try:
+        return tuple(grid_index(task, c) for c in contexts)
+    except ValueError:
+        return tuple(range(len(contexts)))
+
+
+def _common(runs: Sequence[LoadedRun], name: str, given, describe: str):
+    values = {getattr(r.config, name) for r in runs}
+    if given is not None:
+        return given
+    if len(values) > 1:
+        by_run = {str(r.path): getattr(r.config, name) for r in runs}
+        raise ValueError(f"the runs differ in {name} {by_run}: pass {describe} to evaluate them alike")
+    return values.pop() if values else None
+
+
+def evaluate_runs(
+    runs: Sequence[LoadedRun | str | os.PathLike | tuple[str, str | os.PathLike]],
+    out_dir: str | os.PathLike,
+    *,
+    task: str | None = None,
+    modality: str | None = None,
+    contexts=None,
+    episodes: int = 50,
+    max_episode_steps: int | None | str = "run",
+    action_repeat: int | None = None,
+    seed: int = 0,
+    random_policy: bool = True,
+    workers: int = 1,
+    chunk: int = 5,
+    reference=1000.0,
+    progress: Callable[[str], None] | None = None,
+) -> EvaluationResult:
+    """Evaluates runs (and the random policy) on a context grid, resumably (see the module docstring).
+
+    Args:
+        runs: run directories / checkpoints, ``(label, path)`` pairs, or loaded runs.
+        out_dir: the output folder (an existing evaluation there is resumed).
+        task: the task (default: the runs'; required without runs).
+        modality: only accept runs of this modality (``None``: any).
+        contexts: see :func:`load_contexts` (default: the task's 84-context evaluation grid).
+        episodes: episodes per context (reference protocol: 50).
+        max_episode_steps: ``"run"`` (the runs' common training setting; the task's full
+            episode for paper runs), ``None`` (full episodes) or a number of agent steps.
+        action_repeat: default the runs' (2).
+        seed: the evaluation seed (episode seeds derive from it).
+        random_policy: also evaluate the uniform-random policy (needed to normalise).
+        workers: processes (1: in this process).
+        chunk: episodes per pool job.
+        reference: the normalisation's reference return(s) (see ``normalize_scores``).
+        progress: called with a line of text after each context of each run.
+
+    Raises:
+        RunLoadError: a run that cannot be loaded or that is of another task / modality.
+        ValueError: bad contexts, bad counts, two runs with the same label and seed, or an
+            output folder holding another plan; all before any episode runs.
+    """
+    from torchrl_dali.evaluation.scores import normalize_scores, write_results
+
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    loaded, paths = [], []
+    for item in runs:
+        label = None
+        if isinstance(item, tuple):
+            label, item = item
+        if isinstance(item, LoadedRun):
+            run = item if label is None else LoadedRun(item.path, item.state_path, item.config, item.agent, label)
+            paths.append(str(item.state_path))
+        else:
+            run = load_run(item, task=task, modality=modality, label=label)
+            paths.append(str(item))
+        if task is not None and run.task != task:
+            raise RunLoadError(f"{run.state_path}: the run was trained on task {run.task!r}, not {task!r}")
+        if modality is not None and run.modality != modality:
+            raise RunLoadError(f"{run.state_path}: the run was trained on modality {run.modality!r}, not {modality!r}")
+        loaded.append(run)
+    tasks = {r.task for r in loaded}
+    if len(tasks) > 1:
+        raise ValueError(f"the runs are of several tasks {sorted(tasks)}: evaluate one task at a time")
+    task = task or (tasks.pop() if tasks else None)
+    if task is None:
+        raise ValueError("no runs given: pass task=... (to evaluate the random policy only)")
+    seen: dict[tuple, str] = {}
+    for run, path in zip(loaded, paths, strict=True):
+        key = (run.label, run.seed, run.modality)
+        if key in seen:
+            raise ValueError(
+                f"{seen[key]} and {path} are both {run.label!r} seed {run.seed} ({run.modality}): give them "
+                f"different labels (label=path)"
+            )
+        if run.label == RANDOM_VARIANT:
+            raise ValueError(f"{path}: the label {RANDOM_VARIANT!r} is reserved for the random policy")
+        seen[key] = path
+    if max_episode_steps == "run":
+        max_episode_steps = _common(loaded, "max_episode_steps", None, "max_episode_steps")
+    elif max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
+        raise ValueError(f"max_episode_steps must be 'run', None or a positive integer, got {max_episode_steps!r}")
+    action_repeat = _common(loaded, "action_repeat", action_repeat, "action_repeat") or 2
+    context_set = load_contexts(task, contexts)
+    plan = EvaluationPlan(
+        task=task,
+        contexts=tuple(dict(c) for c in context_set),
+        context_indices=context_indices_of(task, context_set),
+        episodes=episodes,
+        max_episode_steps=max_episode_steps,
+        action_repeat=int(action_repeat),
+        seed=int(seed),
+    )
+    out = Path(out_dir)
+    plan_path = out / PLAN_FILE
+    if plan_path.exists():
+        plan.check_resume(plan_path)
+    out.mkdir(parents=True, exist_ok=True)
+    log = ResultsLog(out / LOG_FILE)
+    plan_path.write_text(json.dumps(plan.to_dict(), indent=2))
+
+    sources = [_Source(r.label, r.seed, r.modality, p) for r, p in zip(loaded, paths, strict=True)]
+    if random_policy:
+        sources.append(_Source(RANDOM_VARIANT, 0, "featurized", None))
+    done = log.completed(task=task, key=_KEY)
+    jobs = []
+    for source in sources:
+        for index, context in zip(plan.context_indices, plan.contexts, strict=True):
+            missing = [e for e in range(episodes) if (source.label, source.seed, source.modality, index, e) not in done]
+            size = chunk if workers > 1 else max(1, len(missing))  # serial: one env per context
+            for start in range(0, len(missing), size):
+                jobs.append(_Job(source, index, tuple(context.items()), tuple(missing[start : start + size])))
+    ran = 0
+    say = progress or (lambda line: None)
+    total = sum(len(j.episodes) for j in jobs)
+    if jobs:
+        say(f"{total} episodes to run ({len(jobs)} jobs, {workers} worker{'s' if workers > 1 else ''})")
+    if workers == 1:
+        local = {p: r for r, p in zip(loaded, paths, strict=True)}
+        for job in jobs:
+            for episode, value in _job_returns(job, plan, local):
+                log.append(_rows(job, plan, [(episode, value)]))
+                ran += 1
+            say(f"  {job.source.label} s{job.source.seed}: context {job.context_index} done ({ran}/{total})")
+    elif jobs:
+        # spawn: no forked torch / MuJoCo state; a worker that dies raises BrokenProcessPool instead of hanging
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=spawn, initializer=_init_worker) as pool:
+            futures = [pool.submit(_run_job_in_worker, (job, plan)) for job in jobs]
+            try:
+                for future in as_completed(futures):
+                    job, returns = future.result()
+                    log.append(_rows(job, plan, returns))
+                    ran += len(returns)
+                    say(f"  {job.source.label} s{job.source.seed}: context {job.context_index} ({ran}/{total})")
+            except BaseException:
+                for future in futures:
+                    future.cancel()
+                raise
+    table = log.read()
+    table = table[table["task"] == task]
+    files = {"jsonl": log.path, "plan": plan_path}
+    if (table["variant"] == RANDOM_VARIANT).any():
+        table = normalize_scores(table, reference=reference)
+        files["csv"] = write_results(table, out / "results.csv")
+        files["json"] = write_results(table, out / "results.json")
+    return EvaluationResult(table, log, plan, ran, files)

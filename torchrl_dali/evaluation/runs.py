@@ -1,0 +1,226 @@
+"""Loading trained runs for evaluation: the agent of a run directory or checkpoint, validated before any episode.
+
+A run directory, as :class:`~torchrl_dali.training.Training` writes it, holds
+``config.json`` (the resolved :class:`~torchrl_dali.training.TrainConfig`) and
+``checkpoints/state.pt`` (models, optimiser, counters, ... and the config again).
+:func:`load_run` accepts
+
+- the run directory (``config.json`` and ``checkpoints/state.pt`` must both be
+  there, and agree on everything but the keys a resume may change),
+- its ``checkpoints/`` folder, or
+- a ``state.pt`` file itself (the config stored in the checkpoint is used: for
+  checkpoints copied out of their run directory),
+
+rebuilds the agent of the config (the same ``make_agent`` call as training),
+loads the trained weights strictly and returns a :class:`LoadedRun`. Every
+problem is a :class:`RunLoadError` (a ``ValueError``) that names the file:
+a missing or unreadable file, a truncated checkpoint, a config of another
+task / modality / variant than asked for, weights that do not fit the config.
+
+>>> import tempfile
+>>> from torchrl_dali.training import Training, make_config
+>>> run_dir = tempfile.mkdtemp()
+>>> _ = Training(make_config("dali-s", "ball_in_cup-catch", preset="test"), run_dir).run()
+>>> run = load_run(run_dir, task="ball_in_cup-catch", modality="featurized")
+>>> run.variant, run.seed, run.env_steps, run.agent.policy.inferred
+('dali-s', 0, 200, True)
+>>> load_run(run_dir, modality="pixels")  # doctest: +ELLIPSIS
+Traceback (most recent call last):
+...
+torchrl_dali.evaluation.runs.RunLoadError: .../config.json: the run was trained on modality 'featurized', ...
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["RunLoadError", "LoadedRun", "load_run", "resolve_run_paths", "training_logs"]
+
+CONFIG_FILE = "config.json"
+STATE_FILE = "state.pt"
+CHECKPOINT_DIR = "checkpoints"
+
+
+class RunLoadError(ValueError):
+    """A run or checkpoint that cannot be evaluated; the message names the file and the problem."""
+
+
+@dataclass
+class LoadedRun:
+    """A trained agent and where it came from.
+
+    Attributes:
+        path: the run directory (or the folder holding the checkpoint file).
+        state_path: the ``state.pt`` loaded.
+        config: the run's :class:`~torchrl_dali.training.TrainConfig`.
+        agent: the :class:`~torchrl_dali.agent.Agent` with the trained weights.
+        label: the name the results table uses (default: the variant).
+        counters: the checkpoint's progress counters (``env_steps``, ``updates``, ...).
+    """
+
+    path: Path
+    state_path: Path
+    config: Any
+    agent: Any
+    label: str
+    counters: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def variant(self) -> str:
+        return self.config.variant
+
+    @property
+    def task(self) -> str:
+        return self.config.task
+
+    @property
+    def modality(self) -> str:
+        return self.config.modality
+
+    @property
+    def seed(self) -> int:
+        return int(self.config.seed)
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.counters.get("env_steps", 0))
+
+
+def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]:
+    """``(run_dir, state_path, config_path or None)`` of a run directory, its checkpoint folder or a ``state.pt``.
+
+    Raises:
+        RunLoadError: the path does not exist, or a run directory lacks its ``config.json`` or checkpoint.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise RunLoadError(f"{path}: no such run directory or checkpoint file")
+    if path.is_file():
+        if path.suffix != ".pt":
+            raise RunLoadError(f"{path}: not a checkpoint; pass a run directory or its checkpoints/state.pt")
+        return path.parent, path, None
+    if path.name == CHECKPOINT_DIR and (path / STATE_FILE).exists() and not (path / CONFIG_FILE).exists():
+        path = path.parent
+    state_path = path / CHECKPOINT_DIR / STATE_FILE
+    config_path = path / CONFIG_FILE
+    if not config_path.is_file():
+        hint = (
+            f"; pass {state_path} itself to use the config stored in the checkpoint"
+            if state_path.is_file()
+            else " (is this a run directory written by examples/train.py?)"
+        )
+        raise RunLoadError(f"{path}: incomplete run directory, missing {CONFIG_FILE}{hint}")
+    if not state_path.is_file():
+        raise RunLoadError(
+            f"{path}: no checkpoint, missing {CHECKPOINT_DIR}/{STATE_FILE} (the run wrote none yet: train it longer, "
+            f"or until its first checkpoint_every)"
+        )
+    return path, state_path, config_path
+
+
+def _read_state(state_path: Path) -> dict[str, Any]:
+    from torchrl_dali.training.checkpoint import FORMAT_VERSION
+
+    try:
+        state = torch.load(state_path, weights_only=True, map_location="cpu")
+    except Exception as error:  # truncated zip, not a torch file, unpickling refused, ...
+        raise RunLoadError(
+            f"{state_path}: unreadable checkpoint ({type(error).__name__}: {str(error).splitlines()[0][:200]}); "
+            f"the file is truncated or not a torchrl_dali checkpoint"
+        ) from None
+    if not isinstance(state, dict) or "modules" not in state or "config" not in state:
+        keys = sorted(state)[:8] if isinstance(state, dict) else type(state).__name__
+        raise RunLoadError(f"{state_path}: not a torchrl_dali training checkpoint (it holds {keys})")
+    if state.get("format_version") != FORMAT_VERSION:
+        raise RunLoadError(
+            f"{state_path}: checkpoint format {state.get('format_version')!r}, this version reads {FORMAT_VERSION}"
+        )
+    return state
+
+
+def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Path):
+    from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
+
+    def parse(data, where):
+        try:
+            return TrainConfig.from_dict(data)
+        except (ValueError, TypeError) as error:
+            raise RunLoadError(f"{where}: invalid run config: {error}") from None
+
+    saved = parse(state["config"], state_path)
+    if config_path is None:
+        return saved, state_path
+    try:
+        data = json.loads(config_path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise RunLoadError(f"{config_path}: unreadable config ({error})") from None
+    config = parse(data, config_path)
+    differ = {k: v for k, v in saved.differences(config).items() if k not in RESUMABLE_KEYS}
+    if differ:
+        raise RunLoadError(
+            f"{config_path} and {state_path} describe different runs (checkpoint, config.json): {differ}"
+        )
+    return config, config_path
+
+
+def load_run(
+    path: str | os.PathLike,
+    *,
+    task: str | None = None,
+    modality: str | None = None,
+    variant: str | None = None,
+    label: str | None = None,
+) -> LoadedRun:
+    """The trained agent of a run directory, checkpoint folder or ``state.pt`` (see the module docstring).
+
+    Args:
+        path: the run.
+        task, modality, variant: what the evaluation expects (``None``: anything); a run of another is an error.
+        label: the run's name in the results table (default: its variant).
+
+    Raises:
+        RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
+            ``variant``, or weights that do not fit the agent the config builds; the message names the file.
+    """
+    from torchrl_dali.training.loop import build_agent, build_env
+
+    run_dir, state_path, config_path = resolve_run_paths(path)
+    state = _read_state(state_path)
+    config, where = _read_config(config_path, state, state_path)
+    for name, asked in (("task", task), ("modality", modality), ("variant", variant)):
+        if asked is not None and getattr(config, name) != asked:
+            raise RunLoadError(
+                f"{where}: the run was trained on {name} {getattr(config, name)!r}, but the evaluation asks for "
+                f"{name} {asked!r}"
+            )
+    env = build_env(config)
+    try:
+        agent = build_agent(config, env)
+    finally:
+        env.close()
+    modules = nn.ModuleDict(
+        {"world_model_loss": agent.world_model_loss, "actor_loss": agent.actor_loss, "value_loss": agent.value_loss}
+    )
+    try:
+        modules.load_state_dict(state["modules"])
+    except (RuntimeError, KeyError) as error:
+        first = str(error).splitlines()[0][:300]
+        raise RunLoadError(f"{state_path}: the weights do not fit the agent its config builds: {first}") from None
+    for module in (agent.policy, agent.world_model_loss, agent.actor_loss, agent.value_loss):
+        module.eval()
+    counters = dict(state.get("counters", {}))
+    return LoadedRun(run_dir, state_path, config, agent, label or config.variant, counters)
+
+
+def training_logs(run: LoadedRun | str | os.PathLike, name: str = "train/episode_return") -> Path | None:
+    """The CSV logger file of a scalar under the run directory (``logs/scalars/<name>.csv``), or ``None``."""
+    run_dir = run.path if isinstance(run, LoadedRun) else Path(run)
+    path = run_dir / "logs" / "scalars" / f"{name}.csv"
+    return path if path.is_file() and path.stat().st_size > 0 else None
