@@ -7,7 +7,8 @@
 Trains one variant (featurized, the ``cpu`` preset unless ``--preset``) for at most
 ``--minutes`` of wall time, evaluates the deterministic policy on the first
 ``--eval-contexts`` training contexts every ``--eval-every`` env steps and once at the
-end, and measures a uniform random policy on the same contexts in the same run.
+end (the final one over ``--final-episodes`` episodes per context, fresh initial states), and
+measures a uniform random policy on the same contexts in the same run.
 Goal (walker-walk, DALI-S-chi, 60 minutes on 2 cores): final return >= 150 (random ~35).
 Prints the curve (env steps, updates, minutes, return) and the env steps / updates reached.
 """
@@ -34,7 +35,10 @@ parser.add_argument("--preset", default="cpu")
 parser.add_argument("--minutes", type=float, default=60.0, help="wall-clock budget of the training")
 parser.add_argument("--eval-every", type=int, default=2000, help="env steps between evaluations")
 parser.add_argument("--eval-contexts", type=int, default=5)
-parser.add_argument("--eval-episodes", type=int, default=1)
+parser.add_argument("--eval-episodes", type=int, default=1, help="episodes per context of the curve's evaluations")
+parser.add_argument(
+    "--final-episodes", type=int, default=5, help="episodes per context of the final and the random-policy evaluation"
+)
 parser.add_argument("--goal", type=float, default=150.0)
 parser.add_argument("--seed", type=int, default=0)
 parser.add_argument("--run-dir", default=None)
@@ -71,7 +75,7 @@ random_results = evaluate(
     "random",
     cfg.task,
     contexts,
-    episodes=cfg.eval_episodes,
+    episodes=args.final_episodes,
     action_repeat=cfg.action_repeat,
     seed=cfg.seed + 10_000,
     deterministic=False,
@@ -100,7 +104,19 @@ print("evaluation curve (deterministic policy, training contexts):")
 summary = run.run(time_limit=args.minutes * 60)
 if not curve or curve[-1][0] != run.counters.env_steps:
     timed_evaluation()
-final = curve[-1][3]
+final_results = evaluate(
+    run.agent,
+    cfg.task,
+    contexts,
+    episodes=args.final_episodes,
+    action_repeat=cfg.action_repeat,
+    seed=cfg.seed + 20_000,
+)
+final = float(np.mean([r.mean for r in final_results]))
+print(
+    f"final evaluation, {args.final_episodes} episodes per context: {final:.1f} "
+    f"(per context: {[round(r.mean, 1) for r in final_results]})"
+)
 minutes = (time.monotonic() - start) / 60
 print(
     f"reached {summary['env_steps']} env steps ({summary['env_steps'] - cfg.prefill_steps} after the "

@@ -23,7 +23,7 @@ or key raises a ``ValueError`` that names it and lists what is allowed.
 >>> cfg.batch_size, cfg.agent.horizon, cfg.model.deter, cfg.total_steps
 (8, 10, 64, 2500)
 >>> cfg.updates_per_env_step  # train_ratio / (batch_size * sequence_length)
-1.0
+0.5
 >>> make_config("dali-s-x", "walker-walk", overrides=["batch_sise=8"])
 Traceback (most recent call last):
 ...
@@ -321,7 +321,7 @@ def _cpu(task: str) -> dict[str, Any]:
         "agent.imagination_starts": 128,  # of the 16 x 32 posterior states: ~1.9x faster updates
         "batch_size": 16,
         "sequence_length": 32,
-        "train_ratio": 256.0,
+        "train_ratio": 128.0,  # 0.25 updates per env step: more data per update (bench_learning)
         "total_steps": 2_500,
         "prefill_episodes": 2,
         "frames_per_batch": 100,
