@@ -367,5 +367,5 @@ def plot_probe(
     for a in axes[0]:
         a.grid(alpha=0.3)
     if title:
-        fig.suptitle(title, y=1.04)
+        fig.suptitle(title)
     return save_figure(fig, path)

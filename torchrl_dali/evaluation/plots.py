@@ -43,7 +43,7 @@ def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] |
     figure_mod = require("matplotlib.figure")
     agg = require("matplotlib.backends.backend_agg")
     figsize = figsize or (4.0 * ncols, 3.0 * nrows)
-    fig = figure_mod.Figure(figsize=figsize, dpi=100)
+    fig = figure_mod.Figure(figsize=figsize, dpi=100, layout="constrained")  # room for suptitles
     agg.FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, squeeze=squeeze)
     return fig, axes
@@ -149,7 +149,7 @@ def plot_iqm(
         _colors(variants, colors),
         metric.upper() if metric == "iqm" else metric.replace("_", " "),
     )
-    fig.suptitle(title or f"{task} ({modality})", y=1.04)
+    fig.suptitle(title or f"{task} ({modality})")
     return save_figure(fig, path)
 
 
@@ -190,7 +190,7 @@ def plot_poi(
     )
     for ax in axes[0]:
         ax.set_xlim(0.0, 1.0)
-    fig.suptitle(title or f"Probability of improvement, {task} ({modality})", y=1.04)
+    fig.suptitle(title or f"Probability of improvement, {task} ({modality})")
     return save_figure(fig, path)
 
 
@@ -334,7 +334,7 @@ def plot_heatmaps(
     if modality is None:
         modalities = sorted(_select(table, task=task)["modality"].unique())
         modality = modalities[0] if len(modalities) == 1 else "all modalities"
-    fig.suptitle(f"{value.replace('_', ' ')}, {task} ({modality}), training box dashed", y=1.02)
+    fig.suptitle(f"{value.replace('_', ' ')}, {task} ({modality}), training box dashed")
     return save_figure(fig, path)
 
 
