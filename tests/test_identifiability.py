@@ -9,9 +9,11 @@ a wide margin. The full-size run is ``benchmarks/bench_identifiability.py``.
 """
 
 import copy
+import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from torchrl_dali.data.windows import context_tokens
 from torchrl_dali.envs import ContextSet
@@ -40,6 +42,61 @@ def test_ridge_probe_recovers_a_linear_map_and_r2_scores():
     assert r2_score(y.mean(0).expand_as(y), y).abs().max() < 1e-9  # predicting the mean scores 0
     with pytest.raises(ValueError, match="same N"):
         ridge_probe(x, y[:10])
+
+
+def _toy_episodes(E=3, T=20, obs_dim=4, action_dim=1):
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(E, T + 1, obs_dim, generator=g)
+    is_init = torch.zeros(E, T, 1, dtype=torch.bool)
+    is_init[:, 0] = True
+    return TensorDict(
+        {
+            "observation": obs[:, :-1],
+            "action": torch.rand(E, T, action_dim, generator=g),
+            "is_init": is_init,
+            ("next", "observation"): obs[:, 1:],
+        },
+        batch_size=[E, T],
+    )
+
+
+def _toy_modules():
+    torch.manual_seed(0)
+    return ContextEncoder(token_dim=5, context_dim=2, hidden=8, max_window=4), ForwardModel(4, 1, 2, hidden=8)
+
+
+def test_train_forward_dynamics_gives_the_encoder_its_own_learning_rate():
+    encoder, forward_model = _toy_modules()
+    enc_before = [p.detach().clone() for p in encoder.parameters()]
+    fm_before = [p.detach().clone() for p in forward_model.parameters()]
+    train_forward_dynamics(encoder, forward_model, _toy_episodes(), window=4, steps=3, batch_size=8, encoder_lr=0.0)
+    assert all(torch.equal(a, b) for a, b in zip(enc_before, encoder.parameters(), strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(fm_before, forward_model.parameters(), strict=True))
+
+
+def test_train_forward_dynamics_cosine_decay_anneals_and_restores_the_optimizer():
+    encoder, forward_model = _toy_modules()
+    optimizer = torch.optim.Adam(
+        [{"params": encoder.parameters(), "lr": 1e-3}, {"params": forward_model.parameters(), "lr": 4e-3}]
+    )
+    seen = []
+    train_forward_dynamics(
+        encoder,
+        forward_model,
+        _toy_episodes(),
+        window=4,
+        steps=10,
+        batch_size=8,
+        lr_decay="cosine",
+        optimizer=optimizer,
+        callback=lambda step, loss: seen.append([g["lr"] for g in optimizer.param_groups]),
+    )
+    expected = [0.5 * (1 + math.cos(math.pi * step / 10)) for step in range(10)]
+    assert seen[0] == [1e-3, 4e-3]
+    assert all(lrs == pytest.approx([1e-3 * f, 4e-3 * f]) for lrs, f in zip(seen, expected, strict=True))
+    assert [g["lr"] for g in optimizer.param_groups] == [1e-3, 4e-3]  # as given
+    with pytest.raises(ValueError, match="lr_decay"):
+        train_forward_dynamics(encoder, forward_model, _toy_episodes(), window=4, steps=1, lr_decay="linear")
 
 
 @pytest.mark.slow

@@ -13,6 +13,7 @@ predict the context well, so only the 8-d output shows what L_FD taught.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -173,6 +174,8 @@ def train_forward_dynamics(
     steps: int = 1000,
     batch_size: int = 64,
     lr: float = 1e-3,
+    encoder_lr: float | None = None,
+    lr_decay: str = "constant",
     grad_clip: float = 100.0,
     seed: int = 0,
     max_seconds: float | None = None,
@@ -187,6 +190,13 @@ def train_forward_dynamics(
     the forward model are updated from each batch's newest tokens and
     transitions). Stops after ``steps`` or ``max_seconds``.
 
+    The encoder may get its own learning rate: with Adam, a step moves every
+    weight by about ``lr``, so a hidden layer's output moves in proportion to
+    its width. At the paper's width (256) and the forward model's rate
+    (3e-3) the encoder's ĉ changed ~4x faster than at width 64, L_FD
+    plateaued and the probe stayed poor; ``encoder_lr = lr * 64 / 256``
+    fixed it (``benchmarks/bench_identifiability.py``).
+
     Args:
         encoder: the context encoder ``g_φ``.
         forward_model: the :class:`~torchrl_dali.modules.forward_model.ForwardModel`.
@@ -194,7 +204,13 @@ def train_forward_dynamics(
         window: the window length ``K``.
         steps: most gradient steps.
         batch_size: windows per step.
-        lr: Adam learning rate (ignored when ``optimizer`` is given).
+        lr: Adam learning rate of the forward model, and of the encoder unless
+            ``encoder_lr`` is given (both ignored when ``optimizer`` is given).
+        encoder_lr: Adam learning rate of the encoder (default ``lr``).
+        lr_decay: ``"constant"``, or ``"cosine"``: every group's rate follows
+            a half cosine from its initial value to 0 over the run, the
+            progress being the larger of ``step / steps`` and
+            ``elapsed / max_seconds`` (so a time-limited run anneals too).
         grad_clip: gradient-norm clip.
         seed: seed of the batch draws.
         max_seconds: wall-clock budget.
@@ -210,14 +226,30 @@ def train_forward_dynamics(
     obs, act = episodes["observation"], episodes["action"]
     delta = episodes["next", "observation"] - obs
     E, T = obs.shape[:2]
+    if lr_decay not in ("constant", "cosine"):
+        raise ValueError(f"unknown lr_decay {lr_decay!r}; allowed values are ['constant', 'cosine']")
     params = list(encoder.parameters()) + list(forward_model.parameters())
-    optim = torch.optim.Adam(params, lr=lr) if optimizer is None else optimizer
+    if optimizer is None:
+        groups = [
+            {"params": list(encoder.parameters()), "lr": lr if encoder_lr is None else encoder_lr},
+            {"params": list(forward_model.parameters()), "lr": lr},
+        ]
+        optim = torch.optim.Adam(groups)
+    else:
+        optim = optimizer
+    initial_lrs = [group["lr"] for group in optim.param_groups]
     generator = torch.Generator().manual_seed(seed)
     encoder.train()
     forward_model.train()
     losses: list[float] = []
     start = time.perf_counter()
     for step in range(steps):
+        if lr_decay == "cosine":
+            progress = step / steps
+            if max_seconds is not None:
+                progress = max(progress, (time.perf_counter() - start) / max_seconds)
+            for group, initial in zip(optim.param_groups, initial_lrs, strict=True):
+                group["lr"] = initial * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
         e = torch.randint(E, (batch_size,), generator=generator)
         t = torch.randint(T, (batch_size,), generator=generator)
         encoder.update_statistics(tokens[e, t])
@@ -234,6 +266,9 @@ def train_forward_dynamics(
             callback(step, losses[-1])
         if max_seconds is not None and time.perf_counter() - start > max_seconds:
             break
+    if lr_decay == "cosine":  # leave a passed-in optimizer as it was given
+        for group, initial in zip(optim.param_groups, initial_lrs, strict=True):
+            group["lr"] = initial
     encoder.eval()
     forward_model.eval()
     return losses
