@@ -13,12 +13,22 @@ Prints, for featurized walker-walk sizes (observation 24, action 6):
    the same load), best of the timed rounds. Memory (CPU: no allocator peak
    counter): the activations autograd saves for the backward of one update
    (unique storages, parameters excluded), and parameters + gradients + Adam moments;
-3. ``tiny`` preset: updates per second at batch 16 x sequence 64 and 16 x 16,
-   the time split of one update and the heaviest operators;
-4. optionally (``--compile SECONDS``), ``Agent.compile("steps")`` (one
-   world-model rollout step and one imagination step compiled) and
+3. ``tiny`` preset: updates per second at batch 16 x sequence 64 and 16 x 16
+   (by wall clock and by process CPU time) and the ratio to TorchRL's recipe
+   (goal: >= 5x), for the default settings (every variant imagines from all
+   ``B x L`` posterior states, as DreamerV3) and for the opt-in *lean* settings
+   (``imagination_starts``: a random subset of 128 start states; ``history=K-2``
+   for the -x variants, see :data:`LEAN_STARTS`); every variant evaluates its
+   RSSM posterior rollout with the lean ``FusedRSSM`` (the default, same
+   results), TorchRL's recipe with TorchRL's own modules step by step, and the
+   ``(torchrl rssm)`` / ``(+imagination)`` rows isolate that speed-up (and the
+   opt-in lean imagination prior); then the time split of one DALI-S-χ update,
+   default and lean, and the heaviest operators;
+4. optionally (``--compile SECONDS``, ``--compile-scopes``), ``Agent.compile("steps")``
+   (one world-model rollout step, the lean one included, and one imagination step compiled) and
    ``Agent.compile("update")`` (the whole forward + backward), each in a
-   subprocess bounded to ``SECONDS``: the compiling update's time and the speed-up.
+   subprocess bounded to ``SECONDS``: the compiling update's time and the
+   speed-up (CPU time), default and lean.
 
 Run with ``OMP_NUM_THREADS=1 python benchmarks/bench_update.py`` (about 5
 minutes on a 2-core CPU, longer when it is shared; ``--repeats 1`` or
@@ -39,6 +49,9 @@ import torch
 from tensordict import TensorDict
 
 OBS, ACT = 24, 6
+#: How the world model's RSSM is evaluated: "fused" (the default, FusedRSSM for the posterior rollout),
+#: "torchrl" (TorchRL's modules step by step), "fused+imagination" (FusedRSSM for the imagined prior steps too).
+RSSM_MODES = ("fused", "torchrl", "fused+imagination")
 SMALL_CONFIGS = ["torchrl-dreamer", "dreamer-dr", "dali-s", "dali-s-x", "dali-d", "dali-d-x"]
 PAPER_PARAMS = {"dreamer-dr": 15.73e6, "dali-s": 16.45e6}
 
@@ -84,15 +97,20 @@ def _env():
 class Update:
     """One full update of a configuration (``torchrl-dreamer`` or a variant name)."""
 
-    def __init__(self, config: str, size: str, window: int = 64):
+    def __init__(self, config: str, size: str, window: int = 64, overrides: dict | None = None, rssm: str = "fused"):
         from torchrl.objectives import DreamerV3ModelLoss
 
         from torchrl_dali.agent import make_agent, make_torchrl_actor_loss
 
         variant = "dreamer-dr" if config == "torchrl-dreamer" else config
-        self.agent = make_agent(variant, _env(), size=size, window=window)
+        self.agent = make_agent(variant, _env(), size=size, window=window, **(overrides or {}))
         self.optimizer = self.agent.optimizer()
         self.torchrl = config == "torchrl-dreamer"
+        # The RSSM evaluation (RSSM_MODES): TorchRL's recipe always runs TorchRL's own step-by-step modules.
+        if rssm not in RSSM_MODES:
+            raise ValueError(f"unknown rssm {rssm!r}; allowed values are {list(RSSM_MODES)}")
+        self.agent.world_model.lean_rssm = rssm != "torchrl" and not self.torchrl
+        self.agent.actor_loss.imagination.lean = rssm == "fused+imagination" and not self.torchrl
         if self.torchrl:
             agent = self.agent
             self.model_loss = DreamerV3ModelLoss(
@@ -237,51 +255,174 @@ def small_timings(repeats: int) -> None:
     print(f"   peak resident memory of this process so far: {peak:.0f} MB")
 
 
-def _time_updates(update: Update, sample, repeats: int) -> float:
-    update(sample)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+#: The lean settings (opt-in, they change what an update computes; see ``AgentConfig``): imagination
+#: from a random subset of the posterior states instead of all ``B x L`` (DreamerV3), and for
+#: lambda_cross > 0 ``history = K - 2``, with which the world-model pass starts exactly ``K`` steps before
+#: the context segment's end, so that L_cross reuses its posterior sample instead of a second K-step unroll
+#: (the same replay slice of 2K - 1 steps, one more world-model step; the window of the first world-model
+#: step then starts at the slice's first token, whose previous action is unknown and zero, so that one ĉ
+#: can differ from the one the policy computed online).
+LEAN_STARTS = 128
+
+
+def lean_overrides(config: str, window: int = 64) -> dict:
+    overrides = {"imagination_starts": LEAN_STARTS}
+    if config.endswith("-x"):
+        overrides["history"] = window - 2
+    return overrides
+
+
+def _rounds(entries: dict, repeats: int) -> dict:
+    """Interleaved timed rounds after one warm-up each: best wall-clock and best process-CPU seconds."""
+    for update, sample in entries.values():
         update(sample)
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    wall = {name: [] for name in entries}
+    cpu = {name: [] for name in entries}
+    for _ in range(repeats):
+        for name, (update, sample) in entries.items():
+            w0, c0 = time.perf_counter(), time.process_time()
+            update(sample)
+            cpu[name].append(time.process_time() - c0)
+            wall[name].append(time.perf_counter() - w0)
+    return {name: (min(wall[name]), min(cpu[name])) for name in entries}
+
+
+#: (row, configuration, lean settings, RSSM evaluation); "(torchrl rssm)" rows isolate the FusedRSSM speed-up.
+TINY_CONFIGS = [
+    ("torchrl-dreamer", "torchrl-dreamer", None, "torchrl"),
+    ("dreamer-dr", "dreamer-dr", None, "fused"),
+    ("dali-s", "dali-s", None, "fused"),
+    ("dali-s-x", "dali-s-x", None, "fused"),
+    ("dali-s-x (torchrl rssm)", "dali-s-x", None, "torchrl"),
+    ("dali-d-x", "dali-d-x", None, "fused"),
+    ("dreamer-dr lean", "dreamer-dr", "lean", "fused"),
+    ("dali-s-x lean", "dali-s-x", "lean", "fused"),
+    ("dali-s-x lean (torchrl rssm)", "dali-s-x", "lean", "torchrl"),
+    ("dali-s-x lean (+imagination)", "dali-s-x", "lean", "fused+imagination"),
+    ("dali-d-x lean", "dali-d-x", "lean", "fused"),
+]
 
 
 def tiny_timings(repeats: int) -> None:
-    print("\n== tiny preset (about 0.2M parameters), eager, 1 thread ==")
+    print("\n== tiny preset (about 0.2M parameters), eager, 1 thread, K = 64 ==")
+    print(
+        f"   lean: imagination_starts={LEAN_STARTS} (of B x L), and history=K-2 for the -x variants "
+        "(L_cross reuses the world-model pass)"
+    )
+    print(
+        "   configurations interleaved, best of the timed rounds; upd/s by wall clock and by this process's "
+        "CPU time\n   (the CPU-time rate is what an otherwise idle core would give; on a shared machine it is "
+        "the steadier one)"
+    )
     for length in (64, 16):
-        line = []
-        for config in ("torchrl-dreamer", "dreamer-dr", "dali-s", "dali-s-x", "dali-d-x"):
+        entries = {}
+        for name, config, lean, rssm in TINY_CONFIGS:
             torch.manual_seed(0)
-            update = Update(config, "tiny")
-            sample = synthetic_sample(16, update.sample_length(length))
-            line.append(f"{config} {1 / _time_updates(update, sample, repeats):5.2f}")
-        print(f"  updates/s, batch 16 x {length:>2}: " + " | ".join(line), flush=True)
+            update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None, rssm=rssm)
+            entries[name] = (update, synthetic_sample(16, update.sample_length(length)))
+        best = _rounds(entries, repeats)
+        base_wall, base_cpu = best["torchrl-dreamer"]
+        print(f"  batch 16 x {length}:")
+        print(
+            f"    {'config':<28} {'T':>4} {'WM steps':>8} {'upd/s wall':>10} {'x torchrl':>9} "
+            f"{'upd/s CPU':>10} {'x torchrl':>9}"
+        )
+        for name, (update, sample) in entries.items():
+            wall, cpu = best[name]
+            steps = sample.shape[-1] - (0 if update.torchrl else update.agent.world_model_loss.history)
+            print(
+                f"    {name:<28} {sample.shape[-1]:>4} {steps:>8} {1 / wall:10.2f} {base_wall / wall:9.2f} "
+                f"{1 / cpu:10.2f} {base_cpu / cpu:9.2f}",
+                flush=True,
+            )
+    print(
+        "   (with lambda_cross > 0 the context segment needs 2K - 1 = 127 steps: the -x variants run 64+ "
+        "world-model steps at 16 x 16 too)"
+    )
+    rssm_rollout_costs()
     phases("dali-s-x")
+    phases("dali-s-x", lean=True)
 
 
-def phases(config: str) -> None:
+def rssm_rollout_costs(repeats: int = 5) -> None:
+    """The posterior rollout alone (tiny, 16 x 64, forward + backward): FusedRSSM vs TorchRL's modules."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from torchrl_dali.modules.world_model import ContextWorldModel
+
+    batch, time_steps = 16, 64
+    print(f"\n  RSSM posterior rollout alone (tiny, {batch} x {time_steps}, forward + backward, CPU time):")
+    for integration, context_dim in (("none", 0), ("deep", 8)):
+        torch.manual_seed(0)
+        wm = ContextWorldModel((OBS,), ACT, size="tiny", integration=integration, context_dim=context_dim)
+        size = wm.size
+        td = TensorDict(
+            {
+                "state": torch.zeros(batch, time_steps, size.state_dim),
+                "belief": torch.zeros(batch, time_steps, size.deter),
+                "action": torch.rand(batch, time_steps, ACT) * 2 - 1,
+                "is_init": torch.zeros(batch, time_steps, 1, dtype=torch.bool),
+                "next": {
+                    "encoded_latents": torch.randn(batch, time_steps, wm.embed_dim),
+                    "context_embedding": torch.randn(batch, time_steps, max(context_dim, 1)),
+                },
+            },
+            [batch, time_steps],
+        )
+        td["is_init"][:, time_steps // 2] = True
+
+        def run(lean, wm=wm, td=td):
+            wm.lean_rssm = lean
+            out = wm.rollout(td)
+            keys = [("next", "prior_logits"), ("next", "posterior_logits"), ("next", "belief")]
+            sum(out.get(key).square().mean() for key in keys).backward()
+
+        cpu = {True: [], False: []}
+        for lean in cpu:
+            run(lean)
+        for _ in range(repeats):
+            for lean in cpu:
+                c0 = time.process_time()
+                run(lean)
+                cpu[lean].append(time.process_time() - c0)
+        ops = {}
+        for lean in cpu:
+            wm.lean_rssm = lean
+            with profile(activities=[ProfilerActivity.CPU]) as forward:
+                wm.rollout(td)
+            with profile(activities=[ProfilerActivity.CPU]) as both:
+                run(lean)
+            ops[lean] = [sum(e.count for e in p.key_averages() if e.key.startswith("aten::")) for p in (forward, both)]
+        for lean, label in ((False, "TorchRL modules"), (True, "FusedRSSM")):
+            print(
+                f"    {integration:<5} {label:<16} {1000 * min(cpu[lean]):6.1f} ms  "
+                f"aten calls per step: {ops[lean][0] / time_steps:4.0f} forward, {ops[lean][1] / time_steps:5.0f} "
+                f"forward + backward" + (f"   speed-up {min(cpu[False]) / min(cpu[True]):.2f}x" if lean else "")
+            )
+
+
+def phases(config: str, lean: bool = False) -> None:
     """Where the time of one tiny update goes (batch 16 x 64)."""
     from torch.profiler import ProfilerActivity, profile
 
     torch.manual_seed(0)
-    update = Update(config, "tiny")
+    update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None)
     agent = update.agent
     sample = synthetic_sample(16, update.sample_length(64))
     update(sample)
     clock = {}
 
     def timed(name, fn):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         out = fn()
-        clock[name] = clock.get(name, 0.0) + time.perf_counter() - t0
+        clock[name] = clock.get(name, 0.0) + time.process_time() - t0
         return out
 
     for _ in range(2):
         losses, out = timed("world model + context: forward", lambda: agent.world_model_loss(sample))
         total = sum(v for k, v in losses.items() if k.startswith("loss_")).sum()
         timed("world model + context: backward", total.backward)
-        start = agent.actor_loss.start_states(out)
+        start = timed("imagination starts", lambda out=out: agent.actor_loss.start_states(out))
         actor, imagined = timed("actor: imagination + loss", lambda start=start: agent.actor_loss(start))
         timed("actor: backward", actor["loss_actor"].backward)
         value, _ = timed("value: loss", lambda imagined=imagined: agent.value_loss(imagined.detach()))
@@ -291,46 +432,59 @@ def phases(config: str) -> None:
             lambda: (agent.clip_gradients(), update.optimizer.step(), agent.target_updater.step()),
         )
     whole = sum(clock.values())
-    print(f"  time split of one {config} update (tiny, 16 x 64): {whole / 2:.3f} s")
+    label = f"{config}{' lean' if lean else ''}"
+    print(f"\n  time split of one {label} update (tiny, 16 x 64, CPU time): {whole / 2:.3f} s")
     for name, seconds in clock.items():
         print(f"    {name:<34} {seconds / 2:6.3f} s  {100 * seconds / whole:5.1f}%")
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         update(sample)
-    table = prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12)
-    print("  heaviest operators of one update (torch.profiler, self CPU time):")
+    events = prof.key_averages()
+    calls = sum(e.count for e in events if e.key.startswith("aten::"))
+    table = events.table(sort_by="self_cpu_time_total", row_limit=12)
+    print(f"  heaviest operators of one {label} update ({calls} aten calls; torch.profiler, self CPU time):")
     print("\n".join("    " + line for line in table.splitlines()))
 
 
-def compile_worker(config: str, length: int, scope: str) -> dict:
+def compile_worker(config: str, length: int, scope: str, lean: bool = False) -> dict:
     torch.manual_seed(0)
-    update = Update(config, "tiny")
+    # TorchRL's recipe (eager) runs in this process too, interleaved: a same-process ratio.
+    baseline = Update("torchrl-dreamer", "tiny")
+    baseline_entry = (baseline, synthetic_sample(16, baseline.sample_length(length)))
+    update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None)
     sample = synthetic_sample(16, update.sample_length(length))
-    eager = _time_updates(update, sample, 3)
+    eager = _rounds({"eager": (update, sample), "torchrl": baseline_entry}, 3)
     update.agent.compile(scope)
     t0 = time.perf_counter()
     update.agent.update(sample, update.optimizer)
     compile_seconds = time.perf_counter() - t0
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        update.agent.update(sample, update.optimizer)
-        times.append(time.perf_counter() - t0)
-    return {"config": config, "eager": eager, "compiled": min(times), "compile_seconds": compile_seconds}
+    compiled = _rounds({"compiled": (update, sample), "torchrl": baseline_entry}, 3)
+    torchrl = min(eager["torchrl"][1], compiled["torchrl"][1])
+    return {
+        "config": config,
+        "eager": eager["eager"],
+        "compiled": compiled["compiled"],
+        "torchrl": torchrl,
+        "compile_seconds": compile_seconds,
+    }
 
 
-def compile_timings(budget: float) -> None:
-    print(f"\n== torch.compile (tiny, batch 16 x 64), each run bounded to {budget:.0f} s ==")
-    for scope in ("steps", "update"):
-        for config in ("dreamer-dr", "dali-s-x"):
+def compile_timings(budget: float, scopes: tuple[str, ...] = ("steps", "update")) -> None:
+    print(f"\n== torch.compile (tiny, batch 16 x 64), each run bounded to {budget:.0f} s; CPU seconds/update ==")
+    for scope in scopes:
+        for config, lean in (("dreamer-dr", False), ("dali-s-x", False), ("dreamer-dr", True), ("dali-s-x", True)):
+            label = f"{config}{' lean' if lean else ''}"
             t0 = time.perf_counter()
-            row = _spawn(["--compile-worker", config, "--scope", scope, "--length", "64"], timeout=budget)
+            args = ["--compile-worker", config, "--scope", scope, "--length", "64"] + (["--lean"] if lean else [])
+            row = _spawn(args, timeout=budget)
             if row is None:
-                print(f"  {scope:<6} {config:<11} did not finish compiling within {time.perf_counter() - t0:.0f} s")
+                print(f"  {scope:<6} {label:<15} did not finish compiling within {time.perf_counter() - t0:.0f} s")
                 continue
+            eager, compiled, torchrl = row["eager"][1], row["compiled"][1], row["torchrl"]
             print(
-                f"  {scope:<6} {config:<11} first (compiling) update {row['compile_seconds']:6.1f} s   eager "
-                f"{row['eager']:.3f} s   compiled {row['compiled']:.3f} s   speed-up "
-                f"{row['eager'] / row['compiled']:.2f}x",
+                f"  {scope:<6} {label:<15} first (compiling) update {row['compile_seconds']:6.1f} s   eager "
+                f"{eager:.3f} s   compiled {compiled:.3f} s   speed-up {eager / compiled:.2f}x   "
+                f"x torchrl-dreamer (eager, same process, {torchrl:.3f} s): {torchrl / eager:.2f} eager, "
+                f"{torchrl / compiled:.2f} compiled",
                 flush=True,
             )
 
@@ -346,12 +500,18 @@ def main() -> None:
         metavar="SECONDS",
         help="also time torch.compile, bounding each configuration to SECONDS (0: skip)",
     )
+    parser.add_argument(
+        "--compile-scopes",
+        default="steps,update",
+        help="comma-separated Agent.compile scopes that --compile times (default: steps,update)",
+    )
     parser.add_argument("--compile-worker", help=argparse.SUPPRESS)
     parser.add_argument("--scope", default="steps", help=argparse.SUPPRESS)
     parser.add_argument("--length", type=int, default=64, help=argparse.SUPPRESS)
+    parser.add_argument("--lean", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.compile_worker:
-        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope)))
+        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope, args.lean)))
         return
     print(
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
@@ -362,8 +522,11 @@ def main() -> None:
     if not args.quick:
         small_timings(args.repeats)
     tiny_timings(repeats=3)
+    scopes = tuple(scope for scope in args.compile_scopes.split(",") if scope)
+    if not scopes or set(scopes) - {"steps", "update"}:
+        parser.error(f"--compile-scopes takes 'steps' and/or 'update', got {args.compile_scopes!r}")
     if args.compile:
-        compile_timings(args.compile)
+        compile_timings(args.compile, scopes)
     else:
         print("\n(torch.compile skipped: pass --compile SECONDS)")
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")

@@ -34,7 +34,6 @@ from torch import nn
 from torchrl.modules.models.model_based import (
     RSSMPosteriorV3,
     RSSMPriorV3,
-    RSSMRolloutV3,
     _dreamer_v3_block_gru_update,
     _dreamer_v3_init,
     _DreamerV3BlockGRU,
@@ -42,6 +41,8 @@ from torchrl.modules.models.model_based import (
     _DreamerV3RMSNorm,
     _straight_through_categorical,
 )
+
+from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
 
 __all__ = ["ContextBlockGRU", "ContextRSSMPriorV3", "ContextRSSMRolloutV3"]
 
@@ -196,7 +197,7 @@ class ContextRSSMPriorV3(RSSMPriorV3):
         return self.rnn(state, belief, action, context)
 
 
-class ContextRSSMRolloutV3(RSSMRolloutV3):
+class ContextRSSMRolloutV3(FusedRSSMRolloutV3):
     """:class:`~torchrl.modules.RSSMRolloutV3` for a prior that also reads a context.
 
     The prior module's in_keys are ``["state", "belief", action_key,
@@ -205,7 +206,10 @@ class ContextRSSMRolloutV3(RSSMRolloutV3):
     TensorDicts, as TorchRL's. The context of step ``t`` is read from
     ``context_key`` at ``t`` (by default ``("next", "context_embedding")``:
     the context of the observation whose latent step ``t`` computes). The
-    higher-order ``"scan"`` backend is not supported.
+    higher-order ``"scan"`` backend is not supported. As
+    :class:`~torchrl_dali.modules.fused_rssm.FusedRSSMRolloutV3`, the tensor
+    path runs the lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM`
+    evaluation unless ``lean = False``.
 
     Examples:
         >>> import torch
@@ -304,6 +308,8 @@ class ContextRSSMRolloutV3(RSSMRolloutV3):
         time = action.shape[-2]
         # Same random stream layout as TorchRL's rollout (one prior and one posterior draw per step).
         uniforms = torch.rand(time, 2, *action.shape[:-2], posterior_net.num_categoricals, device=action.device)
+        if self.uses_lean_path():
+            return self._lean_loop(state, belief, action, embedding, reset, context, uniforms)
         outs = [[] for _ in range(7)]
         for t in range(time):
             masked_state, masked_belief, action_t, prior_logits_t, belief, posterior_logits_t = step(

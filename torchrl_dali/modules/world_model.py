@@ -7,7 +7,10 @@ key, ``("next", "context_embedding")`` by default, and enters
 - nowhere (``integration="none"``): the model *is* TorchRL's DreamerV3 world
   model (its encoder, :class:`~torchrl.modules.RSSMPriorV3`,
   :class:`~torchrl.modules.RSSMPosteriorV3`, :class:`~torchrl.modules.RSSMRolloutV3`,
-  DreamerV3 MLP / image heads, two-hot reward);
+  DreamerV3 MLP / image heads, two-hot reward), its rollout evaluated by the
+  lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` (same parameters and
+  results, fewer operators; :attr:`ContextWorldModel.lean_rssm` ``= False``
+  restores TorchRL's step-by-step evaluation);
 - the posterior only (``"shallow"``): ``q(z_t | h_t, o_t, c_t)``, by
   concatenating the context to the observation embedding; TorchRL's posterior
   and rollout are used unchanged;
@@ -41,12 +44,12 @@ from torchrl.modules import (
     DreamerV3MLP,
     RSSMPosteriorV3,
     RSSMPriorV3,
-    RSSMRolloutV3,
     SymExpTwoHot,
 )
 from torchrl.objectives import symexp, symlog
 
 from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3
+from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
 from torchrl_dali.modules.presets import ModelSize, get_preset
 
 __all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS"]
@@ -238,7 +241,7 @@ class ContextWorldModel(TensorDictSequential):
                 prior_module, posterior_module, reset_key=reset_key, action_key=action_key, context_key=ctx
             )
         else:
-            rollout = RSSMRolloutV3(prior_module, posterior_module, reset_key=reset_key, action_key=action_key)
+            rollout = FusedRSSMRolloutV3(prior_module, posterior_module, reset_key=reset_key, action_key=action_key)
         modules.append(rollout)
         latent_modules = list(modules)
         if pixels:
@@ -280,6 +283,20 @@ class ContextWorldModel(TensorDictSequential):
         )
         self.__dict__["latent_model"] = TensorDictSequential(*latent_modules)
         self.__dict__["rollout"] = rollout
+
+    @property
+    def lean_rssm(self) -> bool:
+        """Whether the posterior rollout runs the lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM`.
+
+        On by default (same results as TorchRL's step-by-step modules up to
+        floating-point summation order, fewer operators); ``False`` gives
+        TorchRL's own evaluation.
+        """
+        return self.rollout.lean
+
+    @lean_rssm.setter
+    def lean_rssm(self, value: bool) -> None:
+        self.rollout.lean = bool(value)
 
     # Tensor-level helpers (acting policy, imagination, context unroll) -------
     @property

@@ -15,7 +15,9 @@ TensorDict operations per step). Here the imagination is one tensor loop that
   ``DreamerEnv.rollout`` (one actor sample, then one prior sample per step),
   and computes rewards and continuations of all imagined states in one batched
   call each (they depend on the state only): for Dreamer-DR it gives TorchRL's
-  loss exactly (tests/test_agent.py compares them).
+  loss exactly (tests/test_agent.py compares them); opt-in
+  (``Imagination.lean``), the prior steps run the lean
+  :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` evaluation of the same prior.
 
 The value loss is TorchRL's :class:`~torchrl.objectives.DreamerV3ValueLoss`
 as it is: the imagined data hold the critic's inputs (context included).
@@ -28,6 +30,7 @@ loss (on detached imagined data) the critic only.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -40,6 +43,7 @@ from torchrl.modules.distributions.utils import has_analytic_entropy, rsample_an
 from torchrl.objectives import DreamerV3ActorLoss
 from torchrl.objectives.utils import hold_out_net
 
+from torchrl_dali.modules.fused_rssm import FusedRSSM
 from torchrl_dali.modules.world_model import ContextWorldModel
 
 __all__ = ["DALIActorLoss", "Imagination"]
@@ -81,9 +85,36 @@ class Imagination(nn.Module):
         self.deep = world_model.deep
         self.use_continuation = use_continuation
         self._step_fn = None
+        #: Opt-in: imagine with :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` (see :meth:`lean_steps`).
+        self.lean = False
+        self._fused = None
+
+    @contextlib.contextmanager
+    def lean_steps(self, context=None):
+        """Within it, :meth:`step` runs the lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` prior.
+
+        Its weights (and the fixed context's projection) are laid out once, on
+        entry; the results and the random draws are the prior module's, up to
+        floating-point summation order. Opt-in (:attr:`lean`): it saves only
+        about a tenth of the actor loss at the tiny preset, and the decoded
+        rewards (``symexp``) amplify the rounding differences beyond the
+        default tolerance of the test that compares this loss with TorchRL's.
+        Does nothing when :attr:`lean` is off or the prior is not supported.
+        """
+        if self.lean and FusedRSSM.supports(self.prior):
+            fused = FusedRSSM(self.prior, with_action=True)
+            self._fused = (fused, fused.shared(context if self.deep else None))
+        try:
+            yield
+        finally:
+            self._fused = None
 
     def step(self, state, belief, action, context=None):
         """One imagined step: a prior sample ``(z', h')``."""
+        if self._fused is not None:
+            fused, shared = self._fused
+            _, state, belief = fused.prior_step(state, belief, action, shared=shared)
+            return state, belief
         if self.deep:
             _, state, belief = self.prior(state, belief, action, context)
         else:
@@ -226,12 +257,14 @@ class DALIActorLoss(DreamerV3ActorLoss):
             context = context.detach()
         steps, states, beliefs = [], [state], [belief]
         step_fn = self._step_fn or self._imagine_step
+        lean = self.imagination.lean_steps(context) if self._step_fn is None else contextlib.nullcontext()
         with hold_out_net(self.imagination), set_exploration_type(ExplorationType.RANDOM):
-            for _ in range(self.imagination_horizon):
-                step, state, belief = step_fn(state, belief, context)
-                steps.append(step)
-                states.append(state)
-                beliefs.append(belief)
+            with lean:
+                for _ in range(self.imagination_horizon):
+                    step, state, belief = step_fn(state, belief, context)
+                    steps.append(step)
+                    states.append(state)
+                    beliefs.append(belief)
             all_states = torch.stack(states, -2)  # s_0 .. s_H
             all_beliefs = torch.stack(beliefs, -2)
             all_context = None
