@@ -276,8 +276,8 @@ def test_counterfactual_on_the_checkpoint_detects_the_dimension_that_acts(run_di
     d = wm.context_dim
     assert first.in_features == wm.size.deter + wm.embed_dim + d  # [h, e(o), ĉ]: ĉ is the last d inputs
     with torch.no_grad():
-        first.weight[:, -d] = 0.0  # ĉ_0 inert
-        first.weight[:, -d + 1] *= 50.0  # ĉ_1 strong
+        first.weight[:, -d:] = 0.0  # every ĉ dimension inert ...
+        first.weight[:, -d + 1] = 20.0  # ... but ĉ_1, which acts strongly
     starts = counterfactual_starts(rollouts, wm.obs_key, stride=6)
     analysis = analyse_counterfactuals(
         run,
@@ -293,6 +293,7 @@ def test_counterfactual_on_the_checkpoint_detects_the_dimension_that_acts(run_di
     )
     table = analysis.report.table.set_index("dim")
     assert len(table) == d and len(analysis.starts.context) == len(starts.context)
-    assert abs(table.loc[0, "auc"] - 0.5) < 0.1  # identical trajectories: chance
-    assert table.loc[1, "auc"] > table.loc[0, "auc"] + 0.05
+    inert = table.drop(index=1)["auc"]
+    assert (inert - 0.5).abs().max() < 0.1  # identical trajectories: chance
+    assert table.loc[1, "auc"] > inert.max() + 0.03
     assert analysis.report.ranking()[0] == 1
