@@ -1,14 +1,15 @@
 """Analyses of one trained run: the context identifiability probe and the counterfactual analysis.
 
-    python examples/analyse.py probe runs/a --out analyses/a               # 84 grid contexts, 1 episode each
+    python examples/analyse.py probe runs/a --out analyses/a               # fit on 20 training contexts, 84 grid
     python examples/analyse.py probe runs/a --out analyses/a --quick --windows 1 4 16 64
     python examples/analyse.py counterfactual runs/a --out analyses/a --horizon 64 --multiples 1 2
     python examples/analyse.py counterfactual runs/walker --out analyses/w --actions policy
 
 ``probe`` runs the trained acting policy along evaluation episodes, keeps ``ĉ_t`` (DALI) and the
 recurrent state ``h_t`` (every variant), fits ridge probes to the ground-truth context on
-training-range contexts and writes OUT/probe.csv (R² per feature, window K, split, level and
-factor), OUT/probe_by_step.csv and OUT/figures/probe.png.
+the run's training contexts (``--fit-contexts``), scores them on the grid's and writes
+OUT/probe.csv (R² per feature, window K, split, level and factor), OUT/probe_by_step.csv and
+OUT/figures/probe.png.
 
 ``counterfactual`` takes real start states from evaluation episodes, imagines H steps under ``ĉ``
 and ``ĉ + Δ e_j`` with the run's world model, classifies original vs counterfactual per
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_dali.envs.contexts import REGIMES
+from torchrl_dali.envs.contexts import REGIMES, ContextSet
 from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
 from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
@@ -50,6 +51,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     common.add_argument("--threads", type=int, default=None)
     probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t")
     probe.add_argument("--windows", type=int, nargs="+", default=None, help="K' to re-encode ĉ with")
+    probe.add_argument(
+        "--fit-contexts",
+        type=int,
+        default=None,
+        help="fit the probes on this many of the run's training contexts and evaluate on every grid context "
+        "(default 20, --quick 4; 0: fit on a split of the grid's Interpolate contexts, see --holdout)",
+    )
     probe.add_argument("--holdout", type=float, default=0.3, help="held-out fraction of Interpolate contexts")
     cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
     cf.add_argument("--horizon", type=int, default=64)
@@ -72,6 +80,24 @@ def _max_steps(value: str):
     return steps
 
 
+#: Seeding index of the training contexts the probe is fit on (apart from the grid's indices).
+FIT_SEED_OFFSET = 100_000
+
+
+def training_contexts(run, args) -> list[dict[str, float]]:
+    """The first ``--fit-contexts`` contexts of the run's training set (none for ``0`` or a one-context set)."""
+    count = args.fit_contexts if args.fit_contexts is not None else (4 if args.quick else 20)
+    if count < 0:
+        raise ValueError(f"--fit-contexts must be >= 0, got {count}")
+    config = run.config
+    train = ContextSet.from_name(run.task, config.contexts, seed=config.context_seed)
+    if count == 0 or len(train) < 2:
+        if count:
+            print(f"the run's training set {config.contexts!r} has one context: fitting on the grid instead")
+        return []
+    return list(train[:count])
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.threads:
@@ -84,6 +110,11 @@ def main(argv=None) -> int:
             contexts = select_contexts(run.task, 4, REGIMES)
         else:
             contexts = load_contexts(run.task, args.contexts)
+        indices = list(context_indices_of(run.task, contexts))
+        fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
+        if fit_contexts:
+            contexts = ContextSet(run.task, [*fit_contexts, *contexts])
+            indices = [FIT_SEED_OFFSET + i for i in range(len(fit_contexts))] + indices
         rollouts = collect_agent_rollouts(
             run,
             contexts,
@@ -91,7 +122,7 @@ def main(argv=None) -> int:
             max_episode_steps=_max_steps(args.max_episode_steps),
             seed=args.seed,
             keep_observations=args.analysis == "counterfactual",
-            context_indices=context_indices_of(run.task, contexts),
+            context_indices=indices,
         )
         print(
             f"{run.label} ({run.task}, {run.modality}): {rollouts.num_episodes} episodes of {rollouts.num_steps} "
@@ -100,7 +131,10 @@ def main(argv=None) -> int:
         )
         out.mkdir(parents=True, exist_ok=True)
         if args.analysis == "probe":
-            report = probe_agent(rollouts, windows=args.windows, holdout=args.holdout, seed=args.seed)
+            fit = [i >= FIT_SEED_OFFSET for i in rollouts.context_index] if fit_contexts else None
+            report = probe_agent(rollouts, windows=args.windows, holdout=args.holdout, seed=args.seed, fit_episodes=fit)
+            where = f"{len(fit_contexts)} training contexts" if fit_contexts else "a split of the Interpolate contexts"
+            print(f"probes fit on {where}")
             report.scores.to_csv(out / "probe.csv", index=False)
             report.by_step.to_csv(out / "probe_by_step.csv", index=False)
             figure = plot_agent_probe(report, out / "figures" / "probe.png", title=f"{run.label}, {run.task}")

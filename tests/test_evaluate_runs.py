@@ -262,6 +262,19 @@ def test_probe_agent_reports_c_hat_and_belief(rollouts):
     assert set(report.by_step["feature"]) == {"c_hat", "belief"}
 
 
+def test_probe_agent_fits_on_the_episodes_it_is_given(rollouts):
+    fit = [True, False, True, False, True, False, False]  # gravity 4.9, 9.81, 14.7: the rest is evaluated
+    report = probe_agent(rollouts, windows=[4], fit_episodes=fit)
+    s = report.scores
+    rows = s[(s["feature"] == "belief") & (s["level"] == "episode") & (s["factor"] == "gravity")]
+    counts = dict(zip(rows["split"], rows["num_samples"], strict=True))
+    assert counts == {"fit": 3, "interpolate": 2, "extrapolate": 2}
+    with pytest.raises(ValueError, match="fit_episodes has 2 entries, the rollouts 7 episodes"):
+        probe_agent(rollouts, windows=[4], fit_episodes=[True, False])
+    with pytest.raises(ValueError, match="training-range contexts only"):
+        probe_agent(rollouts, windows=[4], fit_episodes=[True] * 7)  # extrapolation episodes among the fit
+
+
 # ------------------------------------------------------------------------------------------- counterfactual
 
 

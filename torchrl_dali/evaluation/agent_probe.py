@@ -64,6 +64,7 @@ def probe_agent(
     seed: int = 0,
     l2: float = 1e-3,
     step_bins: int | Sequence[int] | None = 8,
+    fit_episodes: Sequence[bool] | None = None,
 ) -> AgentProbeReport:
     """Ridge probes ``ĉ_t`` -> context (per window) and ``h_t`` -> context, fit on Interpolate contexts.
 
@@ -71,6 +72,9 @@ def probe_agent(
         rollouts: :func:`~torchrl_dali.evaluation.agent_rollouts.collect_agent_rollouts`'s output.
         windows: the ``K'`` to re-encode ``ĉ`` with (default :func:`default_windows`); ignored without ``ĉ``.
         holdout, seed, l2, step_bins: as for :func:`probe_context` (the same split for both features).
+        fit_episodes: per episode, whether the probes are fit on it (training-range episodes only,
+            e.g. those of the run's training contexts; every other episode is evaluated). Default:
+            ``holdout`` of the distinct Interpolate contexts are held out, the rest fit on.
 
     Raises:
         ValueError: fewer than 2 distinct Interpolate contexts, a window outside ``[1, K]``.
@@ -87,6 +91,12 @@ def probe_agent(
         l2=l2,
         step_bins=step_bins,
     )
+    if fit_episodes is not None:
+        if len(fit_episodes) != rollouts.num_episodes:
+            raise ValueError(
+                f"fit_episodes has {len(fit_episodes)} entries, the rollouts {rollouts.num_episodes} episodes"
+            )
+        common["fit"] = np.repeat(np.asarray(fit_episodes, dtype=bool), rollouts.num_steps)
     reports: dict[str, ProbeReport] = {}
     if rollouts.encoder is not None:
         windows = list(windows) if windows is not None else default_windows(rollouts.window)
