@@ -52,6 +52,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
     parser.add_argument("--workers", type=int, default=1, help="processes (default 1; see docs/evaluation.md)")
     parser.add_argument("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
+    parser.add_argument(
+        "--reference",
+        default="1000",
+        help="the normalised score's reference return: a number (default 1000) or a .csv / .json of per-context "
+        "expert returns (columns task, the context features, reference_return)",
+    )
     parser.add_argument("--reps", type=int, default=DEFAULT_REPS, help=f"bootstrap resamples (default {DEFAULT_REPS})")
     parser.add_argument("--variants", nargs="+", default=None, help="variants (labels) to report, in plot order")
     parser.add_argument("--regimes", nargs="+", default=None, choices=list(REGIMES), help="regimes to report")
@@ -83,15 +89,37 @@ def _max_steps(value: str):
     return steps
 
 
+def _reference(value: str):
+    """A number, or the per-context expert returns of a ``.csv`` / ``.json`` file."""
+    try:
+        return float(value)
+    except ValueError:
+        pass
+    path = Path(value)
+    if path.suffix not in (".csv", ".json") or not path.is_file():
+        raise ValueError(f"--reference must be a number or an existing .csv / .json file, got {value!r}")
+    import pandas as pd
+
+    table = pd.read_csv(path) if path.suffix == ".csv" else pd.read_json(path)
+    if "reference_return" not in table.columns:
+        raise ValueError(f"{path}: needs a reference_return column, has {list(table.columns)}")
+    return table
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out)
+    try:
+        reference = _reference(args.reference)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     report_kwargs = dict(variants=args.variants, regimes=args.regimes, poi_variant=args.poi_variant, reps=args.reps)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.report_only:
         try:
-            files = report_from_file(out / LOG_FILE, out, **report_kwargs)
+            files = report_from_file(out / LOG_FILE, out, reference=reference, **report_kwargs)
         except (FileNotFoundError, KeyError, ValueError) as error:
             print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
             return 2
@@ -132,6 +160,7 @@ def main(argv=None) -> int:
             max_episode_steps=_max_steps(args.max_episode_steps),
             seed=args.seed,
             random_policy=not args.no_random,
+            reference=reference,
             workers=args.workers,
             progress=lambda line: print(line, flush=True),
         )

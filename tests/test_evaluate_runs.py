@@ -220,6 +220,25 @@ def test_cli_end_to_end(run_dir, tmp_path, capsys):
     assert "ran 0 episodes" in capsys.readouterr().out  # resumed: nothing left
 
 
+def test_cli_per_context_reference_returns(run_dir, tmp_path, capsys):
+    import pandas as pd
+
+    out = tmp_path / "reference"
+    argv = [str(run_dir), "--out", str(out), "--contexts", "default", "--episodes", "1", "--max-episode-steps", "10"]
+    assert _examples("evaluate").main([*argv, "--reference", "not-a-file.txt"]) == 2
+    assert "--reference must be a number or an existing .csv / .json file" in capsys.readouterr().err
+    assert not out.exists()  # refused before any episode
+    default = {name: value for name, value in ContextSet.from_name(TASK, "default")[0].items()}
+    expert = tmp_path / "expert.csv"
+    pd.DataFrame([{"task": TASK, **default, "reference_return": 500.0}]).to_csv(expert, index=False)
+    assert _examples("evaluate").main([*argv, "--reference", str(expert), "--no-report"]) == 0
+    table = pd.read_csv(out / "results.csv")
+    agent = table[table["variant"] == "dali-s"].iloc[0]
+    assert agent["reference_return"] == 500.0
+    expected = (agent["return"] - agent["random_return"]) / (500.0 - agent["random_return"])
+    assert agent["normalized_score"] == pytest.approx(expected)
+
+
 # ------------------------------------------------------------------------------------------- probe
 
 

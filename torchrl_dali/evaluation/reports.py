@@ -24,7 +24,13 @@ from pathlib import Path
 
 from torchrl_dali.envs.contexts import REGIMES, task_features
 from torchrl_dali.evaluation.aggregate import DEFAULT_REPS, check_report_request, iqm_report, poi_report
-from torchrl_dali.evaluation.scores import RANDOM_VARIANT, SCORE_COLUMN, normalize_scores, read_results
+from torchrl_dali.evaluation.scores import (
+    DEFAULT_REFERENCE,
+    RANDOM_VARIANT,
+    SCORE_COLUMN,
+    normalize_scores,
+    read_results,
+)
 
 __all__ = ["check_planned_report", "write_reports", "report_from_file"]
 
@@ -71,6 +77,7 @@ def write_reports(
     seed: int = 0,
     learning_curves: Mapping[str, Sequence[str | os.PathLike]] | None = None,
     incomplete: str = "error",
+    reference=DEFAULT_REFERENCE,
 ) -> dict[str, Path]:
     """Writes the tables and figures (see the module docstring); returns ``{name: path}``.
 
@@ -84,6 +91,8 @@ def write_reports(
         seed: bootstrap seed.
         learning_curves: label -> CSV logs (one per seed) for the learning-curve figure.
         incomplete: see :func:`~torchrl_dali.evaluation.aggregate.score_matrix`.
+        reference: the normalisation's reference return(s), for a table not normalised yet
+            (see :func:`~torchrl_dali.evaluation.scores.normalize_scores`).
 
     Raises:
         KeyError, ValueError: a variant / regime the table lacks (before any bootstrap).
@@ -91,7 +100,7 @@ def write_reports(
     from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
 
     if SCORE_COLUMN not in table.columns:
-        table = normalize_scores(table)
+        table = normalize_scores(table, reference=reference)
     variants = list(variants) if variants else sorted(set(table["variant"]) - {RANDOM_VARIANT})
     if not variants:
         raise ValueError("the results table has no variant besides the random policy: nothing to report")
