@@ -78,6 +78,11 @@ def test_episode_length_follows_action_repeat():
         assert td.shape[0] == length and td["next", "truncated"][-1].item()
 
 
+def test_max_episode_steps_truncates_episodes():
+    td = make_env("ball_in_cup-catch", seed=0, max_episode_steps=30).rollout(100, break_when_any_done=False)
+    assert td["next", "truncated"].reshape(-1).nonzero().reshape(-1).tolist() == [29, 59, 89]
+
+
 def test_serial_env_workers_draw_their_own_contexts():
     env = SerialEnv(2, functools.partial(make_env, "walker-walk", contexts="double"))
     env.set_seed(0)
@@ -149,6 +154,7 @@ def test_fast_render_differs_only_in_quality():
         (dict(contexts=ContextSet("ball_in_cup-catch", [{}])), r"is for task 'ball_in_cup-catch', not 'walker-walk'"),
         (dict(order="random"), r"unknown context order 'random'; allowed orders are \['cycle'"),
         (dict(action_repeat=0), r"action_repeat must be a positive integer, got 0"),
+        (dict(max_episode_steps=0), r"max_episode_steps must be None or a positive integer, got 0"),
         (dict(modality="pixels", observe_context=True), r"observe_context=True needs modality='featurized'"),
     ],
 )

@@ -41,6 +41,7 @@ def make_env(
     image_size: int = 64,
     fast_render: bool = True,
     context_seed: int = 0,
+    max_episode_steps: int | None = None,
 ) -> TransformedEnv:
     """Builds a contextual dm_control environment as a TorchRL ``TransformedEnv``.
 
@@ -65,6 +66,8 @@ def make_env(
         image_size: side of the square frames (pixels only).
         fast_render: no multisampling, shadows or reflections (pixels only).
         context_seed: seed of the sampled context sets (``single_*``, ``double``).
+        max_episode_steps: truncate episodes after this many agent steps (``None``: the
+            task's own limit, 1000 control steps).
 
     Raises:
         ValueError: unknown task, modality, set name, order or context feature,
@@ -86,6 +89,10 @@ def make_env(
         raise ValueError(f"unknown context order {order!r}; allowed orders are {list(CONTEXT_ORDERS)}")
     if not isinstance(action_repeat, int) or action_repeat < 1:
         raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
+    if max_episode_steps is not None and (
+        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
+    ):
+        raise ValueError(f"max_episode_steps must be None or a positive integer, got {max_episode_steps!r}")
     if observe_context and modality != "featurized":
         raise ValueError("observe_context=True needs modality='featurized'")
     contexts = _as_context_set(task, contexts, context_seed)
@@ -112,7 +119,7 @@ def make_env(
             ExcludeTransform(*state_keys),
             ToTensorImage(in_keys=["pixels"]),
         ]
-    transforms += [DoubleToFloat(), InitTracker(), StepCounter(), RewardSum()]
+    transforms += [DoubleToFloat(), InitTracker(), StepCounter(max_steps=max_episode_steps), RewardSum()]
     env = TransformedEnv(base, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)

@@ -196,15 +196,14 @@ class EvaluationResult:
 
 
 def _build_env(task, modality, context, action_repeat, max_episode_steps, seed, primer=None):
-    from torchrl.envs import StepCounter
-
     env = make_env(
-        task, modality=modality, contexts=ContextSet(task, [context]), seed=seed, action_repeat=action_repeat
+        task,
+        modality=modality,
+        contexts=ContextSet(task, [context]),
+        seed=seed,
+        action_repeat=action_repeat,
+        max_episode_steps=max_episode_steps,
     )
-    if max_episode_steps is not None:
-        for transform in env.transform:
-            if isinstance(transform, StepCounter):
-                transform.max_steps = max_episode_steps
     if primer is not None:
         env.append_transform(primer)
     return env

@@ -28,7 +28,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torchrl.envs import StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import RandomPolicy
 
@@ -118,12 +117,14 @@ def evaluate(
         policy, primer = policy.policy, policy.primer()
     repeated = ContextSet(task, [c for c in contexts for _ in range(episodes)])
     env = make_env(
-        task, modality=modality, contexts=repeated, order="sequential", seed=seed, action_repeat=action_repeat
+        task,
+        modality=modality,
+        contexts=repeated,
+        order="sequential",
+        seed=seed,
+        action_repeat=action_repeat,
+        max_episode_steps=max_episode_steps,
     )
-    if max_episode_steps is not None:
-        for transform in env.transform:
-            if isinstance(transform, StepCounter):
-                transform.max_steps = max_episode_steps
     if primer is not None:
         env.append_transform(primer)
     if isinstance(policy, str):

@@ -66,7 +66,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
-from torchrl.envs import ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.trainers.algorithms import DreamerV3UpdateRatio
 
@@ -80,7 +80,6 @@ from torchrl_dali.training.env_state import (
     ResetSnapshot,
     capture_rng,
     draw_snapshots,
-    find_transform,
     preserve_rng,
     restore_draw_snapshots,
     restore_draw_state,
@@ -144,9 +143,8 @@ def build_env(config: TrainConfig, seed: int | None = None):
         seed=config.seed if seed is None else seed,
         action_repeat=config.action_repeat,
         context_seed=config.context_seed,
+        max_episode_steps=config.max_episode_steps,
     )
-    if config.max_episode_steps is not None:
-        find_transform(env, StepCounter).max_steps = config.max_episode_steps
     return env
 
 
