@@ -44,7 +44,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     common.add_argument("--task", default=None, help="refuse a run of another task")
     common.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse another modality")
     common.add_argument("--contexts", default=None, help="evaluation, quick, a set name or a .json / .csv grid")
-    common.add_argument("--quick", action="store_true", help="4 contexts per regime (CPU)")
+    common.add_argument(
+        "--quick", action="store_true", help="CPU preset: 4 contexts per regime (counterfactual: 100 resamples)"
+    )
     common.add_argument("--episodes", type=int, default=1, help="episodes per context (default 1)")
     common.add_argument("--max-episode-steps", default="run", help="'run' (default), 'full' or agent steps")
     common.add_argument("--seed", type=int, default=0)
@@ -66,8 +68,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     cf.add_argument("--stride", type=int, default=10, help="steps between start states of an episode")
     cf.add_argument("--first-step", type=int, default=None, help="first start step (default K - 1)")
     cf.add_argument("--folds", type=int, default=5)
-    cf.add_argument("--bootstrap", type=int, default=500)
-    cf.add_argument("--permutations", type=int, default=1000)
+    cf.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the AUC (500; --quick 100)")
+    cf.add_argument("--permutations", type=int, default=None, help="permutation-test iterations (1000; --quick 100)")
     return parser.parse_args(argv)
 
 
@@ -155,8 +157,8 @@ def main(argv=None) -> int:
                 first_step=args.first_step,
                 stride=args.stride,
                 folds=args.folds,
-                bootstrap=args.bootstrap,
-                permutations=args.permutations,
+                bootstrap=args.bootstrap or (100 if args.quick else 500),
+                permutations=args.permutations or (100 if args.quick else 1000),
                 seed=args.seed,
             )
             print(f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}")
