@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_dali._optional import require_extra
 from torchrl_dali.envs.contexts import REGIMES, ContextSet
 from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
 from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
@@ -102,6 +103,11 @@ def training_contexts(run, args) -> list[dict[str, float]]:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    try:
+        require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
+    except ImportError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out)

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_dali._optional import require_extra
 from torchrl_dali.envs.contexts import REGIMES
 from torchrl_dali.evaluation.aggregate import DEFAULT_REPS
 from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
@@ -108,6 +109,11 @@ def _reference(value: str):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    try:
+        require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
+    except ImportError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     try:
         reference = _reference(args.reference)

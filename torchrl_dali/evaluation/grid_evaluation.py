@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
 from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
@@ -393,6 +394,7 @@ def evaluate_runs(
     """
     from torchrl_dali.evaluation.scores import normalize_scores, write_results
 
+    require("pandas")  # the results table, needed at the end: fail before the episodes
     if not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if not isinstance(workers, int) or workers < 1:
