@@ -46,7 +46,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     common.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse another modality")
     common.add_argument("--contexts", default=None, help="evaluation, quick, a set name or a .json / .csv grid")
     common.add_argument(
-        "--quick", action="store_true", help="CPU preset: 4 contexts per regime (counterfactual: 100 resamples)"
+        "--quick",
+        action="store_true",
+        help="CPU preset: 4 contexts per regime (counterfactual: every 50th step, 100 resamples)",
     )
     common.add_argument("--episodes", type=int, default=1, help="episodes per context (default 1)")
     common.add_argument("--max-episode-steps", default="run", help="'run' (default), 'full' or agent steps")
@@ -66,7 +68,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     cf.add_argument("--horizon", type=int, default=64)
     cf.add_argument("--actions", default="zero", choices=["zero", "policy"])
     cf.add_argument("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
-    cf.add_argument("--stride", type=int, default=10, help="steps between start states of an episode")
+    cf.add_argument(
+        "--stride", type=int, default=None, help="steps between start states of an episode (10; --quick 50)"
+    )
     cf.add_argument("--first-step", type=int, default=None, help="first start step (default K - 1)")
     cf.add_argument("--folds", type=int, default=5)
     cf.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the AUC (500; --quick 100)")
@@ -161,7 +165,7 @@ def main(argv=None) -> int:
                 actions=args.actions,
                 multiples=tuple(args.multiples),
                 first_step=args.first_step,
-                stride=args.stride,
+                stride=args.stride or (50 if args.quick else 10),
                 folds=args.folds,
                 bootstrap=args.bootstrap or (100 if args.quick else 500),
                 permutations=args.permutations or (100 if args.quick else 1000),

@@ -110,7 +110,20 @@ def test_bad_num_envs_settings_are_rejected():
 
 
 @pytest.mark.slow
-def test_parallel_workers_collect_what_serial_envs_do_and_resume_across_backends(tmp_path):
+def test_parallel_workers_collect_what_serial_envs_do_and_resume_across_backends(tmp_path, monkeypatch):
+    # TorchRL's ParallelEnv lowers this process's torch threads by its number of workers while it runs:
+    # a different thread count changes float summation order, so both runs are pinned to one thread.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
+    try:
+        _compare_parallel_and_serial_runs(tmp_path)
+    finally:
+        monkeypatch.undo()
+        torch.set_num_threads(threads)
+
+
+def _compare_parallel_and_serial_runs(tmp_path):
     overrides = ["num_envs=2", "total_steps=160", "checkpoint_every=80"]
     serial = Training(make_config("dali-s", TASK, preset="test", overrides=overrides), tmp_path / "serial")
     serial.run()
