@@ -110,17 +110,10 @@ def test_bad_num_envs_settings_are_rejected():
 
 
 @pytest.mark.slow
-def test_parallel_workers_collect_what_serial_envs_do_and_resume_across_backends(tmp_path, monkeypatch):
-    # TorchRL's ParallelEnv lowers this process's torch threads by its number of workers while it runs:
-    # a different thread count changes float summation order, so both runs are pinned to one thread.
+def test_parallel_workers_collect_what_serial_envs_do_and_resume_across_backends(tmp_path):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    monkeypatch.setattr(torch, "set_num_threads", lambda n: None)
-    try:
-        _compare_parallel_and_serial_runs(tmp_path)
-    finally:
-        monkeypatch.undo()
-        torch.set_num_threads(threads)
+    _compare_parallel_and_serial_runs(tmp_path)
+    assert torch.get_num_threads() == threads  # the parallel backend left the learner's threads alone
 
 
 def _compare_parallel_and_serial_runs(tmp_path):

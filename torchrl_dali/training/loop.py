@@ -163,9 +163,11 @@ def build_training_env(config: TrainConfig):
     """The ``num_envs`` training envs as one TorchRL batched env (``SerialEnv`` or ``ParallelEnv``,
     ``env_backend``) of :class:`~torchrl_dali.training.env_state.DrawStateEnv`, seeded by :func:`env_seeds`
     (for ``num_envs == 1``, :class:`Training` drives :func:`build_env` directly)."""
-    backend = {"serial": SerialEnv, "parallel": ParallelEnv}[config.env_backend]
     makers = [functools.partial(_draw_state_env, config, seed) for seed in env_seeds(config)]
-    return backend(config.num_envs, makers)
+    if config.env_backend == "serial":
+        return SerialEnv(config.num_envs, makers)
+    # num_threads: keep the learner's torch threads (ParallelEnv would lower them by its number of workers)
+    return ParallelEnv(config.num_envs, makers, num_threads=torch.get_num_threads())
 
 
 def build_agent(config: TrainConfig, env) -> Agent:
