@@ -7,7 +7,9 @@ episode start ``<= t`` (or before the start of the stored sequence) are zeros,
 so a window never spans two episodes (Algorithm 1 pads with zeros).
 
 Training builds all windows of a stored ``[..., T]`` sequence at once
-(:func:`context_tokens` + :func:`sliding_windows`); acting keeps one window per
+(:func:`context_tokens` + :func:`sliding_windows`), or only says where each
+slot reads its token (:func:`window_index`, for encoders that project every
+token once and gather: no ``[..., T, K, D]`` windows); acting keeps one window per
 environment and updates it step by step (:func:`online_token` +
 :func:`push_token`). Both give the same windows for the same trajectory, so the
 ``ĉ_t`` a policy computed online equals the one a loss recomputes.
@@ -18,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["context_tokens", "online_token", "sliding_windows", "push_token"]
+__all__ = ["context_tokens", "online_token", "sliding_windows", "window_index", "push_token"]
 
 
 def _check_is_init(is_init: Tensor, batch_time: torch.Size, what: str) -> Tensor:
@@ -148,6 +150,75 @@ def sliding_windows(tokens: Tensor, is_init: Tensor, window: int, *, return_mask
     if return_mask:
         return windows, mask
     return windows
+
+
+def window_index(
+    is_init: Tensor, window: int, *, start: int = 0, stop: int | None = None, shifted: bool = False
+) -> Tensor:
+    """Where each slot of the windows of stored sequences reads its token: windows as indices, not copies.
+
+    The rows index a table of ``1 + N*T`` (``1 + 2*N*T`` with ``shifted``)
+    tokens: row 0 is the zero padding, rows ``1 + n*T + τ`` the token of step
+    ``τ`` of sequence ``n`` (the ``N`` leading sequences flattened), and with
+    ``shifted`` rows ``1 + N*T + n*T + t`` the *next* token of step ``t``. So
+    ``table[window_index(...)]`` with
+    ``table = cat([zeros(1, D), tokens.reshape(-1, D)(, next_tokens.reshape(-1, D))])``
+    is exactly
+
+    - ``sliding_windows(tokens, is_init, window)[..., start:stop, :, :]``, or
+    - with ``shifted``, the windows ending at each next token
+      (:meth:`~torchrl_dali.modules.context_source.InferredContext.sequence_windows`):
+      the window at ``t`` shifted by one slot, ``next_tokens[t]`` appended.
+
+    Args:
+        is_init: ``[..., T, 1]`` (bool), first step of an episode.
+        window: ``K >= 1``.
+        start, stop: the window ends ``start <= t < stop`` (default: all ``T``).
+        shifted: windows ending at the next tokens.
+
+    Returns:
+        ``[..., stop - start, K]`` (long).
+
+    Raises:
+        ValueError: a bad ``window``, ``is_init`` shape or ``start`` / ``stop``.
+
+    Examples:
+        >>> import torch
+        >>> tokens = torch.arange(1.0, 5.0).reshape(4, 1)
+        >>> is_init = torch.tensor([[False], [False], [True], [False]])
+        >>> table = torch.cat([torch.zeros(1, 1), tokens])
+        >>> index = window_index(is_init, 3)
+        >>> torch.equal(table[index], sliding_windows(tokens, is_init, 3))
+        True
+        >>> index
+        tensor([[0, 0, 1],
+                [0, 1, 2],
+                [0, 0, 3],
+                [0, 3, 4]])
+    """
+    if not isinstance(window, int) or isinstance(window, bool) or window < 1:
+        raise ValueError(f"window must be a positive integer, got {window!r}")
+    if is_init.dim() < 2:
+        raise ValueError(f"is_init must be [..., T, 1], got shape {tuple(is_init.shape)}")
+    is_init = _check_is_init(is_init, is_init.shape[:-1], "is_init")
+    T = is_init.shape[-2]
+    stop = T if stop is None else stop
+    if not (isinstance(start, int) and isinstance(stop, int) and 0 <= start < stop <= T):
+        raise ValueError(f"start and stop must satisfy 0 <= start < stop <= T={T}, got start={start!r}, stop={stop!r}")
+    device = is_init.device
+    lead = is_init.shape[:-2]
+    N = lead.numel()
+    steps = torch.arange(T, device=device)
+    starts = torch.where(is_init.reshape(N, T), steps, torch.zeros_like(steps))
+    last_start = starts.cummax(dim=-1).values[:, start:stop]  # [N, n]: latest episode start <= t
+    t = steps[start:stop]
+    history = window - 1 if shifted else window  # slots that hold stored tokens
+    slot_time = t[:, None] - history + 1 + torch.arange(history, device=device)  # [n, history]
+    row = (torch.arange(N, device=device) * T)[:, None, None]  # [N, 1, 1]
+    index = torch.where(slot_time >= last_start[..., None], 1 + row + slot_time, torch.zeros((), dtype=torch.long))
+    if shifted:
+        index = torch.cat([index, (1 + N * T + row[..., 0] + t)[..., None]], dim=-1)
+    return index.reshape(*lead, stop - start, window)
 
 
 def push_token(window: Tensor, token: Tensor, is_init: Tensor) -> Tensor:

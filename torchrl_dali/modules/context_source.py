@@ -9,7 +9,9 @@ the actor and the critic read.
 - :class:`InferredContext`: ``ĉ_t = g_φ(window_t)`` over the K-token window
   ending at ``t`` (tokens ``[o_τ, a_{τ-1}]``, zeros before the episode
   start, :mod:`torchrl_dali.data.windows`). For pixels the tokens hold the
-  world model's CNN embedding (detached) instead of ``o_τ``.
+  world model's CNN embedding (detached) instead of ``o_τ``. Training reads
+  :meth:`InferredContext.sequence_contexts` (no windows built), acting
+  :meth:`InferredContext.online`.
 """
 
 from __future__ import annotations
@@ -141,6 +143,50 @@ class InferredContext(nn.Module):
         windows = sliding_windows(tokens, is_init, self.window)
         next_tokens = torch.cat([next_observation, action.to(next_observation.dtype)], -1)
         return torch.cat([windows[..., 1:, :], next_tokens.unsqueeze(-2)], -2)
+
+    def sequence_contexts(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        is_init: torch.Tensor,
+        next_observation: torch.Tensor,
+        *,
+        start: int = 0,
+        stop: int | None = None,
+    ) -> torch.Tensor:
+        """``ĉ`` of the windows ending at each next observation, steps ``start .. stop - 1``.
+
+        The same values (up to float rounding) and gradients as
+        ``self(self.sequence_windows(...)[..., start:stop, :, :])``, without
+        building the windows when the encoder has ``encode_sequence``
+        (:meth:`ContextEncoder.encode_sequence`).
+
+        Args:
+            observation, action, is_init, next_observation: ``[..., T, ·]``.
+            start, stop: the steps (default: all ``T``).
+
+        Returns:
+            ``[..., stop - start, context_dim]``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_dali.modules.context_encoder import ContextEncoder
+            >>> ctx = InferredContext(ContextEncoder(token_dim=3, hidden=8), window=4)
+            >>> obs, act, nobs = torch.randn(2, 6, 2), torch.randn(2, 6, 1), torch.randn(2, 6, 2)
+            >>> is_init = torch.zeros(2, 6, 1, dtype=torch.bool)
+            >>> c = ctx.sequence_contexts(obs, act, is_init, nobs, start=2)
+            >>> torch.allclose(c, ctx(ctx.sequence_windows(obs, act, is_init, nobs)[..., 2:, :, :]), atol=1e-6)
+            True
+        """
+        if not hasattr(self.encoder, "encode_sequence"):
+            return self.encoder(
+                self.sequence_windows(observation, action, is_init, next_observation)[..., start:stop, :, :]
+            )
+        tokens = context_tokens(observation, action, is_init)
+        next_tokens = torch.cat([next_observation, action.to(next_observation.dtype)], -1)
+        return self.encoder.encode_sequence(
+            tokens, is_init, self.window, next_tokens=next_tokens, start=start, stop=stop
+        )
 
     def forward(self, windows: torch.Tensor) -> torch.Tensor:
         return self.encoder(windows)

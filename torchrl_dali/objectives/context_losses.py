@@ -153,7 +153,10 @@ class ForwardDynamicsLoss(LossModule):
             if hasattr(self.context_encoder, "update_statistics"):
                 self.context_encoder.update_statistics(tokens)
             self.forward_model.update_statistics(delta, observation=observation)
-        context = self.context_encoder(sliding_windows(tokens, is_init, self.window))
+        if hasattr(self.context_encoder, "encode_sequence"):  # the same ĉ, no [*B, T, K, D] windows built
+            context = self.context_encoder.encode_sequence(tokens, is_init, self.window)
+        else:
+            context = self.context_encoder(sliding_windows(tokens, is_init, self.window))
         tensordict.set(keys.context_embedding, context)
 
         target = self.forward_model.standardize_delta(delta)

@@ -9,7 +9,8 @@ What one call does, for a replay sample ``[*B, T]`` (time last) whose first
    (:meth:`InferredContext.sequence_windows`), so a window at the first
    world-model step still sees its ``K - 1`` predecessors: the ``ĉ`` the
    loss feeds the world model is the ``ĉ`` the acting policy computed online
-   for the same trajectory. cRSSM: the normalised ground truth
+   for the same trajectory. The encoder reads the windows without building
+   them (:meth:`InferredContext.sequence_contexts`). cRSSM: the normalised ground truth
    ``("next", "context", <name>)``. It is written, **detached**, under
    ``("next", "context_embedding")`` of the last ``L`` steps.
 2. **World model** (θ): TorchRL's :class:`~torchrl.objectives.DreamerV3ModelLoss`
@@ -229,9 +230,10 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         if not self.inferred:
             raise ValueError(f"variant {self.variant!r} has no context")
         with torch.no_grad():
-            return self.context(self._windows(tensordict)[..., start:, :, :])
+            return self._contexts(self._context_inputs(tensordict), start)
 
-    def _windows(self, tensordict: TensorDictBase, update_statistics: bool = False) -> torch.Tensor:
+    def _context_inputs(self, tensordict: TensorDictBase, update_statistics: bool = False) -> tuple:
+        """``(o_t, a_t, is_init, o_{t+1})`` of the sample as the context encoder reads them."""
         keys = self.tensor_keys
         observation, next_observation = self._token_inputs(tensordict)
         action = self._get(tensordict, keys.action).detach()
@@ -240,7 +242,11 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             # The encoder standardises tokens with running statistics (buffers):
             # they move in training mode, before this batch is encoded.
             self.context.update_statistics(observation, action, is_init)
-        return self.context.sequence_windows(observation, action, is_init, next_observation)
+        return observation, action, is_init, next_observation
+
+    def _contexts(self, inputs: tuple, start: int, stop: int | None = None) -> torch.Tensor:
+        """``ĉ`` of the windows ending at the next observations of steps ``start .. stop - 1`` (no windows built)."""
+        return self.context.sequence_contexts(*inputs, start=start, stop=stop)
 
     def unroll_segment(self, tensordict: TensorDictBase, contexts: torch.Tensor) -> TensorDictBase:
         """The no-grad K-step RSSM unroll of the context segment ending at ``T - 2`` (Algorithms 2 / 4).
@@ -283,22 +289,22 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         # 1. context of the world-model steps (and of the unroll) --------------------
         context_wm = context_grad = context_unroll = None
         if self.inferred:
-            windows = self._windows(tensordict, update_statistics=self.training)
+            inputs = self._context_inputs(tensordict, update_statistics=self.training)
             first = min(H, T - 1 - K) if cross and not reuse else H  # first step whose ĉ is needed
             if self.fd_targets == "all":
                 # One encoder pass with gradient over the world-model steps; the
                 # world model gets it detached, L_FD uses steps H .. T-2.
-                context_steps = self.context(windows[..., H:, :, :])
+                context_steps = self._contexts(inputs, H)
                 context_grad = context_steps[..., :-1, :]
                 if first < H:
                     with torch.no_grad():
-                        before = self.context(windows[..., first:H, :, :])
+                        before = self._contexts(inputs, first, H)
                     context_steps = torch.cat([before, context_steps], -2)
                 context_all = context_steps.detach()
             else:
                 with torch.no_grad():
-                    context_all = self.context(windows[..., first:, :, :])
-                context_grad = self.context(windows[..., T - 2, :, :]).unsqueeze(-2)  # the segment end T-2
+                    context_all = self._contexts(inputs, first)
+                context_grad = self._contexts(inputs, T - 2, T - 1)  # the segment end T-2, [*B, 1, C]
             context_wm = context_all[..., H - first :, :]
             if cross and not reuse:
                 context_unroll = context_all[..., T - 1 - K - first : T - 1 - first, :]
@@ -322,8 +328,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             return losses, output
 
         # 3. context learning ----------------------------------------------------
-        observation, next_observation = self._token_inputs(tensordict)
-        action = self._get(tensordict, keys.action).detach()
+        observation, action, _, next_observation = inputs  # detached (pixels: the CNN embedding, computed once)
         done = self._get(tensordict, _next(keys.done))
         span = slice(H, T - 1) if self.fd_targets == "all" else slice(T - 2, T - 1)
         nxt = slice(span.start + 1, span.stop + 1)
