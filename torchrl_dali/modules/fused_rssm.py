@@ -42,6 +42,8 @@ from torchrl.modules.models.model_based import (
     _DreamerV3RMSNorm,
 )
 
+from torchrl_dali.modules.fused_rssm_function import PosteriorRollout, PriorPlan, PriorSpec, PriorStep, RolloutSpec
+
 __all__ = ["FusedRSSM", "FusedRSSMRolloutV3"]
 
 _UPDATE_BIAS = -1.0  # TorchRL's block GRU: sigmoid(update - 1)
@@ -209,6 +211,7 @@ class FusedRSSM:
         self.gate_bias = torch.cat([bias[0], bias[1], bias[2] + _UPDATE_BIAS])
 
         self.prior_spec = _mlp_spec(prior.rnn_to_prior_projector)
+        self._prior_plan = None  # PriorStep's layers, built on the first prior_step
         if posterior is not None:
             self.post_spec = _mlp_spec(posterior.obs_rnn_to_post_projector)
             first_post = self.post_spec[0][0]
@@ -243,11 +246,41 @@ class FusedRSSM:
         candidate = torch.tanh(torch.sigmoid(reset) * candidate)
         return torch.lerp(belief, candidate, torch.sigmoid(update))
 
-    def prior_step(self, state, belief, action, context=None, *, shared=None):
+    def prior_step(self, state, belief, action, context=None, *, shared=None, hard=True):
         """``(prior_logits, z', h')`` as the prior module's forward (its straight-through draw included).
 
         Needs ``with_action=True``; pass ``shared=self.shared(context)`` to reuse the context's projection.
+        Runs as one :class:`~torchrl_dali.modules.fused_rssm_function.PriorStep` node with a hand-written
+        backward (same values, gradients and draws), except under ``torch.compile`` tracing, which gets
+        :meth:`prior_step_autograd`. ``hard=False`` samples the probabilities (for gradcheck; Function only).
         """
+        if not self.with_action:
+            raise ValueError("FusedRSSM.prior_step needs FusedRSSM(prior, with_action=True), got with_action=False")
+        if torch.compiler.is_compiling():
+            return self.prior_step_autograd(state, belief, action, context, shared=shared)
+        if not action.is_floating_point():
+            action = action.to(belief.dtype)
+        if shared is None:
+            shared = self.shared(context)
+        batch = belief.shape[:-1]
+        if len(batch) != 1:
+            state, belief, action = (v.reshape(-1, v.shape[-1]) for v in (state, belief, action))
+            if shared.ndim > 1:
+                shared = shared.reshape(-1, shared.shape[-1])
+        # The prior module's draw (after the recurrence, which draws nothing: the same stream).
+        uniform = torch.rand((*batch, self.stoch), device=belief.device).to(belief.dtype)
+        if len(batch) != 1:
+            uniform = uniform.reshape(-1, self.stoch)
+        plan = self._prior_plan
+        if plan is None or plan.spec.hard != hard:
+            plan = self._prior_plan = PriorPlan(self._prior_spec(hard), self._prior_weights())
+        logits, state, belief = PriorStep.apply(plan, state, belief, action, shared, uniform, *plan.weights)
+        if len(batch) != 1:
+            logits, state, belief = (v.reshape(*batch, *v.shape[1:]) for v in (logits, state, belief))
+        return logits, state, belief
+
+    def prior_step_autograd(self, state, belief, action, context=None, *, shared=None):
+        """:meth:`prior_step` as autograd operators (the compiled path; the reference of the Function's tests)."""
         if not action.is_floating_point():
             action = action.to(belief.dtype)
         action = action / action.detach().abs().clamp_min(1)
@@ -257,6 +290,37 @@ class FusedRSSM:
         logits = _mlp(belief, self.prior_spec).unflatten(-1, (self.stoch, self.classes))
         uniform = torch.rand(logits.shape[:-1], device=logits.device)
         return logits, _sample(logits, self.prior.unimix, uniform).flatten(-2), belief
+
+    def _prior_spec(self, hard: bool = True) -> PriorSpec:
+        return PriorSpec(
+            stoch=self.stoch,
+            classes=self.classes,
+            groups=self.proj_norm.shape[0],
+            hidden=self.hidden,
+            proj_eps=self.proj_eps,
+            dyn_eps=(self.layer0_norm.eps, *(norm.eps for _, _, norm in self.more_layers)),
+            head=tuple(
+                (norm is not None, norm.eps if norm is not None else 0.0, act) for _, norm, act in self.prior_spec
+            ),
+            unimix=self.prior.unimix,
+            hard=hard,
+        )
+
+    def _recurrent_weights(self) -> list[torch.Tensor]:
+        """The projection, dynamics and gate weights of the Functions, matrices as ``(in, out)``."""
+        weights = [self.proj_weight, self.proj_bias, self.proj_norm, self.layer0_weight, self.layer0_norm.weight]
+        for weight, bias, norm in self.more_layers:
+            weights += [weight, bias, norm.weight]
+        return weights + [self.gate_weight, self.gate_bias]
+
+    def _prior_weights(self) -> list[torch.Tensor]:
+        """The flat weights of :class:`PriorStep` (views: autograd maps back)."""
+        weights = self._recurrent_weights()
+        for linear, norm, _ in self.prior_spec:
+            weights += [linear.weight.t(), linear.bias]
+            if norm is not None:
+                weights.append(norm.weight)
+        return weights
 
     def shared(self, context: torch.Tensor | None = None) -> torch.Tensor:
         """The per-call constant input of :meth:`prior_step` (the fixed context's projection, or the bias)."""
@@ -278,7 +342,7 @@ class FusedRSSM:
         next_state = _sample(logits, self.posterior.unimix, draw).flatten(-2)
         return state, belief, logits, next_belief, next_state
 
-    def rollout(self, state, belief, action, embedding, reset, context, uniforms, step_fn=None):
+    def rollout(self, state, belief, action, embedding, reset, context, uniforms, step_fn=None, *, hard=True):
         """Posterior filtering over ``T`` steps: the seven tensors of :class:`~torchrl.modules.RSSMRolloutV3`'s loop.
 
         Args:
@@ -286,7 +350,12 @@ class FusedRSSM:
             action, embedding: ``[*B, T, ·]``; reset: ``[*B, T, 1]`` (bool).
             context: ``[*B, T, ·]`` for a context prior, else None.
             uniforms: ``[T, 2, *B, stoch]`` (TorchRL's layout: ``[t, 1]`` draws the posterior sample).
-            step_fn: :meth:`posterior_step` or a compiled version of it (called as ``step_fn(self, ...)``).
+            step_fn: :meth:`posterior_step` or a compiled version of it (called as ``step_fn(self, ...)``):
+                an autograd loop over the steps. None (default) runs the rollout as one
+                :class:`~torchrl_dali.modules.fused_rssm_function.PosteriorRollout` node with a
+                hand-written backward (same values and gradients, far less overhead), except under
+                ``torch.compile`` tracing, which gets the autograd loop.
+            hard: the straight-through one-hot sample (False: its probabilities, for gradcheck; Function path only).
 
         Returns:
             ``(states, beliefs, actions, prior_logits, posterior_logits, next_states, next_beliefs)``:
@@ -305,8 +374,16 @@ class FusedRSSM:
         post_embed = F.linear(flat(embedding), self.post_embed_weight, self.post_spec[0][0].bias)
         # x * keep is torch.where(reset, 0, x), gradient included (up to the sign of zero), in one cheap op.
         keep = (~reset).to(belief.dtype)
-        shared, post, keeps = (v.transpose(0, 1).unbind(0) for v in (shared, post_embed, keep))
-        draws = uniforms[:, 1].reshape(time, -1, self.stoch).unbind(0)
+        shared, post_embed, keep = (v.transpose(0, 1) for v in (shared, post_embed, keep))
+        draws = uniforms[:, 1].reshape(time, -1, self.stoch)
+        if step_fn is None and not torch.compiler.is_compiling():
+            outputs = PosteriorRollout.apply(
+                self._rollout_spec(hard), state, belief, keep, shared, post_embed, draws, *self._rollout_weights()
+            )
+            states, beliefs, post_logits, next_beliefs, next_states = (v.transpose(0, 1) for v in outputs)
+            post_logits = post_logits.unflatten(-1, (self.stoch, self.classes))
+            return self._rollout_outputs(batch, states, beliefs, masked_action, post_logits, next_states, next_beliefs)
+        shared, post, keeps, draws = (v.unbind(0) for v in (shared, post_embed, keep, draws))
         states, beliefs, post_logits, next_states, next_beliefs = [], [], [], [], []
         step = step_fn or FusedRSSM.posterior_step
         for t in range(time):
@@ -322,11 +399,39 @@ class FusedRSSM:
         states, beliefs, post_logits, next_states, next_beliefs = (
             torch.stack(bucket, 1) for bucket in (states, beliefs, post_logits, next_states, next_beliefs)
         )
+        return self._rollout_outputs(batch, states, beliefs, masked_action, post_logits, next_states, next_beliefs)
+
+    def _rollout_outputs(self, batch, states, beliefs, masked_action, post_logits, next_states, next_beliefs):
+        # The prior logits do not feed the recurrence: one batched prior head for all steps.
         prior_logits = _mlp(next_beliefs, self.prior_spec).unflatten(-1, (self.stoch, self.classes))
         unflat = lambda value: value.reshape(*batch, *value.shape[1:])  # noqa: E731
         return tuple(
             unflat(v) for v in (states, beliefs, masked_action, prior_logits, post_logits, next_states, next_beliefs)
         )
+
+    def _rollout_spec(self, hard: bool = True) -> RolloutSpec:
+        return RolloutSpec(
+            stoch=self.stoch,
+            classes=self.classes,
+            groups=self.proj_norm.shape[0],
+            hidden=self.hidden,
+            proj_eps=self.proj_eps,
+            dyn_eps=(self.layer0_norm.eps, *(norm.eps for _, _, norm in self.more_layers)),
+            post=tuple(
+                (norm is not None, norm.eps if norm is not None else 0.0, act) for _, norm, act in self.post_spec
+            ),
+            unimix=self.posterior.unimix,
+            hard=hard,
+        )
+
+    def _rollout_weights(self) -> list[torch.Tensor]:
+        """The flat weights of :class:`PosteriorRollout`, matrices as ``(in, out)`` (views: autograd maps back)."""
+        weights = self._recurrent_weights()
+        for index, (linear, norm, _) in enumerate(self.post_spec):
+            weights += [self.post_belief_weight.t()] if index == 0 else [linear.weight.t(), linear.bias]
+            if norm is not None:
+                weights.append(norm.weight)
+        return weights
 
 
 class FusedRSSMRolloutV3(RSSMRolloutV3):
