@@ -19,11 +19,12 @@ Prints, for featurized walker-walk sizes (observation 24, action 6):
    ``B x L`` posterior states, as DreamerV3) and for the opt-in *lean* settings
    (``imagination_starts``: a random subset of 128 start states; ``history=K-2``
    for the -x variants, see :data:`LEAN_STARTS`); every variant evaluates its
-   RSSM posterior rollout with the lean ``FusedRSSM`` (the default, same
+   networks on the lean paths (``Agent.lean``, the default: ``FusedRSSM``
+   posterior rollout and imagined prior, ``LeanActor`` / ``LeanCritic``; same
    results), TorchRL's recipe with TorchRL's own modules step by step, and the
-   ``(torchrl rssm)`` / ``(+imagination)`` rows isolate that speed-up (and the
-   opt-in lean imagination prior); then the time split of one DALI-S-χ update,
-   default and lean, and the heaviest operators;
+   ``(reference paths)`` rows (``agent.lean = False``) isolate that speed-up;
+   then the time split of one DALI-S-χ update, default and lean, and the
+   heaviest operators;
 4. optionally (``--compile SECONDS``, ``--compile-scopes``), ``Agent.compile("steps")``
    (one world-model rollout step, the lean one included, and one imagination step compiled) and
    ``Agent.compile("update")`` (the whole forward + backward), each in a
@@ -49,9 +50,9 @@ import torch
 from tensordict import TensorDict
 
 OBS, ACT = 24, 6
-#: How the world model's RSSM is evaluated: "fused" (the default, FusedRSSM for the posterior rollout),
-#: "torchrl" (TorchRL's modules step by step), "fused+imagination" (FusedRSSM for the imagined prior steps too).
-RSSM_MODES = ("fused", "torchrl", "fused+imagination")
+#: How an update evaluates its networks (``Agent.lean``): "lean" (the default: FusedRSSM rollout and imagined
+#: prior, LeanActor / LeanCritic) or "reference" (TorchRL's modules step by step; same results up to rounding).
+EVALUATIONS = ("lean", "reference")
 SMALL_CONFIGS = ["torchrl-dreamer", "dreamer-dr", "dali-s", "dali-s-x", "dali-d", "dali-d-x"]
 PAPER_PARAMS = {"dreamer-dr": 15.73e6, "dali-s": 16.45e6}
 
@@ -97,7 +98,9 @@ def _env():
 class Update:
     """One full update of a configuration (``torchrl-dreamer`` or a variant name)."""
 
-    def __init__(self, config: str, size: str, window: int = 64, overrides: dict | None = None, rssm: str = "fused"):
+    def __init__(
+        self, config: str, size: str, window: int = 64, overrides: dict | None = None, evaluation: str = "lean"
+    ):
         from torchrl.objectives import DreamerV3ModelLoss
 
         from torchrl_dali.agent import make_agent, make_torchrl_actor_loss
@@ -106,11 +109,10 @@ class Update:
         self.agent = make_agent(variant, _env(), size=size, window=window, **(overrides or {}))
         self.optimizer = self.agent.optimizer()
         self.torchrl = config == "torchrl-dreamer"
-        # The RSSM evaluation (RSSM_MODES): TorchRL's recipe always runs TorchRL's own step-by-step modules.
-        if rssm not in RSSM_MODES:
-            raise ValueError(f"unknown rssm {rssm!r}; allowed values are {list(RSSM_MODES)}")
-        self.agent.world_model.lean_rssm = rssm != "torchrl" and not self.torchrl
-        self.agent.actor_loss.imagination.lean = rssm == "fused+imagination" and not self.torchrl
+        # TorchRL's recipe always runs TorchRL's own step-by-step modules (its value loss included).
+        if evaluation not in EVALUATIONS:
+            raise ValueError(f"unknown evaluation {evaluation!r}; allowed values are {list(EVALUATIONS)}")
+        self.agent.lean = evaluation == "lean" and not self.torchrl
         if self.torchrl:
             agent = self.agent
             self.model_loss = DreamerV3ModelLoss(
@@ -287,19 +289,18 @@ def _rounds(entries: dict, repeats: int) -> dict:
     return {name: (min(wall[name]), min(cpu[name])) for name in entries}
 
 
-#: (row, configuration, lean settings, RSSM evaluation); "(torchrl rssm)" rows isolate the FusedRSSM speed-up.
+#: (row, configuration, lean settings, evaluation); "(reference paths)" rows isolate the lean evaluation's speed-up.
 TINY_CONFIGS = [
-    ("torchrl-dreamer", "torchrl-dreamer", None, "torchrl"),
-    ("dreamer-dr", "dreamer-dr", None, "fused"),
-    ("dali-s", "dali-s", None, "fused"),
-    ("dali-s-x", "dali-s-x", None, "fused"),
-    ("dali-s-x (torchrl rssm)", "dali-s-x", None, "torchrl"),
-    ("dali-d-x", "dali-d-x", None, "fused"),
-    ("dreamer-dr lean", "dreamer-dr", "lean", "fused"),
-    ("dali-s-x lean", "dali-s-x", "lean", "fused"),
-    ("dali-s-x lean (torchrl rssm)", "dali-s-x", "lean", "torchrl"),
-    ("dali-s-x lean (+imagination)", "dali-s-x", "lean", "fused+imagination"),
-    ("dali-d-x lean", "dali-d-x", "lean", "fused"),
+    ("torchrl-dreamer", "torchrl-dreamer", None, "reference"),
+    ("dreamer-dr", "dreamer-dr", None, "lean"),
+    ("dali-s", "dali-s", None, "lean"),
+    ("dali-s-x", "dali-s-x", None, "lean"),
+    ("dali-s-x (reference paths)", "dali-s-x", None, "reference"),
+    ("dali-d-x", "dali-d-x", None, "lean"),
+    ("dreamer-dr lean", "dreamer-dr", "lean", "lean"),
+    ("dali-s-x lean", "dali-s-x", "lean", "lean"),
+    ("dali-s-x lean (reference paths)", "dali-s-x", "lean", "reference"),
+    ("dali-d-x lean", "dali-d-x", "lean", "lean"),
 ]
 
 
@@ -316,9 +317,9 @@ def tiny_timings(repeats: int) -> None:
     )
     for length in (64, 16):
         entries = {}
-        for name, config, lean, rssm in TINY_CONFIGS:
+        for name, config, lean, evaluation in TINY_CONFIGS:
             torch.manual_seed(0)
-            update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None, rssm=rssm)
+            update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None, evaluation=evaluation)
             entries[name] = (update, synthetic_sample(16, update.sample_length(length)))
         best = _rounds(entries, repeats)
         base_wall, base_cpu = best["torchrl-dreamer"]

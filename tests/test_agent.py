@@ -100,33 +100,66 @@ def test_ground_truth_context_is_normalised_and_required():
         loss(broken)
 
 
-def test_dreamer_dr_actor_loss_is_torchrls():
-    """DALIActorLoss (tensor imagination) gives TorchRL's DreamerV3ActorLoss (DreamerEnv imagination)."""
-    for use_reinforce in (False, True):
-        torch.manual_seed(0)
-        agent = make_agent("dreamer-dr", make_env("walker-walk"), size="tiny", use_reinforce=use_reinforce)
-        with torch.no_grad():  # non-trivial rewards, continuations and values
-            for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
-                for p in net.parameters():
-                    p.normal_(0, 0.3)
-        reference = make_torchrl_actor_loss(agent)
-        start = TensorDict(
-            {"state": torch.zeros(6, agent.size.state_dim), "belief": torch.randn(6, agent.size.deter)}, [6]
-        )
-        results = []
-        for loss in (reference, agent.actor_loss):
-            torch.manual_seed(1)
-            losses, imagined = loss(start.clone())
-            grads = torch.autograd.grad(losses["loss_actor"], list(agent.actor.parameters()))
-            results.append((losses, imagined, grads))
-        (l_ref, f_ref, g_ref), (l_ours, f_ours, g_ours) = results
-        assert set(f_ref.keys(True, True)) == set(f_ours.keys(True, True))
-        assert f_ref["lambda_target"].abs().sum() > 0
-        for key in ["lambda_target", "discount_weight", ("next", "reward"), ("next", "state"), "action"]:
-            torch.testing.assert_close(f_ours[key], f_ref[key])
-        torch.testing.assert_close(l_ours["loss_actor"], l_ref["loss_actor"])
-        for a, b in zip(g_ours, g_ref):
-            torch.testing.assert_close(a, b)
+def float64_rms_norm(monkeypatch):
+    """TorchRL's DreamerV3 RMSNorm in the input's dtype (it computes in float32 otherwise, even for float64 modules)."""
+    import torch.nn.functional as F
+    import torchrl.modules.models.model_based as model_based
+
+    def rms_norm(value, weight, eps):
+        return F.rms_norm(value, (weight.shape[0],), weight.to(value.dtype), eps)
+
+    monkeypatch.setattr(model_based, "_dreamer_v3_rms_norm", rms_norm)
+
+
+@pytest.mark.parametrize("path", ["reference", "lean actor", "lean"])
+@pytest.mark.parametrize("use_reinforce", [False, True])
+def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, monkeypatch):
+    """DALIActorLoss (tensor imagination) gives TorchRL's DreamerV3ActorLoss (DreamerEnv imagination).
+
+    ``reference`` (the actor called on a TensorDict per step, TorchRL's prior module) and ``lean actor``
+    (the LeanActor / LeanCritic tensor path) give TorchRL's float32 results exactly. ``lean`` (the default:
+    the FusedRSSM prior too) sums in another order, and the symexp'd rewards amplify float32 rounding, so it
+    is compared in float64, where the orders agree to ~1e-15, at a tolerance of 1e-10.
+    """
+    torch.manual_seed(0)
+    agent = make_agent("dreamer-dr", make_env("walker-walk"), size="tiny", use_reinforce=use_reinforce)
+    agent.actor_loss.lean = path != "reference"
+    agent.actor_loss.imagination.lean = path == "lean"
+    with torch.no_grad():  # non-trivial rewards, continuations and values
+        for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
+            for p in net.parameters():
+                p.normal_(0, 0.3)
+    dtype, tolerance = torch.float32, {}
+    if path == "lean":
+        float64_rms_norm(monkeypatch)
+        for module in (agent.world_model, agent.actor, agent.critic, agent.actor_loss):
+            module.double()
+        dtype, tolerance = torch.float64, {"rtol": 1e-10, "atol": 1e-10}
+    reference = make_torchrl_actor_loss(agent).to(dtype)
+    assert (agent.actor_loss.lean_actor() is not None) == (path != "reference")
+    start = TensorDict(
+        {
+            "state": torch.zeros(6, agent.size.state_dim, dtype=dtype),
+            "belief": torch.randn(6, agent.size.deter, dtype=dtype),
+        },
+        [6],
+    )
+    results = []
+    for loss in (reference, agent.actor_loss):
+        torch.manual_seed(1)
+        losses, imagined = loss(start.clone())
+        grads = torch.autograd.grad(losses["loss_actor"], list(agent.actor.parameters()))
+        results.append((losses, imagined, grads))
+    (l_ref, f_ref, g_ref), (l_ours, f_ours, g_ours) = results
+    assert set(f_ref.keys(True, True)) == set(f_ours.keys(True, True))
+    assert f_ref["lambda_target"].abs().sum() > 0
+    assert f_ref["lambda_target"].dtype == dtype
+    for key in f_ref.keys(True, True):
+        torch.testing.assert_close(f_ours[key], f_ref[key], **tolerance, msg=lambda m, key=key: f"{key}: {m}")
+    for key in ["loss_actor", "actor_entropy", "return_scale"]:
+        torch.testing.assert_close(l_ours[key], l_ref[key], **tolerance)
+    for a, b in zip(g_ours, g_ref):
+        torch.testing.assert_close(a, b, **tolerance)
 
 
 def test_deep_imagination_holds_the_context_fixed_and_feeds_actor_and_critic(dali):

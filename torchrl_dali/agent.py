@@ -32,7 +32,7 @@ from torchrl_dali.modules.policy import ContextPolicy
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import Variant, get_variant
 from torchrl_dali.modules.world_model import ContextWorldModel
-from torchrl_dali.objectives.behaviour import DALIActorLoss
+from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
 from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
 
 __all__ = ["AgentConfig", "Agent", "make_agent", "make_torchrl_actor_loss"]
@@ -101,7 +101,7 @@ class Agent:
         actor, critic: the behaviour networks.
         policy: the acting :class:`ContextPolicy` (a TensorDictModule for collectors).
         world_model_loss: :class:`DALIWorldModelLoss` (world model + context losses).
-        actor_loss: :class:`DALIActorLoss`; value_loss: TorchRL's ``DreamerV3ValueLoss``.
+        actor_loss: :class:`DALIActorLoss`; value_loss: :class:`DALIValueLoss` (TorchRL's ``DreamerV3ValueLoss``).
         target_updater: the slow critic's ``SoftUpdate``.
         param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint).
         learning_rates: the learning rate of each group.
@@ -124,6 +124,26 @@ class Agent:
     param_groups: dict[str, list[nn.Parameter]] = field(default_factory=dict)
     learning_rates: dict[str, float] = field(default_factory=dict)
     _forward_backward_fn: object = field(default=None, repr=False)
+
+    @property
+    def lean(self) -> bool:
+        """Whether the update evaluates its networks on the lean paths (the default).
+
+        Lean: the posterior rollout and the imagined prior steps as
+        :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM`, the actor and the
+        critics as :class:`~torchrl_dali.modules.actor_critic.LeanActor` /
+        ``LeanCritic``. They compute the same values, gradients and random draws
+        as TorchRL's modules called step by step (up to floating-point summation
+        order) with far fewer operators; set ``agent.lean = False`` for TorchRL's
+        own evaluation (e.g. to check a result or to time the difference).
+        """
+        return self.world_model.lean_rssm
+
+    @lean.setter
+    def lean(self, value: bool) -> None:
+        value = bool(value)
+        self.world_model.lean_rssm = value
+        self.actor_loss.lean = self.actor_loss.imagination.lean = self.value_loss.lean = value
 
     def primer(self):
         """The :class:`~torchrl.envs.transforms.TensorDictPrimer` of the policy's recurrent entries."""
@@ -341,7 +361,7 @@ def make_agent(
         imagination_starts=config.imagination_starts,
     )
     actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=config.gamma, lmbda=config.lmbda)
-    value_loss = DreamerV3ValueLoss(
+    value_loss = DALIValueLoss(
         critic,
         value_loss="two_hot",
         num_value_bins=size.num_bins,
