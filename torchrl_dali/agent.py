@@ -144,6 +144,7 @@ class Agent:
         value = bool(value)
         self.world_model.lean_rssm = value
         self.actor_loss.lean = self.actor_loss.imagination.lean = self.value_loss.lean = value
+        self.world_model_loss.lean = value
 
     def primer(self):
         """The :class:`~torchrl.envs.transforms.TensorDictPrimer` of the policy's recurrent entries."""

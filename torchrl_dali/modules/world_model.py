@@ -50,6 +50,7 @@ from torchrl.objectives import symexp, symlog
 
 from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3
 from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
+from torchrl_dali.modules.lean_mlp import MLPHeads
 from torchrl_dali.modules.presets import ModelSize, get_preset
 
 __all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS"]
@@ -85,7 +86,8 @@ def _concat_detached(embedding: torch.Tensor, context: torch.Tensor) -> torch.Te
 
 
 def _to_float(value: torch.Tensor) -> torch.Tensor:
-    return value.float()
+    # The two-hot reward needs at least float32 logits (e.g. under bfloat16 autocast); float64 stays float64.
+    return value if value.dtype == torch.float64 else value.float()
 
 
 class ContextWorldModel(TensorDictSequential):
@@ -330,6 +332,46 @@ class ContextWorldModel(TensorDictSequential):
     def head_inputs(self, state, belief, context=None) -> tuple[torch.Tensor, ...]:
         """The inputs of the reward / continue / decoder heads: ``(z, h[, c])``."""
         return (state, belief, context.detach()) if self.deep else (state, belief)
+
+    # Lean evaluation (DALIWorldModelLoss's lean path) ---------------------------
+    def supports_lean_heads(self) -> bool:
+        """Whether :meth:`lean_heads` can evaluate the MLP heads as one :class:`~torchrl_dali.modules.lean_mlp.MLPHeads`
+        node (the reward and continue heads, and a featurized model's decoder: DreamerV3 MLPs in float32 / float64)."""
+        nets = self.nets
+        return MLPHeads.supports(nets.reward, nets.cont, *([] if self.pixels else [nets.decoder]))
+
+    def lean_embed(self, observation: torch.Tensor) -> torch.Tensor:
+        """:meth:`embed` with a featurized encoder's MLP as one :class:`~torchrl_dali.modules.lean_mlp.MLPHeads` node
+        (same values and gradients up to summation order); a CNN encoder runs as it is."""
+        encoder = self.nets.encoder
+        if isinstance(encoder, SymlogMLPEncoder) and MLPHeads.supports(encoder.mlp):
+            return MLPHeads.run([encoder.mlp], symlog(observation))[0]
+        return encoder(observation)
+
+    def lean_heads(self, state, belief, context=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The heads at ``[z, h(, c)]``: ``(decoder output, reward logits, continue logit)``.
+
+        What the TensorDict modules compute (the decoder output of a featurized
+        model is the *symlog* reconstruction, ``("next", "reco_symlog_observation")``),
+        with the MLP heads as one :class:`~torchrl_dali.modules.lean_mlp.MLPHeads`
+        node reading one concatenation (:meth:`supports_lean_heads` must hold);
+        a CNN decoder runs as it is. The context (deep integration) is detached.
+
+        Examples:
+            >>> import torch
+            >>> wm = ContextWorldModel((5,), 2, size="tiny", integration="deep", context_dim=3)
+            >>> z, h, c = torch.randn(4, wm.size.state_dim), torch.randn(4, wm.size.deter), torch.randn(4, 3)
+            >>> reco, reward, cont = wm.lean_heads(z, h, c)
+            >>> torch.allclose(reco, wm.nets.decoder(z, h, c), atol=1e-6), reward.shape, cont.shape
+            (True, torch.Size([4, 255]), torch.Size([4, 1]))
+        """
+        inputs = self.head_inputs(state, belief, context)
+        nets = self.nets
+        features = torch.cat(inputs, -1)
+        if self.pixels:
+            reward, cont = MLPHeads.run([nets.reward, nets.cont], features)
+            return nets.decoder(features), reward, cont
+        return MLPHeads.run([nets.decoder, nets.reward, nets.cont], features)
 
     def extra_repr(self) -> str:
         return f"integration={self.integration!r}, context_dim={self.context_dim}, pixels={self.pixels}"

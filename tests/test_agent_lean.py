@@ -1,0 +1,100 @@
+"""``Agent.lean``: one switch for every lean evaluation path, and a whole update that does not depend on it."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+import torchrl.modules.models.model_based as model_based
+from tensordict import TensorDict
+
+from torchrl_dali.agent import make_agent
+from torchrl_dali.envs import make_env
+
+OBS, ACT = 24, 6
+TIGHT = {"rtol": 1e-9, "atol": 1e-10}
+
+
+@pytest.fixture
+def float64_rms_norm(monkeypatch):
+    # TorchRL's DreamerV3 RMSNorm computes in float32 whatever the input: keep float64 for a tight comparison.
+    def rms_norm(value, weight, eps):
+        return F.rms_norm(value, (weight.shape[0],), weight.to(value.dtype), eps)
+
+    monkeypatch.setattr(model_based, "_dreamer_v3_rms_norm", rms_norm)
+
+
+def _sample(batch: int, time: int) -> TensorDict:
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(batch, time + 1, OBS, generator=g, dtype=torch.float64)
+    is_init = torch.zeros(batch, time, 1, dtype=torch.bool)
+    done = torch.zeros(batch, time, 1, dtype=torch.bool)
+    is_init[:, time // 2], done[:, time // 2 - 1] = True, True
+    f64 = {"dtype": torch.float64}
+    context = {
+        "gravity": torch.full((batch, time, 1), 7.0, **f64),
+        "actuator_strength": torch.full((batch, time, 1), 0.8, **f64),
+    }
+    return TensorDict(
+        {
+            "observation": obs[:, :-1],
+            "action": torch.rand(batch, time, ACT, generator=g, dtype=torch.float64) * 2 - 1,
+            "is_init": is_init,
+            "context": context,
+            "next": {
+                "observation": obs[:, 1:],
+                "reward": torch.rand(batch, time, 1, generator=g, dtype=torch.float64),
+                "done": done,
+                "terminated": torch.zeros(batch, time, 1, dtype=torch.bool),
+                "context": dict(context),
+            },
+        },
+        [batch, time],
+    )
+
+
+def _paths(agent) -> dict:
+    """Which evaluation each piece of the next update will run."""
+    return {
+        "posterior rollout": agent.world_model.rollout.uses_lean_path(),
+        "world-model terms": agent.world_model_loss.uses_lean_path(),
+        "imagined prior": agent.actor_loss.imagination.lean,
+        "actor": agent.actor_loss.lean_actor() is not None,
+        "value loss": agent.value_loss.lean,
+    }
+
+
+@pytest.mark.parametrize("name", ["dali-s-x", "dali-d", "crssm-d"])
+def test_agent_lean_switches_every_path_and_keeps_the_update(name, float64_rms_norm):
+    torch.manual_seed(0)
+    agent = make_agent(name, make_env("walker-walk"), size="tiny", window=4, imagination_starts=16)
+    with torch.no_grad():  # non-trivial rewards and values
+        for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
+            for p in net.parameters():
+                p.normal_(0, 0.1)
+    modules = [agent.world_model_loss, agent.actor_loss, agent.value_loss]
+    for module in modules:
+        module.double().eval()  # eval: the running token statistics stay put between the two updates
+    params = [p for group in agent.param_groups.values() for p in group]
+    sample = _sample(3, agent.sample_length(8))
+
+    results = {}
+    for lean in (False, True):
+        agent.lean = lean
+        assert agent.lean is lean
+        assert _paths(agent) == dict.fromkeys(_paths(agent), lean)
+        saved = {k: v.clone() for k, v in agent.actor_loss.retnorm.state_dict().items()}
+        for p in params:
+            p.grad = None
+        torch.manual_seed(1)
+        losses = agent.forward_backward(sample)
+        agent.actor_loss.retnorm.load_state_dict(saved)
+        results[lean] = (losses, [p.grad.clone() if p.grad is not None else None for p in params])
+
+    (reference, ref_grads), (lean, lean_grads) = results[False], results[True]
+    assert sorted(reference.keys()) == sorted(lean.keys())
+    for key in reference.keys():
+        torch.testing.assert_close(lean[key], reference[key], **TIGHT, msg=lambda m, key=key: f"{key}: {m}")
+    assert sum(g is not None and bool(g.abs().sum() > 0) for g in ref_grads) > 0.9 * len(params)
+    for p, a, b in zip(params, lean_grads, ref_grads, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, **TIGHT, msg=lambda m, shape=tuple(p.shape): f"grad {shape}: {m}")
