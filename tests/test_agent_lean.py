@@ -98,3 +98,13 @@ def test_agent_lean_switches_every_path_and_keeps_the_update(name, float64_rms_n
         assert (a is None) == (b is None)
         if a is not None:
             torch.testing.assert_close(a, b, **TIGHT, msg=lambda m, shape=tuple(p.shape): f"grad {shape}: {m}")
+
+
+def test_agent_lean_is_a_config_field_and_a_training_override():
+    from torchrl_dali.training.config import make_config
+
+    env = make_env("walker-walk")
+    assert make_agent("dali-s-x", env, size="tiny", window=4).lean
+    agent = make_agent("dali-s-x", env, size="tiny", window=4, lean=False)
+    assert not agent.lean and not any(_paths(agent).values())
+    assert make_config("dali-s-x", "walker-walk", preset="cpu", overrides=["agent.lean=false"]).agent.lean is False

@@ -54,6 +54,8 @@ class AgentConfig:
     ``imagination_starts`` ``None`` (imagine from every posterior state of the
     replay sample, as DreamerV3; an integer: from a random subset of that many,
     drawn anew at each update: cheaper, not in the paper).
+    Evaluation: ``lean`` True (:attr:`Agent.lean`: the lean evaluation paths,
+    same results as TorchRL's modules up to float rounding; False: TorchRL's modules).
     Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
     given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
     1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
@@ -78,6 +80,7 @@ class AgentConfig:
     slow_critic_tau: float = 0.02
     slow_critic_regularization: float = 1.0
     imagination_starts: int | None = None
+    lean: bool = True
     lr_world_model: float = 1e-4
     lr_context: float = 1e-4
     lr_actor: float = 3e-5
@@ -387,7 +390,7 @@ def make_agent(
         "actor": config.lr_actor,
         "critic": config.lr_critic,
     }
-    return Agent(
+    agent = Agent(
         variant=variant,
         config=config,
         size=size,
@@ -405,6 +408,8 @@ def make_agent(
         param_groups=param_groups,
         learning_rates=learning_rates,
     )
+    agent.lean = config.lean
+    return agent
 
 
 def make_torchrl_actor_loss(agent: Agent):
