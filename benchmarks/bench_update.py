@@ -340,6 +340,7 @@ def tiny_timings(repeats: int) -> None:
         "   (with lambda_cross > 0 the context segment needs 2K - 1 = 127 steps: the -x variants run 64+ "
         "world-model steps at 16 x 16 too)"
     )
+    isolated_timings()
     rssm_rollout_costs()
     phases("dali-s-x")
     phases("dali-s-x", lean=True)
@@ -446,14 +447,16 @@ def phases(config: str, lean: bool = False) -> None:
     print("\n".join("    " + line for line in table.splitlines()))
 
 
-def compile_worker(config: str, length: int, scope: str, lean: bool = False) -> dict:
+def compile_worker(config: str, length: int, scope: str, lean: bool = False, repeats: int = 3) -> dict:
     torch.manual_seed(0)
     # TorchRL's recipe (eager) runs in this process too, interleaved: a same-process ratio.
     baseline = Update("torchrl-dreamer", "tiny")
     baseline_entry = (baseline, synthetic_sample(16, baseline.sample_length(length)))
     update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None)
     sample = synthetic_sample(16, update.sample_length(length))
-    eager = _rounds({"eager": (update, sample), "torchrl": baseline_entry}, 3)
+    eager = _rounds({"eager": (update, sample), "torchrl": baseline_entry}, repeats)
+    if scope == "none":  # eager only (isolated_timings)
+        return {"config": config, "eager": eager["eager"], "torchrl": eager["torchrl"][1]}
     update.agent.compile(scope)
     t0 = time.perf_counter()
     update.agent.update(sample, update.optimizer)
@@ -467,6 +470,25 @@ def compile_worker(config: str, length: int, scope: str, lean: bool = False) -> 
         "torchrl": torchrl,
         "compile_seconds": compile_seconds,
     }
+
+
+def isolated_timings() -> None:
+    """Each configuration in its own process, only TorchRL's recipe beside it (interleaved, best of 5 rounds).
+
+    The main tiny table keeps eleven configurations alive in one process, whose memory and caches
+    the overhead-bound lean updates feel more than TorchRL's recipe; one agent per process is what a run sees.
+    """
+    print("\n  one configuration per process beside TorchRL's recipe (tiny, 16 x 64, CPU time, best of 5):")
+    for config, lean in (("dreamer-dr", True), ("dali-s-x", True), ("dali-d-x", True), ("dali-s-x", False)):
+        args = ["--compile-worker", config, "--scope", "none", "--length", "64"] + (["--lean"] if lean else [])
+        row = _spawn(args)
+        eager, torchrl = row["eager"][1], row["torchrl"]
+        label = f"{config}{' lean' if lean else ''}"
+        print(
+            f"    {label:<16} {eager * 1000:6.1f} ms ({1 / eager:5.2f} upd/s)   "
+            f"torchrl-dreamer {torchrl * 1000:6.1f} ms   x torchrl {torchrl / eager:5.2f}",
+            flush=True,
+        )
 
 
 def compile_timings(budget: float, scopes: tuple[str, ...] = ("steps", "update")) -> None:
@@ -512,7 +534,8 @@ def main() -> None:
     parser.add_argument("--lean", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.compile_worker:
-        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope, args.lean)))
+        repeats = 5 if args.scope == "none" else 3
+        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope, args.lean, repeats)))
         return
     print(
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, "
