@@ -100,20 +100,9 @@ def test_ground_truth_context_is_normalised_and_required():
         loss(broken)
 
 
-def float64_rms_norm(monkeypatch):
-    """TorchRL's DreamerV3 RMSNorm in the input's dtype (it computes in float32 otherwise, even for float64 modules)."""
-    import torch.nn.functional as F
-    import torchrl.modules.models.model_based as model_based
-
-    def rms_norm(value, weight, eps):
-        return F.rms_norm(value, (weight.shape[0],), weight.to(value.dtype), eps)
-
-    monkeypatch.setattr(model_based, "_dreamer_v3_rms_norm", rms_norm)
-
-
 @pytest.mark.parametrize("path", ["reference", "lean actor", "lean"])
 @pytest.mark.parametrize("use_reinforce", [False, True])
-def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, monkeypatch):
+def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, float64_rms_norm):
     """DALIActorLoss (tensor imagination) gives TorchRL's DreamerV3ActorLoss (DreamerEnv imagination).
 
     ``reference`` (the actor called on a TensorDict per step, TorchRL's prior module) and ``lean actor``
@@ -131,7 +120,6 @@ def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, monkeypatch):
                 p.normal_(0, 0.3)
     dtype, tolerance = torch.float32, {}
     if path == "lean":
-        float64_rms_norm(monkeypatch)
         for module in (agent.world_model, agent.actor, agent.critic, agent.actor_loss):
             module.double()
         dtype, tolerance = torch.float64, {"rtol": 1e-10, "atol": 1e-10}

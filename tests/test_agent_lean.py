@@ -2,8 +2,6 @@
 
 import pytest
 import torch
-import torch.nn.functional as F
-import torchrl.modules.models.model_based as model_based
 from tensordict import TensorDict
 
 from torchrl_dali.agent import make_agent
@@ -11,15 +9,6 @@ from torchrl_dali.envs import make_env
 
 OBS, ACT = 24, 6
 TIGHT = {"rtol": 1e-9, "atol": 1e-10}
-
-
-@pytest.fixture
-def float64_rms_norm(monkeypatch):
-    # TorchRL's DreamerV3 RMSNorm computes in float32 whatever the input: keep float64 for a tight comparison.
-    def rms_norm(value, weight, eps):
-        return F.rms_norm(value, (weight.shape[0],), weight.to(value.dtype), eps)
-
-    monkeypatch.setattr(model_based, "_dreamer_v3_rms_norm", rms_norm)
 
 
 def _sample(batch: int, time: int) -> TensorDict:

@@ -9,8 +9,6 @@ float64 (it computes in float32 otherwise).
 
 import pytest
 import torch
-import torch.nn.functional as F
-import torchrl.modules.models.model_based as model_based
 from tensordict import TensorDict
 from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.modules.distributions.continuous import IndependentNormal
@@ -21,14 +19,6 @@ from torchrl_dali.envs import make_env
 from torchrl_dali.modules.actor_critic import LeanActor, LeanCritic, make_actor, make_critic
 
 TIGHT = {"rtol": 1e-10, "atol": 1e-10}
-
-
-@pytest.fixture
-def float64_rms_norm(monkeypatch):
-    def rms_norm(value, weight, eps):
-        return F.rms_norm(value, (weight.shape[0],), weight.to(value.dtype), eps)
-
-    monkeypatch.setattr(model_based, "_dreamer_v3_rms_norm", rms_norm)
 
 
 def _agent(name: str, **overrides):
