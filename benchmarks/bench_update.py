@@ -151,6 +151,8 @@ class Update:
         return model.apply(lambda v: v.reshape(())).update(actor).update(value)
 
     def __call__(self, sample):
+        if not self.torchrl:  # Agent.update: what training runs (and Agent.compile("update") compiles)
+            return self.agent.update(sample, self.optimizer)
         losses = self.losses(sample)
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))
         self.optimizer.zero_grad(set_to_none=True)

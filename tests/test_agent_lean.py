@@ -97,3 +97,57 @@ def test_agent_lean_is_a_config_field_and_a_training_override():
     agent = make_agent("dali-s-x", env, size="tiny", window=4, lean=False)
     assert not agent.lean and not any(_paths(agent).values())
     assert make_config("dali-s-x", "walker-walk", preset="cpu", overrides=["agent.lean=false"]).agent.lean is False
+
+
+@pytest.mark.slow
+def test_compiled_update_equals_eager_where_it_is_deterministic():
+    """``Agent.compile("update")`` (the whole forward + backward) runs through the lean paths' autograd Functions.
+
+    Its random draws differ from eager mode, so it is compared where an update is deterministic: L_FD and the
+    context group's gradients (dali-s: no L_cross, so nothing random reaches φ); the other losses must be finite.
+    """
+    torch.manual_seed(0)
+    agent = make_agent(
+        "dali-s",
+        make_env("walker-walk"),
+        size="tiny",
+        window=4,
+        horizon=3,
+        imagination_starts=8,
+    )
+    agent.world_model_loss.eval()  # the running statistics stay put between the two passes
+    sample = _sample(2, agent.sample_length(6)).apply(lambda x: x.float() if x.is_floating_point() else x)
+    context = agent.param_groups["context"]
+
+    def context_grads(fn):
+        for group in agent.param_groups.values():
+            for p in group:
+                p.grad = None
+        losses = fn(sample)
+        return losses, [p.grad.clone() for p in context]
+
+    eager_losses, eager_grads = context_grads(agent.forward_backward)
+    agent.compile("update")
+    compiled_losses, compiled_grads = context_grads(agent._forward_backward_fn)
+    assert sorted(compiled_losses.keys()) == sorted(eager_losses.keys())
+    assert all(bool(torch.isfinite(value).all()) for value in compiled_losses.values())
+    torch.testing.assert_close(compiled_losses["loss_forward_dynamics"], eager_losses["loss_forward_dynamics"])
+    assert any(bool(g.abs().sum() > 0) for g in eager_grads)
+    for a, b in zip(compiled_grads, eager_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_a_run_compiles_its_agent_only_when_asked(monkeypatch):
+    from torchrl_dali.agent import Agent
+    from torchrl_dali.training.config import make_config
+    from torchrl_dali.training.loop import build_agent
+
+    scopes = []
+    monkeypatch.setattr(Agent, "compile", lambda self, scope="steps", **kwargs: scopes.append(scope))
+    env = make_env("walker-walk")
+    build_agent(make_config("dali-s-x", "walker-walk", preset="test"), env)
+    assert scopes == []
+    build_agent(make_config("dali-s-x", "walker-walk", preset="test", overrides=["compile=update"]), env)
+    assert scopes == ["update"]
+    with pytest.raises(ValueError, match=r"unknown compile 'graph'; allowed values are \['none', 'steps', 'update'\]"):
+        make_config("dali-s-x", "walker-walk", preset="test", overrides=["compile=graph"])

@@ -65,6 +65,8 @@ REPLAY_STORAGES = ("memory", "memmap")
 #: How ``num_envs > 1`` envs run: in turn in this process (TorchRL ``SerialEnv``) or one worker process each
 #: (``ParallelEnv``); both feed one batched policy through one ``Collector`` and give the same data.
 ENV_BACKENDS = ("serial", "parallel")
+#: ``Agent.compile`` scopes a run may use ("none": eager).
+COMPILE_SCOPES = ("none", "steps", "update")
 #: Keys that may change when a run is resumed (everything else must match the saved config).
 RESUMABLE_KEYS = frozenset(
     {
@@ -102,7 +104,10 @@ class TrainConfig:
     Model:
         model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64),
         agent (:class:`AgentConfig`: context sizes, KL / behaviour settings, learning rates
-        incl. the context encoder's ``lr_context`` = α_g, gradient clips).
+        incl. the context encoder's ``lr_context`` = α_g, gradient clips), compile (``none``: eager;
+        ``steps`` / ``update``: :meth:`Agent.compile`, opt-in; ``update`` took about 6 min to compile on a
+        2-core CPU, then made a tiny lean DALI-S-χ update 1.4-1.6x faster; compiled random draws differ from
+        eager ones).
     Schedule (Algorithm 1):
         total_steps (``None``: per task, :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes),
         prefill_episodes (``S`` random-policy seed episodes, 5; with several envs rounded up to a
@@ -143,6 +148,7 @@ class TrainConfig:
     model: ModelSize = field(default_factory=lambda: get_preset("small"))
     window: int = 64
     agent: AgentConfig = field(default_factory=AgentConfig)
+    compile: str = "none"
     total_steps: int | None = None
     prefill_episodes: int = 5
     frames_per_batch: int | None = None
@@ -227,6 +233,7 @@ class TrainConfig:
         _choice("logger", self.logger, LOGGERS)
         _choice("replay_storage", self.replay_storage, REPLAY_STORAGES)
         _choice("env_backend", self.env_backend, ENV_BACKENDS)
+        _choice("compile", self.compile, COMPILE_SCOPES)
         if self.preset not in PRESETS:
             _choice("preset", self.preset, tuple(PRESETS))
         for name in (

@@ -171,9 +171,12 @@ def build_training_env(config: TrainConfig):
 
 
 def build_agent(config: TrainConfig, env) -> Agent:
-    """``make_agent`` with the config's variant, model size, window and agent settings."""
+    """``make_agent`` with the config's variant, model size, window and agent settings (compiled if asked)."""
     overrides = dataclasses.asdict(config.agent)
-    return make_agent(config.variant, env, size=config.model, window=config.window, **overrides)
+    agent = make_agent(config.variant, env, size=config.model, window=config.window, **overrides)
+    if config.compile != "none":
+        agent.compile(config.compile)  # lazy: nothing compiles before the first update
+    return agent
 
 
 class Training:
