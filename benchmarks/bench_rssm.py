@@ -37,7 +37,8 @@ PATHS = ("torchrl", "loop", "fused")
 KEYS = [("next", "prior_logits"), ("next", "posterior_logits"), ("next", "belief"), ("next", "state"), "belief"]
 
 
-def _case(size, integration, batch, time_steps):
+def rollout_case(size, integration, batch, time_steps):
+    """A world model and a ``[batch, time_steps]`` rollout input with an episode start in the middle."""
     torch.manual_seed(0)
     context_dim = 0 if integration == "none" else 8
     wm = ContextWorldModel((OBS,), ACT, size=size, integration=integration, context_dim=context_dim)
@@ -80,7 +81,7 @@ def _aten_calls(wm, td, path, backward):
 
 
 def bench(size, integration, batch, time_steps, rounds):
-    wm, td = _case(size, integration, batch, time_steps)
+    wm, td = rollout_case(size, integration, batch, time_steps)
     print(f"\n  {size} {integration:<5} {batch} x {time_steps}")
     header = f"{'path':<8} {'forward ms':>11} {'fwd+bwd ms':>11} {'vs torchrl':>11} {'vs loop':>8}"
     print(f"    {header} {'aten/step f, f+b':>18}")

@@ -350,30 +350,13 @@ def tiny_timings(repeats: int) -> None:
 
 def rssm_rollout_costs(repeats: int = 5) -> None:
     """The posterior rollout alone (tiny, 16 x 64, forward + backward): FusedRSSM vs TorchRL's modules."""
+    from bench_rssm import rollout_case
     from torch.profiler import ProfilerActivity, profile
-
-    from torchrl_dali.modules.world_model import ContextWorldModel
 
     batch, time_steps = 16, 64
     print(f"\n  RSSM posterior rollout alone (tiny, {batch} x {time_steps}, forward + backward, CPU time):")
-    for integration, context_dim in (("none", 0), ("deep", 8)):
-        torch.manual_seed(0)
-        wm = ContextWorldModel((OBS,), ACT, size="tiny", integration=integration, context_dim=context_dim)
-        size = wm.size
-        td = TensorDict(
-            {
-                "state": torch.zeros(batch, time_steps, size.state_dim),
-                "belief": torch.zeros(batch, time_steps, size.deter),
-                "action": torch.rand(batch, time_steps, ACT) * 2 - 1,
-                "is_init": torch.zeros(batch, time_steps, 1, dtype=torch.bool),
-                "next": {
-                    "encoded_latents": torch.randn(batch, time_steps, wm.embed_dim),
-                    "context_embedding": torch.randn(batch, time_steps, max(context_dim, 1)),
-                },
-            },
-            [batch, time_steps],
-        )
-        td["is_init"][:, time_steps // 2] = True
+    for integration in ("none", "deep"):
+        wm, td = rollout_case("tiny", integration, batch, time_steps)
 
         def run(lean, wm=wm, td=td):
             wm.lean_rssm = lean

@@ -42,7 +42,7 @@ from torchrl.modules.models.model_based import (
     _DreamerV3RMSNorm,
 )
 
-from torchrl_dali.modules.fused_rssm_function import PosteriorRollout, PriorPlan, PriorSpec, PriorStep, RolloutSpec
+from torchrl_dali.modules.fused_rssm_function import PosteriorRollout, PriorPlan, PriorStep, RSSMSpec
 
 __all__ = ["FusedRSSM", "FusedRSSMRolloutV3"]
 
@@ -291,20 +291,25 @@ class FusedRSSM:
         uniform = torch.rand(logits.shape[:-1], device=logits.device)
         return logits, _sample(logits, self.prior.unimix, uniform).flatten(-2), belief
 
-    def _prior_spec(self, hard: bool = True) -> PriorSpec:
-        return PriorSpec(
+    def _spec(self, head: list, unimix: float, hard: bool) -> RSSMSpec:
+        """The :class:`RSSMSpec` of the recurrence with ``head`` (an :func:`_mlp_spec`) sampling ``z``."""
+        return RSSMSpec(
             stoch=self.stoch,
             classes=self.classes,
             groups=self.proj_norm.shape[0],
             hidden=self.hidden,
             proj_eps=self.proj_eps,
             dyn_eps=(self.layer0_norm.eps, *(norm.eps for _, _, norm in self.more_layers)),
-            head=tuple(
-                (norm is not None, norm.eps if norm is not None else 0.0, act) for _, norm, act in self.prior_spec
-            ),
-            unimix=self.prior.unimix,
+            head=tuple((norm is not None, norm.eps if norm is not None else 0.0, act) for _, norm, act in head),
+            unimix=unimix,
             hard=hard,
         )
+
+    def _prior_spec(self, hard: bool = True) -> RSSMSpec:
+        return self._spec(self.prior_spec, self.prior.unimix, hard)
+
+    def _rollout_spec(self, hard: bool = True) -> RSSMSpec:
+        return self._spec(self.post_spec, self.posterior.unimix, hard)
 
     def _recurrent_weights(self) -> list[torch.Tensor]:
         """The projection, dynamics and gate weights of the Functions, matrices as ``(in, out)``."""
@@ -407,21 +412,6 @@ class FusedRSSM:
         unflat = lambda value: value.reshape(*batch, *value.shape[1:])  # noqa: E731
         return tuple(
             unflat(v) for v in (states, beliefs, masked_action, prior_logits, post_logits, next_states, next_beliefs)
-        )
-
-    def _rollout_spec(self, hard: bool = True) -> RolloutSpec:
-        return RolloutSpec(
-            stoch=self.stoch,
-            classes=self.classes,
-            groups=self.proj_norm.shape[0],
-            hidden=self.hidden,
-            proj_eps=self.proj_eps,
-            dyn_eps=(self.layer0_norm.eps, *(norm.eps for _, _, norm in self.more_layers)),
-            post=tuple(
-                (norm is not None, norm.eps if norm is not None else 0.0, act) for _, norm, act in self.post_spec
-            ),
-            unimix=self.posterior.unimix,
-            hard=hard,
         )
 
     def _rollout_weights(self) -> list[torch.Tensor]:

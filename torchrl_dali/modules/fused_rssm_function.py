@@ -35,42 +35,19 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-__all__ = ["PosteriorRollout", "PriorPlan", "PriorSpec", "PriorStep", "RolloutSpec"]
+__all__ = ["PosteriorRollout", "PriorPlan", "PriorStep", "RSSMSpec"]
 
 
-class RolloutSpec(NamedTuple):
-    """The static layout of the weights :class:`PosteriorRollout` receives.
-
-    Attributes:
-        stoch, classes: the categorical latent.
-        groups, hidden: the input projections (``[h, z]``: 2 groups of ``hidden``).
-        proj_eps: their RMSNorm eps.
-        dyn_eps: the eps of each dynamics layer's RMSNorm.
-        post: ``(has_norm, eps, silu)`` of each posterior layer (the last one is the logits).
-        unimix: the uniform mixture of the sample.
-        hard: draw the straight-through one-hot sample (False: use the probabilities, for gradcheck).
-    """
-
-    stoch: int
-    classes: int
-    groups: int
-    hidden: int
-    proj_eps: float
-    dyn_eps: tuple
-    post: tuple
-    unimix: float
-    hard: bool = True
-
-
-class PriorSpec(NamedTuple):
-    """The static layout of the weights :class:`PriorStep` receives.
+class RSSMSpec(NamedTuple):
+    """The static layout of the weights :class:`PosteriorRollout` and :class:`PriorStep` receive.
 
     Attributes:
         stoch, classes: the categorical latent.
-        groups, hidden: the input projections (``[h, z, a]``: 3 groups of ``hidden``).
+        groups, hidden: the input projections (``[h, z]``, or ``[h, z, a]`` for a prior step: groups of ``hidden``).
         proj_eps: their RMSNorm eps.
         dyn_eps: the eps of each dynamics layer's RMSNorm.
-        head: ``(has_norm, eps, silu)`` of each prior-head layer (the last one is the logits).
+        head: ``(has_norm, eps, silu)`` of each layer of the head that samples ``z`` (the posterior's, or the
+            prior's for a prior step; the last one gives the logits).
         unimix: the uniform mixture of the sample.
         hard: draw the straight-through one-hot sample (False: use the probabilities, for gradcheck).
     """
@@ -313,7 +290,7 @@ class PosteriorRollout(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, spec, state, belief, keep, shared, post_embed, draws, *weights):
-        proj, dyn, (wg, bg), post = _unpack(spec, weights, belief, spec.post, False)
+        proj, dyn, (wg, bg), post = _unpack(spec, weights, belief, spec.head, False)
         n = belief.shape[0]
         time = keep.shape[0]
         # Steps with no reset in the batch skip the mask (x * 1 is x).
@@ -360,7 +337,7 @@ class PosteriorRollout(torch.autograd.Function):
         like = saved["gru"][0][1]  # a belief: [N, deter]
         n, deter = like.shape
         time = len(keeps)
-        proj, dyn, (wg, _), post = _unpack(spec, ctx.saved_tensors, like, spec.post, False)
+        proj, dyn, (wg, _), post = _unpack(spec, ctx.saved_tensors, like, spec.head, False)
 
         # Local derivatives of all steps at once.
         probs, mixed_slope = sampler.factors(*(torch.stack(v) for v in zip(*saved["sample"], strict=True)))
@@ -438,7 +415,7 @@ class PosteriorRollout(torch.autograd.Function):
 class PriorPlan:
     """The layers of :class:`PriorStep` for one set of weights, built once for all the steps of an imagination."""
 
-    def __init__(self, spec: PriorSpec, weights):
+    def __init__(self, spec: RSSMSpec, weights):
         self.spec, self.weights = spec, tuple(weights)
         self.proj, self.dyn, self.gates, self.head = _unpack(spec, self.weights, self.weights[0], spec.head, True)
         self.gate_weight_t = self.gates[0].t()
@@ -451,7 +428,7 @@ class PriorStep(torch.autograd.Function):
 
     ``forward(plan, state, belief, action, shared, uniform, *weights)`` with
     ``plan`` a :class:`PriorPlan` of these ``weights`` (or their
-    :class:`PriorSpec`: the plan is then built per call), ``state`` ``[N,
+    the :class:`RSSMSpec`: the plan is then built per call), ``state`` ``[N,
     stoch * classes]``, ``belief`` ``[N, deter]``, ``action`` ``[N, ·]``
     (squashed inside as the prior module does: ``a / max(|a|, 1)``),
     ``shared`` ``[deter]`` or ``[N, deter]`` (the first dynamics layer's
@@ -483,7 +460,7 @@ class PriorStep(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, plan, state, belief, action, shared, uniform, *weights):
-        if isinstance(plan, PriorSpec):
+        if isinstance(plan, RSSMSpec):
             plan = PriorPlan(plan, weights)
         elif len(weights) != len(plan.weights) or any(a is not b for a, b in zip(weights, plan.weights, strict=True)):
             raise ValueError("PriorStep: the weights are not the ones its PriorPlan was built from")

@@ -48,6 +48,7 @@ from torchrl.modules import (
 )
 from torchrl.objectives import symexp, symlog
 
+from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3
 from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
 from torchrl_dali.modules.lean_mlp import MLPHeads
@@ -83,11 +84,6 @@ def _detach(value: torch.Tensor) -> torch.Tensor:
 
 def _concat_detached(embedding: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
     return torch.cat([embedding, context.detach().to(embedding.dtype)], -1)
-
-
-def _to_float(value: torch.Tensor) -> torch.Tensor:
-    # The two-hot reward needs at least float32 logits (e.g. under bfloat16 autocast); float64 stays float64.
-    return value if value.dtype == torch.float64 else value.float()
 
 
 class ContextWorldModel(TensorDictSequential):
@@ -257,7 +253,10 @@ class ContextWorldModel(TensorDictSequential):
             ]
         modules += [
             TensorDictModule(reward, in_keys=head_keys, out_keys=[("next", "reward_logits")]),
-            TensorDictModule(_to_float, in_keys=[("next", "reward_logits")], out_keys=[("next", "reward_logits")]),
+            # The two-hot reward needs at least float32 logits (e.g. under bfloat16 autocast).
+            TensorDictModule(
+                _at_least_float32, in_keys=[("next", "reward_logits")], out_keys=[("next", "reward_logits")]
+            ),
             TensorDictModule(reward_decoder, in_keys=[("next", "reward_logits")], out_keys=[("next", "reward")]),
             TensorDictModule(cont, in_keys=head_keys, out_keys=[("next", "continue_pred")]),
         ]

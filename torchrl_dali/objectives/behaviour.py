@@ -284,7 +284,9 @@ class DALIActorLoss(DreamerV3ActorLoss):
 
     def imagine(self, start: TensorDictBase) -> TensorDictBase:
         """Imagined trajectories ``[*N, H]`` from start states ``[*N]`` (keys as ``DreamerEnv.rollout``'s)."""
-        lean_actor = self.lean_actor()
+        return self._imagine(start, self.lean_actor())
+
+    def _imagine(self, start: TensorDictBase, lean_actor: LeanActor | None) -> TensorDictBase:
         keys = self.tensor_keys
         state = start.get(keys.state).detach()
         belief = start.get(keys.belief).detach()
@@ -363,8 +365,8 @@ class DALIActorLoss(DreamerV3ActorLoss):
     def forward(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         # As DreamerV3ActorLoss.forward, with self.imagine() in place of DreamerEnv.rollout.
         keys = self.tensor_keys
-        fake_data = self.imagine(tensordict)
-        lean_actor = self.lean_actor()  # the actor imagine() evaluated (it reads the same flags)
+        lean_actor = self.lean_actor()
+        fake_data = self._imagine(tensordict, lean_actor)
         critic = self._lean_critic(fake_data)
         if critic is not None:
             next_value = critic.value(critic.logits(*(fake_data.get(("next", key)) for key in critic.in_keys)))

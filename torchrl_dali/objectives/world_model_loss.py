@@ -55,8 +55,9 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.objectives import DreamerV3ModelLoss, categorical_kl_balanced, symexp, symlog
 
+from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
-from torchrl_dali.modules.world_model import ContextWorldModel, _to_float
+from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.functional import cross_modal_loss, forward_dynamics_loss
 from torchrl_dali.objectives.lean_model_terms import kl_terms, symlog_reconstruction, two_hot_loss
 
@@ -353,7 +354,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         decoded, reward_logits, continue_pred = wm.lean_heads(
             tensordict.get(("next", "state")), tensordict.get(("next", "belief")), context
         )
-        reward_logits = _to_float(reward_logits)
+        reward_logits = _at_least_float32(reward_logits)
 
         # Reconstruction (one head) -------------------------------------------
         batch_dims = tensordict.batch_dims
