@@ -284,9 +284,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
 
     def imagine(self, start: TensorDictBase) -> TensorDictBase:
         """Imagined trajectories ``[*N, H]`` from start states ``[*N]`` (keys as ``DreamerEnv.rollout``'s)."""
-        return self._imagine(start, self.lean_actor())
-
-    def _imagine(self, start: TensorDictBase, lean_actor: LeanActor | None) -> TensorDictBase:
+        lean_actor = self.lean_actor()
         keys = self.tensor_keys
         state = start.get(keys.state).detach()
         belief = start.get(keys.belief).detach()
@@ -365,8 +363,8 @@ class DALIActorLoss(DreamerV3ActorLoss):
     def forward(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         # As DreamerV3ActorLoss.forward, with self.imagine() in place of DreamerEnv.rollout.
         keys = self.tensor_keys
-        lean_actor = self.lean_actor()
-        fake_data = self._imagine(tensordict, lean_actor)
+        fake_data = self.imagine(tensordict)
+        lean_actor = self.lean_actor()  # the actor imagine() evaluated (it reads the same flags)
         critic = self._lean_critic(fake_data)
         if critic is not None:
             next_value = critic.value(critic.logits(*(fake_data.get(("next", key)) for key in critic.in_keys)))
