@@ -1,10 +1,10 @@
 """Train any variant on any task / modality / context set, then evaluate it zero-shot.
 
-    python examples/train.py --variant dali-s-x --task ball_in_cup-catch --preset cpu
-    python examples/train.py --variant dreamer-dr --task walker-walk --contexts single_0 \\
+    torchrl-dali train --variant dali-s-x --task ball_in_cup-catch --preset cpu
+    torchrl-dali train --variant dreamer-dr --task walker-walk --contexts single_0 \\
         --set batch_size=8 --set agent.lr_context=3e-4
-    python examples/train.py --run-dir runs/my_run --resume          # continue a killed run
-    python examples/train.py --preset cpu --set num_envs=2 --set total_steps=3000   # two envs in lockstep
+    torchrl-dali train --run-dir runs/my_run --resume          # continue a killed run
+    torchrl-dali train --preset cpu --set num_envs=2 --set total_steps=3000   # two envs in lockstep
 
 Every hyper-parameter lives in ``torchrl_dali.training.config.TrainConfig``; ``--preset``
 picks a size (``paper``: DreamerV3 small with the paper's schedule; ``cpu``: a tiny model,
@@ -17,142 +17,11 @@ After training, the policy runs deterministically on a few Interpolate and Extra
 contexts of the task's evaluation grid and the returns are printed per regime.
 """
 
-from __future__ import annotations
-
-import argparse
-import json
+# The command lives in the package (``torchrl_dali.cli.train``), so that ``torchrl-dali train``
+# works after a plain ``pip install``; this script is a thin caller kept for checkouts.
 import sys
-import time
-from pathlib import Path
 
-import torch
-
-from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
-from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, make_config
-from torchrl_dali.training.loop import NonFiniteLossError, Training
-
-
-def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "--variant",
-        default=None,
-        help="dreamer-dr, crssm-s, crssm-d, dali-s, dali-s-x, dali-d, dali-d-x (default dali-s-x)",
-    )
-    parser.add_argument("--task", default=None, help="ball_in_cup-catch, walker-walk, quadruped-walk")
-    parser.add_argument("--modality", default=None, help="featurized or pixels")
-    parser.add_argument("--contexts", default=None, help="training contexts: default, single_0, single_1, double")
-    parser.add_argument("--preset", default=None, help=f"one of {sorted(PRESETS)} (default: paper)")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set batch_size=8 --set agent.horizon=10",
-    )
-    parser.add_argument("--run-dir", default=None, help="default: runs/<task>_<variant>_<modality>_<contexts>_s<seed>")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
-    parser.add_argument(
-        "--auto-resume",
-        action="store_true",
-        help="resume if --run-dir holds a checkpoint, else start (sweeps, requeued jobs)",
-    )
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
-    parser.add_argument("--random-baseline", action="store_true", help="also evaluate a uniform random policy")
-    parser.add_argument("--show-config", action="store_true", help="print the resolved config and exit")
-    return parser.parse_args(argv)
-
-
-def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
-    """The config and run directory: from the command line, or from the run directory when resuming."""
-    if args.auto_resume and args.run_dir:
-        args.resume = (Path(args.run_dir) / "checkpoints" / "state.pt").is_file()
-    explicit = {
-        k: getattr(args, k)
-        for k in ("variant", "task", "modality", "contexts", "preset", "seed")
-        if getattr(args, k) is not None
-    }
-    if args.resume and args.run_dir and (Path(args.run_dir) / "config.json").is_file():
-        config = TrainConfig.from_dict(json.loads((Path(args.run_dir) / "config.json").read_text()))
-        clash = {k: (getattr(config, k), v) for k, v in explicit.items() if getattr(config, k) != v}
-        if clash:
-            raise ValueError(f"--resume: the command line differs from the saved run (saved, given): {clash}")
-        return apply_overrides(config, args.overrides), Path(args.run_dir)
-    config = make_config(
-        explicit.get("variant", "dali-s-x"),
-        explicit.get("task", "ball_in_cup-catch"),
-        modality=explicit.get("modality", "featurized"),
-        contexts=explicit.get("contexts", "double"),
-        preset=explicit.get("preset", "paper"),
-        seed=explicit.get("seed", 0),
-        overrides=args.overrides,
-    )
-    name = f"{config.task}_{config.variant}_{config.modality}_{config.contexts}_s{config.seed}_{config.preset}"
-    return config, Path(args.run_dir or Path("runs") / name)
-
-
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    try:
-        config, run_dir = resolve_config(args)
-    except ValueError as error:  # bad input: before any work
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    if args.show_config:
-        print(json.dumps(config.to_dict(), indent=2))
-        return 0
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    print(
-        f"{config.variant} on {config.task} ({config.modality}, contexts {config.contexts}, seed {config.seed}), "
-        f"preset {config.preset}: {config.total_steps} env steps, {config.updates_per_env_step:g} updates per env "
-        f"step after {config.prefill_steps} random steps -> {run_dir}",
-        flush=True,
-    )
-    start = time.monotonic()
-    try:
-        training = Training(config, run_dir, resume=args.resume)
-        try:
-            summary = training.run(handle_signals=True)
-        finally:
-            training.close()  # (the worker processes of --set env_backend=parallel)
-    except (ValueError, FileExistsError, FileNotFoundError, ImportError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except NonFiniteLossError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    print(
-        f"trained: {summary['env_steps']} env steps, {summary['updates']} updates, {summary['episodes']} episodes "
-        f"in {time.monotonic() - start:.0f} s (last training return {summary['last_return']})",
-        flush=True,
-    )
-    if summary["stopped"]:
-        print(f"stopped at a checkpoint; continue with: python examples/train.py --run-dir {run_dir} --resume")
-        return 0
-    report = {**summary, "zero_shot": {}, "random": {}}
-    if config.zero_shot_per_regime and config.zero_shot_episodes:
-        contexts = select_contexts(config.task, config.zero_shot_per_regime, ("interpolate", "extrapolate"))
-        kwargs = dict(
-            episodes=config.zero_shot_episodes,
-            modality=config.modality,
-            action_repeat=config.action_repeat,
-            max_episode_steps=config.max_episode_steps,
-            seed=config.seed + 20_000,
-        )
-        results = evaluate(training.agent, config.task, contexts, **kwargs)
-        print(format_summary(results, f"zero-shot returns of {config.variant} (deterministic policy)"))
-        report["zero_shot"] = summarize(results)
-        if args.random_baseline:
-            baseline = evaluate("random", config.task, contexts, **kwargs)
-            print(format_summary(baseline, "uniform random policy"))
-            report["random"] = summarize(baseline)
-    (run_dir / "summary.json").write_text(json.dumps(report, indent=2))
-    print(f"done in {time.monotonic() - start:.0f} s")
-    return 0
-
+from torchrl_dali.cli.train import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,46 @@
+"""The ``torchrl-dali`` command: ``train``, ``evaluate``, ``analyse`` and ``sweep``.
+
+Installed as a console script (``torchrl-dali train --preset cpu``) and runnable as
+``python -m torchrl_dali ...``; ``examples/<command>.py`` call the same ``main``.
+
+>>> from torchrl_dali.cli import COMMANDS, main
+>>> sorted(COMMANDS)
+['analyse', 'evaluate', 'sweep', 'train']
+>>> main(["fly"])
+torchrl-dali: unknown command 'fly'; allowed commands are analyse, evaluate, sweep, train
+2
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+__all__ = ["COMMANDS", "main"]
+
+COMMANDS = {
+    "train": "train an agent, then evaluate it zero-shot",
+    "evaluate": "zero-shot evaluation of trained runs on a context grid, with reports",
+    "analyse": "probe and counterfactual analyses of a trained run",
+    "sweep": "launch seeds x variants x context settings of train",
+}
+
+
+def _usage() -> str:
+    lines = ["usage: torchrl-dali <command> [options]   (torchrl-dali <command> --help for its options)", ""]
+    lines += [f"  {name:<9} {text}" for name, text in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``torchrl-dali <command> [options]``; returns the command's exit status."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"torchrl-dali: unknown command {command!r}; allowed commands are {', '.join(sorted(COMMANDS))}")
+        return 2
+    module = importlib.import_module(f"torchrl_dali.cli.{command}")
+    return module.main(rest)

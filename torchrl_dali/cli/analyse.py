@@ -1,0 +1,185 @@
+"""Analyses of one trained run: the context identifiability probe and the counterfactual analysis.
+
+    torchrl-dali analyse probe runs/a --out analyses/a               # fit on 20 training contexts, 84 grid
+    torchrl-dali analyse probe runs/a --out analyses/a --quick --windows 1 4 16 64
+    torchrl-dali analyse counterfactual runs/a --out analyses/a --horizon 64 --multiples 1 2
+    torchrl-dali analyse counterfactual runs/walker --out analyses/w --actions policy
+
+``probe`` runs the trained acting policy along evaluation episodes, keeps ``ĉ_t`` (DALI) and the
+recurrent state ``h_t`` (every variant), fits ridge probes to the ground-truth context on
+the run's training contexts (``--fit-contexts``), scores them on the grid's and writes
+OUT/probe.csv (R² per feature, window K, split, level and factor), OUT/probe_by_step.csv and
+OUT/figures/probe.png.
+
+``counterfactual`` takes real start states from evaluation episodes, imagines H steps under ``ĉ``
+and ``ĉ + Δ e_j`` with the run's world model, classifies original vs counterfactual per
+dimension (5-fold CV AUC, bootstrap CIs, permutation tests) and writes OUT/counterfactual.csv,
+OUT/counterfactual_tests.csv and OUT/figures/counterfactual_*.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_dali._optional import require_extra
+from torchrl_dali.envs.contexts import REGIMES, ContextSet
+from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
+from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
+from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
+from torchrl_dali.evaluation.runs import RunLoadError, load_run
+from torchrl_dali.evaluation.zero_shot import select_contexts
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="analysis", required=True)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("run", help="run directory or checkpoint file")
+    common.add_argument("--out", required=True, help="output folder")
+    common.add_argument("--task", default=None, help="refuse a run of another task")
+    common.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse another modality")
+    common.add_argument("--contexts", default=None, help="evaluation, quick, a set name or a .json / .csv grid")
+    common.add_argument(
+        "--quick",
+        action="store_true",
+        help="CPU preset: 4 contexts per regime (counterfactual: every 50th step, 100 resamples)",
+    )
+    common.add_argument("--episodes", type=int, default=1, help="episodes per context (default 1)")
+    common.add_argument("--max-episode-steps", default="run", help="'run' (default), 'full' or agent steps")
+    common.add_argument("--seed", type=int, default=0)
+    common.add_argument("--threads", type=int, default=None)
+    probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t")
+    probe.add_argument("--windows", type=int, nargs="+", default=None, help="K' to re-encode ĉ with")
+    probe.add_argument(
+        "--fit-contexts",
+        type=int,
+        default=None,
+        help="fit the probes on this many of the run's training contexts and evaluate on every grid context "
+        "(default 20, --quick 4; 0: fit on a split of the grid's Interpolate contexts, see --holdout)",
+    )
+    probe.add_argument("--holdout", type=float, default=0.3, help="held-out fraction of Interpolate contexts")
+    cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
+    cf.add_argument("--horizon", type=int, default=64)
+    cf.add_argument("--actions", default="zero", choices=["zero", "policy"])
+    cf.add_argument("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
+    cf.add_argument(
+        "--stride", type=int, default=None, help="steps between start states of an episode (10; --quick 50)"
+    )
+    cf.add_argument("--first-step", type=int, default=None, help="first start step (default K - 1)")
+    cf.add_argument("--folds", type=int, default=5)
+    cf.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the AUC (500; --quick 100)")
+    cf.add_argument("--permutations", type=int, default=None, help="permutation-test iterations (1000; --quick 100)")
+    return parser.parse_args(argv)
+
+
+def _max_steps(value: str):
+    if value in ("run", "full"):
+        return "run" if value == "run" else None
+    steps = int(value)
+    if steps < 1:
+        raise ValueError(f"--max-episode-steps must be positive, got {steps}")
+    return steps
+
+
+#: Seeding index of the training contexts the probe is fit on (apart from the grid's indices).
+FIT_SEED_OFFSET = 100_000
+
+
+def training_contexts(run, args) -> list[dict[str, float]]:
+    """The first ``--fit-contexts`` contexts of the run's training set (none for ``0`` or a one-context set)."""
+    count = args.fit_contexts if args.fit_contexts is not None else (4 if args.quick else 20)
+    if count < 0:
+        raise ValueError(f"--fit-contexts must be >= 0, got {count}")
+    config = run.config
+    train = ContextSet.from_name(run.task, config.contexts, seed=config.context_seed)
+    if count == 0 or len(train) < 2:
+        if count:
+            print(f"the run's training set {config.contexts!r} has one context: fitting on the grid instead")
+        return []
+    return list(train[:count])
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
+    except ImportError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    start = time.monotonic()
+    try:
+        run = load_run(args.run, task=args.task, modality=args.modality)
+        if args.quick and args.contexts is None:
+            contexts = select_contexts(run.task, 4, REGIMES)
+        else:
+            contexts = load_contexts(run.task, args.contexts)
+        indices = list(context_indices_of(run.task, contexts))
+        fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
+        if fit_contexts:
+            contexts = ContextSet(run.task, [*fit_contexts, *contexts])
+            indices = [FIT_SEED_OFFSET + i for i in range(len(fit_contexts))] + indices
+        rollouts = collect_agent_rollouts(
+            run,
+            contexts,
+            episodes=args.episodes,
+            max_episode_steps=_max_steps(args.max_episode_steps),
+            seed=args.seed,
+            keep_observations=args.analysis == "counterfactual",
+            context_indices=indices,
+        )
+        print(
+            f"{run.label} ({run.task}, {run.modality}): {rollouts.num_episodes} episodes of {rollouts.num_steps} "
+            f"steps in {time.monotonic() - start:.0f} s",
+            flush=True,
+        )
+        out.mkdir(parents=True, exist_ok=True)
+        if args.analysis == "probe":
+            fit = [i >= FIT_SEED_OFFSET for i in rollouts.context_index] if fit_contexts else None
+            report = probe_agent(rollouts, windows=args.windows, holdout=args.holdout, seed=args.seed, fit_episodes=fit)
+            where = f"{len(fit_contexts)} training contexts" if fit_contexts else "a split of the Interpolate contexts"
+            print(f"probes fit on {where}")
+            report.scores.to_csv(out / "probe.csv", index=False)
+            report.by_step.to_csv(out / "probe_by_step.csv", index=False)
+            figure = plot_agent_probe(report, out / "figures" / "probe.png", title=f"{run.label}, {run.task}")
+            s = report.scores
+            table = s[(s["level"] == "episode") & (s["split"] != "fit")]
+            table = table.pivot_table(index=["feature", "window", "split"], columns="factor", values="r2")
+            print("R² of the ridge probe (per episode, held-out contexts):")
+            print(table.round(3).to_string())
+            print(f"wrote {out / 'probe.csv'}, {out / 'probe_by_step.csv'}, {figure}")
+        else:
+            analysis = analyse_counterfactuals(
+                run,
+                rollouts,
+                out,
+                horizon=args.horizon,
+                actions=args.actions,
+                multiples=tuple(args.multiples),
+                first_step=args.first_step,
+                stride=args.stride or (50 if args.quick else 10),
+                folds=args.folds,
+                bootstrap=args.bootstrap or (100 if args.quick else 500),
+                permutations=args.permutations or (100 if args.quick else 1000),
+                seed=args.seed,
+            )
+            print(f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}")
+            print(analysis.report.table.round(3).to_string(index=False))
+            print("\n".join(f"wrote {path}" for path in analysis.files.values()))
+    except (RunLoadError, ValueError, KeyError) as error:
+        print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
+        return 2
+    print(f"done in {time.monotonic() - start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,200 @@
+"""Zero-shot evaluation of trained runs on the evaluation grid, with rliable reports and figures.
+
+    torchrl-dali evaluate runs/a runs/b --out evals/ball_in_cup           # 84 contexts x 50 episodes
+    torchrl-dali evaluate runs/a --out evals/quick --quick                # 2 contexts per regime, 2 episodes
+    torchrl-dali evaluate dali=runs/a dreamer=runs/b --out evals/x --workers 8 --poi-variant dali
+    torchrl-dali evaluate --out evals/ball_in_cup --report-only --reps 5000   # reports of a finished table
+
+Each RUN is a run directory of torchrl-dali train (config.json + checkpoints/state.pt), a
+checkpoint file, or LABEL=PATH (the label replaces the variant name in the tables). Every run
+is loaded and checked (task, modality, readable checkpoint, physical contexts, the report's
+variants and regimes) before any episode runs. Episodes are appended to OUT/results.jsonl as
+they finish: rerun the same command after an interruption and it continues where it stopped.
+The uniform-random policy is evaluated on the same contexts (the normalised score needs it).
+At the end: OUT/results.csv / results.json (the tidy table, normalised), OUT/iqm.csv, OUT/poi.csv
+and OUT/figures/*.png (IQM per regime, PoI, heat-maps over the two-factor grid, learning curves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from torchrl_dali._optional import require_extra
+from torchrl_dali.envs.contexts import REGIMES
+from torchrl_dali.evaluation.aggregate import DEFAULT_REPS
+from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
+from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
+from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
+from torchrl_dali.evaluation.scores import RANDOM_VARIANT
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="*", metavar="RUN", help="run directory, checkpoint file, or LABEL=PATH")
+    parser.add_argument("--out", required=True, help="output folder (an evaluation there is resumed)")
+    parser.add_argument("--task", default=None, help="refuse runs of another task (default: the runs')")
+    parser.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse other modalities")
+    parser.add_argument(
+        "--contexts", default=None, help="evaluation (default, 84 contexts), quick, a set name, or a .json / .csv grid"
+    )
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per context (default 50; --quick: 2)")
+    parser.add_argument("--quick", action="store_true", help="CPU preset: 2 contexts per regime, 2 episodes")
+    parser.add_argument(
+        "--max-episode-steps",
+        default="run",
+        help="'run' (default: as the runs were trained; full episodes for paper runs), 'full', or agent steps",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
+    parser.add_argument("--workers", type=int, default=1, help="processes (default 1; see docs/evaluation.md)")
+    parser.add_argument("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
+    parser.add_argument(
+        "--reference",
+        default="1000",
+        help="the normalised score's reference return: a number (default 1000) or a .csv / .json of per-context "
+        "expert returns (columns task, the context features, reference_return)",
+    )
+    parser.add_argument("--reps", type=int, default=DEFAULT_REPS, help=f"bootstrap resamples (default {DEFAULT_REPS})")
+    parser.add_argument("--variants", nargs="+", default=None, help="variants (labels) to report, in plot order")
+    parser.add_argument("--regimes", nargs="+", default=None, choices=list(REGIMES), help="regimes to report")
+    parser.add_argument("--poi-variant", default=None, help="PoI of this variant against the others (default: pairs)")
+    parser.add_argument("--report-only", action="store_true", help="no episodes: report OUT/results.jsonl")
+    parser.add_argument("--no-report", action="store_true", help="evaluate only")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads of this process")
+    return parser.parse_args(argv)
+
+
+def _split_run(spec: str) -> tuple[str | None, str]:
+    label, sep, path = spec.partition("=")
+    if sep and label and not os.path.exists(spec):
+        return label, path
+    return None, spec
+
+
+def _max_steps(value: str):
+    if value == "run":
+        return "run"
+    if value == "full":
+        return None
+    try:
+        steps = int(value)
+    except ValueError:
+        raise ValueError(f"--max-episode-steps must be 'run', 'full' or a positive integer, got {value!r}") from None
+    if steps < 1:
+        raise ValueError(f"--max-episode-steps must be positive, got {steps}")
+    return steps
+
+
+def _reference(value: str):
+    """A number, or the per-context expert returns of a ``.csv`` / ``.json`` file."""
+    try:
+        return float(value)
+    except ValueError:
+        pass
+    path = Path(value)
+    if path.suffix not in (".csv", ".json") or not path.is_file():
+        raise ValueError(f"--reference must be a number or an existing .csv / .json file, got {value!r}")
+    import pandas as pd
+
+    table = pd.read_csv(path) if path.suffix == ".csv" else pd.read_json(path)
+    if "reference_return" not in table.columns:
+        raise ValueError(f"{path}: needs a reference_return column, has {list(table.columns)}")
+    return table
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
+    except ImportError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        reference = _reference(args.reference)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    report_kwargs = dict(variants=args.variants, regimes=args.regimes, poi_variant=args.poi_variant, reps=args.reps)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.report_only:
+        try:
+            files = report_from_file(out / LOG_FILE, out, reference=reference, **report_kwargs)
+        except (FileNotFoundError, KeyError, ValueError) as error:
+            print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
+            return 2
+        print("\n".join(f"wrote {path}" for path in files.values()))
+        return 0
+    start = time.monotonic()
+    try:
+        runs = []
+        for spec in args.runs:
+            label, path = _split_run(spec)
+            runs.append(load_run(path, task=args.task, modality=args.modality, label=label))
+        task = args.task or (runs[0].task if runs else None)
+        if task is None:
+            raise ValueError("give at least one RUN (or --task to evaluate the random policy only)")
+        contexts = load_contexts(task, "quick" if args.quick and args.contexts is None else args.contexts)
+        episodes = args.episodes or (2 if args.quick else 50)
+        if not args.no_report:
+            check_planned_report(
+                labels=[r.label for r in runs],
+                regimes=contexts.regimes,
+                variants=args.variants,
+                asked_regimes=args.regimes,
+                poi_variant=args.poi_variant,
+            )
+            if not runs or args.no_random:
+                raise ValueError("the report needs at least one run and the random policy (drop --no-random)")
+        print(
+            f"evaluating {len(runs)} run(s) on {task}: {len(contexts)} contexts {contexts.regime_counts()} x "
+            f"{episodes} episodes{'' if args.no_random else ' (+ the random policy)'} -> {out}",
+            flush=True,
+        )
+        result = evaluate_runs(
+            runs,
+            out,
+            task=task,
+            contexts=contexts,
+            episodes=episodes,
+            max_episode_steps=_max_steps(args.max_episode_steps),
+            seed=args.seed,
+            random_policy=not args.no_random,
+            reference=reference,
+            workers=args.workers,
+            progress=lambda line: print(line, flush=True),
+        )
+    except (RunLoadError, ValueError, KeyError, FileNotFoundError) as error:
+        print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
+        return 2
+    elapsed = time.monotonic() - start
+    print(f"ran {result.ran} episodes in {elapsed:.0f} s; the table has {len(result.table)} rows")
+    table = result.table
+    summary = table[table["variant"] != RANDOM_VARIANT].groupby(["variant", "seed", "modality", "regime"])
+    column = "normalized_score" if "normalized_score" in table.columns else "return"
+    print(summary[[column, "return"]].mean().round(3).to_string())
+    if args.no_report:
+        return 0
+    curves: dict[str, list] = {}
+    for run in runs:
+        log = training_logs(run)
+        if log is not None:
+            curves.setdefault(run.label, []).append(log)
+    try:
+        files = write_reports(table, out, learning_curves=curves, **report_kwargs)
+    except (KeyError, ValueError) as error:
+        print(f"error: {result.log.path}: {error.args[0] if error.args else error}", file=sys.stderr)
+        return 2
+    print("\n".join(f"wrote {path}" for path in result.files.values()))
+    print("\n".join(f"wrote {path}" for path in files.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
