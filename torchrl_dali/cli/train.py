@@ -11,7 +11,9 @@ picks a size (``paper``: DreamerV3 small with the paper's schedule; ``cpu``: a t
 minutes on a laptop; ``test``: seconds) and ``--set key=value`` changes any field
 (``model.<field>``, ``agent.<field>`` for the nested ones). ``--show-config`` prints the
 resolved config and exits. Ctrl-C (or SIGTERM) stops at the next episode boundary after
-writing a checkpoint; ``--resume`` continues from the last one.
+writing a checkpoint; ``--resume`` continues from the last one, and may change the optimiser
+settings (``--resume --set agent.lr_world_model=3e-5`` after a NaN / inf stop; see
+``torchrl_dali.training.resume``). Bad input exits with status 2, a NaN / inf loss or a full disk with 1.
 
 After training, the policy runs deterministically on a few Interpolate and Extrapolate
 contexts of the task's evaluation grid and the returns are printed per regime.
@@ -28,7 +30,8 @@ from pathlib import Path
 import torch
 
 from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
-from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, make_config
+from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, load_config_file, make_config
+from torchrl_dali.training.faults import NoSpaceError, no_space_guard
 from torchrl_dali.training.loop import NonFiniteLossError, Training
 
 
@@ -75,7 +78,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         if getattr(args, k) is not None
     }
     if args.resume and args.run_dir and (Path(args.run_dir) / "config.json").is_file():
-        config = TrainConfig.from_dict(json.loads((Path(args.run_dir) / "config.json").read_text()))
+        config = load_config_file(Path(args.run_dir) / "config.json")  # (a ValueError naming the file)
         clash = {k: (getattr(config, k), v) for k, v in explicit.items() if getattr(config, k) != v}
         if clash:
             raise ValueError(f"--resume: the command line differs from the saved run (saved, given): {clash}")
@@ -121,7 +124,7 @@ def main(argv=None) -> int:
     except (ValueError, FileExistsError, FileNotFoundError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    except NonFiniteLossError as error:
+    except (NonFiniteLossError, NoSpaceError) as error:  # the last good checkpoint is kept
         print(f"error: {error}", file=sys.stderr)
         return 1
     print(
@@ -149,7 +152,12 @@ def main(argv=None) -> int:
             baseline = evaluate("random", config.task, contexts, **kwargs)
             print(format_summary(baseline, "uniform random policy"))
             report["random"] = summarize(baseline)
-    (run_dir / "summary.json").write_text(json.dumps(report, indent=2))
+    try:
+        with no_space_guard(run_dir / "summary.json"):
+            (run_dir / "summary.json").write_text(json.dumps(report, indent=2))
+    except NoSpaceError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     print(f"done in {time.monotonic() - start:.0f} s")
     return 0
 

@@ -32,13 +32,11 @@ torchrl_dali.evaluation.runs.RunLoadError: .../config.json: the run was trained 
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import nn
 
 __all__ = ["RunLoadError", "LoadedRun", "load_run", "resolve_run_paths", "training_logs"]
@@ -126,15 +124,12 @@ def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]
 
 
 def _read_state(state_path: Path) -> dict[str, Any]:
-    from torchrl_dali.training.checkpoint import FORMAT_VERSION
+    from torchrl_dali.training.checkpoint import FORMAT_VERSION, CheckpointError, read_file
 
     try:
-        state = torch.load(state_path, weights_only=True, map_location="cpu")
-    except Exception as error:  # truncated zip, not a torch file, unpickling refused, ...
-        raise RunLoadError(
-            f"{state_path}: unreadable checkpoint ({type(error).__name__}: {str(error).splitlines()[0][:200]}); "
-            f"the file is truncated or not a torchrl_dali checkpoint"
-        ) from None
+        state = read_file(state_path)  # (training's --resume reports unreadable files with the same message)
+    except CheckpointError as error:
+        raise RunLoadError(str(error)) from None
     if not isinstance(state, dict) or "modules" not in state or "config" not in state:
         keys = sorted(state)[:8] if isinstance(state, dict) else type(state).__name__
         raise RunLoadError(f"{state_path}: not a torchrl_dali training checkpoint (it holds {keys})")
@@ -146,7 +141,7 @@ def _read_state(state_path: Path) -> dict[str, Any]:
 
 
 def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Path):
-    from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
+    from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig, load_config_file
 
     def parse(data, where):
         try:
@@ -158,10 +153,9 @@ def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Pa
     if config_path is None:
         return saved, state_path
     try:
-        data = json.loads(config_path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise RunLoadError(f"{config_path}: unreadable config ({error})") from None
-    config = parse(data, config_path)
+        config = load_config_file(config_path)
+    except ValueError as error:  # (the message names the file)
+        raise RunLoadError(str(error)) from None
     differ = {k: v for k, v in saved.differences(config).items() if k not in RESUMABLE_KEYS}
     if differ:
         raise RunLoadError(

@@ -36,7 +36,9 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["atomic_save", "CheckpointManager", "FORMAT_VERSION"]
+from torchrl_dali.training.faults import no_space_guard
+
+__all__ = ["atomic_save", "read_file", "CheckpointError", "CheckpointManager", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 
@@ -54,23 +56,51 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+class CheckpointError(ValueError):
+    """A checkpoint or replay chunk that cannot be read; the message names the file and the problem."""
+
+
 def atomic_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save(obj, path)`` atomically: temp file in the same directory, fsync, ``os.replace``."""
+    """``torch.save(obj, path)`` atomically: temp file in the same directory, fsync, ``os.replace``.
+
+    Raises:
+        NoSpaceError: the disk is full (:mod:`~torchrl_dali.training.faults`); ``path`` is left as it was.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(obj, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with no_space_guard(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                torch.save(obj, handle)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
     _fsync_dir(path.parent)
     return path
+
+
+def read_file(path: str | Path, what: str = "checkpoint") -> Any:
+    """``torch.load(path, weights_only=True)`` onto the CPU, every failure a :class:`CheckpointError` naming ``path``.
+
+    Raises:
+        CheckpointError: a missing, truncated or foreign file (random bytes, a pickle that is not plain tensors).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: missing {what} file")
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as error:  # truncated zip, not a torch file, unpickling refused, ...
+        first = (str(error).splitlines() or [""])[0][:200]
+        raise CheckpointError(
+            f"{path}: unreadable {what} ({type(error).__name__}: {first}); "
+            f"the file is truncated or not a torchrl_dali {what}"
+        ) from None
 
 
 class CheckpointManager:
@@ -120,22 +150,37 @@ class CheckpointManager:
 
         Raises:
             FileNotFoundError: no checkpoint in the directory.
-            ValueError: a checkpoint of another format version.
+            CheckpointError: an unreadable file (truncated, random bytes), or a checkpoint of another format
+                version or without its replay list.
         """
         if not self.exists():
             raise FileNotFoundError(f"no checkpoint in {self.directory} (expected {self.state_path})")
-        state = torch.load(self.state_path, weights_only=True)
-        if state.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"checkpoint format {state.get('format_version')!r} is not {FORMAT_VERSION}")
-        self.chunks, self.count = list(state["replay"]["chunks"]), int(state["replay"]["count"])
+        state = read_file(self.state_path)
+        if not isinstance(state, dict):
+            what = type(state).__name__
+            raise CheckpointError(f"{self.state_path}: not a torchrl_dali checkpoint (it holds a {what})")
+        version = state.get("format_version")
+        if version != FORMAT_VERSION:
+            raise CheckpointError(
+                f"{self.state_path}: checkpoint format {version!r}, this version reads {FORMAT_VERSION}"
+            )
+        try:
+            self.chunks, self.count = list(state["replay"]["chunks"]), int(state["replay"]["count"])
+        except (KeyError, TypeError, ValueError):
+            raise CheckpointError(f"{self.state_path}: the checkpoint has no valid replay list") from None
         self._remove_orphans(set(self.chunks))
         return state
 
     def replay_chunks(self, state: dict[str, Any]) -> Iterator[TensorDictBase]:
         """The stored steps of ``state``, chunk by chunk in write order."""
         for name in state["replay"]["chunks"]:
-            chunk = torch.load(self.replay_dir / name, weights_only=True)
-            yield TensorDict.from_dict(chunk["data"], batch_size=chunk["batch_size"])
+            path = self.replay_dir / name
+            chunk = read_file(path, "replay chunk")
+            try:
+                yield TensorDict.from_dict(chunk["data"], batch_size=chunk["batch_size"])
+            except (KeyError, TypeError, ValueError, RuntimeError) as error:
+                what = f"{type(error).__name__}: {error}"
+                raise CheckpointError(f"{path}: not a torchrl_dali replay chunk ({what})") from None
 
     # ------------------------------------------------------------------ helpers
     def _remove_orphans(self, keep: set[str]) -> None:

@@ -33,10 +33,13 @@ ValueError: unknown config key 'batch_sise'; allowed keys are ...
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from torchrl_dali.agent import AgentConfig
@@ -44,6 +47,7 @@ from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, task_features
 from torchrl_dali.envs.factory import MODALITIES
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import get_variant
+from torchrl_dali.training.config_checks import check_ranges
 
 __all__ = [
     "TrainConfig",
@@ -54,6 +58,9 @@ __all__ = [
     "parse_overrides",
     "apply_overrides",
     "DMC_CONTROL_STEPS",
+    "RESUMABLE_KEYS",
+    "OPTIMIZER_KEYS",
+    "load_config_file",
 ]
 
 #: Control steps of a DeepMind Control episode (all tasks here: 1000).
@@ -85,6 +92,22 @@ RESUMABLE_KEYS = frozenset(
         "env_backend",
     }
 )
+#: Optimiser settings that may change on resume too (e.g. a lower learning rate after a NaN / inf stop): the
+#: restored optimiser takes the new values and ``config_history.jsonl`` in the run directory records the change.
+OPTIMIZER_KEYS = frozenset(
+    f"agent.{name}"
+    for name in (
+        "lr_world_model",
+        "lr_context",
+        "lr_actor",
+        "lr_critic",
+        "eps_model",
+        "eps_behaviour",
+        "clip_model",
+        "clip_behaviour",
+    )
+)
+RESUMABLE_KEYS = RESUMABLE_KEYS | OPTIMIZER_KEYS
 
 
 @dataclass
@@ -198,19 +221,22 @@ class TrainConfig:
         """The inverse of :meth:`to_dict` (validated).
 
         Raises:
-            ValueError: an unknown key at any level.
+            ValueError: an unknown key at any level, a part that is not a mapping, or a bad value.
         """
+        if not isinstance(data, Mapping):
+            raise ValueError(f"a run config must be a mapping of keys to values, got {type(data).__name__}")
         data = dict(data)
         _check_keys("config key", data, cls)
         model = data.pop("model", None)
         agent = data.pop("agent", None)
         config = cls(**data)
-        if model is not None:
-            _check_keys("model key", model, ModelSize)
-            config.model = ModelSize(**model)
-        if agent is not None:
-            _check_keys("agent key", agent, AgentConfig)
-            config.agent = AgentConfig(**agent)
+        for key, part, part_cls in (("model", model, ModelSize), ("agent", agent, AgentConfig)):
+            if part is None:
+                continue
+            if not isinstance(part, Mapping):
+                raise ValueError(f"{key} must be a mapping of {key}.<field> values, got {part!r}")
+            _check_keys(f"{key} key", part, part_cls)
+            setattr(config, key, part_cls(**part))
         return config.validate()
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
@@ -236,40 +262,12 @@ class TrainConfig:
         _choice("compile", self.compile, COMPILE_SCOPES)
         if self.preset not in PRESETS:
             _choice("preset", self.preset, tuple(PRESETS))
-        for name in (
-            "action_repeat",
-            "num_envs",
-            "window",
-            "batch_size",
-            "sequence_length",
-            "prefill_episodes",
-            "eval_episodes",
-            "eval_contexts",
-        ):
-            _positive_int(name, getattr(self, name))
-        for name in ("max_episode_steps", "frames_per_batch", "total_steps", "replay_capacity"):
-            if getattr(self, name) is not None:
-                _positive_int(name, getattr(self, name))
-        for name in (
-            "seed",
-            "context_seed",
-            "pretrain_updates",
-            "eval_every",
-            "log_every",
-            "checkpoint_every",
-            "zero_shot_per_regime",
-            "zero_shot_episodes",
-        ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
-        if not isinstance(self.train_ratio, (int, float)) or not self.train_ratio > 0:
-            raise ValueError(f"train_ratio must be a positive number, got {self.train_ratio!r}")
         if not isinstance(self.model, ModelSize):
             raise ValueError(f"model must be a ModelSize, got {type(self.model).__name__}")
-        get_preset(self.model)  # deter divisible by blocks
         if not isinstance(self.agent, AgentConfig):
             raise ValueError(f"agent must be an AgentConfig, got {type(self.agent).__name__}")
+        check_ranges(self)  # every numeric / boolean field, model.* and agent.* included
+        get_preset(self.model)  # deter divisible by blocks
         import torch
 
         try:
@@ -422,6 +420,23 @@ def apply_overrides(config: TrainConfig, overrides: Mapping[str, Any] | Sequence
     return config.validate()
 
 
+def load_config_file(path: str | os.PathLike) -> TrainConfig:
+    """The validated :class:`TrainConfig` a run directory's ``config.json`` holds.
+
+    Raises:
+        ValueError: the message names the file: unreadable, not JSON, or not a valid config.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: unreadable config ({error})") from None
+    try:
+        return TrainConfig.from_dict(data)
+    except (ValueError, TypeError) as error:
+        raise ValueError(f"{path}: invalid run config: {error}") from None
+
+
 def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     """``["a=1", "agent.horizon=10"]`` -> ``{"a": "1", "agent.horizon": "10"}`` (values parsed later).
 
@@ -506,11 +521,6 @@ def _check_keys(what: str, data: Mapping[str, Any], cls) -> None:
 def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
     if value not in allowed:
         raise ValueError(f"unknown {name} {value!r}; allowed values are {list(allowed)}")
-
-
-def _positive_int(name: str, value: Any) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
 
 
 def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -2,10 +2,15 @@
 
 - ``csv`` (default, needs nothing): TorchRL's :class:`~torchrl.record.loggers.CSVLogger`,
   one ``<run_dir>/logs/scalars/<name>.csv`` file per scalar (``step,value`` rows, the step
-  being the env step). On resume, rows after the checkpoint's env step are dropped first
-  (:func:`truncate_csv_logs`), so nothing logged after the checkpoint is counted twice.
+  being the env step). Whenever a run starts in a run directory, rows after the step it
+  starts from are dropped first (:func:`truncate_csv_logs`: the checkpoint's env step on
+  resume, every row on a fresh start, e.g. a run killed before its first checkpoint and
+  restarted by ``--auto-resume``), and so is a row torn by a full disk: the logs then
+  read as those of an uninterrupted run. A full disk raises
+  :class:`~torchrl_dali.training.faults.NoSpaceError` naming the file.
 - ``tensorboard``: TorchRL's :class:`~torchrl.record.loggers.TensorboardLogger` (needs
-  ``tensorboard``).
+  ``tensorboard``); ``resume_step`` becomes the ``SummaryWriter``'s ``purge_step``, so
+  TensorBoard hides the events a previous session wrote after it.
 - ``wandb``: TorchRL's :class:`~torchrl.record.loggers.WandbLogger`, **offline** unless
   ``online=True`` (the ``wandb`` extra: ``pip install "torchrl-dali[wandb]"``); a resumed
   run continues the same wandb run id.
@@ -22,15 +27,17 @@
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from torchrl.record.loggers import CSVLogger, Logger
+from torchrl.record.loggers import CSVLogger, Logger, TensorboardLogger
 
 from torchrl_dali._optional import require
+from torchrl_dali.training.faults import no_space_guard
 
 __all__ = ["make_logger", "truncate_csv_logs", "Progress", "LOG_DIR"]
 
@@ -45,6 +52,7 @@ def make_logger(
     project: str = "torchrl_dali",
     online: bool = False,
     run_id: str | None = None,
+    resume_step: int | None = None,
 ) -> Logger | None:
     """A TorchRL logger writing under ``run_dir`` (``None`` for ``kind="none"``).
 
@@ -55,6 +63,8 @@ def make_logger(
         project: the wandb project.
         online: wandb only: sync to the server (default: offline).
         run_id: wandb only: the run id to continue (resume).
+        resume_step: tensorboard only: the env step the run continues from (0: a fresh start); events a
+            previous session logged after it are purged. (CSV files: :func:`truncate_csv_logs`.)
 
     Raises:
         ValueError: unknown kind.
@@ -64,12 +74,11 @@ def make_logger(
     if kind == "none":
         return None
     if kind == "csv":
-        logger = CSVLogger(exp_name=LOG_DIR, log_dir=str(run_dir))
+        logger = _CSVLogger(exp_name=LOG_DIR, log_dir=str(run_dir))
     elif kind == "tensorboard":
         require("tensorboard")
-        from torchrl.record.loggers import TensorboardLogger
-
-        logger = TensorboardLogger(exp_name=LOG_DIR, log_dir=str(run_dir))
+        purge = None if resume_step is None else resume_step + 1  # (SummaryWriter purges steps >= purge_step)
+        logger = _TensorboardLogger(exp_name=LOG_DIR, log_dir=str(run_dir), purge_step=purge)
     elif kind == "wandb":
         require("wandb")
         from torchrl.record.loggers import WandbLogger
@@ -88,18 +97,65 @@ def make_logger(
     return logger
 
 
-def truncate_csv_logs(run_dir: str | Path, step: int) -> int:
-    """Drops the rows logged after env step ``step`` from every CSV scalar file; returns the rows dropped."""
+class _CSVLogger(CSVLogger):
+    """TorchRL's CSV logger; a full disk raises :class:`~torchrl_dali.training.faults.NoSpaceError` naming the file."""
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        with no_space_guard(Path(self.experiment.log_dir) / "scalars" / f"{name}.csv"):
+            super().log_scalar(name, value, step=step)
+
+
+class _TensorboardLogger(TensorboardLogger):
+    """TorchRL's TensorBoard logger with the ``SummaryWriter``'s ``purge_step`` (a resumed run)."""
+
+    def __init__(self, exp_name: str, log_dir: str, purge_step: int | None = None):
+        self._purge_step = purge_step
+        super().__init__(exp_name=exp_name, log_dir=log_dir)
+
+    def _create_experiment(self):
+        from torch.utils.tensorboard import SummaryWriter
+
+        return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=self._purge_step)
+
+
+def _row_step(row: str) -> int | None:
+    """The step of a complete ``step,value`` row; ``None`` for a torn or foreign one (no newline, bad digits)."""
+    if not row.endswith("\n"):
+        return None
+    parts = row.rstrip("\n").split(",")
+    if len(parts) != 2:
+        return None
+    try:
+        step, _ = int(parts[0]), float(parts[1])
+    except ValueError:
+        return None
+    return step
+
+
+def truncate_csv_logs(run_dir: str | Path, step: int | None) -> int:
+    """Drops the rows logged after env step ``step`` (``None``: every row) from every CSV scalar file, and any
+    torn row (a full disk or a kill mid-write); returns the rows dropped.
+
+    Raises:
+        NoSpaceError: the disk is full (the files are rewritten atomically: each keeps its old rows or the new).
+    """
     root = Path(run_dir) / LOG_DIR / "scalars"
     dropped = 0
     if not root.is_dir():
         return 0
     for path in root.rglob("*.csv"):
-        rows = path.read_text().splitlines(keepends=True)
-        keep = [row for row in rows if row.strip() and int(float(row.split(",", 1)[0])) <= step]
+        rows = path.read_text(errors="replace").splitlines(keepends=True)
+        keep = []
+        for row in rows:
+            row_step = _row_step(row)
+            if row_step is not None and step is not None and row_step <= step:
+                keep.append(row)
         dropped += len(rows) - len(keep)
         if len(keep) != len(rows):
-            path.write_text("".join(keep))
+            tmp = path.with_name(f".{path.name}.tmp")
+            with no_space_guard(path):
+                tmp.write_text("".join(keep))
+                os.replace(tmp, path)
     return dropped
 
 

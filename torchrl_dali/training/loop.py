@@ -74,7 +74,7 @@ from torchrl_dali.agent import Agent, make_agent
 from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.checkpoint import CheckpointManager
-from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
+from torchrl_dali.training.config import TrainConfig
 from torchrl_dali.training.env_state import (
     DrawStateEnv,
     ResetSnapshot,
@@ -85,10 +85,21 @@ from torchrl_dali.training.env_state import (
     restore_draw_state,
     restore_rng,
 )
+from torchrl_dali.training.faults import no_space_guard
 from torchrl_dali.training.loggers import Progress, make_logger, truncate_csv_logs
 from torchrl_dali.training.replay import from_storage, make_replay_buffer, stored_keys, to_storage
+from torchrl_dali.training.resume import load_optimizer_state, record_session, resumed_config_changes
 
-__all__ = ["Training", "Counters", "NonFiniteLossError", "build_env", "build_agent", "build_training_env", "env_seeds"]
+__all__ = [
+    "Training",
+    "Counters",
+    "NonFiniteLossError",
+    "lr_key_of",
+    "build_env",
+    "build_agent",
+    "build_training_env",
+    "env_seeds",
+]
 
 #: The losses shown on the progress bar (when present).
 MAIN_LOSSES = ("loss_model_reco", "loss_model_reward", "loss_forward_dynamics", "loss_actor", "loss_value")
@@ -105,17 +116,44 @@ class NonFiniteLossError(RuntimeError):
     """
 
     def __init__(
-        self, loss: str, value: float, update: int, env_steps: int, checkpoint_steps: int | None, checkpoint_path: Path
+        self,
+        loss: str,
+        value: float,
+        update: int,
+        env_steps: int,
+        checkpoint_steps: int | None,
+        checkpoint_path: Path,
+        config: TrainConfig | None = None,
     ):
         self.loss, self.value, self.update, self.env_steps = loss, value, update, env_steps
         self.checkpoint_steps = checkpoint_steps
-        kept = (
-            f"the last good checkpoint ({checkpoint_path}, env step {checkpoint_steps}) is kept: "
-            f"resume from it with --resume after fixing the cause (e.g. a lower learning rate)"
-            if checkpoint_steps is not None
-            else "no checkpoint had been written yet"
-        )
+        key = lr_key_of(loss)
+        lower = ""
+        if config is not None:
+            now = getattr(config.agent, key.removeprefix("agent."))
+            lower = f" --set {key}={now / 10:.3g} (now {now:g})"
+        if checkpoint_steps is not None:
+            run_dir = Path(checkpoint_path).parent.parent
+            kept = (
+                f"the last good checkpoint ({checkpoint_path}, env step {checkpoint_steps}) is kept: resume from it "
+                f"with a lower learning rate, e.g. torchrl-dali train --run-dir {run_dir} --resume{lower} "
+                f"(learning rates, Adam eps and gradient clips may change on resume)"
+            )
+        else:
+            example = lower or f" {key}"
+            kept = f"no checkpoint had been written yet: start again with a lower learning rate, e.g.{example}"
         super().__init__(f"{loss} is {value} at update {update} (env step {env_steps}); training stopped, {kept}")
+
+
+def lr_key_of(loss: str) -> str:
+    """The learning rate of the parameters a loss trains (``loss_actor`` -> ``agent.lr_actor``, ...)."""
+    if loss.startswith("loss_actor"):
+        return "agent.lr_actor"
+    if loss.startswith("loss_value"):
+        return "agent.lr_critic"
+    if loss.startswith(("loss_forward_dynamics", "loss_cross")):
+        return "agent.lr_context"
+    return "agent.lr_world_model"
 
 
 @dataclass
@@ -205,15 +243,10 @@ class Training:
         self.run_dir = Path(run_dir)
         self.checkpoints = CheckpointManager(self.run_dir / "checkpoints")
         state = None
+        changes: dict[str, list] = {}  # resumable keys changed on resume (recorded in config_history.jsonl)
         if resume:
-            state = self.checkpoints.load()
-            saved = TrainConfig.from_dict(state["config"])
-            changed = {k: v for k, v in saved.differences(cfg).items() if k not in RESUMABLE_KEYS}
-            if changed:
-                raise ValueError(
-                    f"cannot resume {self.run_dir} with another config; differing keys (saved, given): {changed}. "
-                    f"Only {sorted(RESUMABLE_KEYS)} may change on resume"
-                )
+            state = self.checkpoints.load()  # (an unreadable file: a ValueError naming it)
+            changes = resumed_config_changes(state, self.checkpoints.state_path, cfg, self.run_dir)
         elif self.checkpoints.exists():
             raise FileExistsError(
                 f"{self.run_dir} already holds a checkpoint: resume it (--resume) or pick another run directory"
@@ -222,9 +255,11 @@ class Training:
             next_log=cfg.log_every, next_eval=cfg.eval_every or 0, next_checkpoint=cfg.checkpoint_every
         )
         if state is not None:
-            self.counters = Counters(**state["counters"])
-            if cfg.logger == "csv":
-                truncate_csv_logs(self.run_dir, self.counters.env_steps)
+            try:
+                self.counters = Counters(**state["counters"])
+            except TypeError as error:
+                where = self.checkpoints.state_path
+                raise ValueError(f"{where}: invalid counters in the checkpoint: {error}") from None
         saved_id = (state or {}).get("logger", {}).get("run_id")
         self._run_id = saved_id or f"{self.run_dir.name}-{os.getpid()}-{int(time.time())}"
         self.logger = make_logger(
@@ -234,6 +269,7 @@ class Training:
             project=cfg.wandb_project,
             online=cfg.wandb_online,
             run_id=self._run_id,
+            resume_step=self.counters.env_steps,
         )
 
         torch.manual_seed(cfg.seed)
@@ -296,15 +332,24 @@ class Training:
         #: wall seconds per phase of the loop in this process (collect, store, update, log_eval, checkpoint)
         self.timings = dict.fromkeys(("collect", "store", "update", "log_eval", "checkpoint"), 0.0)
         if state is not None:
-            self._load(state)
+            try:
+                self._load(state)
+            except BaseException:
+                self.close()
+                raise
+        # On every start (resume, auto-resume, a fresh start over a run killed before its first checkpoint) drop
+        # the CSV rows logged after the step this session starts from: the logs read as one uninterrupted run.
+        truncate_csv_logs(self.run_dir, self.counters.env_steps if state is not None else None)
         self._write_config()
+        record_session(self.run_dir, "resume" if state is not None else "start", self.counters.env_steps, changes)
 
     # ------------------------------------------------------------------ state
     def _write_config(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         tmp = self.run_dir / ".config.json.tmp"
-        tmp.write_text(json.dumps(self.config.to_dict(), indent=2, default=str))
-        os.replace(tmp, self.run_dir / "config.json")
+        with no_space_guard(self.run_dir / "config.json"):
+            tmp.write_text(json.dumps(self.config.to_dict(), indent=2, default=str))
+            os.replace(tmp, self.run_dir / "config.json")
 
     def state_dict(self) -> dict[str, Any]:
         """Everything a checkpoint holds except the replay steps (those go to chunks)."""
@@ -322,14 +367,19 @@ class Training:
         }
 
     def _load(self, state: dict[str, Any]) -> None:
-        self.modules.load_state_dict(state["modules"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.schedule.load_state_dict(state["schedule"])
-        for chunk in self.checkpoints.replay_chunks(state):
+        path = self.checkpoints.state_path
+        try:
+            self.modules.load_state_dict(state["modules"])
+            load_optimizer_state(self.optimizer, state["optimizer"])  # the config's lr / eps (may change on resume)
+            self.schedule.load_state_dict(state["schedule"])
+        except (RuntimeError, KeyError, TypeError, ValueError) as error:
+            first = (str(error).splitlines() or [""])[0][:300]
+            raise ValueError(f"{path}: the checkpoint does not fit the run its config builds: {first}") from None
+        for chunk in self.checkpoints.replay_chunks(state):  # (an unreadable chunk: a ValueError naming it)
             self.replay.extend(chunk)
         if len(self.replay) != state["replay"]["count"] and not self.config.replay_capacity:
-            raise RuntimeError(
-                f"replay restored {len(self.replay)} steps, the checkpoint lists {state['replay']['count']}"
+            raise ValueError(
+                f"{path}: replay restored {len(self.replay)} steps, the checkpoint lists {state['replay']['count']}"
             )
         envs = state["env"]
         if isinstance(envs, dict):  # (checkpoints of single-env runs before num_envs existed)
@@ -455,8 +505,8 @@ class Training:
                 stop = self._stop_requested or (max_env_steps is not None and c.env_steps >= max_env_steps)
                 end = c.env_steps >= cfg.total_steps
                 if at_boundary and (end or stop or (cfg.checkpoint_every and c.env_steps >= c.next_checkpoint)):
+                    c.next_checkpoint = c.env_steps + cfg.checkpoint_every  # before save: a resume must not add one
                     self.save()
-                    c.next_checkpoint = c.env_steps + cfg.checkpoint_every
                 t_saved = clock()
                 spans = {
                     "collect": (batch_start, t_collected),
@@ -568,6 +618,7 @@ class Training:
                 self.counters.env_steps,
                 self.counters.checkpoint_steps,
                 self.checkpoints.state_path,
+                self.config,
             )
         self.counters.updates += n
         total = stacked.sum(0)

@@ -1,0 +1,207 @@
+"""The allowed range of every numeric and boolean setting of a run, checked before any work.
+
+:meth:`TrainConfig.validate <torchrl_dali.training.config.TrainConfig.validate>` (so
+``make_config``, ``apply_overrides``, ``TrainConfig.from_dict`` and ``Training``) calls
+:func:`check_ranges`; a value out of range raises a ``ValueError`` naming the key, the
+allowed range and the value. The bounds (why, where not obvious):
+
+- seeds: integers in [0, 2**31 - 1] (NumPy seeds stop at 2**32 - 1; evaluation seeds add offsets);
+- ``action_repeat`` in [1, 1000] (a DMC episode has 1000 control steps); counts of steps,
+  envs, episodes, contexts, batch and window sizes >= 1; intervals (``eval_every``,
+  ``log_every``, ``checkpoint_every``: 0 means never / only at the end) and
+  ``pretrain_updates`` >= 0; ``train_ratio`` a finite number > 0;
+- ``agent.gamma`` in (0, 1] (1: undiscounted over the finite horizon), ``agent.lmbda`` in [0, 1],
+  ``agent.unimix`` in [0, 1) (1 would be a uniform, untrainable latent), ``agent.slow_critic_tau``
+  in (0, 1]; loss weights and ``free_bits``, ``entropy_bonus``, ``lambda_cross`` finite and >= 0;
+- learning rates in (0, 1] (Adam moves each weight by about ``lr`` per step: above 1 training
+  diverges at once; 1e39 is not even a float32); Adam ``eps_*`` in (0, 1] (0 divides 0 by 0
+  for a parameter without gradient); gradient clips ``clip_*`` > 0, ``inf`` for none;
+- model sizes (``model.*``) >= 1, ``model.num_bins`` >= 2 (two-hot needs two bins);
+  ``model.layers`` and ``model.dyn_layers`` >= 1 (the MLPs and the block GRU need a layer).
+
+>>> from torchrl_dali.training.config import make_config
+>>> make_config("dali-s", "walker-walk", preset="test", overrides=["agent.gamma=2"])
+Traceback (most recent call last):
+...
+ValueError: agent.gamma must be a number in (0, 1] (the discount factor), got 2.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["Bound", "TRAIN_BOUNDS", "AGENT_BOUNDS", "MODEL_BOUNDS", "check_ranges"]
+
+SEED_MAX = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class Bound:
+    """``low <= value <= high`` (``<`` where open) for an ``int``, ``float`` or ``bool`` setting.
+
+    Attributes:
+        kind: ``int``, ``float`` (ints accepted) or ``bool``.
+        low, high: the limits (``None``: unbounded; a float's ``high`` ``None`` still means finite).
+        low_open, high_open: exclusive limits.
+        optional: ``None`` is allowed too.
+        note: what the setting is, for the message.
+    """
+
+    kind: type
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    optional: bool = False
+    note: str = ""
+
+    def describe(self) -> str:
+        """``"a positive integer"``, ``"a number in (0, 1]"``, ..."""
+        if self.kind is bool:
+            text = "true or false"
+        elif self.kind is int and self.high is None and self.low in (0, 1):
+            text = "a positive integer" if self.low == 1 else "a non-negative integer"
+        elif self.kind is int and self.high is None:
+            text = f"an integer >= {self.low}"
+        elif self.kind is int:
+            text = f"an integer in [{self.low}, {self.high}]"
+        elif self.high is None:
+            text = f"a finite number {'>' if self.low_open else '>='} {self.low:g}"
+        else:
+            high = "inf" if self.high == math.inf else f"{self.high:g}"
+            text = f"a number in {'(' if self.low_open else '['}{self.low:g}, {high}{')' if self.high_open else ']'}"
+        text = f"None or {text}" if self.optional else text
+        return f"{text} ({self.note})" if self.note else text
+
+    def allows(self, value: Any) -> bool:
+        if value is None:
+            return self.optional
+        if self.kind is bool:
+            return isinstance(value, bool)
+        if isinstance(value, bool) or not isinstance(value, (int, float) if self.kind is float else int):
+            return False
+        if math.isnan(value) or (value == math.inf and self.high != math.inf) or value == -math.inf:
+            return False
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return self.high is None or (value < self.high if self.high_open else value <= self.high)
+
+    def check(self, name: str, value: Any) -> None:
+        """Raises ``ValueError`` naming ``name``, the allowed range and ``value`` if ``value`` is out of it."""
+        if not self.allows(value):
+            raise ValueError(f"{name} must be {self.describe()}, got {value!r}")
+
+
+def _int(low: int, high: int | None = None, **kwargs) -> Bound:
+    return Bound(int, low, high, **kwargs)
+
+
+def _float(low: float, high: float | None = None, **kwargs) -> Bound:
+    return Bound(float, low, high, **kwargs)
+
+
+_RATE = _float(0, 1, low_open=True, note="a learning rate")
+_EPS = _float(0, 1, low_open=True, note="Adam's epsilon")
+_CLIP = _float(0, math.inf, low_open=True, note="a gradient-norm clip, inf for none")
+_WEIGHT = _float(0, note="a loss weight")
+
+#: Bounds of the top-level :class:`~torchrl_dali.training.config.TrainConfig` fields.
+TRAIN_BOUNDS: dict[str, Bound] = {
+    "context_seed": _int(0, SEED_MAX),
+    "seed": _int(0, SEED_MAX),
+    "action_repeat": _int(1, 1000),
+    "max_episode_steps": _int(1, optional=True),
+    "num_envs": _int(1),
+    "window": _int(1),
+    "total_steps": _int(1, optional=True),
+    "prefill_episodes": _int(1),
+    "frames_per_batch": _int(1, optional=True),
+    "batch_size": _int(1),
+    "sequence_length": _int(1),
+    "train_ratio": _float(0, low_open=True),
+    "pretrain_updates": _int(0),
+    "replay_capacity": _int(1, optional=True),
+    "eval_every": _int(0),
+    "eval_episodes": _int(1),
+    "eval_contexts": _int(1),
+    "zero_shot_per_regime": _int(0),
+    "zero_shot_episodes": _int(0),
+    "wandb_online": Bound(bool),
+    "log_every": _int(0),
+    "checkpoint_every": _int(0),
+    "progress": Bound(bool),
+}
+
+#: Bounds of the :class:`~torchrl_dali.agent.AgentConfig` fields (``agent.*``).
+AGENT_BOUNDS: dict[str, Bound] = {
+    "context_dim": _int(1),
+    "encoder_hidden": _int(1, optional=True),
+    "forward_hidden": _int(1, optional=True),
+    "forward_layers": _int(1),
+    "lambda_cross": _float(0, optional=True, note="the weight of L_cross"),
+    "history": _int(0, optional=True),
+    "unimix": _float(0, 1, high_open=True),
+    "free_bits": _float(0),
+    "lambda_dynamic": _WEIGHT,
+    "lambda_representation": _WEIGHT,
+    "horizon": _int(1),
+    "gamma": _float(0, 1, low_open=True, note="the discount factor"),
+    "lmbda": _float(0, 1, note="the lambda of the lambda-returns"),
+    "entropy_bonus": _float(0),
+    "use_reinforce": Bound(bool),
+    "slow_critic_tau": _float(0, 1, low_open=True),
+    "slow_critic_regularization": _WEIGHT,
+    "imagination_starts": _int(1, optional=True),
+    "lean": Bound(bool),
+    "lr_world_model": _RATE,
+    "lr_context": _RATE,
+    "lr_actor": _RATE,
+    "lr_critic": _RATE,
+    "eps_model": _EPS,
+    "eps_behaviour": _EPS,
+    "clip_model": _CLIP,
+    "clip_behaviour": _CLIP,
+}
+
+#: Bounds of the :class:`~torchrl_dali.modules.presets.ModelSize` fields (``model.*``).
+MODEL_BOUNDS: dict[str, Bound] = {
+    "deter": _int(1),
+    "hidden": _int(1),
+    "layers": _int(1),
+    "stoch": _int(1),
+    "classes": _int(1),
+    "cnn_depth": _int(1),
+    "blocks": _int(1),
+    "dyn_layers": _int(1),
+    "posterior_layers": _int(0),
+    "num_bins": _int(2, note="two-hot bins"),
+    "context_hidden": _int(1),
+    "forward_hidden": _int(1),
+}
+
+
+def check_ranges(config) -> None:
+    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``.
+
+    Raises:
+        ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
+    """
+    for name, bound in TRAIN_BOUNDS.items():
+        bound.check(name, getattr(config, name))
+    for prefix, part, bounds in (("agent.", config.agent, AGENT_BOUNDS), ("model.", config.model, MODEL_BOUNDS)):
+        if not dataclasses.is_dataclass(part):
+            continue  # (TrainConfig.validate names the wrong type)
+        for name, bound in bounds.items():
+            bound.check(prefix + name, getattr(part, name))
+    fd_targets = getattr(config.agent, "fd_targets", None)
+    if fd_targets is not None:
+        from torchrl_dali.objectives.world_model_loss import FD_TARGETS
+
+        if fd_targets not in FD_TARGETS:
+            raise ValueError(f"unknown agent.fd_targets {fd_targets!r}; allowed values are None or {list(FD_TARGETS)}")
+    task = getattr(config.agent, "task", None)
+    if task is not None and not isinstance(task, str):
+        raise ValueError(f"agent.task must be None or a task name, got {task!r}")
