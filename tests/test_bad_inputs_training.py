@@ -5,14 +5,18 @@ directories given to ``torchrl-dali train --resume`` (truncated or foreign check
 ``config.json``, a change a resume may not make).
 """
 
+import dataclasses
 import json
 import re
 import shutil
+import typing
 
 import pytest
 import torch
 
+from torchrl_dali.agent import AgentConfig
 from torchrl_dali.cli import train as train_cli
+from torchrl_dali.modules.presets import ModelSize
 from torchrl_dali.training import Training
 from torchrl_dali.training.config import TrainConfig, apply_overrides, make_config
 from torchrl_dali.training.config_checks import AGENT_BOUNDS, MODEL_BOUNDS, TRAIN_BOUNDS
@@ -78,24 +82,14 @@ def test_values_at_the_edges_of_the_ranges_are_accepted():
 
 
 def test_every_numeric_field_has_a_bound():
-    import dataclasses
-
-    from torchrl_dali.agent import AgentConfig
-    from torchrl_dali.modules.presets import ModelSize
-
     def numeric(cls):
-        hints = __import__("typing").get_type_hints(cls)
-        return {f.name for f in dataclasses.fields(cls) if {int, float, bool} & set(_types(hints[f.name]))}
+        hints = typing.get_type_hints(cls)
+        kinds = {name: set(typing.get_args(hint) or (hint,)) for name, hint in hints.items()}
+        return {f.name for f in dataclasses.fields(cls) if {int, float, bool} & kinds[f.name]}
 
-    assert numeric(TrainConfig) - {"model", "agent"} == set(TRAIN_BOUNDS)
+    assert numeric(TrainConfig) == set(TRAIN_BOUNDS)
     assert numeric(AgentConfig) == set(AGENT_BOUNDS)
     assert numeric(ModelSize) == set(MODEL_BOUNDS)
-
-
-def _types(hint):
-    import typing
-
-    return typing.get_args(hint) or (hint,)
 
 
 def test_a_saved_config_with_a_bad_value_is_refused():

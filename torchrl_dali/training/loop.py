@@ -224,15 +224,18 @@ class Training:
         config: the run's :class:`TrainConfig`.
         run_dir: where ``config.json``, ``checkpoints/``, ``logs/`` (and a memmap replay) go.
         resume: continue the run saved in ``run_dir`` (its config must match ``config`` except
-            :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`, e.g. ``total_steps``).
+            :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`, e.g. ``total_steps`` or a learning
+            rate: :mod:`~torchrl_dali.training.resume`).
         record_losses: keep every update's losses in :attr:`loss_history` (tests).
 
     Raises:
         FileNotFoundError: ``resume`` without a checkpoint in ``run_dir``.
         FileExistsError: a fresh run in a directory that holds a checkpoint.
-        ValueError: a bad config, a config that differs from the saved one, or episodes
-            shorter than a replay slice.
+        ValueError: a bad config, a config that differs from the saved one, episodes
+            shorter than a replay slice, or (naming the file) an unreadable or foreign
+            ``state.pt`` or replay chunk.
         ImportError: the configured logger's backend is not installed.
+        NoSpaceError: the disk is full (also from :meth:`run`, at a checkpoint or log write).
     """
 
     def __init__(
