@@ -277,3 +277,14 @@ def test_default_reps_is_at_least_2000():
 
     for fn in (iqm_report, poi_report):
         assert inspect.signature(fn).parameters["reps"].default == aggregate.DEFAULT_REPS
+
+
+def test_random_rows_of_another_modality_do_not_set_the_default_modalities():
+    # pixels agents, featurized random rows: pooled by the normalisation, and no modality of their own
+    table = synthetic_table(modality="pixels")
+    table.loc[table["variant"] == "random", "modality"] = "featurized"
+    iqm = iqm_report(table, reps=20)
+    assert set(iqm["modality"]) == {"pixels"}
+    assert set(iqm["variant"]) == {"dreamer-dr", "dali-s"}
+    poi = poi_report(table, variant="dali-s", reps=20)
+    assert set(poi["modality"]) == {"pixels"} and set(poi["variant_y"]) == {"dreamer-dr"}

@@ -139,11 +139,11 @@ def test_normalize_context():
     [
         ("cartpole-swingup", {}, r"unknown task 'cartpole-swingup'.*ball_in_cup-catch"),
         ("walker-walk", {"string_length": 0.3}, r"\['string_length'\] do not exist.*'actuator_strength'"),
-        ("walker-walk", {"gravity": 0.0}, r"non-physical value 0.0 .*'gravity'.*> 0"),
+        ("walker-walk", {"gravity": 0.0}, r"non-physical value 0.0 .*'gravity'.*in \(0.0, 100.0\]"),
         ("walker-walk", {"gravity": -9.81}, r"non-physical value -9.81"),
         ("walker-walk", {"gravity": float("nan")}, r"non-physical value nan"),
         ("walker-walk", {"gravity": float("inf")}, r"non-physical value inf"),
-        ("walker-walk", {"actuator_strength": -0.1}, r"non-physical value -0.1 .*>= 0"),
+        ("walker-walk", {"actuator_strength": -0.1}, r"non-physical value -0.1 .*in \[0.0, 5.0\]"),
         ("ball_in_cup-catch", {"string_length": 0.0}, r"non-physical value 0.0 .*'string_length'"),
         ("ball_in_cup-catch", {"gravity": "heavy"}, r"must be a number, got 'heavy'"),
     ],
@@ -165,5 +165,5 @@ def test_bad_set_names():
         ContextSet.from_name("walker-walk", "triple")
     with pytest.raises(ValueError, match="at least one context"):
         ContextSet("walker-walk", [])
-    with pytest.raises(ValueError, match="num_contexts must be >= 1"):
+    with pytest.raises(ValueError, match="num_contexts must be an integer >= 1, got 0"):
         ContextSet.from_name("walker-walk", "double", num_contexts=0)

@@ -10,12 +10,15 @@ It is pure Python and NumPy: nothing here touches MuJoCo.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from torchrl_dali.envs._checks import check_int
 
 __all__ = [
     "ContextFeature",
@@ -46,13 +49,16 @@ class ContextFeature:
         train: closed training / interpolation range ``(low, high)``.
         extrapolate: closed outer bounds of the extrapolation range; the range
             itself is ``[extrapolate[0], train[0]) ∪ (train[1], extrapolate[1]]``.
-        lower_bound: smallest physical value.
+        lower_bound: smallest allowed value.
         lower_bound_inclusive: whether ``lower_bound`` itself is allowed
-            (actuator strength 0 switches motors off; gravity 0 or a string of
-            length 0 is not a physical setting of these tasks).
+            (actuator strength 0 switches motors off; gravity 0 is not a
+            physical setting of these tasks).
         grid_interpolate: evaluation values inside ``train`` (reference protocol).
         grid_extrapolate: evaluation values outside ``train``.
         grid_coarse: the values used in the two-factor product of the grid.
+        upper_bound: largest allowed value (inclusive): what the task's
+            simulation runs (see :data:`TASKS` and docs/envs.md).
+        bounds_reason: why the allowed range ends where it does (quoted in errors).
     """
 
     name: str
@@ -64,6 +70,8 @@ class ContextFeature:
     grid_interpolate: tuple[float, ...]
     grid_extrapolate: tuple[float, ...]
     grid_coarse: tuple[float, ...]
+    upper_bound: float = math.inf
+    bounds_reason: str = ""
 
     @property
     def grid_values(self) -> tuple[float, ...]:
@@ -78,20 +86,30 @@ class ContextFeature:
     def is_default(self, value: float) -> bool:
         return math.isclose(value, self.default, rel_tol=_TOLERANCE)
 
+    @property
+    def allowed_range(self) -> str:
+        """The allowed values as an interval, e.g. ``"(0.0, 100.0]"``."""
+        return f"{'[' if self.lower_bound_inclusive else '('}{self.lower_bound}, {self.upper_bound}]"
+
     def check(self, value: float) -> float:
-        """Returns ``value`` as a float, or raises if it is not physical."""
+        """Returns ``value`` as a float, or raises if it is not an allowed, finite number.
+
+        Booleans and strings are not numbers here (``True`` is not gravity 1.0).
+        """
+        if isinstance(value, (bool, np.bool_, str, bytes)) or (
+            isinstance(value, torch.Tensor) and value.dtype == torch.bool
+        ):
+            raise ValueError(f"context feature {self.name!r} must be a number, got {value!r}")
         try:
             value = float(value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, RuntimeError):
             raise ValueError(f"context feature {self.name!r} must be a number, got {value!r}") from None
-        ok = math.isfinite(value) and (
-            value >= self.lower_bound if self.lower_bound_inclusive else value > self.lower_bound
-        )
-        if not ok:
-            relation = ">=" if self.lower_bound_inclusive else ">"
+        above = value >= self.lower_bound if self.lower_bound_inclusive else value > self.lower_bound
+        if not (math.isfinite(value) and above and value <= self.upper_bound):
+            reason = f" ({self.bounds_reason})" if self.bounds_reason else ""
             raise ValueError(
                 f"non-physical value {value!r} for context feature {self.name!r}: "
-                f"it must be finite and {relation} {self.lower_bound}"
+                f"allowed values are finite and in {self.allowed_range}{reason}"
             )
         return value
 
@@ -106,17 +124,23 @@ GRAVITY = ContextFeature(
     grid_interpolate=(4.9, 7.35, 9.81, 12.25, 14.7),
     grid_extrapolate=(0.98, 1.715, 2.45, 3.185, 3.92, 15.68, 16.66, 17.64, 18.62, 19.6),
     grid_coarse=(4.9, 14.7, 0.98, 2.45, 3.92, 15.68, 17.64, 19.6),
+    upper_bound=100.0,
+    bounds_reason="up to about 10 g, five times the paper's largest value; walker-walk fails with "
+    "mjWARN_BADQACC near 1e12",
 )
 STRING_LENGTH = ContextFeature(
     name="string_length",
     default=0.3,
     train=(0.15, 0.45),
     extrapolate=(0.03, 0.6),
-    lower_bound=0.0,
-    lower_bound_inclusive=False,
+    lower_bound=0.025,
+    lower_bound_inclusive=True,
     grid_interpolate=(0.15, 0.225, 0.3, 0.375, 0.45),
     grid_extrapolate=(0.03, 0.06, 0.09, 0.12, 0.48, 0.51, 0.54, 0.57, 0.6),
     grid_coarse=(0.15, 0.45, 0.03, 0.09, 0.48, 0.54, 0.6),
+    upper_bound=0.9,
+    bounds_reason="a string shorter than the ball's radius holds the ball inside the cup; the task draws "
+    "the ball's start at most 1 - L above the floor: from 0.975 never without a collision",
 )
 ACTUATOR_STRENGTH = ContextFeature(
     name="actuator_strength",
@@ -128,13 +152,26 @@ ACTUATOR_STRENGTH = ContextFeature(
     grid_interpolate=(0.5, 0.75, 1.0, 1.25, 1.5),
     grid_extrapolate=(0.1, 0.2, 0.3, 0.4, 1.6, 1.7, 1.8, 1.9, 2.0),
     grid_coarse=(0.5, 1.5, 0.1, 0.3, 1.6, 1.8, 2.0),
+    upper_bound=5.0,
+    bounds_reason="walker-walk episodes fail with mjWARN_BADQACC from about 10",
+)
+# quadruped's actuators are position servos: their stiffness grows with the gear squared.
+QUADRUPED_ACTUATOR_STRENGTH = dataclasses.replace(
+    ACTUATOR_STRENGTH,
+    upper_bound=2.5,
+    bounds_reason="quadruped-walk's position servos stiffen with the strength squared; its episodes fail "
+    "with mjWARN_BADQACC from about 2.7 to 2.8",
 )
 
-#: The contextual tasks, ``"<domain>-<task>"``, and their features in order.
+#: The contextual tasks, ``"<domain>-<task>"``, and their features in order. Every
+#: feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
+#: (``benchmarks/probe_context_limits.py`` measures it): values outside are
+#: rejected by :func:`validate_context`, which every context set, list and grid
+#: file goes through.
 TASKS: dict[str, tuple[ContextFeature, ...]] = {
     "ball_in_cup-catch": (GRAVITY, STRING_LENGTH),
     "walker-walk": (GRAVITY, ACTUATOR_STRENGTH),
-    "quadruped-walk": (GRAVITY, ACTUATOR_STRENGTH),
+    "quadruped-walk": (GRAVITY, QUADRUPED_ACTUATOR_STRENGTH),
 }
 
 
@@ -158,9 +195,13 @@ def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float
     """Checks a (possibly partial) context and completes it with defaults.
 
     Raises:
-        ValueError: a feature the task does not have, or a non-physical value.
+        TypeError: ``context`` is not a mapping.
+        ValueError: a feature the task does not have, or a value that is not a
+            number or lies outside the feature's allowed range.
     """
     features = task_features(task)
+    if not isinstance(context, Mapping):
+        raise TypeError(f"a context must be a mapping {{feature: value}}, got {context!r}")
     allowed = [f.name for f in features]
     unknown = [name for name in context if name not in allowed]
     if unknown:
@@ -201,6 +242,20 @@ def normalize_context(task: str, values: torch.Tensor) -> torch.Tensor:
     return 2 * (values - low) / (high - low) - 1
 
 
+def _as_context_list(contexts) -> list:
+    """``contexts`` as a list of mappings; a lone mapping, a string or a non-iterable is a clear error."""
+    allowed = "a list of {feature: value} mappings, e.g. [{'gravity': 3.0}]"
+    if isinstance(contexts, Mapping):
+        raise TypeError(f"contexts must be {allowed}, got the single mapping {contexts!r}: wrap it in a list")
+    if isinstance(contexts, (str, bytes)) or not isinstance(contexts, Iterable):
+        raise TypeError(f"contexts must be {allowed}, got {contexts!r}")
+    contexts = list(contexts)
+    wrong = [c for c in contexts if not isinstance(c, Mapping)]
+    if wrong:
+        raise TypeError(f"contexts must be {allowed}; {wrong[0]!r} is not a mapping")
+    return contexts
+
+
 class ContextSet(Sequence):
     """An ordered, validated list of complete contexts for one task.
 
@@ -228,7 +283,7 @@ class ContextSet(Sequence):
     def __init__(self, task: str, contexts: Iterable[Mapping[str, float]]):
         self.task = task
         self.features = task_features(task)
-        self._contexts = tuple(validate_context(task, c) for c in contexts)
+        self._contexts = tuple(validate_context(task, c) for c in _as_context_list(contexts))
         if not self._contexts:
             raise ValueError(f"a context set for {task!r} needs at least one context")
 
@@ -245,6 +300,8 @@ class ContextSet(Sequence):
         is reproducible, and the three sampled sets are independent.
         """
         features = task_features(task)
+        num_contexts = check_int("num_contexts", num_contexts, minimum=1)
+        seed = check_int("context seed", seed, minimum=0)
         if name == "default":
             return cls(task, [{}])
         if name == "evaluation":
@@ -252,8 +309,6 @@ class ContextSet(Sequence):
         varied = {"single_0": features[:1], "single_1": features[1:2], "double": features}
         if name not in varied:
             raise ValueError(f"unknown context set {name!r}; allowed names are {list(CONTEXT_SET_NAMES)}")
-        if num_contexts < 1:
-            raise ValueError(f"num_contexts must be >= 1, got {num_contexts}")
         # One stream per set name, so the sets are independent draws.
         rng = np.random.default_rng([seed, CONTEXT_SET_NAMES.index(name)])
         draws = {f.name: rng.uniform(*f.train, size=num_contexts) for f in varied[name]}

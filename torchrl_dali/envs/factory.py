@@ -17,6 +17,7 @@ from torchrl.envs import (
 )
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
+from torchrl_dali.envs._checks import MAX_SEED, check_int
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_features
 from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
 
@@ -71,7 +72,13 @@ def make_env(
 
     Raises:
         ValueError: unknown task, modality, set name, order or context feature,
-            or a non-physical context value, before anything is built.
+            a context value outside the feature's allowed range (see
+            :data:`~torchrl_dali.envs.contexts.TASKS`), a negative or
+            non-integer seed, ``context_seed``, ``image_size`` or
+            ``action_repeat``, before anything is built (a too large
+            ``image_size`` once the task is loaded, before any episode).
+        TypeError: ``contexts`` is neither a set name, a :class:`ContextSet`
+            nor a list of mappings.
 
     Examples:
         >>> from torchrl_dali.envs import make_env
@@ -87,7 +94,11 @@ def make_env(
         raise ValueError(f"unknown modality {modality!r}; allowed modalities are {list(MODALITIES)}")
     if order not in CONTEXT_ORDERS:
         raise ValueError(f"unknown context order {order!r}; allowed orders are {list(CONTEXT_ORDERS)}")
-    if not isinstance(action_repeat, int) or action_repeat < 1:
+    if seed is not None:
+        check_int("seed", seed, minimum=0, maximum=MAX_SEED)
+    context_seed = check_int("context_seed", context_seed, minimum=0)
+    check_int("image_size", image_size, minimum=1)
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
         raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
     if max_episode_steps is not None and (
         isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
@@ -101,6 +112,8 @@ def make_env(
 
     domain, task_name = task.split("-")
     dm_env = suite.load(domain, task_name, task_kwargs={"random": seed})
+    if modality == "pixels":
+        _check_frame_size(dm_env.physics, image_size)
     base = DMControlWrapper(dm_env, frame_skip=action_repeat)
     state_keys = list(base.observation_spec.keys())
     context_keys = [("context", name) for name in contexts.names]
@@ -126,7 +139,19 @@ def make_env(
     return env
 
 
+def _check_frame_size(physics, image_size: int) -> None:
+    """MuJoCo renders offscreen into a buffer of the model's ``offwidth x offheight``: larger frames fail."""
+    limit = min(int(physics.model.vis.global_.offwidth), int(physics.model.vis.global_.offheight))
+    if image_size > limit:
+        raise ValueError(f"image_size must be an integer in [1, {limit}] (the task's offscreen buffer), got {image_size}")
+
+
 def _as_context_set(task: str, contexts: ContextsLike, seed: int) -> ContextSet:
+    if not isinstance(contexts, (str, ContextSet, Iterable)):
+        raise TypeError(
+            f"contexts must be a set name {list(CONTEXT_SET_NAMES)}, a ContextSet or a list of "
+            f"{{feature: value}} mappings (e.g. [{{'gravity': 3.0}}]), got {contexts!r}"
+        )
     if isinstance(contexts, ContextSet):
         if contexts.task != task:
             raise ValueError(f"the context set is for task {contexts.task!r}, not {task!r}")

@@ -36,6 +36,9 @@ FAST_RENDER_FLAGS = {"shadow": False, "reflection": False}
 
 _MAX_PENETRATION = 0.005  # metres
 _MAX_DRAWS = 20
+# Each draw succeeds with probability (0.975 - L) / 0.3 for L >= 0.675, so at
+# the largest allowed string (0.9) 1000 draws all fail with probability 0.75**1000.
+_MAX_PLACEMENT_DRAWS = 1000
 
 
 class ContextualPhysics:
@@ -120,7 +123,13 @@ def use_fast_rendering(physics) -> None:
 
 
 def _keep_ball_within_reach(task, setter: ContextualPhysics) -> None:
-    """Makes ball_in_cup's initial ball position reachable by the string.
+    """Makes ball_in_cup's initial ball position reachable by the string, in a bounded number of draws.
+
+    dm_control's ``BallInCup.initialize_episode`` draws the ball's position
+    until it touches nothing, without bound: with a long string the ball's body
+    sits lower, and from ``L = 0.975`` every draw is under the floor, so reset
+    never returns. :func:`_draw_ball` is that draw (same random numbers, same
+    order) with at most ``_MAX_PLACEMENT_DRAWS`` tries.
 
     dm_control draws the ball's initial position in a box that a string of the
     default length 0.3 always reaches; a shorter string would snap the ball
@@ -133,10 +142,9 @@ def _keep_ball_within_reach(task, setter: ContextualPhysics) -> None:
     of a few centimetres leave almost no room beside the cup, and after
     ``_MAX_DRAWS`` failed draws the ball starts at rest, hanging from the cup.
     """
-    draw = task.initialize_episode
 
     def initialize_episode(physics):
-        draw(physics)
+        _draw_ball(task, physics, setter.context)
         ratio = setter.string_length_ratio
         if ratio >= 1.0:
             return
@@ -150,11 +158,30 @@ def _keep_ball_within_reach(task, setter: ContextualPhysics) -> None:
             physics.after_reset()
             if _penetration(physics) < _MAX_PENETRATION:
                 return
-            draw(physics)
+            _draw_ball(task, physics, setter.context)
         qpos[["ball_x", "ball_z"]] = 0.0
         physics.after_reset()
 
     task.initialize_episode = initialize_episode
+
+
+def _draw_ball(task, physics, context: Mapping[str, float]) -> None:
+    """dm_control's ``BallInCup.initialize_episode``, with at most ``_MAX_PLACEMENT_DRAWS`` draws.
+
+    Raises:
+        RuntimeError: no collision-free position was drawn (naming the context).
+    """
+    for _ in range(_MAX_PLACEMENT_DRAWS):
+        physics.named.data.qpos["ball_x"] = task.random.uniform(-0.2, 0.2)
+        physics.named.data.qpos["ball_z"] = task.random.uniform(0.2, 0.5)
+        physics.after_reset()
+        if physics.data.ncon == 0:
+            super(type(task), task).initialize_episode(physics)  # as BallInCup's own super() call
+            return
+    raise RuntimeError(
+        f"ball_in_cup reset: no collision-free initial ball position in {_MAX_PLACEMENT_DRAWS} draws "
+        f"under context {dict(context)}"
+    )
 
 
 def _penetration(physics) -> float:

@@ -160,8 +160,9 @@ def check_report_request(
             raise ValueError(
                 f"the report asks for {column} {missing}, but the results table has only {sorted(present)}"
             )
-    tasks = sorted(table["task"].unique()) if tasks is None else list(tasks)
-    modalities = sorted(table["modality"].unique()) if modalities is None else list(modalities)
+    agents = _agent_rows(table)
+    tasks = sorted(agents["task"].unique()) if tasks is None else list(tasks)
+    modalities = sorted(agents["modality"].unique()) if modalities is None else list(modalities)
     present = set(table.groupby(["variant", "task", "modality", "regime"]).groups)
     for task in tasks:
         for modality in modalities:
@@ -256,11 +257,22 @@ def _plain(value):
     return value.item() if hasattr(value, "item") else value
 
 
+def _agent_rows(table):
+    """The rows that set the default tasks, modalities and regimes: the agents', not the random policy's.
+
+    Random rows pool across modalities (the random policy ignores the
+    observation), so featurized random rows serve a pixels-only table.
+    """
+    agents = table[table["variant"] != RANDOM_VARIANT]
+    return agents if len(agents) else table
+
+
 def _groups(table, tasks, modalities, regimes):
-    tasks = sorted(table["task"].unique()) if tasks is None else tasks
-    modalities = sorted(table["modality"].unique()) if modalities is None else modalities
+    agents = _agent_rows(table)
+    tasks = sorted(agents["task"].unique()) if tasks is None else tasks
+    modalities = sorted(agents["modality"].unique()) if modalities is None else modalities
     if regimes is None:
-        regimes = [r for r in REGIMES if r in set(table["regime"])]
+        regimes = [r for r in REGIMES if r in set(agents["regime"])]
     return [(t, m, r) for t in tasks for m in modalities for r in regimes], regimes
 
 
@@ -307,9 +319,9 @@ def iqm_report(
     Args:
         table: the normalised results table (:func:`~torchrl_dali.evaluation.scores.normalize_scores`).
         variants: the variants to report (default: every variant but ``"random"``).
-        regimes: the regimes to report (default: those in the table); an asked
+        regimes: the regimes to report (default: those of the agent rows); an asked
             regime missing for some variant is an error.
-        tasks, modalities: default all in the table.
+        tasks, modalities: default all of the table's agent rows (random rows pool across modalities).
         metrics: names from :data:`METRICS` (``"iqm"``, ``"mean"``, ``"median"``, ``"optimality_gap"``).
         score: the column aggregated.
         reps: bootstrap resamples (default 2000).

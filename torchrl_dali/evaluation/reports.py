@@ -85,7 +85,7 @@ def write_reports(
         table: a results table (normalised here if it has no ``normalized_score`` yet).
         out_dir: the folder (``figures/`` goes under it).
         variants: the variants to report (default: all but ``"random"``), in plot order.
-        regimes: default those in the table.
+        regimes: default those of the table's agent rows.
         poi_variant: PoI of this variant against each other one (default: every pair).
         reps: bootstrap resamples (default 2000).
         seed: bootstrap seed.
@@ -104,7 +104,8 @@ def write_reports(
     variants = list(variants) if variants else sorted(set(table["variant"]) - {RANDOM_VARIANT})
     if not variants:
         raise ValueError("the results table has no variant besides the random policy: nothing to report")
-    regimes = list(regimes) if regimes else [r for r in REGIMES if r in set(table["regime"])]
+    agent_regimes = set(table.loc[table["variant"] != RANDOM_VARIANT, "regime"])
+    regimes = list(regimes) if regimes else [r for r in REGIMES if r in agent_regimes]
     check_report_request(table, variants=variants, regimes=regimes)
     if poi_variant is not None and poi_variant not in variants:
         raise ValueError(f"poi_variant {poi_variant!r} is not among the reported variants {variants}")

@@ -98,9 +98,10 @@ def result_row(
     The context is completed with the task's defaults and checked for physical
     values (:func:`torchrl_dali.envs.validate_context`); the regime is derived
     from it. Pass the evaluated set's exact values, not float32 read-backs from
-    the env's ``("context", ·)`` entries: ``regime`` compares with the default
-    at 1e-9 relative tolerance, and a float32 ``0.3`` is not the default ``0.3``
-    (:func:`episode_rows` snaps grid contexts for you).
+    the env's ``("context", ·)`` entries: random and reference returns are
+    matched by context values rounded to 9 digits, and a float32 ``0.3`` is
+    another context than ``0.3`` (``regime`` tolerates it: 1e-6 relative);
+    :func:`episode_rows` snaps grid contexts for you.
 
     Args:
         variant: the agent's name, or ``"random"``.

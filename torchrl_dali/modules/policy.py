@@ -91,6 +91,7 @@ class ContextPolicy(TensorDictModuleBase):
             self.in_keys.append(window_key)
         elif isinstance(context, GroundTruthContext):
             self.in_keys += context.keys()
+        self._required = list(self.in_keys)  # checked at every call: a clear error, not a None deep inside
         self.out_keys = ["state", "belief"] + ([context_key] if context is not None else [])
         self.out_keys += list(actor.out_keys) + [("next", "state"), ("next", "belief"), ("next", "previous_action")]
         if self.inferred:
@@ -114,8 +115,23 @@ class ContextPolicy(TensorDictModuleBase):
         """A :class:`~torchrl.envs.transforms.TensorDictPrimer` for the recurrent entries (append it to the env)."""
         return TensorDictPrimer(self.primer_spec(), random=False, default_value=0.0)
 
+    def _missing(self, key: NestedKey) -> KeyError:
+        if key in ("state", "belief", "previous_action", self.window_key):
+            hint = (
+                "it is one of the recurrent entries the env must hold from its reset: call agent.prime_env(env) "
+                "(or append policy.primer() to the env) before env.rollout(..., policy) or a collector"
+            )
+        elif key == "is_init":
+            hint = "append torchrl's InitTracker() to the env (make_env does)"
+        else:
+            hint = "the env must write it (make_env's envs do)"
+        return KeyError(f"{type(self).__name__}: the input has no {key!r} entry; {hint}")
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         wm = self.world_model
+        for key in self._required:
+            if tensordict.get(key, None) is None:
+                raise self._missing(key)
         observation = tensordict.get(self.obs_key)
         is_init = tensordict.get("is_init")
         state = tensordict.get("state")

@@ -434,18 +434,34 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         return reconstruction.mean()
 
     # ------------------------------------------------------------------ forward
-    def forward(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        keys = self.tensor_keys
-        if tensordict.batch_dims < 1:
-            raise ValueError(f"{type(self).__name__} needs a [*B, T] sample (time last), got {tensordict.batch_size}")
-        T, H, K = tensordict.shape[-1], self.history, self.window
-        if T <= H:
-            raise ValueError(f"the sample has T={T} steps but history={H}: it needs at least {H + 1}")
-        if self.lambda_cross and T < self.min_length():
+    def check_sample(self, tensordict: TensorDictBase) -> None:
+        """Raises, before any work, on a sample this loss cannot read: not ``[B, T]``, or too short.
+
+        A flat ``[B * T]`` sample (``SliceSampler``'s default ``output_layout``)
+        would be read as one sequence running across the slice boundaries.
+        """
+        name = f"{type(self).__name__} (variant {self.variant!r})"
+        if tensordict.batch_dims < 2:
             raise ValueError(
-                f"variant {self.variant!r}: the context segment needs K={K} steps of unroll whose windows hold K-1 "
-                f"steps of history: samples of at least {self.min_length()} steps, got T={T}"
+                f"{name} needs a [B, T] sample (slices x time, time last), got batch size "
+                f"{list(tensordict.batch_size)}: a flat sample (SliceSampler's default output_layout) would be read "
+                f"as one sequence across slice boundaries; sample with SliceSampler(..., output_layout='batch_time') "
+                f"(make_replay_buffer does) or reshape it to [num_slices, slice_len] (one sequence: unsqueeze(0))"
             )
+        T, needed = tensordict.shape[-1], self.min_length()
+        if T < needed:
+            parts = [f"history={self.history} window steps + 1 world-model step"]
+            if self.lambda_cross:
+                parts.append(f"the L_cross segment: max(2K - 1, K + 2) with K={self.window}")
+            raise ValueError(
+                f"{name}: the sample has T={T} steps, it needs at least {needed} ({'; '.join(parts)}): sample "
+                f"slices of agent.sample_length(L) (= loss.min_length(L)) steps for L world-model steps"
+            )
+
+    def forward(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        self.check_sample(tensordict)
+        keys = self.tensor_keys
+        T, H, K = tensordict.shape[-1], self.history, self.window
         reuse = bool(self.lambda_cross) and H == T - 1 - K
         cross = bool(self.lambda_cross)
 
