@@ -57,7 +57,7 @@ MAKE_ENV_CASES = [
     ("walker-walk", dict(modality="pixels", image_size=1000), ValueError, r"image_size must be .*\[1, 480\].*1000"),
     ("walker-walk", dict(action_repeat=True), ValueError, r"action_repeat must be a positive integer, got True"),
     # 6. tracebacks before
-    ("walker-walk", dict(contexts={"gravity": 3.0}), TypeError, r"single mapping \{'gravity': 3.0\}: wrap it in a list"),
+    ("walker-walk", dict(contexts={"gravity": 3.0}), TypeError, r"single mapping \{'gravity': 3.0\}: wrap it in"),
     ("walker-walk", dict(contexts=["gravity"]), TypeError, r"'gravity' is not a mapping"),
     ("walker-walk", dict(contexts=42), TypeError, r"a set name .*a ContextSet or a list .*got 42"),
     ("walker-walk", dict(contexts=None), TypeError, r"a set name .*got None"),

@@ -143,7 +143,9 @@ def _check_frame_size(physics, image_size: int) -> None:
     """MuJoCo renders offscreen into a buffer of the model's ``offwidth x offheight``: larger frames fail."""
     limit = min(int(physics.model.vis.global_.offwidth), int(physics.model.vis.global_.offheight))
     if image_size > limit:
-        raise ValueError(f"image_size must be an integer in [1, {limit}] (the task's offscreen buffer), got {image_size}")
+        raise ValueError(
+            f"image_size must be an integer in [1, {limit}] (the task's offscreen buffer), got {image_size}"
+        )
 
 
 def _as_context_set(task: str, contexts: ContextsLike, seed: int) -> ContextSet:

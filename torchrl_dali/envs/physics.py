@@ -171,12 +171,14 @@ def _draw_ball(task, physics, context: Mapping[str, float]) -> None:
     Raises:
         RuntimeError: no collision-free position was drawn (naming the context).
     """
+    from dm_control.suite.ball_in_cup import BallInCup
+
     for _ in range(_MAX_PLACEMENT_DRAWS):
         physics.named.data.qpos["ball_x"] = task.random.uniform(-0.2, 0.2)
         physics.named.data.qpos["ball_z"] = task.random.uniform(0.2, 0.5)
         physics.after_reset()
         if physics.data.ncon == 0:
-            super(type(task), task).initialize_episode(physics)  # as BallInCup's own super() call
+            super(BallInCup, task).initialize_episode(physics)  # as BallInCup's own super() call
             return
     raise RuntimeError(
         f"ball_in_cup reset: no collision-free initial ball position in {_MAX_PLACEMENT_DRAWS} draws "

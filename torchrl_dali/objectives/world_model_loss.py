@@ -1,6 +1,7 @@
 """``DALIWorldModelLoss``: TorchRL's DreamerV3 world-model loss with the context inside.
 
-What one call does, for a replay sample ``[*B, T]`` (time last) whose first
+What one call does, for a replay sample ``[*B, T]`` (time last, at least one
+batch dimension: :meth:`DALIWorldModelLoss.check_sample`) whose first
 ``history`` steps are used only to build context windows (``T = history + L``):
 
 1. **Context** of every world-model step. DALI: ``ĉ`` of the window ending
