@@ -120,7 +120,7 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
             return ContextSet(task, data)
         except (ValueError, json.JSONDecodeError) as error:
             raise ValueError(f"{path}: bad context grid: {error}") from None
-    return ContextSet(task, list(spec))
+    return ContextSet(task, spec)  # it says what it expects of a non-list
 
 
 def episode_seed(seed: int, context_index: int, episode: int) -> int:

@@ -45,6 +45,11 @@ class ContextPolicy(TensorDictModuleBase):
         window_key: the carried K-step token window (DALI only).
         action_low, action_high: clip bounds of the sampled action (``None``: no clipping).
 
+    Raises:
+        KeyError: at a call, an input entry is missing; for the recurrent entries
+            (``"state"``, ``"belief"``, ``"previous_action"``, the window) the message says
+            to call ``agent.prime_env(env)`` (the env was not primed).
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
