@@ -46,7 +46,7 @@ MAKE_ENV_CASES = [
     (BALL, dict(contexts=[{"string_length": 0.01}]), ValueError, r"value 0.01 .*ball's radius"),
     # 5. silently accepted before
     ("walker-walk", dict(contexts=[{"gravity": 1e9}]), ValueError, r"value 1000000000.0 .*'gravity'.*\(0.0, 100.0\]"),
-    ("walker-walk", dict(contexts=[{"gravity": 1e12}]), ValueError, r"mjWARN_BADQACC near 1e12"),
+    ("walker-walk", dict(contexts=[{"gravity": 1e12}]), ValueError, r"mjWARN_BADQACC at 1e12"),
     ("walker-walk", dict(contexts=[{"actuator_strength": 1e6}]), ValueError, _range(0.0, 5.0)),
     ("quadruped-walk", dict(contexts=[{"actuator_strength": 3.0}]), ValueError, _range(0.0, 2.5)),
     ("walker-walk", dict(contexts=[{"gravity": True}]), ValueError, r"'gravity' must be a number, got True"),

@@ -125,8 +125,8 @@ GRAVITY = ContextFeature(
     grid_extrapolate=(0.98, 1.715, 2.45, 3.185, 3.92, 15.68, 16.66, 17.64, 18.62, 19.6),
     grid_coarse=(4.9, 14.7, 0.98, 2.45, 3.92, 15.68, 17.64, 19.6),
     upper_bound=100.0,
-    bounds_reason="up to about 10 g, five times the paper's largest value; walker-walk fails with "
-    "mjWARN_BADQACC near 1e12",
+    bounds_reason="up to about 10 g, five times the paper's largest value; every task fails with "
+    "mjWARN_BADQACC at 1e12",
 )
 STRING_LENGTH = ContextFeature(
     name="string_length",
