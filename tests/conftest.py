@@ -1,8 +1,34 @@
 import os
 
 import pytest
+import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One torch thread, in this process and in the commands the tests start: results (and run time on a shared
+# 2-core machine) must not depend on the machine's core count (see torchrl_dali/threads.py).
+os.environ["OMP_NUM_THREADS"] = "1"
+torch.set_num_threads(1)
+
+_SLOW: set[str] = set()  # node ids of the tests marked slow
+_reporter = None  # pytest's terminal reporter
+
+
+def pytest_sessionstart(session):
+    global _reporter
+    _reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+
+
+def pytest_collection_modifyitems(config, items):
+    _SLOW.update(item.nodeid for item in items if item.get_closest_marker("slow"))
+
+
+@pytest.hookimpl(tryfirst=True)  # before the terminal reporter's, which then writes the file name again
+def pytest_runtest_logstart(nodeid, location):
+    """Names each slow test as it starts: without ``-v``, a long compile or training stretch prints nothing."""
+    if _reporter is not None and nodeid in _SLOW and _reporter.verbosity == 0:
+        _reporter.ensure_newline()
+        _reporter.write_line(f"running slow test {nodeid}")
+        _reporter.currentfspath = None
 
 
 @pytest.fixture

@@ -195,3 +195,25 @@ def test_figures(tmp_path, report):
     assert_png(plot_frame_strip(frames, frames.flip(-1), tmp_path / "frames.png", every=5))
     with pytest.raises(ValueError, match="differ in shape"):
         plot_frame_strip(frames, frames[:10], tmp_path / "x.png")
+
+
+def test_a_context_the_imagination_ignores_scores_chance_not_an_adaboost_error():
+    """A weak agent: ĉ changes nothing, so each trajectory and its counterfactual are twins with opposite labels
+    (scikit-learn's AdaBoost raised "worse than random" there); random trajectories: AUC about 0.5."""
+
+    def ignores_context(start, context):
+        return start[:, None, :].repeat(1, H, 1)
+
+    def noise(start, context):  # independent of everything, new on every call
+        return torch.randn(len(start), H, 2, generator=generator)
+
+    generator = torch.Generator().manual_seed(0)
+    g = torch.Generator().manual_seed(3)
+    start, context = torch.randn(40, 2, generator=g), torch.randn(40, 2, generator=g)
+    kwargs = dict(folds=5, bootstrap=100, permutations=50, top=2)
+    inert = rank_dimensions(CounterfactualProtocol(ignores_context, start, context), **kwargs)
+    assert inert.table["auc"].tolist() == [0.5, 0.5]
+    random = rank_dimensions(CounterfactualProtocol(noise, start, context), **kwargs).table
+    assert (abs(random["auc"] - 0.5) < 0.15).all()
+    assert ((random["ci_low"] < 0.5) & (random["ci_high"] > 0.5)).all()
+    assert (random["ci_high"] - random["ci_low"]).min() > 0.1  # wide: the classifier has nothing to go on

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 from types import ModuleType
 
 # module -> the extra of ``pyproject.toml`` that installs it
@@ -14,6 +15,33 @@ EXTRAS = {
     "pandas": "eval",
     "scipy": "eval",
 }
+
+
+def checkout_root() -> Path | None:
+    """The source checkout this package runs from (its ``pyproject.toml`` names torchrl-dali), else ``None``."""
+    root = Path(__file__).resolve().parents[1]
+    pyproject = root / "pyproject.toml"
+    try:
+        if pyproject.is_file() and 'name = "torchrl-dali"' in pyproject.read_text():
+            return root
+    except OSError:
+        pass
+    return None
+
+
+def install_hint(extra: str) -> str:
+    """How to install ``extra``: an editable install from a checkout (the package need not be on an index).
+
+    Examples:
+        >>> from torchrl_dali._optional import checkout_root, install_hint
+        >>> install_hint("eval") == (f'pip install -e "{checkout_root()}[eval]"' if checkout_root() else
+        ...                          'pip install "torchrl-dali[eval]"')
+        True
+    """
+    root = checkout_root()
+    if root is None:
+        return f'pip install "torchrl-dali[{extra}]"'
+    return f'pip install -e "{root}[{extra}]"'
 
 
 def require(module: str) -> ModuleType:
@@ -29,7 +57,7 @@ def require(module: str) -> ModuleType:
     except ImportError as error:
         top = module.split(".")[0]
         extra = EXTRAS.get(top)
-        hint = f'pip install "torchrl-dali[{extra}]"' if extra else f"pip install {top}"
+        hint = install_hint(extra) if extra else f"pip install {top}"
         raise ImportError(f"{module!r} is needed for this feature but is not installed: {hint}") from error
 
 

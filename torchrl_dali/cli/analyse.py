@@ -24,9 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
 from torchrl_dali._optional import require_extra
+from torchrl_dali.cli._args import at_least, fraction, max_episode_steps, threads
 from torchrl_dali.envs.contexts import REGIMES, ContextSet
 from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
 from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
@@ -34,10 +33,11 @@ from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
 from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
 from torchrl_dali.evaluation.runs import RunLoadError, load_run
 from torchrl_dali.evaluation.zero_shot import select_contexts
+from torchrl_dali.threads import set_threads
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="torchrl-dali analyse", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="analysis", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("run", help="run directory or checkpoint file")
@@ -50,42 +50,66 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="CPU preset: 4 contexts per regime (counterfactual: every 50th step, 100 resamples)",
     )
-    common.add_argument("--episodes", type=int, default=1, help="episodes per context (default 1)")
-    common.add_argument("--max-episode-steps", default="run", help="'run' (default), 'full' or agent steps")
+    common.add_argument("--episodes", type=at_least(1), default=1, help="episodes per context (default 1)")
+    common.add_argument(
+        "--max-episode-steps", default="run", type=max_episode_steps, help="'run' (default), 'full' or agent steps"
+    )
     common.add_argument("--seed", type=int, default=0)
-    common.add_argument("--threads", type=int, default=None)
+    common.add_argument("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t")
-    probe.add_argument("--windows", type=int, nargs="+", default=None, help="K' to re-encode ĉ with")
+    probe.add_argument("--windows", type=at_least(1), nargs="+", default=None, help="K' to re-encode ĉ with")
     probe.add_argument(
         "--fit-contexts",
-        type=int,
+        type=at_least(0),
         default=None,
         help="fit the probes on this many of the run's training contexts and evaluate on every grid context "
         "(default 20, --quick 4; 0: fit on a split of the grid's Interpolate contexts, see --holdout)",
     )
-    probe.add_argument("--holdout", type=float, default=0.3, help="held-out fraction of Interpolate contexts")
+    probe.add_argument(
+        "--holdout", type=fraction, default=0.3, help="held-out fraction of Interpolate contexts, in (0, 1)"
+    )
     cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
-    cf.add_argument("--horizon", type=int, default=64)
+    cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
     cf.add_argument("--actions", default="zero", choices=["zero", "policy"])
     cf.add_argument("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
     cf.add_argument(
-        "--stride", type=int, default=None, help="steps between start states of an episode (10; --quick 50)"
+        "--stride", type=at_least(1), default=None, help="steps between start states of an episode (10; --quick 50)"
     )
-    cf.add_argument("--first-step", type=int, default=None, help="first start step (default K - 1)")
-    cf.add_argument("--folds", type=int, default=5)
-    cf.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the AUC (500; --quick 100)")
-    cf.add_argument("--permutations", type=int, default=None, help="permutation-test iterations (1000; --quick 100)")
+    cf.add_argument("--first-step", type=at_least(0), default=None, help="first start step (default K - 1)")
+    cf.add_argument("--folds", type=at_least(2), default=5, help="cross-validation folds (default 5)")
+    cf.add_argument(
+        "--bootstrap", type=at_least(1), default=None, help="bootstrap resamples of the AUC (500; --quick 100)"
+    )
+    cf.add_argument(
+        "--permutations", type=at_least(1), default=None, help="permutation-test iterations (1000; --quick 100)"
+    )
     return parser.parse_args(argv)
 
 
-def _max_steps(value: str):
-    if value in ("run", "full"):
-        return "run" if value == "run" else None
-    steps = int(value)
-    if steps < 1:
-        raise ValueError(f"--max-episode-steps must be positive, got {steps}")
-    return steps
+def _or(value, default):
+    return default if value is None else value
 
+
+def check_run(run, args) -> None:
+    """The checks that need the loaded run, before any episode: a context to perturb, windows up to the trained K."""
+    policy = run.agent.policy
+    if args.analysis == "counterfactual" and policy.context is None:
+        raise ValueError(
+            f"the counterfactual analysis perturbs the context embedding, and variant {run.variant!r} has none: "
+            "run it on a DALI or cRSSM variant"
+        )
+    if args.analysis == "probe" and args.windows and policy.inferred:
+        bad = [k for k in args.windows if k > policy.context.window]
+        if bad:
+            raise ValueError(f"--windows {bad} exceed the trained window K = {policy.context.window}; allowed: 1 to K")
+
+
+#: Printed under the probe table.
+R2_NOTE = """\
+R² 1: the probe recovers the context exactly; 0: no better than a constant (the mean of the contexts
+scored); below 0: worse than that constant. An untrained or briefly trained agent (test or cpu preset)
+carries little context in ĉ and h: its R² on held-out and Extrapolate contexts is often far below 0
+(down to about -100), which is what such an agent should show, not a bug."""
 
 #: Seeding index of the training contexts the probe is fit on (apart from the grid's indices).
 FIT_SEED_OFFSET = 100_000
@@ -112,12 +136,12 @@ def main(argv=None) -> int:
     except ImportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     out = Path(args.out)
     start = time.monotonic()
     try:
         run = load_run(args.run, task=args.task, modality=args.modality)
+        check_run(run, args)
         if args.quick and args.contexts is None:
             contexts = select_contexts(run.task, 4, REGIMES)
         else:
@@ -131,7 +155,7 @@ def main(argv=None) -> int:
             run,
             contexts,
             episodes=args.episodes,
-            max_episode_steps=_max_steps(args.max_episode_steps),
+            max_episode_steps=args.max_episode_steps,
             seed=args.seed,
             keep_observations=args.analysis == "counterfactual",
             context_indices=indices,
@@ -155,6 +179,7 @@ def main(argv=None) -> int:
             table = table.pivot_table(index=["feature", "window", "split"], columns="factor", values="r2")
             print("R² of the ridge probe (per episode, held-out contexts):")
             print(table.round(3).to_string())
+            print(R2_NOTE)
             print(f"wrote {out / 'probe.csv'}, {out / 'probe_by_step.csv'}, {figure}")
         else:
             analysis = analyse_counterfactuals(
@@ -165,10 +190,10 @@ def main(argv=None) -> int:
                 actions=args.actions,
                 multiples=tuple(args.multiples),
                 first_step=args.first_step,
-                stride=args.stride or (50 if args.quick else 10),
+                stride=_or(args.stride, 50 if args.quick else 10),
                 folds=args.folds,
-                bootstrap=args.bootstrap or (100 if args.quick else 500),
-                permutations=args.permutations or (100 if args.quick else 1000),
+                bootstrap=_or(args.bootstrap, 100 if args.quick else 500),
+                permutations=_or(args.permutations, 100 if args.quick else 1000),
                 seed=args.seed,
             )
             print(f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}")

@@ -23,19 +23,20 @@ import sys
 import time
 from pathlib import Path
 
-import torch
 
 from torchrl_dali._optional import require_extra
+from torchrl_dali.cli._args import at_least, max_episode_steps, threads
 from torchrl_dali.envs.contexts import REGIMES
 from torchrl_dali.evaluation.aggregate import DEFAULT_REPS
 from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
 from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
 from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT
+from torchrl_dali.threads import set_threads
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="torchrl-dali evaluate", description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="*", metavar="RUN", help="run directory, checkpoint file, or LABEL=PATH")
     parser.add_argument("--out", required=True, help="output folder (an evaluation there is resumed)")
     parser.add_argument("--task", default=None, help="refuse runs of another task (default: the runs')")
@@ -43,15 +44,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--contexts", default=None, help="evaluation (default, 84 contexts), quick, a set name, or a .json / .csv grid"
     )
-    parser.add_argument("--episodes", type=int, default=None, help="episodes per context (default 50; --quick: 2)")
+    parser.add_argument(
+        "--episodes", type=at_least(1), default=None, help="episodes per context (default 50; --quick: 2)"
+    )
     parser.add_argument("--quick", action="store_true", help="CPU preset: 2 contexts per regime, 2 episodes")
     parser.add_argument(
         "--max-episode-steps",
         default="run",
+        type=max_episode_steps,
         help="'run' (default: as the runs were trained; full episodes for paper runs), 'full', or agent steps",
     )
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
-    parser.add_argument("--workers", type=int, default=1, help="processes (default 1; see docs/evaluation.md)")
+    parser.add_argument("--workers", type=at_least(1), default=1, help="processes (default 1; see docs/evaluation.md)")
     parser.add_argument("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
     parser.add_argument(
         "--reference",
@@ -59,13 +63,15 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="the normalised score's reference return: a number (default 1000) or a .csv / .json of per-context "
         "expert returns (columns task, the context features, reference_return)",
     )
-    parser.add_argument("--reps", type=int, default=DEFAULT_REPS, help=f"bootstrap resamples (default {DEFAULT_REPS})")
+    parser.add_argument(
+        "--reps", type=at_least(1), default=DEFAULT_REPS, help=f"bootstrap resamples (default {DEFAULT_REPS})"
+    )
     parser.add_argument("--variants", nargs="+", default=None, help="variants (labels) to report, in plot order")
     parser.add_argument("--regimes", nargs="+", default=None, choices=list(REGIMES), help="regimes to report")
     parser.add_argument("--poi-variant", default=None, help="PoI of this variant against the others (default: pairs)")
     parser.add_argument("--report-only", action="store_true", help="no episodes: report OUT/results.jsonl")
     parser.add_argument("--no-report", action="store_true", help="evaluate only")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads of this process")
+    parser.add_argument("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     return parser.parse_args(argv)
 
 
@@ -74,20 +80,6 @@ def _split_run(spec: str) -> tuple[str | None, str]:
     if sep and label and not os.path.exists(spec):
         return label, path
     return None, spec
-
-
-def _max_steps(value: str):
-    if value == "run":
-        return "run"
-    if value == "full":
-        return None
-    try:
-        steps = int(value)
-    except ValueError:
-        raise ValueError(f"--max-episode-steps must be 'run', 'full' or a positive integer, got {value!r}") from None
-    if steps < 1:
-        raise ValueError(f"--max-episode-steps must be positive, got {steps}")
-    return steps
 
 
 def _reference(value: str):
@@ -121,8 +113,7 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     report_kwargs = dict(variants=args.variants, regimes=args.regimes, poi_variant=args.poi_variant, reps=args.reps)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     if args.report_only:
         try:
             files = report_from_file(out / LOG_FILE, out, reference=reference, **report_kwargs)
@@ -163,7 +154,7 @@ def main(argv=None) -> int:
             task=task,
             contexts=contexts,
             episodes=episodes,
-            max_episode_steps=_max_steps(args.max_episode_steps),
+            max_episode_steps=args.max_episode_steps,
             seed=args.seed,
             random_policy=not args.no_random,
             reference=reference,
@@ -177,8 +168,9 @@ def main(argv=None) -> int:
     print(f"ran {result.ran} episodes in {elapsed:.0f} s; the table has {len(result.table)} rows")
     table = result.table
     summary = table[table["variant"] != RANDOM_VARIANT].groupby(["variant", "seed", "modality", "regime"])
-    column = "normalized_score" if "normalized_score" in table.columns else "return"
-    print(summary[[column, "return"]].mean().round(3).to_string())
+    # the random policy's return on the same contexts beside each run's (its row is the normalised score's zero)
+    columns = [c for c in ("normalized_score", "return", "random_return") if c in table.columns]
+    print(summary[columns].mean().round({"normalized_score": 3, "return": 1, "random_return": 1}).to_string())
     if args.no_report:
         return 0
     curves: dict[str, list] = {}

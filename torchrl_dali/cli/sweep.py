@@ -24,6 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from torchrl_dali._optional import require
+from torchrl_dali.cli._args import threads
 from torchrl_dali.training.config import make_config
 
 # The training command, run with this interpreter (a checkout or an installed package alike).
@@ -31,7 +32,7 @@ TRAIN = ["-m", "torchrl_dali.cli.train"]
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="torchrl-dali sweep", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="ball_in_cup-catch")
     parser.add_argument("--variants", nargs="+", default=["dali-s-x"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0])
@@ -42,7 +43,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--sweep-dir", default="runs/sweep")
     parser.add_argument("--launcher", choices=["local", "submitit", "ray"], default="local")
     parser.add_argument("--jobs", type=int, default=1, help="local: runs at a time")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--threads", type=threads, default=1, help="torch threads per run (default 1)")
     parser.add_argument("--partition", default=None, help="submitit: Slurm partition")
     parser.add_argument("--timeout-min", type=int, default=60 * 48, help="submitit: job time limit")
     parser.add_argument("--gpus", type=int, default=0, help="submitit: GPUs per run")

@@ -25,15 +25,15 @@ import sys
 import time
 from pathlib import Path
 
-import torch
-
+from torchrl_dali.cli._args import threads
 from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
 from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, make_config
+from torchrl_dali.threads import set_threads
 from torchrl_dali.training.loop import NonFiniteLossError, Training
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="torchrl-dali train", description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--variant",
         default=None,
@@ -52,14 +52,22 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="KEY=VALUE",
         help="override a config field, e.g. --set batch_size=8 --set agent.horizon=10",
     )
-    parser.add_argument("--run-dir", default=None, help="default: runs/<task>_<variant>_<modality>_<contexts>_s<seed>")
+    parser.add_argument(
+        "--run-dir", default=None, help="default: runs/TASK_VARIANT_MODALITY_CONTEXTS_sSEED_PRESET"
+    )
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     parser.add_argument(
         "--auto-resume",
         action="store_true",
         help="resume if --run-dir holds a checkpoint, else start (sweeps, requeued jobs)",
     )
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument(
+        "--threads",
+        type=threads,
+        default=None,
+        help="torch threads (default: 1 for the test and cpu presets, torch's default for paper; "
+        "OMP_NUM_THREADS, if set, is kept)",
+    )
     parser.add_argument("--random-baseline", action="store_true", help="also evaluate a uniform random policy")
     parser.add_argument("--show-config", action="store_true", help="print the resolved config and exit")
     return parser.parse_args(argv)
@@ -93,6 +101,10 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     return config, Path(args.run_dir or Path("runs") / name)
 
 
+def _rounded(value) -> str:
+    return "none yet" if value is None else f"{value:.1f}"
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -103,8 +115,7 @@ def main(argv=None) -> int:
     if args.show_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads, config.preset)
     print(
         f"{config.variant} on {config.task} ({config.modality}, contexts {config.contexts}, seed {config.seed}), "
         f"preset {config.preset}: {config.total_steps} env steps, {config.updates_per_env_step:g} updates per env "
@@ -126,7 +137,7 @@ def main(argv=None) -> int:
         return 1
     print(
         f"trained: {summary['env_steps']} env steps, {summary['updates']} updates, {summary['episodes']} episodes "
-        f"in {time.monotonic() - start:.0f} s (last training return {summary['last_return']})",
+        f"in {time.monotonic() - start:.0f} s (last training return {_rounded(summary['last_return'])})",
         flush=True,
     )
     if summary["stopped"]:

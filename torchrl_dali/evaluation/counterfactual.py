@@ -138,6 +138,9 @@ def make_classifier(
 ):
     """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting (mean probability).
 
+    AdaBoost is :class:`~torchrl_dali.evaluation._adaboost.ChanceAdaBoostClassifier`: the class prior, not an error,
+    where no weak learner beats chance.
+
     Examples:
         >>> clf = make_classifier(0, svm=False, adaboost=False)
         >>> [name for name, _ in clf.steps]
@@ -153,7 +156,10 @@ def make_classifier(
     if mlp:
         members.append(("mlp", nn_mod.MLPClassifier(tuple(mlp_hidden), max_iter=mlp_iterations, random_state=seed)))
     if adaboost:
-        members.append(("adaboost", ensemble.AdaBoostClassifier(n_estimators=adaboost_estimators, random_state=seed)))
+        # (scores chance where scikit-learn's raises "worse than random": a dimension that changes nothing)
+        from torchrl_dali.evaluation._adaboost import ChanceAdaBoostClassifier
+
+        members.append(("adaboost", ChanceAdaBoostClassifier(n_estimators=adaboost_estimators, random_state=seed)))
     if not members:
         raise ValueError("the ensemble needs at least one of svm, mlp, adaboost")
     return pipeline.make_pipeline(preprocessing.StandardScaler(), ensemble.VotingClassifier(members, voting="soft"))

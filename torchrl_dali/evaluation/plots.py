@@ -85,6 +85,7 @@ def _colors(names: Sequence[str], colors: Mapping[str, str] | None) -> dict[str,
 
 
 def _interval_panels(axes, frame, regimes, rows, label_column, value_column, colors, xlabel, reference_line=None):
+    ticker = require("matplotlib.ticker")
     for ax, regime_ in zip(axes, regimes, strict=True):
         part = frame[frame["regime"] == regime_].set_index(label_column)
         for y, name in enumerate(rows):
@@ -102,6 +103,10 @@ def _interval_panels(axes, frame, regimes, rows, label_column, value_column, col
         ax.invert_yaxis()
         ax.set_title(REGIME_TITLES.get(regime_, regime_))
         ax.set_xlabel(xlabel)
+        # few ticks and a margin: the end labels of neighbouring panels overlapped (0.4 against 0.15)
+        ax.xaxis.set_major_locator(ticker.MaxNLocator(nbins=4, steps=[1, 2, 5, 10]))
+        ax.use_sticky_edges = False  # (a bar's left end would pin the axis limit there)
+        ax.margins(x=0.08)
         ax.grid(axis="x", alpha=0.3)
         for side in ("top", "right"):
             ax.spines[side].set_visible(False)
