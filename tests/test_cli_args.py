@@ -91,9 +91,12 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize(
-    "command, argv, message", BAD, ids=[f"{c.__name__.split('.')[-1]}:{' '.join(a[-2:])}" for c, a, _ in BAD]
-)
+def _id(command, argv) -> str:
+    shown = [a for a in argv if not a.startswith("{") and a != "--out"]
+    return f"{command.__name__.split('.')[-1]}:{' '.join(shown)}"
+
+
+@pytest.mark.parametrize("command, argv, message", BAD, ids=[_id(c, a) for c, a, _ in BAD])
 def test_bad_arguments_stop_before_any_work(command, argv, message, runs, no_work, tmp_path, capsys):
     out = tmp_path / "out"
     fill = dict(dali=runs["dali-s"], dr=runs["dreamer-dr"], out=str(out))

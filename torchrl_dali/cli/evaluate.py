@@ -23,7 +23,6 @@ import sys
 import time
 from pathlib import Path
 
-
 from torchrl_dali._optional import require_extra
 from torchrl_dali.cli._args import at_least, max_episode_steps, threads
 from torchrl_dali.envs.contexts import REGIMES

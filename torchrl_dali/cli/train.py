@@ -115,11 +115,11 @@ def main(argv=None) -> int:
     if args.show_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
-    set_threads(args.threads, config.preset)
+    threads_used = set_threads(args.threads, config.preset)
     print(
         f"{config.variant} on {config.task} ({config.modality}, contexts {config.contexts}, seed {config.seed}), "
         f"preset {config.preset}: {config.total_steps} env steps, {config.updates_per_env_step:g} updates per env "
-        f"step after {config.prefill_steps} random steps -> {run_dir}",
+        f"step after {config.prefill_steps} random steps, {threads_used} torch thread(s) -> {run_dir}",
         flush=True,
     )
     start = time.monotonic()
