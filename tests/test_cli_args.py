@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from torchrl_dali.cli import analyse, evaluate, train
+from torchrl_dali.cli import analyse, evaluate, sweep, train
 from torchrl_dali.threads import default_threads, set_threads
 
 pytest.importorskip("pandas")
@@ -88,6 +88,7 @@ BAD = [
         "--threads: must be a positive number of threads (>= 1), got '-1'",
     ),
     (train, ["--preset", "test", "--threads", "two"], "--threads: must be a positive number of threads"),
+    (sweep, ["--sweep-dir", "{out}", "--threads", "0"], "--threads: must be a positive number of threads"),
 ]
 
 
