@@ -27,8 +27,8 @@ from pathlib import Path
 
 from torchrl_dali.cli._args import threads
 from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
-from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, make_config
 from torchrl_dali.threads import set_threads
+from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, make_config
 from torchrl_dali.training.loop import NonFiniteLossError, Training
 
 
@@ -52,9 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="KEY=VALUE",
         help="override a config field, e.g. --set batch_size=8 --set agent.horizon=10",
     )
-    parser.add_argument(
-        "--run-dir", default=None, help="default: runs/TASK_VARIANT_MODALITY_CONTEXTS_sSEED_PRESET"
-    )
+    parser.add_argument("--run-dir", default=None, help="default: runs/TASK_VARIANT_MODALITY_CONTEXTS_sSEED_PRESET")
     parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
     parser.add_argument(
         "--auto-resume",

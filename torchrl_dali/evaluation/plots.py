@@ -103,7 +103,7 @@ def _interval_panels(axes, frame, regimes, rows, label_column, value_column, col
         ax.invert_yaxis()
         ax.set_title(REGIME_TITLES.get(regime_, regime_))
         ax.set_xlabel(xlabel)
-        # few ticks and a margin: the end labels of neighbouring panels overlapped (0.4 against 0.15)
+        # at most ~5 ticks: a collapsed CI (one seed, --quick) gave eight overlapping labels, -0.1450 ... -0.1275
         ax.xaxis.set_major_locator(ticker.MaxNLocator(nbins=4, steps=[1, 2, 5, 10]))
         ax.use_sticky_edges = False  # (a bar's left end would pin the axis limit there)
         ax.margins(x=0.08)
