@@ -83,6 +83,11 @@ BAD = [
     (analyse, ["counterfactual", "{dali}", "--out", "{out}", "--first-step", "-1"], "--first-step: must be an integer"),
     (analyse, ["counterfactual", "{dr}", "--out", "{out}", "--quick"], "variant 'dreamer-dr' has none"),
     (
+        analyse,
+        ["counterfactual", "{dali}", "--out", "{out}", "--contexts", "default", "--stride", "50"],
+        "1 start states (1 contexts x 1 episodes x 1: every 50 steps from step 3 of 40) are too few for 5-fold",
+    ),
+    (
         train,
         ["--preset", "test", "--threads", "-1"],
         "--threads: must be a positive number of threads (>= 1), got '-1'",
@@ -104,6 +109,23 @@ def test_bad_arguments_stop_before_any_work(command, argv, message, runs, no_wor
     assert exit_status(command.main, [a.format(**fill) for a in argv]) == 2
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_planned_start_states_are_those_the_counterfactual_takes(runs):
+    from torchrl_dali.envs import ContextSet
+    from torchrl_dali.evaluation.agent_counterfactual import counterfactual_starts
+    from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+    from torchrl_dali.evaluation.runs import load_run
+
+    run = load_run(runs["dali-s"])
+    rollouts = collect_agent_rollouts(run, ContextSet.from_name(TASK, "default"), max_episode_steps=30)
+    for first_step, stride in ((None, 1), (None, 7), (5, 4), (29, 1)):
+        argv = ["counterfactual", runs["dali-s"], "--out", "x", "--max-episode-steps", "30", "--stride", str(stride)]
+        if first_step is not None:
+            argv += ["--first-step", str(first_step)]
+        planned = analyse.planned_starts(run, analyse.parse_args(argv), stride)
+        taken = counterfactual_starts(rollouts, run.agent.world_model.obs_key, first_step=first_step, stride=stride)
+        assert planned == (len(taken.context), int(taken.step[0]), rollouts.num_steps)
 
 
 def test_the_thread_rule_and_an_explicit_count(monkeypatch):

@@ -20,6 +20,7 @@ OUT/counterfactual_tests.csv and OUT/figures/counterfactual_*.png.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -34,6 +35,7 @@ from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_con
 from torchrl_dali.evaluation.runs import RunLoadError, load_run
 from torchrl_dali.evaluation.zero_shot import select_contexts
 from torchrl_dali.threads import set_threads
+from torchrl_dali.training.config import DMC_CONTROL_STEPS
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -104,6 +106,21 @@ def check_run(run, args) -> None:
             raise ValueError(f"--windows {bad} exceed the trained window K = {policy.context.window}; allowed: 1 to K")
 
 
+def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
+    """Start states per episode the counterfactual will take, its first start step and the episode length.
+
+    The rule of :func:`~torchrl_dali.evaluation.agent_counterfactual.counterfactual_starts`, known before any episode.
+    """
+    config, policy = run.config, run.agent.policy
+    limit = config.max_episode_steps if args.max_episode_steps == "run" else args.max_episode_steps
+    steps = math.ceil(DMC_CONTROL_STEPS / config.action_repeat)
+    steps = steps if limit is None else min(steps, limit)
+    window = policy.context.window if policy.inferred else None
+    first = (window - 1 if window else 0) if args.first_step is None else args.first_step
+    first = min(first, steps - 1)
+    return len(range(first, steps, stride)), first, steps
+
+
 #: Printed under the probe table.
 R2_NOTE = """\
 R² 1: the probe recovers the context exactly; 0: no better than a constant (the mean of the contexts
@@ -148,6 +165,16 @@ def main(argv=None) -> int:
             contexts = load_contexts(run.task, args.contexts)
         indices = list(context_indices_of(run.task, contexts))
         fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
+        stride = _or(args.stride, 50 if args.quick else 10)
+        if args.analysis == "counterfactual":
+            per_episode, first, steps = planned_starts(run, args, stride)
+            starts = per_episode * len(contexts) * args.episodes
+            if starts < 2 * args.folds:
+                raise ValueError(
+                    f"{starts} start states ({len(contexts)} contexts x {args.episodes} episodes x {per_episode}: "
+                    f"every {stride} steps from step {first} of {steps}) are too few for {args.folds}-fold "
+                    f"cross-validation (at least {2 * args.folds}): raise --episodes, or lower --stride or --folds"
+                )
         if fit_contexts:
             contexts = ContextSet(run.task, [*fit_contexts, *contexts])
             indices = [FIT_SEED_OFFSET + i for i in range(len(fit_contexts))] + indices
@@ -190,7 +217,7 @@ def main(argv=None) -> int:
                 actions=args.actions,
                 multiples=tuple(args.multiples),
                 first_step=args.first_step,
-                stride=_or(args.stride, 50 if args.quick else 10),
+                stride=stride,
                 folds=args.folds,
                 bootstrap=_or(args.bootstrap, 100 if args.quick else 500),
                 permutations=_or(args.permutations, 100 if args.quick else 1000),
