@@ -20,13 +20,13 @@ OUT/counterfactual_tests.csv and OUT/figures/counterfactual_*.png.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
 
-import torch
-
 from torchrl_dali._optional import require_extra
+from torchrl_dali.cli._args import at_least, fraction, max_episode_steps, threads
 from torchrl_dali.envs.contexts import REGIMES, ContextSet
 from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
 from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
@@ -34,10 +34,12 @@ from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
 from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
 from torchrl_dali.evaluation.runs import RunLoadError, load_run
 from torchrl_dali.evaluation.zero_shot import select_contexts
+from torchrl_dali.threads import set_threads
+from torchrl_dali.training.config import DMC_CONTROL_STEPS
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="torchrl-dali analyse", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="analysis", required=True)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("run", help="run directory or checkpoint file")
@@ -50,42 +52,81 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="CPU preset: 4 contexts per regime (counterfactual: every 50th step, 100 resamples)",
     )
-    common.add_argument("--episodes", type=int, default=1, help="episodes per context (default 1)")
-    common.add_argument("--max-episode-steps", default="run", help="'run' (default), 'full' or agent steps")
+    common.add_argument("--episodes", type=at_least(1), default=1, help="episodes per context (default 1)")
+    common.add_argument(
+        "--max-episode-steps", default="run", type=max_episode_steps, help="'run' (default), 'full' or agent steps"
+    )
     common.add_argument("--seed", type=int, default=0)
-    common.add_argument("--threads", type=int, default=None)
+    common.add_argument("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t")
-    probe.add_argument("--windows", type=int, nargs="+", default=None, help="K' to re-encode ĉ with")
+    probe.add_argument("--windows", type=at_least(1), nargs="+", default=None, help="K' to re-encode ĉ with")
     probe.add_argument(
         "--fit-contexts",
-        type=int,
+        type=at_least(0),
         default=None,
         help="fit the probes on this many of the run's training contexts and evaluate on every grid context "
         "(default 20, --quick 4; 0: fit on a split of the grid's Interpolate contexts, see --holdout)",
     )
-    probe.add_argument("--holdout", type=float, default=0.3, help="held-out fraction of Interpolate contexts")
+    probe.add_argument(
+        "--holdout", type=fraction, default=0.3, help="held-out fraction of Interpolate contexts, in (0, 1)"
+    )
     cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
-    cf.add_argument("--horizon", type=int, default=64)
+    cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
     cf.add_argument("--actions", default="zero", choices=["zero", "policy"])
     cf.add_argument("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
     cf.add_argument(
-        "--stride", type=int, default=None, help="steps between start states of an episode (10; --quick 50)"
+        "--stride", type=at_least(1), default=None, help="steps between start states of an episode (10; --quick 50)"
     )
-    cf.add_argument("--first-step", type=int, default=None, help="first start step (default K - 1)")
-    cf.add_argument("--folds", type=int, default=5)
-    cf.add_argument("--bootstrap", type=int, default=None, help="bootstrap resamples of the AUC (500; --quick 100)")
-    cf.add_argument("--permutations", type=int, default=None, help="permutation-test iterations (1000; --quick 100)")
+    cf.add_argument("--first-step", type=at_least(0), default=None, help="first start step (default K - 1)")
+    cf.add_argument("--folds", type=at_least(2), default=5, help="cross-validation folds (default 5)")
+    cf.add_argument(
+        "--bootstrap", type=at_least(1), default=None, help="bootstrap resamples of the AUC (500; --quick 100)"
+    )
+    cf.add_argument(
+        "--permutations", type=at_least(1), default=None, help="permutation-test iterations (1000; --quick 100)"
+    )
     return parser.parse_args(argv)
 
 
-def _max_steps(value: str):
-    if value in ("run", "full"):
-        return "run" if value == "run" else None
-    steps = int(value)
-    if steps < 1:
-        raise ValueError(f"--max-episode-steps must be positive, got {steps}")
-    return steps
+def _or(value, default):
+    return default if value is None else value
 
+
+def check_run(run, args) -> None:
+    """The checks that need the loaded run, before any episode: a context to perturb, windows up to the trained K."""
+    policy = run.agent.policy
+    if args.analysis == "counterfactual" and policy.context is None:
+        raise ValueError(
+            f"the counterfactual analysis perturbs the context embedding, and variant {run.variant!r} has none: "
+            "run it on a DALI or cRSSM variant"
+        )
+    if args.analysis == "probe" and args.windows and policy.inferred:
+        bad = [k for k in args.windows if k > policy.context.window]
+        if bad:
+            raise ValueError(f"--windows {bad} exceed the trained window K = {policy.context.window}; allowed: 1 to K")
+
+
+def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
+    """Start states per episode the counterfactual will take, its first start step and the episode length.
+
+    The rule of :func:`~torchrl_dali.evaluation.agent_counterfactual.counterfactual_starts`, known before any episode.
+    """
+    config, policy = run.config, run.agent.policy
+    limit = config.max_episode_steps if args.max_episode_steps == "run" else args.max_episode_steps
+    steps = math.ceil(DMC_CONTROL_STEPS / config.action_repeat)
+    steps = steps if limit is None else min(steps, limit)
+    window = policy.context.window if policy.inferred else None
+    first = (window - 1 if window else 0) if args.first_step is None else args.first_step
+    first = min(first, steps - 1)
+    return len(range(first, steps, stride)), first, steps
+
+
+#: Printed under the probe table.
+R2_NOTE = """\
+R² 1: the probe recovers the context exactly; 0: no better than a constant (the mean of the contexts
+scored); below 0: worse than that constant. An untrained or briefly trained agent (test or cpu preset)
+carries little context in ĉ and h: its R² on held-out and Extrapolate contexts is often far below 0
+(down to about -100), which is what such an agent should show, not a bug."""
 
 #: Seeding index of the training contexts the probe is fit on (apart from the grid's indices).
 FIT_SEED_OFFSET = 100_000
@@ -112,18 +153,28 @@ def main(argv=None) -> int:
     except ImportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    set_threads(args.threads)
     out = Path(args.out)
     start = time.monotonic()
     try:
         run = load_run(args.run, task=args.task, modality=args.modality)
+        check_run(run, args)
         if args.quick and args.contexts is None:
             contexts = select_contexts(run.task, 4, REGIMES)
         else:
             contexts = load_contexts(run.task, args.contexts)
         indices = list(context_indices_of(run.task, contexts))
         fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
+        stride = _or(args.stride, 50 if args.quick else 10)
+        if args.analysis == "counterfactual":
+            per_episode, first, steps = planned_starts(run, args, stride)
+            starts = per_episode * len(contexts) * args.episodes
+            if starts < 2 * args.folds:
+                raise ValueError(
+                    f"{starts} start states ({len(contexts)} contexts x {args.episodes} episodes x {per_episode}: "
+                    f"every {stride} steps from step {first} of {steps}) are too few for {args.folds}-fold "
+                    f"cross-validation (at least {2 * args.folds}): raise --episodes, or lower --stride or --folds"
+                )
         if fit_contexts:
             contexts = ContextSet(run.task, [*fit_contexts, *contexts])
             indices = [FIT_SEED_OFFSET + i for i in range(len(fit_contexts))] + indices
@@ -131,7 +182,7 @@ def main(argv=None) -> int:
             run,
             contexts,
             episodes=args.episodes,
-            max_episode_steps=_max_steps(args.max_episode_steps),
+            max_episode_steps=args.max_episode_steps,
             seed=args.seed,
             keep_observations=args.analysis == "counterfactual",
             context_indices=indices,
@@ -155,6 +206,7 @@ def main(argv=None) -> int:
             table = table.pivot_table(index=["feature", "window", "split"], columns="factor", values="r2")
             print("R² of the ridge probe (per episode, held-out contexts):")
             print(table.round(3).to_string())
+            print(R2_NOTE)
             print(f"wrote {out / 'probe.csv'}, {out / 'probe_by_step.csv'}, {figure}")
         else:
             analysis = analyse_counterfactuals(
@@ -165,10 +217,10 @@ def main(argv=None) -> int:
                 actions=args.actions,
                 multiples=tuple(args.multiples),
                 first_step=args.first_step,
-                stride=args.stride or (50 if args.quick else 10),
+                stride=stride,
                 folds=args.folds,
-                bootstrap=args.bootstrap or (100 if args.quick else 500),
-                permutations=args.permutations or (100 if args.quick else 1000),
+                bootstrap=_or(args.bootstrap, 100 if args.quick else 500),
+                permutations=_or(args.permutations, 100 if args.quick else 1000),
                 seed=args.seed,
             )
             print(f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}")
