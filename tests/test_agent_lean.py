@@ -51,10 +51,17 @@ def _paths(agent) -> dict:
     }
 
 
+#: On CUDA (other kernels, other summation orders) the two paths are held to float32's default tolerance.
+DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=pytest.mark.cuda)]
+CUDA_TOLERANCE = {"rtol": 1.3e-6, "atol": 1e-5}
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("name", ["dali-s-x", "dali-d", "crssm-d"])
-def test_agent_lean_switches_every_path_and_keeps_the_update(name, float64_rms_norm):
+def test_agent_lean_switches_every_path_and_keeps_the_update(name, device, float64_rms_norm):
     torch.manual_seed(0)
-    agent = make_agent(name, make_env("walker-walk"), size="tiny", window=4, imagination_starts=16)
+    tolerance = TIGHT if device == "cpu" else CUDA_TOLERANCE
+    agent = make_agent(name, make_env("walker-walk"), size="tiny", window=4, imagination_starts=16, device=device)
     with torch.no_grad():  # non-trivial rewards and values
         for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
             for p in net.parameters():
@@ -63,7 +70,7 @@ def test_agent_lean_switches_every_path_and_keeps_the_update(name, float64_rms_n
     for module in modules:
         module.double().eval()  # eval: the running token statistics stay put between the two updates
     params = [p for group in agent.param_groups.values() for p in group]
-    sample = _sample(3, agent.sample_length(8))
+    sample = _sample(3, agent.sample_length(8)).to(device)
 
     results = {}
     for lean in (False, True):
@@ -81,12 +88,13 @@ def test_agent_lean_switches_every_path_and_keeps_the_update(name, float64_rms_n
     (reference, ref_grads), (lean, lean_grads) = results[False], results[True]
     assert sorted(reference.keys()) == sorted(lean.keys())
     for key in reference.keys():
-        torch.testing.assert_close(lean[key], reference[key], **TIGHT, msg=lambda m, key=key: f"{key}: {m}")
+        assert lean[key].device == agent.device
+        torch.testing.assert_close(lean[key], reference[key], **tolerance, msg=lambda m, key=key: f"{key}: {m}")
     assert sum(g is not None and bool(g.abs().sum() > 0) for g in ref_grads) > 0.9 * len(params)
     for p, a, b in zip(params, lean_grads, ref_grads, strict=True):
         assert (a is None) == (b is None)
         if a is not None:
-            torch.testing.assert_close(a, b, **TIGHT, msg=lambda m, shape=tuple(p.shape): f"grad {shape}: {m}")
+            torch.testing.assert_close(a, b, **tolerance, msg=lambda m, shape=tuple(p.shape): f"grad {shape}: {m}")
 
 
 def test_agent_lean_is_a_config_field_and_a_training_override():
@@ -149,5 +157,6 @@ def test_a_run_compiles_its_agent_only_when_asked(monkeypatch):
     assert scopes == []
     build_agent(make_config("dali-s-x", "walker-walk", preset="test", overrides=["compile=update"]), env)
     assert scopes == ["update"]
-    with pytest.raises(ValueError, match=r"unknown compile 'graph'; allowed values are \['none', 'steps', 'update'\]"):
+    allowed = r"\['none', 'steps', 'update', 'update\+cudagraphs'\]"
+    with pytest.raises(ValueError, match=rf"unknown compile 'graph'; allowed values are {allowed}"):
         make_config("dali-s-x", "walker-walk", preset="test", overrides=["compile=graph"])

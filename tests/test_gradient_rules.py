@@ -61,6 +61,11 @@ def env():
     return make_env("walker-walk")
 
 
+@pytest.fixture(params=["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def device(request):
+    return request.param
+
+
 def _norms(params):
     return [0.0 if p.grad is None else float(p.grad.abs().sum()) for p in params]
 
@@ -88,31 +93,31 @@ def _check(agent, losses, term, gets, none):
         assert _gets_none(agent.param_groups[group]), f"{agent.variant.name}: {term} must not touch {group}"
 
 
-def _agent_and_losses(name, env, **overrides):
+def _agent_and_losses(name, env, device="cpu", **overrides):
     torch.manual_seed(0)
-    agent = make_agent(name, env, size="tiny", window=K, horizon=4, **overrides)
-    sample = synthetic_sample(B, agent.sample_length(L), boundary=5)
+    agent = make_agent(name, env, size="tiny", window=K, horizon=4, device=device, **overrides)
+    sample = synthetic_sample(B, agent.sample_length(L), boundary=5).to(device)
     return agent, sample, agent.losses(sample)
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
-def test_world_model_terms_train_theta_only(name, env):
-    agent, _, losses = _agent_and_losses(name, env)
+def test_world_model_terms_train_theta_only(name, env, device):
+    agent, _, losses = _agent_and_losses(name, env, device)
     for term in WORLD_MODEL_TERMS:
         _check(agent, losses, term, gets=["world_model"], none=["context", "actor", "critic"])
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
-def test_behaviour_losses_change_neither_theta_nor_phi(name, env):
-    agent, _, losses = _agent_and_losses(name, env)
+def test_behaviour_losses_change_neither_theta_nor_phi(name, env, device):
+    agent, _, losses = _agent_and_losses(name, env, device)
     _check(agent, losses, "loss_actor", gets=["actor"], none=["world_model", "context", "critic"])
     _check(agent, losses, "loss_value", gets=["critic"], none=["world_model", "context", "actor"])
 
 
 @pytest.mark.parametrize("name", ["dali-s", "dali-d"])
 @pytest.mark.parametrize("fd_targets", ["all", "end"])
-def test_forward_dynamics_trains_encoder_and_forward_model_only(name, fd_targets, env):
-    agent, _, losses = _agent_and_losses(name, env, fd_targets=fd_targets)
+def test_forward_dynamics_trains_encoder_and_forward_model_only(name, fd_targets, env, device):
+    agent, _, losses = _agent_and_losses(name, env, device, fd_targets=fd_targets)
     assert "loss_cross_z" not in losses.keys()  # λ_cross = 0: no unroll, no cross-modal term
     _check(agent, losses, "loss_forward_dynamics", gets=["context"], none=["world_model", "actor", "critic"])
     assert _gets(agent.context.encoder.parameters()) and _gets(agent.forward_model.parameters())
@@ -120,14 +125,14 @@ def test_forward_dynamics_trains_encoder_and_forward_model_only(name, fd_targets
 
 @pytest.mark.parametrize("name", ["dali-s-x", "dali-d-x"])
 @pytest.mark.parametrize("history", [None, "reuse"])
-def test_cross_modal_trains_encoder_and_maps_only(name, history, env):
+def test_cross_modal_trains_encoder_and_maps_only(name, history, env, device):
     overrides = {}
     if history == "reuse":  # the world-model pass starts K steps before the segment end: its z is reused
         overrides["history"] = K - 2
     torch.manual_seed(0)
-    agent = make_agent(name, env, size="tiny", window=K, horizon=4, **overrides)
+    agent = make_agent(name, env, size="tiny", window=K, horizon=4, device=device, **overrides)
     T = max(agent.sample_length(L), 2 * K - 1) if history is None else (K - 2) + K + 1
-    losses = agent.losses(synthetic_sample(B, T, boundary=5))
+    losses = agent.losses(synthetic_sample(B, T, boundary=5).to(device))
     maps = agent.cross_maps
     _check(agent, losses, "loss_cross_z", gets=["context"], none=["world_model", "actor", "critic"])
     assert _gets(agent.context.encoder.parameters()) and _gets(maps.w_z.parameters())

@@ -127,6 +127,7 @@ class Agent:
     param_groups: dict[str, list[nn.Parameter]] = field(default_factory=dict)
     learning_rates: dict[str, float] = field(default_factory=dict)
     _forward_backward_fn: object = field(default=None, repr=False)
+    _graphed: bool = field(default=False, repr=False)  # the gradients are static buffers of a CUDA graph
 
     @property
     def lean(self) -> bool:
@@ -148,6 +149,69 @@ class Agent:
         self.world_model.lean_rssm = value
         self.actor_loss.lean = self.actor_loss.imagination.lean = self.value_loss.lean = value
         self.world_model_loss.lean = value
+
+    def modules(self) -> nn.ModuleDict:
+        """Every module of the agent in one :class:`~torch.nn.ModuleDict` (shared parameters appear once)."""
+        return nn.ModuleDict(
+            {
+                "world_model_loss": self.world_model_loss,  # world model, context source, forward model, cross maps
+                "actor_loss": self.actor_loss,
+                "value_loss": self.value_loss,  # critic and slow critic
+                "policy": self.policy,
+                "actor": self.actor,
+                "critic": self.critic,
+            }
+        )
+
+    @property
+    def device(self) -> torch.device:
+        """The device of the agent's parameters (:meth:`to` moves them)."""
+        return next(iter(self.world_model.parameters())).device
+
+    def to(self, device: str | torch.device) -> Agent:
+        """Moves every module, parameter and buffer (slow critic, running statistics included) to ``device``.
+
+        The parameters keep their identity (their data moves), so :attr:`param_groups` and an optimizer
+        built from them stay valid; build optimizers after the move all the same (their state is not moved).
+
+        Raises:
+            RuntimeError: a parameter did not move (a module that replaces its parameters on a device
+                change; with ``device="meta"``, set ``torch.__future__.set_swap_module_params_on_conversion(True)``).
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_dali.envs import make_env
+            >>> agent = make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4)
+            >>> agent.to("cpu").device
+            device(type='cpu')
+        """
+        from torchrl_dali.training.devices import same_device
+
+        device = torch.device(device)
+        self.modules().to(device)
+        self._refresh_target_updater()
+        stray = [
+            f"{name}{tuple(p.shape)} on {p.device}"
+            for name, params in self.param_groups.items()
+            for p in params
+            if not same_device(p.device, device)
+        ]
+        if stray:
+            raise RuntimeError(f"Agent.to({str(device)!r}) left parameters behind: {stray[:4]}")
+        return self
+
+    def _refresh_target_updater(self) -> None:
+        # TorchRL's SoftUpdate caches the tensors of the slow critic and of its source when it is built (private
+        # `_sources_val` / `_targets_val`): after a device move they are the old device's. Re-read them from the
+        # loss (a new SoftUpdate would also copy critic -> slow critic, resetting the slow critic).
+        updater = self.target_updater
+        for attr, prop in (("_sources_val", "_sources"), ("_targets_val", "_targets")):
+            cached = updater.__dict__.get(attr)
+            if cached is None:
+                continue
+            keys = list(cached.keys(True, True))
+            updater.__dict__[attr] = None
+            updater.__dict__[attr] = getattr(updater, prop).select(*keys).lock_()
 
     def primer(self):
         """The :class:`~torchrl.envs.transforms.TensorDictPrimer` of the policy's recurrent entries."""
@@ -203,14 +267,15 @@ class Agent:
 
     def update(self, sample: TensorDictBase, optimizer: torch.optim.Optimizer) -> TensorDictBase:
         """One full update: :meth:`forward_backward`, gradient clipping, optimizer step, slow-critic update."""
-        optimizer.zero_grad(set_to_none=True)
+        if not self._graphed:  # (a captured update zeroes its static gradients itself)
+            optimizer.zero_grad(set_to_none=True)
         losses = (self._forward_backward_fn or self.forward_backward)(sample)
         self.clip_gradients()
         optimizer.step()
         self.target_updater.step()
         return losses
 
-    def compile(self, scope: str = "steps", **compile_kwargs) -> None:
+    def compile(self, scope: str = "steps", *, warmup: int = 5, **compile_kwargs) -> None:
         """Opt-in :func:`torch.compile` (eager by default).
 
         Args:
@@ -218,16 +283,50 @@ class Agent:
                 (TorchRL's ``compile_rollout("step")``) and one imagination step
                 (:meth:`DALIActorLoss.compile_imagination`): quick to compile;
                 ``"update"`` compiles the whole :meth:`forward_backward` (faster,
-                but it took minutes to compile on a 2-core CPU).
+                but it took minutes to compile on a 2-core CPU);
+                ``"update+cudagraphs"`` (CUDA only) as TorchRL 0.15's DreamerV3 recipe
+                (``DreamerV3OptimizationStepper``): the compiled forward + backward recorded as one
+                CUDA graph (tensordict's ``CudaGraphModule``) and replayed at each update; the gradient
+                clipping, optimizer step and slow-critic update run after it. The gradients become the
+                graph's static buffers (zeroed inside it, never set to ``None``), and the samples must
+                keep their shapes (``[B, T]`` of the replay buffer).
+            warmup: ``"update+cudagraphs"``: the call that records the graph (the calls before it run
+                the compiled function, and compile it).
             **compile_kwargs: forwarded to :func:`torch.compile`.
+
+        Raises:
+            ValueError: an unknown scope, or ``"update+cudagraphs"`` for an agent that is not on a CUDA
+                device (move it first: :meth:`to`).
         """
         if scope == "steps":
             self.world_model.rollout.compile_rollout("step", **compile_kwargs)
             self.actor_loss.compile_imagination(**compile_kwargs)
         elif scope == "update":
             self._forward_backward_fn = torch.compile(self.forward_backward, **compile_kwargs)
+        elif scope == "update+cudagraphs":
+            device = self.device
+            if device.type != "cuda":
+                raise ValueError(
+                    f"compile scope 'update+cudagraphs' records CUDA graphs: the agent is on {str(device)!r}; "
+                    f"move it to a CUDA device first (agent.to('cuda')) or use scope 'update'"
+                )
+            from tensordict.nn import CudaGraphModule
+
+            compiled = torch.compile(self._zeroed_forward_backward, **compile_kwargs)
+            self._forward_backward_fn = CudaGraphModule(compiled, warmup=warmup, in_keys=[], device=device)
+            self._graphed = True
         else:
-            raise ValueError(f"unknown compile scope {scope!r}; allowed scopes are ['steps', 'update']")
+            raise ValueError(
+                f"unknown compile scope {scope!r}; allowed scopes are ['steps', 'update', 'update+cudagraphs']"
+            )
+
+    def _zeroed_forward_backward(self, sample: TensorDictBase) -> TensorDictBase:
+        # Gradients zeroed in place (not set to None): a CUDA graph writes them into the same buffers each replay.
+        for params in self.param_groups.values():
+            for p in params:
+                if p.grad is not None:
+                    p.grad.zero_()
+        return self.forward_backward(sample)
 
 
 def _find_task(env: EnvBase) -> str | None:
@@ -245,7 +344,13 @@ def _spec_shape(spec, batch_dims: int) -> tuple[int, ...]:
 
 
 def make_agent(
-    variant: str | Variant, env: EnvBase, size: str | ModelSize = "small", window: int = 64, **overrides
+    variant: str | Variant,
+    env: EnvBase,
+    size: str | ModelSize = "small",
+    window: int = 64,
+    *,
+    device: str | torch.device | None = None,
+    **overrides,
 ) -> Agent:
     """Builds the world model, context pieces, actor, critic, acting policy and losses of a variant.
 
@@ -257,11 +362,18 @@ def make_agent(
             and action sizes, its :class:`ContextTransform` the task of cRSSM.
         size: ``"small"`` (the paper's), ``"tiny"`` or a :class:`ModelSize`.
         window: the context history ``K``.
+        device: where the agent lives (``None``: the CPU, where it is built; else :meth:`Agent.to` it,
+            checked first by :func:`~torchrl_dali.training.devices.resolve_device`).
         **overrides: :class:`AgentConfig` fields.
 
     Raises:
-        ValueError: unknown variant, size or override; a cRSSM variant whose task cannot be found.
+        ValueError: unknown variant, size or override; a cRSSM variant whose task cannot be found; a device
+            that is not available.
     """
+    if device is not None:
+        from torchrl_dali.training.devices import resolve_device
+
+        device = resolve_device(device)
     variant = get_variant(variant)
     fields = {f.name for f in dataclasses.fields(AgentConfig)}
     unknown = sorted(set(overrides) - fields)
@@ -409,6 +521,8 @@ def make_agent(
         learning_rates=learning_rates,
     )
     agent.lean = config.lean
+    if device is not None:
+        agent.to(device)
     return agent
 
 

@@ -215,7 +215,7 @@ def window_index(
     history = window - 1 if shifted else window  # slots that hold stored tokens
     slot_time = t[:, None] - history + 1 + torch.arange(history, device=device)  # [n, history]
     row = (torch.arange(N, device=device) * T)[:, None, None]  # [N, 1, 1]
-    index = torch.where(slot_time >= last_start[..., None], 1 + row + slot_time, torch.zeros((), dtype=torch.long))
+    index = torch.where(slot_time >= last_start[..., None], 1 + row + slot_time, steps.new_zeros(()))
     if shifted:
         index = torch.cat([index, (1 + N * T + row[..., 0] + t)[..., None]], dim=-1)
     return index.reshape(*lead, stop - start, window)

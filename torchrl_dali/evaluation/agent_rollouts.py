@@ -167,7 +167,7 @@ def collect_agent_rollouts(
                 env.set_seed(s)
                 with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
                     torch.manual_seed(s)
-                    td = env.rollout(steps, policy, break_when_any_done=True)
+                    td = env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
                 keep["belief"].append(td["belief"])
                 keep["is_init"].append(td["is_init"])
                 keep["returns"].append(td["next", "reward"].sum())

@@ -253,7 +253,7 @@ def run_episodes(
                 set_exploration_type(ExplorationType.DETERMINISTIC),
             ):
                 torch.manual_seed(s)
-                rollout = env.rollout(steps, policy, break_when_any_done=True)
+                rollout = env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
             yield episode, float(rollout["next", "reward"].sum())
     finally:
         env.close()

@@ -150,7 +150,7 @@ def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Pa
 
     def parse(data, where):
         try:
-            return TrainConfig.from_dict(data)
+            return TrainConfig.from_dict(data, check_device=False)  # (a CUDA run loads on a CPU machine)
         except (ValueError, TypeError) as error:
             raise RunLoadError(f"{where}: invalid run config: {error}") from None
 
@@ -177,6 +177,7 @@ def load_run(
     modality: str | None = None,
     variant: str | None = None,
     label: str | None = None,
+    device: str | torch.device = "cpu",
 ) -> LoadedRun:
     """The trained agent of a run directory, checkpoint folder or ``state.pt`` (see the module docstring).
 
@@ -184,6 +185,8 @@ def load_run(
         path: the run.
         task, modality, variant: what the evaluation expects (``None``: anything); a run of another is an error.
         label: the run's name in the results table (default: its variant).
+        device: where the agent goes (the CPU by default, whatever device trained it; the checkpoint is read
+            onto the CPU and copied there).
 
     Raises:
         RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
@@ -191,6 +194,9 @@ def load_run(
     """
     from torchrl_dali.training.loop import build_agent, build_env
 
+    from torchrl_dali.training.devices import resolve_device
+
+    device = resolve_device(device)
     run_dir, state_path, config_path = resolve_run_paths(path)
     state = _read_state(state_path)
     config, where = _read_config(config_path, state, state_path)
@@ -202,7 +208,7 @@ def load_run(
             )
     env = build_env(config)
     try:
-        agent = build_agent(config, env)
+        agent = build_agent(config, env, device=device, compile=False)
     finally:
         env.close()
     modules = nn.ModuleDict(

@@ -140,7 +140,7 @@ def evaluate(
         with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
             torch.manual_seed(seed)
             for i in range(len(repeated)):
-                episode = env.rollout(steps, policy, break_when_any_done=True)
+                episode = env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
                 results[i // episodes].returns.append(float(episode["next", "reward"].sum()))
     finally:
         env.close()

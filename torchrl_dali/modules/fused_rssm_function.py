@@ -248,8 +248,8 @@ class _Sampler:
 
     def __init__(self, stoch: int, classes: int, unimix: float, hard: bool, like: torch.Tensor):
         self.stoch, self.classes, self.unimix, self.hard = stoch, classes, unimix, hard
-        self.mix = torch.tensor(1 - unimix, dtype=like.dtype)
-        self.floor = torch.tensor(unimix / classes, dtype=like.dtype)
+        self.mix = torch.tensor(1 - unimix, dtype=like.dtype, device=like.device)
+        self.floor = torch.tensor(unimix / classes, dtype=like.dtype, device=like.device)
         self.arange = torch.arange(classes, device=like.device)
 
     def draw(self, logits: torch.Tensor, uniform: torch.Tensor):
@@ -293,8 +293,9 @@ class PosteriorRollout(torch.autograd.Function):
         proj, dyn, (wg, bg), post = _unpack(spec, weights, belief, spec.head, False)
         n = belief.shape[0]
         time = keep.shape[0]
-        # Steps with no reset in the batch skip the mask (x * 1 is x).
-        resets = (keep == 0).flatten(1).any(1).tolist()
+        # Steps with no reset in the batch skip the mask (x * 1 is x). Off the CPU every step is masked:
+        # reading the flags would wait for the device (and break CUDA-graph capture); the values are the same.
+        resets = (keep == 0).flatten(1).any(1).tolist() if keep.device.type == "cpu" else [True] * time
         keeps, shareds, embeds = keep.unbind(0), shared.unbind(0), post_embed.unbind(0)
         uniforms = draws.unsqueeze(-1).unbind(0)
         sampler = _Sampler(spec.stoch, spec.classes, spec.unimix, spec.hard, belief)

@@ -116,7 +116,7 @@ class CheckpointManager:
         return path
 
     def load(self) -> dict[str, Any]:
-        """The committed state (``torch.load(weights_only=True)``); removes orphan chunks and temp files.
+        """The committed state (``torch.load(weights_only=True)``, onto the CPU); removes orphan chunks and temp files.
 
         Raises:
             FileNotFoundError: no checkpoint in the directory.
@@ -124,7 +124,8 @@ class CheckpointManager:
         """
         if not self.exists():
             raise FileNotFoundError(f"no checkpoint in {self.directory} (expected {self.state_path})")
-        state = torch.load(self.state_path, weights_only=True)
+        # On the CPU whatever device saved it: load_state_dict copies onto the modules' (and optimizer's) devices.
+        state = torch.load(self.state_path, weights_only=True, map_location="cpu")
         if state.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"checkpoint format {state.get('format_version')!r} is not {FORMAT_VERSION}")
         self.chunks, self.count = list(state["replay"]["chunks"]), int(state["replay"]["count"])
@@ -134,7 +135,7 @@ class CheckpointManager:
     def replay_chunks(self, state: dict[str, Any]) -> Iterator[TensorDictBase]:
         """The stored steps of ``state``, chunk by chunk in write order."""
         for name in state["replay"]["chunks"]:
-            chunk = torch.load(self.replay_dir / name, weights_only=True)
+            chunk = torch.load(self.replay_dir / name, weights_only=True, map_location="cpu")
             yield TensorDict.from_dict(chunk["data"], batch_size=chunk["batch_size"])
 
     # ------------------------------------------------------------------ helpers

@@ -65,8 +65,9 @@ REPLAY_STORAGES = ("memory", "memmap")
 #: How ``num_envs > 1`` envs run: in turn in this process (TorchRL ``SerialEnv``) or one worker process each
 #: (``ParallelEnv``); both feed one batched policy through one ``Collector`` and give the same data.
 ENV_BACKENDS = ("serial", "parallel")
-#: ``Agent.compile`` scopes a run may use ("none": eager).
-COMPILE_SCOPES = ("none", "steps", "update")
+#: ``Agent.compile`` scopes a run may use ("none": eager; "update+cudagraphs": CUDA only).
+COMPILE_SCOPES = ("none", "steps", "update", "update+cudagraphs")
+CUDA_COMPILE_SCOPES = ("update+cudagraphs",)
 #: Keys that may change when a run is resumed (everything else must match the saved config).
 RESUMABLE_KEYS = frozenset(
     {
@@ -194,8 +195,8 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
-        """The inverse of :meth:`to_dict` (validated).
+    def from_dict(cls, data: Mapping[str, Any], *, check_device: bool = True) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (validated; ``check_device``: as in :meth:`validate`).
 
         Raises:
             ValueError: an unknown key at any level.
@@ -211,7 +212,7 @@ class TrainConfig:
         if agent is not None:
             _check_keys("agent key", agent, AgentConfig)
             config.agent = AgentConfig(**agent)
-        return config.validate()
+        return config.validate(check_device=check_device)
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
         """``{dotted key: (self's value, other's value)}`` where the two configs differ."""
@@ -220,8 +221,13 @@ class TrainConfig:
         return {k: (mine.get(k), theirs.get(k)) for k in keys if mine.get(k) != theirs.get(k)}
 
     # ------------------------------------------------------------ validation
-    def validate(self) -> TrainConfig:
+    def validate(self, *, check_device: bool = True) -> TrainConfig:
         """Checks every value (names, ranges, divisibility); returns ``self``.
+
+        Args:
+            check_device: also check that ``device`` exists on this machine
+                (:func:`~torchrl_dali.training.devices.resolve_device`; ``False``: only that it is a device
+                name, e.g. to read the config of a CUDA run on a CPU machine).
 
         Raises:
             ValueError: the first bad value, with what is allowed.
@@ -270,12 +276,9 @@ class TrainConfig:
         get_preset(self.model)  # deter divisible by blocks
         if not isinstance(self.agent, AgentConfig):
             raise ValueError(f"agent must be an AgentConfig, got {type(self.agent).__name__}")
-        import torch
-
-        try:
-            torch.device(self.device)
-        except RuntimeError as error:
-            raise ValueError(f"invalid device {self.device!r}: {error}") from None
+        _check_device(self.device, available=check_device)
+        if check_device and self.compile in CUDA_COMPILE_SCOPES and not self.device.startswith("cuda"):
+            raise ValueError(f"compile={self.compile!r} needs a CUDA device (CUDA graphs); device is {self.device!r}")
         if self.total_steps is None:
             self.total_steps = TASK_STEPS[self.task]
         n = self.num_envs
@@ -521,3 +524,19 @@ def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             flat[prefix + key] = value
     return flat
+
+
+def _check_device(device: Any, *, available: bool) -> None:
+    from torchrl_dali.training.devices import resolve_device
+
+    if not isinstance(device, str):
+        raise ValueError(f"device must be a string such as 'cpu' or 'cuda', got {device!r}")
+    if available:
+        resolve_device(device)
+    else:
+        import torch
+
+        try:
+            torch.device(device)
+        except RuntimeError as error:
+            raise ValueError(f"invalid device {device!r}: {error}") from None

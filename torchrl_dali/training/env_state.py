@@ -184,13 +184,22 @@ def restore_draw_snapshots(env: BatchedEnvBase, states: list[dict[str, Any]]) ->
 
 
 def capture_rng() -> dict[str, Any]:
-    """The global torch, numpy and Python random states (``torch.load(weights_only=True)``-safe)."""
-    return {"torch": torch.get_rng_state(), "numpy": _np_state(np.random.get_state()), "python": random.getstate()}
+    """The global torch (CPU, and each CUDA device's once CUDA is in use), numpy and Python random states
+    (``torch.load(weights_only=True)``-safe)."""
+    state = {"torch": torch.get_rng_state(), "numpy": _np_state(np.random.get_state()), "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def restore_rng(state: dict[str, Any]) -> None:
-    """Restores what :func:`capture_rng` recorded."""
-    torch.set_rng_state(state["torch"])
+    """Restores what :func:`capture_rng` recorded (CUDA states only where CUDA is available: a state saved
+    on a GPU machine restores its CPU, numpy and Python streams on a CPU one)."""
+    torch.set_rng_state(state["torch"].cpu())
+    cuda = state.get("cuda")
+    if cuda and torch.cuda.is_available():
+        for index, value in enumerate(cuda[: torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(value.cpu(), index)
     np.random.set_state(_np_tuple(state["numpy"]))
     python = state["python"]
     random.setstate((python[0], tuple(python[1]), python[2]))

@@ -75,6 +75,7 @@ from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.checkpoint import CheckpointManager
 from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
+from torchrl_dali.training.devices import resolve_device
 from torchrl_dali.training.env_state import (
     DrawStateEnv,
     ResetSnapshot,
@@ -170,11 +171,12 @@ def build_training_env(config: TrainConfig):
     return ParallelEnv(config.num_envs, makers, num_threads=torch.get_num_threads())
 
 
-def build_agent(config: TrainConfig, env) -> Agent:
-    """``make_agent`` with the config's variant, model size, window and agent settings (compiled if asked)."""
+def build_agent(config: TrainConfig, env, *, device: str | torch.device | None = None, compile: bool = True) -> Agent:
+    """``make_agent`` with the config's variant, model size, window and agent settings, on ``device`` (``None``:
+    the CPU), compiled as ``config.compile`` asks unless ``compile=False`` (e.g. to evaluate a trained agent)."""
     overrides = dataclasses.asdict(config.agent)
-    agent = make_agent(config.variant, env, size=config.model, window=config.window, **overrides)
-    if config.compile != "none":
+    agent = make_agent(config.variant, env, size=config.model, window=config.window, device=device, **overrides)
+    if compile and config.compile != "none":
         agent.compile(config.compile)  # lazy: nothing compiles before the first update
     return agent
 
@@ -239,9 +241,9 @@ class Training:
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
-        self.device = torch.device(cfg.device)
+        self.device = resolve_device(cfg.device)
         env = build_env(cfg)
-        self.agent = build_agent(cfg, env)
+        self.agent = build_agent(cfg, env, device=self.device)  # on its device before an optimizer or compile
         self.snapshot: ResetSnapshot | None = None
         if cfg.num_envs == 1:
             self.env = self.agent.prime_env(env)
@@ -259,8 +261,7 @@ class Training:
                 "actor_loss": self.agent.actor_loss,
                 "value_loss": self.agent.value_loss,
             }
-        ).to(self.device)
-        self.agent.policy.to(self.device)
+        )
         self.sample_length = self.agent.sample_length(cfg.sequence_length)
         if cfg.episode_length < self.sample_length:
             raise ValueError(
