@@ -99,14 +99,20 @@ class Update:
     """One full update of a configuration (``torchrl-dreamer`` or a variant name)."""
 
     def __init__(
-        self, config: str, size: str, window: int = 64, overrides: dict | None = None, evaluation: str = "lean"
+        self,
+        config: str,
+        size: str,
+        window: int = 64,
+        overrides: dict | None = None,
+        evaluation: str = "lean",
+        device: str | None = None,
     ):
         from torchrl.objectives import DreamerV3ModelLoss
 
         from torchrl_dali.agent import make_agent, make_torchrl_actor_loss
 
         variant = "dreamer-dr" if config == "torchrl-dreamer" else config
-        self.agent = make_agent(variant, _env(), size=size, window=window, **(overrides or {}))
+        self.agent = make_agent(variant, _env(), size=size, window=window, device=device, **(overrides or {}))
         self.optimizer = self.agent.optimizer()
         self.torchrl = config == "torchrl-dreamer"
         # TorchRL's recipe always runs TorchRL's own step-by-step modules (its value loss included).
@@ -136,8 +142,8 @@ class Update:
             return self.agent.losses(sample)
         sample = sample.copy()
         size = self.agent.size
-        sample.set("state", torch.zeros(*sample.shape, size.state_dim))
-        sample.set("belief", torch.zeros(*sample.shape, size.deter))
+        sample.set("state", torch.zeros(*sample.shape, size.state_dim, device=sample.device))
+        sample.set("belief", torch.zeros(*sample.shape, size.deter, device=sample.device))
         model, out = self.model_loss(sample)
         start = TensorDict(
             {

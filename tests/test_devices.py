@@ -37,7 +37,8 @@ def test_cuda_without_cuda_is_a_clear_error_before_any_work(no_cuda, tmp_path):
         make_config("dali-s-x", "walker-walk", preset="test", overrides=["device=cuda:1"])
     with pytest.raises(ValueError, match=r"invalid device 'gpu'"):
         make_config("dali-s-x", "walker-walk", preset="test", overrides=["device=gpu"])
-    with pytest.raises(ValueError, match=r"unsupported device 'meta'; allowed device types are \['cpu', 'cuda', 'mps'\]"):
+    allowed = r"allowed device types are \['cpu', 'cuda', 'mps'\]"
+    with pytest.raises(ValueError, match=rf"unsupported device 'meta'; {allowed}"):
         make_config("dali-s-x", "walker-walk", preset="test", overrides=["device=meta"])
     with pytest.raises(ValueError, match=r"compile='update\+cudagraphs' needs a CUDA device"):
         make_config("dali-s-x", "walker-walk", preset="test", overrides=["compile=update+cudagraphs"])
