@@ -108,7 +108,7 @@ class TrainConfig:
         incl. the context encoder's ``lr_context`` = α_g, gradient clips), compile (``none``: eager;
         ``steps`` / ``update``: :meth:`Agent.compile`, opt-in; ``update`` took about 6 min to compile on a
         2-core CPU, then made a tiny lean DALI-S-χ update 1.4-1.6x faster; compiled random draws differ from
-        eager ones).
+        eager ones; ``update+cudagraphs``: CUDA only, the compiled update recorded as a CUDA graph).
     Schedule (Algorithm 1):
         total_steps (``None``: per task, :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes),
         prefill_episodes (``S`` random-policy seed episodes, 5; with several envs rounded up to a
@@ -132,7 +132,9 @@ class TrainConfig:
     Logging and checkpoints:
         logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project,
         wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
-        checkpoint_every (env steps; 0: only at the end), progress (progress bar), device.
+        checkpoint_every (env steps; 0: only at the end), progress (progress bar), device (of the agent and
+        the updates: ``cpu``, ``cuda``, ``cuda:<i>``, ``mps``; it must exist on this machine, see
+        :func:`~torchrl_dali.training.devices.resolve_device`; envs and replay stay on the CPU).
     """
 
     variant: str = "dali-s-x"
