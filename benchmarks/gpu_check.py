@@ -203,9 +203,8 @@ def part_compiled(args, result: dict, save) -> None:
     size, batch, length = _sizes(args)
     graphs = device.type == "cuda"
     warmup = 5  # calls 1-4 compiled (1-2 compile: no gradients yet, then with them), call 5 records the graph
-    result["setting"] = (
-        f"{size} preset, batch {batch} x {length}; "
-        + ("torch.compile + CudaGraphModule" if graphs else "torch.compile only (no CUDA graphs on the CPU)")
+    result["setting"] = f"{size} preset, batch {batch} x {length}; " + (
+        "torch.compile + CudaGraphModule" if graphs else "torch.compile only (no CUDA graphs on the CPU)"
     )
     rows = result.setdefault("rows", {})
     replays = 10 if graphs else 2
@@ -230,7 +229,7 @@ def part_compiled(args, result: dict, save) -> None:
 
         t0 = time.perf_counter()
         calls = [_timed(step, sample, device) for _ in range(2)]
-        row["compile_s"] = (time.perf_counter() - t0)
+        row["compile_s"] = time.perf_counter() - t0
         save()
         calls = [_timed(step, sample, device) for _ in range(2)]
         row["compiled_ms"] = statistics.median(calls)

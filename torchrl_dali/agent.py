@@ -303,6 +303,7 @@ class Agent:
             self.actor_loss.compile_imagination(**compile_kwargs)
         elif scope == "update":
             self._forward_backward_fn = torch.compile(self.forward_backward, **compile_kwargs)
+            self._graphed = False
         elif scope == "update+cudagraphs":
             device = self.device
             if device.type != "cuda":

@@ -192,9 +192,8 @@ def load_run(
         RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
             ``variant``, or weights that do not fit the agent the config builds; the message names the file.
     """
-    from torchrl_dali.training.loop import build_agent, build_env
-
     from torchrl_dali.training.devices import resolve_device
+    from torchrl_dali.training.loop import build_agent, build_env
 
     device = resolve_device(device)
     run_dir, state_path, config_path = resolve_run_paths(path)
