@@ -48,10 +48,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("env", "tests", "update", "compiled", "training")
 #: Seconds per part on a GPU (the sum stays under the default budget with room for the subprocess starts).
-GPU_BOXES = {"env": 30, "tests": 150, "update": 60, "compiled": 150, "training": 75}
+GPU_BOXES = {"env": 25, "tests": 140, "update": 60, "compiled": 150, "training": 85}
 #: ... and in a CPU dry run (tiny sizes; the compiled part without compiling).
 DRY_BOXES = {"env": 30, "tests": 60, "update": 60, "compiled": 60, "training": 90}
-CONFIGS = ("torchrl-dreamer", "dreamer-dr", "dali-s-x")
+#: In the order the compiled part measures them (the goal's pair first: compiling takes most of its box).
+CONFIGS = ("dali-s-x", "dreamer-dr", "torchrl-dreamer")
 NO_CUDA = "no CUDA device: torch.cuda.is_available() is False"
 
 
@@ -139,7 +140,9 @@ def part_update(args, result: dict, save) -> None:
     device = torch.device(args.device)
     size, batch, length = _sizes(args)
     result["setting"] = f"{size} preset, batch {batch} x {length}, eager"
-    cases = [("torchrl-dreamer", "reference")] + [(c, e) for c in CONFIGS[1:] for e in ("lean", "reference")]
+    cases = [("torchrl-dreamer", "reference")] + [
+        (c, e) for c in ("dreamer-dr", "dali-s-x") for e in ("lean", "reference")
+    ]
     repeats = 2 if args.cpu_dry_run else 10
     rows = result.setdefault("rows", {})
     for config, evaluation in cases:
@@ -227,20 +230,26 @@ def part_compiled(args, result: dict, save) -> None:
         def step(s, agent=agent, optimizer=optimizer):
             return agent.update(s, optimizer)  # the graphed (or compiled) forward + backward, then the rest
 
+        row["phase"] = "compiling"  # (what a part that runs out of time was doing)
+        save()
         t0 = time.perf_counter()
         calls = [_timed(step, sample, device) for _ in range(2)]
         row["compile_s"] = time.perf_counter() - t0
+        row["phase"] = "compiled calls"
         save()
         calls = [_timed(step, sample, device) for _ in range(2)]
         row["compiled_ms"] = statistics.median(calls)
+        row["phase"] = "capturing" if graphs else "timing"
         save()
         if graphs:
             row["capture_ms"] = _timed(step, sample, device)
+            row["phase"] = "replaying"
             save()
         times = [_timed(step, sample, device) for _ in range(replays)]
         row["graphed_ms" if graphs else "compiled_ms"] = statistics.median(times)
         if graphs:
             row["peak_memory_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
+        row["phase"] = "done"
         save()
         del update, sample, agent, optimizer
 
@@ -257,7 +266,7 @@ def part_training(args, result: dict, save) -> None:
     if args.cpu_dry_run:
         preset, overrides, limit = "test", ["total_steps=120"], 60.0
     else:
-        preset, overrides, limit = "paper", ["total_steps=5000"], 55.0
+        preset, overrides, limit = "paper", ["total_steps=5000"], 50.0
     overrides += [f"device={args.device}", "logger=none", "progress=false", "eval_every=0", "checkpoint_every=0"]
     result["setting"] = f"dali-s-x walker-walk --preset {preset} " + " ".join(f"--set {o}" for o in overrides)
     result["time_limit_s"] = limit
@@ -361,12 +370,13 @@ def markdown(report: dict) -> str:
     if compiled.get("rows"):
         lines += ["", f"## compiled ({compiled.get('setting')})", ""]
         lines += [compiled["note"], ""] if "note" in compiled else []
-        lines += ["| config | compile s (first 2 calls) | compiled ms | capture ms | graphed ms | note |"]
-        lines += ["|---|---|---|---|---|---|"]
+        lines += ["| config | compile s (first 2 calls) | compiled ms | capture ms | graphed ms | reached | note |"]
+        lines += ["|---|---|---|---|---|---|---|"]
         for name, row in compiled["rows"].items():
             lines.append(
                 f"| {name} | {_fmt(row.get('compile_s'))} | {_fmt(row.get('compiled_ms'))} | "
-                f"{_fmt(row.get('capture_ms'))} | {_fmt(row.get('graphed_ms'))} | {row.get('note', '')} |"
+                f"{_fmt(row.get('capture_ms'))} | {_fmt(row.get('graphed_ms'))} | {row.get('phase')} | "
+                f"{row.get('note', '')} |"
             )
     training = report["parts"].get("training", {})
     if "env_steps" in training:
@@ -389,6 +399,13 @@ def main(argv=None) -> int:
     parser.add_argument("--budget", type=float, default=470.0, help="seconds for everything (default 470)")
     parser.add_argument("--cpu-dry-run", action="store_true", help="every part on the CPU at tiny sizes")
     parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated subset of {list(PARTS)}")
+    parser.add_argument(
+        "--box",
+        action="append",
+        default=[],
+        metavar="PART=SECONDS",
+        help="another time box for a part, e.g. --parts compiled --box compiled=450 (still within --budget)",
+    )
     parser.add_argument("--part", help=argparse.SUPPRESS)
     parser.add_argument("--device", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--json", help=argparse.SUPPRESS)
@@ -420,7 +437,12 @@ def main(argv=None) -> int:
         print(report["message"])
         selected = report["selected"] = ["env"]
         status = 2
-    boxes = DRY_BOXES if args.cpu_dry_run else GPU_BOXES
+    boxes = dict(DRY_BOXES if args.cpu_dry_run else GPU_BOXES)
+    for item in args.box:
+        name, _, seconds = item.partition("=")
+        if name not in PARTS or not seconds.replace(".", "", 1).isdigit():
+            parser.error(f"--box {item!r}: expected PART=SECONDS with PART one of {list(PARTS)}")
+        boxes[name] = float(seconds)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     env.setdefault("MUJOCO_GL", "egl")
     scratch = Path(tempfile.mkdtemp(prefix="gpu_check_"))  # (few files may come back from $OUT: 3 go there)

@@ -46,8 +46,8 @@ def test_a_cpu_dry_run_runs_every_part_and_writes_one_report(tmp_path):
     ]
     assert all(row["median_ms"] > 0 for row in rows.values())
     assert parts["update"]["x_dreamer_dr_lean"]["dreamer-dr (lean)"] == 1.0
-    assert sorted(parts["compiled"]["rows"]) == ["dali-s-x (lean)", "dreamer-dr (lean)", "torchrl-dreamer (reference)"]
-    assert all(row["compiled_ms"] > 0 for row in parts["compiled"]["rows"].values())
+    assert list(parts["compiled"]["rows"]) == ["dali-s-x (lean)", "dreamer-dr (lean)", "torchrl-dreamer (reference)"]
+    assert all(row["compiled_ms"] > 0 and row["phase"] == "done" for row in parts["compiled"]["rows"].values())
     training = parts["training"]
     assert training["env_steps"] == 120 and training["updates"] > 0 and training["updates_per_s"] > 0
     text = (tmp_path / "gpu_check.md").read_text()
