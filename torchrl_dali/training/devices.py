@@ -7,12 +7,10 @@ work is done, so that ``device=cuda`` on a machine without CUDA fails at once wi
 
 >>> resolve_device("cpu")
 device(type='cpu')
->>> import torch
->>> if not torch.cuda.is_available():
-...     resolve_device("cuda")
+>>> resolve_device("cuda:99")  # without CUDA: "... CUDA is not available on this machine ..."
 Traceback (most recent call last):
 ...
-ValueError: device 'cuda' is not available: CUDA is not available ...
+ValueError: device 'cuda:99' is not available: ...
 >>> resolve_device("gpu")
 Traceback (most recent call last):
 ...
