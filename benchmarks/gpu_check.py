@@ -94,7 +94,8 @@ def part_tests(args, result: dict, save) -> None:
     command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", marker, "-rs", "tests"]
     result["command"] = " ".join(command).replace(f"-m {marker}", f"-m '{marker}'")
     save()
-    proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    env = dict(os.environ, CUDA_VISIBLE_DEVICES="") if args.cpu_dry_run else None  # a dry run: they all skip
+    proc = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, env=env)
     lines = (proc.stdout + proc.stderr).strip().splitlines()
     result["returncode"] = proc.returncode
     result["summary"] = lines[-1] if lines else ""

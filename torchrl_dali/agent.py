@@ -176,7 +176,8 @@ class Agent:
 
         Raises:
             RuntimeError: a parameter did not move (a module that replaces its parameters on a device
-                change; with ``device="meta"``, set ``torch.__future__.set_swap_module_params_on_conversion(True)``).
+                change; with ``device="meta"``, set ``torch.__future__.set_swap_module_params_on_conversion(True)``),
+                or the update was recorded as a CUDA graph on another device.
 
         Examples:
             >>> import torch
@@ -188,6 +189,11 @@ class Agent:
         from torchrl_dali.training.devices import same_device
 
         device = torch.device(device)
+        if self._graphed and not same_device(self.device, device):
+            raise RuntimeError(
+                f"this agent's update is recorded as a CUDA graph on {self.device}: it cannot move to {device} "
+                f"(move it before Agent.compile('update+cudagraphs'))"
+            )
         self.modules().to(device)
         self._refresh_target_updater()
         stray = [
