@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 from torch import nn
 
 __all__ = ["RunLoadError", "LoadedRun", "load_run", "resolve_run_paths", "training_logs"]
@@ -145,7 +146,7 @@ def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Pa
 
     def parse(data, where):
         try:
-            return TrainConfig.from_dict(data)
+            return TrainConfig.from_dict(data, check_device=False)  # (a CUDA run loads on a CPU machine)
         except (ValueError, TypeError) as error:
             raise RunLoadError(f"{where}: invalid run config: {error}") from None
 
@@ -171,6 +172,7 @@ def load_run(
     modality: str | None = None,
     variant: str | None = None,
     label: str | None = None,
+    device: str | torch.device = "cpu",
 ) -> LoadedRun:
     """The trained agent of a run directory, checkpoint folder or ``state.pt`` (see the module docstring).
 
@@ -178,13 +180,17 @@ def load_run(
         path: the run.
         task, modality, variant: what the evaluation expects (``None``: anything); a run of another is an error.
         label: the run's name in the results table (default: its variant).
+        device: where the agent goes (the CPU by default, whatever device trained it; the checkpoint is read
+            onto the CPU and copied there).
 
     Raises:
         RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
             ``variant``, or weights that do not fit the agent the config builds; the message names the file.
     """
+    from torchrl_dali.training.devices import resolve_device
     from torchrl_dali.training.loop import build_agent, build_env
 
+    device = resolve_device(device)
     run_dir, state_path, config_path = resolve_run_paths(path)
     state = _read_state(state_path)
     config, where = _read_config(config_path, state, state_path)
@@ -196,7 +202,7 @@ def load_run(
             )
     env = build_env(config)
     try:
-        agent = build_agent(config, env)
+        agent = build_agent(config, env, device=device, compile=False)
     finally:
         env.close()
     modules = nn.ModuleDict(

@@ -146,7 +146,7 @@ class CheckpointManager:
         return path
 
     def load(self) -> dict[str, Any]:
-        """The committed state (``torch.load(weights_only=True)``); removes orphan chunks and temp files.
+        """The committed state (``torch.load(weights_only=True)``, onto the CPU); removes orphan chunks and temp files.
 
         Raises:
             FileNotFoundError: no checkpoint in the directory.

@@ -72,8 +72,9 @@ REPLAY_STORAGES = ("memory", "memmap")
 #: How ``num_envs > 1`` envs run: in turn in this process (TorchRL ``SerialEnv``) or one worker process each
 #: (``ParallelEnv``); both feed one batched policy through one ``Collector`` and give the same data.
 ENV_BACKENDS = ("serial", "parallel")
-#: ``Agent.compile`` scopes a run may use ("none": eager).
-COMPILE_SCOPES = ("none", "steps", "update")
+#: ``Agent.compile`` scopes a run may use ("none": eager; "update+cudagraphs": CUDA only).
+COMPILE_SCOPES = ("none", "steps", "update", "update+cudagraphs")
+CUDA_COMPILE_SCOPES = ("update+cudagraphs",)
 #: Keys that may change when a run is resumed (everything else must match the saved config).
 RESUMABLE_KEYS = frozenset(
     {
@@ -130,7 +131,7 @@ class TrainConfig:
         incl. the context encoder's ``lr_context`` = α_g, gradient clips), compile (``none``: eager;
         ``steps`` / ``update``: :meth:`Agent.compile`, opt-in; ``update`` took about 6 min to compile on a
         2-core CPU, then made a tiny lean DALI-S-χ update 1.4-1.6x faster; compiled random draws differ from
-        eager ones).
+        eager ones; ``update+cudagraphs``: CUDA only, the compiled update recorded as a CUDA graph).
     Schedule (Algorithm 1):
         total_steps (``None``: per task, :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes),
         prefill_episodes (``S`` random-policy seed episodes, 5; with several envs rounded up to a
@@ -154,7 +155,9 @@ class TrainConfig:
     Logging and checkpoints:
         logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project,
         wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
-        checkpoint_every (env steps; 0: only at the end), progress (progress bar), device.
+        checkpoint_every (env steps; 0: only at the end), progress (progress bar), device (of the agent and
+        the updates: ``cpu``, ``cuda``, ``cuda:<i>``, ``mps``; it must exist on this machine, see
+        :func:`~torchrl_dali.training.devices.resolve_device`; envs and replay stay on the CPU).
     """
 
     variant: str = "dali-s-x"
@@ -217,8 +220,8 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
-        """The inverse of :meth:`to_dict` (validated).
+    def from_dict(cls, data: Mapping[str, Any], *, check_device: bool = True) -> TrainConfig:
+        """The inverse of :meth:`to_dict` (validated; ``check_device``: as in :meth:`validate`).
 
         Raises:
             ValueError: an unknown key at any level, a part that is not a mapping, or a bad value.
@@ -237,7 +240,7 @@ class TrainConfig:
                 raise ValueError(f"{key} must be a mapping of {key}.<field> values, got {part!r}")
             _check_keys(f"{key} key", part, part_cls)
             setattr(config, key, part_cls(**part))
-        return config.validate()
+        return config.validate(check_device=check_device)
 
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
         """``{dotted key: (self's value, other's value)}`` where the two configs differ."""
@@ -246,8 +249,13 @@ class TrainConfig:
         return {k: (mine.get(k), theirs.get(k)) for k in keys if mine.get(k) != theirs.get(k)}
 
     # ------------------------------------------------------------ validation
-    def validate(self) -> TrainConfig:
+    def validate(self, *, check_device: bool = True) -> TrainConfig:
         """Checks every value (names, ranges, divisibility); returns ``self``.
+
+        Args:
+            check_device: also check that ``device`` exists on this machine
+                (:func:`~torchrl_dali.training.devices.resolve_device`; ``False``: only that it is a device
+                name, e.g. to read the config of a CUDA run on a CPU machine).
 
         Raises:
             ValueError: the first bad value, with what is allowed.
@@ -268,12 +276,9 @@ class TrainConfig:
             raise ValueError(f"agent must be an AgentConfig, got {type(self.agent).__name__}")
         check_ranges(self)  # every numeric / boolean field, model.* and agent.* included
         get_preset(self.model)  # deter divisible by blocks
-        import torch
-
-        try:
-            torch.device(self.device)
-        except RuntimeError as error:
-            raise ValueError(f"invalid device {self.device!r}: {error}") from None
+        _check_device(self.device, available=check_device)
+        if check_device and self.compile in CUDA_COMPILE_SCOPES and not self.device.startswith("cuda"):
+            raise ValueError(f"compile={self.compile!r} needs a CUDA device (CUDA graphs); device is {self.device!r}")
         if self.total_steps is None:
             self.total_steps = TASK_STEPS[self.task]
         n = self.num_envs
@@ -531,3 +536,19 @@ def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             flat[prefix + key] = value
     return flat
+
+
+def _check_device(device: Any, *, available: bool) -> None:
+    from torchrl_dali.training.devices import resolve_device
+
+    if not isinstance(device, str):
+        raise ValueError(f"device must be a string such as 'cpu' or 'cuda', got {device!r}")
+    if available:
+        resolve_device(device)
+    else:
+        import torch
+
+        try:
+            torch.device(device)
+        except RuntimeError as error:
+            raise ValueError(f"invalid device {device!r}: {error}") from None
