@@ -154,7 +154,7 @@ def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Pa
     if config_path is None:
         return saved, state_path
     try:
-        config = load_config_file(config_path)
+        config = load_config_file(config_path, check_device=False)
     except ValueError as error:  # (the message names the file)
         raise RunLoadError(str(error)) from None
     differ = {k: v for k, v in saved.differences(config).items() if k not in RESUMABLE_KEYS}

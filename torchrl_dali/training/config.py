@@ -425,8 +425,9 @@ def apply_overrides(config: TrainConfig, overrides: Mapping[str, Any] | Sequence
     return config.validate()
 
 
-def load_config_file(path: str | os.PathLike) -> TrainConfig:
-    """The validated :class:`TrainConfig` a run directory's ``config.json`` holds.
+def load_config_file(path: str | os.PathLike, *, check_device: bool = True) -> TrainConfig:
+    """The validated :class:`TrainConfig` a run directory's ``config.json`` holds (``check_device``:
+    as in :meth:`TrainConfig.validate`; off to read a CUDA run's config on a CPU machine).
 
     Raises:
         ValueError: the message names the file: unreadable, not JSON, or not a valid config.
@@ -437,7 +438,7 @@ def load_config_file(path: str | os.PathLike) -> TrainConfig:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ValueError(f"{path}: unreadable config ({error})") from None
     try:
-        return TrainConfig.from_dict(data)
+        return TrainConfig.from_dict(data, check_device=check_device)
     except (ValueError, TypeError) as error:
         raise ValueError(f"{path}: invalid run config: {error}") from None
 
