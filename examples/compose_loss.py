@@ -17,10 +17,11 @@ import time
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import LazyTensorStorage
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_dali.agent import make_agent
+from torchrl_dali.data.history_slices import HistoryReplayBuffer, HistorySliceSampler
 from torchrl_dali.envs import make_env
 
 parser = argparse.ArgumentParser(description="DALI by hand: env, policy, collector, replay, losses")
@@ -55,17 +56,20 @@ collector = Collector(
 
 # --- 4. a replay buffer of sequences that never cross an episode end --------------------------------
 T = agent.sample_length(L)  # L world-model steps + the K - 1 steps of window history before them
-replay = TensorDictReplayBuffer(
+# HistorySliceSampler: TorchRL's SliceSampler of the L world-model steps (any start, step 0 included), plus the
+# agent.history = K - 1 steps before them, zero-padded before the episode start (HistoryReplayBuffer pads them).
+replay = HistoryReplayBuffer(
     storage=LazyTensorStorage(100_000),
-    sampler=SliceSampler(
-        slice_len=T,
+    sampler=HistorySliceSampler(
+        slice_len=T - agent.history,
+        history=agent.history,
         end_key=("next", "done"),
         traj_key=None,
         strict_length=True,
         init_key=None,  # keep the stored episode starts: do not mark every slice start is_init
         output_layout="batch_time",
     ),
-    batch_size=B * T,
+    batch_size=B * (T - agent.history),
 )
 KEEP = ["observation", "action", "is_init", ("context", "gravity"), ("context", "actuator_strength")]
 KEEP += [("next", k) for k in ("observation", "reward", "done", "terminated", "truncated")]

@@ -39,15 +39,23 @@ def test_several_envs_count_every_step_and_slices_never_cross_episodes_or_envs(t
         assert sorted(step[episode == e].tolist()) == list(range(40))
 
     torch.manual_seed(0)
+    H, padded = run.agent.history, 0
     for _ in range(30):
         sample = run.replay.sample()
         assert sample.shape == (cfg.batch_size, run.sample_length)
-        assert (sample["episode"] == sample["episode"][:, :1]).all()  # one episode per slice
-        assert (sample["step_count"].squeeze(-1).diff(dim=1) == 1).all()  # consecutive steps
-        assert torch.equal(sample["next", "observation"][:, :-1], sample["observation"][:, 1:])  # one trajectory
+        real = sample["collector", "mask"]  # False: zero-padded history before an episode start
+        padded += int((~real).sum())
+        last = sample[:, -1:]
+        assert ((sample["episode"] == last["episode"]) | ~real).all()  # one episode per slice
+        steps = sample["step_count"].squeeze(-1)
+        consecutive = steps[:, -1:] - torch.arange(run.sample_length - 1, -1, -1)  # of one env's episode
+        assert torch.equal(steps[real], consecutive.expand_as(steps)[real]) and real[:, H:].all()
+        both = real[:, :-1] & real[:, 1:]
+        assert torch.equal(sample["next", "observation"][:, :-1][both], sample["observation"][:, 1:][both])
         gravity = sample["context", "gravity"]
-        assert (gravity == gravity[:, :1]).all()  # one env's episode: one context
-        assert not sample["is_init"][:, 1:].any()
+        assert ((gravity == gravity[:, -1:]) | ~real[..., None]).all()  # one env's episode: one context
+        assert torch.equal(sample["is_init"].squeeze(-1) & real, (steps == 0) & real)  # the stored starts only
+    assert padded > 0  # slices also start within the first K - 1 steps of an episode
 
 
 def test_a_done_based_sampler_would_cross_envs_on_the_same_storage():

@@ -4,8 +4,10 @@ import json
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_dali.data.windows import context_tokens, sliding_windows
 from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts, summarize
 from torchrl_dali.modules.variants import VARIANTS
 from torchrl_dali.training.config import TrainConfig, make_config
@@ -89,19 +91,28 @@ def test_replay_slices_stay_in_one_episode_and_keep_the_stored_starts(tmp_path):
     storage = run.replay.storage[: len(run.replay)]
     assert "belief" not in storage.keys() and "context_window" not in storage.keys(True, True)
     assert run.sample_length == run.agent.sample_length(cfg.sequence_length) == 2 * cfg.window - 1 + 4
+    H = run.agent.history
     torch.manual_seed(0)
-    mid_episode_starts = 0
+    mid_episode_starts = episode_starts = padded = 0
     for _ in range(20):
         sample = run.replay.sample()
         assert sample.shape == (cfg.batch_size, run.sample_length)
+        real = sample["collector", "mask"]
+        assert real[:, H:].all() and (real.long().diff(dim=1) >= 0).all()  # padding only before the real steps
+        both = real[:, :-1] & real[:, 1:]
         step = sample["next", "observation"][:, :-1]
-        assert torch.equal(step, sample["observation"][:, 1:])  # consecutive steps
-        assert not sample["is_init"][:, 1:].any()  # no episode start inside a slice
-        # is_init is the stored flag (init_key=None): a slice starting mid-episode is not marked.
-        index = sample["index"][:, 0].reshape(-1)
-        assert torch.equal(sample["is_init"][:, 0].reshape(-1), storage["is_init"][index].reshape(-1))
-        mid_episode_starts += int((~sample["is_init"][:, 0]).sum())
-    assert mid_episode_starts > 0
+        assert torch.equal(step[both], sample["observation"][:, 1:][both])  # consecutive steps
+        assert not sample["observation"][~real].any()  # zeros before the episode start
+        # is_init is the stored flag (init_key=None): set at an episode start only, never at a slice start.
+        index = sample["index"].reshape(sample.shape)[real]
+        assert torch.equal(sample["is_init"][real].reshape(-1), storage["is_init"][index].reshape(-1))
+        after_padding = real & ~F.pad(real, (1, 0), value=True)[:, :-1]
+        assert sample["is_init"][:, :, 0][after_padding].all()  # an episode start
+        padded += int(after_padding.sum())
+        first = sample["is_init"][:, H].reshape(-1)
+        mid_episode_starts += int((~first).sum())
+        episode_starts += int(first.sum())  # an episode's first step as the first world-model step
+    assert mid_episode_starts > 0 and episode_starts > 0 and padded > 0
 
 
 def test_bad_input_is_rejected_before_any_work(tmp_path):
@@ -123,8 +134,9 @@ def test_bad_input_is_rejected_before_any_work(tmp_path):
         make_config("dali-s", TASK, preset="test", overrides=["frames_per_batch=30"])
     with pytest.raises(ValueError, match="allowed values are"):
         make_config("dali-s", TASK, contexts="triple")
-    with pytest.raises(ValueError, match="shorter than a replay slice"):
-        Training(make_config("dali-s", TASK, preset="test", overrides=["sequence_length=40"]), tmp_path / "short")
+    with pytest.raises(ValueError, match="shorter than a replay slice of 41 world-model steps"):
+        Training(make_config("dali-s", TASK, preset="test", overrides=["sequence_length=41"]), tmp_path / "short")
+    Training(make_config("dali-s", TASK, preset="test", overrides=["sequence_length=40"]), tmp_path / "whole")
     # The script reports the error and exits with status 2 without creating anything.
     import importlib.util
     from pathlib import Path
@@ -229,17 +241,27 @@ def test_collected_windows_reset_per_episode_and_replay_recomputes_the_online_co
         assert window[:-1].abs().sum() == 0 and window[-1].abs().sum() > 0
     assert data["next", "context_window"][39][:-1].abs().sum() > 0  # full history before the reset
 
-    replay = make_replay_buffer(sample_length=agent.sample_length(8), batch_size=16, capacity=200)
+    replay = make_replay_buffer(
+        sample_length=agent.sample_length(8), history=agent.history, batch_size=64, capacity=200
+    )
     replay.extend(to_storage(data, stored_keys("observation", ["gravity", "actuator_strength"])))
     loss = agent.world_model_loss
+    torch.manual_seed(0)
     sample = replay.sample()
     recomputed = loss.context_embeddings(sample)  # entry j: the context of ("next", observation) at step H + j
     index = sample["index"].reshape(sample.shape)[:, loss.history :]
-    done = (
-        sample["next", "done"].reshape(sample.shape)[:, loss.history :]
-        & ~sample["collector", "slice_end"].reshape(sample.shape)[:, loss.history :]
-    )
+    done = sample["next", "done"].reshape(sample.shape)[:, loss.history :]  # the next step is another episode's
     valid = ~done & (index + 1 < 120)
     online = data["context_embedding"][(index + 1).clamp_max(119)]  # the policy's ĉ at the next step
     torch.testing.assert_close(recomputed[valid], online[valid], rtol=1e-5, atol=1e-5)
     assert valid.sum() > 50
+    # Also at the first K - 1 steps of episodes (zero-padded windows), ĉ_0 included: the window ending
+    # at the first world-model step's own observation.
+    early = (index + 1) % 40 < cfg.window - 1
+    assert (valid & early).sum() > 3
+    tokens = context_tokens(sample["observation"], sample["action"], sample["is_init"])
+    first = agent.context(sliding_windows(tokens, sample["is_init"], cfg.window)[:, loss.history])
+    at_start = sample["is_init"][:, loss.history, 0]
+    assert at_start.sum() > 2
+    online_first = data["context_embedding"][index[:, 0]]
+    torch.testing.assert_close(first[at_start], online_first[at_start], rtol=1e-5, atol=1e-5)

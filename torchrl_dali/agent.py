@@ -45,8 +45,9 @@ class AgentConfig:
     Context (DALI, paper Appendix C): ``context_dim`` 8, ``encoder_hidden`` 256,
     ``forward_hidden`` 128 x ``forward_layers`` 2 (``None``: the size preset's
     ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
-    the variant's 0 or 1), ``history`` / ``fd_targets`` (``None``: the loss's
-    defaults, see :class:`DALIWorldModelLoss`). World model: ``unimix`` 0.01,
+    the variant's 0 or 1), ``history`` / ``fd_targets`` / ``cross_targets`` (``None``: the loss's
+    defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_FD and
+    L_cross at the segment end only; ``"all"`` / ``"end"`` choose). World model: ``unimix`` 0.01,
     ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
     ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
@@ -68,6 +69,7 @@ class AgentConfig:
     lambda_cross: float | None = None
     history: int | None = None
     fd_targets: str | None = None
+    cross_targets: str | None = None
     unimix: float = 0.01
     free_bits: float = 1.0
     lambda_dynamic: float = 0.5
@@ -166,6 +168,15 @@ class Agent:
     def sample_length(self, sequence_length: int) -> int:
         """Replay slice length for ``sequence_length`` world-model steps (adds the window history)."""
         return self.world_model_loss.min_length(sequence_length)
+
+    @property
+    def history(self) -> int:
+        """The leading steps of a replay sample that only feed context windows (``K - 1`` for DALI, else 0).
+
+        A replay buffer pads them with zeros before an episode start
+        (``make_replay_buffer(..., history=agent.history)``), so world-model steps start anywhere.
+        """
+        return self.world_model_loss.history
 
     def optimizer(self, optimizer_class=torch.optim.Adam, **kwargs) -> torch.optim.Optimizer:
         """One optimizer with the four parameter groups and their learning rates / eps."""
@@ -344,6 +355,7 @@ def make_agent(
         lambda_cross=lambda_cross if variant.learns_context else 0.0,
         history=config.history,
         fd_targets=config.fd_targets,
+        cross_targets=config.cross_targets,
         variant=variant.name,
         kl_mode="separate",
         lambda_dynamic=config.lambda_dynamic,

@@ -116,10 +116,19 @@ class InferredContext(nn.Module):
         window = push_token(window, online_token(observation, prev_action, is_init), is_init)
         return self.encoder(window), window
 
-    def update_statistics(self, observation: torch.Tensor, action: torch.Tensor, is_init: torch.Tensor) -> None:
-        """Moves the encoder's token statistics towards the real tokens of stored sequences."""
+    def update_statistics(
+        self, observation: torch.Tensor, action: torch.Tensor, is_init: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> None:
+        """Moves the encoder's token statistics towards the real tokens of stored sequences.
+
+        ``mask`` (``[..., T]`` or ``[..., T, 1]``, optional): the real steps; zero-padded history
+        steps (``False``) are left out.
+        """
         if hasattr(self.encoder, "update_statistics"):
-            self.encoder.update_statistics(context_tokens(observation, action, is_init))
+            tokens = context_tokens(observation, action, is_init)
+            if mask is not None:
+                mask = mask.reshape(tokens.shape[:-1])
+            self.encoder.update_statistics(tokens, mask)
 
     def sequence_windows(
         self, observation: torch.Tensor, action: torch.Tensor, is_init: torch.Tensor, next_observation: torch.Tensor

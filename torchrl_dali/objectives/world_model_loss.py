@@ -42,7 +42,18 @@ same zero start): its posterior sample is reused and no extra unroll runs.
 L_FD: by default over every world-model step whose next transition is in the
 sample (``fd_targets="all"``, the sum over the K+1-step segments of
 Algorithms 1 / 3) when ``lambda_cross == 0``, and at the segment end only
-(``"end"``, Algorithms 2 / 4) otherwise.
+(``"end"``, Algorithms 2 / 4) otherwise. L_cross: at the segment end
+(``cross_targets="end"``, the default, one reading of Algorithm 2) or at every
+world-model step whose next transition is in the sample (``"all"``, as the
+authors' code does), then against the posterior sample ``z`` of the world-model
+pass itself (one unroll from zero at the first world-model step, ``h``, ``z``
+and ``ĉ`` detached: no extra unroll, and no ``2K - 1`` minimum sample length).
+
+Padded history: a sample from :func:`~torchrl_dali.training.replay.make_replay_buffer`
+may start before an episode start, its history steps there zeros and ``False`` in
+``("collector", "mask")`` (key ``mask``). The windows and the unroll reset at the
+episode's ``is_init`` so they never read those steps; only the encoder's token
+statistics need the mask, and they skip the padded steps.
 """
 
 from __future__ import annotations
@@ -64,6 +75,7 @@ from torchrl_dali.objectives.lean_model_terms import kl_terms, symlog_reconstruc
 __all__ = ["DALIWorldModelLoss"]
 
 FD_TARGETS = ("all", "end")
+CROSS_TARGETS = ("end", "all")
 
 
 def _next(key: NestedKey) -> tuple:
@@ -94,6 +106,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         history: leading steps of each sample used only for context windows
             (default: ``K - 1`` for DALI, 0 otherwise).
         fd_targets: ``"all"`` or ``"end"`` (default: ``"all"`` if ``lambda_cross == 0`` else ``"end"``).
+        cross_targets: L_cross at the segment end (``"end"``, default) or at every world-model step
+            whose next transition is in the sample (``"all"``).
         fd_feature_reduction: ``"sum"`` (squared L2 norm, the paper) or ``"mean"``.
         zero_initial_state: zero ``"state"`` and ``"belief"`` of the input
             (``h`` and ``z`` start at zero at the first world-model step).
@@ -139,6 +153,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             context_embedding (NestedKey): the context the world model reads
                 (under ``"next"``). Defaults to ``"context_embedding"``; it must
                 be the key the world model was built with.
+            mask (NestedKey): real (``True``) vs zero-padded history steps of the
+                sample (optional). Defaults to TorchRL's ``("collector", "mask")``.
         """
 
         observation: NestedKey = "observation"
@@ -147,6 +163,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         state: NestedKey = "state"
         belief: NestedKey = "belief"
         context_embedding: NestedKey = "context_embedding"
+        mask: NestedKey = ("collector", "mask")
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -162,6 +179,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         lambda_fd: float = 1.0,
         history: int | None = None,
         fd_targets: str | None = None,
+        cross_targets: str | None = None,
         fd_feature_reduction: str = "sum",
         zero_initial_state: bool = True,
         variant: str = "dali",
@@ -187,6 +205,9 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             fd_targets = "end" if lambda_cross else "all"
         if fd_targets not in FD_TARGETS:
             raise ValueError(f"unknown fd_targets {fd_targets!r}; allowed values are {list(FD_TARGETS)}")
+        cross_targets = "end" if cross_targets is None else cross_targets
+        if cross_targets not in CROSS_TARGETS:
+            raise ValueError(f"unknown cross_targets {cross_targets!r}; allowed values are {list(CROSS_TARGETS)}")
         window = context.window if inferred else 0
         if history is None:
             history = window - 1 if inferred else 0
@@ -200,6 +221,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.history = history
         self.window = window
         self.fd_targets = fd_targets
+        self.cross_targets = cross_targets
         self.fd_feature_reduction = fd_feature_reduction
         self.zero_initial_state = zero_initial_state
         self.variant = variant
@@ -211,7 +233,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
     def min_length(self, sequence_length: int = 1) -> int:
         """The sample length needed for ``sequence_length`` world-model steps."""
         length = self.history + sequence_length
-        if self.lambda_cross:
+        if self.lambda_cross and self.cross_targets == "end":
             length = max(length, 2 * self.window - 1, self.window + 2)
         return length
 
@@ -254,8 +276,9 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         is_init = self._get(tensordict, keys.is_init)
         if update_statistics:
             # The encoder standardises tokens with running statistics (buffers):
-            # they move in training mode, before this batch is encoded.
-            self.context.update_statistics(observation, action, is_init)
+            # they move in training mode, before this batch is encoded, over the real steps.
+            mask = tensordict.get(keys.mask, None)
+            self.context.update_statistics(observation, action, is_init, mask=mask)
         return observation, action, is_init, next_observation
 
     def _contexts(self, inputs: tuple, start: int, stop: int | None = None) -> torch.Tensor:
@@ -441,22 +464,27 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         T, H, K = tensordict.shape[-1], self.history, self.window
         if T <= H:
             raise ValueError(f"the sample has T={T} steps but history={H}: it needs at least {H + 1}")
-        if self.lambda_cross and T < self.min_length():
-            raise ValueError(
-                f"variant {self.variant!r}: the context segment needs K={K} steps of unroll whose windows hold K-1 "
-                f"steps of history: samples of at least {self.min_length()} steps, got T={T}"
+        needed = self.min_length(2 if self.cross_targets == "all" else 1)
+        if self.lambda_cross and T < needed:
+            why = (
+                f"the context segment needs K={K} steps of unroll whose windows hold K-1 steps of history"
+                if self.cross_targets == "end"
+                else "L_cross at every step needs a world-model step whose next transition is in the sample"
             )
-        reuse = bool(self.lambda_cross) and H == T - 1 - K
+            raise ValueError(f"variant {self.variant!r}: {why}: samples of at least {needed} steps, got T={T}")
         cross = bool(self.lambda_cross)
+        cross_end = cross and self.cross_targets == "end"  # the K-step unroll of Algorithms 2 / 4
+        reuse = cross_end and H == T - 1 - K
+        every_step = self.fd_targets == "all" or (cross and self.cross_targets == "all")
 
         # 1. context of the world-model steps (and of the unroll) --------------------
         context_wm = context_grad = context_unroll = None
         if self.inferred:
             inputs = self._context_inputs(tensordict, update_statistics=self.training)
-            first = min(H, T - 1 - K) if cross and not reuse else H  # first step whose ĉ is needed
-            if self.fd_targets == "all":
+            first = min(H, T - 1 - K) if cross_end and not reuse else H  # first step whose ĉ is needed
+            if every_step:
                 # One encoder pass with gradient over the world-model steps; the
-                # world model gets it detached, L_FD uses steps H .. T-2.
+                # world model gets it detached, the context losses use steps H .. T-2.
                 context_steps = self._contexts(inputs, H)
                 context_grad = context_steps[..., :-1, :]
                 if first < H:
@@ -469,7 +497,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                     context_all = self._contexts(inputs, first)
                 context_grad = self._contexts(inputs, T - 2, T - 1)  # the segment end T-2, [*B, 1, C]
             context_wm = context_all[..., H - first :, :]
-            if cross and not reuse:
+            if cross_end and not reuse:
                 context_unroll = context_all[..., T - 1 - K - first : T - 1 - first, :]
         elif self.context is not None:
             context_wm = self.context.read(tensordict[..., H:], prefix=("next",))
@@ -496,6 +524,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         done = self._get(tensordict, _next(keys.done))
         span = slice(H, T - 1) if self.fd_targets == "all" else slice(T - 2, T - 1)
         nxt = slice(span.start + 1, span.stop + 1)
+        fd_context = context_grad if self.fd_targets == "all" or not every_step else context_grad[..., -1:, :]
         fd_obs = next_observation[..., span, :]  # o_t: the next observation of step j
         fd_action = action[..., nxt, :]  # a_t: taken at o_t (entry j + 1)
         fd_target_obs = next_observation[..., nxt, :]  # o_{t+1}
@@ -503,7 +532,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         delta = fd_target_obs - fd_obs
         if self.training:
             self.forward_model.update_statistics(delta, mask=mask, observation=fd_obs)
-        prediction = self.forward_model(fd_obs, fd_action, context_grad)
+        prediction = self.forward_model(fd_obs, fd_action, fd_context)
         target = self.forward_model.standardize_delta(delta)
         loss_fd = forward_dynamics_loss(prediction, target, mask, feature_reduction=self.fd_feature_reduction)
         losses.set("loss_forward_dynamics", self.lambda_fd * loss_fd.reshape(1))
@@ -513,13 +542,17 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             losses.set("context_std", context_wm.reshape(-1, context_wm.shape[-1]).std(0).mean().reshape(1))
 
         if cross:
-            if reuse:
+            if not cross_end:  # every step H .. T-2: the world-model pass's posterior samples
+                latent = output.get(("next", keys.state))[..., :-1, :]
+                cross_context = context_grad
+            elif reuse:
                 latent = output.get(("next", keys.state))[..., K - 1, :]
+                cross_context = context_grad[..., -1, :]
             else:
                 latent = self.unroll_segment(tensordict, context_unroll).get(("next", keys.state))[..., -1, :]
-            context_end = context_grad[..., -1, :]
+                cross_context = context_grad[..., -1, :]
             loss_z, loss_c = cross_modal_loss(
-                context_end, latent.detach(), self.cross_maps, feature_reduction=self.fd_feature_reduction
+                cross_context, latent.detach(), self.cross_maps, feature_reduction=self.fd_feature_reduction
             )
             losses.set("loss_cross_z", self.lambda_cross * loss_z.reshape(1))
             losses.set("loss_cross_context", self.lambda_cross * loss_c.reshape(1))

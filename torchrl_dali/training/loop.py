@@ -262,11 +262,11 @@ class Training:
         ).to(self.device)
         self.agent.policy.to(self.device)
         self.sample_length = self.agent.sample_length(cfg.sequence_length)
-        if cfg.episode_length < self.sample_length:
+        if cfg.episode_length < self.sample_length - self.agent.history:  # the history may be zero-padded
             raise ValueError(
-                f"episodes of {cfg.episode_length} steps are shorter than a replay slice of {self.sample_length} "
-                f"steps (sequence_length={cfg.sequence_length} plus the variant's window history): lower "
-                f"sequence_length or window, or raise max_episode_steps"
+                f"episodes of {cfg.episode_length} steps are shorter than a replay slice of "
+                f"{self.sample_length - self.agent.history} world-model steps "
+                f"(sequence_length={cfg.sequence_length}): lower sequence_length, or raise max_episode_steps"
             )
         self.optimizer = self.agent.optimizer()
         self.schedule = DreamerV3UpdateRatio(cfg.updates_per_env_step)
@@ -281,6 +281,7 @@ class Training:
             storage=cfg.replay_storage,
             scratch_dir=self.run_dir / "replay_storage",
             interleaved=interleaved,
+            history=self.agent.history,
         )
         self.pending: list[TensorDictBase] = []  # stored steps since the last checkpoint
         self.loss_keys: list[str] | None = None

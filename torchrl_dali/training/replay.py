@@ -8,32 +8,38 @@
   every window from the stored observations and actions. Pixels are stored as
   ``uint8`` (exact: the env's frames are ``k / 255``) and turned back into floats on
   sampling.
-- **Slices**: ``SliceSampler(slice_len=T)`` with ``end_key=("next", "done")`` and
-  ``strict_length=True``: a slice never crosses an episode end (nor a truncation) and
-  is never shorter than ``T = agent.sample_length(L)`` (L world-model steps after the
-  K - 1 steps of window history).
+- **Slices** (:class:`~torchrl_dali.data.history_slices.HistorySliceSampler`, a TorchRL
+  ``SliceSampler`` subclass): ``slice_len = T - history`` world-model steps
+  (``T = agent.sample_length(L)``, ``history = agent.history``) with ``end_key=("next", "done")``
+  and ``strict_length=True``, drawn exactly as TorchRL draws them: uniformly over every
+  start of an episode, its first step included, never across an episode end (nor a
+  truncation). Before them come the ``history`` steps (``K - 1`` for DALI, 0 otherwise)
+  the context windows look back on; those before the episode start are zero-padded and
+  ``False`` in ``("collector", "mask")`` (:func:`~torchrl_dali.data.history_slices.pad_history`),
+  so the windows of a slice at an episode start are the zero-padded windows the policy
+  acts with, and every variant sees the same distribution of world-model steps.
 - **Several envs** (``interleaved=True``): a batch of ``N`` envs is stored env by env, so
   the steps of one episode are not contiguous in the storage and ``done`` flags alone
   would glue the end of one env's chunk to the start of another's. The loop then stores
   a run-wide unique ``"episode"`` id and the ``"step_count"`` of every step, and the
   sampler runs in TorchRL's ``fragmented`` mode (``traj_key="episode"``,
-  ``step_key="step_count"``): a slice is ``T`` consecutive steps of one episode of one env,
-  wherever they lie in the storage (its packing is a function of the stored ids, so
-  samples do not depend on the write history: a resumed run samples what the
-  uninterrupted one does).
-- **``init_key=None``**: the sampler's default (``"is_init"``) marks every slice start
-  as an episode start. The models here reset where ``is_init`` is set (the RSSM rollout
-  also zeroes the action there) and zero-pad windows before an episode start: a
-  mid-episode slice start marked ``is_init`` would cut the action of the first
-  world-model step. The loss zeroes ``h`` and ``z`` at the first world-model step
-  itself, and the window history lies *inside* the slice, so the stored, true
-  episode starts are exactly what the models need.
+  ``step_key="step_count"``): a slice (history included) is consecutive steps of one
+  episode of one env, wherever they lie in the storage (its packing is a function of the
+  stored ids, so samples do not depend on the write history: a resumed run samples what
+  the uninterrupted one does).
+- **``init_key=None``**: TorchRL's default (``"is_init"``) marks every slice start as an
+  episode start. The models here reset where ``is_init`` is set (the RSSM rollout also
+  zeroes the action there) and zero-pad windows before an episode start: a mid-episode
+  slice start marked ``is_init`` would cut the action of the first world-model step.
+  The loss zeroes ``h`` and ``z`` at the first world-model step itself, and the window
+  history lies *inside* the sample, so the stored, true episode starts are exactly what
+  the models need.
 - **Storage**: ``LazyTensorStorage`` (memory) or ``LazyMemmapStorage`` (files under the
   run directory, for long runs), both with ``output_layout="batch_time"`` samples ``[B, T]``.
 
 >>> import torch
 >>> from tensordict import TensorDict
->>> rb = make_replay_buffer(sample_length=4, batch_size=2, capacity=100)
+>>> rb = make_replay_buffer(sample_length=4, batch_size=2, capacity=100)  # no history (Dreamer-DR)
 >>> episode = TensorDict({"observation": torch.arange(10.0).unsqueeze(-1), "action": torch.zeros(10, 1),
 ...     "is_init": torch.arange(10).eq(0).unsqueeze(-1),
 ...     "next": {"observation": torch.arange(1.0, 11.0).unsqueeze(-1), "reward": torch.zeros(10, 1),
@@ -45,6 +51,11 @@
 torch.Size([2, 4])
 >>> bool((sample["observation"].diff(dim=1) == 1).all())  # consecutive steps of one episode
 True
+>>> rb = make_replay_buffer(sample_length=4, history=2, batch_size=2, capacity=100)  # 2 steps of history
+>>> _ = rb.extend(torch.cat([episode, episode]))
+>>> sample = rb.sample()
+>>> sample.shape, sample["collector", "mask"].shape  # steps before an episode start: zeros, mask False
+(torch.Size([2, 4]), torch.Size([2, 4]))
 """
 
 from __future__ import annotations
@@ -55,7 +66,9 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+
+from torchrl_dali.data.history_slices import HistoryReplayBuffer, HistorySliceSampler
 
 __all__ = ["stored_keys", "make_replay_buffer", "to_storage", "from_storage", "PIXEL_KEYS"]
 
@@ -111,21 +124,29 @@ def make_replay_buffer(
     storage: str = "memory",
     scratch_dir: str | Path | None = None,
     interleaved: bool = False,
+    history: int = 0,
 ) -> TensorDictReplayBuffer:
     """A sequence replay buffer whose ``sample()`` returns ``[batch_size, sample_length]`` slices.
 
     Args:
-        sample_length: steps per slice (``agent.sample_length(L)``).
+        sample_length: steps per sample (``agent.sample_length(L)``), history included.
         batch_size: slices per sample (``B``).
         capacity: steps the storage holds.
         storage: ``"memory"`` or ``"memmap"`` (then ``scratch_dir`` holds the files).
         scratch_dir: directory of the memory-mapped storage.
         interleaved: episodes are not contiguous in the storage (several envs): slice by the stored
             ``"episode"`` ids and ``"step_count"`` (``SliceSampler(fragmented=True)``) instead of ``done``.
+        history: the leading steps of each sample that may lie before the episode start (zero-padded
+            there, :class:`~torchrl_dali.data.history_slices.HistorySliceSampler`): ``agent.history``.
 
     Raises:
-        ValueError: unknown storage, or ``"memmap"`` without ``scratch_dir``.
+        ValueError: unknown storage, ``"memmap"`` without ``scratch_dir``, or a ``history`` that
+            leaves no step of the ``sample_length``.
     """
+    if not isinstance(history, int) or isinstance(history, bool) or not 0 <= history < sample_length:
+        raise ValueError(
+            f"history must be an integer in [0, sample_length={sample_length}), got {history!r}"
+        )
     if storage == "memory":
         store = LazyTensorStorage(capacity)
     elif storage == "memmap":
@@ -139,7 +160,8 @@ def make_replay_buffer(
         if interleaved
         else {"end_key": ("next", "done"), "traj_key": None}
     )
-    sampler = SliceSampler(
-        slice_len=sample_length, **episodes, strict_length=True, init_key=None, output_layout="batch_time"
+    slice_len = sample_length - history
+    sampler = HistorySliceSampler(
+        slice_len=slice_len, history=history, **episodes, strict_length=True, init_key=None, output_layout="batch_time"
     )
-    return TensorDictReplayBuffer(storage=store, sampler=sampler, batch_size=batch_size * sample_length)
+    return HistoryReplayBuffer(storage=store, sampler=sampler, batch_size=batch_size * slice_len)
