@@ -4,8 +4,9 @@ Algorithm 2 (and 4) states L_FD and L_cross at the end of the K + 1-step segment
 one target per sequence, 16 per update with B = 16); the authors' code takes both at every step
 of the sample (``"all"``: 16 x (L - 1)). This trains one DALI-S-χ run per setting from the same
 seed (same data up to where the policies part) and fits the context-identifiability probe
-(``torchrl-dali analyse probe``) on each: R² of ĉ (the trained K) and of h_t per regime, and the
-ratio all / end of ĉ's R² on held-out Interpolate contexts.
+(``torchrl-dali analyse probe --quick``) on each: R² of ĉ (the trained K) and of h_t per split
+(``fit``: the training contexts the probe is fit on; the others held out), window level, mean over
+factors, and ĉ's held-out Interpolate R² of ``all`` next to ``end``.
 
 The measurement that decides the default is a trained agent (``--preset paper``, or ``cpu`` with
 many more steps); the short run only checks the pipeline::
@@ -84,7 +85,8 @@ def main() -> int:
         seconds = train(args, fd, cross, run_dir)
         results[setting] = (probe(run_dir, run_dir / "probe", args.seed), seconds)
     splits = sorted({split for scores, _ in results.values() for _, split in scores})
-    print(f"{args.variant} on {args.task} ({args.contexts}), preset {args.preset}, {args.steps} env steps, seed {args.seed}")
+    print(f"{args.variant} on {args.task} ({args.contexts}), preset {args.preset}, {args.steps} env steps, ", end="")
+    print(f"seed {args.seed}")
     print(f"{'fd,cross':10s} {'train s':>8s} " + " ".join(f"{'ĉ ' + s:>16s} {'h ' + s:>16s}" for s in splits))
     for setting, (scores, seconds) in results.items():
         cells = " ".join(
@@ -96,7 +98,7 @@ def main() -> int:
         key = next((k for k in (("c_hat", "holdout"), ("c_hat", "interpolate")) if k in results["end,end"][0]), None)
         if key is not None:
             end, every = results["end,end"][0][key], results["all,all"][0][key]
-            print(f"ĉ R² ({key[1]}): all / end = {every:.3f} / {end:.3f}")
+            print(f"ĉ R² ({key[1]}): all {every:.3f} vs end {end:.3f} (difference {every - end:+.3f})")
     print(f"runs in {root}")
     return 0
 

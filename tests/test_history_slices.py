@@ -72,7 +72,8 @@ def test_slices_start_anywhere_with_the_history_zero_padded_before_the_episode_s
 
 
 def test_pad_history_leaves_a_sample_without_padding_unchanged():
-    sample = TensorDict({"observation": torch.randn(2, 3, 1), "is_init": torch.zeros(2, 3, 1, dtype=torch.bool)}, [2, 3])
+    is_init = torch.zeros(2, 3, 1, dtype=torch.bool)
+    sample = TensorDict({"observation": torch.randn(2, 3, 1), "is_init": is_init}, [2, 3])
     sample.set(MASK_KEY, torch.ones(2, 3, dtype=torch.bool))
     before = sample.clone()
     assert (pad_history(sample) == before).all()
