@@ -39,17 +39,24 @@ def _episodes(interleaved: bool) -> TensorDict:
     return torch.cat(parts)
 
 
-@pytest.mark.parametrize("interleaved", [False, True])
-def test_slices_start_anywhere_with_the_history_zero_padded_before_the_episode_start(interleaved):
+@pytest.mark.parametrize(("interleaved", "storage"), [(False, "memory"), (True, "memory"), (False, "memmap")])
+def test_slices_start_anywhere_with_the_history_zero_padded_before_the_episode_start(interleaved, storage, tmp_path):
     data = _episodes(interleaved)
     samples = {}
     for history in (0, H):
         rb = make_replay_buffer(
-            sample_length=history + L, history=history, batch_size=64, capacity=100, interleaved=interleaved
+            sample_length=history + L,
+            history=history,
+            batch_size=64,
+            capacity=100,
+            interleaved=interleaved,
+            storage=storage,
+            scratch_dir=tmp_path / str(history),
         )
         rb.extend(data)
         torch.manual_seed(0)
         samples[history] = [rb.sample() for _ in range(20)]
+        assert torch.equal(rb.storage[: len(rb)]["observation"], data["observation"])  # padding wrote a copy
     starts = []
     for plain, padded in zip(samples[0], samples[H]):
         assert padded.shape == (64, H + L)

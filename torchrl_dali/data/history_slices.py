@@ -63,7 +63,6 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import expand_as_right
 from torchrl.data import SliceSampler, TensorDictReplayBuffer
 
 __all__ = ["HistorySliceSampler", "HistoryReplayBuffer", "pad_history", "MASK_KEY"]
@@ -172,17 +171,18 @@ def pad_history(sample: TensorDictBase, *, is_init_key="is_init", skip=("index",
     if mask is None or bool(mask.all()):
         return sample
     mask = mask.reshape(sample.shape)
+    padded = ~mask
     after_padding = torch.zeros_like(mask)
-    after_padding[..., 1:] = mask[..., 1:] & ~mask[..., :-1]
+    after_padding[..., 1:] = mask[..., 1:] & padded[..., :-1]
+    where = padded.nonzero(as_tuple=True)  # (row, step) pairs: much faster than a boolean mask on pixels
     skipped = set(skip)
     for key in list(sample.keys(True, True)):
         if (key if isinstance(key, str) else key[0]) in skipped:
             continue
-        value = sample.get(key)
-        sample.set(key, torch.where(expand_as_right(mask, value), value, torch.zeros((), dtype=value.dtype)))
+        sample.get(key)[where] = 0  # the sample's own copy of the storage rows: only the padded steps are written
     is_init = sample.get(is_init_key, None)
     if is_init is not None:
-        sample.set(is_init_key, is_init | expand_as_right(after_padding, is_init))
+        is_init[after_padding] = True
     return sample
 
 
