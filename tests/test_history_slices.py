@@ -189,3 +189,16 @@ def test_a_full_circular_storage_pads_where_an_episode_start_was_overwritten():
     first_real = real & ~torch.nn.functional.pad(real, (1, 0), value=True)[:, :-1]
     assert sample["is_init"].squeeze(-1)[first_real].all()
     assert ((episode == 0) & (step < 6 + H)).any() and ((episode == 2) & (step >= 6)).any()
+
+
+def test_bad_history_settings_are_rejected():
+    from torchrl_dali.data.history_slices import HistorySliceSampler
+
+    with pytest.raises(ValueError, match=r"history must be an integer in \[0, sample_length=4\), got 4"):
+        make_replay_buffer(sample_length=4, history=4, batch_size=2, capacity=10)
+    with pytest.raises(ValueError, match="history must be a non-negative integer, got -1"):
+        HistorySliceSampler(slice_len=4, history=-1)
+    with pytest.raises(ValueError, match="needs slice_len"):
+        HistorySliceSampler(num_slices=4, history=2)
+    with pytest.raises(ValueError, match="keep strict_length=True and no span"):
+        HistorySliceSampler(slice_len=4, history=2, strict_length=False)
