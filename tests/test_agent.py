@@ -100,15 +100,18 @@ def test_ground_truth_context_is_normalised_and_required():
         loss(broken)
 
 
+@pytest.mark.torch_compat
 @pytest.mark.parametrize("path", ["reference", "lean actor", "lean"])
 @pytest.mark.parametrize("use_reinforce", [False, True])
 def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, float64_rms_norm):
     """DALIActorLoss (tensor imagination) gives TorchRL's DreamerV3ActorLoss (DreamerEnv imagination).
 
     ``reference`` (the actor called on a TensorDict per step, TorchRL's prior module) and ``lean actor``
-    (the LeanActor / LeanCritic tensor path) give TorchRL's float32 results exactly. ``lean`` (the default:
-    the FusedRSSM prior too) sums in another order, and the symexp'd rewards amplify float32 rounding, so it
-    is compared in float64, where the orders agree to ~1e-15, at a tolerance of 1e-10.
+    (the LeanActor / LeanCritic tensor path) run in float32. Their results may differ from TorchRL's by an
+    ulp (another evaluation order, and torch's kernels differ between versions and thread counts); the
+    symexp'd rewards (here up to ~3e6) amplify that to ~6e-6 relative, so each tensor is compared at
+    ``1e-5`` of its largest entry (measured worst 8e-7 on torch 2.13 and 2.14). ``lean`` (the default:
+    the FusedRSSM prior too) is compared in float64, where the orders agree to ~1e-15, at 1e-10.
     """
     torch.manual_seed(0)
     agent = make_agent("dreamer-dr", make_env("walker-walk"), size="tiny", use_reinforce=use_reinforce)
@@ -118,11 +121,19 @@ def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, float64_rms_norm
         for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
             for p in net.parameters():
                 p.normal_(0, 0.3)
-    dtype, tolerance = torch.float32, {}
+    dtype = torch.float32
+
+    def tolerance(ref):
+        if not ref.is_floating_point():
+            return {}
+        if dtype == torch.float64:
+            return {"rtol": 1e-10, "atol": 1e-10}
+        return {"rtol": 1e-5, "atol": 1e-5 * float(ref.detach().abs().max())}
+
     if path == "lean":
         for module in (agent.world_model, agent.actor, agent.critic, agent.actor_loss):
             module.double()
-        dtype, tolerance = torch.float64, {"rtol": 1e-10, "atol": 1e-10}
+        dtype = torch.float64
     reference = make_torchrl_actor_loss(agent).to(dtype)
     assert (agent.actor_loss.lean_actor() is not None) == (path != "reference")
     start = TensorDict(
@@ -143,11 +154,12 @@ def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, float64_rms_norm
     assert f_ref["lambda_target"].abs().sum() > 0
     assert f_ref["lambda_target"].dtype == dtype
     for key in f_ref.keys(True, True):
-        torch.testing.assert_close(f_ours[key], f_ref[key], **tolerance, msg=lambda m, key=key: f"{key}: {m}")
+        ref = f_ref[key]
+        torch.testing.assert_close(f_ours[key], ref, **tolerance(ref), msg=lambda m, key=key: f"{key}: {m}")
     for key in ["loss_actor", "actor_entropy", "return_scale"]:
-        torch.testing.assert_close(l_ours[key], l_ref[key], **tolerance)
+        torch.testing.assert_close(l_ours[key], l_ref[key], **tolerance(l_ref[key]))
     for a, b in zip(g_ours, g_ref):
-        torch.testing.assert_close(a, b, **tolerance)
+        torch.testing.assert_close(a, b, **tolerance(b))
 
 
 def test_deep_imagination_holds_the_context_fixed_and_feeds_actor_and_critic(dali):

@@ -9,6 +9,8 @@ from torchrl_dali.modules.fused_rssm_function import PosteriorRollout, PriorPlan
 from torchrl_dali.modules.presets import get_preset
 from torchrl_dali.modules.world_model import ContextWorldModel
 
+pytestmark = pytest.mark.torch_compat
+
 # Two dynamics and two posterior layers, two GRU blocks: every layer kind of the backward runs.
 SIZE = get_preset("tiny", deter=6, hidden=4, stoch=2, classes=3, blocks=2, dyn_layers=2, posterior_layers=2)
 T, N = 5, 3

@@ -13,6 +13,8 @@ from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
 from torchrl_dali.modules.variants import VARIANTS
 
+pytestmark = pytest.mark.torch_compat
+
 OBS, ACT, K, L, B = 24, 6, 6, 8, 3
 NAMES = ("gravity", "actuator_strength")
 WORLD_MODEL_TERMS = (

@@ -22,6 +22,8 @@ from torchrl_dali.envs import make_env
 from torchrl_dali.modules.lean_mlp import MLPHeads
 from torchrl_dali.objectives import lean_model_terms
 
+pytestmark = pytest.mark.torch_compat
+
 K, L, B, OBS, ACT = 4, 6, 2, 24, 6
 
 
@@ -152,6 +154,22 @@ def test_lean_world_model_terms_follow_the_loss_options(options, env):
     _assert_same(agent, synthetic_sample(B, L))
 
 
+def free_nats_between_rows(rows: torch.Tensor) -> float:
+    """A free-nats threshold with about half of the KL rows below it, halfway between two rows.
+
+    No row may sit on the clamp: there the gradient of ``clamp_min`` is a convention that changed
+    (torch < 2.14 passes it, 2.14 does not), so a tie tests torch's version, not the lean path.
+    The threshold is the midpoint of the widest gap in the middle half of the sorted rows, and it is
+    far from every row compared with float32 rounding.
+    """
+    values = rows.detach().flatten().double().sort().values
+    low, high = values.numel() // 4, 3 * values.numel() // 4
+    gaps = values[low + 1 : high + 1] - values[low:high]
+    i = low + int(gaps.argmax())
+    assert float(gaps.max()) / 2 > 1e-4 * float(values.abs().max())
+    return float((values[i] + values[i + 1]) / 2)
+
+
 def test_lean_world_model_terms_with_free_bits_clamping_half_of_the_steps(env):
     agent = _agent("dali-s-x", env)
     loss = agent.world_model_loss
@@ -162,8 +180,8 @@ def test_lean_world_model_terms_with_free_bits_clamping_half_of_the_steps(env):
         _, output = loss(sample)
         post, prior = (_unimix_probs(output["next", key], loss.unimix) for key in ("posterior_logits", "prior_logits"))
         kl = (post * (post.log() - prior.log())).sum((-1, -2))
-    loss.free_bits = float(kl.median())
-    assert (kl < loss.free_bits).any() and (kl > loss.free_bits).any()
+    loss.free_bits = free_nats_between_rows(kl)
+    assert (kl < loss.free_bits).sum() >= kl.numel() // 4 and (kl > loss.free_bits).sum() >= kl.numel() // 4
     _assert_same(agent, sample)
 
 
@@ -182,11 +200,11 @@ def test_lean_terms_match_torchrl_functions():
     g = torch.Generator().manual_seed(0)
     post = torch.randn(5, 7, 4, 8, generator=g, dtype=torch.float64).requires_grad_()
     prior = torch.randn(5, 7, 4, 8, generator=g, dtype=torch.float64).requires_grad_()
-    with torch.no_grad():  # free nats at the median KL: about half of the rows are clamped (no gradient)
+    with torch.no_grad():  # free nats amid the KL rows: about half of them are clamped (no gradient)
         p, q = _unimix_probs(post, 0.01), _unimix_probs(prior, 0.01)
         rows = (p * (p.log() - q.log())).sum((-1, -2))
-        free_nats = float(rows.median())
-    assert (rows < free_nats).any() and (rows > free_nats).any()
+        free_nats = free_nats_between_rows(rows)
+    assert (rows < free_nats).sum() >= rows.numel() // 4 and (rows > free_nats).sum() >= rows.numel() // 4
     for nats in (free_nats, 0.0):
         lean = lean_model_terms.kl_terms(post, prior, nats, 0.01)
         ref = categorical_kl_terms(post, prior, nats, 0.01)

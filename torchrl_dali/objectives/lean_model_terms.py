@@ -46,7 +46,9 @@ class _KLTerms(torch.autograd.Function):
         kl = (post * log_ratio).sum((-1, -2))
         count = kl.numel()
         if free_nats:
-            active = kl >= free_nats  # clamp_min passes the gradient where the value is >= the bound
+            # clamp_min's gradient above the bound; at the bound itself torch < 2.14 passes it and 2.14 does
+            # not. A row exactly on the bound has probability zero (the tests keep rows off it).
+            active = kl >= free_nats
             kl = kl.clamp_min(free_nats)
         else:
             active = None
