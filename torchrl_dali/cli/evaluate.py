@@ -32,6 +32,7 @@ from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, loa
 from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
 from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT
+from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLockedError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -170,6 +171,9 @@ def main(argv=None) -> int:
             workers=args.workers,
             progress=lambda line: print(line, flush=True),
         )
+    except RunLockedError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_LOCKED
     except (RunLoadError, ValueError, KeyError, FileNotFoundError) as error:
         print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
         return 2

@@ -9,8 +9,12 @@
 Every run gets its own directory ``<sweep-dir>/<task>_<variant>_<modality>_<contexts>_s<seed>``
 and is started with ``--auto-resume``: launching the same sweep again (or a cluster
 requeueing a preempted job) resumes the runs that have a checkpoint and skips the
-finished ones. ``submitit`` and ``ray`` are imported only when asked for; neither is a
-dependency of torchrl_dali (``pip install submitit`` / ``pip install ray``).
+finished ones. A run whose directory another process holds (its lock, see
+``torchrl_dali.training.run_lock``) is reported as running and not launched again. The local
+launcher runs each command in its own process group, tied to the driver: Ctrl-C or SIGTERM
+stops the runs at their next checkpoint, and they stop too if the driver is killed
+(``torchrl_dali.cli.local_runs``). ``submitit`` and ``ray`` are imported only when asked for;
+neither is a dependency of torchrl_dali (``pip install submitit`` / ``pip install ray``).
 """
 
 from __future__ import annotations
@@ -20,11 +24,13 @@ import itertools
 import json
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from torchrl_dali._optional import require
+from torchrl_dali.cli.local_runs import LocalRuns
+from torchrl_dali.cli.ray_connect import RayConnectError, connect
 from torchrl_dali.training.config import make_config
+from torchrl_dali.training.run_lock import EXIT_LOCKED, describe, lock_holder
 
 # The training command, run with this interpreter (a checkout or an installed package alike).
 TRAIN = ["-m", "torchrl_dali.cli.train"]
@@ -48,6 +54,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--gpus", type=int, default=0, help="submitit: GPUs per run")
     parser.add_argument("--cpus-per-run", type=int, default=2, help="submitit / ray: CPUs per run")
     parser.add_argument("--address", default=None, help="ray: cluster address (None: a local Ray)")
+    parser.add_argument(
+        "--connect-timeout", type=float, default=30.0, help="ray: seconds to wait for the cluster at --address"
+    )
     parser.add_argument("--dry-run", action="store_true")
     return parser.parse_args(argv)
 
@@ -100,32 +109,37 @@ def finished(run_dir: Path) -> bool:
     return summary.is_file() and json.loads(summary.read_text()).get("finished", False)
 
 
-def run_local(command: list[str], run_dir: Path) -> int:
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with open(run_dir / "stdout.log", "a") as log:
-        return subprocess.run(command, stdout=log, stderr=subprocess.STDOUT).returncode
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         if args.launcher != "local" and not args.dry_run:
             require(args.launcher)  # fail before anything else when the launcher is not installed
-        todo = [(d, c) for d, c in runs(args) if not finished(d)]
+        if args.connect_timeout <= 0:
+            raise ValueError(f"--connect-timeout must be positive, got {args.connect_timeout:g}")
+        every = runs(args)
     except (ValueError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    unfinished = [(d, c) for d, c in every if not finished(d)]
+    running = {d: lock_holder(d) for d, _ in unfinished}
+    running = {d: holder for d, holder in running.items() if holder is not None}
+    todo = [(d, c) for d, c in unfinished if d not in running]
+    for run_dir, holder in running.items():
+        print(f"running: {run_dir} ({describe(holder)}): not launched again")
+    if not todo:
+        if running:
+            done = len(every) - len(unfinished)
+            print(f"nothing to run: {done} of {len(every)} runs are finished, {len(running)} running")
+        else:
+            print(f"nothing to run: all {len(every)} runs are finished ({args.sweep_dir})")
+        return 0
     print(f"{len(todo)} runs to launch with {args.launcher} ({args.sweep_dir})")
     if args.dry_run:
         for _, command in todo:
             print(" ".join(command))
         return 0
     if args.launcher == "local":
-        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            codes = list(pool.map(lambda item: run_local(item[1], item[0]), todo))
-        failed = [str(d) for (d, _), code in zip(todo, codes, strict=True) if code]
-        print(f"done: {len(todo) - len(failed)} ok, {len(failed)} failed {failed}")
-        return 1 if failed else 0
+        return _report_local(LocalRuns(todo, args.jobs, say=lambda line: print(line, flush=True)).run(), todo)
     if args.launcher == "submitit":
         submitit = require("submitit")
         executor = submitit.AutoExecutor(folder=str(Path(args.sweep_dir) / "submitit"))
@@ -140,15 +154,43 @@ def main(argv=None) -> int:
         print("submitted:", " ".join(job.job_id for job in jobs))
         return 0
     ray = require("ray")
-    ray.init(address=args.address)
+    try:
+        connect(ray, args.address, args.connect_timeout)
+    except RayConnectError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
 
     @ray.remote(num_cpus=args.cpus_per_run, num_gpus=args.gpus)
     def remote(command: list[str]) -> int:
         return subprocess.run(command).returncode
 
     codes = ray.get([remote.remote(command) for _, command in todo])
-    print(f"done: {sum(c == 0 for c in codes)} ok, {sum(c != 0 for c in codes)} failed")
-    return 1 if any(codes) else 0
+    failed = sum(c not in (0, EXIT_LOCKED) for c in codes)
+    print(f"done: {codes.count(0)} ok, {codes.count(EXIT_LOCKED)} running elsewhere, {failed} failed")
+    return 1 if failed else 0
+
+
+def _report_local(result: LocalRuns, todo: list[tuple[Path, list[str]]]) -> int:
+    """Prints what the local runs did; the exit status (128 + signal when the driver was stopped)."""
+    groups: dict[str, list[str]] = {"finished": [], "stopped": [], "running": [], "failed": [], "not started": []}
+    for run_dir, _ in todo:
+        code = result.codes.get(run_dir)
+        if code is None:
+            groups["not started"].append(str(run_dir))
+        elif code == EXIT_LOCKED:  # another process took the directory between the check and the start
+            groups["running"].append(str(run_dir))
+        elif code == 0:
+            groups["finished" if finished(run_dir) else "stopped"].append(str(run_dir))
+        else:
+            groups["failed"].append(f"{run_dir} (exit {code})")
+    print("done: " + ", ".join(f"{len(v)} {k}" for k, v in groups.items() if v or k in ("finished", "failed")))
+    for key in ("stopped", "running", "failed"):
+        for line in groups[key]:
+            print(f"  {key}: {line}")
+    if result.stopped_by is not None:
+        print("rerun the same command to resume the stopped runs")
+        return 128 + int(result.stopped_by)
+    return 1 if groups["failed"] else 0
 
 
 if __name__ == "__main__":

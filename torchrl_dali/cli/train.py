@@ -30,6 +30,7 @@ import torch
 from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
 from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, make_config
 from torchrl_dali.training.loop import NonFiniteLossError, Training
+from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLock, RunLockedError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -105,6 +106,11 @@ def main(argv=None) -> int:
         return 0
     if args.threads:
         torch.set_num_threads(args.threads)
+    try:  # one process per run directory, for the whole command (training, zero-shot, summary.json)
+        _lock = RunLock(run_dir, purpose="training").acquire()  # released when main returns
+    except RunLockedError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_LOCKED
     print(
         f"{config.variant} on {config.task} ({config.modality}, contexts {config.contexts}, seed {config.seed}), "
         f"preset {config.preset}: {config.total_steps} env steps, {config.updates_per_env_step:g} updates per env "

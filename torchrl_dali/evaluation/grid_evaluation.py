@@ -56,6 +56,7 @@ from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
 from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
+from torchrl_dali.training.run_lock import RunLock
 
 __all__ = [
     "EvaluationPlan",
@@ -391,6 +392,8 @@ def evaluate_runs(
         RunLoadError: a run that cannot be loaded or that is of another task / modality.
         ValueError: bad contexts, bad counts, two runs with the same label and seed, or an
             output folder holding another plan; all before any episode runs.
+        RunLockedError: another process is evaluating into ``out_dir``
+            (:mod:`~torchrl_dali.training.run_lock`).
     """
     from torchrl_dali.evaluation.scores import normalize_scores, write_results
 
@@ -454,6 +457,7 @@ def evaluate_runs(
     if plan_path.exists():
         plan.check_resume(plan_path)
     out.mkdir(parents=True, exist_ok=True)
+    _lock = RunLock(out, purpose="evaluation").acquire()  # one writer of results.jsonl; released on return
     log = ResultsLog(out / LOG_FILE)
     plan_path.write_text(json.dumps(plan.to_dict(), indent=2))
 

@@ -87,6 +87,7 @@ from torchrl_dali.training.env_state import (
 )
 from torchrl_dali.training.loggers import Progress, make_logger, truncate_csv_logs
 from torchrl_dali.training.replay import from_storage, make_replay_buffer, stored_keys, to_storage
+from torchrl_dali.training.run_lock import RunLock, release_on_error
 
 __all__ = ["Training", "Counters", "NonFiniteLossError", "build_env", "build_agent", "build_training_env", "env_seeds"]
 
@@ -195,14 +196,18 @@ class Training:
         ValueError: a bad config, a config that differs from the saved one, or episodes
             shorter than a replay slice.
         ImportError: the configured logger's backend is not installed.
+        RunLockedError: another process holds ``run_dir``'s lock (:mod:`~torchrl_dali.training.run_lock`),
+            which a ``Training`` holds from its construction until :meth:`close`.
     """
 
+    @release_on_error
     def __init__(
         self, config: TrainConfig, run_dir: str | os.PathLike, *, resume: bool = False, record_losses: bool = False
     ):
         self.config = config.validate()
         cfg = self.config
         self.run_dir = Path(run_dir)
+        self._run_lock = RunLock(self.run_dir, purpose="training").acquire()  # before anything is read or written
         self.checkpoints = CheckpointManager(self.run_dir / "checkpoints")
         state = None
         if resume:
@@ -371,9 +376,11 @@ class Training:
             restore_draw_snapshots(self.env.base_env, states)
 
     def close(self) -> None:
-        """Closes the envs (stops the worker processes of ``env_backend="parallel"``)."""
+        """Closes the envs (stops the worker processes of ``env_backend="parallel"``) and releases the run
+        directory's lock."""
         if not self.env.is_closed:
             self.env.close()
+        self._run_lock.release()
 
     # ------------------------------------------------------------------ loop
     def _make_collector(self) -> Collector:

@@ -1,0 +1,146 @@
+"""The local sweep's children: each run in its own process group, none outliving the driver.
+
+- every command starts in a new session (``start_new_session``): a Ctrl-C in the terminal reaches
+  the driver only, which passes it on;
+- on Linux, the child asks the kernel (``prctl(PR_SET_PDEATHSIG)``) for a SIGTERM when the driver
+  dies, ``kill -9`` included: ``torchrl-dali train`` then stops at the next episode boundary with a
+  checkpoint, and a rerun of the sweep finds no orphan (while the child is still stopping, the rerun
+  sees its run directory locked and reports it as running);
+- the driver's first SIGINT / SIGTERM / SIGHUP sends SIGTERM to each running command and waits for
+  them (no new command starts); a second one kills their process groups; when a command exits, what
+  it left in its group is killed too.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+__all__ = ["LocalRuns", "parent_death_signal"]
+
+PR_SET_PDEATHSIG = 1
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def parent_death_signal(sig: int = signal.SIGTERM) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the kernel send ``sig`` to the child when this process dies (Linux);
+    ``None`` elsewhere. Safe here: the driver starts its children from one thread."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
+        if os.getppid() != parent:  # the driver died before the prctl
+            os.kill(os.getpid(), sig)
+
+    return preexec
+
+
+def _kill_group(pgid: int, sig: int = signal.SIGKILL) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+class LocalRuns:
+    """Runs ``(run_dir, command)`` items, ``jobs`` at a time, each appending to ``run_dir/stdout.log``.
+
+    Args:
+        items: the runs.
+        jobs: how many run at once.
+        say: called with a line of text for the user.
+        poll: seconds between checks of the children.
+
+    Attributes:
+        codes: ``run_dir -> exit status`` of each command that ran (negative: killed by that signal).
+        stopped_by: the first stop signal received, or ``None``.
+    """
+
+    def __init__(
+        self,
+        items: Sequence[tuple[Path, list[str]]],
+        jobs: int,
+        say: Callable[[str], None] = print,
+        poll: float = 0.2,
+    ):
+        self.items, self.jobs, self.say, self.poll = list(items), max(1, jobs), say, poll
+        self.codes: dict[Path, int] = {}
+        self.stopped_by: int | None = None
+        self._running: dict[Path, subprocess.Popen] = {}
+        self._signals: list[int] = []
+
+    def _start(self, run_dir: Path, command: list[str]) -> subprocess.Popen:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with open(run_dir / "stdout.log", "a") as log:
+            return subprocess.Popen(
+                command,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+                preexec_fn=parent_death_signal(signal.SIGTERM),
+            )
+
+    def _on_signal(self, signum, frame) -> None:
+        self._signals.append(signum)
+        for proc in self._running.values():
+            if len(self._signals) == 1:
+                try:
+                    proc.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            else:
+                _kill_group(proc.pid)
+
+    def run(self) -> LocalRuns:
+        pending = list(self.items)
+        previous = {}
+        if threading.current_thread() is threading.main_thread():
+            previous = {sig: signal.signal(sig, self._on_signal) for sig in STOP_SIGNALS}
+        told = 0
+        try:
+            while pending or self._running:
+                while pending and len(self._running) < self.jobs and not self._signals:
+                    run_dir, command = pending.pop(0)
+                    self._running[run_dir] = self._start(run_dir, command)
+                if self._signals and told < len(self._signals):
+                    told = len(self._signals)
+                    name = signal.Signals(self._signals[-1]).name
+                    if told == 1:
+                        self.say(
+                            f"{name}: stopping {len(self._running)} running run(s) at their next checkpoint "
+                            f"(again to kill them); {len(pending)} not started"
+                        )
+                    else:
+                        self.say(f"{name}: killing {len(self._running)} run(s)")
+                for run_dir, proc in list(self._running.items()):
+                    code = proc.poll()
+                    if code is not None:
+                        self.codes[run_dir] = code
+                        del self._running[run_dir]
+                        _kill_group(proc.pid)  # whatever it left in its group
+                if self._signals and not self._running:
+                    break
+                time.sleep(self.poll)
+        finally:
+            for proc in self._running.values():  # the driver failed: take the children along
+                _kill_group(proc.pid)
+                proc.wait()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        self.stopped_by = self._signals[0] if self._signals else None
+        return self
