@@ -77,8 +77,9 @@ def test_locked_runs_are_reported_as_running_and_finished_ones_skipped(tmp_path,
 def _refuse(name):
     """A stand-in for ``submitit`` / ``ray`` that fails the test if anything is submitted or connected.
 
-    (The real packages are not imported here: importing submitit configures logging, which closes
-    the handlers dm_control installed earlier in the process, and with them pytest's captured stderr.)
+    (The real packages are not imported here: importing submitit runs ``logging.config.dictConfig``,
+    which closes every logging handler made before it; after the evaluation tests, closing them closed
+    pytest's captured stderr and crashed the run.)
     """
 
     def refuse(*args, **kwargs):
