@@ -32,6 +32,7 @@ from torchrl_dali.evaluation.reports import check_planned_report, report_from_fi
 from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT
 from torchrl_dali.threads import set_threads
+from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLockedError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -160,6 +161,9 @@ def main(argv=None) -> int:
             workers=args.workers,
             progress=lambda line: print(line, flush=True),
         )
+    except RunLockedError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_LOCKED
     except (RunLoadError, ValueError, KeyError, FileNotFoundError) as error:
         print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
         return 2

@@ -33,6 +33,7 @@ from torchrl_dali.threads import set_threads
 from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, load_config_file, make_config
 from torchrl_dali.training.faults import NoSpaceError, no_space_guard
 from torchrl_dali.training.loop import NonFiniteLossError, Training
+from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLock, RunLockedError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -117,6 +118,11 @@ def main(argv=None) -> int:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
     threads_used = set_threads(args.threads, config.preset)
+    try:  # one process per run directory, for the whole command (training, zero-shot, summary.json)
+        _lock = RunLock(run_dir, purpose="training").acquire()  # released when main returns
+    except RunLockedError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return EXIT_LOCKED
     print(
         f"{config.variant} on {config.task} ({config.modality}, contexts {config.contexts}, seed {config.seed}), "
         f"preset {config.preset}: {config.total_steps} env steps, {config.updates_per_env_step:g} updates per env "
