@@ -88,7 +88,7 @@ def test_a_second_process_is_refused_and_a_dead_holders_lock_is_taken_over(tmp_p
 def test_training_releases_the_lock_when_its_construction_fails(tmp_path):
     run_dir = tmp_path / "short"
     with pytest.raises(ValueError, match="shorter than a replay slice") as failure:
-        Training(_config("dali-s", sequence_length=40), run_dir)
+        Training(_config("dali-s", sequence_length=41), run_dir)
     assert failure.tb is not None  # (the traceback keeps the half-built Training alive)
     assert lock_holder(run_dir) is None
     with RunLock(run_dir) as lock:  # a process may take its own lock again, and holds it until the last release
