@@ -106,7 +106,7 @@ def test_bad_num_envs_settings_are_rejected():
     cfg = make_config("dali-s", TASK, preset="test", overrides=["num_envs=2", "prefill_episodes=3", "total_steps=400"])
     assert cfg.prefill_steps == 4 * 40
     cfg = make_config("dali-s", TASK, overrides=["num_envs=4"])
-    assert cfg.frames_per_batch == 400 and cfg.episode_length == 500
+    assert cfg.frames_per_batch == 400 and cfg.episode_length == 1000  # paper preset: action repeat 1
 
 
 @pytest.mark.slow

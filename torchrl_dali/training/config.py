@@ -3,7 +3,8 @@
 :func:`make_config` builds a :class:`TrainConfig` in layers, each overriding the one before:
 
 1. the dataclass defaults: the paper's setting (DreamerV3 *small*, batch 16 x 64,
-   train ratio 512, imagination horizon 15, ``K = 64``, action repeat 2);
+   train ratio 512, imagination horizon 15, ``K = 64``, no action repeat: 1000-step episodes, as the
+   authors' CARL path, see ``_paper``);
 2. the task: 200K env steps for ``ball_in_cup-catch``, 500K for ``walker-walk`` and ``quadruped-walk``;
 3. the preset: ``"paper"`` (nothing more), ``"cpu"`` (a tiny model and a few thousand steps,
    minutes on a laptop CPU), ``"test"`` (a micro model and 40-step episodes, seconds);
@@ -96,9 +97,9 @@ class TrainConfig:
         ``default``, ``single_0``, ``single_1``, ``double``), context_seed (seed of the sampled
         set), seed (env, initial states, context draws, network init, sampling), preset (recorded).
     Environment:
-        action_repeat (2); max_episode_steps (``None``: the task's 1000 control steps /
-        action_repeat; set it to truncate episodes, e.g. in tests); num_envs (envs collected from
-        in lockstep by one batched policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from
+        action_repeat (1, as the authors' CARL path; the ``cpu`` and ``test`` presets use 2);
+        max_episode_steps (``None``: the task's 1000 control steps / action_repeat; set it to
+        truncate episodes, e.g. in tests); num_envs (envs collected from in lockstep by one batched policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from
         ``(seed, i)``); env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
         ``ParallelEnv``, one worker process per env; used when ``num_envs > 1``, may change on resume).
     Model:
@@ -141,7 +142,7 @@ class TrainConfig:
     context_seed: int = 0
     seed: int = 0
     preset: str = "paper"
-    action_repeat: int = 2
+    action_repeat: int = 1
     max_episode_steps: int | None = None
     num_envs: int = 1
     env_backend: str = "serial"
@@ -312,12 +313,19 @@ class TrainConfig:
 
 # ---------------------------------------------------------------- presets
 def _paper(task: str) -> dict[str, Any]:
+    # The dataclass defaults. Control rate: the paper does not state one, and the authors' CARL path has no
+    # frame skip (github.com/frankroeder/DALI @ 34374fb: contextual_mbrl/dreamer/envs.py lines 307-310 send
+    # `carl_*` tasks to make_carl_env, and create_wrapped_carl_env, lines 567-603, passes CARL's env, one
+    # dm_control step per action, straight to dreamerv3.wrap_env, dreamerv3_compat/dreamerv3/train.py
+    # lines 183-202, which repeats nothing; the `repeat: 2` of contextual_mbrl/dreamer/configs.yaml line 54
+    # only reaches the plain `dmc_*` suite). Hence action_repeat = 1 and 1000-step episodes (docs/index.md).
     return {}
 
 
 def _cpu(task: str) -> dict[str, Any]:
     # A tiny model and a short run: minutes on a laptop CPU (examples/train.py --preset cpu).
     return {
+        "action_repeat": 2,  # kept from before the paper preset's change to 1: not yet measured per CPU-second
         "model": get_preset("tiny"),
         "window": 32,
         "agent.encoder_hidden": 64,
@@ -344,6 +352,7 @@ def _cpu(task: str) -> dict[str, Any]:
 def _test(task: str) -> dict[str, Any]:
     # A micro model on 40-step episodes: a few seconds per run (tests).
     return {
+        "action_repeat": 2,
         "model": get_preset("tiny", deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, blocks=4, num_bins=41),
         "window": 4,
         "agent.encoder_hidden": 16,
