@@ -84,6 +84,7 @@ RESUMABLE_KEYS = frozenset(
         "zero_shot_per_regime",
         "zero_shot_episodes",
         "env_backend",
+        "probe_every",
     }
 )
 
@@ -99,8 +100,9 @@ class TrainConfig:
     Environment:
         action_repeat (1, as the authors' CARL path; the ``cpu`` and ``test`` presets use 2);
         max_episode_steps (``None``: the task's 1000 control steps / action_repeat; set it to
-        truncate episodes, e.g. in tests); num_envs (envs collected from in lockstep by one batched policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from
-        ``(seed, i)``); env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
+        truncate episodes, e.g. in tests); num_envs (envs collected from in lockstep by one batched
+        policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from ``(seed, i)``);
+        env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
         ``ParallelEnv``, one worker process per env; used when ``num_envs > 1``, may change on resume).
     Model:
         model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64),
@@ -128,7 +130,10 @@ class TrainConfig:
         eval_every (env steps between evaluations on the training contexts; 0: never),
         eval_episodes (per context), eval_contexts (how many training contexts),
         zero_shot_per_regime / zero_shot_episodes (the final zero-shot evaluation of
-        ``examples/train.py``: contexts per regime of the evaluation grid, episodes each).
+        ``examples/train.py``: contexts per regime of the evaluation grid, episodes each),
+        probe_every (env steps between two probes of ``ĉ`` on recent replay episodes,
+        :mod:`~torchrl_dali.training.context_monitor`; ``None``: ``eval_every``, or ``log_every`` when
+        that is 0, for DALI variants, off for the others; 0: off; may change on resume).
     Logging and checkpoints:
         logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project,
         wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
@@ -164,6 +169,7 @@ class TrainConfig:
     eval_contexts: int = 5
     zero_shot_per_regime: int = 3
     zero_shot_episodes: int = 2
+    probe_every: int | None = None
     logger: str = "csv"
     wandb_project: str = "torchrl_dali"
     wandb_online: bool = False
@@ -183,6 +189,13 @@ class TrainConfig:
     def prefill_steps(self) -> int:
         """Env steps of the random-policy seed episodes (whole rounds of ``num_envs`` episodes)."""
         return -(-self.prefill_episodes // self.num_envs) * self.num_envs * self.episode_length
+
+    @property
+    def probe_interval(self) -> int:
+        """Env steps between two probes of ``ĉ`` (``probe_every`` resolved; 0: off)."""
+        if self.probe_every is not None:
+            return self.probe_every
+        return (self.eval_every or self.log_every) if get_variant(self.variant).learns_context else 0
 
     @property
     def updates_per_env_step(self) -> float:
@@ -264,6 +277,14 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if self.probe_every is not None:
+            if not isinstance(self.probe_every, int) or isinstance(self.probe_every, bool) or self.probe_every < 0:
+                raise ValueError(f"probe_every must be None or a non-negative integer, got {self.probe_every!r}")
+            if self.probe_every and not get_variant(self.variant).learns_context:
+                raise ValueError(
+                    f"probe_every={self.probe_every}: the context probe watches an inferred ĉ, which variant "
+                    f"{self.variant!r} does not have; use probe_every=0 (or none) with it"
+                )
         if not isinstance(self.train_ratio, (int, float)) or not self.train_ratio > 0:
             raise ValueError(f"train_ratio must be a positive number, got {self.train_ratio!r}")
         if not isinstance(self.model, ModelSize):

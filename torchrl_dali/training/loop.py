@@ -75,6 +75,7 @@ from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.checkpoint import CheckpointManager
 from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
+from torchrl_dali.training.context_monitor import ContextMonitor, progress_text, recent_episodes
 from torchrl_dali.training.env_state import (
     DrawStateEnv,
     ResetSnapshot,
@@ -132,6 +133,7 @@ class Counters:
     elapsed: float = 0.0  # wall-clock seconds over all sessions, up to the last checkpoint
     checkpoint_steps: int | None = None
     next_episode: int = 0  # the next replay episode id (num_envs > 1)
+    next_probe: int = 0  # env step of the next probe of ĉ (context_monitor)
 
 
 def build_env(config: TrainConfig, seed: int | None = None):
@@ -219,7 +221,10 @@ class Training:
                 f"{self.run_dir} already holds a checkpoint: resume it (--resume) or pick another run directory"
             )
         self.counters = Counters(
-            next_log=cfg.log_every, next_eval=cfg.eval_every or 0, next_checkpoint=cfg.checkpoint_every
+            next_log=cfg.log_every,
+            next_eval=cfg.eval_every or 0,
+            next_checkpoint=cfg.checkpoint_every,
+            next_probe=cfg.probe_interval,
         )
         if state is not None:
             self.counters = Counters(**state["counters"])
@@ -295,6 +300,9 @@ class Training:
         self._warned_lockstep = False
         #: wall seconds per phase of the loop in this process (collect, store, update, log_eval, checkpoint)
         self.timings = dict.fromkeys(("collect", "store", "update", "log_eval", "checkpoint"), 0.0)
+        #: the in-training probe of ĉ (DALI variants, ``probe_every``); its wall seconds (within log_eval)
+        self.monitor = ContextMonitor(self.agent, cfg.task, seed=cfg.seed) if cfg.probe_interval else None
+        self.monitor_time, self.probe_scores, self._probe_text = 0.0, {}, ""
         if state is not None:
             self._load(state)
         self._write_config()
@@ -451,6 +459,7 @@ class Training:
                 t_updated = clock()
                 self._maybe_log(progress, n_updates, t_updated - t_stored, t_updated - batch_start)
                 self._maybe_evaluate(progress)
+                self._maybe_probe()
                 t_logged = clock()
                 stop = self._stop_requested or (max_env_steps is not None and c.env_steps >= max_env_steps)
                 end = c.env_steps >= cfg.total_steps
@@ -584,6 +593,8 @@ class Training:
             fields["upd/s"] = n_updates / update_time
         if c.last_return is not None:
             fields["return"] = c.last_return
+        if self._probe_text:
+            fields["c_r2"] = self._probe_text  # mean per-episode R² of the probe of ĉ
         last = getattr(self, "_last_losses", None)
         if last is not None and self.loss_keys is not None:
             values = dict(zip(self.loss_keys, last.tolist(), strict=True))
@@ -620,6 +631,28 @@ class Training:
         progress.write(
             f"[eval] env step {c.env_steps}: mean return {mean:.1f} over {cfg.eval_contexts} training contexts"
         )
+
+    def _maybe_probe(self) -> None:
+        """Every ``probe_interval`` env steps: the ridge probe of ĉ on recent replay episodes (no random draw)."""
+        cfg, c = self.config, self.counters
+        if self.monitor is None or c.env_steps < c.next_probe:
+            return
+        start = time.perf_counter()
+        c.next_probe = c.env_steps + cfg.probe_interval
+        episodes = recent_episodes(
+            self.replay.storage,
+            c.env_steps,
+            episode_length=cfg.episode_length,
+            num_envs=cfg.num_envs,
+            max_episodes=self.monitor.max_episodes,
+        )
+        with preserve_rng():
+            self.probe_scores = self.monitor(episodes, c.env_steps, device=self.device)
+        self._probe_text = progress_text(self.probe_scores) or self._probe_text
+        if self.logger is not None:
+            for key, value in self.probe_scores.items():
+                self.logger.log_scalar(f"context/{key}", value, step=c.env_steps)
+        self.monitor_time += time.perf_counter() - start
 
     def evaluate_training_contexts(self) -> float:
         """Mean deterministic return on the first ``eval_contexts`` training contexts (random streams untouched)."""

@@ -1,0 +1,67 @@
+"""Cost of the in-training probe of ĉ (``probe_every``): its share of the training loop's wall time.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_context_monitor.py [--variant dali-s-x] [--task ball_in_cup-catch]
+        [--preset cpu] [--steps 5000] [--set probe_every=500]
+
+Runs one training run with the monitor on (the preset's default interval unless ``--set``) and
+reports the wall time of the probes (reading the replay, encoding, the ridge fit, logging) against
+the loop's. The probe draws no random number, so the run trains exactly as with ``probe_every=0``
+(tests/test_context_monitor.py checks the weights): the loop without it takes ``loop - probe``,
+and the ratio printed is ``loop / (loop - probe)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import torch
+
+from torchrl_dali.training.config import make_config
+from torchrl_dali.training.loop import Training
+
+parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+parser.add_argument("--variant", default="dali-s-x")
+parser.add_argument("--task", default="ball_in_cup-catch")
+parser.add_argument("--preset", default="cpu")
+parser.add_argument("--steps", type=int, default=5000, help="env steps of the run")
+parser.add_argument("--set", dest="overrides", action="append", default=[])
+args = parser.parse_args()
+
+cfg = make_config(
+    args.variant,
+    args.task,
+    preset=args.preset,
+    overrides=[f"total_steps={args.steps}", "logger=none", "progress=false", "checkpoint_every=0", *args.overrides],
+)
+run = Training(cfg, tempfile.mkdtemp(prefix="bench_context_monitor_"))
+probes = []
+probe = run._maybe_probe
+
+
+def timed_probe():
+    before = run.monitor_time
+    probe()
+    if run.monitor_time > before:
+        probes.append((run.counters.env_steps, run.monitor_time - before, dict(run.probe_scores)))
+
+
+run._maybe_probe = timed_probe
+start = time.perf_counter()
+run.run()
+wall = time.perf_counter() - start
+loop = sum(run.timings.values())
+print(
+    f"{cfg.variant} on {cfg.task}, preset {cfg.preset}: {cfg.total_steps} env steps, {run.counters.updates} updates, "
+    f"probe every {cfg.probe_interval} env steps, torch threads {torch.get_num_threads()}, load {os.getloadavg()}"
+)
+for step, seconds, scores in probes:
+    shown = " ".join(f"{k.removeprefix('r2_')}={v:.2f}" for k, v in scores.items()) or "(too few episodes)"
+    print(f"  probe at {step}: {seconds * 1000:.0f} ms  {shown}")
+print(
+    f"loop {loop:.1f} s (wall {wall:.1f} s), probes {run.monitor_time:.2f} s in {len(probes)} calls: "
+    f"{100 * run.monitor_time / loop:.2f} % of the loop; loop with / without the monitor: "
+    f"{loop / (loop - run.monitor_time):.4f}"
+)

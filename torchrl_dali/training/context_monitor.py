@@ -1,0 +1,190 @@
+"""Watch the context encoder while a run trains: a ridge probe from ``ĉ`` to the true context.
+
+Every ``probe_every`` env steps (:attr:`~torchrl_dali.training.config.TrainConfig.probe_interval`),
+:class:`ContextMonitor` takes the last whole episodes of the replay storage (read by index: no
+sampler, no random draw), recomputes ``ĉ_t`` for every step with the agent's encoder (no grad,
+:meth:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss.context_embeddings`, the
+world model's view: the window ending at each next observation), and fits the closed-form ridge
+probe of :func:`~torchrl_dali.evaluation.probe.ridge_probe` (torch only) from ``ĉ`` to the
+normalised ground-truth context on the episodes of some of those training contexts; the R² on
+the others is what it reports:
+
+- ``r2_<feature>``: per step (every step of the held-out episodes),
+- ``r2_<feature>_episode``: per episode (the probe applied to each held-out episode's mean ``ĉ``).
+
+The held-out contexts are a fixed fraction of the distinct contexts, chosen by a generator
+seeded from the run's seed and the env step, so the monitor never touches the training random
+streams and the trained weights do not depend on whether it runs. An R² where a factor does
+not vary among the held-out episodes is NaN (not logged).
+
+>>> import torch
+>>> g = torch.Generator().manual_seed(0)
+>>> context = torch.rand(8, 1, 2, generator=g).expand(8, 50, 2)           # 8 episodes of 50 steps
+>>> c_hat = context @ torch.randn(2, 4, generator=g) + 0.01 * torch.randn(8, 50, 4, generator=g)
+>>> scores = probe_scores(c_hat, context, ["gravity", "string_length"], seed=0)
+>>> scores["r2_gravity"] > 0.99, scores["r2_string_length_episode"] > 0.99
+(True, True)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from torchrl_dali.envs.contexts import feature_names, normalize_context
+from torchrl_dali.evaluation.probe import r2_score, ridge_probe
+from torchrl_dali.training.replay import from_storage
+
+__all__ = ["ContextMonitor", "probe_scores", "recent_episodes", "progress_text"]
+
+
+def probe_scores(
+    features: Tensor,
+    contexts: Tensor,
+    names: Sequence[str],
+    *,
+    holdout: float = 0.3,
+    seed: int = 0,
+    l2: float = 1e-3,
+) -> dict[str, float]:
+    """R² of a ridge probe ``features -> contexts`` fit on some episodes' contexts, scored on the others'.
+
+    Args:
+        features: ``[E, T, D]`` per-step features of ``E`` episodes.
+        contexts: ``[E, T, F]`` (normalised) context of each step (constant within an episode).
+        names: the ``F`` factor names.
+        holdout: fraction of the distinct contexts held out (at least 2 held out, at least 2 kept).
+        seed: seed of the held-out draw.
+        l2: ridge penalty (on standardised features).
+
+    Returns:
+        ``{"r2_<name>": per-step R², "r2_<name>_episode": per-episode-mean R²}``, finite values only;
+        empty with fewer than 4 distinct contexts.
+    """
+    if features.dim() != 3 or contexts.dim() != 3 or features.shape[:2] != contexts.shape[:2]:
+        raise ValueError(
+            f"expected features [E, T, D] and contexts [E, T, F] with the same E and T, got "
+            f"{tuple(features.shape)} and {tuple(contexts.shape)}"
+        )
+    if contexts.shape[-1] != len(names):
+        raise ValueError(f"{len(names)} names {list(names)} for {contexts.shape[-1]} context factors")
+    episode_context = contexts[:, 0].double()
+    distinct, inverse = torch.unique(episode_context.round(decimals=9), dim=0, return_inverse=True)
+    if len(distinct) < 4:
+        return {}
+    n_out = min(max(2, round(holdout * len(distinct))), len(distinct) - 2)  # an R² needs 2 held-out contexts
+    order = torch.randperm(len(distinct), generator=torch.Generator().manual_seed(seed))
+    held = torch.zeros(len(distinct), dtype=torch.bool)
+    held[order[:n_out]] = True
+    held_episode = held[inverse]
+    x, y = features.double(), contexts.double()
+    probe = ridge_probe(x[~held_episode].flatten(0, 1), y[~held_episode].flatten(0, 1), l2=l2)
+    x_out, y_out = x[held_episode], y[held_episode]
+    per_step = _r2(probe(x_out.flatten(0, 1)), y_out.flatten(0, 1))
+    per_episode = _r2(probe(x_out.mean(1)), y_out[:, 0])
+    scores = {}
+    for name, step_r2, episode_r2 in zip(names, per_step.tolist(), per_episode.tolist(), strict=True):
+        if math.isfinite(step_r2):
+            scores[f"r2_{name}"] = step_r2
+        if math.isfinite(episode_r2):
+            scores[f"r2_{name}_episode"] = episode_r2
+    return scores
+
+
+def _r2(prediction: Tensor, target: Tensor) -> Tensor:
+    constant = target.var(0, unbiased=False) < 1e-12
+    r2 = r2_score(prediction, target)
+    return torch.where(constant | (len(target) < 2), torch.full_like(r2, float("nan")), r2)
+
+
+def recent_episodes(
+    storage, written: int, *, episode_length: int, num_envs: int = 1, max_episodes: int = 16
+) -> TensorDictBase | None:
+    """The last whole episodes of a replay storage, ``[E, episode_length]`` (``None``: none complete).
+
+    The loop writes every collected step, in order, to a round-robin storage; with ``num_envs``
+    lockstep envs, episode boundaries fall on multiples of ``num_envs * episode_length`` written steps
+    and the envs' steps are interleaved batch by batch (grouped back by their ``"episode"`` ids).
+
+    Args:
+        storage: the replay buffer's storage (``replay.storage``).
+        written: steps written so far (the run's env steps).
+        episode_length, num_envs: as in the run's config.
+        max_episodes: at most this many episodes (rounded up to whole rounds of ``num_envs``).
+    """
+    round_steps = num_envs * episode_length
+    complete = written - written % round_steps  # the last episode boundary
+    available = len(storage) - (written - complete)  # stored steps up to it (a round-robin storage forgets)
+    rounds = min(max(0, available) // round_steps, -(-max_episodes // num_envs))
+    if rounds == 0:
+        return None
+    steps = torch.arange(complete - rounds * round_steps, complete) % storage.max_size
+    data = storage[steps]
+    if num_envs > 1:
+        data = data[torch.argsort(data.get("episode").reshape(-1), stable=True)]
+    return data.reshape(rounds * num_envs, episode_length)
+
+
+class ContextMonitor:
+    """The probe of ``ĉ`` on recent replay data of one run (see the module docstring).
+
+    Args:
+        agent: the run's :class:`~torchrl_dali.agent.Agent` (a DALI variant: an inferred context).
+        task: the task (context factor names and normalisation).
+        seed: the run's seed (with the env step, seeds the held-out draw).
+        max_episodes: the most recent episodes probed.
+        holdout: fraction of their distinct contexts held out.
+        chunk: episodes encoded at a time (bounds the memory of the no-grad encoder pass).
+
+    Raises:
+        ValueError: the agent's variant does not infer its context.
+    """
+
+    def __init__(
+        self, agent, task: str, *, seed: int = 0, max_episodes: int = 16, holdout: float = 0.3, chunk: int = 4
+    ):
+        if not getattr(agent.world_model_loss, "inferred", False):
+            raise ValueError(
+                f"the context monitor probes an inferred ĉ; variant {agent.variant.name!r} has none "
+                f"(set probe_every=0)"
+            )
+        self.loss = agent.world_model_loss
+        self.task, self.seed = task, seed
+        self.names = feature_names(task)
+        self.max_episodes, self.holdout, self.chunk = max_episodes, holdout, chunk
+
+    @torch.no_grad()
+    def __call__(self, episodes: TensorDictBase | None, env_step: int, device=None) -> dict[str, float]:
+        """The R² scores of ``episodes`` (``[E, T]`` stored steps, :func:`recent_episodes`); ``{}``: too few."""
+        if episodes is None or episodes.shape[0] < 4:
+            return {}
+        contexts = torch.cat([episodes.get(("next", "context", n)).float() for n in self.names], -1)
+        contexts = normalize_context(self.task, contexts)
+        was_training = self.loss.training
+        self.loss.eval()
+        try:
+            parts = []
+            for first in range(0, episodes.shape[0], self.chunk):
+                part = episodes[first : first + self.chunk]
+                if device is not None:
+                    part = part.to(device)
+                parts.append(self.loss.context_embeddings(_float_pixels(part), start=0).float().cpu())
+        finally:
+            self.loss.train(was_training)
+        seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
+        return probe_scores(torch.cat(parts), contexts, self.names, holdout=self.holdout, seed=seed)
+
+
+def _float_pixels(data: TensorDictBase) -> TensorDictBase:
+    return from_storage(data.clone(recurse=False))  # a shallow copy: the stored uint8 pixels stay
+
+
+def progress_text(scores: dict[str, float]) -> str:
+    """A short progress-line figure: the mean per-episode R² over factors (``""`` if none)."""
+    values = [v for k, v in scores.items() if k.endswith("_episode")]
+    return f"{np.mean(values):.2f}" if values else ""
