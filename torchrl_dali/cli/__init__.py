@@ -1,13 +1,13 @@
-"""The ``torchrl-dali`` command: ``train``, ``evaluate``, ``analyse`` and ``sweep``.
+"""The ``torchrl-dali`` command: ``train``, ``evaluate``, ``analyse``, ``sweep`` and ``study``.
 
 Installed as a console script (``torchrl-dali train --preset cpu``) and runnable as
 ``python -m torchrl_dali ...``; ``examples/<command>.py`` call the same ``main``.
 
 >>> from torchrl_dali.cli import COMMANDS, main
 >>> sorted(COMMANDS)
-['analyse', 'evaluate', 'sweep', 'train']
+['analyse', 'evaluate', 'study', 'sweep', 'train']
 >>> main(["fly"])
-torchrl-dali: unknown command 'fly'; allowed commands are analyse, evaluate, sweep, train
+torchrl-dali: unknown command 'fly'; allowed commands are analyse, evaluate, study, sweep, train
 2
 """
 
@@ -23,6 +23,7 @@ COMMANDS = {
     "evaluate": "zero-shot evaluation of trained runs on a context grid, with reports",
     "analyse": "probe and counterfactual analyses of a trained run",
     "sweep": "launch seeds x variants x context settings of train",
+    "study": "the resumable CPU study: budget, train, evaluate, report (DALI vs Dreamer-DR)",
 }
 
 

@@ -1,0 +1,138 @@
+"""The study driver (torchrl-dali study): its plan, what it skips, and the summary it writes."""
+
+import json
+
+import pandas as pd
+import pytest
+
+from torchrl_dali.cli import study
+from torchrl_dali.evaluation.study_report import collect_probe_scores, write_summary
+
+TASK = "ball_in_cup-catch"
+
+
+def _args(tmp_path, *extra):
+    return study.parse_args(
+        ["--preset", "test", "--variants", "dreamer-dr", "dali-s-x", "--seeds", "0", "1"]
+        + ["--out", str(tmp_path / "out"), "--runs-dir", str(tmp_path / "runs"), *extra]
+    )
+
+
+def _finish(run_dir):
+    run_dir.mkdir(parents=True)
+    (run_dir / "summary.json").write_text(json.dumps({"finished": True}))
+
+
+def test_the_plan_waits_for_the_budget_then_lists_runs_and_marks_what_is_done(tmp_path, capsys):
+    args = _args(tmp_path)
+    lines = study.plan(args)
+    assert "budget [to do]" in lines[2] and lines[-1].startswith("train / evaluate / report: wait for the budget")
+    with pytest.raises(ValueError, match=r"no finished budget phase .* run --phases budget first or pass --steps"):
+        study.train_steps(args)
+    # A finished budget fixes the env steps of every run; finished runs are marked done.
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "budget.json").write_text(json.dumps({"done": True, "steps": 160, "curve": []}))
+    assert study.train_steps(args) == 160
+    runs = study.planned_runs(args, 160)
+    assert [(v, s) for v, s, _ in runs] == [("dreamer-dr", 0), ("dreamer-dr", 1), ("dali-s-x", 0), ("dali-s-x", 1)]
+    assert runs[1][2].name == f"{TASK}_dreamer-dr_featurized_double_s1"
+    _finish(runs[1][2])
+    text = "\n".join(study.plan(args))
+    assert "budget [done]" in text and "train: 4 runs of 160 env steps, 1 finished" in text
+    assert f"done  dreamer-dr seed 1: {runs[1][2]}" in text and f"to do dali-s-x seed 0: {runs[2][2]}" in text
+    # --dry-run prints the plan and runs nothing; --steps overrides the budget.
+    assert study.main([*_argv(tmp_path), "--dry-run", "--steps", "80"]) == 0
+    out = capsys.readouterr().out
+    assert "train: 4 runs of 80 env steps" in out and not (tmp_path / "out" / "study_log.jsonl").exists()
+    # The sweep it launches: equal env steps for every run, the preset's other settings.
+    argv = study.sweep_argv(args, 80)
+    assert argv[argv.index("--set") + 1] == "total_steps=80" and "--sweep-dir" in argv
+    eval_argv = study.evaluate_argv(args, runs)
+    assert eval_argv[eval_argv.index("--poi-variant") + 1] == "dali-s-x"
+    assert eval_argv[eval_argv.index("--episodes") + 1] == "10"
+
+
+def _argv(tmp_path):
+    return ["--preset", "test", "--variants", "dreamer-dr", "dali-s-x", "--seeds", "0", "1",
+            "--out", str(tmp_path / "out"), "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
+
+
+def test_evaluation_waits_for_unfinished_runs_and_bad_input_is_rejected(tmp_path, capsys):
+    assert study.main([*_argv(tmp_path), "--steps", "80", "--phases", "evaluate"]) == 2
+    assert "runs not finished yet (run --phases train)" in capsys.readouterr().err
+    assert study.main([*_argv(tmp_path), "--episodes", "0", "--dry-run"]) == 2
+    assert "--episodes must be a positive integer, got 0" in capsys.readouterr().err
+    assert study.main([*_argv(tmp_path), "--budget-minutes", "0", "--dry-run"]) == 2
+    assert "--budget-minutes must be positive, got 0.0" in capsys.readouterr().err
+
+
+def test_best_seed_and_the_summary_tables(tmp_path):
+    runs = [("dali-s-x", 0, tmp_path / "a"), ("dali-s-x", 1, tmp_path / "b"), ("dreamer-dr", 0, tmp_path / "c")]
+    table = pd.DataFrame(
+        {"variant": ["dali-s-x"] * 4 + ["dreamer-dr"] * 2, "seed": [0, 0, 1, 1, 0, 0],
+         "normalized_score": [0.1, 0.2, 0.4, 0.3, 0.9, 0.9]}  # fmt: skip
+    )
+    assert study.best_seed_run(table, "dali-s-x", runs) == tmp_path / "b"
+    assert study.best_seed_run(table, "dali-d", runs) is None
+    # Probe tables of two runs: ĉ at the trained K only (not the re-encoded K' = 1), h for both, no "fit" rows.
+    probe = tmp_path / "probe"
+    rows = []
+    for feature, window, r2 in (("c_hat", 1, 0.1), ("c_hat", 4, 0.8), ("belief", 0, 0.3)):
+        for split in ("fit", "interpolate", "extrapolate"):
+            rows.append(dict(feature=feature, window=window, split=split, level="episode", factor="gravity", r2=r2,
+                             num_samples=5))  # fmt: skip
+    (probe / "dali").mkdir(parents=True)
+    pd.DataFrame(rows).to_csv(probe / "dali" / "probe.csv", index=False)
+    (probe / "dr").mkdir()
+    pd.DataFrame([r for r in rows if r["feature"] == "belief"]).to_csv(probe / "dr" / "probe.csv", index=False)
+    scores = collect_probe_scores({"dali": ("dali-s-x", 0), "dr": ("dreamer-dr", 0), "none": ("dali-s", 0)}, probe)
+    assert set(scores["split"]) == {"interpolate", "extrapolate"}
+    assert sorted(scores[scores["feature"] == "c_hat"]["r2"]) == [0.8, 0.8]
+    assert set(scores["run"]) == {"dali", "dr"}
+    # The summary: the tables that exist, "Not run yet." for the rest, the machine and commit of each phase.
+    out = tmp_path / "out"
+    out.mkdir()
+    pd.DataFrame(
+        {"regime": ["interpolate"], "variant": ["dali-s-x"], "metric": ["iqm"], "value": [0.372], "ci_low": [0.3],
+         "ci_high": [0.45], "num_runs": [3], "num_contexts": [5]}  # fmt: skip
+    ).to_csv(out / "iqm.csv", index=False)
+    study.log_phase(out, "evaluate", 0.0)
+    text = write_summary(out, probes=scores).read_text()
+    assert "| interpolate | dali-s-x | iqm | 0.372 | 0.300 | 0.450 | 3 | 5 |" in text
+    assert "| dali-s-x | c_hat | gravity | 0.800 | 0.800 |" in text  # columns in regime order
+    record = json.loads((out / "study_log.jsonl").read_text())
+    assert record["phase"] == "evaluate" and record["cores"] >= 1 and len(record["load"]) == 3
+    assert record["commit"] is None or len(record["commit"]) == 40
+    assert text.count("Not run yet.") == 3  # budget, PoI, counterfactual
+
+
+@pytest.mark.slow
+def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(tmp_path):
+    grid = tmp_path / "grid.json"
+    grid.write_text(json.dumps([{"gravity": 9.81, "string_length": 0.3}, {"gravity": 14.7, "string_length": 0.15}]))
+    argv = ["--preset", "test", "--variants", "dreamer-dr", "dali-s-x", "--seeds", "0",
+            "--out", str(tmp_path / "out"), "--runs-dir", str(tmp_path / "runs"),
+            "--budget-max-steps", "80", "--budget-interval", "40", "--budget-contexts", "1",
+            "--budget-episodes", "1", "--target", "1e9", "--eval-contexts", str(grid), "--episodes", "1",
+            "--reps", "20", "--probe-fit-contexts", "4", "--cf-horizon", "5", "--cf-episodes", "2",
+            "--cf-stride", "5", "--quick-analyses", "--jobs", "1"]  # fmt: skip
+    assert study.main(argv) == 0
+    out = tmp_path / "out"
+    budget = json.loads((out / "budget.json").read_text())
+    assert budget["done"] and budget["reached_at"] is None and [r["env_steps"] for r in budget["curve"]] == [40, 80]
+    assert budget["steps"] == 80 and budget["random_return"] >= 0
+    results = pd.read_csv(out / "results.csv")
+    assert set(results["variant"]) == {"dreamer-dr", "dali-s-x", "random"} and len(results) == 3 * 2
+    for name in ("iqm.csv", "poi.csv", "probe.csv", "summary.md", "figures/iqm_ball_in_cup-catch_featurized.png"):
+        assert (out / name).is_file(), name
+    probes = pd.read_csv(out / "probe.csv")
+    assert set(zip(probes["variant"], probes["feature"])) == {
+        ("dreamer-dr", "belief"), ("dali-s-x", "belief"), ("dali-s-x", "c_hat")}  # fmt: skip
+    assert (out / "counterfactual" / "counterfactual.csv").is_file() or (out / "counterfactual" / "error.txt").is_file()
+    phases = [json.loads(line)["phase"] for line in (out / "study_log.jsonl").read_text().splitlines()]
+    assert phases == ["budget", "train", "evaluate", "report"]
+    # A rerun trains nothing and runs no episode again.
+    checkpoint = next((tmp_path / "runs").glob("*dali-s-x*")) / "checkpoints" / "state.pt"
+    stamp, episodes = checkpoint.stat().st_mtime_ns, (out / "results.jsonl").read_text()
+    assert study.main([*argv, "--phases", "budget", "train", "evaluate"]) == 0
+    assert checkpoint.stat().st_mtime_ns == stamp and (out / "results.jsonl").read_text() == episodes

@@ -1,0 +1,432 @@
+"""The CPU-scale study: DALI against Dreamer-DR on one task, resumable phase by phase.
+
+    torchrl-dali study --dry-run                                  # the plan, nothing run
+    torchrl-dali study --phases budget                            # Dreamer-DR learning curve, up to 60 min
+    torchrl-dali study --phases train evaluate report --jobs 2    # the rest (skips what is done)
+    torchrl-dali study --task walker-walk --steps 40000           # another task, a fixed budget
+
+Phases (each skips what is done, so rerunning the same command after an interruption continues):
+
+- ``budget``: the ``cpu``-preset Dreamer-DR on ``--task`` under ``--contexts``, evaluated every
+  ``--budget-interval`` env steps on ``--budget-contexts`` training contexts (``--budget-episodes``
+  each), until its mean return reaches ``--target`` or ``--budget-minutes`` of training time
+  pass; the uniform-random policy is measured on the same contexts. Writes OUT/budget.json
+  (the curve, the random return, the env steps at which the target was reached, if it was).
+- ``train``: ``--variants`` x ``--seeds`` through :mod:`torchrl_dali.cli.sweep` with equal env
+  steps (``--steps``, default: budget.json's, rounded up to whole episodes); checkpoints go to
+  ``--runs-dir`` (outside git).
+- ``evaluate``: every run on ``--eval-contexts`` (default the 84-context grid) x ``--episodes``,
+  the random policy alongside, through :mod:`torchrl_dali.cli.evaluate` (resumable
+  OUT/results.jsonl; OUT/results.csv, iqm.csv with 95 % stratified-bootstrap CIs per regime,
+  poi.csv of DALI-S-χ against each other variant, figures/iqm_*.png in Figure 2's layout).
+- ``report``: per run, the in-agent ridge probe (:mod:`torchrl_dali.cli.analyse` ``probe``: ĉ
+  for DALI, h for every variant, fit on the run's training contexts, scored per regime) under
+  OUT/probe/<run>/; the counterfactual AUC of the best DALI-S-χ seed (highest mean normalised
+  score) under OUT/counterfactual/; then OUT/probe.csv and OUT/summary.md (the tables).
+
+Every phase appends a record to OUT/study_log.jsonl: the command, the git commit, the machine
+(cores, load from ``uptime``), start and end times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from torchrl_dali.training.config import make_config
+
+PHASES = ("budget", "train", "evaluate", "report")
+STUDY_VARIANTS = ("dreamer-dr", "crssm-s", "dali-s", "dali-s-x")
+#: The variant whose PoI against the others is reported, and whose best seed gets the counterfactuals.
+HEADLINE = "dali-s-x"
+BASELINE = "dreamer-dr"
+LOG = "study_log.jsonl"
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="ball_in_cup-catch")
+    parser.add_argument("--contexts", default="double", help="training context set")
+    parser.add_argument("--variants", nargs="+", default=list(STUDY_VARIANTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--phases", nargs="+", default=list(PHASES), choices=PHASES)
+    parser.add_argument("--runs-dir", default=None, help="checkpoints (default runs/study_<task>)")
+    parser.add_argument("--out", default=None, help="results (default docs/results/<domain>_cpu)")
+    parser.add_argument("--budget-minutes", type=float, default=60.0, help="training time of the budget run")
+    parser.add_argument("--budget-interval", type=int, default=5000, help="env steps between budget evaluations")
+    parser.add_argument("--budget-max-steps", type=int, default=200_000, help="env steps the budget run may reach")
+    parser.add_argument("--budget-contexts", type=int, default=5, help="training contexts of the budget evaluations")
+    parser.add_argument("--budget-episodes", type=int, default=2, help="episodes per context there")
+    parser.add_argument("--target", type=float, default=600.0, help="the return the budget run must reach")
+    parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: budget.json's)")
+    parser.add_argument("--eval-contexts", default=None, help="as evaluate --contexts (default: the 84 grid)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per context")
+    parser.add_argument("--reps", type=int, default=None, help="bootstrap resamples (default evaluate's)")
+    parser.add_argument("--probe-episodes", type=int, default=1, help="probe episodes per context")
+    parser.add_argument("--probe-fit-contexts", type=int, default=20, help="training contexts the probe fits on")
+    parser.add_argument("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
+    parser.add_argument("--cf-actions", default="policy", choices=["zero", "policy"])
+    parser.add_argument("--cf-episodes", type=int, default=1, help="counterfactual episodes per context")
+    parser.add_argument("--cf-stride", type=int, default=None, help="steps between start states (analyse's)")
+    parser.add_argument("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
+    parser.add_argument("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    parser.add_argument("--dry-run", action="store_true", help="print the plan and what is done; run nothing")
+    args = parser.parse_args(argv)
+    args.runs_dir = Path(args.runs_dir or f"runs/study_{args.task}")
+    args.out = Path(args.out or f"docs/results/{args.task.split('-')[0]}_cpu")  # e.g. docs/results/ball_in_cup_cpu
+    return args
+
+
+# ---------------------------------------------------------------- records
+def machine() -> dict:
+    """Cores, load averages (as ``uptime`` prints them), platform."""
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"cores": os.cpu_count(), "load": load, "platform": platform.platform(), "python": platform.python_version()}
+
+
+def commit() -> dict:
+    """The git commit of this checkout (``None`` outside git) and whether it has uncommitted changes."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True)  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+
+
+def log_phase(out: Path, phase: str, started: float, **extra) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    record = {
+        "phase": phase,
+        "argv": sys.argv,
+        "started": datetime.datetime.fromtimestamp(started, datetime.timezone.utc).isoformat(timespec="seconds"),
+        "seconds": round(time.time() - started, 1),
+        **commit(),
+        **machine(),
+        **extra,
+    }
+    with open(out / LOG, "a") as f:
+        f.write(json.dumps(record, default=str) + "\n")
+
+
+# ---------------------------------------------------------------- budget
+def budget_config(args):
+    overrides = [
+        f"total_steps={args.budget_max_steps}",
+        f"eval_every={args.budget_interval}",
+        f"eval_contexts={args.budget_contexts}",
+        f"eval_episodes={args.budget_episodes}",
+        f"checkpoint_every={args.budget_interval}",
+        *args.overrides,
+    ]
+    return make_config(BASELINE, args.task, contexts=args.contexts, preset=args.preset, seed=0, overrides=overrides)
+
+
+def read_budget(out: Path) -> dict | None:
+    path = out / "budget.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _write_json(path: Path, data) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def run_budget(args) -> dict:
+    """Trains the budget run chunk by chunk (resumable) and writes OUT/budget.json after each evaluation."""
+    from torchrl_dali.envs import ContextSet
+    from torchrl_dali.evaluation.zero_shot import evaluate
+    from torchrl_dali.training.loop import Training
+
+    cfg = budget_config(args)
+    run_dir = args.runs_dir / f"budget_{args.task}_{BASELINE}_{args.contexts}_s0"
+    budget = read_budget(args.out) or {}
+    if budget.get("done"):
+        return budget
+    contexts = ContextSet.from_name(cfg.task, cfg.contexts, seed=cfg.context_seed)[: cfg.eval_contexts]
+    if "random_return" not in budget:
+        random = evaluate("random", cfg.task, contexts, episodes=cfg.eval_episodes, action_repeat=cfg.action_repeat,
+                          max_episode_steps=cfg.max_episode_steps, seed=cfg.seed + 10_000)  # fmt: skip
+        budget = {
+            "task": cfg.task,
+            "contexts": cfg.contexts,
+            "preset": cfg.preset,
+            "variant": BASELINE,
+            "target": args.target,
+            "budget_minutes": args.budget_minutes,
+            "eval_contexts": cfg.eval_contexts,
+            "eval_episodes": cfg.eval_episodes,
+            "action_repeat": cfg.action_repeat,
+            "random_return": float(sum(r.mean for r in random) / len(random)),
+            "curve": [],
+            "run_dir": str(run_dir),
+        }
+    resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+    run = Training(cfg, run_dir, resume=resume)
+    try:
+        while True:
+            seen = {row["env_steps"] for row in budget["curve"]}
+            for step, value in run.eval_history:
+                if step not in seen:
+                    budget["curve"].append({"env_steps": step, "return": value, "train_seconds": run.counters.elapsed})
+            budget["curve"].sort(key=lambda row: row["env_steps"])
+            reached = [row for row in budget["curve"] if row["return"] >= args.target]
+            budget["reached_at"] = reached[0]["env_steps"] if reached else None
+            out_of_time = run.counters.elapsed >= 60 * args.budget_minutes
+            finished = run.counters.env_steps >= cfg.total_steps
+            budget["done"] = bool(reached) or out_of_time or finished
+            budget["steps"] = _budget_steps(budget, cfg)
+            _write_json(args.out / "budget.json", budget)
+            if budget["done"]:
+                return budget
+            run.run(max_env_steps=run.counters.env_steps + cfg.eval_every, handle_signals=True)
+            if run._stop_requested:
+                raise KeyboardInterrupt
+    finally:
+        run.close()
+
+
+def _budget_steps(budget: dict, cfg) -> int:
+    """The study's env steps per run: where the target was reached, else the last evaluation's (whole episodes)."""
+    step = budget.get("reached_at") or (budget["curve"][-1]["env_steps"] if budget["curve"] else 0)
+    episode = cfg.episode_length
+    return max(episode * math.ceil(step / episode), cfg.prefill_steps + episode)
+
+
+# ---------------------------------------------------------------- train / evaluate / report
+def train_steps(args) -> int:
+    if args.steps is not None:
+        return args.steps
+    budget = read_budget(args.out)
+    if not budget or not budget.get("done"):
+        raise ValueError("no finished budget phase in OUT/budget.json: run --phases budget first or pass --steps")
+    return int(budget["steps"])
+
+
+def sweep_argv(args, steps: int) -> list[str]:
+    argv = ["--task", args.task, "--variants", *args.variants, "--seeds", *map(str, args.seeds)]
+    argv += ["--contexts", args.contexts, "--preset", args.preset, "--sweep-dir", str(args.runs_dir)]
+    argv += ["--jobs", str(args.jobs), "--threads", str(args.threads), "--set", f"total_steps={steps}"]
+    for item in args.overrides:
+        argv += ["--set", item]
+    return argv
+
+
+def planned_runs(args, steps: int) -> list[tuple[str, int, Path]]:
+    """``(variant, seed, run_dir)`` of the train phase (configs validated)."""
+    from torchrl_dali.cli import sweep
+
+    runs = sweep.runs(sweep.parse_args(sweep_argv(args, steps)))
+    combos = [(v, s) for v in args.variants for s in args.seeds]  # sweep's order (one context set, one modality)
+    return [(v, s, d) for (v, s), (d, _) in zip(combos, runs, strict=True)]
+
+
+def evaluate_argv(args, runs) -> list[str]:
+    argv = [str(d) for _, _, d in runs] + ["--out", str(args.out), "--episodes", str(args.episodes)]
+    argv += ["--workers", str(args.jobs), "--threads", str(args.threads), "--variants", *args.variants]
+    if HEADLINE in args.variants:
+        argv += ["--poi-variant", HEADLINE]
+    if args.eval_contexts:
+        argv += ["--contexts", args.eval_contexts]
+    if args.reps:
+        argv += ["--reps", str(args.reps)]
+    return argv
+
+
+def probe_argv(args, run_dir: Path) -> list[str]:
+    argv = ["probe", str(run_dir), "--out", str(args.out / "probe" / run_dir.name)]
+    argv += ["--episodes", str(args.probe_episodes), "--fit-contexts", str(args.probe_fit_contexts)]
+    argv += ["--threads", str(args.threads)]
+    if args.eval_contexts:
+        argv += ["--contexts", args.eval_contexts]
+    return argv + (["--quick"] if args.quick_analyses else [])
+
+
+def counterfactual_argv(args, run_dir: Path) -> list[str]:
+    argv = ["counterfactual", str(run_dir), "--out", str(args.out / "counterfactual")]
+    argv += ["--horizon", str(args.cf_horizon), "--actions", args.cf_actions, "--threads", str(args.threads)]
+    argv += ["--episodes", str(args.cf_episodes)] + (["--stride", str(args.cf_stride)] if args.cf_stride else [])
+    if args.eval_contexts:
+        argv += ["--contexts", args.eval_contexts]
+    return argv + (["--quick"] if args.quick_analyses else [])
+
+
+def finished_run(run_dir: Path) -> bool:
+    from torchrl_dali.cli.sweep import finished
+
+    return finished(run_dir)
+
+
+def best_seed_run(table, variant: str, runs) -> Path | None:
+    """The run directory of ``variant``'s seed with the highest mean normalised score (or return)."""
+    rows = table[table["variant"] == variant]
+    if rows.empty:
+        return None
+    column = "normalized_score" if "normalized_score" in rows.columns else "return"
+    best = int(rows.groupby("seed")[column].mean().idxmax())
+    return next(d for v, s, d in runs if v == variant and s == best)
+
+
+def _call(main, argv: list[str], what: str) -> None:
+    code = main(argv)
+    if code:
+        raise RuntimeError(f"{what} failed with exit code {code} (arguments: {' '.join(argv)})")
+
+
+def run_report(args, runs) -> list[Path]:
+    from torchrl_dali.cli import analyse
+    from torchrl_dali.evaluation.scores import read_results
+    from torchrl_dali.evaluation.study_report import collect_probe_scores, write_summary
+
+    for variant, _, run_dir in runs:
+        if not (args.out / "probe" / run_dir.name / "probe.csv").is_file():
+            _call(analyse.main, probe_argv(args, run_dir), f"the probe of {run_dir}")
+    table = read_results(args.out / "results.csv")
+    best = best_seed_run(table, HEADLINE, runs)
+    failed = args.out / "counterfactual" / "error.txt"
+    if best is not None and not (args.out / "counterfactual" / "counterfactual.csv").is_file():
+        try:
+            _call(analyse.main, counterfactual_argv(args, best), f"the counterfactuals of {best}")
+            failed.unlink(missing_ok=True)
+        except RuntimeError as error:  # keep the other reports; summary.md says it failed, a rerun retries
+            failed.parent.mkdir(parents=True, exist_ok=True)
+            failed.write_text(f"{error}\n")
+            print(f"warning: {error}", file=sys.stderr)
+    probes = collect_probe_scores({run_dir.name: (v, s) for v, s, run_dir in runs}, args.out / "probe")
+    probes.to_csv(args.out / "probe.csv", index=False)
+    summary = write_summary(args.out, probes=probes, best_run=best, headline=HEADLINE, baseline=BASELINE)
+    return [args.out / "probe.csv", summary]
+
+
+def plan(args) -> list[str]:
+    """What each phase would do, and what is already done."""
+    lines = [f"study of {args.variants} x seeds {args.seeds} on {args.task} ({args.contexts}), preset {args.preset}"]
+    lines.append(f"  results -> {args.out}, checkpoints -> {args.runs_dir}")
+    budget = read_budget(args.out)
+    if "budget" in args.phases:
+        cfg = budget_config(args)
+        state = "done" if budget and budget.get("done") else ("started" if budget else "to do")
+        lines.append(
+            f"budget [{state}]: {BASELINE} up to {args.budget_minutes:g} min / {cfg.total_steps} env steps, "
+            f"eval every {cfg.eval_every} on {cfg.eval_contexts} training contexts x {cfg.eval_episodes} episodes "
+            f"(+ random), target {args.target:g}"
+        )
+    try:
+        steps = train_steps(args)
+    except ValueError:
+        steps = None
+    if steps is None:
+        lines.append("train / evaluate / report: wait for the budget (or pass --steps)")
+        return lines
+    runs = planned_runs(args, steps)
+    done = [d for _, _, d in runs if finished_run(d)]
+    if "train" in args.phases:
+        lines.append(f"train: {len(runs)} runs of {steps} env steps, {len(done)} finished")
+        for variant, seed, run_dir in runs:
+            lines.append(f"  {'done ' if run_dir in done else 'to do'} {variant} seed {seed}: {run_dir}")
+    if "evaluate" in args.phases:
+        rows = _count_lines(args.out / "results.jsonl")
+        lines.append(
+            f"evaluate: {args.eval_contexts or 'the 84-context grid'} x {args.episodes} episodes per run + random "
+            f"({rows} episodes logged in {args.out / 'results.jsonl'})"
+        )
+    if "report" in args.phases:
+        probed = sum((args.out / "probe" / d.name / "probe.csv").is_file() for _, _, d in runs)
+        cf = (args.out / "counterfactual" / "counterfactual.csv").is_file()
+        lines.append(
+            f"report: probes {probed}/{len(runs)} done; counterfactual on the best {HEADLINE} seed "
+            f"{'done' if cf else 'to do'}; summary.md"
+        )
+    return lines
+
+
+def _count_lines(path: Path) -> int:
+    if not path.is_file():
+        return 0
+    with open(path) as f:
+        return sum(1 for line in f if line.strip())
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        for name, value in (("--episodes", args.episodes), ("--jobs", args.jobs), ("--budget-interval",
+                            args.budget_interval)):  # fmt: skip
+            if value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value}")
+        if args.budget_minutes <= 0:
+            raise ValueError(f"--budget-minutes must be positive, got {args.budget_minutes}")
+        unknown = [v for v in args.variants if v not in set(STUDY_VARIANTS) | {"crssm-d", "dali-d", "dali-d-x"}]
+        if unknown:
+            raise ValueError(f"unknown variants {unknown}")
+        lines = plan(args)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print("\n".join(lines), flush=True)
+    if args.dry_run:
+        return 0
+    try:
+        if "budget" in args.phases:
+            started = time.time()
+            budget = run_budget(args)
+            log_phase(args.out, "budget", started, reached_at=budget.get("reached_at"), steps=budget.get("steps"))
+            reached = budget.get("reached_at")
+            print(
+                f"budget: random {budget['random_return']:.1f}; "
+                + (f"reached {args.target:g} at {reached} env steps" if reached else
+                   f"did not reach {args.target:g} (last: {budget['curve'][-1] if budget['curve'] else None}): "
+                   f"consider --task walker-walk")  # fmt: skip
+            )
+        rest = [p for p in ("train", "evaluate", "report") if p in args.phases]
+        if not rest:
+            return 0
+        steps = train_steps(args)
+        runs = planned_runs(args, steps)
+        if "train" in args.phases:
+            from torchrl_dali.cli import sweep
+
+            started = time.time()
+            _call(sweep.main, sweep_argv(args, steps), "the sweep")
+            log_phase(args.out, "train", started, steps=steps, runs=[str(d) for _, _, d in runs])
+        missing = [str(d) for _, _, d in runs if not finished_run(d)]
+        if missing and ("evaluate" in args.phases or "report" in args.phases):
+            raise ValueError(f"runs not finished yet (run --phases train): {missing}")
+        if "evaluate" in args.phases:
+            from torchrl_dali.cli import evaluate
+
+            started = time.time()
+            _call(evaluate.main, evaluate_argv(args, runs), "the evaluation")
+            contexts = args.eval_contexts or "evaluation"
+            log_phase(args.out, "evaluate", started, episodes=args.episodes, contexts=contexts)
+        if "report" in args.phases:
+            started = time.time()
+            files = run_report(args, runs)
+            log_phase(args.out, "report", started)
+            print("\n".join(f"wrote {path}" for path in files))
+    except (ValueError, RuntimeError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: rerun the same command to continue", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
