@@ -26,7 +26,7 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--variant", default="dali-s-x")
 parser.add_argument("--task", default="ball_in_cup-catch")
 parser.add_argument("--preset", default="cpu")
-parser.add_argument("--steps", type=int, default=5000, help="env steps of the run")
+parser.add_argument("--steps", type=int, default=3000, help="env steps of the run")
 parser.add_argument("--set", dest="overrides", action="append", default=[])
 args = parser.parse_args()
 
@@ -46,6 +46,10 @@ def timed_probe():
     probe()
     if run.monitor_time > before:
         probes.append((run.counters.env_steps, run.monitor_time - before, dict(run.probe_scores)))
+        step, seconds, scores = probes[-1]
+        shown = " ".join(f"{k.removeprefix('r2_')}={v:.2f}" for k, v in scores.items()) or "(too few episodes)"
+        loop = sum(run.timings.values())
+        print(f"  probe at {step}: {seconds * 1000:.0f} ms (loop so far {loop:.0f} s)  {shown}", flush=True)
 
 
 run._maybe_probe = timed_probe
@@ -57,9 +61,22 @@ print(
     f"{cfg.variant} on {cfg.task}, preset {cfg.preset}: {cfg.total_steps} env steps, {run.counters.updates} updates, "
     f"probe every {cfg.probe_interval} env steps, torch threads {torch.get_num_threads()}, load {os.getloadavg()}"
 )
-for step, seconds, scores in probes:
-    shown = " ".join(f"{k.removeprefix('r2_')}={v:.2f}" for k, v in scores.items()) or "(too few episodes)"
-    print(f"  probe at {step}: {seconds * 1000:.0f} ms  {shown}")
+# A full probe (the monitor's max_episodes, here the stored episodes repeated: same sizes, same cost)
+# against the loop time of one probe interval.
+from torchrl_dali.training.context_monitor import recent_episodes  # noqa: E402
+
+stored = recent_episodes(run.replay.storage, cfg.total_steps, episode_length=cfg.episode_length, num_envs=cfg.num_envs)
+full = stored[torch.arange(run.monitor.max_episodes) % stored.shape[0]]
+times = []
+for _ in range(3):
+    t0 = time.perf_counter()
+    run.monitor(full, cfg.total_steps)
+    times.append(time.perf_counter() - t0)
+per_interval = loop / (cfg.total_steps / cfg.probe_interval)
+print(
+    f"one probe of {full.shape[0]} episodes x {full.shape[1]} steps: {1000 * min(times):.0f} ms (best of 3), "
+    f"{100 * min(times) / per_interval:.2f} % of the loop's {per_interval:.1f} s per probe interval"
+)
 print(
     f"loop {loop:.1f} s (wall {wall:.1f} s), probes {run.monitor_time:.2f} s in {len(probes)} calls: "
     f"{100 * run.monitor_time / loop:.2f} % of the loop; loop with / without the monitor: "

@@ -33,9 +33,11 @@ def test_probe_scores_are_high_when_the_features_carry_the_context_and_low_other
     assert scores["r2_gravity"] > 0.99 and scores["r2_string_length"] < 0.3
 
 
-def test_probe_scores_need_four_contexts_and_matching_shapes():
+def test_probe_scores_need_six_contexts_and_matching_shapes():
+    context, g = _episodes(num_episodes=5)
+    assert probe_scores(torch.randn(5, 30, 4, generator=g), context, NAMES) == {}
+    assert len(probe_scores(torch.randn(5, 30, 4, generator=g), context, NAMES, min_contexts=4)) == 4
     context, g = _episodes(num_episodes=3)
-    assert probe_scores(torch.randn(3, 30, 4, generator=g), context, NAMES) == {}
     with pytest.raises(ValueError, match=r"expected features \[E, T, D\] and contexts \[E, T, F\]"):
         probe_scores(torch.randn(3, 29, 4), context, NAMES)
     with pytest.raises(ValueError, match=r"1 names \['gravity'\] for 2 context factors"):
@@ -69,7 +71,7 @@ def test_recent_episodes_reads_the_last_whole_episodes_in_time_order():
     assert episodes["t"].tolist() == [[0, 1, 2, 3]] * 4
 
 
-def _run(tmp_path, name, probe_every, *, steps=240):
+def _run(tmp_path, name, probe_every, *, steps=320):
     cfg = make_config(
         "dali-s",
         "ball_in_cup-catch",
@@ -90,8 +92,8 @@ def test_the_monitor_logs_its_scores_and_changes_no_training_result(tmp_path):
     scalars = tmp_path / "watched" / "logs" / "scalars" / "context"
     for key in ("r2_gravity", "r2_gravity_episode", "r2_string_length", "r2_string_length_episode"):
         rows = (scalars / f"{key}.csv").read_text().split()
-        # probes at 160, 200, 240 env steps (4, 5, 6 whole episodes; fewer than 4 contexts gives none)
-        assert [int(r.split(",")[0]) for r in rows] == [160, 200, 240], key
+        # probes at 240, 280, 320 env steps (6, 7, 8 whole episodes; fewer than 6 contexts give none)
+        assert [int(r.split(",")[0]) for r in rows] == [240, 280, 320], key
     assert not (tmp_path / "plain" / "logs" / "scalars" / "context").exists()
     assert watched._probe_text != "" and watched.monitor_time > 0
 
@@ -105,14 +107,14 @@ def test_the_monitor_logs_its_scores_and_changes_no_training_result(tmp_path):
         mixing = torch.tensor([[1.0, -2.0, 0.5], [0.3, 1.0, 2.0]])
         return normalize_context("ball_in_cup-catch", values.float()) @ mixing
 
-    episodes = recent_episodes(watched.replay.storage, 240, episode_length=40)
+    episodes = recent_episodes(watched.replay.storage, 320, episode_length=40)
     loss.context_embeddings = oracle
     try:
-        scores = monitor(episodes, 240)
+        scores = monitor(episodes, 320)
     finally:
         loss.context_embeddings = real
     assert min(scores.values()) > 0.999
-    assert monitor(episodes, 240) == pytest.approx(watched.probe_scores, rel=1e-9)  # what the run logged last
+    assert monitor(episodes, 320) == pytest.approx(watched.probe_scores, rel=1e-9)  # what the run logged last
 
 
 def test_bad_probe_intervals_are_rejected():

@@ -40,7 +40,10 @@ from torchrl_dali.envs.contexts import feature_names, normalize_context
 from torchrl_dali.evaluation.probe import r2_score, ridge_probe
 from torchrl_dali.training.replay import from_storage
 
-__all__ = ["ContextMonitor", "probe_scores", "recent_episodes", "progress_text"]
+__all__ = ["ContextMonitor", "probe_scores", "recent_episodes", "progress_text", "MIN_CONTEXTS"]
+
+#: The fewest distinct contexts (episodes) a probe is fit and scored on: 4 fit, 2 held out.
+MIN_CONTEXTS = 6
 
 
 def probe_scores(
@@ -51,6 +54,7 @@ def probe_scores(
     holdout: float = 0.3,
     seed: int = 0,
     l2: float = 1e-3,
+    min_contexts: int = MIN_CONTEXTS,
 ) -> dict[str, float]:
     """R² of a ridge probe ``features -> contexts`` fit on some episodes' contexts, scored on the others'.
 
@@ -58,13 +62,16 @@ def probe_scores(
         features: ``[E, T, D]`` per-step features of ``E`` episodes.
         contexts: ``[E, T, F]`` (normalised) context of each step (constant within an episode).
         names: the ``F`` factor names.
-        holdout: fraction of the distinct contexts held out (at least 2 held out, at least 2 kept).
+        holdout: fraction of the distinct contexts held out (at least 2 held out, at least
+            ``min_contexts - 2`` kept).
         seed: seed of the held-out draw.
         l2: ridge penalty (on standardised features).
+        min_contexts: fewer distinct contexts give no score (a probe fit on 2 contexts
+            extrapolates wildly: R² of -40 was seen).
 
     Returns:
         ``{"r2_<name>": per-step R², "r2_<name>_episode": per-episode-mean R²}``, finite values only;
-        empty with fewer than 4 distinct contexts.
+        empty with fewer than ``min_contexts`` distinct contexts.
     """
     if features.dim() != 3 or contexts.dim() != 3 or features.shape[:2] != contexts.shape[:2]:
         raise ValueError(
@@ -75,9 +82,10 @@ def probe_scores(
         raise ValueError(f"{len(names)} names {list(names)} for {contexts.shape[-1]} context factors")
     episode_context = contexts[:, 0].double()
     distinct, inverse = torch.unique(episode_context.round(decimals=9), dim=0, return_inverse=True)
-    if len(distinct) < 4:
+    if len(distinct) < max(4, min_contexts):
         return {}
-    n_out = min(max(2, round(holdout * len(distinct))), len(distinct) - 2)  # an R² needs 2 held-out contexts
+    keep = max(2, min_contexts - 2)
+    n_out = min(max(2, round(holdout * len(distinct))), len(distinct) - keep)  # an R² needs 2 held-out contexts
     order = torch.randperm(len(distinct), generator=torch.Generator().manual_seed(seed))
     held = torch.zeros(len(distinct), dtype=torch.bool)
     held[order[:n_out]] = True
@@ -161,7 +169,7 @@ class ContextMonitor:
     @torch.no_grad()
     def __call__(self, episodes: TensorDictBase | None, env_step: int, device=None) -> dict[str, float]:
         """The R² scores of ``episodes`` (``[E, T]`` stored steps, :func:`recent_episodes`); ``{}``: too few."""
-        if episodes is None or episodes.shape[0] < 4:
+        if episodes is None or episodes.shape[0] < MIN_CONTEXTS:
             return {}
         contexts = torch.cat([episodes.get(("next", "context", n)).float() for n in self.names], -1)
         contexts = normalize_context(self.task, contexts)
