@@ -38,6 +38,7 @@ from torch import Tensor
 
 from torchrl_dali.envs.contexts import feature_names, normalize_context
 from torchrl_dali.evaluation.probe import r2_score, ridge_probe
+from torchrl_dali.training.env_state import preserve_rng
 from torchrl_dali.training.replay import from_storage
 
 __all__ = ["ContextMonitor", "probe_scores", "recent_episodes", "progress_text", "MIN_CONTEXTS"]
@@ -186,6 +187,20 @@ class ContextMonitor:
             self.loss.train(was_training)
         seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
         return probe_scores(torch.cat(parts), contexts, self.names, holdout=self.holdout, seed=seed)
+
+
+    def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
+        """The scores of the last ``max_episodes`` whole episodes of a run's ``replay`` buffer (random
+        streams untouched; ``config``: the run's :class:`~torchrl_dali.training.config.TrainConfig`)."""
+        episodes = recent_episodes(
+            replay.storage,
+            env_steps,
+            episode_length=config.episode_length,
+            num_envs=config.num_envs,
+            max_episodes=self.max_episodes,
+        )
+        with preserve_rng():
+            return self(episodes, env_steps, device=device)
 
 
 def _float_pixels(data: TensorDictBase) -> TensorDictBase:

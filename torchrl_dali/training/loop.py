@@ -75,7 +75,7 @@ from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.checkpoint import CheckpointManager
 from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig
-from torchrl_dali.training.context_monitor import ContextMonitor, progress_text, recent_episodes
+from torchrl_dali.training.context_monitor import ContextMonitor, progress_text
 from torchrl_dali.training.env_state import (
     DrawStateEnv,
     ResetSnapshot,
@@ -634,20 +634,12 @@ class Training:
 
     def _maybe_probe(self) -> None:
         """Every ``probe_interval`` env steps: the ridge probe of ĉ on recent replay episodes (no random draw)."""
-        cfg, c = self.config, self.counters
+        c = self.counters
         if self.monitor is None or c.env_steps < c.next_probe:
             return
         start = time.perf_counter()
-        c.next_probe = c.env_steps + cfg.probe_interval
-        episodes = recent_episodes(
-            self.replay.storage,
-            c.env_steps,
-            episode_length=cfg.episode_length,
-            num_envs=cfg.num_envs,
-            max_episodes=self.monitor.max_episodes,
-        )
-        with preserve_rng():
-            self.probe_scores = self.monitor(episodes, c.env_steps, device=self.device)
+        c.next_probe = c.env_steps + self.config.probe_interval
+        self.probe_scores = self.monitor.probe_replay(self.replay, c.env_steps, self.config, self.device)
         self._probe_text = progress_text(self.probe_scores) or self._probe_text
         if self.logger is not None:
             for key, value in self.probe_scores.items():
