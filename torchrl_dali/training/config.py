@@ -3,7 +3,8 @@
 :func:`make_config` builds a :class:`TrainConfig` in layers, each overriding the one before:
 
 1. the dataclass defaults: the paper's setting (DreamerV3 *small*, batch 16 x 64,
-   train ratio 512, imagination horizon 15, ``K = 64``, action repeat 2);
+   train ratio 512, imagination horizon 15, ``K = 64``, no action repeat: 1000-step episodes, as the
+   authors' CARL path, see ``_paper``);
 2. the task: 200K env steps for ``ball_in_cup-catch``, 500K for ``walker-walk`` and ``quadruped-walk``;
 3. the preset: ``"paper"`` (nothing more), ``"cpu"`` (a tiny model and a few thousand steps,
    minutes on a laptop CPU), ``"test"`` (a micro model and 40-step episodes, seconds);
@@ -91,6 +92,7 @@ RESUMABLE_KEYS = frozenset(
         "zero_shot_per_regime",
         "zero_shot_episodes",
         "env_backend",
+        "probe_every",
     }
 )
 #: Optimiser settings that may change on resume too (e.g. a lower learning rate after a NaN / inf stop): the
@@ -120,10 +122,11 @@ class TrainConfig:
         ``default``, ``single_0``, ``single_1``, ``double``), context_seed (seed of the sampled
         set), seed (env, initial states, context draws, network init, sampling), preset (recorded).
     Environment:
-        action_repeat (2); max_episode_steps (``None``: the task's 1000 control steps /
-        action_repeat; set it to truncate episodes, e.g. in tests); num_envs (envs collected from
-        in lockstep by one batched policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from
-        ``(seed, i)``); env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
+        action_repeat (1, as the authors' CARL path; the ``cpu`` and ``test`` presets use 2);
+        max_episode_steps (``None``: the task's 1000 control steps / action_repeat; set it to
+        truncate episodes, e.g. in tests); num_envs (envs collected from in lockstep by one batched
+        policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from ``(seed, i)``);
+        env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
         ``ParallelEnv``, one worker process per env; used when ``num_envs > 1``, may change on resume).
     Model:
         model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64),
@@ -151,7 +154,10 @@ class TrainConfig:
         eval_every (env steps between evaluations on the training contexts; 0: never),
         eval_episodes (per context), eval_contexts (how many training contexts),
         zero_shot_per_regime / zero_shot_episodes (the final zero-shot evaluation of
-        ``examples/train.py``: contexts per regime of the evaluation grid, episodes each).
+        ``examples/train.py``: contexts per regime of the evaluation grid, episodes each),
+        probe_every (env steps between two probes of ``ĉ`` on recent replay episodes,
+        :mod:`~torchrl_dali.training.context_monitor`; ``None``: ``eval_every``, or ``log_every`` when
+        that is 0, for DALI variants, off for the others; 0: off; may change on resume).
     Logging and checkpoints:
         logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project,
         wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
@@ -167,7 +173,7 @@ class TrainConfig:
     context_seed: int = 0
     seed: int = 0
     preset: str = "paper"
-    action_repeat: int = 2
+    action_repeat: int = 1
     max_episode_steps: int | None = None
     num_envs: int = 1
     env_backend: str = "serial"
@@ -189,6 +195,7 @@ class TrainConfig:
     eval_contexts: int = 5
     zero_shot_per_regime: int = 3
     zero_shot_episodes: int = 2
+    probe_every: int | None = None
     logger: str = "csv"
     wandb_project: str = "torchrl_dali"
     wandb_online: bool = False
@@ -208,6 +215,13 @@ class TrainConfig:
     def prefill_steps(self) -> int:
         """Env steps of the random-policy seed episodes (whole rounds of ``num_envs`` episodes)."""
         return -(-self.prefill_episodes // self.num_envs) * self.num_envs * self.episode_length
+
+    @property
+    def probe_interval(self) -> int:
+        """Env steps between two probes of ``ĉ`` (``probe_every`` resolved; 0: off)."""
+        if self.probe_every is not None:
+            return self.probe_every
+        return (self.eval_every or self.log_every) if get_variant(self.variant).learns_context else 0
 
     @property
     def updates_per_env_step(self) -> float:
@@ -270,6 +284,11 @@ class TrainConfig:
         _choice("compile", self.compile, COMPILE_SCOPES)
         if self.preset not in PRESETS:
             _choice("preset", self.preset, tuple(PRESETS))
+        if self.probe_every and not get_variant(self.variant).learns_context:  # (its range: config_checks)
+            raise ValueError(
+                f"probe_every={self.probe_every}: the context probe watches an inferred ĉ, which variant "
+                f"{self.variant!r} does not have; use probe_every=0 (or none) with it"
+            )
         if not isinstance(self.model, ModelSize):
             raise ValueError(f"model must be a ModelSize, got {type(self.model).__name__}")
         if not isinstance(self.agent, AgentConfig):
@@ -315,12 +334,19 @@ class TrainConfig:
 
 # ---------------------------------------------------------------- presets
 def _paper(task: str) -> dict[str, Any]:
+    # The dataclass defaults. Control rate: the paper does not state one, and the authors' CARL path has no
+    # frame skip (github.com/frankroeder/DALI @ 34374fb: contextual_mbrl/dreamer/envs.py lines 307-310 send
+    # `carl_*` tasks to make_carl_env, and create_wrapped_carl_env, lines 567-603, passes CARL's env, one
+    # dm_control step per action, straight to dreamerv3.wrap_env, dreamerv3_compat/dreamerv3/train.py
+    # lines 183-202, which repeats nothing; the `repeat: 2` of contextual_mbrl/dreamer/configs.yaml line 54
+    # only reaches the plain `dmc_*` suite). Hence action_repeat = 1 and 1000-step episodes (docs/index.md).
     return {}
 
 
 def _cpu(task: str) -> dict[str, Any]:
     # A tiny model and a short run: minutes on a laptop CPU (examples/train.py --preset cpu).
     return {
+        "action_repeat": 2,  # kept from before the paper preset's change to 1: not yet measured per CPU-second
         "model": get_preset("tiny"),
         "window": 32,
         "agent.encoder_hidden": 64,
@@ -347,6 +373,7 @@ def _cpu(task: str) -> dict[str, Any]:
 def _test(task: str) -> dict[str, Any]:
     # A micro model on 40-step episodes: a few seconds per run (tests).
     return {
+        "action_repeat": 2,
         "model": get_preset("tiny", deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, blocks=4, num_bins=41),
         "window": 4,
         "agent.encoder_hidden": 16,

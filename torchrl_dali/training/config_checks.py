@@ -125,6 +125,7 @@ TRAIN_BOUNDS: dict[str, Bound] = {
     "pretrain_updates": _int(0),
     "replay_capacity": _int(1, optional=True),
     "eval_every": _int(0),
+    "probe_every": _int(0, optional=True),
     "eval_episodes": _int(1),
     "eval_contexts": _int(1),
     "zero_shot_per_regime": _int(0),
