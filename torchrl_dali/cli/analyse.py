@@ -165,8 +165,8 @@ def main(argv=None) -> int:
             contexts = load_contexts(run.task, args.contexts)
         indices = list(context_indices_of(run.task, contexts))
         fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
-        stride = _or(args.stride, 50 if args.quick else 10)
         if args.analysis == "counterfactual":
+            stride = _or(args.stride, 50 if args.quick else 10)
             per_episode, first, steps = planned_starts(run, args, stride)
             starts = per_episode * len(contexts) * args.episodes
             if starts < 2 * args.folds:
