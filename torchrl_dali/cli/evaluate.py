@@ -52,6 +52,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
     parser.add_argument("--workers", type=int, default=1, help="processes (default 1; see docs/evaluation.md)")
+    parser.add_argument("--envs", type=int, default=16, help="envs per process stepped together (default 16)")
     parser.add_argument("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
     parser.add_argument(
         "--reference",
@@ -168,6 +169,7 @@ def main(argv=None) -> int:
             random_policy=not args.no_random,
             reference=reference,
             workers=args.workers,
+            envs=args.envs,
             progress=lambda line: print(line, flush=True),
         )
     except (RunLoadError, ValueError, KeyError, FileNotFoundError) as error:

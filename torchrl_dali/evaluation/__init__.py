@@ -9,6 +9,7 @@ from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import AgentRollouts, collect_agent_rollouts
 from torchrl_dali.evaluation.aggregate import iqm_report, poi_report
 from torchrl_dali.evaluation.counterfactual import CounterfactualProtocol, rank_dimensions, world_model_imagination
+from torchrl_dali.evaluation.episodes import EpisodeJob, run_batched_episodes
 from torchrl_dali.evaluation.grid_evaluation import EvaluationResult, evaluate_runs, load_contexts
 from torchrl_dali.evaluation.identifiability import plot_probe, probe_context
 from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
@@ -29,6 +30,7 @@ from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts
 __all__ = [
     "AgentRollouts",
     "CounterfactualProtocol",
+    "EpisodeJob",
     "EvaluationResult",
     "LoadedRun",
     "RunLoadError",
@@ -56,6 +58,7 @@ __all__ = [
     "probe_context",
     "r2_score",
     "rank_dimensions",
+    "run_batched_episodes",
     "read_results",
     "result_row",
     "results_table",

@@ -14,15 +14,20 @@ runs each run, and the uniform-random policy that the normalisation needs, for
 - ``<out>/results.csv`` and ``results.json`` at the end: the table with
   ``random_return``, ``reference_return`` and ``normalized_score``.
 
-**Seeding.** Episode ``e`` under context ``i`` runs from env seed and latent-sampling seed
-``episode_seed(seed, i, e)``, whatever process runs it and in whatever order: all variants
-(and the random policy) see the same initial states, an interrupted and resumed evaluation
-gives the rows an uninterrupted one gives, and a pool gives the serial rows.
+**Episodes.** Every run's missing (context, episode) pairs go through
+:func:`~torchrl_dali.evaluation.episodes.run_batched_episodes`: ``envs`` envs stepped at once,
+one batched policy call per step, each finished episode's row appended at once.
 
-**Parallelism.** ``workers > 1`` runs jobs (one run, one context, up to ``chunk`` episodes)
-in a ``spawn`` process pool; each worker loads the runs itself, builds its own envs, uses
-one torch thread, and sends the returns back to the main process, the only writer.
-Whether it pays off depends on free cores (``benchmarks/bench_evaluation.py``).
+**Seeding.** Episode ``e`` under context ``i`` runs from env seed and latent-sampling seed
+``episode_seed(seed, i, e)``, whatever process or env slot runs it, in whatever order and
+batch: all variants (and the random policy) see the same initial states, an interrupted and
+resumed evaluation gives the rows an uninterrupted one gives, and ``envs`` and a pool change
+no row.
+
+**Parallelism.** ``workers > 1`` runs jobs (one run, up to ``chunk`` episodes) in a ``spawn``
+process pool; each worker loads the runs itself, builds its own envs, uses one torch thread,
+and sends the returns back to the main process, the only writer. It only pays off with free
+cores (``benchmarks/bench_evaluation.py``, docs/evaluation.md).
 
 >>> import tempfile
 >>> from torchrl_dali.envs import ContextSet
@@ -39,7 +44,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -48,12 +52,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
+from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
 from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
 
@@ -68,7 +72,6 @@ __all__ = [
     "evaluate_runs",
 ]
 
-DMC_CONTROL_STEPS = 1000
 LOG_FILE, PLAN_FILE = "results.jsonl", "plan.json"
 _KEY = ("variant", "seed", "modality", "context_index", "episode")
 
@@ -121,11 +124,6 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
         except (ValueError, json.JSONDecodeError) as error:
             raise ValueError(f"{path}: bad context grid: {error}") from None
     return ContextSet(task, list(spec))
-
-
-def episode_seed(seed: int, context_index: int, episode: int) -> int:
-    """The env / latent seed of episode ``episode`` under context ``context_index`` (order independent)."""
-    return int(np.random.SeedSequence([int(seed), int(context_index), int(episode)]).generate_state(1)[0] >> 1)
 
 
 @dataclass(frozen=True)
@@ -222,8 +220,12 @@ def run_episodes(
     max_episode_steps: int | None = None,
     seed: int = 0,
     primer=None,
+    num_envs: int = DEFAULT_NUM_ENVS,
 ):
-    """Yields ``(episode, return)`` for each episode index, each seeded by :func:`episode_seed`.
+    """Yields ``(episode, return)`` for each episode index of one context, each seeded by :func:`episode_seed`.
+
+    A one-context call of :func:`~torchrl_dali.evaluation.episodes.run_batched_episodes` (the episodes
+    come out as they finish).
 
     Args:
         policy: a TorchRL policy (pass the recurrent policy's ``primer``), or ``"random"``.
@@ -231,32 +233,21 @@ def run_episodes(
         context_index: the context's index (part of the episode seed).
         episodes: the episode indices to run.
         seed: the evaluation's seed.
+        num_envs: episodes stepped together.
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-    from torchrl.modules import RandomPolicy
-
-    env = _build_env(task, modality, context, action_repeat, max_episode_steps, seed, primer)
-    if isinstance(policy, str):
-        if policy != RANDOM_VARIANT:
-            raise ValueError(f"unknown policy {policy!r}: pass a policy or 'random'")
-        policy = RandomPolicy(env.action_spec)
-    steps = math.ceil(DMC_CONTROL_STEPS / action_repeat) + 1
-    if max_episode_steps is not None:
-        steps = min(steps, max_episode_steps + 1)
-    try:
-        for episode in episodes:
-            s = episode_seed(seed, context_index, episode)
-            env.set_seed(s)
-            with (
-                torch.random.fork_rng(devices=[]),
-                torch.no_grad(),
-                set_exploration_type(ExplorationType.DETERMINISTIC),
-            ):
-                torch.manual_seed(s)
-                rollout = env.rollout(steps, policy, break_when_any_done=True)
-            yield episode, float(rollout["next", "reward"].sum())
-    finally:
-        env.close()
+    jobs = [EpisodeJob(context_index, dict(context), e) for e in episodes]
+    for job, value in run_batched_episodes(
+        policy,
+        jobs,
+        task=task,
+        modality=modality,
+        action_repeat=action_repeat,
+        max_episode_steps=max_episode_steps,
+        seed=seed,
+        primer=primer,
+        num_envs=num_envs,
+    ):
+        yield job.episode, value
 
 
 # ---------------------------------------------------------------------------------------------- jobs
@@ -275,9 +266,7 @@ class _Source:
 @dataclass(frozen=True)
 class _Job:
     source: _Source
-    context_index: int
-    context: tuple[tuple[str, float], ...]
-    episodes: tuple[int, ...]
+    episodes: tuple[EpisodeJob, ...]
 
 
 _WORKER_RUNS: dict[str, LoadedRun] = {}
@@ -292,19 +281,18 @@ def _policy_of(source: _Source, runs: Mapping[str, LoadedRun]):
     return run.agent.policy, run.agent.primer()
 
 
-def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun]):
+def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun], num_envs: int):
     policy, primer = _policy_of(job.source, runs)
-    yield from run_episodes(
+    yield from run_batched_episodes(
         policy,
+        job.episodes,
         task=plan.task,
         modality=job.source.modality,
-        context=dict(job.context),
-        context_index=job.context_index,
-        episodes=job.episodes,
         action_repeat=plan.action_repeat,
         max_episode_steps=plan.max_episode_steps,
         seed=plan.seed,
         primer=primer,
+        num_envs=num_envs,
     )
 
 
@@ -312,21 +300,21 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _run_job_in_worker(args) -> tuple[_Job, list[tuple[int, float]]]:
-    job, plan = args
-    return job, list(_job_returns(job, plan, _WORKER_RUNS))
+def _run_job_in_worker(args) -> tuple[_Job, list[tuple[EpisodeJob, float]]]:
+    job, plan, num_envs = args
+    return job, list(_job_returns(job, plan, _WORKER_RUNS, num_envs))
 
 
-def _rows(job: _Job, plan: EvaluationPlan, returns) -> list[dict]:
+def _rows(source: _Source, plan: EvaluationPlan, returns) -> list[dict]:
     return [
         result_row(
-            variant=job.source.label,
-            seed=job.source.seed,
+            variant=source.label,
+            seed=source.seed,
             task=plan.task,
-            modality=job.source.modality,
-            context=dict(job.context),
-            context_index=job.context_index,
-            episode=episode,
+            modality=source.modality,
+            context=dict(episode.context),
+            context_index=episode.context_index,
+            episode=episode.episode,
             episode_return=value,
         )
         for episode, value in returns
@@ -364,7 +352,8 @@ def evaluate_runs(
     seed: int = 0,
     random_policy: bool = True,
     workers: int = 1,
-    chunk: int = 5,
+    chunk: int | None = None,
+    envs: int = DEFAULT_NUM_ENVS,
     reference=1000.0,
     progress: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
@@ -383,7 +372,8 @@ def evaluate_runs(
         seed: the evaluation seed (episode seeds derive from it).
         random_policy: also evaluate the uniform-random policy (needed to normalise).
         workers: processes (1: in this process).
-        chunk: episodes per pool job.
+        chunk: episodes per pool job (default ``4 * envs``).
+        envs: envs each process steps together, one batched policy call per step.
         reference: the normalisation's reference return(s) (see ``normalize_scores``).
         progress: called with a line of text after each context of each run.
 
@@ -399,8 +389,10 @@ def evaluate_runs(
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"chunk must be None or a positive integer, got {chunk!r}")
+    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
+        raise ValueError(f"envs must be a positive integer, got {envs!r}")
     loaded, paths = [], []
     for item in runs:
         label = None
@@ -462,35 +454,45 @@ def evaluate_runs(
         sources.append(_Source(RANDOM_VARIANT, 0, "featurized", None))
     done = log.completed(task=task, key=_KEY)
     jobs = []
+    size = chunk or 4 * envs
     for source in sources:
-        for index, context in zip(plan.context_indices, plan.contexts, strict=True):
-            missing = [e for e in range(episodes) if (source.label, source.seed, source.modality, index, e) not in done]
-            size = chunk if workers > 1 else max(1, len(missing))  # serial: one env per context
-            for start in range(0, len(missing), size):
-                jobs.append(_Job(source, index, tuple(context.items()), tuple(missing[start : start + size])))
+        missing = [
+            EpisodeJob(index, dict(context), e)
+            for index, context in zip(plan.context_indices, plan.contexts, strict=True)
+            for e in range(episodes)
+            if (source.label, source.seed, source.modality, index, e) not in done
+        ]
+        step = size if workers > 1 else max(1, len(missing))  # serial: one batched run per source
+        jobs += [_Job(source, tuple(missing[k : k + step])) for k in range(0, len(missing), step)]
     ran = 0
     say = progress or (lambda line: None)
     total = sum(len(j.episodes) for j in jobs)
     if jobs:
-        say(f"{total} episodes to run ({len(jobs)} jobs, {workers} worker{'s' if workers > 1 else ''})")
+        say(f"{total} episodes to run ({len(jobs)} jobs, {workers} worker{'s' if workers > 1 else ''}, {envs} envs)")
     if workers == 1:
         local = {p: r for r, p in zip(loaded, paths, strict=True)}
         for job in jobs:
-            for episode, value in _job_returns(job, plan, local):
-                log.append(_rows(job, plan, [(episode, value)]))
+            left = {}
+            for episode in job.episodes:
+                left[episode.context_index] = left.get(episode.context_index, 0) + 1
+            for episode, value in _job_returns(job, plan, local, envs):
+                log.append(_rows(job.source, plan, [(episode, value)]))
                 ran += 1
-            say(f"  {job.source.label} s{job.source.seed}: context {job.context_index} done ({ran}/{total})")
+                index = episode.context_index
+                left[index] -= 1
+                if not left[index]:
+                    say(f"  {job.source.label} s{job.source.seed}: context {index} done ({ran}/{total})")
     elif jobs:
         # spawn: no forked torch / MuJoCo state; a worker that dies raises BrokenProcessPool instead of hanging
         spawn = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=spawn, initializer=_init_worker) as pool:
-            futures = [pool.submit(_run_job_in_worker, (job, plan)) for job in jobs]
+            futures = [pool.submit(_run_job_in_worker, (job, plan, envs)) for job in jobs]
             try:
                 for future in as_completed(futures):
                     job, returns = future.result()
-                    log.append(_rows(job, plan, returns))
+                    log.append(_rows(job.source, plan, returns))
                     ran += len(returns)
-                    say(f"  {job.source.label} s{job.source.seed}: context {job.context_index} ({ran}/{total})")
+                    say(f"  {job.source.label} s{job.source.seed}: {len(returns)} episodes ({ran}/{total})")
             except BaseException:
                 for future in futures:
                     future.cancel()

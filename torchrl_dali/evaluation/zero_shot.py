@@ -2,12 +2,13 @@
 
 The contexts are usually a few of the task's evaluation grid
 (:meth:`ContextSet.evaluation_grid`), picked per regime by :func:`select_contexts`;
-:func:`evaluate` builds one env with ``make_env(..., contexts=..., order="sequential")``
-(each context repeated ``episodes`` times in a row), rolls out one episode per reset and
+:func:`evaluate` runs every (context, episode) through
+:func:`~torchrl_dali.evaluation.episodes.run_batched_episodes` (the episode runner of
+``evaluate_runs`` too: ``num_envs`` envs at once, one batched policy call per step) and
 returns one :class:`ContextResult` per context; :func:`summarize` averages per regime.
-Acting is deterministic (the actor's mode); the world model's latent is still sampled,
-from a torch generator seeded by ``seed`` inside :func:`torch.random.fork_rng`, so the
-evaluation neither depends on nor changes the caller's random stream.
+Acting is deterministic (the actor's mode); the world model's latent is still sampled, from
+a generator per episode seeded by ``episode_seed(seed, context position, episode)``, so a
+return depends on neither the batch nor the caller's random stream, which stays untouched.
 
 >>> from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts, summarize
 >>> contexts = select_contexts("walker-walk", per_regime=1)
@@ -22,21 +23,15 @@ evaluation neither depends on nor changes the caller's random stream.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import RandomPolicy
-
-from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import REGIMES, regime
+from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, run_batched_episodes
 
 __all__ = ["ContextResult", "select_contexts", "evaluate", "summarize", "format_summary"]
-
-_DMC_CONTROL_STEPS = 1000
 
 
 @dataclass
@@ -91,6 +86,7 @@ def evaluate(
     seed: int = 0,
     primer=None,
     deterministic: bool = True,
+    num_envs: int = DEFAULT_NUM_ENVS,
 ) -> list[ContextResult]:
     """Returns of ``policy`` over ``episodes`` episodes per context.
 
@@ -102,9 +98,11 @@ def evaluate(
         episodes: episodes per context.
         modality, action_repeat: as for :func:`~torchrl_dali.envs.make_env` (as in training).
         max_episode_steps: truncate episodes (``None``: the task's full episode).
-        seed: seeds the env (initial states) and the latent sampling.
+        seed: the evaluation seed (episode ``e`` of the ``i``-th context: ``episode_seed(seed, i, e)``).
         primer: the recurrent policy's :class:`~torchrl.envs.transforms.TensorDictPrimer`.
-        deterministic: act with the actor's mode (``False``: sample).
+        deterministic: act with the actor's mode (``False``: sample; then the returns depend on
+            ``num_envs``).
+        num_envs: envs stepped together.
 
     Raises:
         ValueError: ``episodes < 1`` (and whatever ``make_env`` rejects).
@@ -115,35 +113,26 @@ def evaluate(
         contexts = ContextSet.from_name(task, contexts) if isinstance(contexts, str) else ContextSet(task, contexts)
     if hasattr(policy, "policy") and hasattr(policy, "primer"):  # an Agent
         policy, primer = policy.policy, policy.primer()
-    repeated = ContextSet(task, [c for c in contexts for _ in range(episodes)])
-    env = make_env(
-        task,
-        modality=modality,
-        contexts=repeated,
-        order="sequential",
-        seed=seed,
-        action_repeat=action_repeat,
-        max_episode_steps=max_episode_steps,
+    if isinstance(policy, str) and policy != "random":
+        raise ValueError(f"unknown policy {policy!r}: pass a policy, an Agent or 'random'")
+    jobs = [EpisodeJob(i, dict(c), e) for i, c in enumerate(contexts) for e in range(episodes)]
+    returns = dict(
+        run_batched_episodes(
+            policy,
+            jobs,
+            task=task,
+            modality=modality,
+            action_repeat=action_repeat,
+            max_episode_steps=max_episode_steps,
+            seed=seed,
+            primer=primer,
+            num_envs=num_envs,
+            deterministic=deterministic,
+        )
     )
-    if primer is not None:
-        env.append_transform(primer)
-    if isinstance(policy, str):
-        if policy != "random":
-            raise ValueError(f"unknown policy {policy!r}: pass a policy, an Agent or 'random'")
-        policy = RandomPolicy(env.action_spec)
-    steps = math.ceil(_DMC_CONTROL_STEPS / action_repeat) + 1
-    if max_episode_steps is not None:
-        steps = min(steps, max_episode_steps + 1)
     results = [ContextResult(dict(c), regime(task, c)) for c in contexts]
-    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    try:
-        with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
-            torch.manual_seed(seed)
-            for i in range(len(repeated)):
-                episode = env.rollout(steps, policy, break_when_any_done=True)
-                results[i // episodes].returns.append(float(episode["next", "reward"].sum()))
-    finally:
-        env.close()
+    for job in jobs:
+        results[job.context_index].returns.append(returns[job])
     return results
 
 

@@ -43,6 +43,8 @@ class ContextPolicy(TensorDictModuleBase):
         obs_key: observation key.
         context_key: where the context embedding is written.
         window_key: the carried K-step token window (DALI only).
+        uniform_key: an optional entry of ``[*B, num_categoricals]`` uniforms that replaces the posterior
+            sample's ``torch.rand`` draw (batched evaluation draws each row from its own episode's stream).
         action_low, action_high: clip bounds of the sampled action (``None``: no clipping).
 
     Examples:
@@ -68,6 +70,7 @@ class ContextPolicy(TensorDictModuleBase):
         obs_key: NestedKey = "observation",
         context_key: NestedKey = "context_embedding",
         window_key: NestedKey = "context_window",
+        uniform_key: NestedKey = "posterior_uniform",
         action_low: torch.Tensor | float | None = -1.0,
         action_high: torch.Tensor | float | None = 1.0,
     ):
@@ -81,6 +84,7 @@ class ContextPolicy(TensorDictModuleBase):
         self.actor = actor
         self.context = context
         self.obs_key, self.context_key, self.window_key = obs_key, context_key, window_key
+        self.uniform_key = uniform_key
         self.inferred = isinstance(context, InferredContext)
         low = torch.as_tensor(action_low) if action_low is not None else None
         high = torch.as_tensor(action_high) if action_high is not None else None
@@ -135,7 +139,8 @@ class ContextPolicy(TensorDictModuleBase):
             context = context.detach()
             tensordict.set(self.context_key, context)
         belief = wm.update_belief(state, belief, prev_action, context)
-        _, state = wm.nets.posterior(belief, wm.posterior_input(embedding, context))
+        uniform = tensordict.get(self.uniform_key, None)
+        _, state = wm.nets.posterior(belief, wm.posterior_input(embedding, context), _uniform=uniform)
         state, belief = state.float(), belief.float()
         tensordict.set("state", state)
         tensordict.set("belief", belief)
