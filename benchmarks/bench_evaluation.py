@@ -32,6 +32,19 @@ episodes, for the random policy or a trained run (``--run PATH``); the pool's ti
 start-up (spawned workers import torch and load the run). It checks the pool wrote the serial
 rows and prints the ratio.
 
+``--batched`` times the episode runner every evaluation uses
+(:func:`torchrl_dali.evaluation.episodes.run_batched_episodes`: ``--envs`` envs stepped together,
+one batched policy call per step) against the former serial path
+(:func:`torchrl_dali.evaluation.reference_episodes.reference_episodes`: one env per context, one
+episode at a time, a batch-1 policy), in the same run, for each ``--tasks`` x ``--modalities``,
+env creation included in both. It also times raw ``DMControlEnv`` stepping at the same action
+repeat (random actions, featurized: the stretch goal's yardstick), counts the rows that equal
+the serial path's bit for bit, and extrapolates the full 84 x 50 protocol of one run (and of
+the random policy the normalisation needs)::
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py --batched --policy untrained --contexts 16 \
+        --episodes 2 --max-steps 250 --tasks walker-walk ball_in_cup-catch --modalities featurized
+
 Run (about a minute on 2 shared cores with the defaults)::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_evaluation.py
@@ -209,6 +222,105 @@ def bench_pool(args) -> None:
         print(f"{workers:<8} {t:>8.2f} {episodes / t:>11.2f} {steps / t:>9.0f} {times[1] / t:>9.2f}x  {same}")
 
 
+def bench_batched(args) -> None:
+    """Batched runner vs the former serial path (and raw DMControlEnv), per task and modality."""
+    from torchrl.envs.libs.dm_control import DMControlEnv
+
+    from torchrl_dali.evaluation.episodes import EpisodeJob, episode_steps, run_batched_episodes
+    from torchrl_dali.evaluation.reference_episodes import reference_episodes
+
+    torch.set_num_threads(args.main_threads)
+    per_episode = episode_steps(args.action_repeat, args.max_steps)
+    full_episode = episode_steps(args.action_repeat, None)
+    agent = "" if args.policy == "random" else f" ({args.variant}, {args.size}, K={args.window})"
+    print(
+        f"batched evaluation: policy {args.policy}{agent}, {args.contexts} contexts x {args.episodes} episodes of "
+        f"{per_episode} agent steps, action repeat {args.action_repeat}, {args.envs} envs, torch threads "
+        f"{torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
+    )
+    print(
+        f"{'task':<18} {'modality':<10} {'serial steps/s':>14} {'batched steps/s':>15} {'speed-up':>8} "
+        f"{'DMControlEnv':>12} {'vs raw':>7} {'same rows':>9}  full 84x50 protocol"
+    )
+    serial_env_rates = []
+    for task in args.tasks:
+        contexts = pick_contexts(task, args.contexts)
+        indices = [grid_index(task)[_key(c)] for c in contexts]
+        jobs = [EpisodeJob(i, dict(c), e) for i, c in zip(indices, contexts, strict=True) for e in range(args.episodes)]
+        steps = len(jobs) * per_episode
+        kwargs = dict(action_repeat=args.action_repeat, max_episode_steps=args.max_steps, seed=args.seed)
+        for modality in args.modalities:
+            env = make_env(task, modality=modality, action_repeat=args.action_repeat)
+            args.modality = modality
+            policy, primer = load_policy(args, env)
+            env.close()
+            start = time.perf_counter()
+            serial = {}
+            for job in jobs:
+                episode = reference_episodes(
+                    policy,
+                    task=task,
+                    modality=modality,
+                    context=job.context,
+                    context_index=job.context_index,
+                    episodes=[job.episode],
+                    primer=primer,
+                    **kwargs,
+                )
+                serial[job] = dict(episode)[job.episode]
+            serial_rate = steps / (time.perf_counter() - start)
+            start = time.perf_counter()
+            runs = run_batched_episodes(
+                policy, jobs, task=task, modality=modality, primer=primer, num_envs=args.envs, **kwargs
+            )
+            batched = dict(runs)
+            rate = steps / (time.perf_counter() - start)
+            same = sum(batched[j] == serial[j] for j in jobs)
+            protocol = f"{84 * 50 * full_episode / rate / 60:.0f} min"
+            raw = " " * 20
+            if modality == "featurized":
+                domain, name = task.split("-")
+                dm = DMControlEnv(domain, name, frame_skip=args.action_repeat)
+                dm.set_seed(args.seed)
+                dm.rollout(10, break_when_any_done=False)
+                start = time.perf_counter()
+                dm.rollout(4 * full_episode, break_when_any_done=False)
+                raw_rate = 4 * full_episode / (time.perf_counter() - start)
+                raw = f"{raw_rate:>12.0f} {raw_rate / rate:>6.2f}x"
+                dm.close()
+                serial_env_rates.append((task, serial_env_rate(task, args)))
+                if args.policy != "random":  # the normalisation's random policy runs the same grid
+                    start = time.perf_counter()
+                    list(run_batched_episodes("random", jobs, task=task, num_envs=args.envs, **kwargs))
+                    random_rate = steps / (time.perf_counter() - start)
+                    both = 84 * 50 * full_episode * (1 / rate + 1 / random_rate) / 60
+                    protocol += f" (+ random policy: {both:.0f} min)"
+            print(
+                f"{task:<18} {modality:<10} {serial_rate:>14.0f} {rate:>15.0f} {rate / serial_rate:>7.2f}x {raw} "
+                f"{same:>4}/{len(jobs):<4}  {protocol}"
+            )
+    for task, (serial_env, single) in serial_env_rates:
+        print(
+            f"why not SerialEnv: {task}, random actions, env steps/s of a SerialEnv of {args.envs} make_env envs "
+            f"{serial_env:.0f}, of one make_env env {single:.0f} (raw DMControlEnv above)"
+        )
+
+
+def serial_env_rate(task: str, args, batch_steps: int = 40) -> tuple[float, float]:
+    """Env steps/s of ``SerialEnv(args.envs, make_env)`` and of one ``make_env`` env, random actions."""
+    from torchrl.envs import SerialEnv
+
+    make = functools.partial(make_env, task, action_repeat=args.action_repeat, seed=args.seed)
+    rates = []
+    for env, n in ((SerialEnv(args.envs, make), args.envs), (make(), 1)):
+        env.rollout(2, break_when_any_done=False)
+        start = time.perf_counter()
+        env.rollout(batch_steps, break_when_any_done=False)
+        rates.append(batch_steps * n / (time.perf_counter() - start))
+        env.close()
+    return rates[0], rates[1]
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="walker-walk")
@@ -228,7 +340,14 @@ def main():
     parser.add_argument("--out", default=None, help="write the episodes of the last round to this .jsonl log")
     parser.add_argument("--pool", type=int, nargs="+", default=None, help="time evaluate_runs with N workers")
     parser.add_argument("--run", default=None, help="--pool: a trained run directory (default: random policy)")
+    parser.add_argument("--batched", action="store_true", help="batched runner vs the former serial path")
+    parser.add_argument("--envs", type=int, default=16, help="--batched: envs stepped together")
+    parser.add_argument("--tasks", nargs="+", default=["walker-walk"], help="--batched: tasks")
+    parser.add_argument("--modalities", nargs="+", default=["featurized"], help="--batched: modalities")
     args = parser.parse_args()
+    if args.batched:
+        bench_batched(args)
+        return
     if args.pool:
         bench_pool(args)
         return

@@ -76,6 +76,20 @@ def test_rows_do_not_depend_on_the_batch():
     assert max(abs(alone[j] - reference[j]) for j in jobs) <= 1e-4 * max(abs(v) for v in reference.values())
 
 
+def test_the_policy_acts_on_at_least_eight_rows():
+    # CPU matrix products round 1, 2-3 and >= 4 rows differently: padding keeps a row's bits independent of N
+    agent = _agent("dreamer-dr", WALKER)
+    rows = []
+    agent.policy.register_forward_pre_hook(lambda module, args: rows.append(args[0].batch_size[0]))
+    jobs = _jobs(WALKER, ContextSet(WALKER, [{}]), 10)
+    kwargs = dict(task=WALKER, max_episode_steps=3, primer=agent.primer())
+    list(run_batched_episodes(agent.policy, jobs[:2], num_envs=1, **kwargs))
+    assert set(rows) == {8}
+    rows.clear()
+    list(run_batched_episodes(agent.policy, jobs, num_envs=9, **kwargs))
+    assert set(rows) == {9}
+
+
 @pytest.mark.slow
 def test_pixels():
     agent = _agent("dali-s", BALL, modality="pixels")

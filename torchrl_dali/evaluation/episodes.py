@@ -13,7 +13,10 @@ slot's random numbers: the uniform actions of the random policy, and the uniform
 :class:`~torchrl_dali.modules.policy.ContextPolicy`'s posterior sample (passed under
 ``"posterior_uniform"``). With ``num_envs=1`` and ``min_rows=1`` this replays exactly the
 streams of the former one-env-per-context path (``tests/test_batched_episodes.py`` checks
-the rows are identical).
+the rows are identical). One difference by design: ``env.set_seed`` resets the env once, and
+the former path's first episode in an env took that reset under the default physics; here
+it sees the job's context (Ball-in-Cup's initial-state rejection sampling depends on the
+string length, so such a first episode can start elsewhere than it did).
 
 **Batch-size invariance of the numerics.** CPU matrix products take a different kernel for
 1, 2-3 and >= 4 rows, which changes the last bits of a row's result (measured with torch
@@ -26,11 +29,11 @@ from the global stream, seeded once, and is not invariant.
 **Why not ``SerialEnv``.** The slots are stepped by hand: the dm_control env under each
 ``make_env`` env, the action repeated as ``DMControlWrapper`` repeats it, the observation
 assembled as ``make_env``'s transforms assemble it (featurized: the state vector; pixels: its
-``RenderPixels`` / ``ToTensorImage``), while every reset goes through the ``make_env`` env itself.
-On the 2-core machine (load ~4), TorchRL's per-env step cost set the pace: a ``SerialEnv`` of
-``make_env`` envs took 4.4 ms per env step and one ``make_env`` env 3.0 ms, against 1.2 ms for
-the two dm_control physics steps themselves (``benchmarks/bench_evaluation.py --batched``
-measures the runner; tests check the hand steps equal ``make_env``'s bit for bit).
+``RenderPixels`` / ``ToTensorImage``), while every reset goes through the ``make_env`` env itself
+(tests check the rows equal the ``make_env`` path's bit for bit). TorchRL's per-env step cost
+set the pace otherwise: with random actions and no policy, a ``SerialEnv`` of 16 ``make_env``
+envs stepped 271 env steps/s, raw ``DMControlEnv`` 433 (walker, 2 loaded cores;
+``benchmarks/bench_evaluation.py --batched``, docs/evaluation.md).
 
 >>> from torchrl_dali.envs import ContextSet
 >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
@@ -55,7 +58,7 @@ from tensordict import TensorDict
 
 from torchrl_dali.envs import ContextSet, make_env
 
-__all__ = ["EpisodeJob", "episode_seed", "run_batched_episodes", "DEFAULT_NUM_ENVS", "MIN_ROWS"]
+__all__ = ["EpisodeJob", "episode_seed", "episode_steps", "run_batched_episodes", "DEFAULT_NUM_ENVS", "MIN_ROWS"]
 
 RANDOM = "random"
 DMC_CONTROL_STEPS = 1000

@@ -266,7 +266,8 @@ class _Source:
 @dataclass(frozen=True)
 class _Job:
     source: _Source
-    episodes: tuple[EpisodeJob, ...]
+    # (context_index, context items, episode): plain tuples cross the process pool
+    episodes: tuple[tuple[int, tuple[tuple[str, float], ...], int], ...]
 
 
 _WORKER_RUNS: dict[str, LoadedRun] = {}
@@ -283,9 +284,10 @@ def _policy_of(source: _Source, runs: Mapping[str, LoadedRun]):
 
 def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun], num_envs: int):
     policy, primer = _policy_of(job.source, runs)
-    yield from run_batched_episodes(
+    episodes = [EpisodeJob(index, dict(items), episode) for index, items, episode in job.episodes]
+    for episode, value in run_batched_episodes(
         policy,
-        job.episodes,
+        episodes,
         task=plan.task,
         modality=job.source.modality,
         action_repeat=plan.action_repeat,
@@ -293,14 +295,15 @@ def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun],
         seed=plan.seed,
         primer=primer,
         num_envs=num_envs,
-    )
+    ):
+        yield (episode.context_index, tuple(episode.context.items()), episode.episode), value
 
 
 def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _run_job_in_worker(args) -> tuple[_Job, list[tuple[EpisodeJob, float]]]:
+def _run_job_in_worker(args) -> tuple[_Job, list[tuple[tuple, float]]]:
     job, plan, num_envs = args
     return job, list(_job_returns(job, plan, _WORKER_RUNS, num_envs))
 
@@ -312,12 +315,12 @@ def _rows(source: _Source, plan: EvaluationPlan, returns) -> list[dict]:
             seed=source.seed,
             task=plan.task,
             modality=source.modality,
-            context=dict(episode.context),
-            context_index=episode.context_index,
-            episode=episode.episode,
+            context=dict(items),
+            context_index=index,
+            episode=episode,
             episode_return=value,
         )
-        for episode, value in returns
+        for (index, items, episode), value in returns
     ]
 
 
@@ -457,7 +460,7 @@ def evaluate_runs(
     size = chunk or 4 * envs
     for source in sources:
         missing = [
-            EpisodeJob(index, dict(context), e)
+            (index, tuple(context.items()), e)
             for index, context in zip(plan.context_indices, plan.contexts, strict=True)
             for e in range(episodes)
             if (source.label, source.seed, source.modality, index, e) not in done
@@ -473,12 +476,12 @@ def evaluate_runs(
         local = {p: r for r, p in zip(loaded, paths, strict=True)}
         for job in jobs:
             left = {}
-            for episode in job.episodes:
-                left[episode.context_index] = left.get(episode.context_index, 0) + 1
+            for index, _, _ in job.episodes:
+                left[index] = left.get(index, 0) + 1
             for episode, value in _job_returns(job, plan, local, envs):
                 log.append(_rows(job.source, plan, [(episode, value)]))
                 ran += 1
-                index = episode.context_index
+                index = episode[0]
                 left[index] -= 1
                 if not left[index]:
                     say(f"  {job.source.label} s{job.source.seed}: context {index} done ({ran}/{total})")

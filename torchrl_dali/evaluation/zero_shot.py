@@ -27,6 +27,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import REGIMES, regime
 from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, run_batched_episodes
