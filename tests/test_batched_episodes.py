@@ -108,6 +108,9 @@ def test_bad_arguments_are_refused_before_any_env():
         list(run_batched_episodes("random", jobs, task=WALKER, num_envs=0))
     with pytest.raises(ValueError, match=r"job is given twice"):
         list(run_batched_episodes("random", jobs + jobs[:1], task=WALKER))
+    other = EpisodeJob(0, {"gravity": 3.0}, 1)
+    with pytest.raises(ValueError, match=r"context index 0 is given two contexts: .*'gravity': 9\.81.* and .*: 3\.0"):
+        list(run_batched_episodes("random", jobs[:1] + [other], task=WALKER))
     with pytest.raises(ValueError, match="unknown policy 'uniform'"):
         list(run_batched_episodes("uniform", jobs, task=WALKER))
 

@@ -32,8 +32,8 @@ assembled as ``make_env``'s transforms assemble it (featurized: the state vector
 ``RenderPixels`` / ``ToTensorImage``), while every reset goes through the ``make_env`` env itself
 (tests check the rows equal the ``make_env`` path's bit for bit). TorchRL's per-env step cost
 set the pace otherwise: with random actions and no policy, a ``SerialEnv`` of 16 ``make_env``
-envs stepped 271 env steps/s, raw ``DMControlEnv`` 433 (walker, 2 loaded cores;
-``benchmarks/bench_evaluation.py --batched``, docs/evaluation.md).
+envs stepped 562 env steps/s (walker), fewer than this runner with a tiny DALI-S policy (623)
+and than one ``make_env`` env (847; ``benchmarks/bench_evaluation.py --batched``, docs/evaluation.md).
 
 >>> from torchrl_dali.envs import ContextSet
 >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
@@ -175,7 +175,8 @@ def run_batched_episodes(
         min_rows: the fewest rows a policy call acts on (idle rows pad it).
 
     Raises:
-        ValueError: an unknown policy name, ``num_envs`` / ``min_rows`` < 1, or a job given twice.
+        ValueError: an unknown policy name, ``num_envs`` / ``min_rows`` < 1, a job given twice, or two
+            contexts under one context index.
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -188,7 +189,13 @@ def run_batched_episodes(
         raise ValueError("a (context_index, episode) job is given twice")
     if not jobs:
         return
-    unique = {j.context_index: dict(j.context) for j in jobs}
+    unique = {}
+    for job in jobs:
+        if unique.setdefault(job.context_index, dict(job.context)) != dict(job.context):
+            raise ValueError(
+                f"context index {job.context_index} is given two contexts: {unique[job.context_index]} and "
+                f"{dict(job.context)}"
+            )
     contexts = ContextSet(task, list(unique.values()))
     positions = {index: k for k, index in enumerate(unique)}
     n = min(num_envs, len(jobs))
