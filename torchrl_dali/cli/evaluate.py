@@ -56,6 +56,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
     parser.add_argument("--workers", type=at_least(1), default=1, help="processes (default 1; see docs/evaluation.md)")
+    parser.add_argument("--envs", type=at_least(1), default=16, help="envs per process stepped together (default 16)")
     parser.add_argument("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
     parser.add_argument(
         "--reference",
@@ -159,6 +160,7 @@ def main(argv=None) -> int:
             random_policy=not args.no_random,
             reference=reference,
             workers=args.workers,
+            envs=args.envs,
             progress=lambda line: print(line, flush=True),
         )
     except RunLockedError as error:
