@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from torchrl_dali.cli import analyse, evaluate, sweep, train
+from torchrl_dali.cli import COMMANDS, analyse, evaluate, sweep, train
 from torchrl_dali.threads import default_threads, set_threads
 
 pytest.importorskip("pandas")
@@ -157,7 +157,7 @@ def test_module_entry_point_help_and_unknown_command():
     assert "runs/TASK_VARIANT_MODALITY_CONTEXTS_sSEED_PRESET" in done.stdout  # the name the run uses
     done = _run("fly")
     assert done.returncode == 2
-    assert "unknown command 'fly'; allowed commands are analyse, evaluate, sweep, train" in done.stdout
+    assert f"unknown command 'fly'; allowed commands are {', '.join(sorted(COMMANDS))}" in done.stdout
 
 
 def test_every_command_names_itself_in_its_usage(capsys):

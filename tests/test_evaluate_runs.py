@@ -15,6 +15,7 @@ from torchrl_dali.envs import ContextSet  # noqa: E402
 from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals, counterfactual_starts  # noqa: E402
 from torchrl_dali.evaluation.agent_probe import probe_agent  # noqa: E402
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts  # noqa: E402
+from torchrl_dali.evaluation.counterfactual import perturbation_scales, world_model_imagination  # noqa: E402
 from torchrl_dali.evaluation.grid_evaluation import evaluate_runs, load_contexts  # noqa: E402
 from torchrl_dali.evaluation.reports import check_planned_report, report_from_file  # noqa: E402
 from torchrl_dali.evaluation.runs import RunLoadError, load_run  # noqa: E402
@@ -299,7 +300,12 @@ def test_probe_agent_fits_on_the_episodes_it_is_given(rollouts):
 # ------------------------------------------------------------------------------------------- counterfactual
 
 
-def test_counterfactual_on_the_checkpoint_detects_the_dimension_that_acts(run_dir, rollouts):
+def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(run_dir, rollouts):
+    """The analysis of a real checkpoint: inert ĉ dimensions give identical imaginations (AUC exactly 0.5), the
+    acting one changes them. Whether a classifier then tells its twins apart depends on the trained weights: in
+    shallow integration ĉ acts only through the first posterior sample, whose classes flip from some starts only,
+    state by state (the test preset's decoder all but ignores z), so that is left to the synthetic imaginations
+    of tests/test_counterfactual.py, where the effect is known."""
     from sklearn.linear_model import LogisticRegression
     from sklearn.pipeline import make_pipeline
     from sklearn.preprocessing import StandardScaler
@@ -311,8 +317,20 @@ def test_counterfactual_on_the_checkpoint_detects_the_dimension_that_acts(run_di
     assert first.in_features == wm.size.deter + wm.embed_dim + d  # [h, e(o), ĉ]: ĉ is the last d inputs
     with torch.no_grad():
         first.weight[:, -d:] = 0.0  # every ĉ dimension inert ...
-        first.weight[:, -d + 1] = 20.0  # ... but ĉ_1, which acts strongly
+        # ... but ĉ_1: a different weight per unit, of the size of the other inputs' (one value per column, or a
+        # column that dominates the layer, is all but normalised away by the RMSNorm after it)
+        first.weight[:, -d + 1] = torch.randn(first.out_features, generator=torch.Generator().manual_seed(0))
     starts = counterfactual_starts(rollouts, wm.obs_key, stride=6)
+    imagine = world_model_imagination(wm, horizon=8)
+    context = torch.as_tensor(starts.context).float()
+    delta = perturbation_scales(starts.context, 3.0)
+    original = imagine(starts.start, context)
+    changed = []
+    for j in range(d):
+        shifted = context.clone()
+        shifted[:, j] += float(delta[j])
+        changed.append(float((imagine(starts.start, shifted) - original).abs().amax((1, 2)).gt(1e-6).float().mean()))
+    assert changed[1] > 0.25 and all(c == 0.0 for j, c in enumerate(changed) if j != 1), changed
     analysis = analyse_counterfactuals(
         run,
         rollouts,
@@ -327,7 +345,4 @@ def test_counterfactual_on_the_checkpoint_detects_the_dimension_that_acts(run_di
     )
     table = analysis.report.table.set_index("dim")
     assert len(table) == d and len(analysis.starts.context) == len(starts.context)
-    inert = table.drop(index=1)["auc"]
-    assert (inert - 0.5).abs().max() < 0.1  # identical trajectories: chance
-    assert table.loc[1, "auc"] > inert.max() + 0.03
-    assert analysis.report.ranking()[0] == 1
+    assert (table.drop(index=1)["auc"] == 0.5).all()  # identical twins: exactly chance
