@@ -69,8 +69,11 @@ def test_evaluation_waits_for_unfinished_runs_and_bad_input_is_rejected(tmp_path
 def test_best_seed_and_the_summary_tables(tmp_path):
     runs = [("dali-s-x", 0, tmp_path / "a"), ("dali-s-x", 1, tmp_path / "b"), ("dreamer-dr", 0, tmp_path / "c")]
     table = pd.DataFrame(
-        {"variant": ["dali-s-x"] * 4 + ["dreamer-dr"] * 2, "seed": [0, 0, 1, 1, 0, 0],
-         "normalized_score": [0.1, 0.2, 0.4, 0.3, 0.9, 0.9]}  # fmt: skip
+        {
+            "variant": ["dali-s-x"] * 4 + ["dreamer-dr"] * 2,
+            "seed": [0, 0, 1, 1, 0, 0],
+            "normalized_score": [0.1, 0.2, 0.4, 0.3, 0.9, 0.9],
+        }  # fmt: skip
     )
     assert study.best_seed_run(table, "dali-s-x", runs) == tmp_path / "b"
     assert study.best_seed_run(table, "dali-d", runs) is None
@@ -93,8 +96,16 @@ def test_best_seed_and_the_summary_tables(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     pd.DataFrame(
-        {"regime": ["interpolate"], "variant": ["dali-s-x"], "metric": ["iqm"], "value": [0.372], "ci_low": [0.3],
-         "ci_high": [0.45], "num_runs": [3], "num_contexts": [5]}  # fmt: skip
+        {
+            "regime": ["interpolate"],
+            "variant": ["dali-s-x"],
+            "metric": ["iqm"],
+            "value": [0.372],
+            "ci_low": [0.3],
+            "ci_high": [0.45],
+            "num_runs": [3],
+            "num_contexts": [5],
+        }  # fmt: skip
     ).to_csv(out / "iqm.csv", index=False)
     study.log_phase(out, "evaluate", 0.0)
     text = write_summary(out, probes=scores).read_text()

@@ -389,9 +389,12 @@ def main(argv=None) -> int:
             reached = budget.get("reached_at")
             print(
                 f"budget: random {budget['random_return']:.1f}; "
-                + (f"reached {args.target:g} at {reached} env steps" if reached else
-                   f"did not reach {args.target:g} (last: {budget['curve'][-1] if budget['curve'] else None}): "
-                   f"consider --task walker-walk")  # fmt: skip
+                + (
+                    f"reached {args.target:g} at {reached} env steps"
+                    if reached
+                    else f"did not reach {args.target:g} (last: {budget['curve'][-1] if budget['curve'] else None}): "
+                    f"consider --task walker-walk"
+                )  # fmt: skip
             )
         rest = [p for p in ("train", "evaluate", "report") if p in args.phases]
         if not rest:

@@ -107,9 +107,7 @@ class HistorySliceSampler(SliceSampler):
     def _get_index(self, lengths, start_idx, stop_idx, seq_length, num_slices, storage_length, traj_idx=None, **kw):
         # Contiguous storage: remember where each sampled trajectory starts, to place the slices in it.
         self._slice_starts = (start_idx[traj_idx, 0], storage_length)
-        return super()._get_index(
-            lengths, start_idx, stop_idx, seq_length, num_slices, storage_length, traj_idx, **kw
-        )
+        return super()._get_index(lengths, start_idx, stop_idx, seq_length, num_slices, storage_length, traj_idx, **kw)
 
     def _history_slots(self, first: torch.Tensor, storage) -> tuple[torch.Tensor, torch.Tensor]:
         """Storage slots of the ``history`` steps before each ``first`` slot, and whether each is real."""

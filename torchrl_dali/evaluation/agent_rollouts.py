@@ -139,7 +139,7 @@ def collect_agent_rollouts(
     """
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-    from torchrl_dali.evaluation.grid_evaluation import _build_env, episode_seed
+    from torchrl_dali.evaluation.episodes import context_env, episode_seed, episode_steps
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -149,9 +149,7 @@ def collect_agent_rollouts(
         max_episode_steps = config.max_episode_steps
     policy = agent.policy
     indices = list(context_indices) if context_indices is not None else list(range(len(contexts)))
-    steps = -(-1000 // config.action_repeat) + 1
-    if max_episode_steps is not None:
-        steps = min(steps, max_episode_steps + 1)
+    steps = episode_steps(config.action_repeat, max_episode_steps) + 1  # (+1: the rollout ends on the done step)
     keep: dict[str, list[Tensor]] = {"belief": [], "is_init": [], "returns": []}
     has_context = policy.context is not None
     for name, wanted in (("context", has_context), ("tokens", policy.inferred), ("observation", keep_observations)):
@@ -160,7 +158,7 @@ def collect_agent_rollouts(
     raw, labels, ids = [], [], []
     regimes = contexts.regimes
     for index, context, label in zip(indices, contexts, regimes, strict=True):
-        env = _build_env(task, config.modality, context, config.action_repeat, max_episode_steps, seed, agent.primer())
+        env = context_env(task, config.modality, context, config.action_repeat, max_episode_steps, seed, agent.primer())
         try:
             for episode in range(episodes):
                 s = episode_seed(seed, index, episode)

@@ -58,7 +58,15 @@ from tensordict import TensorDict
 
 from torchrl_dali.envs import ContextSet, make_env
 
-__all__ = ["EpisodeJob", "episode_seed", "episode_steps", "run_batched_episodes", "DEFAULT_NUM_ENVS", "MIN_ROWS"]
+__all__ = [
+    "EpisodeJob",
+    "episode_seed",
+    "episode_steps",
+    "context_env",
+    "run_batched_episodes",
+    "DEFAULT_NUM_ENVS",
+    "MIN_ROWS",
+]
 
 RANDOM = "random"
 DMC_CONTROL_STEPS = 1000
@@ -292,3 +300,18 @@ def episode_steps(action_repeat: int, max_episode_steps: int | None) -> int:
     """Agent steps of one episode (the task's 1000 control steps over the action repeat, or the cap)."""
     steps = math.ceil(DMC_CONTROL_STEPS / action_repeat)
     return steps if max_episode_steps is None else min(steps, max_episode_steps)
+
+
+def context_env(task, modality, context, action_repeat, max_episode_steps, seed, primer=None):
+    """A ``make_env`` env of one context (seeded; with the recurrent policy's ``primer`` appended)."""
+    env = make_env(
+        task,
+        modality=modality,
+        contexts=ContextSet(task, [context]),
+        seed=seed,
+        action_repeat=action_repeat,
+        max_episode_steps=max_episode_steps,
+    )
+    if primer is not None:
+        env.append_transform(primer)
+    return env

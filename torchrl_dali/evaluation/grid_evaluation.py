@@ -55,7 +55,7 @@ from typing import Any
 import torch
 
 from torchrl_dali._optional import require
-from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
 from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
 from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
@@ -193,20 +193,6 @@ class EvaluationResult:
     plan: EvaluationPlan
     ran: int
     files: dict[str, Path]
-
-
-def _build_env(task, modality, context, action_repeat, max_episode_steps, seed, primer=None):
-    env = make_env(
-        task,
-        modality=modality,
-        contexts=ContextSet(task, [context]),
-        seed=seed,
-        action_repeat=action_repeat,
-        max_episode_steps=max_episode_steps,
-    )
-    if primer is not None:
-        env.append_transform(primer)
-    return env
 
 
 def run_episodes(

@@ -16,8 +16,7 @@ from collections.abc import Iterator, Mapping, Sequence
 
 import torch
 
-from torchrl_dali.envs import ContextSet, make_env
-from torchrl_dali.evaluation.episodes import DMC_CONTROL_STEPS, RANDOM, episode_seed
+from torchrl_dali.evaluation.episodes import RANDOM, context_env, episode_seed, episode_steps
 
 __all__ = ["reference_episodes"]
 
@@ -39,23 +38,12 @@ def reference_episodes(
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import RandomPolicy
 
-    env = make_env(
-        task,
-        modality=modality,
-        contexts=ContextSet(task, [context]),
-        seed=seed,
-        action_repeat=action_repeat,
-        max_episode_steps=max_episode_steps,
-    )
-    if primer is not None:
-        env.append_transform(primer)
+    env = context_env(task, modality, context, action_repeat, max_episode_steps, seed, primer)
     if isinstance(policy, str):
         if policy != RANDOM:
             raise ValueError(f"unknown policy {policy!r}: pass a policy or {RANDOM!r}")
         policy = RandomPolicy(env.action_spec)
-    steps = -(-DMC_CONTROL_STEPS // action_repeat) + 1
-    if max_episode_steps is not None:
-        steps = min(steps, max_episode_steps + 1)
+    steps = episode_steps(action_repeat, max_episode_steps) + 1  # (+1: the rollout ends on the done step)
     try:
         for episode in episodes:
             s = episode_seed(seed, context_index, episode)

@@ -159,8 +159,7 @@ class ContextMonitor:
     ):
         if not getattr(agent.world_model_loss, "inferred", False):
             raise ValueError(
-                f"the context monitor probes an inferred ĉ; variant {agent.variant.name!r} has none "
-                f"(set probe_every=0)"
+                f"the context monitor probes an inferred ĉ; variant {agent.variant.name!r} has none (set probe_every=0)"
             )
         self.loss = agent.world_model_loss
         self.task, self.seed = task, seed
@@ -187,7 +186,6 @@ class ContextMonitor:
             self.loss.train(was_training)
         seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
         return probe_scores(torch.cat(parts), contexts, self.names, holdout=self.holdout, seed=seed)
-
 
     def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
         """The scores of the last ``max_episodes`` whole episodes of a run's ``replay`` buffer (random

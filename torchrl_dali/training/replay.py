@@ -144,9 +144,7 @@ def make_replay_buffer(
             leaves no step of the ``sample_length``.
     """
     if not isinstance(history, int) or isinstance(history, bool) or not 0 <= history < sample_length:
-        raise ValueError(
-            f"history must be an integer in [0, sample_length={sample_length}), got {history!r}"
-        )
+        raise ValueError(f"history must be an integer in [0, sample_length={sample_length}), got {history!r}")
     if storage == "memory":
         store = LazyTensorStorage(capacity)
     elif storage == "memmap":
