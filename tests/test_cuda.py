@@ -12,6 +12,7 @@ from tensordict import TensorDict
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
+from torchrl_dali.testing import random_sequences
 
 pytestmark = pytest.mark.cuda
 
@@ -78,28 +79,6 @@ def test_a_cuda_checkpoint_loads_and_evaluates_on_the_cpu_and_on_cuda(cuda_run):
         )
 
 
-def _sample(batch: int, time: int) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(batch, time + 1, OBS, generator=g)
-    is_init = torch.zeros(batch, time, 1, dtype=torch.bool)
-    done = torch.zeros(batch, time, 1, dtype=torch.bool)
-    is_init[:, time // 2], done[:, time // 2 - 1] = True, True
-    return TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "action": torch.rand(batch, time, ACT, generator=g) * 2 - 1,
-            "is_init": is_init,
-            "next": {
-                "observation": obs[:, 1:],
-                "reward": torch.rand(batch, time, 1, generator=g),
-                "done": done,
-                "terminated": torch.zeros(batch, time, 1, dtype=torch.bool),
-            },
-        },
-        [batch, time],
-    )
-
-
 @pytest.mark.slow
 def test_the_cuda_graphed_update_equals_eager_where_it_is_deterministic():
     """As tests/test_agent_lean.py's compiled test: random draws differ, L_FD and the context grads must not."""
@@ -108,7 +87,7 @@ def test_the_cuda_graphed_update_equals_eager_where_it_is_deterministic():
         "dali-s", make_env("walker-walk"), size="tiny", window=4, horizon=3, imagination_starts=8, device="cuda"
     )
     agent.world_model_loss.eval()
-    sample = _sample(2, agent.sample_length(6)).to("cuda")
+    sample = random_sequences(2, agent.sample_length(6), obs_dim=OBS, action_dim=ACT, context=False).to("cuda")
     context = agent.param_groups["context"]
     eager = agent.forward_backward(sample)
     eager_grads = [p.grad.clone() for p in context]

@@ -10,6 +10,7 @@ from tensordict import TensorDict
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
+from torchrl_dali.testing import random_sequences
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.devices import resolve_device
 
@@ -54,31 +55,6 @@ def test_cudagraphs_need_the_agent_on_cuda():
     assert agent._forward_backward_fn is None
 
 
-def _sample(batch: int, time: int) -> TensorDict:
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(batch, time + 1, OBS, generator=g)
-    is_init = torch.zeros(batch, time, 1, dtype=torch.bool)
-    done = torch.zeros(batch, time, 1, dtype=torch.bool)
-    is_init[:, time // 2], done[:, time // 2 - 1] = True, True
-    context = {"gravity": torch.full((batch, time, 1), 7.0), "actuator_strength": torch.full((batch, time, 1), 0.8)}
-    return TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "action": torch.rand(batch, time, ACT, generator=g) * 2 - 1,
-            "is_init": is_init,
-            "context": context,
-            "next": {
-                "observation": obs[:, 1:],
-                "reward": torch.rand(batch, time, 1, generator=g),
-                "done": done,
-                "terminated": torch.zeros(batch, time, 1, dtype=torch.bool),
-                "context": dict(context),
-            },
-        },
-        [batch, time],
-    )
-
-
 def _tensors(tree):
     return [v for v in tree.values(True, True) if isinstance(v, torch.Tensor)]
 
@@ -96,7 +72,9 @@ def test_a_whole_update_and_an_acting_step_stay_on_the_agent_device(name, lean, 
     everything = agent.modules()
     assert {t.device.type for t in [*everything.parameters(), *everything.buffers()]} == {"meta"}
     optimizer = agent.optimizer()
-    losses = agent.update(_sample(2, agent.sample_length(6)).to("meta"), optimizer)
+    losses = agent.update(
+        random_sequences(2, agent.sample_length(6), obs_dim=OBS, action_dim=ACT).to("meta"), optimizer
+    )
     assert {t.device.type for t in _tensors(losses)} == {"meta"}
     grads = [p.grad for group in agent.param_groups.values() for p in group if p.grad is not None]
     assert len(grads) > 0.9 * len(optimizer_params) and {g.device.type for g in grads} == {"meta"}

@@ -6,35 +6,10 @@ from tensordict import TensorDict
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
+from torchrl_dali.testing import random_sequences
 from torchrl_dali.training.config import make_config
 
 K, L, B, OBS, ACT = 6, 8, 3, 24, 6
-
-
-def synthetic_sample(batch: int, time: int, seed: int = 0) -> TensorDict:
-    """Random featurized walker-like sequences ``[batch, time]`` with an episode boundary at step 5."""
-    g = torch.Generator().manual_seed(seed)
-    obs = torch.randn(batch, time + 1, OBS, generator=g)
-    is_init = torch.zeros(batch, time, 1, dtype=torch.bool)
-    done = torch.zeros(batch, time, 1, dtype=torch.bool)
-    is_init[:, 5], done[:, 4] = True, True
-    context = {"gravity": torch.full((batch, time, 1), 7.0), "actuator_strength": torch.full((batch, time, 1), 0.8)}
-    return TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "action": torch.rand(batch, time, ACT, generator=g) * 2 - 1,
-            "is_init": is_init,
-            "context": context,
-            "next": {
-                "observation": obs[:, 1:],
-                "reward": torch.rand(batch, time, 1, generator=g),
-                "done": done,
-                "terminated": torch.zeros(batch, time, 1, dtype=torch.bool),
-                "context": dict(context),
-            },
-        },
-        [batch, time],
-    )
 
 
 def _check(agent, losses, term, gets, none):
@@ -99,7 +74,7 @@ def test_imagination_starts_rejects_bad_values(bad, env):
 def test_subset_imagination_keeps_the_gradient_rules_and_its_size(name, env):
     torch.manual_seed(0)
     agent = make_agent(name, env, size="tiny", window=K, horizon=4, imagination_starts=7)
-    sample = synthetic_sample(B, agent.sample_length(L))
+    sample = random_sequences(B, agent.sample_length(L), obs_dim=OBS, action_dim=ACT, boundary=5)
     imagined_shapes = []
     imagine = agent.actor_loss.imagine
 
