@@ -242,7 +242,7 @@ def bench_batched(args) -> None:
         f"{'task':<18} {'modality':<10} {'serial steps/s':>14} {'batched steps/s':>15} {'speed-up':>8} "
         f"{'DMControlEnv':>12} {'vs raw':>7} {'same rows':>9}  full 84x50 protocol"
     )
-    serial_env_rates = []
+    serial_env_rates, floors = [], []
     for task in args.tasks:
         contexts = pick_contexts(task, args.contexts)
         indices = [grid_index(task)[_key(c)] for c in contexts]
@@ -289,6 +289,7 @@ def bench_batched(args) -> None:
                 raw = f"{raw_rate:>12.0f} {raw_rate / rate:>6.2f}x"
                 dm.close()
                 serial_env_rates.append((task, serial_env_rate(task, args)))
+                floors.append((task, dm_control_rate(task, args.action_repeat, args.seed, full_episode)))
                 if args.policy != "random":  # the normalisation's random policy runs the same grid
                     start = time.perf_counter()
                     list(run_batched_episodes("random", jobs, task=task, num_envs=args.envs, **kwargs))
@@ -304,6 +305,29 @@ def bench_batched(args) -> None:
             f"why not SerialEnv: {task}, random actions, env steps/s of a SerialEnv of {args.envs} make_env envs "
             f"{serial_env:.0f}, of one make_env env {single:.0f} (raw DMControlEnv above)"
         )
+    for task, rate in floors:
+        print(
+            f"floor: {task}, dm_control's own env.step alone (no TorchRL, no policy, random actions) "
+            f"{rate:.0f} agent steps/s: the 84x50 protocol takes at least {84 * 50 * full_episode / rate / 60:.0f} min"
+        )
+
+
+def dm_control_rate(task: str, action_repeat: int, seed: int, steps: int) -> float:
+    """Agent steps/s of ``dm_control.suite`` itself: ``action_repeat`` ``env.step`` calls per agent step."""
+    from dm_control import suite
+
+    domain, name = task.split("-")
+    env = suite.load(domain, name, task_kwargs={"random": seed})
+    spec = env.action_spec()
+    rng = np.random.default_rng(seed)
+    actions = rng.uniform(spec.minimum, spec.maximum, size=(steps, *spec.shape))
+    env.reset()
+    start = time.perf_counter()
+    for action in actions:
+        for _ in range(action_repeat):
+            if env.step(action).last():
+                env.reset()
+    return steps / (time.perf_counter() - start)
 
 
 def serial_env_rate(task: str, args, batch_steps: int = 40) -> tuple[float, float]:

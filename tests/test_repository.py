@@ -25,7 +25,9 @@ def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     test_command = quickstart_commands()[1]
     assert test_command in ci
-    assert ci[-1] == test_command, "the test command must be the last thing CI runs"
+    # after it, CI only waits for the torch_compat step it started in the background (and shows its result)
+    after = [line for line in ci[ci.index(test_command) + 1 :] if line.strip() and not line.startswith("#")]
+    assert [line.split()[0] for line in after] == ["wait", "tail"], after
 
 
 def test_main_job_script_exists():

@@ -122,8 +122,14 @@ def collect_agent_rollouts(
     seed: int = 0,
     keep_observations: bool = True,
     context_indices: Sequence[int] | None = None,
+    num_envs: int | None = None,
+    min_rows: int | None = None,
 ) -> AgentRollouts:
     """Runs a trained agent's acting policy and keeps what it computes (see the module docstring).
+
+    The episodes go through the evaluation's batched runner
+    (:func:`~torchrl_dali.evaluation.episodes.run_batched_trajectories`): the same seeds, streams
+    and numerics as the zero-shot evaluation's episodes, ``num_envs`` of them stepped at once.
 
     Args:
         run: a :class:`~torchrl_dali.evaluation.runs.LoadedRun`.
@@ -133,70 +139,71 @@ def collect_agent_rollouts(
         seed: the evaluation seed (episodes are seeded as in :func:`evaluate_runs`).
         keep_observations: keep ``o_t`` (needed for counterfactual start states; large for pixels).
         context_indices: the contexts' indices for seeding (default: positions in ``contexts``).
+        num_envs: envs stepped together (default: the evaluation's).
+        min_rows: the fewest rows a policy call acts on (default: the evaluation's; 1 with
+            ``num_envs=1`` replays a one-env ``env.rollout`` loop exactly).
 
     Raises:
-        ValueError: ``episodes < 1``.
+        ValueError: ``episodes < 1``, or ``context_indices`` not one per context.
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
+    from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, MIN_ROWS, EpisodeJob, run_batched_trajectories
 
-    from torchrl_dali.evaluation.episodes import context_env, episode_seed, episode_steps
-
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     config, agent = run.config, run.agent
     task = config.task
     if max_episode_steps == "run":
         max_episode_steps = config.max_episode_steps
     policy = agent.policy
     indices = list(context_indices) if context_indices is not None else list(range(len(contexts)))
-    steps = episode_steps(config.action_repeat, max_episode_steps) + 1  # (+1: the rollout ends on the done step)
-    keep: dict[str, list[Tensor]] = {"belief": [], "is_init": [], "returns": []}
+    if len(indices) != len(contexts):
+        raise ValueError(f"context_indices has {len(indices)} entries for {len(contexts)} contexts")
     has_context = policy.context is not None
-    for name, wanted in (("context", has_context), ("tokens", policy.inferred), ("observation", keep_observations)):
-        if wanted:
-            keep[name] = []
-    raw, labels, ids = [], [], []
-    regimes = contexts.regimes
-    for index, context, label in zip(indices, contexts, regimes, strict=True):
-        env = context_env(task, config.modality, context, config.action_repeat, max_episode_steps, seed, agent.primer())
-        try:
-            for episode in range(episodes):
-                s = episode_seed(seed, index, episode)
-                env.set_seed(s)
-                with torch.random.fork_rng(devices=[]), set_exploration_type(ExplorationType.DETERMINISTIC):
-                    torch.manual_seed(s)
-                    td = env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
-                keep["belief"].append(td["belief"])
-                keep["is_init"].append(td["is_init"])
-                keep["returns"].append(td["next", "reward"].sum())
-                if has_context:
-                    keep["context"].append(td[policy.context_key])
-                if policy.inferred:
-                    keep["tokens"].append(td["next", policy.window_key][:, -1])
-                if keep_observations:
-                    keep["observation"].append(td[policy.obs_key])
-                raw.append([context[n] for n in contexts.names])
-                labels.append(label)
-                ids.append(index)
-        finally:
-            env.close()
-    lengths = {len(b) for b in keep["belief"]}
+    keys = {"belief": "belief", "is_init": "is_init"}
+    if has_context:
+        keys["context"] = policy.context_key
+    if policy.inferred:
+        keys["tokens"] = ("next", policy.window_key)
+    if keep_observations:
+        keys["observation"] = policy.obs_key
+    jobs = [EpisodeJob(index, dict(context), e) for index, context in zip(indices, contexts, strict=True)
+            for e in range(episodes)]  # fmt: skip
+    order = {(job.context_index, job.episode): k for k, job in enumerate(jobs)}
+    found: list = [None] * len(jobs)
+    for job, value, steps in run_batched_trajectories(
+        policy,
+        jobs,
+        list(keys.values()),
+        task=task,
+        modality=config.modality,
+        action_repeat=config.action_repeat,
+        max_episode_steps=max_episode_steps,
+        seed=seed,
+        primer=agent.primer(),
+        num_envs=num_envs or DEFAULT_NUM_ENVS,
+        min_rows=min_rows or MIN_ROWS,
+    ):
+        found[order[job.context_index, job.episode]] = (value, steps)
+    lengths = {steps.batch_size[0] for _, steps in found}
     if len(lengths) > 1:
         raise ValueError(f"episodes of different lengths {sorted(lengths)}: cannot stack them")
-    stacked = {k: torch.stack(v) for k, v in keep.items()}
+    stacked = {name: torch.stack([steps.get(key) for _, steps in found]) for name, key in keys.items()}
+    if "tokens" in stacked:
+        stacked["tokens"] = stacked["tokens"][..., -1, :]  # the newest token of each step's window
     context_module = policy.context if policy.inferred else None
+    regimes = contexts.regimes
     return AgentRollouts(
         task=task,
         variant=config.variant,
-        contexts=torch.tensor(raw, dtype=torch.float64),
-        regime=labels,
-        context_index=ids,
+        contexts=torch.tensor([[job.context[n] for n in contexts.names] for job in jobs], dtype=torch.float64),
+        regime=[regimes[k // episodes] for k in range(len(jobs))],
+        context_index=[job.context_index for job in jobs],
         context_embedding=stacked.get("context"),
         belief=stacked["belief"],
         tokens=stacked.get("tokens"),
         is_init=stacked["is_init"],
         observation=stacked.get("observation"),
-        returns=stacked["returns"].reshape(-1),
+        returns=torch.tensor([value for value, _ in found], dtype=torch.float32),
         encoder=context_module.encoder if context_module is not None else None,
         window=context_module.window if context_module is not None else None,
     )

@@ -64,6 +64,7 @@ __all__ = [
     "episode_steps",
     "context_env",
     "run_batched_episodes",
+    "run_batched_trajectories",
     "DEFAULT_NUM_ENVS",
     "MIN_ROWS",
 ]
@@ -186,6 +187,48 @@ def run_batched_episodes(
         ValueError: an unknown policy name, ``num_envs`` / ``min_rows`` < 1, a job given twice, or two
             contexts under one context index.
     """
+    for job, value, _ in _batched(policy, jobs, (), task, modality, action_repeat, max_episode_steps, seed,
+                                  primer, num_envs, deterministic, min_rows):  # fmt: skip
+        yield job, value
+
+
+def run_batched_trajectories(
+    policy,
+    jobs: Sequence[EpisodeJob],
+    keys: Sequence,
+    *,
+    task: str,
+    modality: str = "featurized",
+    action_repeat: int = 2,
+    max_episode_steps: int | None = None,
+    seed: int = 0,
+    primer=None,
+    num_envs: int = DEFAULT_NUM_ENVS,
+    deterministic: bool = True,
+    min_rows: int = MIN_ROWS,
+) -> Iterator[tuple[EpisodeJob, float, TensorDict]]:
+    """:func:`run_batched_episodes`, also keeping what the policy saw and computed at every step.
+
+    Yields ``(job, return, steps)``: ``steps`` is a ``[T]`` TensorDict of the entries ``keys`` of the
+    policy's tensordict, read just after each call (the observation, ``"is_init"``, the recurrent
+    state it computed, ``("next", window)``...), as ``env.rollout(..., policy)`` records them. The
+    episodes, their seeds and their numerics are those of :func:`run_batched_episodes`.
+
+    >>> from torchrl_dali.envs import ContextSet
+    >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(0, {}, 1)]
+    >>> runs = run_batched_trajectories("random", jobs, ["observation"], task="walker-walk", max_episode_steps=5)
+    >>> [(job.episode, steps["observation"].shape) for job, _, steps in sorted(runs, key=lambda r: r[0].episode)]
+    [(0, torch.Size([5, 24])), (1, torch.Size([5, 24]))]
+    """
+    keys = tuple(keys)
+    if not keys:
+        raise ValueError("keys must name at least one entry to keep (else use run_batched_episodes)")
+    yield from _batched(policy, jobs, keys, task, modality, action_repeat, max_episode_steps, seed, primer,
+                        num_envs, deterministic, min_rows)  # fmt: skip
+
+
+def _batched(policy, jobs, keys, task, modality, action_repeat, max_episode_steps, seed, primer, num_envs,
+             deterministic, min_rows):  # fmt: skip
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     if isinstance(policy, str) and policy != RANDOM:
@@ -220,15 +263,16 @@ def run_batched_episodes(
             )
             slots.append(_Slot(env, positions, modality, max_episode_steps))
         mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+        rows = max(n, 1 if isinstance(policy, str) else min_rows)
         with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
             torch.manual_seed(seed)  # only a stochastic actor or a policy without per-row streams draws from it
-            yield from _run(policy, slots, list(jobs), seed, primer, max(n, 1 if isinstance(policy, str) else min_rows))
+            yield from _run(policy, slots, list(jobs), seed, primer, rows, keys)
     finally:
         for slot in slots:
             slot.env.close()
 
 
-def _run(policy, slots, pending, seed, primer, rows) -> Iterator[tuple[EpisodeJob, float]]:
+def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[EpisodeJob, float, TensorDict | None]]:
     random = isinstance(policy, str)
     env0 = slots[0].env
     obs_key = "pixels" if slots[0].render is not None else "observation"
@@ -247,6 +291,7 @@ def _run(policy, slots, pending, seed, primer, rows) -> Iterator[tuple[EpisodeJo
     generators = [torch.Generator() for _ in slots]
     queue = iter(pending)
     next(queue)
+    kept: list[dict] = [{key: [] for key in keys} for _ in slots]  # per slot: each key's per-step rows
 
     def load(i: int, job: EpisodeJob, out) -> None:
         generators[i].manual_seed(episode_seed(seed, job.context_index, job.episode))
@@ -266,6 +311,7 @@ def _run(policy, slots, pending, seed, primer, rows) -> Iterator[tuple[EpisodeJo
         if random:
             action = torch.stack([_random_action(env0.action_spec, generators[i]) for i in active])
             actions = dict(zip(active, action.double().numpy(), strict=True))
+            _keep(td, keys, active, kept)
         else:
             if categoricals is not None:
                 uniform = torch.zeros(rows, categoricals)
@@ -275,6 +321,7 @@ def _run(policy, slots, pending, seed, primer, rows) -> Iterator[tuple[EpisodeJo
             td = policy(td)
             action = td.get("action").detach().to("cpu", torch.float64).numpy()
             actions = {i: action[i] for i in active}
+            _keep(td, keys, active, kept)
             nxt = td.get("next", None)
             if nxt is not None:  # the recurrent entries the policy carries to the next step
                 for key in nxt.keys(True, True):
@@ -288,12 +335,30 @@ def _run(policy, slots, pending, seed, primer, rows) -> Iterator[tuple[EpisodeJo
                 td[obs_key][i] = obs.to(device)
                 still.append(i)
                 continue
-            yield slot.job, slot.episode_return()
+            yield slot.job, slot.episode_return(), _trajectory(kept[i], keys)
             job = next(queue, None)
             if job is not None:
                 load(i, job, slot.start(job, seed))
                 still.append(i)
         active = still
+
+
+def _keep(td: TensorDict, keys, active, kept) -> None:
+    """Appends the active rows of ``td``'s ``keys`` (copies: the runner overwrites rows in place)."""
+    for key in keys:
+        value = td.get(key).cpu()
+        for i in active:
+            kept[i][key].append(value[i].clone())
+
+
+def _trajectory(kept: dict, keys) -> TensorDict | None:
+    """The finished episode's ``[T]`` TensorDict (its lists emptied for the slot's next job)."""
+    if not keys:
+        return None
+    steps = TensorDict({key: torch.stack(kept[key]) for key in keys}, [len(kept[keys[0]])])
+    for key in keys:
+        kept[key] = []
+    return steps
 
 
 def episode_steps(action_repeat: int, max_episode_steps: int | None) -> int:

@@ -1,9 +1,12 @@
-"""The former episode loop (one env per context, one episode at a time, a batch-1 policy), kept as a reference.
+"""The former episode loops (one env per context, one episode at a time, a batch-1 policy), kept as references.
 
-No evaluation runs it: :func:`~torchrl_dali.evaluation.episodes.run_batched_episodes` is the one
-episode runner. It stays as the oracle of ``tests/test_batched_episodes.py`` (the batched
-runner with one env and ``min_rows=1`` must give its rows exactly) and as the baseline
-``benchmarks/bench_evaluation.py`` times the batched runner against.
+No evaluation or analysis runs them: :func:`~torchrl_dali.evaluation.episodes.run_batched_episodes`
+(returns) and :func:`~torchrl_dali.evaluation.episodes.run_batched_trajectories` (per-step
+entries, for the probe and the counterfactuals) are the one episode runner. They stay as the
+oracles of ``tests/test_batched_episodes.py`` and ``tests/test_agent_rollouts_batched.py`` (the
+batched runner with one env and ``min_rows=1`` must give their rows and tensors exactly) and as
+the baselines ``benchmarks/bench_evaluation.py`` and ``benchmarks/bench_agent_rollouts.py`` time
+the batched runner against.
 
 >>> dict(reference_episodes("random", task="walker-walk", context={}, context_index=0, episodes=[0],
 ...                         max_episode_steps=5)).keys()
@@ -18,7 +21,7 @@ import torch
 
 from torchrl_dali.evaluation.episodes import RANDOM, context_env, episode_seed, episode_steps
 
-__all__ = ["reference_episodes"]
+__all__ = ["reference_episodes", "reference_rollouts"]
 
 
 def reference_episodes(
@@ -58,3 +61,42 @@ def reference_episodes(
             yield episode, float(rollout["next", "reward"].sum())
     finally:
         env.close()
+
+
+def reference_rollouts(run, contexts, *, episodes: int = 1, max_episode_steps: int | None = None, seed: int = 0):
+    """The former ``collect_agent_rollouts`` loop: ``{name: [E, T, ...]}`` of a run's acting policy.
+
+    Keys ``belief``, ``is_init``, ``observation``, ``returns`` (``[E]``), and ``context`` / ``tokens``
+    where the policy has them (``ĉ_t``; the newest window token).
+    """
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    policy, config = run.agent.policy, run.config
+    out: dict[str, list] = {"belief": [], "is_init": [], "observation": [], "returns": [], "context": [], "tokens": []}
+    steps = episode_steps(config.action_repeat, max_episode_steps) + 1
+    for index, context in enumerate(contexts):
+        env = context_env(
+            config.task, config.modality, context, config.action_repeat, max_episode_steps, seed, run.agent.primer()
+        )
+        try:
+            for episode in range(episodes):
+                s = episode_seed(seed, index, episode)
+                env.set_seed(s)
+                with (
+                    torch.random.fork_rng(devices=[]),
+                    torch.no_grad(),
+                    set_exploration_type(ExplorationType.DETERMINISTIC),
+                ):
+                    torch.manual_seed(s)
+                    td = env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
+                out["belief"].append(td["belief"])
+                out["is_init"].append(td["is_init"])
+                out["observation"].append(td[policy.obs_key])
+                out["returns"].append(td["next", "reward"].sum())
+                if policy.context is not None:
+                    out["context"].append(td[policy.context_key])
+                if policy.inferred:
+                    out["tokens"].append(td["next", policy.window_key][:, -1])
+        finally:
+            env.close()
+    return {name: torch.stack(values) for name, values in out.items() if values}

@@ -1,0 +1,94 @@
+"""What the probe and the counterfactuals pay to collect a trained agent's rollouts: batched runner vs the former loop.
+
+``collect_agent_rollouts`` (``torchrl-dali analyse probe`` / ``counterfactual``) keeps, per step,
+what the acting policy computed (``h_t``, ``ĉ_t``, tokens, observations). It used to run one env
+per context and ``env.rollout`` one episode at a time with a batch-1 policy
+(:func:`torchrl_dali.evaluation.reference_episodes.reference_rollouts`, kept as the baseline);
+it now goes through the evaluation's batched runner (``--envs`` envs at once). Both are timed
+here in the same process, interleaved, on the same contexts and episodes, and the tensors are
+compared (the padded batch changes the policy's last bits only).
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_agent_rollouts.py --run runs/study_ball_in_cup-catch/<run> \\
+        --contexts 16 --max-steps 200
+
+Without ``--run`` it uses an untrained ``--variant`` agent of the ``test`` preset's shape.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from types import SimpleNamespace
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from torchrl_dali.envs import ContextSet, make_env  # noqa: E402
+from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts  # noqa: E402
+from torchrl_dali.evaluation.reference_episodes import reference_rollouts  # noqa: E402
+
+
+def pick_contexts(task: str, count: int) -> ContextSet:
+    grid = ContextSet.evaluation_grid(task)
+    picks = np.unique(np.linspace(0, len(grid) - 1, min(count, len(grid))).round().astype(int))
+    return ContextSet(task, [grid[int(i)] for i in picks])
+
+
+def load(args):
+    if args.run:
+        from torchrl_dali.evaluation.runs import load_run
+
+        return load_run(args.run)
+    from torchrl_dali.agent import make_agent
+    from torchrl_dali.training import make_config
+
+    torch.manual_seed(0)
+    config = make_config(args.variant, args.task, preset="test")
+    agent = make_agent(args.variant, make_env(args.task), size="tiny", window=args.window)
+    agent.policy.eval()
+    return SimpleNamespace(config=config, agent=agent)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", default=None, help="a trained run directory (default: an untrained agent)")
+    parser.add_argument("--task", default="ball_in_cup-catch", help="without --run")
+    parser.add_argument("--variant", default="dali-s", help="without --run")
+    parser.add_argument("--window", type=int, default=32, help="without --run: the encoder's K")
+    parser.add_argument("--contexts", type=int, default=16, help="contexts spread over the grid")
+    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--max-steps", type=int, default=200, help="agent steps per episode (None: full)")
+    parser.add_argument("--envs", type=int, default=16)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    run = load(args)
+    contexts = pick_contexts(run.config.task, args.contexts)
+    steps = len(contexts) * args.episodes * args.max_steps
+    kwargs = dict(episodes=args.episodes, max_episode_steps=args.max_steps)
+    times = {"former loop": [], "batched": []}
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        old = reference_rollouts(run, contexts, **kwargs)
+        times["former loop"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        new = collect_agent_rollouts(run, contexts, num_envs=args.envs, **kwargs)
+        times["batched"].append(time.perf_counter() - start)
+    load_avg = os.getloadavg()[0]
+    print(
+        f"agent rollouts: {run.config.variant} on {run.config.task}, {len(contexts)} contexts x {args.episodes} "
+        f"episodes x {args.max_steps} steps, {args.envs} envs, 1 thread, load {load_avg:.1f}"
+    )
+    base = float(np.median(times["former loop"]))
+    for name, values in times.items():
+        t = float(np.median(values))
+        print(f"  {name:12s} {t:7.1f} s  {steps / t:7.0f} steps/s  {base / t:5.2f}x")
+    belief = (new.belief - old["belief"]).abs().max().item()
+    print(f"  largest |h_t| difference batched vs former: {belief:.2e} (of |h_t| up to {old['belief'].abs().max():.2f})")
+
+
+if __name__ == "__main__":
+    main()
