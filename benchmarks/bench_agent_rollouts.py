@@ -6,7 +6,7 @@ per context and ``env.rollout`` one episode at a time with a batch-1 policy
 (:func:`torchrl_dali.evaluation.reference_episodes.reference_rollouts`, kept as the baseline);
 it now goes through the evaluation's batched runner (``--envs`` envs at once). Both are timed
 here in the same process, interleaved, on the same contexts and episodes, and the tensors are
-compared (the padded batch changes the policy's last bits only).
+compared (the padded batch changes the policy's last bits, which the physics then amplifies).
 
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_rollouts.py --run runs/study_ball_in_cup-catch/<run> \\
         --contexts 16 --max-steps 200
@@ -86,8 +86,12 @@ def main() -> None:
     for name, values in times.items():
         t = float(np.median(values))
         print(f"  {name:12s} {t:7.1f} s  {steps / t:7.0f} steps/s  {base / t:5.2f}x")
-    belief = (new.belief - old["belief"]).abs().max().item()
-    print(f"  largest |h_t| difference batched vs former: {belief:.2e} (of |h_t| up to {old['belief'].abs().max():.2f})")
+    gap = (new.belief - old["belief"]).abs().amax(dim=(0, 2))  # [T]: the largest |h_t| difference per step
+    print(
+        f"  h_t batched vs former: largest difference {gap[:5].max():.1e} over the first 5 steps, "
+        f"{gap.max():.1e} over all (|h_t| up to {old['belief'].abs().max():.2f}); rounding differences of the "
+        f"padded batch grow through the physics, so expect equal statistics, not equal steps"
+    )
 
 
 if __name__ == "__main__":

@@ -66,5 +66,7 @@ def test_trajectories_need_keys_and_name_them():
     )
     assert steps.batch_size == (3,) and steps["observation"].shape == (3, 8)
     assert steps["is_init"].squeeze(-1).tolist() == [True, False, False]
+    with pytest.raises(KeyError, match=r"no 'belief' entry to keep; it has \[.*'is_init', 'observation'\]"):
+        next(run_batched_trajectories("random", [EpisodeJob(0, {}, 0)], ["belief"], task=TASK, max_episode_steps=3))
     with pytest.raises(ValueError, match="context_indices has 1 entries for 3 contexts"):
         collect_agent_rollouts(_run("dali-s"), CONTEXTS, context_indices=[0])

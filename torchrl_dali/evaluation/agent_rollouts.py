@@ -166,8 +166,8 @@ def collect_agent_rollouts(
         keys["tokens"] = ("next", policy.window_key)
     if keep_observations:
         keys["observation"] = policy.obs_key
-    jobs = [EpisodeJob(index, dict(context), e) for index, context in zip(indices, contexts, strict=True)
-            for e in range(episodes)]  # fmt: skip
+    pairs = zip(indices, contexts, strict=True)
+    jobs = [EpisodeJob(index, dict(context), e) for index, context in pairs for e in range(episodes)]
     order = {(job.context_index, job.episode): k for k, job in enumerate(jobs)}
     found: list = [None] * len(jobs)
     for job, value, steps in run_batched_trajectories(

@@ -187,8 +187,21 @@ def run_batched_episodes(
         ValueError: an unknown policy name, ``num_envs`` / ``min_rows`` < 1, a job given twice, or two
             contexts under one context index.
     """
-    for job, value, _ in _batched(policy, jobs, (), task, modality, action_repeat, max_episode_steps, seed,
-                                  primer, num_envs, deterministic, min_rows):  # fmt: skip
+    runs = _batched(
+        policy,
+        jobs,
+        (),
+        task,
+        modality,
+        action_repeat,
+        max_episode_steps,
+        seed,
+        primer,
+        num_envs,
+        deterministic,
+        min_rows,
+    )
+    for job, value, _ in runs:
         yield job, value
 
 
@@ -223,12 +236,36 @@ def run_batched_trajectories(
     keys = tuple(keys)
     if not keys:
         raise ValueError("keys must name at least one entry to keep (else use run_batched_episodes)")
-    yield from _batched(policy, jobs, keys, task, modality, action_repeat, max_episode_steps, seed, primer,
-                        num_envs, deterministic, min_rows)  # fmt: skip
+    yield from _batched(
+        policy,
+        jobs,
+        keys,
+        task,
+        modality,
+        action_repeat,
+        max_episode_steps,
+        seed,
+        primer,
+        num_envs,
+        deterministic,
+        min_rows,
+    )
 
 
-def _batched(policy, jobs, keys, task, modality, action_repeat, max_episode_steps, seed, primer, num_envs,
-             deterministic, min_rows):  # fmt: skip
+def _batched(
+    policy,
+    jobs,
+    keys,
+    task,
+    modality,
+    action_repeat,
+    max_episode_steps,
+    seed,
+    primer,
+    num_envs,
+    deterministic,
+    min_rows,
+):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     if isinstance(policy, str) and policy != RANDOM:
@@ -346,7 +383,12 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
 def _keep(td: TensorDict, keys, active, kept) -> None:
     """Appends the active rows of ``td``'s ``keys`` (copies: the runner overwrites rows in place)."""
     for key in keys:
-        value = td.get(key).cpu()
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"the policy's tensordict has no {key!r} entry to keep; it has {sorted(td.keys(True, True), key=str)}"
+            )
+        value = value.cpu()
         for i in active:
             kept[i][key].append(value[i].clone())
 
