@@ -109,10 +109,13 @@ def test_agent_lean_is_a_config_field_and_a_training_override():
 
 @pytest.mark.slow
 def test_compiled_update_equals_eager_where_it_is_deterministic():
-    """``Agent.compile("update")`` (the whole forward + backward) runs through the lean paths' autograd Functions.
+    """``Agent.compile("update")`` (the whole forward + backward) traces through the lean paths' autograd Functions.
 
     Its random draws differ from eager mode, so it is compared where an update is deterministic: L_FD and the
     context group's gradients (dali-s: no L_cross, so nothing random reaches φ); the other losses must be finite.
+    The graph is TorchDynamo's and AOTAutograd's (``backend="aot_eager"``), run without inductor's code
+    generation: inductor's C++ compile of the whole update took 4-11 minutes on a 2-core CPU, most of the
+    suite's time; ``tests/test_fused_rssm.py`` compiles a lean step with inductor.
     """
     torch.manual_seed(0)
     agent = make_agent(
@@ -135,7 +138,7 @@ def test_compiled_update_equals_eager_where_it_is_deterministic():
         return losses, [p.grad.clone() for p in context]
 
     eager_losses, eager_grads = context_grads(agent.forward_backward)
-    agent.compile("update")
+    agent.compile("update", backend="aot_eager")
     compiled_losses, compiled_grads = context_grads(agent._forward_backward_fn)
     assert sorted(compiled_losses.keys()) == sorted(eager_losses.keys())
     assert all(bool(torch.isfinite(value).all()) for value in compiled_losses.values())
