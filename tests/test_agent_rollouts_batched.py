@@ -66,6 +66,12 @@ def test_trajectories_need_keys_and_name_them():
     )
     assert steps.batch_size == (3,) and steps["observation"].shape == (3, 8)
     assert steps["is_init"].squeeze(-1).tolist() == [True, False, False]
+    # or named entries, each a key or a function of the batch (keep only what is needed)
+    ((_, again, named),) = run_batched_trajectories(
+        "random", [EpisodeJob(0, {}, 0)], {"x": lambda td: td["observation"][:, 0]}, task=TASK, max_episode_steps=3
+    )
+    assert again == value and list(named.keys()) == ["x"]
+    assert torch.equal(named["x"], steps["observation"][:, 0])
     with pytest.raises(KeyError, match=r"no 'belief' entry to keep; it has \[.*'is_init', 'observation'\]"):
         next(run_batched_trajectories("random", [EpisodeJob(0, {}, 0)], ["belief"], task=TASK, max_episode_steps=3))
     with pytest.raises(ValueError, match="context_indices has 1 entries for 3 contexts"):

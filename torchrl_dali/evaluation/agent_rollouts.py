@@ -162,8 +162,9 @@ def collect_agent_rollouts(
     keys = {"belief": "belief", "is_init": "is_init"}
     if has_context:
         keys["context"] = policy.context_key
-    if policy.inferred:
-        keys["tokens"] = ("next", policy.window_key)
+    if policy.inferred:  # the newest token of the step's window (not the whole window: K times the memory)
+        window_key = ("next", policy.window_key)
+        keys["tokens"] = lambda td: td.get(window_key)[:, -1]
     if keep_observations:
         keys["observation"] = policy.obs_key
     pairs = zip(indices, contexts, strict=True)
@@ -173,7 +174,7 @@ def collect_agent_rollouts(
     for job, value, steps in run_batched_trajectories(
         policy,
         jobs,
-        list(keys.values()),
+        keys,
         task=task,
         modality=config.modality,
         action_repeat=config.action_repeat,
@@ -187,9 +188,7 @@ def collect_agent_rollouts(
     lengths = {steps.batch_size[0] for _, steps in found}
     if len(lengths) > 1:
         raise ValueError(f"episodes of different lengths {sorted(lengths)}: cannot stack them")
-    stacked = {name: torch.stack([steps.get(key) for _, steps in found]) for name, key in keys.items()}
-    if "tokens" in stacked:
-        stacked["tokens"] = stacked["tokens"][..., -1, :]  # the newest token of each step's window
+    stacked = {name: torch.stack([steps.get(name) for _, steps in found]) for name in keys}
     context_module = policy.context if policy.inferred else None
     regimes = contexts.regimes
     return AgentRollouts(

@@ -208,7 +208,7 @@ def run_batched_episodes(
 def run_batched_trajectories(
     policy,
     jobs: Sequence[EpisodeJob],
-    keys: Sequence,
+    keys: Sequence | Mapping,
     *,
     task: str,
     modality: str = "featurized",
@@ -222,10 +222,13 @@ def run_batched_trajectories(
 ) -> Iterator[tuple[EpisodeJob, float, TensorDict]]:
     """:func:`run_batched_episodes`, also keeping what the policy saw and computed at every step.
 
-    Yields ``(job, return, steps)``: ``steps`` is a ``[T]`` TensorDict of the entries ``keys`` of the
-    policy's tensordict, read just after each call (the observation, ``"is_init"``, the recurrent
-    state it computed, ``("next", window)``...), as ``env.rollout(..., policy)`` records them. The
-    episodes, their seeds and their numerics are those of :func:`run_batched_episodes`.
+    Yields ``(job, return, steps)``: ``steps`` is a ``[T]`` TensorDict of entries of the policy's
+    tensordict, read just after each call (the observation, ``"is_init"``, the recurrent state it
+    computed, ``("next", window)``...), as ``env.rollout(..., policy)`` records them. ``keys`` names
+    them (a sequence of keys), or maps each name of ``steps`` to a key or to a function of the
+    ``[rows]`` tensordict (e.g. ``lambda td: td["next", "context_window"][:, -1]``: keep only what
+    is needed; a kept entry lives until its episode ends). The episodes, their seeds and their
+    numerics are those of :func:`run_batched_episodes`.
 
     >>> from torchrl_dali.envs import ContextSet
     >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(0, {}, 1)]
@@ -233,7 +236,7 @@ def run_batched_trajectories(
     >>> [(job.episode, steps["observation"].shape) for job, _, steps in sorted(runs, key=lambda r: r[0].episode)]
     [(0, torch.Size([5, 24])), (1, torch.Size([5, 24]))]
     """
-    keys = tuple(keys)
+    keys = tuple(keys.items()) if isinstance(keys, Mapping) else tuple((key, key) for key in keys)
     if not keys:
         raise ValueError("keys must name at least one entry to keep (else use run_batched_episodes)")
     yield from _batched(
@@ -328,7 +331,7 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
     generators = [torch.Generator() for _ in slots]
     queue = iter(pending)
     next(queue)
-    kept: list[dict] = [{key: [] for key in keys} for _ in slots]  # per slot: each key's per-step rows
+    kept: list[dict] = [{name: [] for name, _ in keys} for _ in slots]  # per slot: each entry's per-step rows
 
     def load(i: int, job: EpisodeJob, out) -> None:
         generators[i].manual_seed(episode_seed(seed, job.context_index, job.episode))
@@ -381,25 +384,26 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
 
 
 def _keep(td: TensorDict, keys, active, kept) -> None:
-    """Appends the active rows of ``td``'s ``keys`` (copies: the runner overwrites rows in place)."""
-    for key in keys:
-        value = td.get(key, None)
+    """Appends the active rows of the ``(name, key or function)`` entries (copies: rows are overwritten in place)."""
+    for name, read in keys:
+        value = read(td) if callable(read) else td.get(read, None)
         if value is None:
             raise KeyError(
-                f"the policy's tensordict has no {key!r} entry to keep; it has {sorted(td.keys(True, True), key=str)}"
+                f"the policy's tensordict has no {read!r} entry to keep; it has {sorted(td.keys(True, True), key=str)}"
             )
         value = value.cpu()
         for i in active:
-            kept[i][key].append(value[i].clone())
+            kept[i][name].append(value[i].clone())
 
 
 def _trajectory(kept: dict, keys) -> TensorDict | None:
     """The finished episode's ``[T]`` TensorDict (its lists emptied for the slot's next job)."""
     if not keys:
         return None
-    steps = TensorDict({key: torch.stack(kept[key]) for key in keys}, [len(kept[keys[0]])])
-    for key in keys:
-        kept[key] = []
+    names = [name for name, _ in keys]
+    steps = TensorDict({name: torch.stack(kept[name]) for name in names}, [len(kept[names[0]])])
+    for name in names:
+        kept[name] = []
     return steps
 
 
