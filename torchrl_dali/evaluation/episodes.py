@@ -228,9 +228,12 @@ def run_batched_trajectories(
     them (a sequence of keys), or maps each name of ``steps`` to a key or to a function of the
     ``[rows]`` tensordict (e.g. ``lambda td: td["next", "context_window"][:, -1]``: keep only what
     is needed; a kept entry lives until its episode ends). The episodes, their seeds and their
-    numerics are those of :func:`run_batched_episodes`.
+    numerics are those of :func:`run_batched_episodes`, whose other arguments it takes.
 
-    >>> from torchrl_dali.envs import ContextSet
+    Raises:
+        ValueError: no entry to keep, or any of :func:`run_batched_episodes`' errors.
+        KeyError: an entry the policy's tensordict does not have (naming the ones it has).
+
     >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(0, {}, 1)]
     >>> runs = run_batched_trajectories("random", jobs, ["observation"], task="walker-walk", max_episode_steps=5)
     >>> [(job.episode, steps["observation"].shape) for job, _, steps in sorted(runs, key=lambda r: r[0].episode)]
