@@ -38,7 +38,6 @@ def reference_episodes(
     primer=None,
 ) -> Iterator[tuple[int, float]]:
     """Yields ``(episode, return)``: ``env.set_seed(s)``, ``torch.manual_seed(s)``, ``env.rollout`` per episode."""
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.modules import RandomPolicy
 
     env = context_env(task, modality, context, action_repeat, max_episode_steps, seed, primer)
@@ -49,15 +48,7 @@ def reference_episodes(
     steps = episode_steps(action_repeat, max_episode_steps) + 1  # (+1: the rollout ends on the done step)
     try:
         for episode in episodes:
-            s = episode_seed(seed, context_index, episode)
-            env.set_seed(s)
-            with (
-                torch.random.fork_rng(devices=[]),
-                torch.no_grad(),
-                set_exploration_type(ExplorationType.DETERMINISTIC),
-            ):
-                torch.manual_seed(s)
-                rollout = env.rollout(steps, policy, break_when_any_done=True)
+            rollout = _seeded_rollout(env, policy, episode_seed(seed, context_index, episode), steps)
             yield episode, float(rollout["next", "reward"].sum())
     finally:
         env.close()
@@ -69,8 +60,6 @@ def reference_rollouts(run, contexts, *, episodes: int = 1, max_episode_steps: i
     Keys ``belief``, ``is_init``, ``observation``, ``returns`` (``[E]``), and ``context`` / ``tokens``
     where the policy has them (``ĉ_t``; the newest window token).
     """
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
     policy, config = run.agent.policy, run.config
     out: dict[str, list] = {"belief": [], "is_init": [], "observation": [], "returns": [], "context": [], "tokens": []}
     steps = episode_steps(config.action_repeat, max_episode_steps) + 1
@@ -80,15 +69,7 @@ def reference_rollouts(run, contexts, *, episodes: int = 1, max_episode_steps: i
         )
         try:
             for episode in range(episodes):
-                s = episode_seed(seed, index, episode)
-                env.set_seed(s)
-                with (
-                    torch.random.fork_rng(devices=[]),
-                    torch.no_grad(),
-                    set_exploration_type(ExplorationType.DETERMINISTIC),
-                ):
-                    torch.manual_seed(s)
-                    td = env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
+                td = _seeded_rollout(env, policy, episode_seed(seed, index, episode), steps)
                 out["belief"].append(td["belief"])
                 out["is_init"].append(td["is_init"])
                 out["observation"].append(td[policy.obs_key])
@@ -100,3 +81,13 @@ def reference_rollouts(run, contexts, *, episodes: int = 1, max_episode_steps: i
         finally:
             env.close()
     return {name: torch.stack(values) for name, values in out.items() if values}
+
+
+def _seeded_rollout(env, policy, seed: int, steps: int):
+    """One deterministic episode: ``env.set_seed(seed)``, ``torch.manual_seed(seed)``, ``env.rollout``."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    env.set_seed(seed)
+    with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        torch.manual_seed(seed)
+        return env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
