@@ -368,7 +368,20 @@ def main():
     parser.add_argument("--envs", type=int, default=16, help="--batched: envs stepped together")
     parser.add_argument("--tasks", nargs="+", default=["walker-walk"], help="--batched: tasks")
     parser.add_argument("--modalities", nargs="+", default=["featurized"], help="--batched: modalities")
+    parser.add_argument("--floor", action="store_true", help="only dm_control's own env.step rate of --tasks")
     args = parser.parse_args()
+    if args.floor:
+        from torchrl_dali.evaluation.episodes import episode_steps
+
+        full_episode = episode_steps(args.action_repeat, None)
+        for task in args.tasks:
+            rate = dm_control_rate(task, args.action_repeat, args.seed, 4 * full_episode)
+            print(
+                f"floor: {task}, dm_control's own env.step alone (no TorchRL, no policy, random actions) "
+                f"{rate:.0f} agent steps/s: the 84x50 protocol takes at least {84 * 50 * full_episode / rate / 60:.1f} "
+                f"min (load average {os.getloadavg()[0]:.1f})"
+            )
+        return
     if args.batched:
         bench_batched(args)
         return
