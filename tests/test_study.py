@@ -118,7 +118,7 @@ def test_best_seed_and_the_summary_tables(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(tmp_path):
+def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(tmp_path, capsys):
     grid = tmp_path / "grid.json"
     grid.write_text(json.dumps([{"gravity": 9.81, "string_length": 0.3}, {"gravity": 14.7, "string_length": 0.15}]))
     argv = ["--preset", "test", "--variants", "dreamer-dr", "dali-s-x", "--seeds", "0",
@@ -129,6 +129,13 @@ def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(
             "--cf-stride", "5", "--quick-analyses", "--jobs", "1"]  # fmt: skip
     assert study.main(argv) == 0
     out = tmp_path / "out"
+    # Each run was evaluated and probed as soon as it was trained, so the evaluate phase ran no episode.
+    names = [f"{TASK}_{variant}_featurized_double_s0" for variant in ("dreamer-dr", "dali-s-x")]
+    logs = tmp_path / "runs" / study.JOB_LOGS
+    expected = sorted(f"{job}_{name}" for job in ("evaluate", "probe") for name in names)
+    assert sorted(p.name for p in logs.iterdir()) == expected
+    assert "ran 2 episodes" in (logs / f"evaluate_{names[1]}" / "stdout.log").read_text()
+    assert "ran 0 episodes" in capsys.readouterr().out
     budget = json.loads((out / "budget.json").read_text())
     assert budget["done"] and budget["reached_at"] is None and [r["env_steps"] for r in budget["curve"]] == [40, 80]
     assert budget["steps"] == 80 and budget["random_return"] >= 0

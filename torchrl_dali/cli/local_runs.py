@@ -9,6 +9,10 @@
 - the driver's first SIGINT / SIGTERM / SIGHUP sends SIGTERM to each running command and waits for
   them (no new command starts); a second one kills their process groups; when a command exits, what
   it left in its group is killed too.
+
+A command that exits may bring follow-up jobs (``then``), which run before those not yet started:
+the study evaluates each run as soon as it is trained. Jobs of one ``group`` run one at a time
+(an evaluation folder has a single writer).
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
-__all__ = ["LocalRuns", "parent_death_signal"]
+__all__ = ["Job", "LocalRuns", "parent_death_signal"]
 
 PR_SET_PDEATHSIG = 1
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -56,14 +61,24 @@ def _kill_group(pgid: int, sig: int = signal.SIGKILL) -> None:
         pass
 
 
+class Job(NamedTuple):
+    """One command; its output is appended to ``run_dir/stdout.log``. At most one job of a ``group`` runs at once."""
+
+    run_dir: Path
+    command: list[str]
+    group: str | None = None
+
+
 class LocalRuns:
-    """Runs ``(run_dir, command)`` items, ``jobs`` at a time, each appending to ``run_dir/stdout.log``.
+    """Runs ``(run_dir, command[, group])`` items, ``jobs`` at a time, each appending to ``run_dir/stdout.log``.
 
     Args:
-        items: the runs.
+        items: the runs (:class:`Job` or plain tuples).
         jobs: how many run at once.
         say: called with a line of text for the user.
         poll: seconds between checks of the children.
+        then: called with ``(run_dir, exit status)`` when a command exits; the jobs it returns run
+            next, before the items not started yet (none after a stop signal).
 
     Attributes:
         codes: ``run_dir -> exit status`` of each command that ran (negative: killed by that signal).
@@ -72,16 +87,22 @@ class LocalRuns:
 
     def __init__(
         self,
-        items: Sequence[tuple[Path, list[str]]],
+        items: Sequence[tuple],
         jobs: int,
         say: Callable[[str], None] = print,
         poll: float = 0.2,
+        then: Callable[[Path, int], Sequence[tuple]] | None = None,
     ):
-        self.items, self.jobs, self.say, self.poll = list(items), max(1, jobs), say, poll
+        self.items, self.jobs, self.say, self.poll = [Job(*item) for item in items], max(1, jobs), say, poll
+        self.then = then
         self.codes: dict[Path, int] = {}
         self.stopped_by: int | None = None
-        self._running: dict[Path, subprocess.Popen] = {}
+        self._running: dict[Path, tuple[Job, subprocess.Popen]] = {}
         self._signals: list[int] = []
+
+    def _next(self, pending: list[Job]) -> Job | None:
+        busy = {job.group for job, _ in self._running.values() if job.group is not None}
+        return next((job for job in pending if job.group is None or job.group not in busy), None)
 
     def _start(self, run_dir: Path, command: list[str]) -> subprocess.Popen:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -97,7 +118,7 @@ class LocalRuns:
 
     def _on_signal(self, signum, frame) -> None:
         self._signals.append(signum)
-        for proc in self._running.values():
+        for _, proc in self._running.values():
             if len(self._signals) == 1:
                 try:
                     proc.send_signal(signal.SIGTERM)
@@ -114,9 +135,9 @@ class LocalRuns:
         told = 0
         try:
             while pending or self._running:
-                while pending and len(self._running) < self.jobs and not self._signals:
-                    run_dir, command = pending.pop(0)
-                    self._running[run_dir] = self._start(run_dir, command)
+                while len(self._running) < self.jobs and not self._signals and (job := self._next(pending)):
+                    pending.remove(job)
+                    self._running[job.run_dir] = (job, self._start(job.run_dir, job.command))
                 if self._signals and told < len(self._signals):
                     told = len(self._signals)
                     name = signal.Signals(self._signals[-1]).name
@@ -127,17 +148,19 @@ class LocalRuns:
                         )
                     else:
                         self.say(f"{name}: killing {len(self._running)} run(s)")
-                for run_dir, proc in list(self._running.items()):
+                for run_dir, (_, proc) in list(self._running.items()):
                     code = proc.poll()
                     if code is not None:
                         self.codes[run_dir] = code
                         del self._running[run_dir]
                         _kill_group(proc.pid)  # whatever it left in its group
+                        if self.then is not None and not self._signals:
+                            pending[:0] = [Job(*item) for item in self.then(run_dir, code)]
                 if self._signals and not self._running:
                     break
                 time.sleep(self.poll)
         finally:
-            for proc in self._running.values():  # the driver failed: take the children along
+            for _, proc in self._running.values():  # the driver failed: take the children along
                 _kill_group(proc.pid)
                 proc.wait()
             for sig, handler in previous.items():

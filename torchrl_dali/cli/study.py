@@ -19,6 +19,10 @@ Phases (each skips what is done, so rerunning the same command after an interrup
   the random policy alongside, through :mod:`torchrl_dali.cli.evaluate` (resumable
   OUT/results.jsonl; OUT/results.csv, iqm.csv with 95 % stratified-bootstrap CIs per regime,
   poi.csv of DALI-S-χ against each other variant, figures/iqm_*.png in Figure 2's layout).
+  With ``train`` in the same command, each run is evaluated as soon as it is trained, in one of
+  the ``--jobs`` slots (one evaluation at a time: OUT has a single writer), and probed too when
+  ``report`` is asked for; this phase then adds what is missing and writes the reports. The logs
+  of those jobs go to RUNS_DIR/study_jobs/.
 - ``report``: per run, the in-agent ridge probe (:mod:`torchrl_dali.cli.analyse` ``probe``: ĉ
   for DALI, h for every variant, fit on the run's training contexts, scored per regime) under
   OUT/probe/<run>/; the counterfactual AUC of the best DALI-S-χ seed (highest mean normalised
@@ -49,6 +53,10 @@ STUDY_VARIANTS = ("dreamer-dr", "crssm-s", "dali-s", "dali-s-x")
 HEADLINE = "dali-s-x"
 BASELINE = "dreamer-dr"
 LOG = "study_log.jsonl"
+#: analyse's default stride 10 gives ~4,000 start states, whose classifiers (SVMs, quadratic in
+#: the samples) take over an hour on 2 cores; 50 gives 840 in about 4 minutes.
+CF_STRIDE = 50
+JOB_LOGS = "study_jobs"  # under RUNS_DIR: the logs of the evaluations and probes the train phase starts
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -77,7 +85,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
     parser.add_argument("--cf-actions", default="policy", choices=["zero", "policy"])
     parser.add_argument("--cf-episodes", type=int, default=1, help="counterfactual episodes per context")
-    parser.add_argument("--cf-stride", type=int, default=None, help="steps between start states (analyse's)")
+    parser.add_argument(
+        "--cf-stride",
+        type=int,
+        default=CF_STRIDE,
+        help=f"steps between start states (default {CF_STRIDE}: 840 on ball_in_cup's cpu preset, the paper 2,500)",
+    )
     parser.add_argument("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
     parser.add_argument("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
@@ -236,9 +249,11 @@ def planned_runs(args, steps: int) -> list[tuple[str, int, Path]]:
     return [(v, s, d) for (v, s), (d, _) in zip(combos, runs, strict=True)]
 
 
-def evaluate_argv(args, runs) -> list[str]:
+def evaluate_argv(args, runs, workers: int | None = None, report: bool = True) -> list[str]:
     argv = [str(d) for _, _, d in runs] + ["--out", str(args.out), "--episodes", str(args.episodes)]
-    argv += ["--workers", str(args.jobs), "--threads", str(args.threads), "--variants", *args.variants]
+    argv += ["--workers", str(workers or args.jobs), "--threads", str(args.threads), "--variants", *args.variants]
+    if not report:
+        argv += ["--no-report"]
     if HEADLINE in args.variants:
         argv += ["--poi-variant", HEADLINE]
     if args.eval_contexts:
@@ -264,6 +279,71 @@ def counterfactual_argv(args, run_dir: Path) -> list[str]:
     if args.eval_contexts:
         argv += ["--contexts", args.eval_contexts]
     return argv + (["--quick"] if args.quick_analyses else [])
+
+
+def probed(args, run_dir: Path) -> bool:
+    return (args.out / "probe" / run_dir.name / "probe.csv").is_file()
+
+
+def _module(name: str, argv: list[str]) -> list[str]:
+    return [sys.executable, "-m", f"torchrl_dali.cli.{name}", *argv]
+
+
+def analysis_jobs(args, runs, probes: bool) -> list:
+    """The evaluation of trained ``runs`` (group ``evaluate``: one writer of OUT) and their probes if ``probes``."""
+    from torchrl_dali.cli.local_runs import Job
+
+    logs = args.runs_dir / JOB_LOGS
+    name = runs[0][2].name if len(runs) == 1 else "trained_before"
+    evaluation = _module("evaluate", evaluate_argv(args, runs, workers=1, report=False))
+    jobs = [Job(logs / f"evaluate_{name}", evaluation, group="evaluate")]
+    if probes:
+        jobs += [Job(logs / f"probe_{d.name}", _module("analyse", probe_argv(args, d))) for _, _, d in runs
+                 if not probed(args, d)]  # fmt: skip
+    return jobs
+
+
+def train_and_analyse(args, steps: int, runs) -> int:
+    """The train phase, each run evaluated (and probed, with ``report``) as soon as it is trained.
+
+    The evaluations share the ``--jobs`` slots with the training runs and go ahead of the runs not
+    started yet; the runs trained before this command are evaluated first. Returns the sweep's exit
+    status; a failed evaluation or probe is only reported, since the evaluate / report phases redo it.
+    """
+    from torchrl_dali.cli import sweep
+    from torchrl_dali.cli.local_runs import LocalRuns
+    from torchrl_dali.training.run_lock import describe, lock_holder
+
+    probes = "report" in args.phases
+    todo = []
+    for run_dir, command in sweep.runs(sweep.parse_args(sweep_argv(args, steps))):
+        holder = None if finished_run(run_dir) else lock_holder(run_dir)
+        if holder is not None:
+            print(f"running: {run_dir} ({describe(holder)}): not launched again")
+        elif not finished_run(run_dir):
+            todo.append((run_dir, command))
+    trained = [run for run in runs if finished_run(run[2])]
+    by_dir = {run[2]: run for run in runs}
+    followups = {}
+
+    def then(run_dir: Path, code: int) -> list:
+        jobs = []
+        if run_dir in by_dir and code == 0 and finished_run(run_dir):
+            jobs = analysis_jobs(args, [by_dir[run_dir]], probes)
+            print(f"trained {run_dir.name}: its evaluation{' and probe' if probes else ''} start next", flush=True)
+        followups.update((job.run_dir, job) for job in jobs)
+        return jobs
+
+    first = analysis_jobs(args, trained, probes) if trained else []
+    followups.update((job.run_dir, job) for job in first)
+    print(f"{len(todo)} runs to train, each evaluated as soon as it is trained ({args.runs_dir})", flush=True)
+    result = LocalRuns(first + todo, args.jobs, say=lambda line: print(line, flush=True), then=then).run()
+    for log_dir in followups:
+        code = result.codes.get(log_dir)
+        if code:
+            print(f"warning: {log_dir.name} exited with {code} (log: {log_dir / 'stdout.log'}); the next phases "
+                  f"redo it", file=sys.stderr)  # fmt: skip
+    return sweep.report_local(result, todo)
 
 
 def finished_run(run_dir: Path) -> bool:
@@ -294,7 +374,7 @@ def run_report(args, runs) -> list[Path]:
     from torchrl_dali.evaluation.study_report import collect_probe_scores, write_summary
 
     for _, _, run_dir in runs:
-        if not (args.out / "probe" / run_dir.name / "probe.csv").is_file():
+        if not probed(args, run_dir):
             _call(analyse.main, probe_argv(args, run_dir), f"the probe of {run_dir}")
     table = read_results(args.out / "results.csv")
     best = best_seed_run(table, HEADLINE, runs)
@@ -344,12 +424,13 @@ def plan(args) -> list[str]:
         lines.append(
             f"evaluate: {args.eval_contexts or 'the 84-context grid'} x {args.episodes} episodes per run + random "
             f"({rows} episodes logged in {args.out / 'results.jsonl'})"
+            + ("; each run as soon as it is trained" if "train" in args.phases else "")
         )
     if "report" in args.phases:
-        probed = sum((args.out / "probe" / d.name / "probe.csv").is_file() for _, _, d in runs)
+        done_probes = sum(probed(args, d) for _, _, d in runs)
         cf = (args.out / "counterfactual" / "counterfactual.csv").is_file()
         lines.append(
-            f"report: probes {probed}/{len(runs)} done; counterfactual on the best {HEADLINE} seed "
+            f"report: probes {done_probes}/{len(runs)} done; counterfactual on the best {HEADLINE} seed "
             f"{'done' if cf else 'to do'}; summary.md"
         )
     return lines
@@ -405,7 +486,12 @@ def main(argv=None) -> int:
             from torchrl_dali.cli import sweep
 
             started = time.time()
-            _call(sweep.main, sweep_argv(args, steps), "the sweep")
+            if "evaluate" in args.phases:  # each run evaluated as soon as it is trained
+                code = train_and_analyse(args, steps, runs)
+                if code:
+                    raise RuntimeError(f"the sweep failed with exit code {code}")
+            else:
+                _call(sweep.main, sweep_argv(args, steps), "the sweep")
             log_phase(args.out, "train", started, steps=steps, runs=[str(d) for _, _, d in runs])
         missing = [str(d) for _, _, d in runs if not finished_run(d)]
         if missing and ("evaluate" in args.phases or "report" in args.phases):

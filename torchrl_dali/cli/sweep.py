@@ -140,7 +140,7 @@ def main(argv=None) -> int:
             print(" ".join(command))
         return 0
     if args.launcher == "local":
-        return _report_local(LocalRuns(todo, args.jobs, say=lambda line: print(line, flush=True)).run(), todo)
+        return report_local(LocalRuns(todo, args.jobs, say=lambda line: print(line, flush=True)).run(), todo)
     if args.launcher == "submitit":
         submitit = require("submitit")
         executor = submitit.AutoExecutor(folder=str(Path(args.sweep_dir) / "submitit"))
@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     return 1 if failed else 0
 
 
-def _report_local(result: LocalRuns, todo: list[tuple[Path, list[str]]]) -> int:
+def report_local(result: LocalRuns, todo: list[tuple[Path, list[str]]]) -> int:
     """Prints what the local runs did; the exit status (128 + signal when the driver was stopped)."""
     groups: dict[str, list[str]] = {"finished": [], "stopped": [], "running": [], "failed": [], "not started": []}
     for run_dir, _ in todo:
