@@ -317,10 +317,12 @@ def train_and_analyse(args, steps: int, runs) -> int:
     probes = "report" in args.phases
     todo = []
     for run_dir, command in sweep.runs(sweep.parse_args(sweep_argv(args, steps))):
-        holder = None if finished_run(run_dir) else lock_holder(run_dir)
+        if finished_run(run_dir):
+            continue
+        holder = lock_holder(run_dir)
         if holder is not None:
             print(f"running: {run_dir} ({describe(holder)}): not launched again")
-        elif not finished_run(run_dir):
+        else:
             todo.append((run_dir, command))
     trained = [run for run in runs if finished_run(run[2])]
     by_dir = {run[2]: run for run in runs}
