@@ -54,7 +54,7 @@ HEADLINE = "dali-s-x"
 BASELINE = "dreamer-dr"
 LOG = "study_log.jsonl"
 #: analyse's default stride 10 gives ~4,000 start states, whose classifiers (SVMs, quadratic in
-#: the samples) take over an hour on 2 cores; 50 gives 840 in about 4 minutes.
+#: the samples) had not finished after 20 minutes on 2 cores; 50 gives 840 in about 4 minutes.
 CF_STRIDE = 50
 JOB_LOGS = "study_jobs"  # under RUNS_DIR: the logs of the evaluations and probes the train phase starts
 
