@@ -312,37 +312,23 @@ def train_and_analyse(args, steps: int, runs) -> int:
     """
     from torchrl_dali.cli import sweep
     from torchrl_dali.cli.local_runs import LocalRuns
-    from torchrl_dali.training.run_lock import describe, lock_holder
 
     probes = "report" in args.phases
-    todo = []
-    for run_dir, command in sweep.runs(sweep.parse_args(sweep_argv(args, steps))):
-        if finished_run(run_dir):
-            continue
-        holder = lock_holder(run_dir)
-        if holder is not None:
-            print(f"running: {run_dir} ({describe(holder)}): not launched again")
-        else:
-            todo.append((run_dir, command))
-    trained = [run for run in runs if finished_run(run[2])]
+    todo, _ = sweep.to_launch(sweep.runs(sweep.parse_args(sweep_argv(args, steps))))
     by_dir = {run[2]: run for run in runs}
-    followups = {}
 
     def then(run_dir: Path, code: int) -> list:
-        jobs = []
-        if run_dir in by_dir and code == 0 and finished_run(run_dir):
-            jobs = analysis_jobs(args, [by_dir[run_dir]], probes)
-            print(f"trained {run_dir.name}: its evaluation{' and probe' if probes else ''} start next", flush=True)
-        followups.update((job.run_dir, job) for job in jobs)
-        return jobs
+        if run_dir not in by_dir or code != 0 or not finished_run(run_dir):
+            return []
+        print(f"trained {run_dir.name}: its evaluation{' and probe' if probes else ''} start next", flush=True)
+        return analysis_jobs(args, [by_dir[run_dir]], probes)
 
+    trained = [run for run in runs if finished_run(run[2])]
     first = analysis_jobs(args, trained, probes) if trained else []
-    followups.update((job.run_dir, job) for job in first)
     print(f"{len(todo)} runs to train, each evaluated as soon as it is trained ({args.runs_dir})", flush=True)
     result = LocalRuns(first + todo, args.jobs, say=lambda line: print(line, flush=True), then=then).run()
-    for log_dir in followups:
-        code = result.codes.get(log_dir)
-        if code:
+    for log_dir, code in result.codes.items():
+        if log_dir not in by_dir and code:  # an evaluation or a probe
             print(f"warning: {log_dir.name} exited with {code} (log: {log_dir / 'stdout.log'}); the next phases "
                   f"redo it", file=sys.stderr)  # fmt: skip
     return sweep.report_local(result, todo)

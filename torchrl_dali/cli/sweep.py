@@ -110,6 +110,17 @@ def finished(run_dir: Path) -> bool:
     return summary.is_file() and json.loads(summary.read_text()).get("finished", False)
 
 
+def to_launch(every: list[tuple[Path, list[str]]]) -> tuple[list[tuple[Path, list[str]]], dict]:
+    """The runs to launch (neither finished nor held by another process), and ``{run_dir: holder}`` of the
+    held ones, each reported as running."""
+    unfinished = [(d, c) for d, c in every if not finished(d)]
+    running = {d: lock_holder(d) for d, _ in unfinished}
+    running = {d: holder for d, holder in running.items() if holder is not None}
+    for run_dir, holder in running.items():
+        print(f"running: {run_dir} ({describe(holder)}): not launched again")
+    return [(d, c) for d, c in unfinished if d not in running], running
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -121,15 +132,10 @@ def main(argv=None) -> int:
     except (ValueError, ImportError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    unfinished = [(d, c) for d, c in every if not finished(d)]
-    running = {d: lock_holder(d) for d, _ in unfinished}
-    running = {d: holder for d, holder in running.items() if holder is not None}
-    todo = [(d, c) for d, c in unfinished if d not in running]
-    for run_dir, holder in running.items():
-        print(f"running: {run_dir} ({describe(holder)}): not launched again")
+    todo, running = to_launch(every)
     if not todo:
         if running:
-            done = len(every) - len(unfinished)
+            done = len(every) - len(todo) - len(running)
             print(f"nothing to run: {done} of {len(every)} runs are finished, {len(running)} running")
         else:
             print(f"nothing to run: all {len(every)} runs are finished ({args.sweep_dir})")
