@@ -19,6 +19,7 @@ from torchrl.envs.libs.dm_control import DMControlWrapper
 
 from torchrl_dali.envs._checks import MAX_SEED, check_int
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_features
+from torchrl_dali.envs.indexed_physics import index_physics
 from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
 
 __all__ = ["make_env", "MODALITIES"]
@@ -112,6 +113,7 @@ def make_env(
 
     domain, task_name = task.split("-")
     dm_env = suite.load(domain, task_name, task_kwargs={"random": seed})
+    index_physics(dm_env.physics, domain)  # the same rewards and observations, without per-step name lookups
     if modality == "pixels":
         _check_frame_size(dm_env.physics, image_size)
     base = DMControlWrapper(dm_env, frame_skip=action_repeat)

@@ -1,0 +1,104 @@
+"""dm_control's reward and observation accessors with the names resolved once.
+
+dm_control's tasks read the state through ``physics.named`` (e.g.
+``named.data.xpos['ball', ['x', 'z']]``), which parses and validates the names on
+every call. In ball_in_cup the reward's lookups cost about as much as the physics
+step itself (``benchmarks/bench_evaluation.py --floor`` prints the rate with and
+without them). :func:`index_physics` binds, on one physics instance, versions of the
+domain's accessors that read the same array entries by integer index, resolved
+once from the model's names. They return the same values of the same types, so
+rewards and observations do not change by a bit (``tests/test_indexed_physics.py``
+compares each with dm_control's own method on random states, and whole episodes).
+
+Only the accessors' name lookups are replaced: the physics, the tasks and their
+reward functions are dm_control's. A domain without an entry here keeps its own
+accessors. The bound functions read ``physics.data`` / ``physics.model`` at every
+call, so they stay correct when a context changes the model in place
+(:class:`~torchrl_dali.envs.physics.ContextualPhysics`); the integer indices hold
+for the task's model, whose elements a context never adds or removes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["INDEXED_DOMAINS", "index_physics"]
+
+_XZ = np.array([0, 2])  # the 'x' and 'z' columns of a position
+_XX_XZ = np.array([0, 2])  # the 'xx' and 'xz' entries of a rotation matrix
+_ZZ = 8  # the 'zz' entry of a rotation matrix
+
+
+def _sensor_indices(model, names) -> np.ndarray:
+    """The ``sensordata`` entries of the named sensors, in order (what ``named.data.sensordata[names]`` reads)."""
+    ids = [model.name2id(name, "sensor") for name in names]
+    return np.concatenate([np.arange(model.sensor_adr[i], model.sensor_adr[i] + model.sensor_dim[i]) for i in ids])
+
+
+def _ball_in_cup(physics) -> dict[str, Callable]:
+    model = physics.model
+    target, ball = model.name2id("target", "site"), model.name2id("ball", "body")
+    ball_geom = model.name2id("ball", "geom")
+
+    def ball_to_target():
+        return physics.data.site_xpos[target, _XZ] - physics.data.xpos[ball, _XZ]
+
+    def in_target():
+        # dm_control's vector expression, element by element: the same float64 operations, 7x faster
+        site, ball_pos, size = physics.data.site_xpos[target], physics.data.xpos[ball], physics.model.site_size[target]
+        radius = physics.model.geom_size[ball_geom, 0]
+        inside = abs(site[0] - ball_pos[0]) < size[0] - radius and abs(site[2] - ball_pos[2]) < size[2] - radius
+        return float(bool(inside))
+
+    return {"ball_to_target": ball_to_target, "in_target": in_target}
+
+
+def _walker(physics) -> dict[str, Callable]:
+    torso = physics.model.name2id("torso", "body")
+    velocity = _sensor_indices(physics.model, ["torso_subtreelinvel"])[0]  # its x component
+
+    def torso_upright():
+        return physics.data.xmat[torso, _ZZ]
+
+    def torso_height():
+        return physics.data.xpos[torso, 2]
+
+    def horizontal_velocity():
+        return physics.data.sensordata[velocity]
+
+    def orientations():
+        return physics.data.xmat[1:, _XX_XZ].ravel()
+
+    return {
+        "torso_upright": torso_upright,
+        "torso_height": torso_height,
+        "horizontal_velocity": horizontal_velocity,
+        "orientations": orientations,
+    }
+
+
+#: domain -> builder of its indexed accessors (method name -> function of no arguments)
+INDEXED_DOMAINS: dict[str, Callable] = {"ball_in_cup": _ball_in_cup, "walker": _walker}
+
+
+def index_physics(physics, domain: str) -> list[str]:
+    """Binds the indexed accessors of ``domain`` on ``physics`` (a dm_control suite physics); returns their names.
+
+    A domain without indexed accessors is left as it is (returns ``[]``).
+
+    >>> from dm_control import suite
+    >>> env = suite.load("ball_in_cup", "catch", task_kwargs={"random": 0})
+    >>> index_physics(env.physics, "ball_in_cup")
+    ['ball_to_target', 'in_target']
+    >>> env.reset().observation["position"].shape
+    (4,)
+    """
+    build = INDEXED_DOMAINS.get(domain)
+    if build is None:
+        return []
+    accessors = build(physics)
+    for name, function in accessors.items():
+        setattr(physics, name, function)
+    return list(accessors)
