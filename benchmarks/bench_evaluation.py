@@ -223,7 +223,7 @@ def bench_pool(args) -> None:
 
 
 def bench_batched(args) -> None:
-    """Batched runner vs the former serial path (and raw DMControlEnv), per task and modality."""
+    """Batched runner vs the former serial path (and raw DMControlEnv), per task, modality and ``--envs``."""
     from torchrl.envs.libs.dm_control import DMControlEnv
 
     from torchrl_dali.evaluation.episodes import EpisodeJob, episode_steps, run_batched_episodes
@@ -232,14 +232,15 @@ def bench_batched(args) -> None:
     torch.set_num_threads(args.main_threads)
     per_episode = episode_steps(args.action_repeat, args.max_steps)
     full_episode = episode_steps(args.action_repeat, None)
+    protocol_steps = 84 * 50 * full_episode
     agent = "" if args.policy == "random" else f" ({args.variant}, {args.size}, K={args.window})"
     print(
         f"batched evaluation: policy {args.policy}{agent}, {args.contexts} contexts x {args.episodes} episodes of "
-        f"{per_episode} agent steps, action repeat {args.action_repeat}, {args.envs} envs, torch threads "
+        f"{per_episode} agent steps, action repeat {args.action_repeat}, torch threads "
         f"{torch.get_num_threads()}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
     )
     print(
-        f"{'task':<18} {'modality':<10} {'serial steps/s':>14} {'batched steps/s':>15} {'speed-up':>8} "
+        f"{'task':<18} {'modality':<10} {'envs':>4} {'serial steps/s':>14} {'batched steps/s':>15} {'speed-up':>8} "
         f"{'DMControlEnv':>12} {'vs raw':>7} {'same rows':>9}  full 84x50 protocol"
     )
     serial_env_rates, floors = [], []
@@ -269,15 +270,7 @@ def bench_batched(args) -> None:
                 )
                 serial[job] = dict(episode)[job.episode]
             serial_rate = steps / (time.perf_counter() - start)
-            start = time.perf_counter()
-            runs = run_batched_episodes(
-                policy, jobs, task=task, modality=modality, primer=primer, num_envs=args.envs, **kwargs
-            )
-            batched = dict(runs)
-            rate = steps / (time.perf_counter() - start)
-            same = sum(batched[j] == serial[j] for j in jobs)
-            protocol = f"{84 * 50 * full_episode / rate / 60:.0f} min"
-            raw = " " * 20
+            raw_rate = None
             if modality == "featurized":
                 domain, name = task.split("-")
                 dm = DMControlEnv(domain, name, frame_skip=args.action_repeat)
@@ -286,38 +279,82 @@ def bench_batched(args) -> None:
                 start = time.perf_counter()
                 dm.rollout(4 * full_episode, break_when_any_done=False)
                 raw_rate = 4 * full_episode / (time.perf_counter() - start)
-                raw = f"{raw_rate:>12.0f} {raw_rate / rate:>6.2f}x"
                 dm.close()
                 serial_env_rates.append((task, serial_env_rate(task, args)))
-                floors.append((task, dm_control_rate(task, args.action_repeat, args.seed, full_episode)))
-                if args.policy != "random":  # the normalisation's random policy runs the same grid
+                for indexed in (False, True):
+                    rate = dm_control_rate(task, args.action_repeat, args.seed, 4 * full_episode, indexed=indexed)
+                    floors.append((task, indexed, rate))
+            for num_envs in args.envs:
+                # the protocol's thousands of episodes pay the envs' creation once: it is timed apart
+                created = creation_time(task, modality, min(num_envs, len(jobs)), args.action_repeat)
+                start = time.perf_counter()
+                runs = run_batched_episodes(
+                    policy, jobs, task=task, modality=modality, primer=primer, num_envs=num_envs, **kwargs
+                )
+                batched = dict(runs)
+                elapsed = time.perf_counter() - start
+                rate = steps / elapsed
+                same = sum(batched[j] == serial[j] for j in jobs)
+                protocol = created + protocol_steps * (elapsed - created) / steps
+                text = f"{protocol / 60:.1f} min"
+                raw = " " * 20 if raw_rate is None else f"{raw_rate:>12.0f} {raw_rate / rate:>6.2f}x"
+                if modality == "featurized" and args.policy != "random":  # the normalisation's random policy
                     start = time.perf_counter()
-                    list(run_batched_episodes("random", jobs, task=task, num_envs=args.envs, **kwargs))
-                    random_rate = steps / (time.perf_counter() - start)
-                    both = 84 * 50 * full_episode * (1 / rate + 1 / random_rate) / 60
-                    protocol += f" (+ random policy: {both:.0f} min)"
-            print(
-                f"{task:<18} {modality:<10} {serial_rate:>14.0f} {rate:>15.0f} {rate / serial_rate:>7.2f}x {raw} "
-                f"{same:>4}/{len(jobs):<4}  {protocol}"
-            )
+                    list(run_batched_episodes("random", jobs, task=task, num_envs=num_envs, **kwargs))
+                    elapsed = time.perf_counter() - start
+                    both = protocol + created + protocol_steps * (elapsed - created) / steps
+                    text += f" (+ random policy: {both / 60:.1f} min)"
+                print(
+                    f"{task:<18} {modality:<10} {num_envs:>4} {serial_rate:>14.0f} {rate:>15.0f} "
+                    f"{rate / serial_rate:>7.2f}x {raw} {same:>4}/{len(jobs):<4}  {text}"
+                )
     for task, (serial_env, single) in serial_env_rates:
         print(
-            f"why not SerialEnv: {task}, random actions, env steps/s of a SerialEnv of {args.envs} make_env envs "
+            f"why not SerialEnv: {task}, random actions, env steps/s of a SerialEnv of {args.envs[0]} make_env envs "
             f"{serial_env:.0f}, of one make_env env {single:.0f} (raw DMControlEnv above)"
         )
-    for task, rate in floors:
+    for task, indexed, rate in floors:
         print(
-            f"floor: {task}, dm_control's own env.step alone (no TorchRL, no policy, random actions) "
-            f"{rate:.0f} agent steps/s: the 84x50 protocol takes at least {84 * 50 * full_episode / rate / 60:.0f} min"
+            f"floor: {task}, {FLOOR_CASES[indexed]} {rate:.0f} agent steps/s: the 84x50 protocol takes at least "
+            f"{protocol_steps / rate / 60:.1f} min"
         )
+    print(
+        "(batched steps/s include creating the envs; the protocol column counts their creation once, "
+        "timed apart, and the rest at the measured per-step rate)"
+    )
 
 
-def dm_control_rate(task: str, action_repeat: int, seed: int, steps: int) -> float:
-    """Agent steps/s of ``dm_control.suite`` itself: ``action_repeat`` ``env.step`` calls per agent step."""
+def creation_time(task: str, modality: str, num_envs: int, action_repeat: int) -> float:
+    """Seconds to build ``num_envs`` make_env envs and take their first reset, as the batched runner does."""
+    start = time.perf_counter()
+    envs = [make_env(task, modality=modality, action_repeat=action_repeat, seed=0) for _ in range(num_envs)]
+    for env in envs:
+        env.reset()
+    elapsed = time.perf_counter() - start
+    for env in envs:
+        env.close()
+    return elapsed
+
+
+FLOOR_CASES = {
+    False: "dm_control's own env.step alone (no TorchRL, no policy, random actions)",
+    True: "the same with make_env's indexed accessors (envs.indexed_physics)",
+}
+
+
+def dm_control_rate(task: str, action_repeat: int, seed: int, steps: int, indexed: bool = False) -> float:
+    """Agent steps/s of ``dm_control.suite`` itself: ``action_repeat`` ``env.step`` calls per agent step.
+
+    ``indexed``: with the accessors :func:`~torchrl_dali.envs.indexed_physics.index_physics` binds (make_env's).
+    """
     from dm_control import suite
+
+    from torchrl_dali.envs.indexed_physics import index_physics
 
     domain, name = task.split("-")
     env = suite.load(domain, name, task_kwargs={"random": seed})
+    if indexed:
+        index_physics(env.physics, domain)
     spec = env.action_spec()
     rng = np.random.default_rng(seed)
     actions = rng.uniform(spec.minimum, spec.maximum, size=(steps, *spec.shape))
@@ -331,12 +368,12 @@ def dm_control_rate(task: str, action_repeat: int, seed: int, steps: int) -> flo
 
 
 def serial_env_rate(task: str, args, batch_steps: int = 40) -> tuple[float, float]:
-    """Env steps/s of ``SerialEnv(args.envs, make_env)`` and of one ``make_env`` env, random actions."""
+    """Env steps/s of ``SerialEnv(args.envs[0], make_env)`` and of one ``make_env`` env, random actions."""
     from torchrl.envs import SerialEnv
 
     make = functools.partial(make_env, task, action_repeat=args.action_repeat, seed=args.seed)
     rates = []
-    for env, n in ((SerialEnv(args.envs, make), args.envs), (make(), 1)):
+    for env, n in ((SerialEnv(args.envs[0], make), args.envs[0]), (make(), 1)):
         env.rollout(2, break_when_any_done=False)
         start = time.perf_counter()
         env.rollout(batch_steps, break_when_any_done=False)
@@ -365,7 +402,9 @@ def main():
     parser.add_argument("--pool", type=int, nargs="+", default=None, help="time evaluate_runs with N workers")
     parser.add_argument("--run", default=None, help="--pool: a trained run directory (default: random policy)")
     parser.add_argument("--batched", action="store_true", help="batched runner vs the former serial path")
-    parser.add_argument("--envs", type=int, default=16, help="--batched: envs stepped together")
+    parser.add_argument(
+        "--envs", type=int, nargs="+", default=[16], help="--batched: envs stepped together (several: one row each)"
+    )
     parser.add_argument("--tasks", nargs="+", default=["walker-walk"], help="--batched: tasks")
     parser.add_argument("--modalities", nargs="+", default=["featurized"], help="--batched: modalities")
     parser.add_argument("--floor", action="store_true", help="only dm_control's own env.step rate of --tasks")
@@ -375,12 +414,12 @@ def main():
 
         full_episode = episode_steps(args.action_repeat, None)
         for task in args.tasks:
-            rate = dm_control_rate(task, args.action_repeat, args.seed, 4 * full_episode)
-            print(
-                f"floor: {task}, dm_control's own env.step alone (no TorchRL, no policy, random actions) "
-                f"{rate:.0f} agent steps/s: the 84x50 protocol takes at least {84 * 50 * full_episode / rate / 60:.1f} "
-                f"min (load average {os.getloadavg()[0]:.1f})"
-            )
+            for indexed in (False, True):
+                rate = dm_control_rate(task, args.action_repeat, args.seed, 4 * full_episode, indexed=indexed)
+                print(
+                    f"floor: {task}, {FLOOR_CASES[indexed]} {rate:.0f} agent steps/s: the 84x50 protocol takes "
+                    f"at least {84 * 50 * full_episode / rate / 60:.1f} min (load average {os.getloadavg()[0]:.1f})"
+                )
         return
     if args.batched:
         bench_batched(args)

@@ -119,8 +119,12 @@ class _Slot:
         transform.load_draw_state({"queue": [self.positions[job.context_index]], "restart": False})
         return self.env.reset()
 
-    def step(self, action: np.ndarray) -> tuple[torch.Tensor, bool]:
-        """Repeats ``action`` as DMControlWrapper does; returns the observation and whether the episode ended."""
+    def step(self, action: np.ndarray) -> tuple[np.ndarray | torch.Tensor, bool]:
+        """Repeats ``action`` as DMControlWrapper does; returns the observation and whether the episode ended.
+
+        The observation is the float64 state vector (featurized; the caller casts it to float32 as
+        ``DoubleToFloat`` does) or the float32 frame (pixels).
+        """
         reward, last = 0, False
         for _ in range(self.frame_skip):
             timestep = self.dm.step(action)
@@ -133,7 +137,6 @@ class _Slot:
         self.steps += 1
         if self.render is None:
             obs = np.concatenate([np.asarray(timestep.observation[k], np.float64).reshape(-1) for k in self.state_keys])
-            obs = torch.from_numpy(obs).float()
         else:
             obs = self.to_image._apply_transform(self.render._render())
         return obs, last or (self.max_steps is not None and self.steps >= self.max_steps)
@@ -321,7 +324,10 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
     obs_key = "pixels" if slots[0].render is not None else "observation"
     device = torch.device("cpu") if random else _policy_device(policy)
     first = slots[0].start(pending[0], seed)
-    td = TensorDict({obs_key: first[obs_key].expand(rows, *first[obs_key].shape).clone()}, [rows])
+    # the observations are gathered on the host, row by row, and go to the policy's device once per step
+    host = first[obs_key].expand(rows, *first[obs_key].shape).clone()
+    host_rows = host.numpy()  # the same memory: numpy's row writes cast float64 to float32 as DoubleToFloat does
+    td = TensorDict({obs_key: host}, [rows])
     td["is_init"] = torch.ones(rows, 1, dtype=torch.bool)
     if "context" in first.keys():
         td["context"] = first["context"].expand(rows).clone()
@@ -338,7 +344,7 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
 
     def load(i: int, job: EpisodeJob, out) -> None:
         generators[i].manual_seed(episode_seed(seed, job.context_index, job.episode))
-        td[obs_key][i] = out[obs_key].to(device)
+        host[i] = out[obs_key]
         td["is_init"][i] = True
         if "context" in out.keys():
             td["context"][i] = out["context"].to(device)
@@ -349,6 +355,7 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
     for i, slot in enumerate(slots[1:], 1):
         job = next(queue)
         load(i, job, slot.start(job, seed))
+    td.set(obs_key, host.to(device))
     active = list(range(len(slots)))
     while active:
         if random:
@@ -359,8 +366,8 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
             if categoricals is not None:
                 uniform = torch.zeros(rows, categoricals)
                 for i in active:
-                    uniform[i] = torch.rand(categoricals, generator=generators[i])
-                td[policy.uniform_key] = uniform.to(device)
+                    torch.rand(categoricals, generator=generators[i], out=uniform[i])
+                td.set(policy.uniform_key, uniform.to(device))
             td = policy(td)
             action = td.get("action").detach().to("cpu", torch.float64).numpy()
             actions = {i: action[i] for i in active}
@@ -375,7 +382,10 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
             slot = slots[i]
             obs, done = slot.step(actions[i])
             if not done:
-                td[obs_key][i] = obs.to(device)
+                if isinstance(obs, np.ndarray):
+                    host_rows[i] = obs
+                else:
+                    host[i] = obs
                 still.append(i)
                 continue
             yield slot.job, slot.episode_return(), _trajectory(kept[i], keys)
@@ -383,6 +393,7 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
             if job is not None:
                 load(i, job, slot.start(job, seed))
                 still.append(i)
+        td.set(obs_key, host.to(device))
         active = still
 
 
