@@ -69,10 +69,8 @@ from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import RandomPolicy
 
-from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs import DMC_CONTROL_STEPS, ContextSet, make_env
 from torchrl_dali.evaluation.scores import ResultsLog, result_row
-
-DMC_CONTROL_STEPS = 1000
 
 
 def pick_contexts(task: str, count: int) -> ContextSet:

@@ -9,7 +9,7 @@ from torchrl_dali.envs.indexed_physics import INDEXED_DOMAINS, index_physics
 
 suite = pytest.importorskip("dm_control.suite")
 
-TASKS = {"ball_in_cup": "catch", "walker": "walk"}
+TASKS = {"ball_in_cup": "catch", "walker": "walk", "quadruped": "walk"}
 
 
 def _same(indexed, original) -> None:
@@ -104,7 +104,7 @@ def test_make_env_indexes_and_follows_a_context():
 
 
 def test_a_domain_without_indexed_accessors_is_left_alone():
-    physics = suite.load("quadruped", "walk", task_kwargs={"random": 0}).physics
+    physics = suite.load("cartpole", "swingup", task_kwargs={"random": 0}).physics
     before = dict(vars(physics))
-    assert index_physics(physics, "quadruped") == []
+    assert index_physics(physics, "cartpole") == []
     assert vars(physics).keys() == before.keys()

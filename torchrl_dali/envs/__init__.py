@@ -14,12 +14,13 @@ from torchrl_dali.envs.contexts import (
     task_features,
     validate_context,
 )
-from torchrl_dali.envs.factory import MODALITIES, make_env
+from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, MODALITIES, make_env
 from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
 
 __all__ = [
     "CONTEXT_ORDERS",
     "CONTEXT_SET_NAMES",
+    "DMC_CONTROL_STEPS",
     "MODALITIES",
     "REGIMES",
     "TASKS",

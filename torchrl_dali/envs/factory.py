@@ -22,9 +22,11 @@ from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_featu
 from torchrl_dali.envs.indexed_physics import index_physics
 from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
 
-__all__ = ["make_env", "MODALITIES"]
+__all__ = ["make_env", "MODALITIES", "DMC_CONTROL_STEPS"]
 
 MODALITIES = ("featurized", "pixels")
+#: Control steps of a DeepMind Control episode (every task here: 1000).
+DMC_CONTROL_STEPS = 1000
 # DreamerV3's cameras for the DeepMind Control suite.
 _CAMERAS = {"quadruped": 2}
 

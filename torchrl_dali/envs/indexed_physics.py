@@ -79,8 +79,49 @@ def _walker(physics) -> dict[str, Callable]:
     }
 
 
+def _quadruped(physics) -> dict[str, Callable]:
+    """The accessors quadruped-walk's observation and reward read (escape / fetch's others are left as they are)."""
+    from dm_control.mujoco.wrapper.mjbindings import enums
+
+    model = physics.model
+    torso = model.name2id("torso", "body")
+    velocimeter = _sensor_indices(model, ["velocimeter"])
+    [hinges] = np.nonzero(model.jnt_type == enums.mjtJoint.mjJNT_HINGE)
+    hinge_qpos, hinge_qvel = model.jnt_qposadr[hinges], model.jnt_dofadr[hinges]
+
+    def sensors(*types):  # in model order, as Physics._get_sensor_names lists them
+        [ids] = np.where(np.isin(model.sensor_type, types).ravel())
+        return _sensor_indices(model, [model.id2name(i, "sensor") for i in ids])
+
+    imu = sensors(enums.mjtSensor.mjSENS_GYRO, enums.mjtSensor.mjSENS_ACCELEROMETER)
+    force_torque = sensors(enums.mjtSensor.mjSENS_FORCE, enums.mjtSensor.mjSENS_TORQUE)
+
+    def torso_upright_():
+        return np.asarray(physics.data.xmat[torso, _ZZ])
+
+    def torso_velocity():
+        return physics.data.sensordata[velocimeter]
+
+    def egocentric_state():
+        return np.hstack((physics.data.qpos[hinge_qpos], physics.data.qvel[hinge_qvel], physics.data.act))
+
+    def imu_():
+        return physics.data.sensordata[imu]
+
+    def force_torque_():
+        return np.arcsinh(physics.data.sensordata[force_torque])
+
+    return {
+        "torso_upright": torso_upright_,
+        "torso_velocity": torso_velocity,
+        "egocentric_state": egocentric_state,
+        "imu": imu_,
+        "force_torque": force_torque_,
+    }
+
+
 #: domain -> builder of its indexed accessors (method name -> function of no arguments)
-INDEXED_DOMAINS: dict[str, Callable] = {"ball_in_cup": _ball_in_cup, "walker": _walker}
+INDEXED_DOMAINS: dict[str, Callable] = {"ball_in_cup": _ball_in_cup, "walker": _walker, "quadruped": _quadruped}
 
 
 def index_physics(physics, domain: str) -> list[str]:

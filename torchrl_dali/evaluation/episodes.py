@@ -56,7 +56,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs import DMC_CONTROL_STEPS, ContextSet, make_env
 
 __all__ = [
     "EpisodeJob",
@@ -70,7 +70,6 @@ __all__ = [
 ]
 
 RANDOM = "random"
-DMC_CONTROL_STEPS = 1000
 DEFAULT_NUM_ENVS = 16
 #: the fewest rows a policy call acts on (see "Batch-size invariance" above)
 MIN_ROWS = 8

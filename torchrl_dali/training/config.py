@@ -45,7 +45,7 @@ from typing import Any
 
 from torchrl_dali.agent import AgentConfig
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, task_features
-from torchrl_dali.envs.factory import MODALITIES
+from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, MODALITIES
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import get_variant
 from torchrl_dali.training.config_checks import check_ranges
@@ -64,8 +64,6 @@ __all__ = [
     "load_config_file",
 ]
 
-#: Control steps of a DeepMind Control episode (all tasks here: 1000).
-DMC_CONTROL_STEPS = 1000
 #: Env steps of a full training run per task (the paper's budgets; quadruped as walker).
 TASK_STEPS = {"ball_in_cup-catch": 200_000, "walker-walk": 500_000, "quadruped-walk": 500_000}
 LOGGERS = ("csv", "tensorboard", "wandb", "none")
