@@ -145,11 +145,16 @@ class _Slot:
         return float(torch.tensor(self.rewards, dtype=torch.float64).float().reshape(-1, 1).sum())
 
 
-def _random_action(spec, generator: torch.Generator) -> torch.Tensor:
-    """``spec.rand()`` (Bounded, float) drawn from ``generator``: the same numbers from the same stream."""
-    low, high = spec.space.low, spec.space.high
-    out = torch.zeros(spec.shape, dtype=spec.dtype).uniform_(generator=generator) * (high - low) + low
-    return torch.where(out < low, low, torch.where(out > high, high, out))
+def _random_actions(spec):
+    """A function of a generator: ``spec.rand()`` (Bounded, float) drawn from it, the same numbers from the same
+    stream (the spec is read once: a TorchRL env builds its ``action_spec`` anew at every access)."""
+    low, high, shape, dtype = spec.space.low, spec.space.high, spec.shape, spec.dtype
+
+    def draw(generator: torch.Generator) -> torch.Tensor:
+        out = torch.zeros(shape, dtype=dtype).uniform_(generator=generator) * (high - low) + low
+        return torch.where(out < low, low, torch.where(out > high, high, out))
+
+    return draw
 
 
 def _policy_device(policy) -> torch.device:
@@ -319,7 +324,7 @@ def _batched(
 
 def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[EpisodeJob, float, TensorDict | None]]:
     random = isinstance(policy, str)
-    env0 = slots[0].env
+    random_action = _random_actions(slots[0].env.action_spec) if random else None
     obs_key = "pixels" if slots[0].render is not None else "observation"
     device = torch.device("cpu") if random else _policy_device(policy)
     first = slots[0].start(pending[0], seed)
@@ -358,7 +363,7 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
     active = list(range(len(slots)))
     while active:
         if random:
-            action = torch.stack([_random_action(env0.action_spec, generators[i]) for i in active])
+            action = torch.stack([random_action(generators[i]) for i in active])
             actions = dict(zip(active, action.double().numpy(), strict=True))
             _keep(td, keys, active, kept)
         else:
