@@ -1,6 +1,6 @@
 """Writes a context into a live dm_control model, with CARL's semantics.
 
-This is the only code in the package that touches MuJoCo. CARL rebuilds the
+This is the only code in the package that changes MuJoCo's model. CARL rebuilds the
 model from rewritten XML on every context change; we change the compiled
 model in place (thousands of times cheaper, see
 ``benchmarks/bench_envs.py``) and then let MuJoCo recompute the constants it
