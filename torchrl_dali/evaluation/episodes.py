@@ -32,8 +32,9 @@ assembled as ``make_env``'s transforms assemble it (featurized: the state vector
 ``RenderPixels`` / ``ToTensorImage``), while every reset goes through the ``make_env`` env itself
 (tests check the rows equal the ``make_env`` path's bit for bit). TorchRL's per-env step cost
 set the pace otherwise: with random actions and no policy, a ``SerialEnv`` of 16 ``make_env``
-envs stepped 562 env steps/s (walker), fewer than this runner with a tiny DALI-S policy (623)
-and than one ``make_env`` env (847; ``benchmarks/bench_evaluation.py --batched``, docs/evaluation.md).
+envs stepped 948 env steps/s (walker), about as many as one ``make_env`` env (916) and half as
+many as this runner with a tiny Dreamer-DR policy (1811; ``benchmarks/bench_evaluation.py --batched``,
+docs/evaluation.md).
 
 >>> from torchrl_dali.envs import ContextSet
 >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
