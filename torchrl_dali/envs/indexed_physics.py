@@ -2,9 +2,9 @@
 
 dm_control's tasks read the state through ``physics.named`` (e.g.
 ``named.data.xpos['ball', ['x', 'z']]``), which parses and validates the names on
-every call. In ball_in_cup the reward's lookups cost about as much as the physics
-step itself (``benchmarks/bench_evaluation.py --floor`` prints the rate with and
-without them). :func:`index_physics` binds, on one physics instance, versions of the
+every call. Without them dm_control's own step runs 1.7x faster on ball_in_cup
+and 1.2x on walker (``benchmarks/bench_evaluation.py --floor`` prints the rate with
+and without them). :func:`index_physics` binds, on one physics instance, versions of the
 domain's accessors that read the same array entries by integer index, resolved
 once from the model's names. They return the same values of the same types, so
 rewards and observations do not change by a bit (``tests/test_indexed_physics.py``
@@ -46,7 +46,7 @@ def _ball_in_cup(physics) -> dict[str, Callable]:
         return physics.data.site_xpos[target, _XZ] - physics.data.xpos[ball, _XZ]
 
     def in_target():
-        # dm_control's vector expression, element by element: the same float64 operations, 7x faster
+        # dm_control's vector expression element by element: the same float64 operations, no numpy call overhead
         site, ball_pos, size = physics.data.site_xpos[target], physics.data.xpos[ball], physics.model.site_size[target]
         radius = physics.model.geom_size[ball_geom, 0]
         inside = abs(site[0] - ball_pos[0]) < size[0] - radius and abs(site[2] - ball_pos[2]) < size[2] - radius
