@@ -84,7 +84,7 @@ BAD = [
     (analyse, ["counterfactual", "{dr}", "--out", "{out}", "--quick"], "variant 'dreamer-dr' has none"),
     (
         analyse,
-        ["counterfactual", "{dali}", "--out", "{out}", "--contexts", "default", "--stride", "50"],
+        ["counterfactual", "{dali}", "--out", "{out}", "--episodes", "1", "--stride", "50"],
         "1 start states (1 contexts x 1 episodes x 1: every 50 steps from step 3 of 40) are too few for 5-fold",
     ),
     (
@@ -126,6 +126,29 @@ def test_planned_start_states_are_those_the_counterfactual_takes(runs):
         planned = analyse.planned_starts(run, analyse.parse_args(argv), stride)
         taken = counterfactual_starts(rollouts, run.agent.world_model.obs_key, first_step=first_step, stride=stride)
         assert planned == (len(taken.context), int(taken.step[0]), rollouts.num_steps)
+
+
+def test_the_counterfactual_plans_the_default_context_and_the_papers_start_states(runs):
+    """Appendix C's N = 2,500 from the task's default context unless told otherwise; the probe keeps the grid."""
+    from torchrl_dali.envs.contexts import default_context
+    from torchrl_dali.evaluation.runs import load_run
+
+    run = load_run(runs["dali-s"])
+
+    def planned(*argv):
+        args = analyse.parse_args([*argv[:1], runs["dali-s"], "--out", "x", *argv[1:]])
+        contexts, episodes, stride = analyse.plan(run, args)
+        starts = analyse.planned_starts(run, args, stride)[0] * len(contexts) * episodes if stride else None
+        return contexts, episodes, starts
+
+    cases = (("counterfactual",), analyse.CF_STARTS), (("counterfactual", "--quick"), analyse.CF_STARTS_QUICK)
+    for argv, wanted in cases:
+        contexts, episodes, starts = planned(*argv)
+        assert list(contexts) == [default_context(TASK)] and wanted <= starts < wanted + 40  # one episode's worth more
+    contexts, episodes, starts = planned("counterfactual", "--contexts", "quick", "--episodes", "3", "--stride", "7")
+    assert len(contexts) == 6 and episodes == 3 and starts == 6 * 3 * len(range(3, 40, 7))
+    contexts, episodes, starts = planned("probe")
+    assert len(contexts) == 84 and episodes == 1 and starts is None
 
 
 def test_the_thread_rule_and_an_explicit_count(monkeypatch):

@@ -50,6 +50,9 @@ def test_the_plan_waits_for_the_budget_then_lists_runs_and_marks_what_is_done(tm
     eval_argv = study.evaluate_argv(args, runs)
     assert eval_argv[eval_argv.index("--poi-variant") + 1] == "dali-s-x"
     assert eval_argv[eval_argv.index("--episodes") + 1] == "10"
+    # The counterfactual: start states from the default context (840 at the defaults), not the evaluation grid.
+    cf = study.counterfactual_argv(_args(tmp_path, "--eval-contexts", "quick"), tmp_path / "runs" / "a")
+    assert [cf[cf.index(k) + 1] for k in ("--contexts", "--episodes", "--stride")] == ["default", "84", "50"]
 
 
 def _argv(tmp_path):

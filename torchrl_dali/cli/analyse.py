@@ -11,7 +11,10 @@ the run's training contexts (``--fit-contexts``), scores them on the grid's and 
 OUT/probe.csv (R² per feature, window K, split, level and factor), OUT/probe_by_step.csv and
 OUT/figures/probe.png.
 
-``counterfactual`` takes real start states from evaluation episodes, imagines H steps under ``ĉ``
+``counterfactual`` takes real start states from episodes in the task's default context (``--contexts``
+to change it; the paper's "fixed observation from a test episode", and the authors' code collects
+them in the default context only), by default enough episodes for the paper's N = 2,500 start
+states, imagines H steps under ``ĉ``
 and ``ĉ + Δ e_j`` with the run's world model, classifies original vs counterfactual per
 dimension (5-fold CV AUC, bootstrap CIs, permutation tests) and writes OUT/counterfactual.csv,
 OUT/counterfactual_tests.csv and OUT/figures/counterfactual_*.png.
@@ -46,13 +49,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     common.add_argument("--out", required=True, help="output folder")
     common.add_argument("--task", default=None, help="refuse a run of another task")
     common.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse another modality")
-    common.add_argument("--contexts", default=None, help="evaluation, quick, a set name or a .json / .csv grid")
+    common.add_argument(
+        "--contexts",
+        default=None,
+        help="evaluation, quick, a set name or a .json / .csv grid (default: probe the 84-context grid, "
+        "counterfactual the task's default context)",
+    )
     common.add_argument(
         "--quick",
         action="store_true",
-        help="CPU preset: 4 contexts per regime (counterfactual: every 50th step, 100 resamples)",
+        help="CPU preset: probe 4 contexts per regime; counterfactual every 50th step, 120 start states, 100 resamples",
     )
-    common.add_argument("--episodes", type=at_least(1), default=1, help="episodes per context (default 1)")
+    common.add_argument(
+        "--episodes",
+        type=at_least(1),
+        default=None,
+        help="episodes per context (default: probe 1; counterfactual enough for 2,500 start states, --quick 120)",
+    )
     common.add_argument(
         "--max-episode-steps", default="run", type=max_episode_steps, help="'run' (default), 'full' or agent steps"
     )
@@ -92,6 +105,10 @@ def _or(value, default):
     return default if value is None else value
 
 
+#: Start states the counterfactual takes by default (Appendix C: N = 2,500 trajectory pairs; --quick: 120).
+CF_STARTS, CF_STARTS_QUICK = 2500, 120
+
+
 def check_run(run, args) -> None:
     """The checks that need the loaded run, before any episode: a context to perturb, windows up to the trained K."""
     policy = run.agent.policy
@@ -119,6 +136,41 @@ def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
     first = (window - 1 if window else 0) if args.first_step is None else args.first_step
     first = min(first, steps - 1)
     return len(range(first, steps, stride)), first, steps
+
+
+def plan(run, args) -> tuple[ContextSet, int, int | None]:
+    """The contexts, episodes per context and (counterfactual) start-state stride the analysis will run.
+
+    Probe: the 84-context grid (``--quick``: 4 per regime), one episode each. Counterfactual: the
+    task's default context, enough episodes for :data:`CF_STARTS` start states (``--quick``:
+    :data:`CF_STARTS_QUICK`), one every 10 steps (``--quick``: 50).
+
+    Raises:
+        ValueError: counterfactual start states too few for the cross-validation folds.
+    """
+    counterfactual = args.analysis == "counterfactual"
+    if args.contexts is not None:
+        contexts = load_contexts(run.task, args.contexts)
+    elif counterfactual:
+        contexts = load_contexts(run.task, "default")
+    elif args.quick:
+        contexts = select_contexts(run.task, 4, REGIMES)
+    else:
+        contexts = load_contexts(run.task, None)  # the evaluation grid
+    if not counterfactual:
+        return contexts, _or(args.episodes, 1), None
+    stride = _or(args.stride, 50 if args.quick else 10)
+    per_episode, first, steps = planned_starts(run, args, stride)
+    wanted = CF_STARTS_QUICK if args.quick else CF_STARTS
+    episodes = _or(args.episodes, math.ceil(wanted / (per_episode * len(contexts))))
+    starts = per_episode * len(contexts) * episodes
+    if starts < 2 * args.folds:
+        raise ValueError(
+            f"{starts} start states ({len(contexts)} contexts x {episodes} episodes x {per_episode}: "
+            f"every {stride} steps from step {first} of {steps}) are too few for {args.folds}-fold "
+            f"cross-validation (at least {2 * args.folds}): raise --episodes, or lower --stride or --folds"
+        )
+    return contexts, episodes, stride
 
 
 #: Printed under the probe table.
@@ -159,29 +211,16 @@ def main(argv=None) -> int:
     try:
         run = load_run(args.run, task=args.task, modality=args.modality)
         check_run(run, args)
-        if args.quick and args.contexts is None:
-            contexts = select_contexts(run.task, 4, REGIMES)
-        else:
-            contexts = load_contexts(run.task, args.contexts)
+        contexts, episodes, stride = plan(run, args)
         indices = list(context_indices_of(run.task, contexts))
         fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
-        if args.analysis == "counterfactual":
-            stride = _or(args.stride, 50 if args.quick else 10)
-            per_episode, first, steps = planned_starts(run, args, stride)
-            starts = per_episode * len(contexts) * args.episodes
-            if starts < 2 * args.folds:
-                raise ValueError(
-                    f"{starts} start states ({len(contexts)} contexts x {args.episodes} episodes x {per_episode}: "
-                    f"every {stride} steps from step {first} of {steps}) are too few for {args.folds}-fold "
-                    f"cross-validation (at least {2 * args.folds}): raise --episodes, or lower --stride or --folds"
-                )
         if fit_contexts:
             contexts = ContextSet(run.task, [*fit_contexts, *contexts])
             indices = [FIT_SEED_OFFSET + i for i in range(len(fit_contexts))] + indices
         rollouts = collect_agent_rollouts(
             run,
             contexts,
-            episodes=args.episodes,
+            episodes=episodes,
             max_episode_steps=args.max_episode_steps,
             seed=args.seed,
             keep_observations=args.analysis == "counterfactual",

@@ -84,12 +84,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--probe-fit-contexts", type=int, default=20, help="training contexts the probe fits on")
     parser.add_argument("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
     parser.add_argument("--cf-actions", default="policy", choices=["zero", "policy"])
-    parser.add_argument("--cf-episodes", type=int, default=1, help="counterfactual episodes per context")
+    parser.add_argument(
+        "--cf-contexts",
+        default="default",
+        help="as analyse counterfactual --contexts (default: the task's default context, as the authors' code)",
+    )
+    parser.add_argument("--cf-episodes", type=int, default=84, help="counterfactual episodes per context")
     parser.add_argument(
         "--cf-stride",
         type=int,
         default=CF_STRIDE,
-        help=f"steps between start states (default {CF_STRIDE}: 840 on ball_in_cup's cpu preset, the paper 2,500)",
+        help=f"steps between start states (default {CF_STRIDE}: with 84 episodes 840 on ball_in_cup's cpu preset, "
+        "the paper 2,500)",
     )
     parser.add_argument("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
     parser.add_argument("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
@@ -276,9 +282,7 @@ def counterfactual_argv(args, run_dir: Path) -> list[str]:
     argv = ["counterfactual", str(run_dir), "--out", str(args.out / "counterfactual")]
     argv += ["--horizon", str(args.cf_horizon), "--actions", args.cf_actions, "--threads", str(args.threads)]
     argv += ["--episodes", str(args.cf_episodes)] + (["--stride", str(args.cf_stride)] if args.cf_stride else [])
-    if args.eval_contexts:
-        argv += ["--contexts", args.eval_contexts]
-    return argv + (["--quick"] if args.quick_analyses else [])
+    return argv + ["--contexts", args.cf_contexts] + (["--quick"] if args.quick_analyses else [])
 
 
 def probed(args, run_dir: Path) -> bool:
