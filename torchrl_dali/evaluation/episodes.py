@@ -331,7 +331,9 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
     first = slots[0].start(pending[0], seed)
     # the observations are gathered on the host, row by row, and go to the policy's device once per step
     host = first[obs_key].expand(rows, *first[obs_key].shape).clone()
-    host_rows = host.numpy()  # the same memory: numpy's row writes cast float64 to float32 as DoubleToFloat does
+    # a slot steps float64 state vectors (featurized) or float32 frame tensors (pixels); numpy's row writes
+    # into the same memory cast float64 to float32 as DoubleToFloat does
+    step_rows = host.numpy() if obs_key == "observation" else host
     td = TensorDict({obs_key: host}, [rows])
     td["is_init"] = torch.ones(rows, 1, dtype=torch.bool)
     if "context" in first.keys():
@@ -387,10 +389,7 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
             slot = slots[i]
             obs, done = slot.step(actions[i])
             if not done:
-                if isinstance(obs, np.ndarray):
-                    host_rows[i] = obs
-                else:
-                    host[i] = obs
+                step_rows[i] = obs
                 still.append(i)
                 continue
             yield slot.job, slot.episode_return(), _trajectory(kept[i], keys)
