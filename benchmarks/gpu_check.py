@@ -49,8 +49,9 @@ ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("env", "tests", "update", "compiled", "training")
 #: Seconds per part on a GPU (the sum stays under the default budget with room for the subprocess starts).
 GPU_BOXES = {"env": 25, "tests": 140, "update": 60, "compiled": 150, "training": 85}
-#: ... and in a CPU dry run (tiny sizes; the compiled part without compiling).
-DRY_BOXES = {"env": 30, "tests": 60, "update": 60, "compiled": 60, "training": 90}
+#: ... and in a CPU dry run (tiny sizes; the compiled part without compiling): about twice what each part took
+#: on the 2-core development machine at load 3 (11, 23, 57, 46, 47 s), the sum within the default budget.
+DRY_BOXES = {"env": 45, "tests": 90, "update": 120, "compiled": 100, "training": 100}
 #: In the order the compiled part measures them (the goal's pair first: compiling takes most of its box).
 CONFIGS = ("dali-s-x", "dreamer-dr", "torchrl-dreamer")
 NO_CUDA = "no CUDA device: torch.cuda.is_available() is False"

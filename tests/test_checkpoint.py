@@ -121,7 +121,7 @@ def test_nan_loss_stops_with_its_name_and_keeps_the_last_checkpoint(tmp_path):
     assert all(torch.isfinite(v).all() for v in state["modules"].values() if v.is_floating_point())
 
 
-def _train(run_dir, *extra, num_envs=1):
+def _train(run_dir, *extra, num_envs):
     command = [
         sys.executable,
         str(ROOT / "examples" / "train.py"),
@@ -150,8 +150,10 @@ def _train(run_dir, *extra, num_envs=1):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("num_envs", [1, 2])
-def test_a_killed_process_resumes_to_the_same_run(tmp_path, num_envs):
+def test_a_killed_process_resumes_to_the_same_run(tmp_path):
+    # Two envs, the harder case (two draw states, two episodes ending together); the kill and signal handling
+    # do not depend on the number, and test_resume_continues_the_uninterrupted_run resumes one env exactly.
+    num_envs = 2
     straight = _train(tmp_path / "straight", num_envs=num_envs)
     assert straight.wait(timeout=300) == 0, straight.stdout.read()
 

@@ -112,8 +112,9 @@ def test_trained_context_embedding_identifies_the_context():
     forward_model = ForwardModel(obs_dim=8, action_dim=2, context_dim=8)
     untrained = copy.deepcopy(encoder)  # same initial weights; token statistics from the same data
     untrained.update_statistics(context_tokens(train["observation"], train["action"], train["is_init"]))
-    # a fixed number of steps (not a time budget): the result does not depend on the machine's load
-    train_forward_dynamics(encoder, forward_model, train, window=K, steps=3000, batch_size=64, lr=3e-3)
+    # a fixed number of steps (not a time budget): the result does not depend on the machine's load.
+    # Batches of 32 (half the cost of 64): held-out R² 0.86 / 0.78 against 0.87 / 0.79 with 64
+    train_forward_dynamics(encoder, forward_model, train, window=K, steps=3000, batch_size=32, lr=3e-3)
 
     before = identifiability_scores(untrained, TASK, train, {"interpolate": test}, window=K, stride=5)
     after = identifiability_scores(encoder, TASK, train, {"interpolate": test}, window=K, stride=5)
