@@ -17,7 +17,8 @@ policy's own ``ĉ_t``.
 >>> from torchrl_dali.evaluation.runs import load_run
 >>> from torchrl_dali.training import Training, make_config
 >>> run_dir = tempfile.mkdtemp()
->>> _ = Training(make_config("dali-s", "ball_in_cup-catch", preset="test"), run_dir).run()
+>>> cfg = make_config("dali-s", "ball_in_cup-catch", preset="test", overrides=["total_steps=80"])
+>>> _ = Training(cfg, run_dir).run()
 >>> rollouts = collect_agent_rollouts(load_run(run_dir), ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))
 >>> rollouts.context_embedding.shape, rollouts.belief.shape, rollouts.regime[:1]
 (torch.Size([2, 40, 8]), torch.Size([2, 40, 32]), ['interpolate'])

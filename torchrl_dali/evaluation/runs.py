@@ -20,10 +20,11 @@ task / modality / variant than asked for, weights that do not fit the config.
 >>> import tempfile
 >>> from torchrl_dali.training import Training, make_config
 >>> run_dir = tempfile.mkdtemp()
->>> _ = Training(make_config("dali-s", "ball_in_cup-catch", preset="test"), run_dir).run()
+>>> cfg = make_config("dali-s", "ball_in_cup-catch", preset="test", overrides=["total_steps=80"])
+>>> _ = Training(cfg, run_dir).run()
 >>> run = load_run(run_dir, task="ball_in_cup-catch", modality="featurized")
 >>> run.variant, run.seed, run.env_steps, run.agent.policy.inferred
-('dali-s', 0, 200, True)
+('dali-s', 0, 80, True)
 >>> load_run(run_dir, modality="pixels")  # doctest: +ELLIPSIS
 Traceback (most recent call last):
 ...
