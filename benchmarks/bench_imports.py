@@ -1,11 +1,15 @@
-"""CPU seconds of importing the CLI with the installed bytecode and without it (why `.ci/run` lets pip compile).
+"""CPU seconds of importing the CLI with bytecode and without it, and of compiling it (the choices of `.ci/run`).
 
 With ``PYTHONDONTWRITEBYTECODE=1`` and no ``.pyc`` files, every Python process compiles the modules it
 imports from source again; every test subprocess (and every `torchrl-dali` call) pays that. The
 "without" rows point ``PYTHONPYCACHEPREFIX`` at an empty folder, so Python finds no bytecode and, with
 ``PYTHONDONTWRITEBYTECODE=1``, writes none.
 
-    python benchmarks/bench_imports.py [--repeats 3] [--module torchrl_dali.cli.train]
+``--compile-cost`` compares what compiling costs (in memory, nothing written): every ``.py`` file of the
+environment's site-packages, as pip does at install by default, against only the modules the test suite
+imports (``pytest --collect-only`` and the report libraries), as Python does at first import.
+
+    python benchmarks/bench_imports.py [--repeats 3] [--module torchrl_dali.cli.train] [--compile-cost]
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
+from pathlib import Path
 
 
 def child_cpu_seconds(module: str, env: dict) -> float:
@@ -26,10 +32,46 @@ def child_cpu_seconds(module: str, env: dict) -> float:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
+def compile_seconds(files) -> tuple[int, float]:
+    """(files compiled, CPU seconds) of compiling ``files`` in memory; unreadable or invalid files are skipped."""
+    start, count = time.process_time(), 0
+    for path in files:
+        try:
+            compile(Path(path).read_bytes(), str(path), "exec", dont_inherit=True)
+            count += 1
+        except (OSError, SyntaxError, ValueError):
+            pass
+    return count, time.process_time() - start
+
+
+def compile_cost() -> None:
+    import contextlib
+    import io
+    import sysconfig
+
+    import pytest
+
+    site = Path(sysconfig.get_paths()["purelib"])
+    with contextlib.redirect_stdout(io.StringIO()):
+        pytest.main(["--collect-only", "-q", "-p", "no:cacheprovider", "-n", "0"])
+    import matplotlib.pyplot  # noqa: F401  (the reports import them)
+    import pandas  # noqa: F401
+
+    imported = {m.__file__ for m in list(sys.modules.values()) if (getattr(m, "__file__", None) or "").endswith(".py")}
+    print(f"compiling in memory (load {os.getloadavg()[0]:.1f}):")
+    sets = {f"every .py in {site}": sorted(site.rglob("*.py")), "the modules the tests import": sorted(imported)}
+    for name, files in sets.items():
+        count, seconds = compile_seconds(files)
+        print(f"  {name}: {count} files, {seconds:.1f} CPU s")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--module", default="torchrl_dali.cli.train")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--compile-cost", action="store_true", help="also time compiling site-packages against what the tests import"
+    )
     args = parser.parse_args(argv)
     base = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
     base.pop("PYTHONPYCACHEPREFIX", None)
@@ -44,6 +86,8 @@ def main(argv=None) -> int:
         print(f"  {name:17s} {statistics.median(times):6.2f} s  ({', '.join(f'{t:.2f}' for t in times)})")
     ratio = statistics.median(rows["without bytecode"]) / statistics.median(rows["with bytecode"])
     print(f"  without / with: {ratio:.2f}x")
+    if args.compile_cost:
+        compile_cost()
     return 0
 
 
