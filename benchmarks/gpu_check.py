@@ -113,17 +113,18 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _sizes(args) -> tuple[str, int, int]:
-    return ("tiny", 2, 8) if args.cpu_dry_run else ("small", 16, 64)
+def _sizes(args) -> tuple[str, int, int, int]:
+    """``(preset, batch, sequence length, context window K)``: a dry run checks the wiring, so K is small too."""
+    return ("tiny", 2, 8, 8) if args.cpu_dry_run else ("small", 16, 64, 64)
 
 
 def _make(config: str, evaluation: str, args):
     import torch
     from bench_update import Update, synthetic_sample
 
-    size, batch, length = _sizes(args)
+    size, batch, length, window = _sizes(args)
     torch.manual_seed(0)
-    update = Update(config, size, evaluation=evaluation, device=args.device)
+    update = Update(config, size, window=window, evaluation=evaluation, device=args.device)
     sample = synthetic_sample(batch, update.sample_length(length)).to(args.device)
     return update, sample
 
@@ -140,8 +141,8 @@ def part_update(args, result: dict, save) -> None:
     import torch
 
     device = torch.device(args.device)
-    size, batch, length = _sizes(args)
-    result["setting"] = f"{size} preset, batch {batch} x {length}, eager"
+    size, batch, length, window = _sizes(args)
+    result["setting"] = f"{size} preset, batch {batch} x {length}, K = {window}, eager"
     cases = [("torchrl-dreamer", "reference")] + [
         (c, e) for c in ("dreamer-dr", "dali-s-x") for e in ("lean", "reference")
     ]
@@ -205,10 +206,10 @@ def part_compiled(args, result: dict, save) -> None:
     import torch
 
     device = torch.device(args.device)
-    size, batch, length = _sizes(args)
+    size, batch, length, window = _sizes(args)
     graphs = device.type == "cuda"
     warmup = 5  # calls 1-4 compiled (1-2 compile: no gradients yet, then with them), call 5 records the graph
-    result["setting"] = f"{size} preset, batch {batch} x {length}; " + (
+    result["setting"] = f"{size} preset, batch {batch} x {length}, K = {window}; " + (
         "torch.compile + CudaGraphModule" if graphs else "torch.compile only (no CUDA graphs on the CPU)"
     )
     rows = result.setdefault("rows", {})
@@ -266,7 +267,7 @@ def part_training(args, result: dict, save) -> None:
 
     device = torch.device(args.device)
     if args.cpu_dry_run:
-        preset, overrides, limit = "test", ["total_steps=120"], 60.0
+        preset, overrides, limit = "test", ["total_steps=80"], 60.0
     else:
         preset, overrides, limit = "paper", ["total_steps=5000"], 50.0
     overrides += [f"device={args.device}", "logger=none", "progress=false", "eval_every=0", "checkpoint_every=0"]

@@ -49,7 +49,7 @@ def test_a_cpu_dry_run_runs_every_part_and_writes_one_report(tmp_path):
     assert list(parts["compiled"]["rows"]) == ["dali-s-x (lean)", "dreamer-dr (lean)", "torchrl-dreamer (reference)"]
     assert all(row["compiled_ms"] > 0 and row["phase"] == "done" for row in parts["compiled"]["rows"].values())
     training = parts["training"]
-    assert training["env_steps"] == 120 and training["updates"] > 0 and training["updates_per_s"] > 0
+    assert training["env_steps"] == 80 and training["updates"] > 0 and training["updates_per_s"] > 0
     text = (tmp_path / "gpu_check.md").read_text()
     assert "## update" in text and "## compiled" in text and "## training" in text
 
