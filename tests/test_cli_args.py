@@ -87,6 +87,12 @@ BAD = [
         ["counterfactual", "{dali}", "--out", "{out}", "--episodes", "1", "--stride", "50"],
         "1 start states (1 contexts x 1 episodes x 1: every 50 steps from step 3 of 40) are too few for 5-fold",
     ),
+    (  # 40-step episodes leave no start with 39 recorded actions after it
+        analyse,
+        ["counterfactual", "{dali}", "--out", "{out}", "--actions", "recorded", "--horizon", "40"],
+        "no start state fits in an episode of 40 steps from step 3 with the 39 recorded actions after it",
+    ),
+    (analyse, ["counterfactual", "{dali}", "--out", "{out}", "--sign", "up"], "--sign: invalid choice: 'up'"),
     (
         train,
         ["--preset", "test", "--threads", "-1"],
@@ -119,13 +125,18 @@ def test_planned_start_states_are_those_the_counterfactual_takes(runs):
 
     run = load_run(runs["dali-s"])
     rollouts = collect_agent_rollouts(run, ContextSet.from_name(TASK, "default"), max_episode_steps=30)
-    for first_step, stride in ((None, 1), (None, 7), (5, 4), (29, 1)):
+    for first_step, stride, recorded in ((None, 1, 0), (None, 7, 0), (5, 4, 0), (29, 1, 0), (None, 1, 9), (5, 4, 9)):
         argv = ["counterfactual", runs["dali-s"], "--out", "x", "--max-episode-steps", "30", "--stride", str(stride)]
         if first_step is not None:
             argv += ["--first-step", str(first_step)]
+        if recorded:  # each start keeps the H - 1 actions after it
+            argv += ["--actions", "recorded", "--horizon", str(recorded + 1)]
         planned = analyse.planned_starts(run, analyse.parse_args(argv), stride)
-        taken = counterfactual_starts(rollouts, run.agent.world_model.obs_key, first_step=first_step, stride=stride)
+        taken = counterfactual_starts(
+            rollouts, run.agent.world_model.obs_key, first_step=first_step, stride=stride, recorded_actions=recorded
+        )
         assert planned == (len(taken.context), int(taken.step[0]), rollouts.num_steps)
+        assert int(taken.step.max()) <= rollouts.num_steps - 1 - recorded
 
 
 def test_the_counterfactual_plans_the_default_context_and_the_papers_start_states(runs):

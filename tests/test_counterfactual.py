@@ -12,6 +12,7 @@ from torchrl_dali.evaluation.counterfactual import (  # noqa: E402
     CounterfactualProtocol,
     auc_permutation_test,
     bootstrap_auc,
+    counterfactual_signs,
     cross_validated_probabilities,
     imagine_pair,
     make_classifier,
@@ -139,6 +140,81 @@ def test_world_model_adapter_imagines_under_the_given_context(integration):
     assert not torch.allclose(out, imagine(start, shifted))  # shallow: through the start posterior only
     mode = world_model_imagination(wm, horizon=7, latent="mode")
     assert torch.equal(mode(start, c), mode(start, c))
+
+
+def test_a_per_step_context_acts_from_its_step_on_and_shallow_only_at_the_start():
+    """``[N, H, d]`` contexts (the random-sign shift): step τ's ĉ shapes frame τ onwards. Shallow integration puts
+    ĉ in the posterior only (paper §4), so there only the start step's ĉ changes anything."""
+    for integration in ("deep", "shallow"):
+        wm = tiny_world_model(integration)
+        imagine = world_model_imagination(wm, horizon=6)
+        start, c = start_states(wm), torch.randn(6, 3)
+        per_step = c[:, None].repeat(1, 6, 1)
+        out = imagine(start, c)
+        assert torch.equal(imagine(start, per_step), out)  # constant over the steps: the same imagination
+        later = per_step.clone()
+        later[:, 3:, 0] += 3.0
+        shifted = imagine(start, later)
+        assert torch.equal(shifted[:, :3], out[:, :3])  # nothing before step 3 changes
+        assert torch.equal(shifted, out) == (integration == "shallow")  # shallow: ĉ after the start does nothing
+        first = per_step.clone()
+        first[:, 0, 0] += 3.0
+        assert not torch.allclose(imagine(start, first), out)  # both: the start posterior sees ĉ_0
+    with pytest.raises(ValueError, match=r"per-step context must be \[N, H=6, d\]"):
+        imagine(start, per_step[:, :4])
+
+
+def test_recorded_actions_drive_the_imagination_step_by_step():
+    wm = tiny_world_model("deep")
+    start, c = start_states(wm), torch.randn(6, 3)
+    recorded = world_model_imagination(wm, horizon=6, recorded_actions=True)
+    zero = world_model_imagination(wm, horizon=6)(start, c)
+    assert torch.equal(recorded({**start, "action": torch.zeros(6, 5, 2)}, c), zero)  # zero actions recorded
+    actions = torch.zeros(6, 5, 2)
+    actions[:, 2] = 1.0  # a_{t+2}: it moves frame t+3 onwards
+    out = recorded({**start, "action": actions}, c)
+    assert torch.equal(out[:, :3], zero[:, :3]) and not torch.allclose(out[:, 3:], zero[:, 3:])
+    with pytest.raises(KeyError, match=r'recorded_actions needs "action" \[N, H - 1, action_dim\] in the start'):
+        recorded(start, c)
+    with pytest.raises(ValueError, match=r"must be \[N, >= 5, 2\] for horizon 6, got \(6, 4, 2\)"):
+        recorded({**start, "action": torch.zeros(6, 4, 2)}, c)
+    actor = make_actor(wm.size.feature_dim, 2, hidden=8, layers=1)
+    with pytest.raises(ValueError, match="pass actor=None"):
+        world_model_imagination(wm, actor=actor, recorded_actions=True)
+
+
+def test_random_signs_shift_each_step_by_plus_or_minus_delta():
+    signs = counterfactual_signs(200, dim=1, seed=3)
+    assert torch.equal(signs, counterfactual_signs(200, dim=1, seed=3)) and set(signs.tolist()) == {-1.0, 1.0}
+    assert not torch.equal(signs, counterfactual_signs(200, dim=2, seed=3))  # each dimension its own signs
+    assert abs(float(signs.mean())) < 0.2  # about as many of each
+    echo = CounterfactualProtocol(  # "imagines" the per-step context it is given
+        lambda start, c: c if c.dim() == 3 else c[:, None].repeat(1, H, 1), torch.zeros(5), torch.randn(5, 3)
+    )
+    original, shifted = imagine_pair(echo, 1, 0.5, signs=counterfactual_signs(H, 1))
+    expected = torch.zeros(5, H, 3, dtype=original.dtype)
+    expected[:, :, 1] = 0.5 * counterfactual_signs(H, 1)
+    torch.testing.assert_close(shifted - original, expected)
+    with pytest.raises(ValueError, match=r"signs must be \[H\]"):
+        imagine_pair(echo, 1, 0.5, signs=torch.ones(2, H))
+    with pytest.raises(ValueError, match=r"sign must be one of \['constant', 'random'\], got 'both'"):
+        rank_dimensions(echo, sign="both")
+
+
+def test_the_random_sign_protocol_ranks_the_dimension_that_acts():
+    """The per-step ±Δ shift on a model where dimension 0 of ĉ_τ sets the velocity at step τ."""
+
+    def drift(start, context):
+        c = context if context.dim() == 3 else context[:, None].expand(-1, H, -1)
+        noise = 0.05 * torch.randn(len(start), H, 1, generator=torch.Generator().manual_seed(0))
+        return start[:, None, None] + torch.cumsum(0.3 * c[..., :1], 1) + noise
+
+    g = torch.Generator().manual_seed(2)
+    p = CounterfactualProtocol(drift, torch.randn(60, generator=g), torch.randn(60, 2, generator=g))
+    report = rank_dimensions(p, multiples=(2.0,), sign="random", bootstrap=100, permutations=100, top=2)
+    t = report.table.set_index("dim")
+    assert report.ranking() == [0, 1] and (t["sign"] == "random").all()
+    assert t.loc[0, "auc"] > 0.7 and t.loc[1, "auc"] == pytest.approx(0.5, abs=0.02)
 
 
 def test_world_model_adapter_without_context_ignores_it_and_can_use_the_actor():

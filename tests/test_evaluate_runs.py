@@ -261,6 +261,23 @@ def test_collector_shapes_and_reencoding(rollouts):
     assert not torch.allclose(rollouts.reencode(1), rollouts.context_embedding, atol=1e-3)
     with pytest.raises(ValueError, match=r"window must be an integer in \[1, 4\]"):
         rollouts.reencode(5)
+    # the actions kept are the ones taken: each token holds the previous step's action
+    assert rollouts.action.shape == (e, t, 2)
+    torch.testing.assert_close(rollouts.tokens[:, 1:, 8:], rollouts.action[:, :-1])
+
+
+def test_counterfactual_starts_with_recorded_actions_carry_the_actions_that_followed(rollouts):
+    starts = counterfactual_starts(rollouts, "observation", stride=5, recorded_actions=7)
+    assert starts.start["action"].shape == (len(starts.context), 7, 2)
+    assert int(starts.step.max()) <= 40 - 7  # every start has its 7 actions within the episode
+    for i in (0, 5, len(starts.context) - 1):
+        e, t = int(starts.episode[i]), int(starts.step[i])
+        assert torch.equal(starts.start["action"][i], rollouts.action[e, t : t + 7])
+        assert torch.equal(starts.start["observation"][i], rollouts.observation[e, t])
+    plain = counterfactual_starts(rollouts, "observation", stride=5)
+    assert "action" not in plain.start and len(plain.context) > len(starts.context)
+    with pytest.raises(ValueError, match="no start step: first_step=3 with episodes of 40 steps and 40 recorded"):
+        counterfactual_starts(rollouts, "observation", recorded_actions=40)
 
 
 def test_c_hat_changes_with_the_context(rollouts):
@@ -300,7 +317,7 @@ def test_probe_agent_fits_on_the_episodes_it_is_given(rollouts):
 # ------------------------------------------------------------------------------------------- counterfactual
 
 
-def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(run_dir, rollouts):
+def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(run_dir, rollouts, tmp_path):
     """The analysis of a real checkpoint: inert ĉ dimensions give identical imaginations (AUC exactly 0.5), the
     acting one changes them. Whether a classifier then tells its twins apart depends on the trained weights: in
     shallow integration ĉ acts only through the first posterior sample, whose classes flip from some starts only,
@@ -346,3 +363,25 @@ def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(
     table = analysis.report.table.set_index("dim")
     assert len(table) == d and len(analysis.starts.context) == len(starts.context)
     assert (table.drop(index=1)["auc"] == 0.5).all()  # identical twins: exactly chance
+    # the authors' protocol: the episode's own actions, ±3 σ with a random sign per step (shallow: the start's counts)
+    authors = analyse_counterfactuals(
+        run,
+        rollouts,
+        tmp_path / "authors",
+        horizon=8,
+        actions="recorded",
+        sign="random",
+        multiples=(3.0,),
+        stride=6,
+        folds=3,
+        bootstrap=50,
+        permutations=20,
+        top=2,
+        classifier=lambda: make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000)),
+    )
+    table = authors.report.table.set_index("dim")
+    assert (table["sign"] == "random").all() and (table.drop(index=1)["auc"] == 0.5).all()
+    assert authors.starts.start["action"].shape[1:] == (7, 2) and int(authors.starts.step.max()) <= 40 - 7
+    assert (tmp_path / "authors" / "figures" / "counterfactual_trajectories.png").is_file()
+    with pytest.raises(ValueError, match=r"actions must be one of \['zero', 'policy', 'recorded'\], got 'mine'"):
+        analyse_counterfactuals(run, rollouts, actions="mine")

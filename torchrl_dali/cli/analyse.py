@@ -31,9 +31,10 @@ from pathlib import Path
 from torchrl_dali._optional import require_extra
 from torchrl_dali.cli._args import at_least, fraction, max_episode_steps, threads
 from torchrl_dali.envs.contexts import REGIMES, ContextSet
-from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
+from torchrl_dali.evaluation.agent_counterfactual import ACTIONS, analyse_counterfactuals
 from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+from torchrl_dali.evaluation.counterfactual import SIGNS
 from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
 from torchrl_dali.evaluation.runs import RunLoadError, load_run
 from torchrl_dali.evaluation.zero_shot import select_contexts
@@ -85,8 +86,19 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
     cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
-    cf.add_argument("--actions", default="zero", choices=["zero", "policy"])
+    cf.add_argument(
+        "--actions",
+        default="zero",
+        choices=list(ACTIONS),
+        help="imagined actions: zeros, the trained actor's, or the episode's recorded ones (the authors' code)",
+    )
     cf.add_argument("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
+    cf.add_argument(
+        "--sign",
+        default="constant",
+        choices=list(SIGNS),
+        help="constant: ĉ_j + Δ (the paper); random: ĉ_j ± Δ with a random sign per imagined step (the authors' code)",
+    )
     cf.add_argument(
         "--stride", type=at_least(1), default=None, help="steps between start states of an episode (10; --quick 50)"
     )
@@ -135,7 +147,8 @@ def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
     window = policy.context.window if policy.inferred else None
     first = (window - 1 if window else 0) if args.first_step is None else args.first_step
     first = min(first, steps - 1)
-    return len(range(first, steps, stride)), first, steps
+    recorded = args.horizon - 1 if args.actions == "recorded" else 0  # each start needs H - 1 actions after it
+    return len(range(first, steps - recorded, stride)), first, steps
 
 
 def plan(run, args) -> tuple[ContextSet, int, int | None]:
@@ -161,6 +174,12 @@ def plan(run, args) -> tuple[ContextSet, int, int | None]:
         return contexts, _or(args.episodes, 1), None
     stride = _or(args.stride, 50 if args.quick else 10)
     per_episode, first, steps = planned_starts(run, args, stride)
+    if per_episode == 0:  # (only with recorded actions: a start needs H - 1 steps after it)
+        raise ValueError(
+            f"no start state fits in an episode of {steps} steps from step {first} with the {args.horizon - 1} "
+            f"recorded actions after it that --actions recorded --horizon {args.horizon} needs: lower --horizon "
+            f"or --first-step"
+        )
     wanted = CF_STARTS_QUICK if args.quick else CF_STARTS
     episodes = _or(args.episodes, math.ceil(wanted / (per_episode * len(contexts))))
     starts = per_episode * len(contexts) * episodes
@@ -255,6 +274,7 @@ def main(argv=None) -> int:
                 horizon=args.horizon,
                 actions=args.actions,
                 multiples=tuple(args.multiples),
+                sign=args.sign,
                 first_step=args.first_step,
                 stride=stride,
                 folds=args.folds,
@@ -262,7 +282,10 @@ def main(argv=None) -> int:
                 permutations=_or(args.permutations, 100 if args.quick else 1000),
                 seed=args.seed,
             )
-            print(f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}")
+            print(
+                f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}, "
+                f"sign {args.sign}"
+            )
             print(analysis.report.table.round(3).to_string(index=False))
             print("\n".join(f"wrote {path}" for path in analysis.files.values()))
     except (RunLoadError, ValueError, KeyError) as error:

@@ -5,9 +5,10 @@
 from ``first_step`` on (default ``K - 1``: the context window is full), the recurrent state
 ``h_t``, the observation ``o_t`` and the ``ĉ_t`` the policy inferred there.
 :func:`analyse_counterfactuals` imagines ``H`` steps from them under ``ĉ`` and under
-``ĉ + Δ e_j`` (``Δ = multiple · σ(ĉ_j)`` over the start states) with the trained world
-model (:func:`~torchrl_dali.evaluation.counterfactual.world_model_imagination`: zero
-actions, or the trained actor's), decodes them, runs the classifier protocol
+``ĉ + Δ e_j`` (``Δ = multiple · σ(ĉ_j)`` over the start states; or ``±Δ`` with a random
+sign per step, the authors' code) with the trained world model
+(:func:`~torchrl_dali.evaluation.counterfactual.world_model_imagination`: zero actions,
+the trained actor's, or the episode's recorded ones), decodes them, runs the classifier protocol
 (:func:`~torchrl_dali.evaluation.counterfactual.rank_dimensions`) and draws the figures:
 AUC per dimension, decoded state variables of the top dimension (original vs
 counterfactual; :data:`STATE_VARIABLES`) and, for pixel models, a frame strip.
@@ -23,8 +24,10 @@ import torch
 from torch import Tensor
 
 from torchrl_dali.evaluation.counterfactual import (
+    SIGNS,
     CounterfactualProtocol,
     CounterfactualReport,
+    counterfactual_signs,
     imagine_pair,
     perturbation_scales,
     plot_auc,
@@ -35,6 +38,7 @@ from torchrl_dali.evaluation.counterfactual import (
 )
 
 __all__ = [
+    "ACTIONS",
     "STATE_VARIABLES",
     "CounterfactualAnalysis",
     "CounterfactualStarts",
@@ -50,6 +54,11 @@ STATE_VARIABLES: dict[str, dict[str, int]] = {
 }
 
 
+#: The imagined actions: zeros (the paper's Ball-in-Cup figures), the trained actor's, or the episode's own
+#: ``a_t ... a_{t+H-2}`` (§5.3's "roll out actions a_{t:t+H}"; what the authors' code imagines).
+ACTIONS = ("zero", "policy", "recorded")
+
+
 @dataclass
 class CounterfactualStarts:
     """Start states: ``start`` (``{"belief": [N, deter], obs_key: [N, *obs]}``), ``context`` ``[N, d]``."""
@@ -60,11 +69,16 @@ class CounterfactualStarts:
     step: Tensor
 
 
-def counterfactual_starts(rollouts, obs_key: str, *, first_step: int | None = None, stride: int = 10):
+def counterfactual_starts(
+    rollouts, obs_key: str, *, first_step: int | None = None, stride: int = 10, recorded_actions: int = 0
+):
     """Start states every ``stride`` steps from ``first_step`` (default: the window's ``K - 1``) of every episode.
 
+    ``recorded_actions = n > 0``: each start state also carries the episode's next ``n`` actions,
+    ``start["action"]`` ``[N, n, a]``, so only steps with ``n`` actions after them are taken.
+
     Raises:
-        ValueError: no context embedding (Dreamer-DR), no observations kept, or no step selected.
+        ValueError: no context embedding (Dreamer-DR), no observations (or actions) kept, or no step selected.
     """
     if rollouts.context_embedding is None:
         raise ValueError(f"variant {rollouts.variant!r} has no context embedding to perturb")
@@ -72,17 +86,27 @@ def counterfactual_starts(rollouts, obs_key: str, *, first_step: int | None = No
         raise ValueError("the rollouts kept no observations: collect them with keep_observations=True")
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    if recorded_actions < 0:
+        raise ValueError(f"recorded_actions must be >= 0, got {recorded_actions}")
+    if recorded_actions and rollouts.action is None:
+        raise ValueError("the rollouts kept no actions: collect them with keep_observations=True")
     first = (rollouts.window - 1 if rollouts.window else 0) if first_step is None else first_step
     first = min(first, rollouts.num_steps - 1)
-    steps = torch.arange(first, rollouts.num_steps, stride)
+    steps = torch.arange(first, max(first, rollouts.num_steps - recorded_actions), stride)
     if len(steps) == 0:
-        raise ValueError(f"no start step: first_step={first} with episodes of {rollouts.num_steps} steps")
+        raise ValueError(
+            f"no start step: first_step={first} with episodes of {rollouts.num_steps} steps"
+            + (f" and {recorded_actions} recorded actions after each start" if recorded_actions else "")
+        )
     e = rollouts.num_episodes
     pick = (slice(None), steps)
     start = {
         "belief": rollouts.belief[pick].reshape(-1, rollouts.belief.shape[-1]),
         obs_key: rollouts.observation[pick].reshape(-1, *rollouts.observation.shape[2:]),
     }
+    if recorded_actions:
+        following = steps[:, None] + torch.arange(recorded_actions)  # [S, n]
+        start["action"] = rollouts.action[:, following].reshape(-1, recorded_actions, rollouts.action.shape[-1])
     context = rollouts.context_embedding[pick].reshape(-1, rollouts.context_embedding.shape[-1])
     return CounterfactualStarts(start, context, torch.arange(e).repeat_interleave(len(steps)), steps.repeat(e))
 
@@ -112,6 +136,7 @@ def analyse_counterfactuals(
     horizon: int = 64,
     actions: str = "zero",
     multiples=(1.0,),
+    sign: str = "constant",
     first_step: int | None = None,
     stride: int = 10,
     folds: int = 5,
@@ -129,27 +154,38 @@ def analyse_counterfactuals(
         rollouts: its evaluation rollouts (with observations).
         out_dir: where ``counterfactual.csv``, ``counterfactual_tests.csv`` and the figures go (``None``: nothing).
         horizon: imagined steps ``H`` (paper: 64).
-        actions: ``"zero"`` (the paper's Ball-in-Cup setting) or ``"policy"`` (the actor's, Walker).
+        actions: ``"zero"`` (the paper's Ball-in-Cup figures), ``"policy"`` (the actor's, Walker) or
+            ``"recorded"`` (the episode's own; :data:`ACTIONS`).
         multiples: ``Δ / σ(ĉ_j)`` values.
+        sign: ``"constant"`` (``+Δ``, the paper) or ``"random"`` (``±Δ`` per imagined step, the authors' code).
         first_step, stride: start states (:func:`counterfactual_starts`).
         folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
         variables: ``{name: observation index}`` to plot (default :data:`STATE_VARIABLES` of the task).
 
     Raises:
-        ValueError: bad ``actions``, no context, fewer than ``2 * folds`` start states.
+        ValueError: bad ``actions`` or ``sign``, no context, fewer than ``2 * folds`` start states.
     """
-    if actions not in ("zero", "policy"):
-        raise ValueError(f"actions must be 'zero' or 'policy', got {actions!r}")
+    if actions not in ACTIONS:
+        raise ValueError(f"actions must be one of {list(ACTIONS)}, got {actions!r}")
+    if sign not in SIGNS:
+        raise ValueError(f"sign must be one of {list(SIGNS)}, got {sign!r}")
     agent = run.agent
     wm = agent.world_model
-    starts = counterfactual_starts(rollouts, wm.obs_key, first_step=first_step, stride=stride)
+    recorded = horizon - 1 if actions == "recorded" else 0
+    starts = counterfactual_starts(
+        rollouts, wm.obs_key, first_step=first_step, stride=stride, recorded_actions=recorded
+    )
     if len(starts.context) < 2 * folds:
         raise ValueError(
             f"{len(starts.context)} start states are too few for {folds}-fold cross-validation: collect more "
             f"episodes or lower stride"
         )
     imagine = world_model_imagination(
-        wm, horizon=horizon, actor=agent.actor if actions == "policy" else None, seed=seed
+        wm,
+        horizon=horizon,
+        actor=agent.actor if actions == "policy" else None,
+        recorded_actions=actions == "recorded",
+        seed=seed,
     )
     protocol = CounterfactualProtocol(imagine, starts.start, starts.context)
     featurize = _downsample if wm.pixels else None
@@ -163,6 +199,7 @@ def analyse_counterfactuals(
         seed=seed,
         classifier=classifier,
         featurize=featurize,
+        sign=sign,
     )
     files: dict[str, Path] = {}
     if out_dir is not None:
@@ -178,9 +215,11 @@ def analyse_counterfactuals(
             )
         best = report.ranking()[0]
         delta = float(perturbation_scales(starts.context, multiples[0])[best])
-        original, counterfactual = imagine_pair(protocol, best, delta)
+        signs = counterfactual_signs(horizon, best, seed) if sign == "random" else None  # (rank_dimensions' signs)
+        original, counterfactual = imagine_pair(protocol, best, delta, signs=signs)
         sample = int((counterfactual - original).flatten(1).abs().sum(1).argmax())  # the most affected start
-        title = f"ĉ{best} + {multiples[0]:g} σ ({run.label}, start {sample})"
+        shift = "±" if sign == "random" else "+"
+        title = f"ĉ{best} {shift} {multiples[0]:g} σ ({run.label}, start {sample})"
         if wm.pixels:
             files["frames"] = plot_frame_strip(
                 original[sample], counterfactual[sample], figures / "counterfactual_frames.png", every=5, title=title

@@ -55,6 +55,7 @@ class AgentRollouts:
         observation: ``[E, T, *obs]`` (``None`` if not kept).
         returns: ``[E]`` episode returns.
         encoder: the context encoder (for :meth:`reencode`), window: its trained ``K``.
+        action: ``[E, T, a]`` the actions taken (kept with the observations; ``None`` if not kept).
     """
 
     task: str
@@ -70,6 +71,7 @@ class AgentRollouts:
     returns: Tensor
     encoder: object = None
     window: int | None = None
+    action: Tensor | None = None
 
     @property
     def num_episodes(self) -> int:
@@ -138,7 +140,7 @@ def collect_agent_rollouts(
         episodes: episodes per context.
         max_episode_steps: ``"run"`` (the run's training setting), ``None`` (full episodes) or a number.
         seed: the evaluation seed (episodes are seeded as in :func:`evaluate_runs`).
-        keep_observations: keep ``o_t`` (needed for counterfactual start states; large for pixels).
+        keep_observations: keep ``o_t`` and ``a_t`` (needed for counterfactual start states; large for pixels).
         context_indices: the contexts' indices for seeding (default: positions in ``contexts``).
         num_envs: envs stepped together (default: the evaluation's).
         min_rows: the fewest rows a policy call acts on (default: the evaluation's; 1 with
@@ -167,7 +169,7 @@ def collect_agent_rollouts(
         window_key = ("next", policy.window_key)
         keys["tokens"] = lambda td: td.get(window_key)[:, -1]
     if keep_observations:
-        keys["observation"] = policy.obs_key
+        keys["observation"], keys["action"] = policy.obs_key, "action"
     pairs = zip(indices, contexts, strict=True)
     jobs = [EpisodeJob(index, dict(context), e) for index, context in pairs for e in range(episodes)]
     order = {(job.context_index, job.episode): k for k, job in enumerate(jobs)}
@@ -206,4 +208,5 @@ def collect_agent_rollouts(
         returns=torch.tensor([value for value, _ in found], dtype=torch.float32),
         encoder=context_module.encoder if context_module is not None else None,
         window=context_module.window if context_module is not None else None,
+        action=stacked.get("action"),
     )

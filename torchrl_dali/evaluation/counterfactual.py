@@ -6,8 +6,10 @@ dimension ``j``:
 1. ``Δ_j = multiple * σ(ĉ_j)`` (standard deviation over the dataset of start states);
 2. imagine ``H`` steps from every start state under ``ĉ`` and under
    ``ĉ + Δ_j e_j`` (same start states, same random numbers, same actions:
-   zeros or the policy's), decode them: ``N`` original and ``N`` counterfactual
-   trajectories;
+   zeros, the policy's or the recorded episode's), decode them: ``N`` original
+   and ``N`` counterfactual trajectories. The paper shifts by ``+Δ_j``
+   (``sign="constant"``); the authors' code adds ``±Δ_j`` with a random sign
+   per imagined step (``sign="random"``, :func:`counterfactual_signs`);
 3. train an ensemble classifier (SVM, MLP, AdaBoost on standardised inputs;
    soft voting: the average of their probabilities) to tell counterfactual
    (label 1) from original (label 0) trajectories; the out-of-fold
@@ -47,7 +49,9 @@ from torchrl_dali._optional import require
 __all__ = [
     "CounterfactualProtocol",
     "CounterfactualReport",
+    "SIGNS",
     "perturbation_scales",
+    "counterfactual_signs",
     "imagine_pair",
     "make_classifier",
     "cross_validated_probabilities",
@@ -63,6 +67,11 @@ __all__ = [
 
 ImagineFn = Callable[[Any, Tensor], Tensor]
 
+#: How ``Δ_j`` is applied: ``+Δ_j`` at every step (the paper), or ``±Δ_j`` with a random sign per step (the
+#: authors' code: github.com/frankroeder/DALI, commit 34374fb,
+#: ``contextual_mbrl/dreamer/record_counterfactual_plausibility_obs_dataset.py`` lines 84-85).
+SIGNS = ("constant", "random")
+
 
 @dataclass
 class CounterfactualProtocol:
@@ -71,9 +80,10 @@ class CounterfactualProtocol:
     Attributes:
         imagine: ``imagine(start, context) -> [N, H, *obs]``: decoded imagined
             observations from the ``N`` start states under the context
-            embeddings ``context`` ``[N, d]``. It must use the same random
-            numbers (and actions) on every call, so that original and
-            counterfactual differ only through the context.
+            embeddings ``context``: ``[N, d]`` for the whole trajectory, or
+            ``[N, H, d]`` per imagined step (only needed for ``sign="random"``).
+            It must use the same random numbers (and actions) on every call, so
+            that original and counterfactual differ only through the context.
         start: the start states, in whatever form ``imagine`` accepts.
         context: ``[N, d]`` the inferred ``ĉ`` of the start states.
     """
@@ -104,18 +114,49 @@ def perturbation_scales(context: Tensor, multiple: float = 1.0) -> Tensor:
     return multiple * torch.as_tensor(context).double().std(0, unbiased=False)
 
 
+def counterfactual_signs(horizon: int, dim: int, seed: int = 0) -> Tensor:
+    """The random signs ``[H]`` (``±1``, one per imagined step, shared by all start states) of dimension ``dim``.
+
+    Seeded by ``(seed, dim)``: the same signs on every call, different ones per dimension.
+
+    Examples:
+        >>> a = counterfactual_signs(6, dim=0)
+        >>> bool(torch.equal(a, counterfactual_signs(6, dim=0))), sorted(set(a.tolist())) <= [-1.0, 1.0]
+        (True, True)
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    rng = np.random.default_rng([seed, dim])
+    return torch.from_numpy(rng.choice([-1.0, 1.0], size=horizon))
+
+
 @torch.no_grad()
 def imagine_pair(
-    protocol: CounterfactualProtocol, dim: int, delta: float, original: Tensor | None = None
+    protocol: CounterfactualProtocol,
+    dim: int,
+    delta: float,
+    original: Tensor | None = None,
+    signs: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """The original trajectories and those with ``ĉ_dim`` shifted by ``delta``, both ``[N, H, *obs]``."""
+    """The original trajectories and those with ``ĉ_dim`` shifted by ``delta``, both ``[N, H, *obs]``.
+
+    ``signs`` ``[H]`` (e.g. :func:`counterfactual_signs`): the shift at step ``τ`` is ``signs[τ] * delta``,
+    so ``imagine`` gets a per-step context ``[N, H, d]``; ``None``: ``+delta`` at every step, context ``[N, d]``.
+    """
     if not 0 <= dim < protocol.num_dims:
         raise ValueError(f"dim must be in [0, {protocol.num_dims}), got {dim}")
     context = protocol.context
     if original is None:
         original = protocol.imagine(protocol.start, context)
-    shifted = context.clone()
-    shifted[:, dim] += torch.as_tensor(delta, dtype=shifted.dtype)
+    if signs is None:
+        shifted = context.clone()
+        shifted[:, dim] += torch.as_tensor(delta, dtype=shifted.dtype)
+    else:
+        signs = torch.as_tensor(signs, dtype=context.dtype)
+        if signs.dim() != 1:
+            raise ValueError(f"signs must be [H], got shape {tuple(signs.shape)}")
+        shifted = context[:, None, :].repeat(1, len(signs), 1)
+        shifted[:, :, dim] += delta * signs
     counterfactual = protocol.imagine(protocol.start, shifted)
     original, counterfactual = torch.as_tensor(original), torch.as_tensor(counterfactual)
     if original.shape != counterfactual.shape or original.dim() < 3 or len(original) != len(context):
@@ -277,7 +318,8 @@ class CounterfactualReport:
     """What :func:`rank_dimensions` measured.
 
     Attributes:
-        table: DataFrame ``multiple, dim, delta, auc, ci_low, ci_high, rank`` (rank 1: highest AUC per multiple).
+        table: DataFrame ``multiple, sign, dim, delta, auc, ci_low, ci_high, rank`` (rank 1: highest AUC per
+            multiple).
         tests: DataFrame ``multiple, dim_a, dim_b, auc_gap, p_value`` between the top-ranked dimensions.
         probabilities: ``(multiple, dim)`` -> out-of-fold probabilities ``[2N]`` (first N: originals).
         labels: ``[2N]`` the labels (0 original, 1 counterfactual).
@@ -312,6 +354,7 @@ def rank_dimensions(
     seed: int = 0,
     classifier: Callable[[], Any] | None = None,
     featurize: Callable[[Tensor], Tensor] | None = None,
+    sign: str = "constant",
 ) -> CounterfactualReport:
     """Ranks the dimensions of ``ĉ`` by how detectable their perturbation is in imagination.
 
@@ -329,6 +372,8 @@ def rank_dimensions(
             ``predict_proba`` (default: :func:`make_classifier` ``(seed)``).
         featurize: maps trajectories ``[N, H, *obs]`` to classifier inputs
             (default: flatten; for pixels, e.g. downsample first).
+        sign: ``"constant"`` (``+Δ_j``, the paper) or ``"random"`` (``±Δ_j`` per step, the authors' code;
+            :data:`SIGNS`, :func:`counterfactual_signs` with ``seed``).
 
     Returns:
         A :class:`CounterfactualReport`.
@@ -354,9 +399,13 @@ def rank_dimensions(
         raise ValueError(f"folds must be >= 2, got {folds}")
     if not multiples:
         raise ValueError("multiples must not be empty")
+    if sign not in SIGNS:
+        raise ValueError(f"sign must be one of {list(SIGNS)}, got {sign!r}")
     featurize = featurize or (lambda t: t)
     with torch.no_grad():
         original = torch.as_tensor(protocol.imagine(protocol.start, protocol.context))
+    if original.dim() < 3:
+        raise ValueError(f"imagine must return [N, H, *obs], got shape {tuple(original.shape)}")
     n = len(protocol.context)
     labels = np.concatenate([np.zeros(n, dtype=np.int64), np.ones(n, dtype=np.int64)])
     groups = np.concatenate([np.arange(n), np.arange(n)])  # a trajectory and its counterfactual share a fold
@@ -367,7 +416,8 @@ def rank_dimensions(
         aucs = {}
         for dim in dims:
             delta = float(scales[dim])
-            _, counterfactual = imagine_pair(protocol, dim, delta, original=original)
+            signs = counterfactual_signs(original.shape[1], dim, seed) if sign == "random" else None
+            _, counterfactual = imagine_pair(protocol, dim, delta, original=original, signs=signs)
             x = np.concatenate([x_original, _flatten(featurize(counterfactual))])
             clf = classifier() if classifier is not None else make_classifier(seed)
             p = cross_validated_probabilities(x, labels, folds=folds, seed=seed, classifier=clf, groups=groups)
@@ -376,7 +426,9 @@ def rank_dimensions(
             low, high = bootstrap_auc(
                 labels, p, resamples=bootstrap, confidence=confidence, seed=seed + dim, groups=groups
             )
-            rows.append(dict(multiple=multiple, dim=dim, delta=delta, auc=aucs[dim], ci_low=low, ci_high=high))
+            rows.append(
+                dict(multiple=multiple, sign=sign, dim=dim, delta=delta, auc=aucs[dim], ci_low=low, ci_high=high)
+            )
         order = sorted(dims, key=lambda d: (-aucs[d], d))
         for row in rows[-len(dims) :]:
             row["rank"] = order.index(row["dim"]) + 1
@@ -527,7 +579,13 @@ def _one_hot_mode(logits: Tensor) -> Tensor:
 
 
 def world_model_imagination(
-    world_model, *, horizon: int = 64, actor=None, latent: str = "sample", seed: int | None = 0
+    world_model,
+    *,
+    horizon: int = 64,
+    actor=None,
+    recorded_actions: bool = False,
+    latent: str = "sample",
+    seed: int | None = 0,
 ) -> ImagineFn:
     """The imagination function of a :class:`~torchrl_dali.modules.world_model.ContextWorldModel`.
 
@@ -536,13 +594,17 @@ def world_model_imagination(
     ``o_t`` under the model's ``obs_key``, ``[N, *obs]``) and ``ĉ`` ``[N, d]``,
     and returns the decoded observations ``ô_t ... ô_{t+H-1}`` ``[N, H, *obs]``:
 
-    - ``z_t ~ q(z | h_t, e(o_t)[, ĉ])``: the start observation is encoded under
+    - ``z_t ~ q(z | h_t, e(o_t)[, ĉ_t])``: the start observation is encoded under
       the given context (for shallow integration this is where ``ĉ`` acts);
-    - ``h_{τ+1}, z_{τ+1} ~ p(· | h_τ, z_τ, a_τ[, ĉ])`` for ``H - 1`` steps, with
-      zero actions (``actor=None``, the paper's Ball-in-Cup setting) or the
-      actor's deterministic actions (Walker);
-    - ``ô_τ = decoder(z_τ, h_τ[, ĉ])`` (symexp for featurized observations;
+    - ``h_{τ+1}, z_{τ+1} ~ p(· | h_τ, z_τ, a_τ[, ĉ_{τ+1}])`` for ``H - 1`` steps, with
+      zero actions (``actor=None``, the paper's Ball-in-Cup setting), the
+      actor's deterministic actions (Walker) or, with ``recorded_actions``, the
+      episode's own ``a_t ... a_{t+H-2}`` (``start["action"]`` ``[N, >= H - 1, a]``;
+      what the authors' code imagines);
+    - ``ô_τ = decoder(z_τ, h_τ[, ĉ_τ])`` (symexp for featurized observations;
       pixel decoders give images around ``[0, 1]``).
+
+    ``ĉ`` is ``[N, d]`` for every step, or ``[N, H, d]``: ``ĉ_τ`` per step.
 
     Latents are sampled with the same random numbers on every call (``seed``;
     ``None``: the global generator, not reproducible), so original and
@@ -554,6 +616,7 @@ def world_model_imagination(
         horizon: ``H`` (paper: 64 for the figures).
         actor: ``None`` (zero actions) or the actor (a TensorDictModule reading
             ``"state"``, ``"belief"`` and, deep, ``"context_embedding"``).
+        recorded_actions: take the actions from ``start["action"]`` (not with ``actor``).
         latent: ``"sample"`` or ``"mode"``.
         seed: the seed of the latent samples.
 
@@ -571,6 +634,8 @@ def world_model_imagination(
         raise ValueError(f"latent must be 'sample' or 'mode', got {latent!r}")
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if recorded_actions and actor is not None:
+        raise ValueError("recorded_actions takes the episode's actions: pass actor=None")
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import symexp
@@ -582,7 +647,9 @@ def world_model_imagination(
         out = wm.nets.decoder(*wm.head_inputs(state, belief, context))
         return out if wm.pixels else symexp(out)
 
-    def act(state, belief, context):
+    def act(state, belief, context, recorded, step):
+        if recorded is not None:
+            return recorded[:, step].to(state)
         if actor is None:
             return state.new_zeros(*state.shape[:-1], wm.action_dim)
         td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
@@ -595,7 +662,14 @@ def world_model_imagination(
     def imagine(start, context: Tensor) -> Tensor:
         belief = start["belief"]
         observation = start[wm.obs_key]
-        context = context.to(belief.device, torch.float32) if uses_context else None
+        recorded = _recorded_actions(start, horizon, wm.action_dim) if recorded_actions else None
+        if uses_context:
+            context = context.to(belief.device, torch.float32)
+            if context.dim() == 3 and context.shape[1] != horizon:
+                raise ValueError(f"a per-step context must be [N, H={horizon}, d], got {tuple(context.shape)}")
+            steps = [context[:, tau] for tau in range(horizon)] if context.dim() == 3 else [context] * horizon
+        else:
+            steps = [None] * horizon
         devices = [belief.device] if belief.device.type == "cuda" else []
         training = wm.training
         wm.eval()
@@ -603,16 +677,30 @@ def world_model_imagination(
             with torch.random.fork_rng(devices=devices, enabled=seed is not None):
                 if seed is not None:
                     torch.manual_seed(seed)
-                logits, state = wm.nets.posterior(belief, wm.posterior_input(wm.embed(observation), context))
+                logits, state = wm.nets.posterior(belief, wm.posterior_input(wm.embed(observation), steps[0]))
                 state = _one_hot_mode(logits) if latent == "mode" else state
-                frames = [decode(state, belief, context)]
-                for _ in range(horizon - 1):
-                    action = act(state, belief, context)
-                    logits, state, belief = wm.transition(state, belief, action, context)
+                frames = [decode(state, belief, steps[0])]
+                for tau in range(horizon - 1):
+                    action = act(state, belief, steps[tau], recorded, tau)
+                    logits, state, belief = wm.transition(state, belief, action, steps[tau + 1])
                     state = _one_hot_mode(logits) if latent == "mode" else state
-                    frames.append(decode(state, belief, context))
+                    frames.append(decode(state, belief, steps[tau + 1]))
         finally:
             wm.train(training)
         return torch.stack(frames, 1)
 
     return imagine
+
+
+def _recorded_actions(start, horizon: int, action_dim: int) -> Tensor:
+    """``start["action"]`` ``[N, >= H - 1, action_dim]``, checked."""
+    try:
+        actions = start["action"]
+    except KeyError:
+        raise KeyError('recorded_actions needs "action" [N, H - 1, action_dim] in the start states') from None
+    if actions.dim() != 3 or actions.shape[1] < horizon - 1 or actions.shape[2] != action_dim:
+        raise ValueError(
+            f'start["action"] must be [N, >= {horizon - 1}, {action_dim}] for horizon {horizon}, '
+            f"got {tuple(actions.shape)}"
+        )
+    return actions
