@@ -26,8 +26,9 @@ The report: ``gpu_check.md`` and ``gpu_check.json`` under ``--out`` (default ``$
 ``gpu_check_out``), and ``gpu_check.log`` (every part's output). Exit status: 0 when every part ran
 (timeouts included, they are in the report), 1 when a part failed, **2 when there is no CUDA device**
 (it prints ``no CUDA device: ...``, the report says so, and only the ``env`` part runs). ``--cpu-dry-run``
-runs every part on the CPU at tiny sizes with short time boxes (no CUDA graphs, and ``torch.compile``
-replaced by the identity): a check of the script itself (tests/test_gpu_check.py).
+runs every part on the CPU at tiny sizes (K = 8, 80 training steps) with short time boxes, one torch
+thread unless ``OMP_NUM_THREADS`` says otherwise (no CUDA graphs, and ``torch.compile`` replaced by
+the identity): a check of the script itself (tests/test_gpu_check.py).
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ def part_env(args, result: dict, save) -> None:
         except Exception as error:  # a missing package is what this part is for
             result[name] = f"MISSING ({type(error).__name__}: {error})"
     result["cpus"] = os.cpu_count()
+    result["torch_threads"] = torch.get_num_threads()
     result["load"] = os.getloadavg()
     if shutil.which("nvidia-smi"):
         smi = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=20)
@@ -448,6 +450,8 @@ def main(argv=None) -> int:
         boxes[name] = float(seconds)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     env.setdefault("MUJOCO_GL", "egl")
+    if args.cpu_dry_run:  # tiny models: one thread is the fastest on a shared CPU (torchrl_dali/threads.py)
+        env.setdefault("OMP_NUM_THREADS", "1")
     scratch = Path(tempfile.mkdtemp(prefix="gpu_check_"))  # (few files may come back from $OUT: 3 go there)
     log = out / "gpu_check.log"
     log.write_text("")

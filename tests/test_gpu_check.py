@@ -1,6 +1,7 @@
 """benchmarks/gpu_check.py on the CPU: the "no CUDA device" exit, and a dry run of every part at tiny sizes."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,8 +12,9 @@ import torch
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_check.py"
 
 
-def _run(*args, timeout=400):
-    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True, timeout=timeout)
+def _run(*args, timeout=400, env=None):
+    command = [sys.executable, str(SCRIPT), *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=timeout, env=env)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has a CUDA device")
@@ -28,13 +30,15 @@ def test_without_cuda_it_says_so_and_exits_2(tmp_path):
 
 @pytest.mark.slow
 def test_a_cpu_dry_run_runs_every_part_and_writes_one_report(tmp_path):
-    result = _run("--cpu-dry-run", "--out", str(tmp_path))
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}  # (the tests set it to 1)
+    result = _run("--cpu-dry-run", "--out", str(tmp_path), env=env)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-2000:]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gpu_check.json", "gpu_check.log", "gpu_check.md"]
     report = json.loads((tmp_path / "gpu_check.json").read_text())
     parts = report["parts"]
     assert report["mode"] == "cpu-dry-run" and list(parts) == ["env", "tests", "update", "compiled", "training"]
     assert {name: part["status"] for name, part in parts.items()} == dict.fromkeys(parts, "ok")
+    assert parts["env"]["torch_threads"] == 1  # a dry run's tiny models: one thread unless told otherwise
     assert parts["tests"]["returncode"] == 0 and "skipped" in parts["tests"]["summary"]  # no CUDA: all skip
     rows = parts["update"]["rows"]
     assert sorted(rows) == [
