@@ -348,36 +348,15 @@ def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(
         shifted[:, j] += float(delta[j])
         changed.append(float((imagine(starts.start, shifted) - original).abs().amax((1, 2)).gt(1e-6).float().mean()))
     assert changed[1] > 0.25 and all(c == 0.0 for j, c in enumerate(changed) if j != 1), changed
-    analysis = analyse_counterfactuals(
-        run,
-        rollouts,
-        horizon=8,
-        multiples=(3.0,),
-        stride=6,
-        folds=3,
-        bootstrap=50,
-        permutations=20,
-        top=2,
-        classifier=lambda: make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000)),  # fast
-    )
+    small = dict(horizon=8, multiples=(3.0,), stride=6, folds=3, bootstrap=50, permutations=20, top=2)
+    fast = lambda: make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000))  # noqa: E731
+    analysis = analyse_counterfactuals(run, rollouts, classifier=fast, **small)
     table = analysis.report.table.set_index("dim")
     assert len(table) == d and len(analysis.starts.context) == len(starts.context)
     assert (table.drop(index=1)["auc"] == 0.5).all()  # identical twins: exactly chance
     # the authors' protocol: the episode's own actions, ±3 σ with a random sign per step (shallow: the start's counts)
     authors = analyse_counterfactuals(
-        run,
-        rollouts,
-        tmp_path / "authors",
-        horizon=8,
-        actions="recorded",
-        sign="random",
-        multiples=(3.0,),
-        stride=6,
-        folds=3,
-        bootstrap=50,
-        permutations=20,
-        top=2,
-        classifier=lambda: make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000)),
+        run, rollouts, tmp_path / "authors", actions="recorded", sign="random", classifier=fast, **small
     )
     table = authors.report.table.set_index("dim")
     assert (table["sign"] == "random").all() and (table.drop(index=1)["auc"] == 0.5).all()

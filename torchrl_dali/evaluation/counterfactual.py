@@ -649,7 +649,7 @@ def world_model_imagination(
 
     def act(state, belief, context, recorded, step):
         if recorded is not None:
-            return recorded[:, step].to(state)
+            return recorded[:, step]
         if actor is None:
             return state.new_zeros(*state.shape[:-1], wm.action_dim)
         td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
@@ -662,7 +662,7 @@ def world_model_imagination(
     def imagine(start, context: Tensor) -> Tensor:
         belief = start["belief"]
         observation = start[wm.obs_key]
-        recorded = _recorded_actions(start, horizon, wm.action_dim) if recorded_actions else None
+        recorded = _recorded_actions(start, horizon, wm.action_dim).to(belief) if recorded_actions else None
         if uses_context:
             context = context.to(belief.device, torch.float32)
             if context.dim() == 3 and context.shape[1] != horizon:
