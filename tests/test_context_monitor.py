@@ -44,6 +44,36 @@ def test_probe_scores_need_six_contexts_and_matching_shapes():
         probe_scores(torch.randn(3, 30, 4), context, ["gravity"])
 
 
+def test_every_context_is_scored_by_a_probe_fit_without_it():
+    # Features carry the context exactly, except in the episodes of one context, where they carry noise. A
+    # single held-out draw of ~30 % of the contexts misses that context for most seeds and reports R² ~1;
+    # the out-of-fold predictions score it under every deal.
+    context, g = _episodes(num_episodes=12)
+    features = torch.cat([context, torch.zeros(12, 30, 2)], -1)
+    features[5] = 3.0 * torch.randn(30, 4, generator=g)
+    for seed in range(10):
+        scores = probe_scores(features, context, NAMES, seed=seed)
+        assert scores["r2_gravity_episode"] < 0.95 and scores["r2_string_length_episode"] < 0.95, (seed, scores)
+    clean = probe_scores(torch.cat([context, torch.zeros(12, 30, 2)], -1), context, NAMES, seed=0)
+    assert min(clean.values()) > 0.999
+
+
+def test_folds_grow_until_every_probe_is_fit_on_four_contexts(monkeypatch):
+    import torchrl_dali.training.context_monitor as monitor
+
+    fits = []
+    ridge_probe = monitor.ridge_probe
+    monkeypatch.setattr(monitor, "ridge_probe", lambda x, y, **kw: fits.append(len(x)) or ridge_probe(x, y, **kw))
+    context, g = _episodes(num_episodes=6, steps=30)
+    probe_scores(torch.randn(6, 30, 4, generator=g), context, NAMES, folds=2)  # 2 folds would fit on 3 contexts
+    assert fits == [4 * 30] * 3
+    fits.clear()
+    probe_scores(torch.randn(6, 30, 4, generator=g), context, NAMES, folds=4)  # folds of 2, 2, 1, 1 contexts
+    assert sorted(fits) == [4 * 30, 4 * 30, 5 * 30, 5 * 30]
+    with pytest.raises(ValueError, match="folds must be at least 2 .* got 1"):
+        probe_scores(torch.randn(6, 30, 4), context, NAMES, folds=1)
+
+
 def _written(storage, steps):
     for i, row in enumerate(steps):
         storage.set(i % storage.max_size, row)

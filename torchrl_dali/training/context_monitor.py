@@ -6,16 +6,20 @@ sampler, no random draw), recomputes ``ĉ_t`` for every step with the agent's en
 :meth:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss.context_embeddings`, the
 world model's view: the window ending at each next observation), and fits the closed-form ridge
 probe of :func:`~torchrl_dali.evaluation.probe.ridge_probe` (torch only) from ``ĉ`` to the
-normalised ground-truth context on the episodes of some of those training contexts; the R² on
-the others is what it reports:
+normalised ground-truth context, cross-fitted over contexts: the distinct contexts are dealt
+into ``folds`` groups, and each group's episodes are predicted by a probe fit on the episodes
+of the other groups only. The R² of these out-of-fold predictions, pooled over all episodes,
+is what it reports:
 
-- ``r2_<feature>``: per step (every step of the held-out episodes),
-- ``r2_<feature>_episode``: per episode (the probe applied to each held-out episode's mean ``ĉ``).
+- ``r2_<feature>``: per step (every step of every episode),
+- ``r2_<feature>_episode``: per episode (each episode's mean ``ĉ`` through its fold's probe).
 
-The held-out contexts are a fixed fraction of the distinct contexts, chosen by a generator
-seeded from the run's seed and the env step, so the monitor never touches the training random
-streams and the trained weights do not depend on whether it runs. An R² where a factor does
-not vary among the held-out episodes is NaN (not logged).
+Scoring every context, not one held-out draw of a few, keeps the figure from swinging with
+the draw: on 16 episodes a single 30 % hold-out scores 5 contexts, and when their true
+values happen to lie close together the R² (relative to their own spread) falls far below
+zero. The folds are dealt by a generator seeded from the run's seed and the env step, so the
+monitor never touches the training random streams and the trained weights do not depend on
+whether it runs. An R² where a factor does not vary among the episodes is NaN (not logged).
 
 >>> import torch
 >>> g = torch.Generator().manual_seed(0)
@@ -43,7 +47,7 @@ from torchrl_dali.training.replay import from_storage
 
 __all__ = ["ContextMonitor", "probe_scores", "recent_episodes", "progress_text", "MIN_CONTEXTS"]
 
-#: The fewest distinct contexts (episodes) a probe is fit and scored on: 4 fit, 2 held out.
+#: The fewest distinct contexts (episodes) the monitor scores: each probe is then fit on at least 4.
 MIN_CONTEXTS = 6
 
 
@@ -52,20 +56,21 @@ def probe_scores(
     contexts: Tensor,
     names: Sequence[str],
     *,
-    holdout: float = 0.3,
+    folds: int = 4,
     seed: int = 0,
     l2: float = 1e-3,
     min_contexts: int = MIN_CONTEXTS,
 ) -> dict[str, float]:
-    """R² of a ridge probe ``features -> contexts`` fit on some episodes' contexts, scored on the others'.
+    """Out-of-fold R² of ridge probes ``features -> contexts``, cross-fitted over the episodes' contexts.
 
     Args:
         features: ``[E, T, D]`` per-step features of ``E`` episodes.
         contexts: ``[E, T, F]`` (normalised) context of each step (constant within an episode).
         names: the ``F`` factor names.
-        holdout: fraction of the distinct contexts held out (at least 2 held out, at least
-            ``min_contexts - 2`` kept).
-        seed: seed of the held-out draw.
+        folds: groups the distinct contexts are dealt into (more when a probe would otherwise be
+            fit on fewer than ``min_contexts - 2`` contexts); each group is predicted by a probe fit
+            on the others.
+        seed: seed of the deal.
         l2: ridge penalty (on standardised features).
         min_contexts: fewer distinct contexts give no score (a probe fit on 2 contexts
             extrapolates wildly: R² of -40 was seen).
@@ -73,6 +78,9 @@ def probe_scores(
     Returns:
         ``{"r2_<name>": per-step R², "r2_<name>_episode": per-episode-mean R²}``, finite values only;
         empty with fewer than ``min_contexts`` distinct contexts.
+
+    Raises:
+        ValueError: shapes that do not fit, or ``folds`` below 2.
     """
     if features.dim() != 3 or contexts.dim() != 3 or features.shape[:2] != contexts.shape[:2]:
         raise ValueError(
@@ -81,21 +89,30 @@ def probe_scores(
         )
     if contexts.shape[-1] != len(names):
         raise ValueError(f"{len(names)} names {list(names)} for {contexts.shape[-1]} context factors")
+    if folds < 2:
+        raise ValueError(f"folds must be at least 2 (each fold is predicted by a probe fit on the others), got {folds}")
     episode_context = contexts[:, 0].double()
     distinct, inverse = torch.unique(episode_context.round(decimals=9), dim=0, return_inverse=True)
-    if len(distinct) < max(4, min_contexts):
+    n = len(distinct)
+    if n < max(4, min_contexts):
         return {}
-    keep = max(2, min_contexts - 2)
-    n_out = min(max(2, round(holdout * len(distinct))), len(distinct) - keep)  # an R² needs 2 held-out contexts
-    order = torch.randperm(len(distinct), generator=torch.Generator().manual_seed(seed))
-    held = torch.zeros(len(distinct), dtype=torch.bool)
-    held[order[:n_out]] = True
-    held_episode = held[inverse]
+    keep = max(2, min_contexts - 2)  # the fewest contexts a probe is fit on
+    k = min(folds, n)
+    while k < n and n - math.ceil(n / k) < keep:  # more, smaller folds: every probe fit on >= keep contexts
+        k += 1
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    fold_of_context = torch.empty(n, dtype=torch.long)
+    fold_of_context[order] = torch.arange(n) % k
+    fold = fold_of_context[inverse]
     x, y = features.double(), contexts.double()
-    probe = ridge_probe(x[~held_episode].flatten(0, 1), y[~held_episode].flatten(0, 1), l2=l2)
-    x_out, y_out = x[held_episode], y[held_episode]
-    per_step = _r2(probe(x_out.flatten(0, 1)), y_out.flatten(0, 1))
-    per_episode = _r2(probe(x_out.mean(1)), y_out[:, 0])
+    step_prediction, episode_prediction = torch.empty_like(y), torch.empty_like(y[:, 0])
+    for j in range(k):
+        held = fold == j
+        probe = ridge_probe(x[~held].flatten(0, 1), y[~held].flatten(0, 1), l2=l2)
+        step_prediction[held] = probe(x[held].flatten(0, 1)).reshape(y[held].shape)
+        episode_prediction[held] = probe(x[held].mean(1))
+    per_step = _r2(step_prediction.flatten(0, 1), y.flatten(0, 1))
+    per_episode = _r2(episode_prediction, y[:, 0])
     scores = {}
     for name, step_r2, episode_r2 in zip(names, per_step.tolist(), per_episode.tolist(), strict=True):
         if math.isfinite(step_r2):
@@ -147,16 +164,14 @@ class ContextMonitor:
         task: the task (context factor names and normalisation).
         seed: the run's seed (with the env step, seeds the held-out draw).
         max_episodes: the most recent episodes probed.
-        holdout: fraction of their distinct contexts held out.
+        folds: groups their distinct contexts are dealt into (:func:`probe_scores`).
         chunk: episodes encoded at a time (bounds the memory of the no-grad encoder pass).
 
     Raises:
         ValueError: the agent's variant does not infer its context.
     """
 
-    def __init__(
-        self, agent, task: str, *, seed: int = 0, max_episodes: int = 16, holdout: float = 0.3, chunk: int = 4
-    ):
+    def __init__(self, agent, task: str, *, seed: int = 0, max_episodes: int = 16, folds: int = 4, chunk: int = 4):
         if not getattr(agent.world_model_loss, "inferred", False):
             raise ValueError(
                 f"the context monitor probes an inferred ĉ; variant {agent.variant.name!r} has none (set probe_every=0)"
@@ -164,7 +179,7 @@ class ContextMonitor:
         self.loss = agent.world_model_loss
         self.task, self.seed = task, seed
         self.names = feature_names(task)
-        self.max_episodes, self.holdout, self.chunk = max_episodes, holdout, chunk
+        self.max_episodes, self.folds, self.chunk = max_episodes, folds, chunk
 
     @torch.no_grad()
     def __call__(self, episodes: TensorDictBase | None, env_step: int, device=None) -> dict[str, float]:
@@ -185,7 +200,7 @@ class ContextMonitor:
         finally:
             self.loss.train(was_training)
         seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
-        return probe_scores(torch.cat(parts), contexts, self.names, holdout=self.holdout, seed=seed)
+        return probe_scores(torch.cat(parts), contexts, self.names, folds=self.folds, seed=seed)
 
     def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
         """The scores of the last ``max_episodes`` whole episodes of a run's ``replay`` buffer (random

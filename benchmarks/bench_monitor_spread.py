@@ -1,0 +1,105 @@
+"""How much the in-training probe of ĉ swings with its random split, on a trained run's replay.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_monitor_spread.py RUN_DIR [--seeds 20] [--episodes 16]
+
+Reads the last ``--episodes`` whole episodes of the run's stored replay (a copy of the run
+directory is opened, so the run is not touched), encodes ĉ once with its trained encoder, and
+scores the same ĉ under ``--seeds`` random splits two ways:
+
+- ``holdout``: the monitor before the cross-fitting, one probe fit on ~70 % of the distinct
+  contexts and scored on the other ~30 % (at least 2);
+- ``folds``: the monitor's :func:`~torchrl_dali.training.context_monitor.probe_scores`, every
+  context predicted by a probe fit without it (4 folds), R² pooled over all episodes.
+
+The data and ĉ are the same for both: the spread over seeds is the split's alone. It prints,
+per factor, the mean, standard deviation and range of the per-episode R² over the seeds, and
+the ratio of the two standard deviations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import statistics
+import tempfile
+from pathlib import Path
+
+import torch
+
+from torchrl_dali.envs.contexts import normalize_context
+from torchrl_dali.evaluation.probe import ridge_probe
+from torchrl_dali.training.config import load_config_file
+from torchrl_dali.training.context_monitor import _float_pixels, _r2, probe_scores, recent_episodes
+from torchrl_dali.training.loop import Training
+
+
+def holdout_scores(features, contexts, names, *, seed, holdout=0.3, keep=4):
+    """The former monitor: one probe fit on the contexts not held out, per-episode R² on the held-out ones."""
+    distinct, inverse = torch.unique(contexts[:, 0].double().round(decimals=9), dim=0, return_inverse=True)
+    n_out = min(max(2, round(holdout * len(distinct))), len(distinct) - keep)
+    order = torch.randperm(len(distinct), generator=torch.Generator().manual_seed(seed))
+    held = torch.zeros(len(distinct), dtype=torch.bool)
+    held[order[:n_out]] = True
+    held = held[inverse]
+    x, y = features.double(), contexts.double()
+    probe = ridge_probe(x[~held].flatten(0, 1), y[~held].flatten(0, 1), l2=1e-3)
+    r2 = _r2(probe(x[held].mean(1)), y[held][:, 0])
+    return {f"r2_{name}_episode": value for name, value in zip(names, r2.tolist(), strict=True)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--episodes", type=int, default=16)
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory(prefix="bench_monitor_spread_") as tmp:
+        copy = Path(tmp) / args.run_dir.name
+        shutil.copytree(args.run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
+        cfg = load_config_file(copy / "config.json")
+        run = Training(cfg, copy, resume=True)
+        try:
+            monitor = run.monitor
+            episodes = recent_episodes(
+                run.replay.storage,
+                run.counters.env_steps,
+                episode_length=cfg.episode_length,
+                num_envs=cfg.num_envs,
+                max_episodes=args.episodes,
+            )
+            names = monitor.names
+            contexts = torch.cat([episodes.get(("next", "context", n)).float() for n in names], -1)
+            contexts = normalize_context(cfg.task, contexts)
+            monitor.loss.eval()
+            with torch.no_grad():
+                features = monitor.loss.context_embeddings(_float_pixels(episodes), start=0).float()
+        finally:
+            run.close()
+    distinct = len(torch.unique(contexts[:, 0].round(decimals=6), dim=0))
+    print(
+        f"{args.run_dir.name}: {episodes.shape[0]} episodes x {episodes.shape[1]} steps at "
+        f"{run.counters.env_steps} env steps, {distinct} distinct contexts; {args.seeds} seeds; "
+        f"load {os.getloadavg()}"
+    )
+    methods = {
+        "holdout": lambda seed: holdout_scores(features, contexts, names, seed=seed),
+        "folds": lambda seed: probe_scores(features, contexts, names, seed=seed),
+    }
+    spread = {}
+    for method, score in methods.items():
+        rows = [score(seed) for seed in range(args.seeds)]
+        for name in names:
+            values = [row[f"r2_{name}_episode"] for row in rows if f"r2_{name}_episode" in row]
+            spread[method, name] = statistics.pstdev(values)
+            print(
+                f"  {method:8s} {name:18s} per-episode R² mean {statistics.fmean(values):7.3f}  "
+                f"sd {spread[method, name]:6.3f}  range [{min(values):7.3f}, {max(values):6.3f}]"
+            )
+    for name in names:
+        print(f"  sd holdout / sd folds, {name}: {spread['holdout', name] / spread['folds', name]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
