@@ -157,3 +157,4 @@ def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(
     stamp, episodes = checkpoint.stat().st_mtime_ns, (out / "results.jsonl").read_text()
     assert study.main([*argv, "--phases", "budget", "train", "evaluate"]) == 0
     assert checkpoint.stat().st_mtime_ns == stamp and (out / "results.jsonl").read_text() == episodes
+    assert sorted(p.name for p in logs.iterdir()) == expected  # and started no analysis job

@@ -311,8 +311,9 @@ def train_and_analyse(args, steps: int, runs) -> int:
     """The train phase, each run evaluated (and probed, with ``report``) as soon as it is trained.
 
     The evaluations share the ``--jobs`` slots with the training runs and go ahead of the runs not
-    started yet; the runs trained before this command are evaluated first. Returns the sweep's exit
-    status; a failed evaluation or probe is only reported, since the evaluate / report phases redo it.
+    started yet; the runs trained before this command are evaluated first (if any run is left to
+    train). Returns the sweep's exit status; a failed evaluation or probe is only reported, since
+    the evaluate / report phases redo it.
     """
     from torchrl_dali.cli import sweep
     from torchrl_dali.cli.local_runs import LocalRuns
@@ -328,7 +329,9 @@ def train_and_analyse(args, steps: int, runs) -> int:
         return analysis_jobs(args, [by_dir[run_dir]], probes)
 
     trained = [run for run in runs if finished_run(run[2])]
-    first = analysis_jobs(args, trained, probes) if trained else []
+    # With nothing left to train there is nothing to overlap: the evaluate and report phases that follow do the
+    # same in this process, without a subprocess that imports torch to find its episodes done.
+    first = analysis_jobs(args, trained, probes) if trained and todo else []
     print(f"{len(todo)} runs to train, each evaluated as soon as it is trained ({args.runs_dir})", flush=True)
     result = LocalRuns(first + todo, args.jobs, say=lambda line: print(line, flush=True), then=then).run()
     for log_dir, code in result.codes.items():
