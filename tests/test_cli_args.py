@@ -94,6 +94,11 @@ BAD = [
     ),
     (analyse, ["counterfactual", "{dali}", "--out", "{out}", "--sign", "up"], "--sign: invalid choice: 'up'"),
     (
+        analyse,
+        ["counterfactual", "{dali}", "--out", "{out}", "--decoder-context", "own"],
+        "--decoder-context: invalid choice: 'own'",
+    ),
+    (
         train,
         ["--preset", "test", "--threads", "-1"],
         "--threads: must be a positive number of threads (>= 1), got '-1'",

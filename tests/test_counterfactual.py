@@ -164,6 +164,32 @@ def test_a_per_step_context_acts_from_its_step_on_and_shallow_only_at_the_start(
         imagine(start, per_step[:, :4])
 
 
+def test_the_original_decoder_context_leaves_only_the_dynamics_to_the_shift():
+    """A deep decoder reads ĉ: a shift shows in the first frame, before any imagined transition. With
+    ``decoder_context="original"`` the decoder reads the start's own ĉ, so the first frame (deep: no ĉ in the
+    posterior) is the original's and the shift shows from the first transition on, through the recurrence."""
+    wm = tiny_world_model("deep")
+    start, c = start_states(wm), torch.randn(6, 3)
+    shifted = c.clone()
+    shifted[:, 0] += 3.0
+    paper = world_model_imagination(wm, horizon=6)
+    dynamics = world_model_imagination(wm, horizon=6, decoder_context="original")
+    own = {**start, "context": c}
+    assert torch.equal(dynamics(own, c), paper(start, c))  # the original imagination: both read the same ĉ
+    assert not torch.allclose(paper(start, shifted)[:, 0], paper(start, c)[:, 0])
+    out = dynamics(own, shifted)
+    assert torch.equal(out[:, 0], paper(start, c)[:, 0]) and not torch.allclose(out[:, 1:], paper(start, c)[:, 1:])
+    with pytest.raises(KeyError, match=r'decoder_context="original" needs "context" \[N, d\] in the start states'):
+        dynamics(start, shifted)
+    with pytest.raises(ValueError, match=r"decoder_context must be one of \['shifted', 'original'\], got 'start'"):
+        world_model_imagination(wm, decoder_context="start")
+    # A shallow decoder reads no ĉ: the two settings imagine the same.
+    wm = tiny_world_model("shallow")
+    start = start_states(wm)
+    same = world_model_imagination(wm, horizon=6, decoder_context="original")({**start, "context": c}, shifted)
+    assert torch.equal(same, world_model_imagination(wm, horizon=6)(start, shifted))
+
+
 def test_recorded_actions_drive_the_imagination_step_by_step():
     wm = tiny_world_model("deep")
     start, c = start_states(wm), torch.randn(6, 3)

@@ -354,6 +354,9 @@ def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(
     table = analysis.report.table.set_index("dim")
     assert len(table) == d and len(analysis.starts.context) == len(starts.context)
     assert (table.drop(index=1)["auc"] == 0.5).all()  # identical twins: exactly chance
+    # a shallow decoder reads no ĉ: decoding with the start's own ĉ changes nothing
+    own = analyse_counterfactuals(run, rollouts, classifier=fast, decoder_context="original", **small)
+    assert own.report.table.equals(analysis.report.table)
     # the authors' protocol: the episode's own actions, ±3 σ with a random sign per step (shallow: the start's counts)
     authors = analyse_counterfactuals(
         run, rollouts, tmp_path / "authors", actions="recorded", sign="random", classifier=fast, **small
@@ -364,3 +367,5 @@ def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(
     assert (tmp_path / "authors" / "figures" / "counterfactual_trajectories.png").is_file()
     with pytest.raises(ValueError, match=r"actions must be one of \['zero', 'policy', 'recorded'\], got 'mine'"):
         analyse_counterfactuals(run, rollouts, actions="mine")
+    with pytest.raises(ValueError, match=r"decoder_context must be one of \['shifted', 'original'\], got 'own'"):
+        analyse_counterfactuals(run, rollouts, decoder_context="own")

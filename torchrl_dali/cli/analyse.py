@@ -34,7 +34,7 @@ from torchrl_dali.envs.contexts import REGIMES, ContextSet
 from torchrl_dali.evaluation.agent_counterfactual import ACTIONS, analyse_counterfactuals
 from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
-from torchrl_dali.evaluation.counterfactual import SIGNS
+from torchrl_dali.evaluation.counterfactual import DECODER_CONTEXTS, SIGNS
 from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
 from torchrl_dali.evaluation.runs import RunLoadError, load_run
 from torchrl_dali.evaluation.zero_shot import select_contexts
@@ -98,6 +98,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default="constant",
         choices=list(SIGNS),
         help="constant: ĉ_j + Δ (the paper); random: ĉ_j ± Δ with a random sign per imagined step (the authors' code)",
+    )
+    cf.add_argument(
+        "--decoder-context",
+        default="shifted",
+        choices=list(DECODER_CONTEXTS),
+        help="what a deep model's decoder reads: the shifted ĉ (the paper) or the start state's own ĉ, so that the "
+        "shift acts through the imagined dynamics only (shallow models: the same)",
     )
     cf.add_argument(
         "--stride", type=at_least(1), default=None, help="steps between start states of an episode (10; --quick 50)"
@@ -275,6 +282,7 @@ def main(argv=None) -> int:
                 actions=args.actions,
                 multiples=tuple(args.multiples),
                 sign=args.sign,
+                decoder_context=args.decoder_context,
                 first_step=args.first_step,
                 stride=stride,
                 folds=args.folds,
@@ -284,7 +292,7 @@ def main(argv=None) -> int:
             )
             print(
                 f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}, "
-                f"sign {args.sign}"
+                f"sign {args.sign}, decoder context {args.decoder_context}"
             )
             print(analysis.report.table.round(3).to_string(index=False))
             print("\n".join(f"wrote {path}" for path in analysis.files.values()))

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from torchrl_dali.evaluation.counterfactual import (
+    DECODER_CONTEXTS,
     SIGNS,
     CounterfactualProtocol,
     CounterfactualReport,
@@ -137,6 +138,7 @@ def analyse_counterfactuals(
     actions: str = "zero",
     multiples=(1.0,),
     sign: str = "constant",
+    decoder_context: str = "shifted",
     first_step: int | None = None,
     stride: int = 10,
     folds: int = 5,
@@ -158,17 +160,23 @@ def analyse_counterfactuals(
             ``"recorded"`` (the episode's own; :data:`ACTIONS`).
         multiples: ``Δ / σ(ĉ_j)`` values.
         sign: ``"constant"`` (``+Δ``, the paper) or ``"random"`` (``±Δ`` per imagined step, the authors' code).
+        decoder_context: what a deep model's decoder reads, ``"shifted"`` (the paper) or ``"original"``
+            (each start state's own ``ĉ``: the shift acts through the imagined dynamics only; see
+            :func:`~torchrl_dali.evaluation.counterfactual.world_model_imagination`).
         first_step, stride: start states (:func:`counterfactual_starts`).
         folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
         variables: ``{name: observation index}`` to plot (default :data:`STATE_VARIABLES` of the task).
 
     Raises:
-        ValueError: bad ``actions`` or ``sign``, no context, fewer than ``2 * folds`` start states.
+        ValueError: bad ``actions``, ``sign`` or ``decoder_context``, no context, fewer than ``2 * folds``
+            start states.
     """
     if actions not in ACTIONS:
         raise ValueError(f"actions must be one of {list(ACTIONS)}, got {actions!r}")
     if sign not in SIGNS:
         raise ValueError(f"sign must be one of {list(SIGNS)}, got {sign!r}")
+    if decoder_context not in DECODER_CONTEXTS:
+        raise ValueError(f"decoder_context must be one of {list(DECODER_CONTEXTS)}, got {decoder_context!r}")
     agent = run.agent
     wm = agent.world_model
     recorded = horizon - 1 if actions == "recorded" else 0
@@ -186,8 +194,10 @@ def analyse_counterfactuals(
         actor=agent.actor if actions == "policy" else None,
         recorded_actions=actions == "recorded",
         seed=seed,
+        decoder_context=decoder_context,
     )
-    protocol = CounterfactualProtocol(imagine, starts.start, starts.context)
+    start = {**starts.start, "context": starts.context}  # (read with decoder_context="original")
+    protocol = CounterfactualProtocol(imagine, start, starts.context)
     featurize = _downsample if wm.pixels else None
     report = rank_dimensions(
         protocol,

@@ -49,6 +49,7 @@ from torchrl_dali._optional import require
 __all__ = [
     "CounterfactualProtocol",
     "CounterfactualReport",
+    "DECODER_CONTEXTS",
     "SIGNS",
     "perturbation_scales",
     "counterfactual_signs",
@@ -71,6 +72,10 @@ ImagineFn = Callable[[Any, Tensor], Tensor]
 #: authors' code: github.com/frankroeder/DALI, commit 34374fb,
 #: ``contextual_mbrl/dreamer/record_counterfactual_plausibility_obs_dataset.py`` lines 84-85).
 SIGNS = ("constant", "random")
+
+#: What a deep model's decoder reads: the context given (``"shifted"`` in a counterfactual, the paper's
+#: protocol), or the start state's own ``ĉ`` (``"original"``: the shift acts through the dynamics only).
+DECODER_CONTEXTS = ("shifted", "original")
 
 
 @dataclass
@@ -586,6 +591,7 @@ def world_model_imagination(
     recorded_actions: bool = False,
     latent: str = "sample",
     seed: int | None = 0,
+    decoder_context: str = "shifted",
 ) -> ImagineFn:
     """The imagination function of a :class:`~torchrl_dali.modules.world_model.ContextWorldModel`.
 
@@ -602,7 +608,11 @@ def world_model_imagination(
       episode's own ``a_t ... a_{t+H-2}`` (``start["action"]`` ``[N, >= H - 1, a]``;
       what the authors' code imagines);
     - ``ô_τ = decoder(z_τ, h_τ[, ĉ_τ])`` (symexp for featurized observations;
-      pixel decoders give images around ``[0, 1]``).
+      pixel decoders give images around ``[0, 1]``). The decoder of a deep model reads
+      ``ĉ`` itself: with ``decoder_context="original"`` it reads the start state's own
+      ``start["context"]`` ``[N, d]`` at every step instead, so that a shifted context acts
+      through the imagined dynamics (and the actor) only, not by decoding the same
+      latent state differently. Shallow and context-free decoders read no ``ĉ``.
 
     ``ĉ`` is ``[N, d]`` for every step, or ``[N, H, d]``: ``ĉ_τ`` per step.
 
@@ -619,6 +629,8 @@ def world_model_imagination(
         recorded_actions: take the actions from ``start["action"]`` (not with ``actor``).
         latent: ``"sample"`` or ``"mode"``.
         seed: the seed of the latent samples.
+        decoder_context: ``"shifted"`` (the context passed to ``imagine``, the paper's protocol) or
+            ``"original"`` (``start["context"]``; :data:`DECODER_CONTEXTS`).
 
     Examples:
         >>> from torchrl_dali.modules.world_model import ContextWorldModel
@@ -636,6 +648,8 @@ def world_model_imagination(
         raise ValueError(f"horizon must be >= 1, got {horizon}")
     if recorded_actions and actor is not None:
         raise ValueError("recorded_actions takes the episode's actions: pass actor=None")
+    if decoder_context not in DECODER_CONTEXTS:
+        raise ValueError(f"decoder_context must be one of {list(DECODER_CONTEXTS)}, got {decoder_context!r}")
     from tensordict import TensorDict
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import symexp
@@ -670,6 +684,14 @@ def world_model_imagination(
             steps = [context[:, tau] for tau in range(horizon)] if context.dim() == 3 else [context] * horizon
         else:
             steps = [None] * horizon
+        decoded = steps
+        if decoder_context == "original" and wm.deep:
+            try:
+                own = start["context"]
+            except KeyError:
+                message = 'decoder_context="original" needs "context" [N, d] in the start states (their own ĉ)'
+                raise KeyError(message) from None
+            decoded = [own.to(belief.device, torch.float32)] * horizon
         devices = [belief.device] if belief.device.type == "cuda" else []
         training = wm.training
         wm.eval()
@@ -679,12 +701,12 @@ def world_model_imagination(
                     torch.manual_seed(seed)
                 logits, state = wm.nets.posterior(belief, wm.posterior_input(wm.embed(observation), steps[0]))
                 state = _one_hot_mode(logits) if latent == "mode" else state
-                frames = [decode(state, belief, steps[0])]
+                frames = [decode(state, belief, decoded[0])]
                 for tau in range(horizon - 1):
                     action = act(state, belief, steps[tau], recorded, tau)
                     logits, state, belief = wm.transition(state, belief, action, steps[tau + 1])
                     state = _one_hot_mode(logits) if latent == "mode" else state
-                    frames.append(decode(state, belief, steps[tau + 1]))
+                    frames.append(decode(state, belief, decoded[tau + 1]))
         finally:
             wm.train(training)
         return torch.stack(frames, 1)
