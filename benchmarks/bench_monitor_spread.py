@@ -27,10 +27,9 @@ from pathlib import Path
 
 import torch
 
-from torchrl_dali.envs.contexts import normalize_context
 from torchrl_dali.evaluation.probe import ridge_probe
 from torchrl_dali.training.config import load_config_file
-from torchrl_dali.training.context_monitor import _float_pixels, _r2, probe_scores, recent_episodes
+from torchrl_dali.training.context_monitor import _r2, probe_scores, recent_episodes
 from torchrl_dali.training.loop import Training
 
 
@@ -70,11 +69,7 @@ def main() -> None:
                 max_episodes=args.episodes,
             )
             names = monitor.names
-            contexts = torch.cat([episodes.get(("next", "context", n)).float() for n in names], -1)
-            contexts = normalize_context(cfg.task, contexts)
-            monitor.loss.eval()
-            with torch.no_grad():
-                features = monitor.loss.context_embeddings(_float_pixels(episodes), start=0).float()
+            features, contexts = monitor.features(episodes)
         finally:
             run.close()
     distinct = len(torch.unique(contexts[:, 0].round(decimals=6), dim=0))

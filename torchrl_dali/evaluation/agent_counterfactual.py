@@ -75,8 +75,10 @@ def counterfactual_starts(
 ):
     """Start states every ``stride`` steps from ``first_step`` (default: the window's ``K - 1``) of every episode.
 
-    ``recorded_actions = n > 0``: each start state also carries the episode's next ``n`` actions,
-    ``start["action"]`` ``[N, n, a]``, so only steps with ``n`` actions after them are taken.
+    Each start state carries its own ``ĉ_t`` as ``start["context"]`` (what a deep decoder reads with
+    ``decoder_context="original"``). ``recorded_actions = n > 0``: each also carries the episode's
+    next ``n`` actions, ``start["action"]`` ``[N, n, a]``, so only steps with ``n`` actions after them
+    are taken.
 
     Raises:
         ValueError: no context embedding (Dreamer-DR), no observations (or actions) kept, or no step selected.
@@ -109,6 +111,7 @@ def counterfactual_starts(
         following = steps[:, None] + torch.arange(recorded_actions)  # [S, n]
         start["action"] = rollouts.action[:, following].reshape(-1, recorded_actions, rollouts.action.shape[-1])
     context = rollouts.context_embedding[pick].reshape(-1, rollouts.context_embedding.shape[-1])
+    start["context"] = context
     return CounterfactualStarts(start, context, torch.arange(e).repeat_interleave(len(steps)), steps.repeat(e))
 
 
@@ -196,8 +199,7 @@ def analyse_counterfactuals(
         seed=seed,
         decoder_context=decoder_context,
     )
-    start = {**starts.start, "context": starts.context}  # (read with decoder_context="original")
-    protocol = CounterfactualProtocol(imagine, start, starts.context)
+    protocol = CounterfactualProtocol(imagine, starts.start, starts.context)
     featurize = _downsample if wm.pixels else None
     report = rank_dimensions(
         protocol,

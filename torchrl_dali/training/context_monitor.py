@@ -186,6 +186,13 @@ class ContextMonitor:
         """The R² scores of ``episodes`` (``[E, T]`` stored steps, :func:`recent_episodes`); ``{}``: too few."""
         if episodes is None or episodes.shape[0] < MIN_CONTEXTS:
             return {}
+        features, contexts = self.features(episodes, device)
+        seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
+        return probe_scores(features, contexts, self.names, folds=self.folds, seed=seed)
+
+    @torch.no_grad()
+    def features(self, episodes: TensorDictBase, device=None) -> tuple[Tensor, Tensor]:
+        """``(ĉ [E, T, d], normalised true context [E, T, F])`` of ``episodes``, what the probes are fit on."""
         contexts = torch.cat([episodes.get(("next", "context", n)).float() for n in self.names], -1)
         contexts = normalize_context(self.task, contexts)
         was_training = self.loss.training
@@ -199,8 +206,7 @@ class ContextMonitor:
                 parts.append(self.loss.context_embeddings(_float_pixels(part), start=0).float().cpu())
         finally:
             self.loss.train(was_training)
-        seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
-        return probe_scores(torch.cat(parts), contexts, self.names, folds=self.folds, seed=seed)
+        return torch.cat(parts), contexts
 
     def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
         """The scores of the last ``max_episodes`` whole episodes of a run's ``replay`` buffer (random
