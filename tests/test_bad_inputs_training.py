@@ -49,6 +49,7 @@ BAD_VALUES = [
     ("agent.history=-1", r"agent.history must be None or a non-negative integer, got -1"),
     ("agent.imagination_starts=0", r"agent.imagination_starts must be None or a positive integer, got 0"),
     ("agent.fd_targets=middle", r"unknown agent.fd_targets 'middle'; allowed values are None or ['all', 'end']"),
+    ("agent.shallow_input=gru", r"unknown agent.shallow_input 'gru'; allowed values are ['posterior', 'recurrence']"),
     ("model.deter=0", r"model.deter must be a positive integer, got 0"),
     ("model.layers=0", r"model.layers must be a positive integer, got 0"),
     ("model.dyn_layers=0", r"model.dyn_layers must be a positive integer, got 0"),
@@ -73,6 +74,16 @@ def test_out_of_range_values_are_refused(override, message):
     config = make_config("dali-s-x", TASK, preset="test")
     with pytest.raises(ValueError, match=re.escape(message)):
         apply_overrides(config, [override])
+
+
+def test_the_recurrence_placement_is_refused_for_a_variant_without_shallow_integration():
+    message = "agent.shallow_input='recurrence' moves the context of a shallow variant from the posterior to the "
+    message += "recurrence; variant 'dali-d-x' has integration 'deep' (use agent.shallow_input='posterior')"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        make_config("dali-d-x", TASK, preset="test", overrides=["agent.shallow_input=recurrence"])
+    with pytest.raises(ValueError, match=re.escape("variant 'dreamer-dr' has integration 'none'")):
+        make_config("dreamer-dr", TASK, preset="test", overrides=["agent.shallow_input=recurrence"])
+    assert make_config("crssm-s", TASK, preset="test", overrides=["agent.shallow_input=recurrence"]).agent.shallow_input
 
 
 def test_values_at_the_edges_of_the_ranges_are_accepted():

@@ -164,6 +164,24 @@ def test_a_per_step_context_acts_from_its_step_on_and_shallow_only_at_the_start(
         imagine(start, per_step[:, :4])
 
 
+def test_a_recurrence_context_acts_from_the_first_transition_on():
+    """``shallow_input="recurrence"`` (the authors' placement): neither the start posterior nor the decoder reads
+    ĉ, so a shift leaves the first frame alone and changes the imagination from the first transition on."""
+    torch.manual_seed(0)
+    wm = ContextWorldModel((5,), 2, size="tiny", integration="shallow", context_dim=3, shallow_input="recurrence")
+    imagine = world_model_imagination(wm, horizon=6)
+    start, c = start_states(wm), torch.randn(6, 3)
+    shifted = c.clone()
+    shifted[:, 0] += 3.0
+    out, moved = imagine(start, c), imagine(start, shifted)
+    assert torch.equal(moved[:, 0], out[:, 0])
+    assert not torch.allclose(moved[:, 1], out[:, 1])
+    later = c[:, None].repeat(1, 6, 1)
+    later[:, 3:, 0] += 3.0
+    per_step = imagine(start, later)  # step τ's ĉ enters the transition into frame τ
+    assert torch.equal(per_step[:, :3], out[:, :3]) and not torch.allclose(per_step[:, 3:], out[:, 3:])
+
+
 def test_the_original_decoder_context_leaves_only_the_dynamics_to_the_shift():
     """A deep decoder reads ĉ: a shift shows in the first frame, before any imagined transition. With
     ``decoder_context="original"`` the decoder reads the start's own ĉ, so the first frame (deep: no ĉ in the

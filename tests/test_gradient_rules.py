@@ -102,16 +102,23 @@ def _agent_and_losses(name, env, device="cpu", **overrides):
     return agent, sample, agent.losses(sample)
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
-def test_world_model_terms_train_theta_only(name, env, device):
-    agent, _, losses = _agent_and_losses(name, env, device)
+#: Every variant, and the shallow ones with their context in the recurrence (``shallow_input``).
+PLACEMENTS = [(name, {}) for name in VARIANTS] + [
+    (name, {"shallow_input": "recurrence"}) for name in VARIANTS if VARIANTS[name].shallow
+]
+PLACEMENT_IDS = [name + ("-recurrence" if overrides else "") for name, overrides in PLACEMENTS]
+
+
+@pytest.mark.parametrize(("name", "overrides"), PLACEMENTS, ids=PLACEMENT_IDS)
+def test_world_model_terms_train_theta_only(name, overrides, env, device):
+    agent, _, losses = _agent_and_losses(name, env, device, **overrides)
     for term in WORLD_MODEL_TERMS:
         _check(agent, losses, term, gets=["world_model"], none=["context", "actor", "critic"])
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
-def test_behaviour_losses_change_neither_theta_nor_phi(name, env, device):
-    agent, _, losses = _agent_and_losses(name, env, device)
+@pytest.mark.parametrize(("name", "overrides"), PLACEMENTS, ids=PLACEMENT_IDS)
+def test_behaviour_losses_change_neither_theta_nor_phi(name, overrides, env, device):
+    agent, _, losses = _agent_and_losses(name, env, device, **overrides)
     _check(agent, losses, "loss_actor", gets=["actor"], none=["world_model", "context", "critic"])
     _check(agent, losses, "loss_value", gets=["critic"], none=["world_model", "context", "actor"])
 

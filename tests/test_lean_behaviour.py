@@ -39,7 +39,7 @@ def _start(agent, count: int = 7) -> TensorDict:
         "state": torch.randn(count, agent.size.state_dim, generator=g, dtype=torch.float64),
         "belief": torch.randn(count, agent.size.deter, generator=g, dtype=torch.float64),
     }
-    if agent.variant.deep:
+    if agent.world_model.context_in_recurrence:
         start["context_embedding"] = torch.randn(count, agent.world_model.context_dim, generator=g, dtype=torch.float64)
     return TensorDict(start, [count])
 
@@ -59,10 +59,14 @@ def _behaviour(agent, start, lean: bool):
     return losses, imagined, actor_grads, value, critic_grads
 
 
-@pytest.mark.parametrize("name", ["dreamer-dr", "dali-d-x"])
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [("dreamer-dr", {}), ("dali-d-x", {}), ("dali-s-x", {"shallow_input": "recurrence"})],
+    ids=["dreamer-dr", "dali-d-x", "dali-s-x-recurrence"],
+)
 @pytest.mark.parametrize("use_reinforce", [False, True])
-def test_lean_behaviour_equals_the_reference_path(name, use_reinforce, float64_rms_norm):
-    agent = _agent(name, use_reinforce=use_reinforce)
+def test_lean_behaviour_equals_the_reference_path(name, overrides, use_reinforce, float64_rms_norm):
+    agent = _agent(name, use_reinforce=use_reinforce, **overrides)
     start = _start(agent)
     assert LeanActor.supports(agent.actor) and LeanCritic.supports(agent.critic)
     reference = _behaviour(agent, start, lean=False)
@@ -70,8 +74,16 @@ def test_lean_behaviour_equals_the_reference_path(name, use_reinforce, float64_r
     (l_ref, f_ref, ga_ref, v_ref, gc_ref), (l_lean, f_lean, ga_lean, v_lean, gc_lean) = reference, lean
     assert set(f_ref.keys(True, True)) == set(f_lean.keys(True, True))
     assert f_ref["action"].std() > 0.1 and f_ref["lambda_target"].std() > 0
-    if agent.variant.deep:  # the fixed context reaches actor and critic
-        assert "context_embedding" in agent.actor.in_keys
+    # The fixed context reaches actor and critic of deep variants only; the recurrence reads it in both.
+    assert ("context_embedding" in agent.actor.in_keys) == agent.variant.deep
+    if agent.world_model.context_in_recurrence:
+        moved = start.clone()
+        moved["context_embedding"] = moved["context_embedding"] + 3.0
+        loss = agent.actor_loss
+        torch.manual_seed(1)
+        assert not torch.allclose(loss.imagine(moved)["next", "belief"], f_ref["next", "belief"])
+        with pytest.raises(KeyError, match="whose recurrence reads the context imagines with a fixed context"):
+            loss.imagine(start.exclude("context_embedding"))
     for key in f_ref.keys(True, True):
         torch.testing.assert_close(f_lean[key], f_ref[key], **TIGHT, msg=lambda m, key=key: f"{key}: {m}")
     for key in ["loss_actor", "actor_entropy", "return_scale", "return_low", "return_high"]:

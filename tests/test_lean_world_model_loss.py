@@ -122,9 +122,14 @@ def _assert_same(agent, sample):
     return lean_losses, ref_losses
 
 
-@pytest.mark.parametrize("name", ["dreamer-dr", "dali-s-x", "dali-d", "crssm-d"])
-def test_lean_world_model_terms_equal_torchrl(name, env):
-    agent = _agent(name, env)
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [(name, {}) for name in ("dreamer-dr", "dali-s-x", "dali-d", "crssm-d")]
+    + [("dali-s", {"shallow_input": "recurrence"})],
+    ids=["dreamer-dr", "dali-s-x", "dali-d", "crssm-d", "dali-s-recurrence"],
+)
+def test_lean_world_model_terms_equal_torchrl(name, overrides, env):
+    agent = _agent(name, env, **overrides)
     sample = synthetic_sample(B, agent.sample_length(L))
     _assert_same(agent, sample)
     # The agent's switch reaches the world-model loss too.

@@ -132,6 +132,34 @@ def test_deep_context_enters_the_recurrence_and_the_heads(models):
     assert _context_readers(wm) == ["TensorDictModule", "ContextRSSMRolloutV3"] + ["TensorDictModule"] * 3
 
 
+def test_shallow_recurrence_context_enters_the_recurrence_only():
+    """``shallow_input="recurrence"`` (the authors' placement): ĉ reaches the GRU input, not the posterior or heads."""
+    torch.manual_seed(0)
+    wm = ContextWorldModel((OBS,), ACT, size="tiny", integration="shallow", context_dim=CTX, shallow_input="recurrence")
+    assert isinstance(wm.nets.prior, ContextRSSMPriorV3)
+    # No context columns in the posterior: it reads [h, e(o)].
+    assert wm.nets.posterior.obs_rnn_to_post_projector[0].in_features == wm.size.deter + wm.embed_dim
+    assert (wm.context_in_posterior, wm.context_in_recurrence, wm.context_in_heads) == (False, True, False)
+    c1, c2 = torch.zeros(CTX), torch.full((CTX,), 3.0)
+    a, b = _run(wm, _sample(wm, context=c1)), _run(wm, _sample(wm, context=c2))
+    # The GRU output of the first step, from the same (0, 0, a_0), changes with the context.
+    assert not torch.allclose(a["next", "belief"][:, 0], b["next", "belief"][:, 0])
+    z, h, act = a["next", "state"][:, 0], a["next", "belief"][:, 0], _sample(wm)["action"][:, 0]
+    h1, h2 = (wm.update_belief(z, h, act, c.expand(3, -1)) for c in (c1, c2))  # the acting path
+    assert not torch.allclose(h1, h2)
+    # Same h and embedding, same posterior; same (z, h), same heads.
+    e = wm.embed(_sample(wm)["next", "observation"][:, 0])
+    assert torch.equal(wm.posterior_input(e, c1.expand(3, -1)), e)
+    z, h = a["next", "state"], a["next", "belief"]
+    for net in (wm.nets.reward, wm.nets.cont, wm.nets.decoder):
+        torch.testing.assert_close(
+            net(*wm.head_inputs(z, h, c1.expand(3, 5, -1))), net(*wm.head_inputs(z, h, c2.expand(3, 5, -1)))
+        )
+    # Readers: the detaching module and the rollout (its prior) only.
+    assert _context_readers(wm) == ["TensorDictModule", "ContextRSSMRolloutV3"]
+    assert "shallow_input='recurrence'" in wm.extra_repr()
+
+
 def test_deep_recurrence_detaches_the_context():
     prior = ContextRSSMPriorV3(
         context_dim=2, action_dim=1, hidden_dim=8, rnn_hidden_dim=8, num_categoricals=2, num_classes=2, num_blocks=2
@@ -144,8 +172,10 @@ def test_deep_recurrence_detaches_the_context():
 
 
 def test_world_model_detaches_a_context_with_gradient(models):
-    for integration in ("shallow", "deep"):
-        wm = models[integration]
+    recurrence = ContextWorldModel(
+        (OBS,), ACT, size="tiny", integration="shallow", context_dim=CTX, shallow_input="recurrence"
+    )
+    for integration, wm in [*((i, models[i]) for i in ("shallow", "deep")), ("shallow-recurrence", recurrence)]:
         context = torch.randn(3, 5, CTX, requires_grad=True)
         td = _sample(wm)
         td.set(CTX_KEY, context)
@@ -186,6 +216,10 @@ def test_bad_configuration_is_rejected():
         ContextWorldModel((OBS,), ACT, size="tiny", integration="sideways", context_dim=8)
     with pytest.raises(ValueError, match="context_dim"):
         ContextWorldModel((OBS,), ACT, size="tiny", integration="deep", context_dim=0)
+    with pytest.raises(ValueError, match=r"unknown shallow_input 'gru'; allowed values are \['posterior', 're"):
+        ContextWorldModel((OBS,), ACT, size="tiny", integration="shallow", context_dim=8, shallow_input="gru")
+    with pytest.raises(ValueError, match="integration='deep' has its own placement"):
+        ContextWorldModel((OBS,), ACT, size="tiny", integration="deep", context_dim=8, shallow_input="recurrence")
     with pytest.raises(ValueError, match="allowed presets"):
         get_preset("huge")
     with pytest.raises(ValueError, match="divisible"):

@@ -30,7 +30,7 @@ from torchrl_dali.modules.cross_modal import CrossModalMaps
 from torchrl_dali.modules.forward_model import ForwardModel
 from torchrl_dali.modules.policy import ContextPolicy
 from torchrl_dali.modules.presets import ModelSize, get_preset
-from torchrl_dali.modules.variants import Variant, get_variant
+from torchrl_dali.modules.variants import Variant, check_shallow_input, get_variant
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
 from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
@@ -47,7 +47,9 @@ class AgentConfig:
     ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
     the variant's 0 or 1), ``history`` / ``fd_targets`` / ``cross_targets`` (``None``: the loss's
     defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_FD and
-    L_cross at the segment end only; ``"all"`` / ``"end"`` choose). World model: ``unimix`` 0.01,
+    L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``shallow_input`` where a shallow
+    variant feeds its context: ``"posterior"`` (the paper, §4) or ``"recurrence"`` (the GRU input at every
+    step instead, as the authors' code does; docs/index.md). World model: ``unimix`` 0.01,
     ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
     ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
@@ -70,6 +72,7 @@ class AgentConfig:
     history: int | None = None
     fd_targets: str | None = None
     cross_targets: str | None = None
+    shallow_input: str = "posterior"
     unimix: float = 0.01
     free_bits: float = 1.0
     lambda_dynamic: float = 0.5
@@ -398,6 +401,7 @@ def make_agent(
     if unknown:
         raise ValueError(f"unknown make_agent overrides {unknown}; allowed overrides are {sorted(fields)}")
     config = AgentConfig(**overrides)
+    check_shallow_input(variant, config.shallow_input)
     size = get_preset(size)
     batch_dims = len(env.batch_size)
     spec = env.observation_spec
@@ -434,6 +438,7 @@ def make_agent(
         size=size,
         integration=variant.integration,
         context_dim=context_dim,
+        shallow_input=config.shallow_input,
         obs_key=obs_key,
         unimix=config.unimix,
     )

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Variant", "VARIANTS", "get_variant"]
+__all__ = ["Variant", "VARIANTS", "get_variant", "SHALLOW_INPUTS", "check_shallow_input"]
 
 SOURCES = ("none", "ground_truth", "inferred")
 INTEGRATIONS = ("none", "shallow", "deep")
+#: Where shallow integration feeds the context: the posterior (paper §4) or the recurrence (the authors' code).
+SHALLOW_INPUTS = ("posterior", "recurrence")
 
 
 @dataclass(frozen=True)
@@ -74,3 +76,28 @@ def get_variant(name: str | Variant) -> Variant:
     if name not in VARIANTS:
         raise ValueError(f"unknown variant {name!r}; allowed variants are {list(VARIANTS)}")
     return VARIANTS[name]
+
+
+def check_shallow_input(variant: str | Variant, shallow_input: str, name: str = "shallow_input") -> None:
+    """Checks ``shallow_input`` (``AgentConfig.shallow_input``, called ``name`` in errors) for ``variant``.
+
+    Raises:
+        ValueError: an unknown value, or ``"recurrence"`` for a variant without shallow integration.
+
+    Examples:
+        >>> check_shallow_input("dali-s-x", "recurrence")
+        >>> try:
+        ...     check_shallow_input("dali-d", "recurrence")
+        ... except ValueError as error:
+        ...     print(str(error).split("; ")[1])
+        variant 'dali-d' has integration 'deep' (use shallow_input='posterior')
+    """
+    variant = get_variant(variant)
+    if shallow_input not in SHALLOW_INPUTS:
+        raise ValueError(f"unknown {name} {shallow_input!r}; allowed values are {list(SHALLOW_INPUTS)}")
+    if shallow_input != "posterior" and not variant.shallow:
+        raise ValueError(
+            f"{name}={shallow_input!r} moves the context of a shallow variant from the posterior to the "
+            f"recurrence; variant {variant.name!r} has integration {variant.integration!r} "
+            f"(use {name}='posterior')"
+        )

@@ -13,7 +13,9 @@ key, ``("next", "context_embedding")`` by default, and enters
   restores TorchRL's step-by-step evaluation);
 - the posterior only (``"shallow"``): ``q(z_t | h_t, o_t, c_t)``, by
   concatenating the context to the observation embedding; TorchRL's posterior
-  and rollout are used unchanged;
+  and rollout are used unchanged. ``shallow_input="recurrence"`` instead feeds
+  it to the recurrence only, ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1}, c_t)``, as
+  the authors' code does for its shallow DALI (docs/index.md);
 - the recurrence and the heads (``"deep"``): ``h_t = f(h_{t-1}, z_{t-1},
   a_{t-1}, c_t)`` (:class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMPriorV3`)
   and the reward, continue and decoder inputs ``[z_t, h_t, c_t]``.
@@ -53,8 +55,9 @@ from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSM
 from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
 from torchrl_dali.modules.lean_mlp import MLPHeads
 from torchrl_dali.modules.presets import ModelSize, get_preset
+from torchrl_dali.modules.variants import SHALLOW_INPUTS
 
-__all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS"]
+__all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS", "SHALLOW_INPUTS"]
 
 INTEGRATIONS = ("none", "shallow", "deep")
 _CNN_MULTS = (2, 3, 4, 4)
@@ -103,6 +106,9 @@ class ContextWorldModel(TensorDictSequential):
         size: a preset name (``"small"``, ``"tiny"``) or a :class:`ModelSize`.
         integration: ``"none"``, ``"shallow"`` or ``"deep"``.
         context_dim: size of the context (0 iff ``integration="none"``).
+        shallow_input: where shallow integration feeds the context, ``"posterior"`` (the paper) or
+            ``"recurrence"`` (the GRU input at every step, not the posterior: the authors' code);
+            ``"recurrence"`` needs ``integration="shallow"``.
         obs_key: observation key (read under ``"next"``).
         context_key: context key (read under ``"next"``).
         action_key: action key (root).
@@ -132,6 +138,7 @@ class ContextWorldModel(TensorDictSequential):
         size: str | ModelSize = "tiny",
         integration: str = "none",
         context_dim: int = 0,
+        shallow_input: str = "posterior",
         obs_key: NestedKey = "observation",
         context_key: NestedKey = "context_embedding",
         action_key: NestedKey = "action",
@@ -146,12 +153,21 @@ class ContextWorldModel(TensorDictSequential):
                 f"context_dim must be 0 for integration='none' and positive otherwise, "
                 f"got context_dim={context_dim} with integration={integration!r}"
             )
+        if shallow_input not in SHALLOW_INPUTS:
+            raise ValueError(f"unknown shallow_input {shallow_input!r}; allowed values are {list(SHALLOW_INPUTS)}")
+        if shallow_input != "posterior" and integration != "shallow":
+            raise ValueError(
+                f"shallow_input={shallow_input!r} places the context of shallow integration; "
+                f"integration={integration!r} has its own placement (use shallow_input='posterior')"
+            )
         obs_shape = tuple(obs_shape)
         if len(obs_shape) not in (1, 3):
             raise ValueError(f"obs_shape must be (D,) or (C, H, W), got {obs_shape}")
         size = get_preset(size)
         pixels = len(obs_shape) == 3
-        deep, shallow = integration == "deep", integration == "shallow"
+        deep = integration == "deep"
+        in_posterior = integration == "shallow" and shallow_input == "posterior"
+        in_recurrence = deep or shallow_input == "recurrence"
         nxt = lambda key: ("next",) + (key if isinstance(key, tuple) else (key,))  # noqa: E731
         ctx = nxt(context_key)
 
@@ -162,7 +178,7 @@ class ContextWorldModel(TensorDictSequential):
         else:
             encoder = SymlogMLPEncoder(obs_shape[0], size.hidden, size.layers, norm_eps)
             embed_dim = encoder.out_features
-        posterior_in = embed_dim + (context_dim if shallow else 0)
+        posterior_in = embed_dim + (context_dim if in_posterior else 0)
 
         # RSSM -----------------------------------------------------------------
         rssm_kwargs = dict(
@@ -177,7 +193,7 @@ class ContextWorldModel(TensorDictSequential):
             norm_eps=norm_eps,
             unimix=unimix,
         )
-        if deep:
+        if in_recurrence:
             prior = ContextRSSMPriorV3(context_dim=context_dim, **rssm_kwargs)
         else:
             prior = RSSMPriorV3(action_shape=(action_dim,), recurrent_model="block_gru", **rssm_kwargs)
@@ -214,7 +230,7 @@ class ContextWorldModel(TensorDictSequential):
         modules = []
         if integration != "none":
             modules.append(TensorDictModule(_detach, in_keys=[ctx], out_keys=[ctx]))
-        if shallow:
+        if in_posterior:
             modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "obs_embedding")]))
             modules.append(
                 TensorDictModule(
@@ -225,7 +241,7 @@ class ContextWorldModel(TensorDictSequential):
             )
         else:
             modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "encoded_latents")]))
-        prior_keys = ["state", "belief", action_key] + ([ctx] if deep else [])
+        prior_keys = ["state", "belief", action_key] + ([ctx] if in_recurrence else [])
         prior_module = TensorDictModule(
             prior, in_keys=prior_keys, out_keys=[("next", "prior_logits"), ("next", "state"), ("next", "belief")]
         )
@@ -234,7 +250,7 @@ class ContextWorldModel(TensorDictSequential):
             in_keys=[("next", "belief"), ("next", "encoded_latents")],
             out_keys=[("next", "posterior_logits"), ("next", "state")],
         )
-        if deep:
+        if in_recurrence:
             rollout = ContextRSSMRolloutV3(
                 prior_module, posterior_module, reset_key=reset_key, action_key=action_key, context_key=ctx
             )
@@ -265,6 +281,11 @@ class ContextWorldModel(TensorDictSequential):
         # Plain attributes (not registered twice as submodules).
         self.size = size
         self.integration = integration
+        self.shallow_input = shallow_input
+        #: Whether the context enters the posterior / the recurrence / the heads (and, with them, the behaviour).
+        self.context_in_posterior = in_posterior
+        self.context_in_recurrence = in_recurrence
+        self.context_in_heads = deep
         self.context_dim = context_dim
         self.action_dim = action_dim
         self.obs_shape = obs_shape
@@ -313,18 +334,18 @@ class ContextWorldModel(TensorDictSequential):
         return self.nets.encoder(observation)
 
     def posterior_input(self, embedding: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
-        """``[e(o), c]`` for shallow integration, ``e(o)`` otherwise."""
-        return _concat_detached(embedding, context) if self.shallow else embedding
+        """``[e(o), c]`` where the posterior reads the context (:attr:`context_in_posterior`), ``e(o)`` otherwise."""
+        return _concat_detached(embedding, context) if self.context_in_posterior else embedding
 
     def transition(self, state, belief, action, context=None):
         """One prior step ``(z, h, a[, c]) -> (prior_logits, z', h')`` (a straight-through sample)."""
-        if self.deep:
+        if self.context_in_recurrence:
             return self.nets.prior(state, belief, action, context)
         return self.nets.prior(state, belief, action)
 
     def update_belief(self, state, belief, action, context=None):
         """The recurrence only, ``h' = f(h, z, a[, c])`` (the acting path: no prior sample)."""
-        if self.deep:
+        if self.context_in_recurrence:
             return self.nets.prior._update_belief(state, belief, action, context)
         return self.nets.prior._update_belief(state, belief, action)
 
@@ -373,4 +394,5 @@ class ContextWorldModel(TensorDictSequential):
         return MLPHeads.run([nets.decoder, nets.reward, nets.cont], features)
 
     def extra_repr(self) -> str:
-        return f"integration={self.integration!r}, context_dim={self.context_dim}, pixels={self.pixels}"
+        placement = f", shallow_input={self.shallow_input!r}" if self.shallow_input != "posterior" else ""
+        return f"integration={self.integration!r}{placement}, context_dim={self.context_dim}, pixels={self.pixels}"

@@ -10,7 +10,8 @@ TensorDict operations per step). Here the imagination is one tensor loop that
 
 - holds the start state's context ``ĉ`` (detached) fixed over the horizon and
   feeds it to the prior, reward, continue, actor and critic of deep variants
-  (Algorithms 3 / 4: ``a_τ ~ π(a_τ | s_τ, ĉ_t)``, ``h_{τ+1} = f(h_τ, z_τ, a_τ, ĉ_t)``);
+  (Algorithms 3 / 4: ``a_τ ~ π(a_τ | s_τ, ĉ_t)``, ``h_{τ+1} = f(h_τ, z_τ, a_τ, ĉ_t)``),
+  and to the prior alone of a shallow model with ``shallow_input="recurrence"``;
 - draws the actor's and the prior's samples in the same order as
   ``DreamerEnv.rollout`` (one actor sample, then one prior sample per step),
   and computes rewards and continuations of all imagined states in one batched
@@ -96,6 +97,7 @@ class Imagination(nn.Module):
         self.reward_decoder = world_model.nets.reward_decoder
         self.cont = world_model.nets.cont
         self.deep = world_model.deep
+        self.recurrent_context = world_model.context_in_recurrence
         self.use_continuation = use_continuation
         self._step_fn = None
         #: Imagine with :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` (see :meth:`lean_steps`).
@@ -114,7 +116,7 @@ class Imagination(nn.Module):
         """
         if self.lean and FusedRSSM.supports(self.prior):
             fused = FusedRSSM(self.prior, with_action=True)
-            self._fused = (fused, fused.shared(context if self.deep else None))
+            self._fused = (fused, fused.shared(context if self.recurrent_context else None))
         try:
             yield
         finally:
@@ -126,7 +128,7 @@ class Imagination(nn.Module):
             fused, shared = self._fused
             _, state, belief = fused.prior_step(state, belief, action, shared=shared)
             return state, belief
-        if self.deep:
+        if self.recurrent_context:
             _, state, belief = self.prior(state, belief, action, context)
         else:
             _, state, belief = self.prior(state, belief, action)
@@ -210,6 +212,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
         imagination = Imagination(world_model, use_continuation)
         super().__init__(actor_model, value_model, imagination, imagination_horizon=imagination_horizon, **kwargs)
         self.deep = world_model.deep
+        self.recurrent_context = world_model.context_in_recurrence
         self.use_continuation = use_continuation
         self.imagination_starts = imagination_starts
         self._step_fn = None
@@ -227,7 +230,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
         """
         keys = self.tensor_keys
         selected = [("next", keys.state), ("next", keys.belief)]
-        if self.deep:
+        if self.recurrent_context:
             selected.append(("next", keys.context_embedding))
         start = world_model_output.select(*selected).get("next").detach().reshape(-1)
         count = self.imagination_starts
@@ -289,12 +292,12 @@ class DALIActorLoss(DreamerV3ActorLoss):
         state = start.get(keys.state).detach()
         belief = start.get(keys.belief).detach()
         context = None
-        if self.deep:
+        if self.recurrent_context:
             context = start.get(keys.context_embedding, None)
             if context is None:
                 raise KeyError(
-                    f"{type(self).__name__}: a deep world model imagines with a fixed context "
-                    f"{keys.context_embedding!r}, which is missing from the start states"
+                    f"{type(self).__name__}: a world model whose recurrence reads the context imagines with a "
+                    f"fixed context {keys.context_embedding!r}, which is missing from the start states"
                 )
             context = context.detach()
         steps, states, beliefs = [], [state], [belief]
@@ -304,7 +307,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
             with lean:
                 for _ in range(self.imagination_horizon):
                     if lean_actor:
-                        inputs = (state, belief) if context is None else (state, belief, context)
+                        inputs = (state, belief, context) if self.deep else (state, belief)
                         loc, scale = lean_actor.dist_params(*inputs)
                         action = lean_actor.sample(loc, scale)
                         state, belief = self.imagination.step(state, belief, action, context)

@@ -370,7 +370,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             context = tensordict.get(context_key).detach()
             tensordict.set(context_key, context)
         embedding = wm.lean_embed(tensordict.get(_next(wm.obs_key)))
-        if wm.shallow:
+        if wm.context_in_posterior:
             tensordict.set(("next", "obs_embedding"), embedding)
             embedding = wm.posterior_input(embedding, context)
         tensordict.set(("next", "encoded_latents"), embedding)

@@ -185,7 +185,8 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 
 def check_ranges(config) -> None:
-    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``.
+    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``
+    and ``agent.shallow_input``.
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -203,6 +204,11 @@ def check_ranges(config) -> None:
 
         if fd_targets not in FD_TARGETS:
             raise ValueError(f"unknown agent.fd_targets {fd_targets!r}; allowed values are None or {list(FD_TARGETS)}")
+    shallow_input = getattr(config.agent, "shallow_input", "posterior")
+    if shallow_input != "posterior":
+        from torchrl_dali.modules.variants import check_shallow_input
+
+        check_shallow_input(config.variant, shallow_input, name="agent.shallow_input")
     task = getattr(config.agent, "task", None)
     if task is not None and not isinstance(task, str):
         raise ValueError(f"agent.task must be None or a task name, got {task!r}")
