@@ -1,7 +1,9 @@
 """TorchRL's DreamerV3 RSSM with a context input to the recurrence (deep integration).
 
 Deep integration feeds the context to the sequence model,
-``h_t = f_θ(h_{t-1}, z_{t-1}, a_{t-1}, c_t)`` (paper §4.3, Appendix A.3).
+``h_t = f_θ(h_{t-1}, z_{t-1}, a_{t-1}, c_t)`` (paper §4.3, Appendix A.3); so
+does shallow integration with ``shallow_input="recurrence"`` (the authors'
+placement, instead of the posterior).
 TorchRL's :class:`~torchrl.modules.RSSMPriorV3` has no such input, so this
 module extends it in the one place that needs it:
 
@@ -16,7 +18,7 @@ module extends it in the one place that needs it:
 - :class:`ContextRSSMRolloutV3` is :class:`~torchrl.modules.RSSMRolloutV3`
   whose tensor path passes the per-step context to the prior.
 
-Shallow integration needs none of this: the context is concatenated to the
+The paper's shallow integration needs none of this: the context is concatenated to the
 observation embedding, and TorchRL's posterior and rollout are used as they are.
 
 This file imports TorchRL private helpers (``_DreamerV3BlockGRU``,
