@@ -80,8 +80,11 @@ def test_lean_behaviour_equals_the_reference_path(name, overrides, use_reinforce
         moved = start.clone()
         moved["context_embedding"] = moved["context_embedding"] + 3.0
         loss = agent.actor_loss
-        torch.manual_seed(1)
-        assert not torch.allclose(loss.imagine(moved)["next", "belief"], f_ref["next", "belief"])
+        beliefs = []
+        for states in (start, moved):
+            torch.manual_seed(1)  # the same draws: only the context differs
+            beliefs.append(loss.imagine(states)["next", "belief"])
+        assert not torch.allclose(*beliefs)
         with pytest.raises(KeyError, match="whose recurrence reads the context imagines with a fixed context"):
             loss.imagine(start.exclude("context_embedding"))
     for key in f_ref.keys(True, True):
