@@ -1,7 +1,11 @@
-"""The README's promises: two Quickstart commands, and CI runs the test one."""
+"""The README's promises: two Quickstart commands, and CI runs the test one; no committed file is ignored."""
 
 import re
+import shutil
+import subprocess
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,3 +37,18 @@ def test_ci_runs_the_readme_test_command():
 def test_main_job_script_exists():
     script = quickstart_commands()[0].split("python ", 1)[1].split()[0]
     assert (ROOT / script).is_file()
+
+
+def test_no_committed_file_is_ignored():
+    # a committed file that .gitignore matches (added with -f) means the next copy of its kind,
+    # such as a study's run records under docs/results/**/runs/, is silently left out
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    ignored = subprocess.run(
+        ["git", "ls-files", "--cached", "--ignored", "--exclude-standard"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    assert ignored == [], f"{len(ignored)} committed files match .gitignore, e.g. {ignored[:3]}"
