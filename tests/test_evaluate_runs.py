@@ -178,6 +178,42 @@ def test_resuming_with_another_plan_is_refused(run_dir, tmp_path):
         _evaluate(run_dir, tmp_path / "eval", max_episode_steps=20)
 
 
+def test_resuming_with_another_agent_under_the_same_label_is_refused(run_dir, copied_run, tmp_path):
+    out = tmp_path / "eval"
+    _evaluate(run_dir, out, episodes=1)
+    recorded = json.loads((out / "runs.json").read_text())
+    assert list(recorded) == ["dali-s seed 0 (featurized)"]
+    assert _evaluate(copied_run / "checkpoints" / "state.pt", out, episodes=1).ran == 0  # the same weights elsewhere
+    moved = json.loads((out / "runs.json").read_text())
+    assert moved["dali-s seed 0 (featurized)"]["weights"] == recorded["dali-s seed 0 (featurized)"]["weights"]
+    recorded = moved
+    retrained = load_run(copied_run)
+    with torch.no_grad():
+        next(retrained.agent.world_model.parameters()).add_(1e-3)
+    rows = (out / "results.jsonl").read_text()
+    with pytest.raises(
+        ValueError, match=r"runs\.json records other agents .*dali-s seed 0 \(featurized\): .*has weights"
+    ):
+        evaluate_runs([retrained], out, contexts=SMALL_GRID, episodes=2, max_episode_steps=10)
+    assert (out / "results.jsonl").read_text() == rows  # refused before any episode
+    assert json.loads((out / "runs.json").read_text()) == recorded
+    relabelled = evaluate_runs(
+        [("dali-s-retrained", retrained)], out, contexts=SMALL_GRID, episodes=1, max_episode_steps=10
+    )
+    assert relabelled.ran == 2 and "dali-s-retrained seed 0 (featurized)" in json.loads((out / "runs.json").read_text())
+
+
+def test_evaluation_without_a_run_record_records_its_runs(run_dir, tmp_path):
+    out = tmp_path / "eval"
+    _evaluate(run_dir, out, episodes=1)
+    (out / "runs.json").unlink()  # as written before runs.json existed
+    assert _evaluate(run_dir, out).ran == 4
+    assert json.loads((out / "runs.json").read_text())["dali-s seed 0 (featurized)"]["path"] == str(run_dir)
+    (out / "runs.json").write_text("[]")
+    with pytest.raises(ValueError, match=r"runs\.json: not a run record"):
+        _evaluate(run_dir, out)
+
+
 def test_same_label_and_seed_twice_is_refused(run_dir, tmp_path):
     with pytest.raises(ValueError, match="are both 'dali-s' seed 0"):
         evaluate_runs([run_dir, run_dir], tmp_path / "eval", contexts=SMALL_GRID, episodes=1)

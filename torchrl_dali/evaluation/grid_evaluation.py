@@ -11,6 +11,10 @@ runs each run, and the uniform-random policy that the normalisation needs, for
   skips the episodes already there and continues;
 - ``<out>/plan.json``: the task, contexts, episode length and seed (a rerun with another
   plan is refused rather than mixed in);
+- ``<out>/runs.json``: each run's label, seed and modality with its path and the digest of
+  its weights (:func:`~torchrl_dali.evaluation.runs.weights_digest`); a rerun that gives
+  another agent under a recorded label and seed (a retrained run, a wrong path) is refused
+  rather than mixed in, and a copy of the same checkpoint resumes;
 - ``<out>/results.csv`` and ``results.json`` at the end: the table with
   ``random_return``, ``reference_return`` and ``normalized_score``.
 
@@ -58,7 +62,7 @@ from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
 from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
-from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
+from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run, weights_digest
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
 from torchrl_dali.training.run_lock import RunLock
 
@@ -73,7 +77,7 @@ __all__ = [
     "evaluate_runs",
 ]
 
-LOG_FILE, PLAN_FILE = "results.jsonl", "plan.json"
+LOG_FILE, PLAN_FILE, RUNS_FILE = "results.jsonl", "plan.json", "runs.json"
 _KEY = ("variant", "seed", "modality", "context_index", "episode")
 
 
@@ -329,6 +333,39 @@ def _common(runs: Sequence[LoadedRun], name: str, given, describe: str):
     return values.pop() if values else None
 
 
+def _run_identities(path: Path, loaded: Sequence[LoadedRun], paths: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``runs.json``'s entries with the given runs added; raises if one of them is another agent than recorded.
+
+    An evaluation written before ``runs.json`` existed has no entries: its runs are recorded, not checked.
+    """
+    saved: dict[str, dict[str, Any]] = {}
+    if path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path}: unreadable run record ({error}); remove it or use another --out") from None
+        if not isinstance(saved, dict):
+            raise ValueError(f"{path}: not a run record (a JSON object), got {type(saved).__name__}")
+    identities, clashes = dict(saved), []
+    for run, where in zip(loaded, paths, strict=True):
+        key = f"{run.label} seed {run.seed} ({run.modality})"
+        entry = {"path": where, "weights": weights_digest(run.agent), "env_steps": run.env_steps}
+        known = saved.get(key)
+        if known is not None and known.get("weights") != entry["weights"]:
+            clashes.append(
+                f"{key}: {where} has weights {entry['weights']} ({entry['env_steps']} env steps), the recorded "
+                f"{known.get('path')} had {known.get('weights')} ({known.get('env_steps')} env steps)"
+            )
+        identities[key] = entry
+    if clashes:
+        raise ValueError(
+            f"{path} records other agents under these labels, whose rows the results would mix with the new ones: "
+            + "; ".join(clashes)
+            + ". Pass another output folder, or give the run another label (label=path)"
+        )
+    return identities
+
+
 def evaluate_runs(
     runs: Sequence[LoadedRun | str | os.PathLike | tuple[str, str | os.PathLike]],
     out_dir: str | os.PathLike,
@@ -370,7 +407,8 @@ def evaluate_runs(
     Raises:
         RunLoadError: a run that cannot be loaded or that is of another task / modality.
         ValueError: bad contexts, bad counts, two runs with the same label and seed, or an
-            output folder holding another plan; all before any episode runs.
+            output folder holding another plan or another agent under a run's label and seed;
+            all before any episode runs.
         RunLockedError: another process is evaluating into ``out_dir``
             (:mod:`~torchrl_dali.training.run_lock`).
     """
@@ -437,10 +475,12 @@ def evaluate_runs(
     plan_path = out / PLAN_FILE
     if plan_path.exists():
         plan.check_resume(plan_path)
+    identities = _run_identities(out / RUNS_FILE, loaded, paths)
     out.mkdir(parents=True, exist_ok=True)
     _lock = RunLock(out, purpose="evaluation").acquire()  # one writer of results.jsonl; released on return
     log = ResultsLog(out / LOG_FILE)
     plan_path.write_text(json.dumps(plan.to_dict(), indent=2))
+    (out / RUNS_FILE).write_text(json.dumps(identities, indent=2))
 
     sources = [_Source(r.label, r.seed, r.modality, p) for r, p in zip(loaded, paths, strict=True)]
     if random_policy:

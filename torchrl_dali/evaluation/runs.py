@@ -33,6 +33,7 @@ torchrl_dali.evaluation.runs.RunLoadError: .../config.json: the run was trained 
 
 from __future__ import annotations
 
+import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -166,6 +167,28 @@ def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Pa
     return config, config_path
 
 
+def _checkpointed_modules(agent) -> nn.ModuleDict:
+    """The modules whose weights a checkpoint's ``"modules"`` entry holds (every trained network, once)."""
+    return nn.ModuleDict(
+        {"world_model_loss": agent.world_model_loss, "actor_loss": agent.actor_loss, "value_loss": agent.value_loss}
+    )
+
+
+def weights_digest(agent) -> str:
+    """A digest of an agent's trained weights and buffers (hex, 16 characters).
+
+    The same trained agent gives the same digest wherever its checkpoint lies (a copy, a
+    ``state.pt`` moved out of its run directory, a deterministic retraining); any other weights
+    give another. Resumed evaluations use it to refuse mixing two agents under one label.
+    """
+    digest = hashlib.sha256()
+    for name, tensor in sorted(_checkpointed_modules(agent).state_dict().items()):
+        flat = tensor.detach().to("cpu").contiguous().reshape(-1)
+        digest.update(f"{name}|{flat.dtype}|{tuple(tensor.shape)}|".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
 def load_run(
     path: str | os.PathLike,
     *,
@@ -206,9 +229,7 @@ def load_run(
         agent = build_agent(config, env, device=device, compile=False)
     finally:
         env.close()
-    modules = nn.ModuleDict(
-        {"world_model_loss": agent.world_model_loss, "actor_loss": agent.actor_loss, "value_loss": agent.value_loss}
-    )
+    modules = _checkpointed_modules(agent)
     try:
         modules.load_state_dict(state["modules"])
     except (RuntimeError, KeyError) as error:
