@@ -15,7 +15,7 @@ from torchrl_dali.evaluation.identifiability import plot_probe, probe_context
 from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
 from torchrl_dali.evaluation.probe import r2_score, ridge_probe
 from torchrl_dali.evaluation.reports import report_from_file, write_reports
-from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run
+from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run, weights_digest
 from torchrl_dali.evaluation.scores import (
     ResultsLog,
     episode_rows,
@@ -40,6 +40,7 @@ __all__ = [
     "evaluate_runs",
     "load_contexts",
     "load_run",
+    "weights_digest",
     "plot_agent_probe",
     "probe_agent",
     "report_from_file",

@@ -180,6 +180,24 @@ def weights_digest(agent) -> str:
     The same trained agent gives the same digest wherever its checkpoint lies (a copy, a
     ``state.pt`` moved out of its run directory, a deterministic retraining); any other weights
     give another. Resumed evaluations use it to refuse mixing two agents under one label.
+
+    Args:
+        agent: an :class:`~torchrl_dali.agent.Agent`.
+
+    Returns:
+        The first 16 hex digits of the SHA-256 of every checkpointed tensor (name, dtype, shape, bytes).
+
+    >>> import torch
+    >>> from torchrl_dali.agent import make_agent
+    >>> from torchrl_dali.envs import make_env
+    >>> agent = make_agent("dali-s", make_env("ball_in_cup-catch"), size="tiny", window=4)
+    >>> before = weights_digest(agent)
+    >>> before == weights_digest(agent), len(before)
+    (True, 16)
+    >>> with torch.no_grad():
+    ...     _ = next(agent.world_model.parameters()).add_(1.0)
+    >>> weights_digest(agent) == before
+    False
     """
     digest = hashlib.sha256()
     for name, tensor in sorted(_checkpointed_modules(agent).state_dict().items()):
