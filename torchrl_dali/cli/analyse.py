@@ -18,6 +18,9 @@ states, imagines H steps under ``ĉ``
 and ``ĉ + Δ e_j`` with the run's world model, classifies original vs counterfactual per
 dimension (5-fold CV AUC, bootstrap CIs, permutation tests) and writes OUT/counterfactual.csv,
 OUT/counterfactual_tests.csv and OUT/figures/counterfactual_*.png.
+
+Each finished analysis appends a line to OUT/provenance.jsonl: its command line, the run's
+checkpoint and weights digest, and the code and machine it ran on (:mod:`torchrl_dali.provenance`).
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
 from torchrl_dali.evaluation.counterfactual import DECODER_CONTEXTS, SIGNS
 from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
-from torchrl_dali.evaluation.runs import RunLoadError, load_run
+from torchrl_dali.evaluation.runs import RunLoadError, load_run, weights_digest
 from torchrl_dali.evaluation.zero_shot import select_contexts
+from torchrl_dali.provenance import append_provenance
 from torchrl_dali.threads import set_threads
 from torchrl_dali.training.config import DMC_CONTROL_STEPS
 
@@ -296,6 +300,8 @@ def main(argv=None) -> int:
             )
             print(analysis.report.table.round(3).to_string(index=False))
             print("\n".join(f"wrote {path}" for path in analysis.files.values()))
+        argv = list(sys.argv[1:] if argv is None else argv)
+        append_provenance(out, "analyse", argv=argv, run=str(run.state_path), weights=weights_digest(run.agent))
     except (RunLoadError, ValueError, KeyError) as error:
         print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
         return 2

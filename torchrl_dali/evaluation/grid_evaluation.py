@@ -15,6 +15,8 @@ runs each run, and the uniform-random policy that the normalisation needs, for
   its weights (:func:`~torchrl_dali.evaluation.runs.weights_digest`); a rerun that gives
   another agent under a recorded label and seed (a retrained run, a wrong path) is refused
   rather than mixed in, and a copy of the same checkpoint resumes;
+- ``<out>/provenance.jsonl``: one line per call, with the code and machine it ran on
+  (:mod:`torchrl_dali.provenance`);
 - ``<out>/results.csv`` and ``results.json`` at the end: the table with
   ``random_return``, ``reference_return`` and ``normalized_score``.
 
@@ -64,6 +66,7 @@ from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
 from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
 from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run, weights_digest
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
+from torchrl_dali.provenance import append_provenance
 from torchrl_dali.training.run_lock import RunLock
 
 __all__ = [
@@ -333,6 +336,10 @@ def _common(runs: Sequence[LoadedRun], name: str, given, describe: str):
     return values.pop() if values else None
 
 
+def _keys(loaded: Sequence[LoadedRun]) -> list[str]:
+    return [f"{run.label} seed {run.seed} ({run.modality})" for run in loaded]
+
+
 def _run_identities(path: Path, loaded: Sequence[LoadedRun], paths: Sequence[str]) -> dict[str, dict[str, Any]]:
     """``runs.json``'s entries with the given runs added; raises if one of them is another agent than recorded.
 
@@ -347,8 +354,7 @@ def _run_identities(path: Path, loaded: Sequence[LoadedRun], paths: Sequence[str
         if not isinstance(saved, dict):
             raise ValueError(f"{path}: not a run record (a JSON object), got {type(saved).__name__}")
     identities, clashes = dict(saved), []
-    for run, where in zip(loaded, paths, strict=True):
-        key = f"{run.label} seed {run.seed} ({run.modality})"
+    for run, where, key in zip(loaded, paths, _keys(loaded), strict=True):
         entry = {"path": where, "weights": weights_digest(run.agent), "env_steps": run.env_steps}
         known = saved.get(key)
         if known is not None and known.get("weights") != entry["weights"]:
@@ -481,6 +487,7 @@ def evaluate_runs(
     log = ResultsLog(out / LOG_FILE)
     plan_path.write_text(json.dumps(plan.to_dict(), indent=2))
     (out / RUNS_FILE).write_text(json.dumps(identities, indent=2))
+    append_provenance(out, "evaluate", runs={k: identities[k]["weights"] for k in _keys(loaded)}, episodes=episodes)
 
     sources = [_Source(r.label, r.seed, r.modality, p) for r, p in zip(loaded, paths, strict=True)]
     if random_policy:

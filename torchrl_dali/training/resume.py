@@ -12,7 +12,9 @@ The restored optimiser keeps its moments and step counts but takes the new confi
 hyper-parameters (:func:`load_optimizer_state`); the clips are read from the config at each
 update. Every session appends a line to ``<run_dir>/config_history.jsonl``
 (:func:`record_session`): ``{"session": "start" | "resume", "env_steps": ..., "time": ...,
-"changes": {key: [before, after]}}``; a fresh start begins a new file.
+"changes": {key: [before, after]}, "code": {...}}`` (``code``: the package version and commit,
+the libraries and the machine, :func:`~torchrl_dali.provenance.code_provenance`); a fresh start
+begins a new file.
 
 >>> import torch
 >>> net = torch.nn.Linear(2, 1)
@@ -34,6 +36,7 @@ from typing import Any
 
 import torch
 
+from torchrl_dali.provenance import code_provenance
 from torchrl_dali.training.faults import no_space_guard
 
 __all__ = ["HISTORY_FILE", "STATE_KEYS", "resumed_config_changes", "load_optimizer_state", "record_session"]
@@ -94,6 +97,7 @@ def record_session(run_dir: Path, session: str, env_steps: int, changes: Mapping
         "env_steps": env_steps,
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "changes": dict(changes),
+        "code": code_provenance(),
     }
     with no_space_guard(path):
         path.parent.mkdir(parents=True, exist_ok=True)
