@@ -20,17 +20,14 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import statistics
-import tempfile
 from pathlib import Path
 
 import torch
+from _run_replay import replay_features
 
 from torchrl_dali.evaluation.probe import ridge_probe
-from torchrl_dali.training.config import load_config_file
-from torchrl_dali.training.context_monitor import _r2, probe_scores, recent_episodes
-from torchrl_dali.training.loop import Training
+from torchrl_dali.training.context_monitor import _r2, probe_scores
 
 
 def holdout_scores(features, contexts, names, *, seed, holdout=0.3, keep=4):
@@ -54,30 +51,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=16)
     args = parser.parse_args()
 
-    with tempfile.TemporaryDirectory(prefix="bench_monitor_spread_") as tmp:
-        copy = Path(tmp) / args.run_dir.name
-        shutil.copytree(args.run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
-        cfg = load_config_file(copy / "config.json")
-        run = Training(cfg, copy, resume=True)
-        try:
-            monitor = run.monitor
-            episodes = recent_episodes(
-                run.replay.storage,
-                run.counters.env_steps,
-                episode_length=cfg.episode_length,
-                num_envs=cfg.num_envs,
-                max_episodes=args.episodes,
-            )
-            names = monitor.names
-            features, contexts = monitor.features(episodes)
-        finally:
-            run.close()
-    distinct = len(torch.unique(contexts[:, 0].round(decimals=6), dim=0))
-    print(
-        f"{args.run_dir.name}: {episodes.shape[0]} episodes x {episodes.shape[1]} steps at "
-        f"{run.counters.env_steps} env steps, {distinct} distinct contexts; {args.seeds} seeds; "
-        f"load {os.getloadavg()}"
-    )
+    data = replay_features(args.run_dir, args.episodes)
+    names, features, contexts = data.names, data.features, data.contexts
+    print(f"{data.describe(args.run_dir)}; {args.seeds} seeds; load {os.getloadavg()}")
     methods = {
         "holdout": lambda seed: holdout_scores(features, contexts, names, seed=seed),
         "folds": lambda seed: probe_scores(features, contexts, names, seed=seed),

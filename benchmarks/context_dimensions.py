@@ -16,15 +16,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import torch
-
-from torchrl_dali.training.config import load_config_file
-from torchrl_dali.training.context_monitor import recent_episodes
-from torchrl_dali.training.loop import Training
+from _run_replay import replay_features
 
 
 def correlations(features: torch.Tensor, contexts: torch.Tensor) -> torch.Tensor:
@@ -40,28 +35,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=60)
     args = parser.parse_args()
 
-    with tempfile.TemporaryDirectory(prefix="context_dimensions_") as tmp:
-        copy = Path(tmp) / args.run_dir.name
-        shutil.copytree(args.run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
-        cfg = load_config_file(copy / "config.json")
-        run = Training(cfg, copy, resume=True)
-        try:
-            episodes = recent_episodes(
-                run.replay.storage,
-                run.counters.env_steps,
-                episode_length=cfg.episode_length,
-                num_envs=cfg.num_envs,
-                max_episodes=args.episodes,
-            )
-            names = run.monitor.names
-            features, contexts = run.monitor.features(episodes)
-        finally:
-            run.close()
-    distinct = len(torch.unique(contexts[:, 0].round(decimals=6), dim=0))
-    print(
-        f"{args.run_dir.name}: {episodes.shape[0]} episodes x {episodes.shape[1]} steps at "
-        f"{run.counters.env_steps} env steps, {distinct} distinct contexts; load {os.getloadavg()}"
-    )
+    data = replay_features(args.run_dir, args.episodes)
+    names, features, contexts = data.names, data.features, data.contexts
+    print(f"{data.describe(args.run_dir)}; load {os.getloadavg()}")
     sigma = features.double().flatten(0, 1).std(0)
     corr = correlations(features, contexts)
     print("  dim  sigma  " + "  ".join(f"corr {name:>13s}" for name in names))

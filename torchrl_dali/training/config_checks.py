@@ -204,11 +204,9 @@ def check_ranges(config) -> None:
 
         if fd_targets not in FD_TARGETS:
             raise ValueError(f"unknown agent.fd_targets {fd_targets!r}; allowed values are None or {list(FD_TARGETS)}")
-    shallow_input = getattr(config.agent, "shallow_input", "posterior")
-    if shallow_input != "posterior":
-        from torchrl_dali.modules.variants import check_shallow_input
+    from torchrl_dali.modules.variants import check_shallow_input  # torchrl_dali.modules imports torch
 
-        check_shallow_input(config.variant, shallow_input, name="agent.shallow_input")
+    check_shallow_input(config.variant, getattr(config.agent, "shallow_input", "posterior"), name="agent.shallow_input")
     task = getattr(config.agent, "task", None)
     if task is not None and not isinstance(task, str):
         raise ValueError(f"agent.task must be None or a task name, got {task!r}")

@@ -208,16 +208,20 @@ class ContextMonitor:
             self.loss.train(was_training)
         return torch.cat(parts), contexts
 
-    def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
-        """The scores of the last ``max_episodes`` whole episodes of a run's ``replay`` buffer (random
-        streams untouched; ``config``: the run's :class:`~torchrl_dali.training.config.TrainConfig`)."""
-        episodes = recent_episodes(
+    def replay_episodes(self, replay, env_steps: int, config, max_episodes: int | None = None):
+        """The last ``max_episodes`` (default: the monitor's) whole episodes of a run's ``replay`` buffer
+        (:func:`recent_episodes`; ``config``: the run's :class:`~torchrl_dali.training.config.TrainConfig`)."""
+        return recent_episodes(
             replay.storage,
             env_steps,
             episode_length=config.episode_length,
             num_envs=config.num_envs,
-            max_episodes=self.max_episodes,
+            max_episodes=max_episodes or self.max_episodes,
         )
+
+    def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
+        """The scores of :meth:`replay_episodes` (random streams untouched)."""
+        episodes = self.replay_episodes(replay, env_steps, config)
         with preserve_rng():
             return self(episodes, env_steps, device=device)
 

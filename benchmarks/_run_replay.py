@@ -1,0 +1,51 @@
+"""The ĉ of a trained run's stored replay, for the benchmarks that study it (a copy of the run is opened).
+
+from _run_replay import replay_features   # benchmarks/ is on sys.path when a script there runs
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from torchrl_dali.training.config import load_config_file
+from torchrl_dali.training.loop import Training
+
+
+@dataclass
+class ReplayFeatures:
+    """ĉ ``[E, T, d]`` and the normalised true context ``[E, T, F]`` of the last ``E`` whole episodes."""
+
+    names: list[str]
+    features: torch.Tensor
+    contexts: torch.Tensor
+    env_steps: int
+
+    def describe(self, run_dir: Path) -> str:
+        distinct = len(torch.unique(self.contexts[:, 0].round(decimals=6), dim=0))
+        episodes, steps = self.features.shape[:2]
+        return (
+            f"{run_dir.name}: {episodes} episodes x {steps} steps at {self.env_steps} env steps, "
+            f"{distinct} distinct contexts"
+        )
+
+
+def replay_features(run_dir: Path, max_episodes: int) -> ReplayFeatures:
+    """:meth:`~torchrl_dali.training.context_monitor.ContextMonitor.features` of the run's last
+    ``max_episodes`` whole episodes, with its trained encoder; the run directory is not touched."""
+    with tempfile.TemporaryDirectory(prefix="run_replay_") as tmp:
+        copy = Path(tmp) / run_dir.name
+        shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
+        cfg = load_config_file(copy / "config.json")
+        run = Training(cfg, copy, resume=True)
+        try:
+            monitor = run.monitor
+            episodes = monitor.replay_episodes(run.replay, run.counters.env_steps, cfg, max_episodes)
+            features, contexts = monitor.features(episodes)
+            return ReplayFeatures(list(monitor.names), features, contexts, run.counters.env_steps)
+        finally:
+            run.close()
