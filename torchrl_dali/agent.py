@@ -30,7 +30,12 @@ from torchrl_dali.modules.cross_modal import CrossModalMaps
 from torchrl_dali.modules.forward_model import ForwardModel
 from torchrl_dali.modules.policy import ContextPolicy
 from torchrl_dali.modules.presets import ModelSize, get_preset
-from torchrl_dali.modules.variants import Variant, check_shallow_input, get_variant
+from torchrl_dali.modules.variants import (
+    Variant,
+    check_posterior_context_gradient,
+    check_shallow_input,
+    get_variant,
+)
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
 from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
@@ -49,7 +54,9 @@ class AgentConfig:
     defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_FD and
     L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``shallow_input`` where a shallow
     variant feeds its context: ``"posterior"`` (the paper, §4) or ``"recurrence"`` (the GRU input at every
-    step instead, as the authors' code does; docs/index.md). World model: ``unimix`` 0.01,
+    step instead, as the authors' code does; docs/index.md), ``posterior_context_gradient`` False (True:
+    L_cross also trains φ through the shallow posterior, θ frozen, one reading of §4.3; see
+    :class:`DALIWorldModelLoss` and docs/results.md). World model: ``unimix`` 0.01,
     ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
     ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
@@ -73,6 +80,7 @@ class AgentConfig:
     fd_targets: str | None = None
     cross_targets: str | None = None
     shallow_input: str = "posterior"
+    posterior_context_gradient: bool = False
     unimix: float = 0.01
     free_bits: float = 1.0
     lambda_dynamic: float = 0.5
@@ -402,6 +410,9 @@ def make_agent(
         raise ValueError(f"unknown make_agent overrides {unknown}; allowed overrides are {sorted(fields)}")
     config = AgentConfig(**overrides)
     check_shallow_input(variant, config.shallow_input)
+    check_posterior_context_gradient(
+        variant, config.posterior_context_gradient, config.shallow_input, config.lambda_cross
+    )
     size = get_preset(size)
     batch_dims = len(env.batch_size)
     spec = env.observation_spec
@@ -480,6 +491,7 @@ def make_agent(
         history=config.history,
         fd_targets=config.fd_targets,
         cross_targets=config.cross_targets,
+        posterior_context_gradient=config.posterior_context_gradient,
         variant=variant.name,
         kl_mode="separate",
         lambda_dynamic=config.lambda_dynamic,

@@ -101,3 +101,49 @@ def check_shallow_input(variant: str | Variant, shallow_input: str, name: str = 
             f"recurrence; variant {variant.name!r} has integration {variant.integration!r} "
             f"(use {name}='posterior')"
         )
+
+
+def check_posterior_context_gradient(
+    variant: str | Variant,
+    posterior_context_gradient: bool,
+    shallow_input: str = "posterior",
+    lambda_cross: float | None = None,
+    name: str = "posterior_context_gradient",
+) -> None:
+    """Checks ``posterior_context_gradient`` (``AgentConfig``'s, called ``name`` in errors) for ``variant``.
+
+    The option keeps ``ĉ``'s gradient through the shallow posterior in L_cross
+    (:class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss`), so it needs a
+    variant that learns ``ĉ`` with shallow integration, ``shallow_input="posterior"`` and
+    ``lambda_cross > 0`` (``None``: the variant's).
+
+    Raises:
+        ValueError: not a bool, or a variant / placement / λ_cross the option cannot act on.
+
+    Examples:
+        >>> check_posterior_context_gradient("dali-s-x", True)
+        >>> try:
+        ...     check_posterior_context_gradient("dali-s", True)
+        ... except ValueError as error:
+        ...     print(str(error).split("; ")[1])
+        variant 'dali-s' has lambda_cross=0.0 (use a χ variant, or lambda_cross > 0)
+    """
+    variant = get_variant(variant)
+    if not isinstance(posterior_context_gradient, bool):
+        raise ValueError(f"{name} must be True or False, got {posterior_context_gradient!r}")
+    if not posterior_context_gradient:
+        return
+    lambda_cross = variant.lambda_cross if lambda_cross is None else lambda_cross
+    reason = None
+    if not (variant.learns_context and variant.shallow):
+        reason = f"variant {variant.name!r} has source {variant.source!r} and integration {variant.integration!r}"
+        reason += " (use dali-s-x)"
+    elif shallow_input != "posterior":
+        reason = f"shallow_input={shallow_input!r} keeps ĉ out of the posterior (use shallow_input='posterior')"
+    elif not lambda_cross:
+        reason = f"variant {variant.name!r} has lambda_cross={lambda_cross} (use a χ variant, or lambda_cross > 0)"
+    if reason is not None:
+        raise ValueError(
+            f"{name}=True lets ĉ's gradient through the shallow posterior into L_cross, which needs a variant "
+            f"that learns ĉ with shallow integration, ĉ in the posterior and lambda_cross > 0; {reason}"
+        )

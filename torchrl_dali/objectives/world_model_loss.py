@@ -49,6 +49,12 @@ world-model step whose next transition is in the sample (``"all"``, as the
 authors' code does), then against the posterior sample ``z`` of the world-model
 pass itself (one unroll from zero at the first world-model step, ``h``, ``z``
 and ``ĉ`` detached: no extra unroll, and no ``2K - 1`` minimum sample length).
+With ``posterior_context_gradient=True`` (shallow integration with ĉ in the
+posterior only; not the default) L_cross reads §4.3's "ĉ gradients are preserved
+in the world model's encoder" literally: ``z_t`` is that same sample, but as the
+straight-through function of ``ĉ_t`` through ``q_θ(z_t | h_t, o_t, ĉ_t)`` with θ
+frozen (``h_t`` and ``e(o_t)`` detached), so L_cross also trains φ through the
+posterior; its values do not change and θ still gets nothing.
 
 Padded history: a sample from :func:`~torchrl_dali.training.replay.make_replay_buffer`
 may start before an episode start, its history steps there zeros and ``False`` in
@@ -109,6 +115,10 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         fd_targets: ``"all"`` or ``"end"`` (default: ``"all"`` if ``lambda_cross == 0`` else ``"end"``).
         cross_targets: L_cross at the segment end (``"end"``, default) or at every world-model step
             whose next transition is in the sample (``"all"``).
+        posterior_context_gradient: let ``ĉ_t``'s gradient through the shallow posterior
+            reach L_cross (θ frozen; see the module docstring). Default False: Algorithm 2's
+            ``z_t.detach()``. Needs ``lambda_cross > 0`` and a world model with
+            :attr:`~ContextWorldModel.context_in_posterior`.
         fd_feature_reduction: ``"sum"`` (squared L2 norm, the paper) or ``"mean"``.
         zero_initial_state: zero ``"state"`` and ``"belief"`` of the input
             (``h`` and ``z`` start at zero at the first world-model step).
@@ -181,6 +191,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         history: int | None = None,
         fd_targets: str | None = None,
         cross_targets: str | None = None,
+        posterior_context_gradient: bool = False,
         fd_feature_reduction: str = "sum",
         zero_initial_state: bool = True,
         variant: str = "dali",
@@ -209,6 +220,13 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         cross_targets = "end" if cross_targets is None else cross_targets
         if cross_targets not in CROSS_TARGETS:
             raise ValueError(f"unknown cross_targets {cross_targets!r}; allowed values are {list(CROSS_TARGETS)}")
+        if posterior_context_gradient and not (lambda_cross and getattr(world_model, "context_in_posterior", False)):
+            raise ValueError(
+                f"variant {variant!r}: posterior_context_gradient=True lets ĉ's gradient through the shallow "
+                f"posterior into L_cross; it needs lambda_cross > 0 (got {lambda_cross}) and ĉ in the posterior "
+                f"(integration='shallow', shallow_input='posterior'; got integration={integration!r}, "
+                f"shallow_input={getattr(world_model, 'shallow_input', None)!r})"
+            )
         window = context.window if inferred else 0
         if history is None:
             history = window - 1 if inferred else 0
@@ -223,6 +241,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.window = window
         self.fd_targets = fd_targets
         self.cross_targets = cross_targets
+        self.posterior_context_gradient = bool(posterior_context_gradient)
         self.fd_feature_reduction = fd_feature_reduction
         self.zero_initial_state = zero_initial_state
         self.variant = variant
@@ -308,6 +327,38 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         segment.set(_next(keys.context_embedding), contexts)
         with torch.no_grad():
             return wm.latent_model(segment)
+
+    def frozen_posterior_logits(
+        self, belief: torch.Tensor, embedding: torch.Tensor, context: torch.Tensor
+    ) -> torch.Tensor:
+        """``q_θ``'s logits ``[..., stoch, classes]`` at ``(h, [e(o), ĉ])``, θ frozen: gradient to ``context`` only.
+
+        ``h`` and ``e(o)`` are detached; the posterior's own categorical draw runs
+        on a forked random stream, so the caller's stream does not move.
+        """
+        posterior = self.world_model.nets.posterior
+        frozen = {name: value.detach() for name, value in posterior.named_parameters()}
+        inputs = torch.cat([embedding.detach(), context.to(embedding.dtype)], -1)
+        devices = [belief.device] if belief.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices, device_type=belief.device.type):
+            logits, _ = torch.func.functional_call(posterior, frozen, (belief.detach(), inputs))
+        return logits
+
+    def posterior_sample_through_context(
+        self, belief: torch.Tensor, embedding: torch.Tensor, context: torch.Tensor, sample: torch.Tensor
+    ) -> torch.Tensor:
+        """``sample`` (a flat one-hot posterior sample) as the straight-through function of ``context``.
+
+        The value is ``sample``'s (up to rounding); the gradient is the straight-through
+        gradient of the unimix probabilities of :meth:`frozen_posterior_logits`, as
+        TorchRL's posterior passes it to its logits.
+        """
+        logits = self.frozen_posterior_logits(belief, embedding, context)
+        unimix = self.world_model.nets.posterior.unimix
+        probs = logits.softmax(-1)
+        probs = (1 - unimix) * probs + unimix / probs.shape[-1]
+        probs = probs.reshape(sample.shape)
+        return probs + (sample.detach() - probs).detach()
 
     # ------------------------------------------------------------------ world-model terms
     lean: bool = True
@@ -560,16 +611,19 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
 
         if cross:
             if not cross_end:  # every step H .. T-2: the world-model pass's posterior samples
-                latent = output.get(("next", keys.state))[..., :-1, :]
-                cross_context = context_grad
+                latents, step, cross_context = output, slice(None, -1), context_grad
             elif reuse:
-                latent = output.get(("next", keys.state))[..., K - 1, :]
-                cross_context = context_grad[..., -1, :]
+                latents, step, cross_context = output, K - 1, context_grad[..., -1, :]
             else:
-                latent = self.unroll_segment(tensordict, context_unroll).get(("next", keys.state))[..., -1, :]
+                latents, step = self.unroll_segment(tensordict, context_unroll), -1
                 cross_context = context_grad[..., -1, :]
+            latent = latents.get(("next", keys.state))[..., step, :].detach()
+            if self.posterior_context_gradient:
+                belief = latents.get(("next", keys.belief))[..., step, :]
+                embedding = latents.get(("next", "obs_embedding"))[..., step, :]
+                latent = self.posterior_sample_through_context(belief, embedding, cross_context, latent)
             loss_z, loss_c = cross_modal_loss(
-                cross_context, latent.detach(), self.cross_maps, feature_reduction=self.fd_feature_reduction
+                cross_context, latent, self.cross_maps, feature_reduction=self.fd_feature_reduction
             )
             losses.set("loss_cross_z", self.lambda_cross * loss_z.reshape(1))
             losses.set("loss_cross_context", self.lambda_cross * loss_c.reshape(1))

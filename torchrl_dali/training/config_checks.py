@@ -144,6 +144,7 @@ AGENT_BOUNDS: dict[str, Bound] = {
     "forward_layers": _int(1),
     "lambda_cross": _float(0, optional=True, note="the weight of L_cross"),
     "history": _int(0, optional=True),
+    "posterior_context_gradient": Bound(bool),
     "unimix": _float(0, 1, high_open=True),
     "free_bits": _float(0),
     "lambda_dynamic": _WEIGHT,
@@ -185,8 +186,8 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 
 def check_ranges(config) -> None:
-    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``
-    and ``agent.shallow_input``.
+    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
+    ``agent.shallow_input`` and ``agent.posterior_context_gradient``.
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -204,9 +205,18 @@ def check_ranges(config) -> None:
 
         if fd_targets not in FD_TARGETS:
             raise ValueError(f"unknown agent.fd_targets {fd_targets!r}; allowed values are None or {list(FD_TARGETS)}")
-    from torchrl_dali.modules.variants import check_shallow_input  # torchrl_dali.modules imports torch
+    # torchrl_dali.modules imports torch
+    from torchrl_dali.modules.variants import check_posterior_context_gradient, check_shallow_input
 
-    check_shallow_input(config.variant, getattr(config.agent, "shallow_input", "posterior"), name="agent.shallow_input")
+    shallow_input = getattr(config.agent, "shallow_input", "posterior")
+    check_shallow_input(config.variant, shallow_input, name="agent.shallow_input")
+    check_posterior_context_gradient(
+        config.variant,
+        getattr(config.agent, "posterior_context_gradient", False),
+        shallow_input,
+        getattr(config.agent, "lambda_cross", None),
+        name="agent.posterior_context_gradient",
+    )
     task = getattr(config.agent, "task", None)
     if task is not None and not isinstance(task, str):
         raise ValueError(f"agent.task must be None or a task name, got {task!r}")
