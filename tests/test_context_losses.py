@@ -82,6 +82,13 @@ def test_cross_modal_gradients_stop_at_z():
     assert z.grad is None or torch.count_nonzero(z.grad) == 0
     assert maps.w_z.weight.grad.abs().sum() > 0
     assert maps.w_c.weight.grad.abs().sum() > 0
+    # detach_latent=False (a z that is a function of ĉ alone): z keeps its graph, the values stay.
+    z.grad = None
+    kept = cross_modal_loss(c, z, maps, detach_latent=False)
+    for term, value in zip(kept, (loss_z, loss_c), strict=True):
+        torch.testing.assert_close(term, value)
+    sum(kept).backward()
+    assert z.grad.abs().sum() > 0
 
 
 # --- ForwardDynamicsLoss --------------------------------------------------------

@@ -5,6 +5,8 @@ its parameters have a non-zero gradient, and "gets none" when every gradient
 is ``None`` or exactly zero.
 """
 
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -12,6 +14,8 @@ from tensordict import TensorDict
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
 from torchrl_dali.modules.variants import VARIANTS
+from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
+from torchrl_dali.training.config import make_config
 
 pytestmark = pytest.mark.torch_compat
 
@@ -220,3 +224,131 @@ def test_pixel_context_reads_the_detached_cnn_embedding():
         out = agent.policy(td)
         embedding = wm.embed(frames[0, :1])
     torch.testing.assert_close(out["next", "context_window"][0, -1, : wm.embed_dim], embedding[0])
+
+
+# ---------------------------------------------------------------- posterior_context_gradient
+# §4.3's reading that ĉ's gradient is preserved in the world model's encoder: L_cross reads z_t as the
+# straight-through function of ĉ_t through the shallow posterior, θ frozen. The values of every loss stay
+# Algorithm 2's, θ still gets nothing, and φ gets a gradient that does not exist without the option
+# (shown with W_z = 0, where L_cross's direct path to ĉ is zero).
+#: Where L_cross takes its z_t: the K-step unroll (end), the world-model pass reused (end), every step (all).
+SEGMENTS = {
+    "end-unroll": {},
+    "end-reuse": {"history": K - 2},
+    "all": {"cross_targets": "all"},
+}
+
+
+def _length(agent, segment):
+    return (K - 2) + K + 1 if segment == "end-reuse" else max(agent.sample_length(L), 2 * K - 1)
+
+
+def _losses(env, segment, gradient, lean=True, zero_w_z=False):
+    torch.manual_seed(0)
+    agent = make_agent(
+        "dali-s-x", env, size="tiny", window=K, horizon=4, posterior_context_gradient=gradient, **SEGMENTS[segment]
+    )
+    agent.lean = lean
+    if zero_w_z:
+        with torch.no_grad():
+            for p in agent.cross_maps.w_z.parameters():
+                p.zero_()
+    sample = synthetic_sample(B, _length(agent, segment), boundary=5)
+    torch.manual_seed(1)
+    return agent, agent.losses(sample)
+
+
+@pytest.mark.parametrize("segment", list(SEGMENTS))
+def test_the_values_are_algorithm_2s_and_theta_gets_nothing(segment, env):
+    _, reference = _losses(env, segment, gradient=False)
+    agent, losses = _losses(env, segment, gradient=True)
+    assert agent.world_model_loss.posterior_context_gradient
+    # Same values, every term (the posterior's draw runs on a forked stream: the behaviour losses match too).
+    assert sorted(losses.keys()) == sorted(reference.keys())
+    for key in reference.keys():
+        torch.testing.assert_close(losses[key], reference[key], msg=key)
+    for term in ("loss_cross_z", "loss_cross_context"):
+        _zero(agent)
+        losses[term].backward(retain_graph=True)
+        assert _gets(agent.context.encoder.parameters()), term
+        for group in ("world_model", "actor", "critic"):
+            assert _gets_none(agent.param_groups[group]), f"{term} must not touch {group}"
+
+
+@pytest.mark.parametrize("segment", list(SEGMENTS))
+def test_the_gradient_reaches_the_encoder_through_the_posterior(segment, env):
+    """With ``W_z = 0`` the direct gradient of ``||z - W_z ĉ||²`` to ĉ is zero: only the posterior path is left."""
+    for gradient in (False, True):
+        agent, losses = _losses(env, segment, gradient=gradient, zero_w_z=True)
+        _zero(agent)
+        losses["loss_cross_z"].backward(retain_graph=True)
+        encoder = list(agent.context.encoder.parameters())
+        assert _gets(encoder) is gradient, f"posterior_context_gradient={gradient}"
+        assert _gets_none(agent.param_groups["world_model"])
+
+
+def test_the_frozen_posterior_is_the_world_models_posterior(env):
+    """Recomputed from the world-model output's h, e(o) and ĉ, the frozen logits are the pass's own."""
+    agent, _ = _losses(env, "all", gradient=True)
+    loss = agent.world_model_loss
+    sample = synthetic_sample(B, _length(agent, "all"), boundary=5)
+    _, output = loss(sample)
+    context = output["next", "context_embedding"].clone().requires_grad_(True)
+    logits = loss.frozen_posterior_logits(output["next", "belief"], output["next", "obs_embedding"], context)
+    torch.testing.assert_close(logits, output["next", "posterior_logits"])
+    _zero(agent)
+    logits.square().sum().backward()
+    assert context.grad is not None and context.grad.abs().sum() > 0
+    assert _gets_none(agent.param_groups["world_model"])
+    # The straight-through sample keeps the pass's one-hot value.
+    state = output["next", "state"]
+    z = loss.posterior_sample_through_context(output["next", "belief"], output["next", "obs_embedding"], context, state)
+    torch.testing.assert_close(z, state)
+
+
+def test_the_lean_and_torchrl_paths_give_the_same_context_gradients(env):
+    grads = []
+    for lean in (True, False):
+        agent, losses = _losses(env, "end-unroll", gradient=True, lean=lean)
+        assert agent.world_model_loss.uses_lean_path() is lean
+        _zero(agent)
+        (losses["loss_cross_z"] + losses["loss_cross_context"]).backward()
+        grads.append([p.grad.clone() for p in agent.param_groups["context"] if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 0
+    for lean, ref in zip(*grads, strict=True):
+        torch.testing.assert_close(lean, ref, rtol=1e-5, atol=1e-5 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides", "reason"),
+    [
+        ("dali-s", {}, "variant 'dali-s' has lambda_cross=0.0 (use a χ variant, or lambda_cross > 0)"),
+        ("dali-s-x", {"lambda_cross": 0.0}, "variant 'dali-s-x' has lambda_cross=0.0"),
+        ("dali-d-x", {}, "variant 'dali-d-x' has source 'inferred' and integration 'deep' (use dali-s-x)"),
+        ("crssm-s", {}, "variant 'crssm-s' has source 'ground_truth' and integration 'shallow'"),
+        ("dali-s-x", {"shallow_input": "recurrence"}, "shallow_input='recurrence' keeps ĉ out of the posterior"),
+    ],
+)
+def test_a_variant_the_option_cannot_act_on_is_refused(name, overrides, reason, env):
+    with pytest.raises(ValueError, match=re.escape(reason)):
+        make_agent(name, env, size="tiny", window=K, posterior_context_gradient=True, **overrides)
+    settings = [f"agent.{key}={value}" for key, value in overrides.items()]
+    with pytest.raises(ValueError, match=re.escape("agent.posterior_context_gradient=True lets ĉ's gradient")):
+        make_config(name, "walker-walk", preset="test", overrides=[*settings, "agent.posterior_context_gradient=true"])
+
+
+def test_the_loss_refuses_a_world_model_without_the_context_in_its_posterior(env):
+    agent = make_agent("dali-s-x", env, size="tiny", window=K, shallow_input="recurrence")
+    wm_loss = agent.world_model_loss
+    message = "posterior_context_gradient=True lets ĉ's gradient through the shallow posterior into L_cross; it needs"
+    message += " lambda_cross > 0 (got 1.0) and ĉ in the posterior (integration='shallow', shallow_input='posterior';"
+    message += " got integration='shallow', shallow_input='recurrence')"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        DALIWorldModelLoss(
+            agent.world_model,
+            context=wm_loss.context,
+            forward_model=wm_loss.forward_model,
+            cross_maps=wm_loss.cross_maps,
+            lambda_cross=1.0,
+            posterior_context_gradient=True,
+        )

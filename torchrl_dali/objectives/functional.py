@@ -85,11 +85,15 @@ def cross_modal_loss(
     mask: Tensor | None = None,
     *,
     feature_reduction: str = "sum",
+    detach_latent: bool = True,
 ) -> tuple[Tensor, Tensor]:
     """L_cross's two terms, Eq. 2: ``(E||z - W_z ĉ||², E||ĉ - W_ĉ z||²)``.
 
     ``z`` is detached inside both terms (θ gets nothing from context
     learning); ``ĉ`` and both maps get gradients, as in Algorithms 2 and 4.
+    ``detach_latent=False`` keeps ``z``'s own graph, for a ``z`` that is
+    already a function of ``ĉ`` alone (``DALIWorldModelLoss``'s
+    ``posterior_context_gradient``).
 
     Args:
         context: ``[..., context_dim]``, ``ĉ_t``.
@@ -98,6 +102,7 @@ def cross_modal_loss(
             (anything with ``to_latent`` and ``to_context``).
         mask: optional ``[...]`` bool, the entries to average.
         feature_reduction: ``"sum"`` (squared L2 norm) or ``"mean"`` over features.
+        detach_latent: detach ``z`` (default, Algorithms 2 and 4).
 
     Returns:
         ``(loss_z, loss_c)``, two scalars.
@@ -114,7 +119,8 @@ def cross_modal_loss(
         raise ValueError(
             f"context {tuple(context.shape)} and latent {tuple(latent.shape)} must share their leading dimensions"
         )
-    latent = latent.detach()
+    if detach_latent:
+        latent = latent.detach()
     loss_z = masked_mean(_squared_norm(latent - maps.to_latent(context), feature_reduction), mask)
     loss_c = masked_mean(_squared_norm(context - maps.to_context(latent), feature_reduction), mask)
     return loss_z, loss_c

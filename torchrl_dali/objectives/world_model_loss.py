@@ -623,7 +623,11 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                 embedding = latents.get(("next", "obs_embedding"))[..., step, :]
                 latent = self.posterior_sample_through_context(belief, embedding, cross_context, latent)
             loss_z, loss_c = cross_modal_loss(
-                cross_context, latent, self.cross_maps, feature_reduction=self.fd_feature_reduction
+                cross_context,
+                latent,
+                self.cross_maps,
+                feature_reduction=self.fd_feature_reduction,
+                detach_latent=not self.posterior_context_gradient,
             )
             losses.set("loss_cross_z", self.lambda_cross * loss_z.reshape(1))
             losses.set("loss_cross_context", self.lambda_cross * loss_c.reshape(1))
