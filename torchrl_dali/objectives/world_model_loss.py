@@ -333,16 +333,16 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
     ) -> torch.Tensor:
         """``q_θ``'s logits ``[..., stoch, classes]`` at ``(h, [e(o), ĉ])``, θ frozen: gradient to ``context`` only.
 
-        ``h`` and ``e(o)`` are detached; the posterior's own categorical draw runs
-        on a forked random stream, so the caller's stream does not move.
+        ``h`` and ``e(o)`` are detached. It evaluates what TorchRL's
+        :class:`~torchrl.modules.RSSMPosteriorV3` computes before its draw (its
+        projector on ``[h, e]``), so no random number is drawn.
         """
         posterior = self.world_model.nets.posterior
-        frozen = {name: value.detach() for name, value in posterior.named_parameters()}
-        inputs = torch.cat([embedding.detach(), context.to(embedding.dtype)], -1)
-        devices = [belief.device] if belief.device.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices, device_type=belief.device.type):
-            logits, _ = torch.func.functional_call(posterior, frozen, (belief.detach(), inputs))
-        return logits
+        projector = posterior.obs_rnn_to_post_projector
+        frozen = {name: value.detach() for name, value in projector.named_parameters()}
+        inputs = torch.cat([belief.detach(), embedding.detach(), context.to(embedding.dtype)], -1)
+        logits = torch.func.functional_call(projector, frozen, (inputs,))
+        return logits.unflatten(-1, (posterior.num_categoricals, posterior.num_classes))
 
     def posterior_sample_through_context(
         self, belief: torch.Tensor, embedding: torch.Tensor, context: torch.Tensor, sample: torch.Tensor
