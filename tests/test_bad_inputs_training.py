@@ -49,6 +49,7 @@ BAD_VALUES = [
     ("agent.history=-1", r"agent.history must be None or a non-negative integer, got -1"),
     ("agent.imagination_starts=0", r"agent.imagination_starts must be None or a positive integer, got 0"),
     ("agent.fd_targets=middle", r"unknown agent.fd_targets 'middle'; allowed values are None or ['all', 'end']"),
+    ("agent.cross_targets=middle", r"unknown agent.cross_targets 'middle'; allowed values are None or ['end', 'all']"),
     ("agent.shallow_input=gru", r"unknown agent.shallow_input 'gru'; allowed values are ['posterior', 'recurrence']"),
     ("model.deter=0", r"model.deter must be a positive integer, got 0"),
     ("model.layers=0", r"model.layers must be a positive integer, got 0"),

@@ -187,7 +187,7 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 def check_ranges(config) -> None:
     """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
-    ``agent.shallow_input`` and ``agent.posterior_context_gradient``.
+    ``agent.cross_targets``, ``agent.shallow_input`` and ``agent.posterior_context_gradient``.
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -199,12 +199,12 @@ def check_ranges(config) -> None:
             continue  # (TrainConfig.validate names the wrong type)
         for name, bound in bounds.items():
             bound.check(prefix + name, getattr(part, name))
-    fd_targets = getattr(config.agent, "fd_targets", None)
-    if fd_targets is not None:
-        from torchrl_dali.objectives.world_model_loss import FD_TARGETS
+    from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS
 
-        if fd_targets not in FD_TARGETS:
-            raise ValueError(f"unknown agent.fd_targets {fd_targets!r}; allowed values are None or {list(FD_TARGETS)}")
+    for name, allowed in (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS)):
+        value = getattr(config.agent, name, None)
+        if value is not None and value not in allowed:
+            raise ValueError(f"unknown agent.{name} {value!r}; allowed values are None or {list(allowed)}")
     # torchrl_dali.modules imports torch
     from torchrl_dali.modules.variants import check_posterior_context_gradient, check_shallow_input
 
