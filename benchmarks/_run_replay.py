@@ -1,12 +1,14 @@
 """The ĉ of a trained run's stored replay, for the benchmarks that study it (a copy of the run is opened).
 
-from _run_replay import replay_features   # benchmarks/ is on sys.path when a script there runs
+from _run_replay import opened_run, replay_features   # benchmarks/ is on sys.path when a script there runs
 """
 
 from __future__ import annotations
 
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,18 +36,24 @@ class ReplayFeatures:
         )
 
 
-def replay_features(run_dir: Path, max_episodes: int) -> ReplayFeatures:
-    """:meth:`~torchrl_dali.training.context_monitor.ContextMonitor.features` of the run's last
-    ``max_episodes`` whole episodes, with its trained encoder; the run directory is not touched."""
+@contextmanager
+def opened_run(run_dir: Path) -> Iterator[Training]:
+    """The run resumed from a temporary copy of ``run_dir`` (its agent, replay and counters); the run is not touched."""
     with tempfile.TemporaryDirectory(prefix="run_replay_") as tmp:
         copy = Path(tmp) / run_dir.name
         shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
-        cfg = load_config_file(copy / "config.json")
-        run = Training(cfg, copy, resume=True)
+        run = Training(load_config_file(copy / "config.json"), copy, resume=True)
         try:
-            monitor = run.monitor
-            episodes = monitor.replay_episodes(run.replay, run.counters.env_steps, cfg, max_episodes)
-            features, contexts = monitor.features(episodes)
-            return ReplayFeatures(list(monitor.names), features, contexts, run.counters.env_steps)
+            yield run
         finally:
             run.close()
+
+
+def replay_features(run_dir: Path, max_episodes: int) -> ReplayFeatures:
+    """:meth:`~torchrl_dali.training.context_monitor.ContextMonitor.features` of the run's last
+    ``max_episodes`` whole episodes, with its trained encoder; the run directory is not touched."""
+    with opened_run(run_dir) as run:
+        monitor = run.monitor
+        episodes = monitor.replay_episodes(run.replay, run.counters.env_steps, run.config, max_episodes)
+        features, contexts = monitor.features(episodes)
+        return ReplayFeatures(list(monitor.names), features, contexts, run.counters.env_steps)

@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 python benchmarks/posterior_context_sensitivity.py RUN_DIR [RUN_DIR ...] [--batches 8]
 
-For each run (a copy of the run directory is opened; DALI-S / DALI-S-χ with ĉ in the posterior),
+For each run (a copy of the run directory, ``_run_replay.opened_run``; DALI-S / DALI-S-χ with ĉ in the posterior),
 draws ``--batches`` replay samples with the run's sampler and seed, runs the world-model loss's pass
 (``h``, ``e(o)`` and ĉ of every world-model step) and prints the mean KL, summed over the
 categoricals, between the trained posterior at the step's own inputs and at
@@ -18,14 +18,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import torch
+from _run_replay import opened_run
 
-from torchrl_dali.training.config import load_config_file
-from torchrl_dali.training.loop import Training
 from torchrl_dali.training.replay import from_storage
 
 
@@ -37,34 +34,25 @@ def kl(logits_p: torch.Tensor, logits_q: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def sensitivity(run_dir: Path, batches: int, seed: int = 0) -> dict[str, float]:
-    with tempfile.TemporaryDirectory(prefix="posterior_ctx_") as tmp:
-        copy = Path(tmp) / run_dir.name
-        shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
-        run = Training(load_config_file(copy / "config.json"), copy, resume=True)
-        try:
-            loss = run.agent.world_model_loss
-            if not run.agent.world_model.context_in_posterior:
-                raise ValueError(f"{run_dir.name}: its posterior does not read ĉ")
-            loss.eval()
-            torch.manual_seed(seed)
-            sums: dict[str, float] = {}
-            for _ in range(batches):
-                _, out = loss(from_storage(run.replay.sample()))
-                h, e = out["next", "belief"], out["next", "obs_embedding"]
-                c = out["next", "context_embedding"]
-                base = loss.frozen_posterior_logits(h, e, c)
-                rows = torch.randperm(c.shape[0])
-                shifted = {"c from another row": (h, e, c[rows]), "e(o) from another row": (h, e[rows], c)}
-                sigma = c.reshape(-1, c.shape[-1]).std(0)
-                for j in range(c.shape[-1]):
-                    step = torch.zeros_like(sigma)
-                    step[j] = sigma[j]
-                    shifted[f"c{j} + 1 sigma"] = (h, e, c + step)
-                for name, inputs in shifted.items():
-                    sums[name] = sums.get(name, 0.0) + float(kl(base, loss.frozen_posterior_logits(*inputs)).mean())
-            return {name: value / batches for name, value in sums.items()}
-        finally:
-            run.close()
+    with opened_run(run_dir) as run:
+        loss = run.agent.world_model_loss
+        if not run.agent.world_model.context_in_posterior:
+            raise ValueError(f"{run_dir.name}: its posterior does not read ĉ")
+        loss.eval()
+        torch.manual_seed(seed)
+        sums: dict[str, float] = {}
+        for _ in range(batches):
+            _, out = loss(from_storage(run.replay.sample()))
+            h, e, c = out["next", "belief"], out["next", "obs_embedding"], out["next", "context_embedding"]
+            base = loss.frozen_posterior_logits(h, e, c)
+            rows = torch.randperm(c.shape[0])
+            shifted = {"c from another row": (h, e, c[rows]), "e(o) from another row": (h, e[rows], c)}
+            sigma = c.reshape(-1, c.shape[-1]).std(0)
+            for j, step in enumerate(torch.diag(sigma)):  # row j: sigma_j in dimension j, 0 elsewhere
+                shifted[f"c{j} + 1 sigma"] = (h, e, c + step)
+            for name, inputs in shifted.items():
+                sums[name] = sums.get(name, 0.0) + float(kl(base, loss.frozen_posterior_logits(*inputs)).mean())
+        return {name: value / batches for name, value in sums.items()}
 
 
 def main() -> None:

@@ -44,7 +44,7 @@ from torchrl.modules.models.model_based import (
 
 from torchrl_dali.modules.fused_rssm_function import PosteriorRollout, PriorPlan, PriorStep, RSSMSpec
 
-__all__ = ["FusedRSSM", "FusedRSSMRolloutV3"]
+__all__ = ["FusedRSSM", "FusedRSSMRolloutV3", "unimix_probs"]
 
 _UPDATE_BIAS = -1.0  # TorchRL's block GRU: sigmoid(update - 1)
 
@@ -85,11 +85,17 @@ def _block_columns(weight: torch.Tensor) -> torch.Tensor:
     return weight.permute(1, 0, 2).reshape(weight.shape[1], weight.shape[0] * weight.shape[2])
 
 
-def _sample(logits: torch.Tensor, unimix: float, uniform: torch.Tensor) -> torch.Tensor:
-    """TorchRL's ``_straight_through_categorical`` for given uniforms (same draw, same values)."""
+def unimix_probs(logits: torch.Tensor, unimix: float) -> torch.Tensor:
+    """The categorical probabilities DreamerV3 samples from: softmax mixed with ``unimix`` of the uniform."""
     probs = torch.softmax(logits, -1)
     if unimix:
         probs = (1 - unimix) * probs + unimix / logits.shape[-1]
+    return probs
+
+
+def _sample(logits: torch.Tensor, unimix: float, uniform: torch.Tensor) -> torch.Tensor:
+    """TorchRL's ``_straight_through_categorical`` for given uniforms (same draw, same values)."""
+    probs = unimix_probs(logits, unimix)
     with torch.no_grad():
         # (uniform > cdf).sum(-1): the cdf is non-decreasing, so this is its left insertion index.
         cdf = probs.cumsum(-1)

@@ -75,6 +75,7 @@ from torchrl.objectives import DreamerV3ModelLoss, categorical_kl_balanced, syme
 
 from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
+from torchrl_dali.modules.fused_rssm import unimix_probs
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.functional import cross_modal_loss, forward_dynamics_loss
 from torchrl_dali.objectives.lean_model_terms import kl_terms, symlog_reconstruction, two_hot_loss
@@ -354,10 +355,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         TorchRL's posterior passes it to its logits.
         """
         logits = self.frozen_posterior_logits(belief, embedding, context)
-        unimix = self.world_model.nets.posterior.unimix
-        probs = logits.softmax(-1)
-        probs = (1 - unimix) * probs + unimix / probs.shape[-1]
-        probs = probs.reshape(sample.shape)
+        probs = unimix_probs(logits, self.world_model.nets.posterior.unimix).reshape(sample.shape)
         return probs + (sample.detach() - probs).detach()
 
     # ------------------------------------------------------------------ world-model terms
