@@ -32,6 +32,7 @@ from torchrl_dali.modules.policy import ContextPolicy
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import (
     Variant,
+    check_freeze_context,
     check_posterior_context_gradient,
     check_shallow_input,
     get_variant,
@@ -56,7 +57,9 @@ class AgentConfig:
     variant feeds its context: ``"posterior"`` (the paper, §4) or ``"recurrence"`` (the GRU input at every
     step instead, as the authors' code does; docs/index.md), ``posterior_context_gradient`` False (True:
     L_cross also trains φ through the shallow posterior, θ frozen, one reading of §4.3; see
-    :class:`DALIWorldModelLoss` and docs/results.md). World model: ``unimix`` 0.01,
+    :class:`DALIWorldModelLoss` and docs/results.md), ``freeze_context`` False (True: the context group,
+    φ with the forward model and the cross-modal maps, keeps its initial weights, as in the authors'
+    published code, where no optimizer holds them; an ablation, docs/results.md). World model: ``unimix`` 0.01,
     ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
     ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
@@ -81,6 +84,7 @@ class AgentConfig:
     cross_targets: str | None = None
     shallow_input: str = "posterior"
     posterior_context_gradient: bool = False
+    freeze_context: bool = False
     unimix: float = 0.01
     free_bits: float = 1.0
     lambda_dynamic: float = 0.5
@@ -119,7 +123,8 @@ class Agent:
         world_model_loss: :class:`DALIWorldModelLoss` (world model + context losses).
         actor_loss: :class:`DALIActorLoss`; value_loss: :class:`DALIValueLoss` (TorchRL's ``DreamerV3ValueLoss``).
         target_updater: the slow critic's ``SoftUpdate``.
-        param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint).
+        param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint; with
+            ``freeze_context`` the context group's do not require gradients and no optimizer gets them).
         learning_rates: the learning rate of each group.
     """
 
@@ -260,13 +265,14 @@ class Agent:
         return self.world_model_loss.history
 
     def optimizer(self, optimizer_class=torch.optim.Adam, **kwargs) -> torch.optim.Optimizer:
-        """One optimizer with the four parameter groups and their learning rates / eps."""
+        """One optimizer with the parameter groups that train (``freeze_context``: not the context's),
+        with their learning rates / eps."""
         c = self.config
         eps = {"world_model": c.eps_model, "context": c.eps_model, "actor": c.eps_behaviour, "critic": c.eps_behaviour}
         groups = [
             {"params": params, "lr": self.learning_rates[name], "eps": eps[name], "name": name}
             for name, params in self.param_groups.items()
-            if params
+            if params and not (name == "context" and c.freeze_context)
         ]
         return optimizer_class(groups, **kwargs)
 
@@ -413,6 +419,7 @@ def make_agent(
     check_posterior_context_gradient(
         variant, config.posterior_context_gradient, config.shallow_input, config.lambda_cross
     )
+    check_freeze_context(variant, config.freeze_context, config.posterior_context_gradient)
     size = get_preset(size)
     batch_dims = len(env.batch_size)
     spec = env.observation_spec
@@ -526,6 +533,9 @@ def make_agent(
     for module in (context, forward_model, cross_maps):
         if module is not None:
             context_params += list(module.parameters())
+    if config.freeze_context:
+        for p in context_params:
+            p.requires_grad_(False)
     param_groups = {
         "world_model": list(world_model.parameters()),
         "context": context_params,

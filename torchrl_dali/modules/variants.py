@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Variant", "VARIANTS", "get_variant", "SHALLOW_INPUTS", "check_shallow_input"]
+__all__ = [
+    "Variant",
+    "VARIANTS",
+    "get_variant",
+    "SHALLOW_INPUTS",
+    "check_shallow_input",
+    "check_posterior_context_gradient",
+    "check_freeze_context",
+]
 
 SOURCES = ("none", "ground_truth", "inferred")
 INTEGRATIONS = ("none", "shallow", "deep")
@@ -146,4 +154,44 @@ def check_posterior_context_gradient(
         raise ValueError(
             f"{name}=True lets ĉ's gradient through the shallow posterior into L_cross, which needs a variant "
             f"that learns ĉ with shallow integration, ĉ in the posterior and lambda_cross > 0; {reason}"
+        )
+
+
+def check_freeze_context(
+    variant: str | Variant,
+    freeze_context: bool,
+    posterior_context_gradient: bool = False,
+    name: str = "freeze_context",
+) -> None:
+    """Checks ``freeze_context`` (``AgentConfig``'s, called ``name`` in errors) for ``variant``.
+
+    The option keeps the context group (the encoder φ, the forward model and the cross-modal maps) at
+    its initial weights, so it needs a variant that learns ``ĉ``, and contradicts
+    ``posterior_context_gradient`` (which only adds a gradient to φ).
+
+    Raises:
+        ValueError: not a bool, a variant without a context encoder, or both options on.
+
+    Examples:
+        >>> check_freeze_context("dali-s-x", True)
+        >>> try:
+        ...     check_freeze_context("crssm-s", True)
+        ... except ValueError as error:
+        ...     print(str(error).split("; ")[1])
+        variant 'crssm-s' has source 'ground_truth' (use a DALI variant)
+    """
+    variant = get_variant(variant)
+    if not isinstance(freeze_context, bool):
+        raise ValueError(f"{name} must be True or False, got {freeze_context!r}")
+    if not freeze_context:
+        return
+    reason = None
+    if not variant.learns_context:
+        reason = f"variant {variant.name!r} has source {variant.source!r} (use a DALI variant)"
+    elif posterior_context_gradient:
+        reason = "posterior_context_gradient=True trains φ through the posterior (turn one of them off)"
+    if reason is not None:
+        raise ValueError(
+            f"{name}=True keeps the context encoder, forward model and cross-modal maps at their initial "
+            f"weights, which needs a variant with a context encoder that is not also trained; {reason}"
         )

@@ -145,6 +145,7 @@ AGENT_BOUNDS: dict[str, Bound] = {
     "lambda_cross": _float(0, optional=True, note="the weight of L_cross"),
     "history": _int(0, optional=True),
     "posterior_context_gradient": Bound(bool),
+    "freeze_context": Bound(bool),
     "unimix": _float(0, 1, high_open=True),
     "free_bits": _float(0),
     "lambda_dynamic": _WEIGHT,
@@ -187,7 +188,7 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 def check_ranges(config) -> None:
     """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
-    ``agent.cross_targets``, ``agent.shallow_input`` and ``agent.posterior_context_gradient``.
+    ``agent.cross_targets``, ``agent.shallow_input``, ``agent.posterior_context_gradient`` and ``agent.freeze_context``.
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -206,7 +207,11 @@ def check_ranges(config) -> None:
         if value is not None and value not in allowed:
             raise ValueError(f"unknown agent.{name} {value!r}; allowed values are None or {list(allowed)}")
     # torchrl_dali.modules imports torch
-    from torchrl_dali.modules.variants import check_posterior_context_gradient, check_shallow_input
+    from torchrl_dali.modules.variants import (
+        check_freeze_context,
+        check_posterior_context_gradient,
+        check_shallow_input,
+    )
 
     shallow_input = getattr(config.agent, "shallow_input", "posterior")
     check_shallow_input(config.variant, shallow_input, name="agent.shallow_input")
@@ -216,6 +221,12 @@ def check_ranges(config) -> None:
         shallow_input,
         getattr(config.agent, "lambda_cross", None),
         name="agent.posterior_context_gradient",
+    )
+    check_freeze_context(
+        config.variant,
+        getattr(config.agent, "freeze_context", False),
+        getattr(config.agent, "posterior_context_gradient", False),
+        name="agent.freeze_context",
     )
     task = getattr(config.agent, "task", None)
     if task is not None and not isinstance(task, str):
