@@ -14,7 +14,7 @@ import typing
 import pytest
 import torch
 
-from torchrl_dali.agent import AgentConfig
+from torchrl_dali.agent import AgentConfig, make_agent
 from torchrl_dali.cli import train as train_cli
 from torchrl_dali.modules.presets import ModelSize
 from torchrl_dali.training import Training
@@ -85,6 +85,51 @@ def test_the_recurrence_placement_is_refused_for_a_variant_without_shallow_integ
     with pytest.raises(ValueError, match=re.escape("variant 'dreamer-dr' has integration 'none'")):
         make_config("dreamer-dr", TASK, preset="test", overrides=["agent.shallow_input=recurrence"])
     assert make_config("crssm-s", TASK, preset="test", overrides=["agent.shallow_input=recurrence"]).agent.shallow_input
+
+
+#: (variant, override, message): a context-loss setting the variant has nothing for, which it would ignore.
+UNUSED_CONTEXT_SETTINGS = [
+    ("dreamer-dr", "agent.lambda_cross=1", "agent.lambda_cross=1.0 weighs L_cross; variant 'dreamer-dr' has source"),
+    (
+        "crssm-s",
+        "agent.history=3",
+        "agent.history=3 sets how many steps of window history precede the world-model steps; variant 'crssm-s' has "
+        "source 'ground_truth' and no context encoder (leave agent.history unset, or use a DALI variant)",
+    ),
+    ("crssm-d", "agent.fd_targets=all", "agent.fd_targets='all' chooses where L_FD is taken; variant 'crssm-d'"),
+    (
+        "dali-s",
+        "agent.cross_targets=all",
+        "agent.cross_targets='all' chooses where L_cross is taken; variant 'dali-s' has lambda_cross=0.0 "
+        "(leave agent.cross_targets unset, or set agent.lambda_cross > 0)",
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def env():
+    from torchrl_dali.envs import make_env
+
+    return make_env(TASK)
+
+
+@pytest.mark.parametrize(("variant", "override", "message"), UNUSED_CONTEXT_SETTINGS)
+def test_a_context_loss_setting_the_variant_would_ignore_is_refused(variant, override, message, env):
+    with pytest.raises(ValueError, match=re.escape(message)):
+        make_config(variant, TASK, preset="test", overrides=[override])
+    with pytest.raises(ValueError, match=re.escape(message)):
+        apply_overrides(make_config(variant, TASK, preset="test"), [override])
+    key, value = override.removeprefix("agent.").split("=")
+    value = {"lambda_cross": float, "history": int}.get(key, str)(value)
+    with pytest.raises(ValueError, match=re.escape(message.replace("agent.", ""))):
+        make_agent(variant, env, size="tiny", window=4, **{key: value})
+
+
+def test_the_context_loss_settings_a_variant_uses_are_accepted():
+    assert make_config("crssm-s", TASK, preset="test", overrides=["agent.lambda_cross=0"]).agent.lambda_cross == 0
+    assert make_config("dali-s", TASK, preset="test", overrides=["agent.fd_targets=end"]).agent.fd_targets == "end"
+    both = ["agent.lambda_cross=1", "agent.cross_targets=all", "agent.history=2"]
+    assert make_config("dali-s", TASK, preset="test", overrides=both).agent.cross_targets == "all"
 
 
 def test_values_at_the_edges_of_the_ranges_are_accepted():

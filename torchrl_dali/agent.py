@@ -32,6 +32,7 @@ from torchrl_dali.modules.policy import ContextPolicy
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import (
     Variant,
+    check_context_settings,
     check_freeze_context,
     check_posterior_context_gradient,
     check_shallow_input,
@@ -420,6 +421,7 @@ def make_agent(
         variant, config.posterior_context_gradient, config.shallow_input, config.lambda_cross
     )
     check_freeze_context(variant, config.freeze_context, config.posterior_context_gradient)
+    check_context_settings(variant, config.lambda_cross, config.history, config.fd_targets, config.cross_targets)
     size = get_preset(size)
     batch_dims = len(env.batch_size)
     spec = env.observation_spec

@@ -12,6 +12,7 @@ __all__ = [
     "check_shallow_input",
     "check_posterior_context_gradient",
     "check_freeze_context",
+    "check_context_settings",
 ]
 
 SOURCES = ("none", "ground_truth", "inferred")
@@ -195,3 +196,56 @@ def check_freeze_context(
             f"{name}=True keeps the context encoder, forward model and cross-modal maps at their initial "
             f"weights, which needs a variant with a context encoder that is not also trained; {reason}"
         )
+
+
+#: What each DALI-only ``AgentConfig`` setting does (for :func:`check_context_settings`' errors).
+_CONTEXT_SETTINGS = {
+    "lambda_cross": "weighs L_cross",
+    "history": "sets how many steps of window history precede the world-model steps",
+    "fd_targets": "chooses where L_FD is taken",
+    "cross_targets": "chooses where L_cross is taken",
+}
+
+
+def check_context_settings(
+    variant: str | Variant,
+    lambda_cross: float | None = None,
+    history: int | None = None,
+    fd_targets: str | None = None,
+    cross_targets: str | None = None,
+    prefix: str = "",
+) -> None:
+    """Refuses a setting of the context encoder's losses that ``variant`` has nothing for (``None``: unset).
+
+    ``lambda_cross`` > 0, ``history``, ``fd_targets`` and ``cross_targets`` need a variant that learns
+    ``ĉ``, and ``cross_targets`` also needs ``lambda_cross > 0``: without this check they would be
+    ignored without a word. ``prefix`` (``"agent."``) goes before the names in errors.
+
+    Raises:
+        ValueError: the first such setting, named with the reason.
+
+    Examples:
+        >>> check_context_settings("dali-s", fd_targets="end")
+        >>> try:
+        ...     check_context_settings("crssm-s", lambda_cross=1.0)
+        ... except ValueError as error:
+        ...     print(str(error).split("; ")[1])
+        variant 'crssm-s' has source 'ground_truth' and no context encoder (leave lambda_cross unset, or use a DALI variant)
+    """
+    variant = get_variant(variant)
+    settings = {"lambda_cross": lambda_cross, "history": history, "fd_targets": fd_targets}
+    settings["cross_targets"] = cross_targets
+    for key, value in settings.items():
+        if value is None or (key == "lambda_cross" and value == 0):
+            continue
+        reason = None
+        if not variant.learns_context:
+            reason = f"variant {variant.name!r} has source {variant.source!r} and no context encoder"
+            reason += f" (leave {prefix}{key} unset, or use a DALI variant)"
+        elif key == "cross_targets":
+            weight = variant.lambda_cross if lambda_cross is None else lambda_cross
+            if not weight:
+                reason = f"variant {variant.name!r} has lambda_cross={weight}"
+                reason += f" (leave {prefix}{key} unset, or set {prefix}lambda_cross > 0)"
+        if reason is not None:
+            raise ValueError(f"{prefix}{key}={value!r} {_CONTEXT_SETTINGS[key]}; {reason}")

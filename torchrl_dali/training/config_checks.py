@@ -188,7 +188,8 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 def check_ranges(config) -> None:
     """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
-    ``agent.cross_targets``, ``agent.shallow_input``, ``agent.posterior_context_gradient`` and ``agent.freeze_context``.
+    ``agent.cross_targets``, ``agent.shallow_input``, ``agent.posterior_context_gradient``, ``agent.freeze_context``
+    and the context-loss settings a variant has nothing for (:func:`~torchrl_dali.modules.variants.check_context_settings`).
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -208,6 +209,7 @@ def check_ranges(config) -> None:
             raise ValueError(f"unknown agent.{name} {value!r}; allowed values are None or {list(allowed)}")
     # torchrl_dali.modules imports torch
     from torchrl_dali.modules.variants import (
+        check_context_settings,
         check_freeze_context,
         check_posterior_context_gradient,
         check_shallow_input,
@@ -227,6 +229,11 @@ def check_ranges(config) -> None:
         getattr(config.agent, "freeze_context", False),
         getattr(config.agent, "posterior_context_gradient", False),
         name="agent.freeze_context",
+    )
+    check_context_settings(
+        config.variant,
+        *(getattr(config.agent, key, None) for key in ("lambda_cross", "history", "fd_targets", "cross_targets")),
+        prefix="agent.",
     )
     task = getattr(config.agent, "task", None)
     if task is not None and not isinstance(task, str):
