@@ -229,12 +229,11 @@ def check_context_settings(
         >>> try:
         ...     check_context_settings("crssm-s", lambda_cross=1.0)
         ... except ValueError as error:
-        ...     print(str(error).split("; ")[1])
-        variant 'crssm-s' has source 'ground_truth' and no context encoder (leave lambda_cross unset, or use a DALI variant)
+        ...     print(str(error).split("; ")[1].split(" (")[0])
+        variant 'crssm-s' has source 'ground_truth' and no context encoder
     """
     variant = get_variant(variant)
-    settings = {"lambda_cross": lambda_cross, "history": history, "fd_targets": fd_targets}
-    settings["cross_targets"] = cross_targets
+    settings = dict(lambda_cross=lambda_cross, history=history, fd_targets=fd_targets, cross_targets=cross_targets)
     for key, value in settings.items():
         if value is None or (key == "lambda_cross" and value == 0):
             continue

@@ -188,8 +188,9 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 def check_ranges(config) -> None:
     """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
-    ``agent.cross_targets``, ``agent.shallow_input``, ``agent.posterior_context_gradient``, ``agent.freeze_context``
-    and the context-loss settings a variant has nothing for (:func:`~torchrl_dali.modules.variants.check_context_settings`).
+    ``agent.cross_targets``, ``agent.shallow_input``, ``agent.posterior_context_gradient``,
+    ``agent.freeze_context`` and the context-loss settings a variant has nothing for
+    (:func:`~torchrl_dali.modules.variants.check_context_settings`).
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
