@@ -2,7 +2,7 @@
 
     python benchmarks/frozen_context_check.py runs/frozen_context/<run> [<run> ...]
 
-For each run, builds a fresh agent from the run's ``config.json`` (same seed: its initial weights)
+For each run, builds the agent a new run of its ``config.json`` starts from (``seeded_env_and_agent``)
 and compares it, parameter group by parameter group, with the last checkpoint (resumed from a copy:
 the run is not touched). A frozen run prints ``context: equal True`` and moved world-model, actor and
 critic groups; exits 1 if a run has ``agent.freeze_context`` and its context group moved.
@@ -12,23 +12,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tempfile
 from pathlib import Path
 
 import torch
 from _run_replay import opened_run
 
 from torchrl_dali.training.config import load_config_file
-from torchrl_dali.training.loop import Training
+from torchrl_dali.training.loop import seeded_env_and_agent
 
 
 def _initial_groups(run_dir: Path) -> dict[str, list[torch.Tensor]]:
-    with tempfile.TemporaryDirectory(prefix="frozen_check_") as tmp:
-        fresh = Training(load_config_file(run_dir / "config.json"), Path(tmp) / run_dir.name)
-        try:
-            return {g: [p.detach().clone() for p in ps] for g, ps in fresh.agent.param_groups.items()}
-        finally:
-            fresh.close()
+    env, agent = seeded_env_and_agent(load_config_file(run_dir / "config.json"))
+    env.close()
+    return {g: [p.detach().clone() for p in ps] for g, ps in agent.param_groups.items()}
 
 
 def main() -> int:

@@ -84,6 +84,12 @@ BAD = [
     (analyse, ["counterfactual", "{dr}", "--out", "{out}", "--quick"], "variant 'dreamer-dr' has none"),
     (
         analyse,
+        ["probe", "{dr}", "--out", "{out}", "--initial-encoder"],
+        "--initial-encoder probes ĉ from the run's context encoder at its initial weights, and variant 'dreamer-dr' "
+        "has no context encoder: run it on a DALI variant",
+    ),
+    (
+        analyse,
         ["counterfactual", "{dali}", "--out", "{out}", "--episodes", "1", "--stride", "50"],
         "1 start states (1 contexts x 1 episodes x 1: every 50 steps from step 3 of 40) are too few for 5-fold",
     ),

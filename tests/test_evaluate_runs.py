@@ -1,5 +1,6 @@
 """Evaluation of trained runs: loading and validation, resumable grid evaluation, reports, probe, counterfactuals."""
 
+import dataclasses
 import importlib.util
 import json
 import shutil
@@ -8,8 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 
-pytest.importorskip("pandas")
+pd = pytest.importorskip("pandas")
 pytest.importorskip("sklearn")
+
+import numpy as np  # noqa: E402
 
 from torchrl_dali.envs import ContextSet  # noqa: E402
 from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals, counterfactual_starts  # noqa: E402
@@ -18,7 +21,7 @@ from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts  # noq
 from torchrl_dali.evaluation.counterfactual import perturbation_scales, world_model_imagination  # noqa: E402
 from torchrl_dali.evaluation.grid_evaluation import evaluate_runs, load_contexts  # noqa: E402
 from torchrl_dali.evaluation.reports import check_planned_report, report_from_file  # noqa: E402
-from torchrl_dali.evaluation.runs import RunLoadError, load_run  # noqa: E402
+from torchrl_dali.evaluation.runs import RunLoadError, initial_context_encoder, load_run  # noqa: E402
 from torchrl_dali.training import Training, make_config  # noqa: E402
 
 TASK = "ball_in_cup-catch"
@@ -348,6 +351,39 @@ def test_probe_agent_fits_on_the_episodes_it_is_given(rollouts):
         probe_agent(rollouts, windows=[4], fit_episodes=[True, False])
     with pytest.raises(ValueError, match="training-range contexts only"):
         probe_agent(rollouts, windows=[4], fit_episodes=[True] * 7)  # extrapolation episodes among the fit
+
+
+def test_the_initial_encoder_is_the_one_the_run_started_from(run_dir, tmp_path):
+    run = load_run(run_dir)
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    initial = initial_context_encoder(run)
+    assert torch.equal(torch.rand(3), expected)  # the caller's random stream is left as it was
+    fresh = Training(run.config, tmp_path / "fresh").agent.context.encoder
+    for (name, p), q in zip(initial.state_dict().items(), fresh.state_dict().values(), strict=True):
+        assert torch.equal(p, q), name
+    trained = run.agent.context.encoder.state_dict()
+    assert any(not torch.equal(p, trained[name]) for name, p in initial.state_dict().items())  # dali-s trains φ
+    assert not initial.training
+
+
+def test_probe_agent_adds_the_initial_encoders_probe_on_the_same_windows(run_dir, rollouts):
+    same = probe_agent(rollouts, windows=[2, 4], holdout=0.4, initial_encoder=rollouts.encoder)
+    s = same.scores
+    assert set(s["feature"]) == {"c_hat", "c_hat_initial", "belief"}
+    trained, initial = (
+        s[s["feature"] == f].drop(columns="feature").reset_index(drop=True) for f in same.reports if f != "belief"
+    )
+    pd.testing.assert_frame_equal(trained, initial)  # the trained encoder as its own baseline: the same probe
+    other = probe_agent(
+        rollouts, windows=[2, 4], holdout=0.4, initial_encoder=initial_context_encoder(load_run(run_dir))
+    )
+    o = other.scores
+    assert not np.allclose(o[o["feature"] == "c_hat_initial"]["r2"], o[o["feature"] == "c_hat"]["r2"])
+    no_encoder = dataclasses.replace(rollouts, encoder=None, tokens=None)
+    with pytest.raises(ValueError, match="variant 'dali-s' infers no context: there is no initial encoder to compare"):
+        probe_agent(no_encoder, initial_encoder=rollouts.encoder)
 
 
 # ------------------------------------------------------------------------------------------- counterfactual

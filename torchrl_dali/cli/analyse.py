@@ -9,7 +9,9 @@
 recurrent state ``h_t`` (every variant), fits ridge probes to the ground-truth context on
 the run's training contexts (``--fit-contexts``), scores them on the grid's and writes
 OUT/probe.csv (R² per feature, window K, split, level and factor), OUT/probe_by_step.csv and
-OUT/figures/probe.png.
+OUT/figures/probe.png. ``--initial-encoder`` adds the feature ``c_hat_initial``: ĉ re-encoded from
+the same windows by the run's encoder at its initial weights (what random features of the
+window carry; the baseline for a claim that the trained encoder identifies the context).
 
 ``counterfactual`` takes real start states from episodes in the task's default context (``--contexts``
 to change it; the paper's "fixed observation from a test episode", and the authors' code collects
@@ -39,7 +41,7 @@ from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
 from torchrl_dali.evaluation.counterfactual import DECODER_CONTEXTS, SIGNS
 from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
-from torchrl_dali.evaluation.runs import RunLoadError, load_run, weights_digest
+from torchrl_dali.evaluation.runs import RunLoadError, initial_context_encoder, load_run, weights_digest
 from torchrl_dali.evaluation.zero_shot import select_contexts
 from torchrl_dali.provenance import append_provenance
 from torchrl_dali.threads import set_threads
@@ -87,6 +89,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     probe.add_argument(
         "--holdout", type=fraction, default=0.3, help="held-out fraction of Interpolate contexts, in (0, 1)"
+    )
+    probe.add_argument(
+        "--initial-encoder",
+        action="store_true",
+        help="also probe c_hat_initial: ĉ from the run's encoder at its initial weights, on the same windows (DALI)",
     )
     cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
     cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
@@ -139,6 +146,11 @@ def check_run(run, args) -> None:
         raise ValueError(
             f"the counterfactual analysis perturbs the context embedding, and variant {run.variant!r} has none: "
             "run it on a DALI or cRSSM variant"
+        )
+    if args.analysis == "probe" and getattr(args, "initial_encoder", False) and not policy.inferred:
+        raise ValueError(
+            f"--initial-encoder probes ĉ from the run's context encoder at its initial weights, and variant "
+            f"{run.variant!r} has no context encoder: run it on a DALI variant"
         )
     if args.analysis == "probe" and args.windows and policy.inferred:
         bad = [k for k in args.windows if k > policy.context.window]
@@ -241,6 +253,7 @@ def main(argv=None) -> int:
     try:
         run = load_run(args.run, task=args.task, modality=args.modality)
         check_run(run, args)
+        initial = initial_context_encoder(run) if args.analysis == "probe" and args.initial_encoder else None
         contexts, episodes, stride = plan(run, args)
         indices = list(context_indices_of(run.task, contexts))
         fit_contexts = training_contexts(run, args) if args.analysis == "probe" else []
@@ -264,7 +277,14 @@ def main(argv=None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         if args.analysis == "probe":
             fit = [i >= FIT_SEED_OFFSET for i in rollouts.context_index] if fit_contexts else None
-            report = probe_agent(rollouts, windows=args.windows, holdout=args.holdout, seed=args.seed, fit_episodes=fit)
+            report = probe_agent(
+                rollouts,
+                windows=args.windows,
+                holdout=args.holdout,
+                seed=args.seed,
+                fit_episodes=fit,
+                initial_encoder=initial,
+            )
             where = f"{len(fit_contexts)} training contexts" if fit_contexts else "a split of the Interpolate contexts"
             print(f"probes fit on {where}")
             report.scores.to_csv(out / "probe.csv", index=False)

@@ -7,7 +7,9 @@ acting policy's per-step ``ĉ_t`` and ``h_t`` along evaluation episodes) and fit
 the trained ``K`` included: R² against K) and ``belief`` (``h_t``, every variant, e.g.
 Dreamer-DR). Both use the same held-out split of the Interpolate contexts (same ``seed``), so
 their R² on held-out Interpolate and on Extrapolate / Mixed contexts compare directly
-(Theorem 1: ``ĉ`` should carry more context information than ``h_t``).
+(Theorem 1: ``ĉ`` should carry more context information than ``h_t``). With ``initial_encoder``
+a third feature, ``c_hat_initial``, re-encodes the same windows with the encoder before training:
+what random features of the window already carry.
 
 Results: :attr:`AgentProbeReport.scores` (``feature, window, split, level, factor, r2,
 num_samples``), :attr:`AgentProbeReport.by_step` (R² per step bin) and one
@@ -17,6 +19,7 @@ num_samples``), :attr:`AgentProbeReport.by_step` (R² per step bin) and one
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -65,6 +68,7 @@ def probe_agent(
     l2: float = 1e-3,
     step_bins: int | Sequence[int] | None = 8,
     fit_episodes: Sequence[bool] | None = None,
+    initial_encoder=None,
 ) -> AgentProbeReport:
     """Ridge probes ``ĉ_t`` -> context (per window) and ``h_t`` -> context, fit on Interpolate contexts.
 
@@ -75,9 +79,13 @@ def probe_agent(
         fit_episodes: per episode, whether the probes are fit on it (training-range episodes only,
             e.g. those of the run's training contexts; every other episode is evaluated). Default:
             ``holdout`` of the distinct Interpolate contexts are held out, the rest fit on.
+        initial_encoder: also probe ``c_hat_initial``: ĉ re-encoded from the same windows by this
+            encoder (e.g. :func:`~torchrl_dali.evaluation.runs.initial_context_encoder`, the run's
+            encoder before training), same windows and split as ``c_hat``.
 
     Raises:
-        ValueError: fewer than 2 distinct Interpolate contexts, a window outside ``[1, K]``.
+        ValueError: fewer than 2 distinct Interpolate contexts, a window outside ``[1, K]``, an
+            ``initial_encoder`` for rollouts without an encoder.
     """
     pd = require("pandas")
     labels = rollouts.row_labels()
@@ -97,11 +105,17 @@ def probe_agent(
                 f"fit_episodes has {len(fit_episodes)} entries, the rollouts {rollouts.num_episodes} episodes"
             )
         common["fit"] = np.repeat(np.asarray(fit_episodes, dtype=bool), rollouts.num_steps)
+    if initial_encoder is not None and rollouts.encoder is None:
+        raise ValueError(f"variant {rollouts.variant!r} infers no context: there is no initial encoder to compare")
     reports: dict[str, ProbeReport] = {}
     if rollouts.encoder is not None:
         windows = list(windows) if windows is not None else default_windows(rollouts.window)
         features = {k: rollouts.flat(rollouts.reencode(int(k))) for k in windows}
         reports["c_hat"] = probe_context(features, labels["contexts"], **common)
+        if initial_encoder is not None:
+            initial = dataclasses.replace(rollouts, encoder=initial_encoder)
+            features = {k: initial.flat(initial.reencode(int(k))) for k in windows}
+            reports["c_hat_initial"] = probe_context(features, labels["contexts"], **common)
     elif rollouts.context_embedding is not None:  # cRSSM: the normalised ground truth itself
         reports["c_hat"] = probe_context({0: rollouts.flat(rollouts.context_embedding)}, labels["contexts"], **common)
     reports["belief"] = probe_context({0: rollouts.flat(rollouts.belief)}, labels["contexts"], **common)

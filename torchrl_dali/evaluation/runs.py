@@ -42,7 +42,7 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["RunLoadError", "LoadedRun", "load_run", "resolve_run_paths", "training_logs"]
+__all__ = ["RunLoadError", "LoadedRun", "load_run", "resolve_run_paths", "training_logs", "initial_context_encoder"]
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.pt"
@@ -92,6 +92,37 @@ class LoadedRun:
     @property
     def env_steps(self) -> int:
         return int(self.counters.get("env_steps", 0))
+
+
+def initial_context_encoder(run: LoadedRun):
+    """The context encoder of ``run`` at its initial weights: what a new run of its config starts from.
+
+    Built as :class:`~torchrl_dali.training.Training` builds it (same seeding), on the trained agent's
+    device, in eval mode; the caller's torch, NumPy and ``random`` states are left as they were.
+    Probing ĉ from it on the trained agent's episodes is the baseline of an identification claim: what
+    random features of the same windows carry (``torchrl-dali analyse probe --initial-encoder``).
+
+    Raises:
+        ValueError: the run's variant infers no context.
+    """
+    import random
+
+    import numpy as np
+    import torch
+
+    from torchrl_dali.training.loop import seeded_env_and_agent
+
+    if run.agent.context is None or not hasattr(run.agent.context, "encoder"):
+        raise ValueError(f"variant {run.variant!r} infers no context: it has no context encoder")
+    states = random.getstate(), np.random.get_state()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            env, agent = seeded_env_and_agent(run.config, device=run.agent.device)
+            env.close()
+    finally:
+        random.setstate(states[0])
+        np.random.set_state(states[1])
+    return agent.context.encoder.eval()
 
 
 def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]:

@@ -100,6 +100,7 @@ __all__ = [
     "lr_key_of",
     "build_env",
     "build_agent",
+    "seeded_env_and_agent",
     "build_training_env",
     "env_seeds",
 ]
@@ -222,6 +223,16 @@ def build_agent(config: TrainConfig, env, *, device: str | torch.device | None =
     return agent
 
 
+def seeded_env_and_agent(config: TrainConfig, *, device: str | torch.device | None = None) -> tuple[Any, Agent]:
+    """The env and the agent a new run of ``config`` starts from: torch, NumPy and ``random`` seeded with
+    ``config.seed``, then :func:`build_env` and :func:`build_agent` (the initial weights of that run)."""
+    torch.manual_seed(config.seed)
+    np.random.seed(config.seed)
+    random.seed(config.seed)
+    env = build_env(config)
+    return env, build_agent(config, env, device=device)
+
+
 class Training:
     """One training run (see the module docstring for what it wires and how it resumes).
 
@@ -287,12 +298,8 @@ class Training:
             resume_step=self.counters.env_steps,
         )
 
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        random.seed(cfg.seed)
         self.device = resolve_device(cfg.device)
-        env = build_env(cfg)
-        self.agent = build_agent(cfg, env, device=self.device)  # on its device before an optimizer or compile
+        env, self.agent = seeded_env_and_agent(cfg, device=self.device)  # on its device before an optimizer
         self.snapshot: ResetSnapshot | None = None
         if cfg.num_envs == 1:
             self.env = self.agent.prime_env(env)
