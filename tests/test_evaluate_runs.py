@@ -361,10 +361,13 @@ def test_the_initial_encoder_is_the_one_the_run_started_from(run_dir, tmp_path):
     initial = initial_context_encoder(run)
     assert torch.equal(torch.rand(3), expected)  # the caller's random stream is left as it was
     fresh = Training(run.config, tmp_path / "fresh").agent.context.encoder
-    for (name, p), q in zip(initial.state_dict().items(), fresh.state_dict().values(), strict=True):
+    for (name, p), q in zip(initial.named_parameters(), fresh.parameters(), strict=True):
         assert torch.equal(p, q), name
-    trained = run.agent.context.encoder.state_dict()
-    assert any(not torch.equal(p, trained[name]) for name, p in initial.state_dict().items())  # dali-s trains φ
+    trained = run.agent.context.encoder
+    assert any(not torch.equal(p, q) for p, q in zip(initial.parameters(), trained.parameters()))  # dali-s trains φ
+    # the token statistics are the run's (no gradient trains them), not a new run's
+    assert torch.equal(initial.token_norm.mean, trained.token_norm.mean)
+    assert not torch.equal(fresh.token_norm.mean, trained.token_norm.mean)
     assert not initial.training
 
 

@@ -7,6 +7,7 @@ import torch
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
+from torchrl_dali.evaluation.runs import initial_context_encoder, load_run
 from torchrl_dali.modules.variants import VARIANTS
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.loop import Training
@@ -61,6 +62,11 @@ def test_a_frozen_run_trains_the_rest_and_resumes_with_its_initial_encoder(tmp_p
     loaded = Training(cfg, tmp_path, resume=True)
     assert not any(p.requires_grad for p in loaded.agent.param_groups["context"])
     assert all(torch.equal(p, q) for p, q in zip(loaded.agent.param_groups["context"], context, strict=True))
+    # the probe's baseline encoder of a frozen run is the run's own encoder, buffers included
+    trained = load_run(tmp_path)
+    initial = initial_context_encoder(trained).state_dict()
+    for name, value in trained.agent.context.encoder.state_dict().items():
+        assert torch.equal(initial[name], value), name
 
 
 @pytest.mark.parametrize(

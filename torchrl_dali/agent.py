@@ -60,7 +60,8 @@ class AgentConfig:
     L_cross also trains φ through the shallow posterior, θ frozen, one reading of §4.3; see
     :class:`DALIWorldModelLoss` and docs/results.md), ``freeze_context`` False (True: the context group,
     φ with the forward model and the cross-modal maps, keeps its initial weights, as in the authors'
-    published code, where no optimizer holds them; an ablation, docs/results.md). World model: ``unimix`` 0.01,
+    published code, where no optimizer holds them; the encoder's token statistics still follow the
+    data; an ablation, docs/results.md). World model: ``unimix`` 0.01,
     ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
     ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for

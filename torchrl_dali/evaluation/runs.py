@@ -95,12 +95,15 @@ class LoadedRun:
 
 
 def initial_context_encoder(run: LoadedRun):
-    """The context encoder of ``run`` at its initial weights: what a new run of its config starts from.
+    """The context encoder of ``run`` with its weights reset to those a new run of its config starts from.
 
-    Built as :class:`~torchrl_dali.training.Training` builds it (same seeding), on the trained agent's
-    device, in eval mode; the caller's torch, NumPy and ``random`` states are left as they were.
-    Probing ĉ from it on the trained agent's episodes is the baseline of an identification claim: what
-    random features of the same windows carry (``torchrl-dali analyse probe --initial-encoder``).
+    The parameters are built as :class:`~torchrl_dali.training.Training` builds them (same seeding);
+    the buffers, the token standardisation's moving statistics that no gradient trains, are the
+    run's, so only what training φ learnt is undone (for a run with ``agent.freeze_context`` this is
+    the run's encoder itself). On the trained agent's device, in eval mode; the caller's torch, NumPy
+    and ``random`` states are left as they were. Probing ĉ from it on the trained agent's episodes is
+    the baseline of an identification claim: what random features of the same standardised windows
+    carry (``torchrl-dali analyse probe --initial-encoder``).
 
     Raises:
         ValueError: the run's variant infers no context.
@@ -122,7 +125,11 @@ def initial_context_encoder(run: LoadedRun):
     finally:
         random.setstate(states[0])
         np.random.set_state(states[1])
-    return agent.context.encoder.eval()
+    initial = agent.context.encoder.eval()
+    with torch.no_grad():
+        for own, trained in zip(initial.buffers(), run.agent.context.encoder.buffers(), strict=True):
+            own.copy_(trained)
+    return initial
 
 
 def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]:
