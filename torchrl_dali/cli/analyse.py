@@ -10,8 +10,9 @@ recurrent state ``h_t`` (every variant), fits ridge probes to the ground-truth c
 the run's training contexts (``--fit-contexts``), scores them on the grid's and writes
 OUT/probe.csv (R² per feature, window K, split, level and factor), OUT/probe_by_step.csv and
 OUT/figures/probe.png. ``--initial-encoder`` adds the feature ``c_hat_initial``: ĉ re-encoded from
-the same windows by the run's encoder at its initial weights (what random features of the
-window carry; the baseline for a claim that the trained encoder identifies the context).
+the same windows by the run's encoder with its weights reset to their initial values and the run's
+token statistics (what random features of the window carry; the baseline for a claim that the
+trained encoder identifies the context).
 
 ``counterfactual`` takes real start states from episodes in the task's default context (``--contexts``
 to change it; the paper's "fixed observation from a test episode", and the authors' code collects
@@ -93,7 +94,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     probe.add_argument(
         "--initial-encoder",
         action="store_true",
-        help="also probe c_hat_initial: ĉ from the run's encoder at its initial weights, on the same windows (DALI)",
+        help="also probe c_hat_initial: ĉ from the run's encoder with its initial weights, same windows (DALI)",
     )
     cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
     cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")

@@ -111,7 +111,6 @@ def initial_context_encoder(run: LoadedRun):
     import random
 
     import numpy as np
-    import torch
 
     from torchrl_dali.training.loop import seeded_env_and_agent
 
