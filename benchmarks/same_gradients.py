@@ -23,34 +23,10 @@ K, L, B, OBS, ACT = 6, 8, 3, 24, 6
 SETTINGS = {"end": {}, "all": {"cross_targets": "all"}}
 
 
-def sample(time: int, boundary: int = 5):
-    """A fixed random featurized walker-like sample ``[B, time]`` with an episode boundary."""
-    from tensordict import TensorDict
-
-    g = torch.Generator().manual_seed(0)
-    obs = torch.randn(B, time + 1, OBS, generator=g)
-    is_init = torch.zeros(B, time, 1, dtype=torch.bool)
-    done = torch.zeros(B, time, 1, dtype=torch.bool)
-    is_init[:, boundary], done[:, boundary - 1] = True, True
-    return TensorDict(
-        {
-            "observation": obs[:, :-1],
-            "action": torch.rand(B, time, ACT, generator=g) * 2 - 1,
-            "is_init": is_init,
-            "next": {
-                "observation": obs[:, 1:],
-                "reward": torch.rand(B, time, 1, generator=g),
-                "done": done,
-                "terminated": torch.zeros(B, time, 1, dtype=torch.bool),
-            },
-        },
-        [B, time],
-    )
-
-
 def gradients(overrides: dict) -> dict[str, dict[str, torch.Tensor]]:
     from torchrl_dali.agent import make_agent
     from torchrl_dali.envs import make_env
+    from torchrl_dali.testing import random_sequences
 
     env = make_env("walker-walk")
     out = {}
@@ -58,7 +34,8 @@ def gradients(overrides: dict) -> dict[str, dict[str, torch.Tensor]]:
         torch.manual_seed(0)
         agent = make_agent("dali-s-x", env, size="tiny", window=K, horizon=4, **setting, **overrides)
         torch.manual_seed(1)
-        losses = agent.losses(sample(max(agent.sample_length(L), 2 * K - 1)))
+        time = max(agent.sample_length(L), 2 * K - 1)
+        losses = agent.losses(random_sequences(B, time, obs_dim=OBS, action_dim=ACT, boundary=5, context=False))
         sum(value for key, value in losses.items() if key.startswith("loss_")).backward()
         out[name] = {
             f"{group}.{i}": p.grad.clone() if p.grad is not None else torch.zeros_like(p)

@@ -267,14 +267,15 @@ class Agent:
         return self.world_model_loss.history
 
     def optimizer(self, optimizer_class=torch.optim.Adam, **kwargs) -> torch.optim.Optimizer:
-        """One optimizer with the parameter groups that train (``freeze_context``: not the context's),
-        with their learning rates / eps."""
+        """One optimizer with the parameters that require gradients (``freeze_context``: not the context's),
+        by group, with their learning rates / eps."""
         c = self.config
         eps = {"world_model": c.eps_model, "context": c.eps_model, "actor": c.eps_behaviour, "critic": c.eps_behaviour}
+        trainable = {name: [p for p in params if p.requires_grad] for name, params in self.param_groups.items()}
         groups = [
             {"params": params, "lr": self.learning_rates[name], "eps": eps[name], "name": name}
-            for name, params in self.param_groups.items()
-            if params and not (name == "context" and c.freeze_context)
+            for name, params in trainable.items()
+            if params
         ]
         return optimizer_class(groups, **kwargs)
 

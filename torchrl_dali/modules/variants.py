@@ -112,6 +112,13 @@ def check_shallow_input(variant: str | Variant, shallow_input: str, name: str = 
         )
 
 
+def _switch(name: str, value: object) -> bool:
+    """``value``, an on / off setting called ``name``; anything but a bool is refused."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+    return value
+
+
 def check_posterior_context_gradient(
     variant: str | Variant,
     posterior_context_gradient: bool,
@@ -138,9 +145,7 @@ def check_posterior_context_gradient(
         variant 'dali-s' has lambda_cross=0.0 (use a χ variant, or lambda_cross > 0)
     """
     variant = get_variant(variant)
-    if not isinstance(posterior_context_gradient, bool):
-        raise ValueError(f"{name} must be True or False, got {posterior_context_gradient!r}")
-    if not posterior_context_gradient:
+    if not _switch(name, posterior_context_gradient):
         return
     lambda_cross = variant.lambda_cross if lambda_cross is None else lambda_cross
     reason = None
@@ -182,9 +187,7 @@ def check_freeze_context(
         variant 'crssm-s' has source 'ground_truth' (use a DALI variant)
     """
     variant = get_variant(variant)
-    if not isinstance(freeze_context, bool):
-        raise ValueError(f"{name} must be True or False, got {freeze_context!r}")
-    if not freeze_context:
+    if not _switch(name, freeze_context):
         return
     reason = None
     if not variant.learns_context:
