@@ -50,6 +50,11 @@ BAD_VALUES = [
     ("agent.imagination_starts=0", r"agent.imagination_starts must be None or a positive integer, got 0"),
     ("agent.fd_targets=middle", r"unknown agent.fd_targets 'middle'; allowed values are None or ['all', 'end']"),
     ("agent.cross_targets=middle", r"unknown agent.cross_targets 'middle'; allowed values are None or ['end', 'all']"),
+    (
+        "agent.cross_context_norm=layer",
+        r"unknown agent.cross_context_norm 'layer'; allowed values are None or ['none', 'batch']",
+    ),
+    ("agent.cross_context_weight=-1", r"agent.cross_context_weight must be None or a finite number >= 0"),
     ("agent.shallow_input=gru", r"unknown agent.shallow_input 'gru'; allowed values are ['posterior', 'recurrence']"),
     ("model.deter=0", r"model.deter must be a positive integer, got 0"),
     ("model.layers=0", r"model.layers must be a positive integer, got 0"),
@@ -103,6 +108,12 @@ UNUSED_CONTEXT_SETTINGS = [
         "agent.cross_targets='all' chooses where L_cross is taken; variant 'dali-s' has lambda_cross=0.0 "
         "(leave agent.cross_targets unset, or set agent.lambda_cross > 0)",
     ),
+    (
+        "dali-s",
+        "agent.cross_context_norm=batch",
+        "agent.cross_context_norm='batch' chooses how L_cross reads ĉ's scale; variant 'dali-s' has lambda_cross=0.0",
+    ),
+    ("dreamer-dr", "agent.cross_context_weight=0.1", "agent.cross_context_weight=0.1 weighs L_cross's ĉ-term; variant"),
 ]
 
 
@@ -120,7 +131,7 @@ def test_a_context_loss_setting_the_variant_would_ignore_is_refused(variant, ove
     with pytest.raises(ValueError, match=re.escape(message)):
         apply_overrides(make_config(variant, TASK, preset="test"), [override])
     key, value = override.removeprefix("agent.").split("=")
-    value = {"lambda_cross": float, "history": int}.get(key, str)(value)
+    value = {"lambda_cross": float, "cross_context_weight": float, "history": int}.get(key, str)(value)
     with pytest.raises(ValueError, match=re.escape(message.replace("agent.", ""))):
         make_agent(variant, env, size="tiny", window=4, **{key: value})
 

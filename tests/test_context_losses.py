@@ -9,7 +9,7 @@ from torchrl_dali.modules.context_encoder import ContextEncoder
 from torchrl_dali.modules.cross_modal import CrossModalMaps
 from torchrl_dali.modules.forward_model import ForwardModel
 from torchrl_dali.objectives.context_losses import CrossModalLoss, ForwardDynamicsLoss
-from torchrl_dali.objectives.functional import cross_modal_loss, forward_dynamics_loss
+from torchrl_dali.objectives.functional import cross_modal_loss, forward_dynamics_loss, standardize_context
 
 OBS, ACT, CTX = 4, 2, 8
 
@@ -63,6 +63,43 @@ def test_cross_modal_loss_values():
     expected_c = (c - z @ maps.w_c.weight.T).pow(2).sum(-1).mean()
     torch.testing.assert_close(loss_z, expected_z)
     torch.testing.assert_close(loss_c, expected_c)
+
+
+def _scale_gradient(context_norm: str) -> float:
+    """d/ds of L_cross's ĉ-term at ĉ = s · c, s = 1: the pull on ĉ's overall scale."""
+    torch.manual_seed(0)
+    maps = CrossModalMaps(context_dim=4, latent_dim=6)
+    c, z = torch.randn(32, 4), torch.randn(32, 6)
+    scale = torch.ones((), requires_grad=True)
+    _, loss_c = cross_modal_loss(scale * c, z, maps, context_norm=context_norm)
+    (gradient,) = torch.autograd.grad(loss_c, scale)
+    return float(gradient)
+
+
+def test_eq2_pulls_the_context_scale_and_batch_standardisation_removes_the_pull():
+    # Eq. 2 as written: ||ĉ - W_ĉ z||² with W_ĉ z fixed grows with ĉ's scale beyond its fit.
+    assert abs(_scale_gradient("none")) > 1.0
+    assert abs(_scale_gradient("batch")) < 1e-4
+
+
+def test_standardize_context_is_masked_and_unit_scaled():
+    c = torch.tensor([[1.0, 2.0], [3.0, 6.0], [100.0, -100.0]])
+    out = standardize_context(c, mask=torch.tensor([True, True, False]))
+    torch.testing.assert_close(out[:2], torch.tensor([[-1.0, -1.0], [1.0, 1.0]]), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match=r"unknown context_norm 'layer'; allowed values are \['none', 'batch'\]"):
+        cross_modal_loss(c, torch.zeros(3, 2), CrossModalMaps(2, 2), context_norm="layer")
+
+
+def test_cross_modal_loss_module_weights_the_context_term():
+    torch.manual_seed(0)
+    maps = CrossModalMaps(context_dim=3, latent_dim=6)
+    td = TensorDict({"context_embedding": torch.randn(4, 3), "state": torch.randn(4, 6)}, [4])
+    plain = CrossModalLoss(maps)(td)
+    weighted = CrossModalLoss(maps, lambda_cross=2.0, context_weight=0.1)(td)
+    torch.testing.assert_close(weighted["loss_cross_context"], 0.2 * plain["loss_cross_context"])
+    torch.testing.assert_close(weighted["loss_cross_z"], 2.0 * plain["loss_cross_z"])
+    with pytest.raises(ValueError, match=r"context_weight must be >= 0, got -1"):
+        CrossModalLoss(maps, context_weight=-1)
 
 
 def test_cross_modal_gradients_stop_at_z():

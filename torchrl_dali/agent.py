@@ -54,7 +54,9 @@ class AgentConfig:
     ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
     the variant's 0 or 1), ``history`` / ``fd_targets`` / ``cross_targets`` (``None``: the loss's
     defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_FD and
-    L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``shallow_input`` where a shallow
+    L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``cross_context_norm`` / ``cross_context_weight``
+    (``None``: Eq. 2 as written; ``"batch"``: L_cross reads ĉ standardised over the batch; a weight on its
+    ĉ-term; see :class:`DALIWorldModelLoss`), ``shallow_input`` where a shallow
     variant feeds its context: ``"posterior"`` (the paper, §4) or ``"recurrence"`` (the GRU input at every
     step instead, as the authors' code does; docs/index.md), ``posterior_context_gradient`` False (True:
     L_cross also trains φ through the shallow posterior, θ frozen, one reading of §4.3; see
@@ -84,6 +86,8 @@ class AgentConfig:
     history: int | None = None
     fd_targets: str | None = None
     cross_targets: str | None = None
+    cross_context_norm: str | None = None
+    cross_context_weight: float | None = None
     shallow_input: str = "posterior"
     posterior_context_gradient: bool = False
     freeze_context: bool = False
@@ -423,7 +427,15 @@ def make_agent(
         variant, config.posterior_context_gradient, config.shallow_input, config.lambda_cross
     )
     check_freeze_context(variant, config.freeze_context, config.posterior_context_gradient)
-    check_context_settings(variant, config.lambda_cross, config.history, config.fd_targets, config.cross_targets)
+    check_context_settings(
+        variant,
+        config.lambda_cross,
+        config.history,
+        config.fd_targets,
+        config.cross_targets,
+        cross_context_norm=config.cross_context_norm,
+        cross_context_weight=config.cross_context_weight,
+    )
     size = get_preset(size)
     batch_dims = len(env.batch_size)
     spec = env.observation_spec
@@ -502,6 +514,8 @@ def make_agent(
         history=config.history,
         fd_targets=config.fd_targets,
         cross_targets=config.cross_targets,
+        cross_context_norm=config.cross_context_norm or "none",
+        cross_context_weight=1.0 if config.cross_context_weight is None else config.cross_context_weight,
         posterior_context_gradient=config.posterior_context_gradient,
         variant=variant.name,
         kl_mode="separate",

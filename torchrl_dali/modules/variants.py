@@ -207,6 +207,8 @@ _CONTEXT_SETTINGS = {
     "history": "sets how many steps of window history precede the world-model steps",
     "fd_targets": "chooses where L_FD is taken",
     "cross_targets": "chooses where L_cross is taken",
+    "cross_context_norm": "chooses how L_cross reads ĉ's scale",
+    "cross_context_weight": "weighs L_cross's ĉ-term",
 }
 
 
@@ -217,11 +219,15 @@ def check_context_settings(
     fd_targets: str | None = None,
     cross_targets: str | None = None,
     prefix: str = "",
+    *,
+    cross_context_norm: str | None = None,
+    cross_context_weight: float | None = None,
 ) -> None:
     """Refuses a setting of the context encoder's losses that ``variant`` has nothing for (``None``: unset).
 
     ``lambda_cross`` > 0, ``history``, ``fd_targets`` and ``cross_targets`` need a variant that learns
-    ``ĉ``, and ``cross_targets`` also needs ``lambda_cross > 0``: without this check they would be
+    ``ĉ``, and ``cross_targets``, ``cross_context_norm`` and ``cross_context_weight`` also need
+    ``lambda_cross > 0``: without this check they would be
     ignored without a word. ``prefix`` (``"agent."``) goes before the names in errors.
 
     Raises:
@@ -236,7 +242,14 @@ def check_context_settings(
         variant 'crssm-s' has source 'ground_truth' and no context encoder
     """
     variant = get_variant(variant)
-    settings = dict(lambda_cross=lambda_cross, history=history, fd_targets=fd_targets, cross_targets=cross_targets)
+    settings = dict(
+        lambda_cross=lambda_cross,
+        history=history,
+        fd_targets=fd_targets,
+        cross_targets=cross_targets,
+        cross_context_norm=cross_context_norm,
+        cross_context_weight=cross_context_weight,
+    )
     for key, value in settings.items():
         if value is None or (key == "lambda_cross" and value == 0):
             continue
@@ -244,7 +257,7 @@ def check_context_settings(
         if not variant.learns_context:
             reason = f"variant {variant.name!r} has source {variant.source!r} and no context encoder"
             reason += f" (leave {prefix}{key} unset, or use a DALI variant)"
-        elif key == "cross_targets":
+        elif key.startswith("cross_"):
             weight = variant.lambda_cross if lambda_cross is None else lambda_cross
             if not weight:
                 reason = f"variant {variant.name!r} has lambda_cross={weight}"

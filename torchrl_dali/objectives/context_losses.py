@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_dali.data.windows import context_tokens, sliding_windows
-from torchrl_dali.objectives.functional import cross_modal_loss, forward_dynamics_loss
+from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, forward_dynamics_loss
 
 __all__ = ["ForwardDynamicsLoss", "CrossModalLoss"]
 
@@ -189,6 +189,9 @@ class CrossModalLoss(LossModule):
         maps: a :class:`~torchrl_dali.modules.cross_modal.CrossModalMaps`.
         lambda_cross: weight of both outputs (paper: 0 or 1).
         feature_reduction: ``"sum"`` (squared L2 norm, the paper) or ``"mean"``.
+        context_norm: ``"none"`` (Eq. 2) or ``"batch"`` (``ĉ`` standardised over the batch;
+            :func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
+        context_weight: weight of the ĉ-term relative to the z-term (Eq. 2: 1).
 
     Examples:
         >>> import torch
@@ -216,13 +219,27 @@ class CrossModalLoss(LossModule):
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
 
-    def __init__(self, maps: nn.Module, *, lambda_cross: float = 1.0, feature_reduction: str = "sum"):
+    def __init__(
+        self,
+        maps: nn.Module,
+        *,
+        lambda_cross: float = 1.0,
+        feature_reduction: str = "sum",
+        context_norm: str = "none",
+        context_weight: float = 1.0,
+    ):
         super().__init__()
         if feature_reduction not in ("sum", "mean"):
             raise ValueError(f"unknown feature_reduction {feature_reduction!r}; allowed values are ['sum', 'mean']")
+        if context_norm not in CONTEXT_NORMS:
+            raise ValueError(f"unknown context_norm {context_norm!r}; allowed values are {list(CONTEXT_NORMS)}")
+        if not context_weight >= 0:
+            raise ValueError(f"context_weight must be >= 0, got {context_weight!r}")
         self.maps = maps
         self.lambda_cross = lambda_cross
         self.feature_reduction = feature_reduction
+        self.context_norm = context_norm
+        self.context_weight = float(context_weight)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -231,8 +248,13 @@ class CrossModalLoss(LossModule):
         """Returns ``loss_cross_z`` (``λ E||z - W_z ĉ||²``) and ``loss_cross_context`` (``λ E||ĉ - W_ĉ z||²``)."""
         context = _get(self, tensordict, self.tensor_keys.context_embedding, "context_embedding")
         latent = _get(self, tensordict, self.tensor_keys.state, "state")
-        loss_z, loss_c = cross_modal_loss(context, latent, self.maps, feature_reduction=self.feature_reduction)
+        loss_z, loss_c = cross_modal_loss(
+            context, latent, self.maps, feature_reduction=self.feature_reduction, context_norm=self.context_norm
+        )
         return TensorDict(
-            {"loss_cross_z": self.lambda_cross * loss_z, "loss_cross_context": self.lambda_cross * loss_c},
+            {
+                "loss_cross_z": self.lambda_cross * loss_z,
+                "loss_cross_context": self.lambda_cross * self.context_weight * loss_c,
+            },
             batch_size=[],
         )

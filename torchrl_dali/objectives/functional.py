@@ -10,9 +10,11 @@ from __future__ import annotations
 
 from torch import Tensor
 
-__all__ = ["forward_dynamics_loss", "cross_modal_loss", "masked_mean"]
+__all__ = ["forward_dynamics_loss", "cross_modal_loss", "masked_mean", "standardize_context"]
 
 _FEATURE_REDUCTIONS = ("sum", "mean")
+#: How L_cross reads ĉ's scale: as it is (Eq. 2), or standardised over the batch (see :func:`cross_modal_loss`).
+CONTEXT_NORMS = ("none", "batch")
 
 
 def masked_mean(values: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -78,6 +80,30 @@ def forward_dynamics_loss(
     return masked_mean(_squared_norm(target.detach() - prediction, feature_reduction), mask)
 
 
+def standardize_context(context: Tensor, mask: Tensor | None = None, eps: float = 1e-6) -> Tensor:
+    """``ĉ`` standardised per dimension over every leading entry (where ``mask``), gradient through the statistics.
+
+    The result's scale is fixed whatever ``ĉ``'s: a loss on it gets no gradient along ``ĉ``'s overall
+    scale (shrinking ``ĉ`` cannot lower it).
+
+    Examples:
+        >>> import torch
+        >>> c = standardize_context(torch.tensor([[1.0, 10.0], [3.0, 30.0]]))
+        >>> c
+        tensor([[-1.0000, -1.0000],
+                [ 1.0000,  1.0000]])
+    """
+    flat = context.reshape(-1, context.shape[-1])
+    if mask is None:
+        weight = flat.new_ones(flat.shape[0], 1)
+    else:
+        weight = mask.reshape(-1, 1).to(flat.dtype)
+    n = weight.sum().clamp_min(1.0)
+    mean = (weight * flat).sum(0) / n
+    var = (weight * (flat - mean).pow(2)).sum(0) / n
+    return (context - mean) / (var + eps).sqrt()
+
+
 def cross_modal_loss(
     context: Tensor,
     latent: Tensor,
@@ -86,6 +112,7 @@ def cross_modal_loss(
     *,
     feature_reduction: str = "sum",
     detach_latent: bool = True,
+    context_norm: str = "none",
 ) -> tuple[Tensor, Tensor]:
     """L_cross's two terms, Eq. 2: ``(E||z - W_z ĉ||², E||ĉ - W_ĉ z||²)``.
 
@@ -95,6 +122,12 @@ def cross_modal_loss(
     already a function of ``ĉ`` alone (``DALIWorldModelLoss``'s
     ``posterior_context_gradient``).
 
+    With free linear maps Eq. 2 is not scale-invariant: the ĉ-term falls as
+    ``ĉ`` shrinks while ``W_z`` grows to keep the z-term, so the loss pulls
+    ``ĉ``'s scale towards 0. ``context_norm="batch"`` (not in the paper) reads
+    ``ĉ`` standardised over the batch (:func:`standardize_context`) in both
+    terms, which removes that pull; ``"none"`` is Eq. 2 as written.
+
     Args:
         context: ``[..., context_dim]``, ``ĉ_t``.
         latent: ``[..., latent_dim]``, the flattened one-hot posterior sample ``z_t``.
@@ -103,6 +136,7 @@ def cross_modal_loss(
         mask: optional ``[...]`` bool, the entries to average.
         feature_reduction: ``"sum"`` (squared L2 norm) or ``"mean"`` over features.
         detach_latent: detach ``z`` (default, Algorithms 2 and 4).
+        context_norm: ``"none"`` (Eq. 2) or ``"batch"``.
 
     Returns:
         ``(loss_z, loss_c)``, two scalars.
@@ -119,8 +153,12 @@ def cross_modal_loss(
         raise ValueError(
             f"context {tuple(context.shape)} and latent {tuple(latent.shape)} must share their leading dimensions"
         )
+    if context_norm not in CONTEXT_NORMS:
+        raise ValueError(f"unknown context_norm {context_norm!r}; allowed values are {list(CONTEXT_NORMS)}")
     if detach_latent:
         latent = latent.detach()
+    if context_norm == "batch":
+        context = standardize_context(context, mask)
     loss_z = masked_mean(_squared_norm(latent - maps.to_latent(context), feature_reduction), mask)
     loss_c = masked_mean(_squared_norm(context - maps.to_context(latent), feature_reduction), mask)
     return loss_z, loss_c

@@ -77,7 +77,7 @@ from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
 from torchrl_dali.modules.fused_rssm import unimix_probs
 from torchrl_dali.modules.world_model import ContextWorldModel
-from torchrl_dali.objectives.functional import cross_modal_loss, forward_dynamics_loss
+from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, forward_dynamics_loss
 from torchrl_dali.objectives.lean_model_terms import kl_terms, symlog_reconstruction, two_hot_loss
 
 __all__ = ["DALIWorldModelLoss"]
@@ -116,6 +116,11 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         fd_targets: ``"all"`` or ``"end"`` (default: ``"all"`` if ``lambda_cross == 0`` else ``"end"``).
         cross_targets: L_cross at the segment end (``"end"``, default) or at every world-model step
             whose next transition is in the sample (``"all"``).
+        cross_context_norm: how L_cross reads ``ĉ``: ``"none"`` (Eq. 2 as written, the default)
+            or ``"batch"`` (standardised over the batch: no pull on ``ĉ``'s scale; see
+            :func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
+        cross_context_weight: weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` relative to its
+            z-term (default 1, Eq. 2).
         posterior_context_gradient: let ``ĉ_t``'s gradient through the shallow posterior
             reach L_cross (θ frozen; see the module docstring). Default False: Algorithm 2's
             ``z_t.detach()``. Needs ``lambda_cross > 0`` and a world model with
@@ -192,6 +197,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         history: int | None = None,
         fd_targets: str | None = None,
         cross_targets: str | None = None,
+        cross_context_norm: str = "none",
+        cross_context_weight: float = 1.0,
         posterior_context_gradient: bool = False,
         fd_feature_reduction: str = "sum",
         zero_initial_state: bool = True,
@@ -221,6 +228,12 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         cross_targets = "end" if cross_targets is None else cross_targets
         if cross_targets not in CROSS_TARGETS:
             raise ValueError(f"unknown cross_targets {cross_targets!r}; allowed values are {list(CROSS_TARGETS)}")
+        if cross_context_norm not in CONTEXT_NORMS:
+            raise ValueError(
+                f"unknown cross_context_norm {cross_context_norm!r}; allowed values are {list(CONTEXT_NORMS)}"
+            )
+        if not cross_context_weight >= 0:
+            raise ValueError(f"cross_context_weight must be >= 0, got {cross_context_weight!r}")
         if posterior_context_gradient and not (lambda_cross and getattr(world_model, "context_in_posterior", False)):
             raise ValueError(
                 f"variant {variant!r}: posterior_context_gradient=True lets ĉ's gradient through the shallow "
@@ -242,6 +255,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.window = window
         self.fd_targets = fd_targets
         self.cross_targets = cross_targets
+        self.cross_context_norm = cross_context_norm
+        self.cross_context_weight = float(cross_context_weight)
         self.posterior_context_gradient = bool(posterior_context_gradient)
         self.fd_feature_reduction = fd_feature_reduction
         self.zero_initial_state = zero_initial_state
@@ -626,7 +641,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                 self.cross_maps,
                 feature_reduction=self.fd_feature_reduction,
                 detach_latent=not self.posterior_context_gradient,
+                context_norm=self.cross_context_norm,
             )
             losses.set("loss_cross_z", self.lambda_cross * loss_z.reshape(1))
-            losses.set("loss_cross_context", self.lambda_cross * loss_c.reshape(1))
+            losses.set("loss_cross_context", self.lambda_cross * self.cross_context_weight * loss_c.reshape(1))
         return losses, output

@@ -144,6 +144,7 @@ AGENT_BOUNDS: dict[str, Bound] = {
     "forward_layers": _int(1),
     "lambda_cross": _float(0, optional=True, note="the weight of L_cross"),
     "history": _int(0, optional=True),
+    "cross_context_weight": _float(0, optional=True, note="the weight of L_cross's ĉ-term"),
     "posterior_context_gradient": Bound(bool),
     "freeze_context": Bound(bool),
     "unimix": _float(0, 1, high_open=True),
@@ -188,7 +189,7 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 def check_ranges(config) -> None:
     """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
-    ``agent.cross_targets``, ``agent.shallow_input``, ``agent.posterior_context_gradient``,
+    ``agent.cross_targets``, ``agent.cross_context_norm``, ``agent.shallow_input``, ``agent.posterior_context_gradient``,
     ``agent.freeze_context`` and the context-loss settings a variant has nothing for
     (:func:`~torchrl_dali.modules.variants.check_context_settings`).
 
@@ -204,7 +205,10 @@ def check_ranges(config) -> None:
             bound.check(prefix + name, getattr(part, name))
     from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS
 
-    for name, allowed in (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS)):
+    from torchrl_dali.objectives.functional import CONTEXT_NORMS
+
+    choices = (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS), ("cross_context_norm", CONTEXT_NORMS))
+    for name, allowed in choices:
         value = getattr(config.agent, name, None)
         if value is not None and value not in allowed:
             raise ValueError(f"unknown agent.{name} {value!r}; allowed values are None or {list(allowed)}")
@@ -234,6 +238,8 @@ def check_ranges(config) -> None:
     check_context_settings(
         config.variant,
         *(getattr(config.agent, key, None) for key in ("lambda_cross", "history", "fd_targets", "cross_targets")),
+        cross_context_norm=getattr(config.agent, "cross_context_norm", None),
+        cross_context_weight=getattr(config.agent, "cross_context_weight", None),
         prefix="agent.",
     )
     task = getattr(config.agent, "task", None)
