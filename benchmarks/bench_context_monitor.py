@@ -4,8 +4,9 @@
         [--preset cpu] [--steps 5000] [--set probe_every=500]
 
 Runs one training run with the monitor on (the preset's default interval unless ``--set``) and
-reports the wall time of the probes (reading the replay, encoding, the ridge fit, logging) against
-the loop's. The probe draws no random number, so the run trains exactly as with ``probe_every=0``
+reports the wall time of the probes (reading the replay, encoding, the ridge fit, the context-swap
+test, logging) against the loop's, and the swap test's own share (``context/swap_ratio``). The
+probe draws no random number, so the run trains exactly as with ``probe_every=0``
 (tests/test_context_monitor.py checks the weights): the loop without it takes ``loop - probe``,
 and the ratio printed is ``loop / (loop - probe)``.
 """
@@ -67,15 +68,19 @@ from torchrl_dali.training.context_monitor import recent_episodes  # noqa: E402
 
 stored = recent_episodes(run.replay.storage, cfg.total_steps, episode_length=cfg.episode_length, num_envs=cfg.num_envs)
 full = stored[torch.arange(run.monitor.max_episodes) % stored.shape[0]]
-times = []
+times, swap_times = [], []
 for _ in range(3):
+    before = run.monitor.swap_time
     t0 = time.perf_counter()
     run.monitor(full, cfg.total_steps)
     times.append(time.perf_counter() - t0)
+    swap_times.append(run.monitor.swap_time - before)
 per_interval = loop / (cfg.total_steps / cfg.probe_interval)
 print(
     f"one probe of {full.shape[0]} episodes x {full.shape[1]} steps: {1000 * min(times):.0f} ms (best of 3), "
-    f"{100 * min(times) / per_interval:.2f} % of the loop's {per_interval:.1f} s per probe interval"
+    f"{100 * min(times) / per_interval:.2f} % of the loop's {per_interval:.1f} s per probe interval; "
+    f"its swap test (context/swap_ratio, goal <= 2 %): {1000 * min(swap_times):.0f} ms, "
+    f"{100 * min(swap_times) / per_interval:.2f} %"
 )
 print(
     f"loop {loop:.1f} s (wall {wall:.1f} s), probes {run.monitor_time:.2f} s in {len(probes)} calls: "

@@ -6,6 +6,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage
 
 from torchrl_dali.envs import normalize_context
+from torchrl_dali.objectives.context_diagnostics import context_swap_test, forward_dynamics_rows
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.context_monitor import probe_scores, recent_episodes
 from torchrl_dali.training.loop import Training
@@ -120,7 +121,7 @@ def test_the_monitor_logs_its_scores_and_changes_no_training_result(tmp_path):
     for (name, p), q in zip(watched.modules.state_dict().items(), plain.modules.state_dict().values(), strict=True):
         assert torch.equal(p, q), name
     scalars = tmp_path / "watched" / "logs" / "scalars" / "context"
-    for key in ("r2_gravity", "r2_gravity_episode", "r2_string_length", "r2_string_length_episode"):
+    for key in ("r2_gravity", "r2_gravity_episode", "r2_string_length", "r2_string_length_episode", "swap_ratio"):
         rows = (scalars / f"{key}.csv").read_text().split()
         # probes at 240, 280, 320 env steps (6, 7, 8 whole episodes; fewer than 6 contexts give none)
         assert [int(r.split(",")[0]) for r in rows] == [240, 280, 320], key
@@ -138,13 +139,25 @@ def test_the_monitor_logs_its_scores_and_changes_no_training_result(tmp_path):
         return normalize_context("ball_in_cup-catch", values.float()) @ mixing
 
     episodes = recent_episodes(watched.replay.storage, 320, episode_length=40)
-    loss.context_embeddings = oracle
+    loss.context_embeddings, monitor.swap = oracle, False  # (the oracle's ĉ does not fit the forward model)
     try:
         scores = monitor(episodes, 320)
     finally:
-        loss.context_embeddings = real
+        loss.context_embeddings, monitor.swap = real, True
     assert min(scores.values()) > 0.999
     assert monitor(episodes, 320) == pytest.approx(watched.probe_scores, rel=1e-9)  # what the run logged last
+
+    # swap_ratio: the run's forward model on L_FD's rows of the same episodes, by hand.
+    rows = forward_dynamics_rows(
+        loss.context,
+        episodes["observation"],
+        episodes["action"],
+        episodes["is_init"],
+        episodes["next", "observation"],
+    )
+    truth = torch.cat([episodes.get(("next", "context", n))[:, 0] for n in NAMES], -1)
+    by_hand = context_swap_test(loss.forward_model, rows, truth)["swap_ratio"]
+    assert watched.probe_scores["swap_ratio"] == pytest.approx(by_hand, rel=1e-6)
 
 
 def test_bad_probe_intervals_are_rejected():

@@ -1,9 +1,14 @@
-"""Analyses of one trained run: the context identifiability probe and the counterfactual analysis.
+"""Analyses of one trained run: the encoder instrument, the identifiability probe and the counterfactual analysis.
 
+    torchrl-dali analyse encoder runs/a --out analyses/a             # trained vs initial encoder, random-action data
     torchrl-dali analyse probe runs/a --out analyses/a               # fit on 20 training contexts, 84 grid
     torchrl-dali analyse probe runs/a --out analyses/a --quick --windows 1 4 16 64
     torchrl-dali analyse counterfactual runs/a --out analyses/a --horizon 64 --multiples 1 2
     torchrl-dali analyse counterfactual runs/walker --out analyses/w --actions policy
+
+``encoder`` measures whether the run's context encoder learnt the context: its trained and initial
+weights on a fixed dataset of random-action episodes (probe R², the forward model's context-swap
+ratio, ĉ's spread; :mod:`torchrl_dali.cli.analyse_encoder`).
 
 ``probe`` runs the trained acting policy along evaluation episodes, keeps ``ĉ_t`` (DALI) and the
 recurrent state ``h_t`` (every variant), fits ridge probes to the ground-truth context on
@@ -35,6 +40,7 @@ import time
 from pathlib import Path
 
 from torchrl_dali._optional import require_extra
+from torchrl_dali.cli import analyse_encoder
 from torchrl_dali.cli._args import at_least, fraction, max_episode_steps, threads
 from torchrl_dali.envs.contexts import REGIMES, ContextSet
 from torchrl_dali.evaluation.agent_counterfactual import ACTIONS, analyse_counterfactuals
@@ -129,6 +135,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     cf.add_argument(
         "--permutations", type=at_least(1), default=None, help="permutation-test iterations (1000; --quick 100)"
     )
+    analyse_encoder.add_parser(sub, at_least, threads)
     return parser.parse_args(argv)
 
 
@@ -243,6 +250,8 @@ def training_contexts(run, args) -> list[dict[str, float]]:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.analysis == "encoder":
+        return analyse_encoder.main(args)
     try:
         require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
     except ImportError as error:

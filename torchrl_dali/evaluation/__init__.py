@@ -9,6 +9,7 @@ from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
 from torchrl_dali.evaluation.agent_rollouts import AgentRollouts, collect_agent_rollouts
 from torchrl_dali.evaluation.aggregate import iqm_report, poi_report
 from torchrl_dali.evaluation.counterfactual import CounterfactualProtocol, rank_dimensions, world_model_imagination
+from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, analyse_encoder, encoder_dataset
 from torchrl_dali.evaluation.episodes import EpisodeJob, run_batched_episodes
 from torchrl_dali.evaluation.grid_evaluation import EvaluationResult, evaluate_runs, load_contexts
 from torchrl_dali.evaluation.identifiability import plot_probe, probe_context
@@ -30,13 +31,16 @@ from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts
 __all__ = [
     "AgentRollouts",
     "CounterfactualProtocol",
+    "EncoderDataSpec",
     "EpisodeJob",
     "EvaluationResult",
     "LoadedRun",
     "RunLoadError",
     "analyse_counterfactuals",
+    "analyse_encoder",
     "collect_agent_rollouts",
     "counterfactual_starts",
+    "encoder_dataset",
     "evaluate_runs",
     "load_contexts",
     "load_run",

@@ -42,7 +42,15 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["RunLoadError", "LoadedRun", "load_run", "resolve_run_paths", "training_logs", "initial_context_encoder"]
+__all__ = [
+    "RunLoadError",
+    "LoadedRun",
+    "load_run",
+    "resolve_run_paths",
+    "training_logs",
+    "initial_agent",
+    "initial_context_encoder",
+]
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.pt"
@@ -94,6 +102,29 @@ class LoadedRun:
         return int(self.counters.get("env_steps", 0))
 
 
+def initial_agent(run: LoadedRun):
+    """A new agent of ``run``'s config, at the weights a new run starts from (built as
+    :class:`~torchrl_dali.training.Training` builds it, same seeding), on the run's device.
+
+    The caller's torch, NumPy and ``random`` states are left as they were.
+    """
+    import random
+
+    import numpy as np
+
+    from torchrl_dali.training.loop import seeded_env_and_agent
+
+    states = random.getstate(), np.random.get_state()
+    try:
+        with torch.random.fork_rng(devices=[]):
+            env, agent = seeded_env_and_agent(run.config, device=run.agent.device)
+            env.close()
+    finally:
+        random.setstate(states[0])
+        np.random.set_state(states[1])
+    return agent
+
+
 def initial_context_encoder(run: LoadedRun):
     """The context encoder of ``run`` with its weights reset to those a new run of its config starts from.
 
@@ -108,23 +139,9 @@ def initial_context_encoder(run: LoadedRun):
     Raises:
         ValueError: the run's variant infers no context.
     """
-    import random
-
-    import numpy as np
-
-    from torchrl_dali.training.loop import seeded_env_and_agent
-
     if run.agent.context is None or not hasattr(run.agent.context, "encoder"):
         raise ValueError(f"variant {run.variant!r} infers no context: it has no context encoder")
-    states = random.getstate(), np.random.get_state()
-    try:
-        with torch.random.fork_rng(devices=[]):
-            env, agent = seeded_env_and_agent(run.config, device=run.agent.device)
-            env.close()
-    finally:
-        random.setstate(states[0])
-        np.random.set_state(states[1])
-    initial = agent.context.encoder.eval()
+    initial = initial_agent(run).context.encoder.eval()
     with torch.no_grad():
         for own, trained in zip(initial.buffers(), run.agent.context.encoder.buffers(), strict=True):
             own.copy_(trained)

@@ -188,8 +188,9 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 
 def check_ranges(config) -> None:
-    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then ``agent.fd_targets``,
-    ``agent.cross_targets``, ``agent.cross_context_norm``, ``agent.shallow_input``, ``agent.posterior_context_gradient``,
+    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then
+    ``agent.fd_targets``, ``agent.cross_targets``, ``agent.cross_context_norm``, ``agent.shallow_input``,
+    ``agent.posterior_context_gradient``,
     ``agent.freeze_context`` and the context-loss settings a variant has nothing for
     (:func:`~torchrl_dali.modules.variants.check_context_settings`).
 
@@ -203,9 +204,8 @@ def check_ranges(config) -> None:
             continue  # (TrainConfig.validate names the wrong type)
         for name, bound in bounds.items():
             bound.check(prefix + name, getattr(part, name))
-    from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS
-
     from torchrl_dali.objectives.functional import CONTEXT_NORMS
+    from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS
 
     choices = (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS), ("cross_context_norm", CONTEXT_NORMS))
     for name, allowed in choices:

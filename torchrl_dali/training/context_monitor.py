@@ -21,6 +21,12 @@ zero. The folds are dealt by a generator seeded from the run's seed and the env 
 monitor never touches the training random streams and the trained weights do not depend on
 whether it runs. An R² where a factor does not vary among the episodes is NaN (not logged).
 
+The R² alone cannot show learning (random features of a window already predict the context), so
+the monitor also reports ``swap_ratio``: the run's forward model on the same episodes, L_FD with
+another context's mean ``ĉ`` over L_FD with the episode's own
+(:func:`~torchrl_dali.objectives.context_diagnostics.context_swap_test`; 1.0: the forward model
+ignores the context).
+
 >>> import torch
 >>> g = torch.Generator().manual_seed(0)
 >>> context = torch.rand(8, 1, 2, generator=g).expand(8, 50, 2)           # 8 episodes of 50 steps
@@ -32,7 +38,9 @@ whether it runs. An R² where a factor does not vary among the episodes is NaN (
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -42,6 +50,7 @@ from torch import Tensor
 
 from torchrl_dali.envs.contexts import feature_names, normalize_context
 from torchrl_dali.evaluation.probe import r2_score, ridge_probe
+from torchrl_dali.objectives.context_diagnostics import FDRows, context_swap_test, forward_dynamics_rows
 from torchrl_dali.training.env_state import preserve_rng
 from torchrl_dali.training.replay import from_storage
 
@@ -166,12 +175,27 @@ class ContextMonitor:
         max_episodes: the most recent episodes probed.
         folds: groups their distinct contexts are dealt into (:func:`probe_scores`).
         chunk: episodes encoded at a time (bounds the memory of the no-grad encoder pass).
+        swap: also report ``swap_ratio``.
+
+    Attributes:
+        swap_time: seconds spent in the swap test so far (its share of the loop:
+            ``benchmarks/bench_context_monitor.py``).
 
     Raises:
         ValueError: the agent's variant does not infer its context.
     """
 
-    def __init__(self, agent, task: str, *, seed: int = 0, max_episodes: int = 16, folds: int = 4, chunk: int = 4):
+    def __init__(
+        self,
+        agent,
+        task: str,
+        *,
+        seed: int = 0,
+        max_episodes: int = 16,
+        folds: int = 4,
+        chunk: int = 4,
+        swap: bool = True,
+    ):
         if not getattr(agent.world_model_loss, "inferred", False):
             raise ValueError(
                 f"the context monitor probes an inferred ĉ; variant {agent.variant.name!r} has none (set probe_every=0)"
@@ -179,34 +203,53 @@ class ContextMonitor:
         self.loss = agent.world_model_loss
         self.task, self.seed = task, seed
         self.names = feature_names(task)
-        self.max_episodes, self.folds, self.chunk = max_episodes, folds, chunk
+        self.max_episodes, self.folds, self.chunk, self.swap = max_episodes, folds, chunk, swap
+        self.swap_time = 0.0
 
     @torch.no_grad()
     def __call__(self, episodes: TensorDictBase | None, env_step: int, device=None) -> dict[str, float]:
-        """The R² scores of ``episodes`` (``[E, T]`` stored steps, :func:`recent_episodes`); ``{}``: too few."""
+        """The R² scores (and ``swap_ratio``) of ``episodes`` (``[E, T]`` stored steps, :func:`recent_episodes`);
+        ``{}``: too few."""
         if episodes is None or episodes.shape[0] < MIN_CONTEXTS:
             return {}
-        features, contexts = self.features(episodes, device)
+        features, contexts, rows = self._encode(episodes, device, rows=self.swap)
         seed = int(np.random.SeedSequence([self.seed, env_step]).generate_state(1)[0])
-        return probe_scores(features, contexts, self.names, folds=self.folds, seed=seed)
+        scores = probe_scores(features, contexts, self.names, folds=self.folds, seed=seed)
+        if rows is not None:
+            start = time.perf_counter()
+            episode_context = contexts[:, 0].to(rows.context.device)
+            if len(torch.unique(episode_context, dim=0)) > 1:
+                scores["swap_ratio"] = context_swap_test(self.loss.forward_model, rows, episode_context)["swap_ratio"]
+            self.swap_time += time.perf_counter() - start
+        return scores
 
     @torch.no_grad()
     def features(self, episodes: TensorDictBase, device=None) -> tuple[Tensor, Tensor]:
         """``(ĉ [E, T, d], normalised true context [E, T, F])`` of ``episodes``, what the probes are fit on."""
+        features, contexts, _ = self._encode(episodes, device, rows=False)
+        return features, contexts
+
+    def _encode(self, episodes: TensorDictBase, device, rows: bool):
+        """:meth:`features` and, with ``rows``, L_FD's rows of the same pass (on ``device``)."""
         contexts = torch.cat([episodes.get(("next", "context", n)).float() for n in self.names], -1)
         contexts = normalize_context(self.task, contexts)
         was_training = self.loss.training
         self.loss.eval()
+        parts, row_parts = [], []
         try:
-            parts = []
             for first in range(0, episodes.shape[0], self.chunk):
                 part = episodes[first : first + self.chunk]
                 if device is not None:
                     part = part.to(device)
-                parts.append(self.loss.context_embeddings(_float_pixels(part), start=0).float().cpu())
+                part = _float_pixels(part)
+                context = self.loss.context_embeddings(part, start=0)  # the window ending at each next observation
+                parts.append(context.float().cpu())
+                if rows:
+                    inputs = self.loss._context_inputs(part)
+                    row_parts.append(forward_dynamics_rows(self.loss.context, *inputs, context=context))
         finally:
             self.loss.train(was_training)
-        return torch.cat(parts), contexts
+        return torch.cat(parts), contexts, (_cat_rows(row_parts) if rows else None)
 
     def replay_episodes(self, replay, env_steps: int, config, max_episodes: int | None = None):
         """The last ``max_episodes`` (default: the monitor's) whole episodes of a run's ``replay`` buffer
@@ -224,6 +267,12 @@ class ContextMonitor:
         episodes = self.replay_episodes(replay, env_steps, config)
         with preserve_rng():
             return self(episodes, env_steps, device=device)
+
+
+def _cat_rows(parts: list[FDRows]) -> FDRows:
+    if len(parts) == 1:
+        return parts[0]
+    return FDRows(*(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(FDRows)))
 
 
 def _float_pixels(data: TensorDictBase) -> TensorDictBase:
