@@ -4,7 +4,7 @@
 
 For each ``probe.csv`` (``torchrl-dali analyse probe RUN --initial-encoder``), prints the per-episode R²
 of ``c_hat`` and ``c_hat_initial`` at the trained K per regime and factor, then, per regime, in how many
-(run, factor) pairs the trained encoder is ahead of its initial weights. docs/results.md quotes it.
+(run, factor) pairs the trained encoder is ahead of its initial weights. docs/results/frozen_context.md quotes it.
 """
 
 from __future__ import annotations

@@ -4,11 +4,12 @@ Each evaluation writes its own ``results.csv`` with the same random-policy rows 
 seeds); this script pools the tables (the random rows of the first, the agents of all), checks that
 no variant and seed appears twice, and prints ``iqm_report`` for the variants named and
 ``poi_report`` of ``--variant`` against each ``--baselines`` entry (stratified bootstrap, seed 0).
+A table may be gzip-compressed, as the committed ones are; ``results.csv`` finds ``results.csv.gz``.
 
 Run:
 
-    python benchmarks/pooled_report.py docs/results/ball_in_cup_cpu/results.csv \\
-        docs/results/ball_in_cup_cpu/posterior_gradient/evaluation/results.csv \\
+    python benchmarks/pooled_report.py docs/results/ball_in_cup_cpu/results.csv.gz \\
+        docs/results/ball_in_cup_cpu/posterior_gradient/evaluation/results.csv.gz \\
         --variant dali-s-x-posterior-gradient --baselines dali-s-x dreamer-dr
 """
 
@@ -20,7 +21,9 @@ import argparse
 def pooled_table(paths):
     import pandas as pd
 
-    tables = [pd.read_csv(path) for path in paths]
+    from torchrl_dali.evaluation.table_files import resolve_table
+
+    tables = [pd.read_csv(resolve_table(path)) for path in paths]
     table = pd.concat([tables[0]] + [t[t.variant != "random"] for t in tables[1:]], ignore_index=True)
     runs = table[table.variant != "random"].groupby(["variant", "seed"]).size()
     owners = {}
@@ -34,7 +37,7 @@ def pooled_table(paths):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("results", nargs="+", help="results.csv files (the first one's random rows are used)")
+    parser.add_argument("results", nargs="+", help="results.csv(.gz) files (the first one's random rows are used)")
     parser.add_argument("--variant", required=True)
     parser.add_argument("--baselines", nargs="+", required=True)
     args = parser.parse_args()

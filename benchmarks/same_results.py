@@ -9,21 +9,26 @@
 
 It exits 1 when they differ (numbers by more than ``--tol``, any text, any return) and 2 when
 the files cannot be compared (other shapes or headers, an episode missing from the second).
+Either file may be gzip-compressed, as the committed results are (``results.csv.gz``), and
+either name finds it.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import sys
 from pathlib import Path
+
+from torchrl_dali.evaluation.table_files import read_table_text, table_suffix
 
 KEY = ("variant", "seed", "modality", "context_index", "episode")
 
 
 def compare_csv(a: Path, b: Path, tol: float) -> bool:
-    rows_a, rows_b = (list(csv.reader(p.open())) for p in (a, b))
+    rows_a, rows_b = (list(csv.reader(io.StringIO(read_table_text(p)))) for p in (a, b))
     if len(rows_a) != len(rows_b) or rows_a[:1] != rows_b[:1]:
         sys.exit(f"{a} and {b}: other headers or row counts ({len(rows_a)} and {len(rows_b)} rows)")
     largest, texts = 0.0, 0
@@ -39,7 +44,7 @@ def compare_csv(a: Path, b: Path, tol: float) -> bool:
 
 def compare_jsonl(a: Path, b: Path) -> bool:
     def rows(path):
-        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        return [json.loads(line) for line in read_table_text(path).splitlines() if line.strip()]
 
     rerun = {tuple(row.get(k) for k in KEY): row["return"] for row in rows(b)}
     first = rows(a)
@@ -57,7 +62,7 @@ def main() -> None:
     parser.add_argument("rerun", type=Path)
     parser.add_argument("--tol", type=float, default=1e-9, help="numeric tolerance for CSV cells")
     args = parser.parse_args()
-    if args.committed.suffix == ".jsonl":
+    if table_suffix(args.committed) == ".jsonl":
         same = compare_jsonl(args.committed, args.rerun)
     else:
         same = compare_csv(args.committed, args.rerun, args.tol)

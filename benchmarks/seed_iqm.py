@@ -1,10 +1,11 @@
 """IQM per regime of each seed alone, from an evaluation's ``results.csv`` (no CI: one run per variant).
 
-    python benchmarks/seed_iqm.py docs/results/ball_in_cup_cpu/results.csv [--seeds 0 1 2]
+    python benchmarks/seed_iqm.py docs/results/ball_in_cup_cpu/results.csv.gz [--seeds 0 1 2]
 
 ``torchrl-dali evaluate`` reports IQMs over all seeds of a variant; this prints them per seed,
 each computed by :func:`~torchrl_dali.evaluation.aggregate.iqm_report` over that seed's rows and
-the random policy's (its normalisation), one table per seed. docs/results.md quotes it.
+the random policy's (its normalisation), one table per seed. The pages under docs/results/ quote it.
+The table may be gzip-compressed (``read_results`` finds ``results.csv.gz`` for ``results.csv``).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from torchrl_dali.evaluation.scores import RANDOM_VARIANT, read_results
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("results", help="an evaluation's results.csv")
+    parser.add_argument("results", help="an evaluation's results.csv (or results.csv.gz)")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: every seed in the table")
     args = parser.parse_args()
     table = read_results(args.results)

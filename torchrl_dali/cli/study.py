@@ -432,9 +432,11 @@ def plan(args) -> list[str]:
 
 
 def _count_lines(path: Path) -> int:
-    if not path.is_file():
+    from torchrl_dali.evaluation.table_files import open_table, resolve_table
+
+    if not resolve_table(path).is_file():
         return 0
-    with open(path) as f:
+    with open_table(path) as f:
         return sum(1 for line in f if line.strip())
 
 

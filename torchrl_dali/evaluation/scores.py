@@ -41,6 +41,7 @@ from typing import Any
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES, TASKS, feature_names, regime, validate_context
 from torchrl_dali.envs.factory import MODALITIES
+from torchrl_dali.evaluation.table_files import read_table_text, resolve_table, table_suffix
 
 __all__ = [
     "REQUIRED_COLUMNS",
@@ -465,25 +466,33 @@ def write_results(table, path: str | os.PathLike) -> Path:
 
 
 def read_results(path: str | os.PathLike, *, validate: bool = True):
-    """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``)."""
-    path = Path(path)
+    """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``).
+
+    Each may be gzip-compressed (``results.csv.gz``), and either name finds it
+    (:func:`~torchrl_dali.evaluation.table_files.resolve_table`): the committed results are compressed.
+    """
+    asked = Path(path)
+    path = resolve_table(asked)
     pd = _pd()
     if not path.is_file():
-        raise FileNotFoundError(f"no results file {str(path)!r}")
-    if path.suffix == ".csv":
-        table = pd.read_csv(path, float_precision="round_trip")
-    elif path.suffix == ".json":
-        table = pd.DataFrame(json.loads(path.read_text()))
-    elif path.suffix == ".jsonl":
+        raise FileNotFoundError(f"no results file {str(asked)!r} (nor the same with or without .gz)")
+    suffix = table_suffix(path)
+    if suffix == ".csv":
+        table = pd.read_csv(path, float_precision="round_trip")  # pandas infers the compression from .gz
+    elif suffix == ".json":
+        table = pd.DataFrame(json.loads(read_table_text(path)))
+    elif suffix == ".jsonl":
         table = pd.DataFrame(_read_jsonl(path))
     else:
-        raise ValueError(f"unknown results file type {path.suffix!r} of {str(path)!r}; use .csv, .json or .jsonl")
+        raise ValueError(
+            f"unknown results file type {suffix!r} of {str(path)!r}; use .csv, .json or .jsonl (each may end in .gz)"
+        )
     return results_table(table) if validate else table
 
 
 def _read_jsonl(path: Path) -> list[dict]:
     rows = []
-    text = path.read_text()
+    text = read_table_text(path)
     lines = text.split("\n")
     complete = lines if text.endswith("\n") else lines[:-1]  # a torn last line is an interrupted write
     for number, line in enumerate(complete, 1):
@@ -503,7 +512,10 @@ class ResultsLog:
     also forces them to disk). Opening a log whose last line was torn by an
     interrupted write drops that partial line, so new rows start on a line of
     their own. Rows are validated (:func:`result_row`'s checks, for rows built
-    by hand) and an episode already in the log is refused.
+    by hand) and an episode already in the log is refused. A missing ``path``
+    beside a ``path.gz`` (finished results, committed compressed) starts as its
+    decompressed copy, so an evaluation resumes from it; compress the plain
+    file again (``gzip -n -f results.jsonl``) when it is done.
 
     Args:
         path: the ``.jsonl`` file (created with its folders if missing).
@@ -525,6 +537,9 @@ class ResultsLog:
             raise ValueError(f"a results log is a .jsonl file, got {str(self.path)!r}")
         self.fsync = fsync
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        packed = resolve_table(self.path)
+        if packed != self.path and packed.is_file():  # committed compressed: appends go to plain text
+            self.path.write_text(read_table_text(packed))
         if self.path.exists():
             self._drop_torn_line()
             self._rows = _read_jsonl(self.path)
@@ -627,8 +642,8 @@ def completed_episodes(
 ) -> set[tuple]:
     """The ``key`` tuples present in a results log / file / table / list of rows, optionally filtered.
 
-    ``source`` may be a path (``.jsonl``, ``.json``, ``.csv``; a missing file
-    has no rows), a :class:`ResultsLog`, a DataFrame or a list of row dicts.
+    ``source`` may be a path (``.jsonl``, ``.json``, ``.csv``, each perhaps ``.gz``;
+    a missing file has no rows), a :class:`ResultsLog`, a DataFrame or a list of row dicts.
 
     Raises:
         ValueError: rows of several tasks or modalities that ``key`` does not
@@ -637,10 +652,11 @@ def completed_episodes(
     if isinstance(source, ResultsLog):
         rows = source.rows()
     elif isinstance(source, (str, os.PathLike)):
-        path = Path(source)
+        path = resolve_table(source)
         if not path.exists():
             return set()
-        rows = _read_jsonl(path) if path.suffix == ".jsonl" else read_results(path, validate=False).to_dict("records")
+        jsonl = table_suffix(path) == ".jsonl"
+        rows = _read_jsonl(path) if jsonl else read_results(path, validate=False).to_dict("records")
     elif hasattr(source, "to_dict"):
         rows = source.to_dict("records")
     else:

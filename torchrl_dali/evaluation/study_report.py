@@ -19,6 +19,7 @@ from pathlib import Path
 
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES
+from torchrl_dali.evaluation.table_files import read_table_text, resolve_table
 
 __all__ = ["collect_probe_scores", "markdown_table", "probe_table", "write_summary"]
 
@@ -71,9 +72,9 @@ def probe_table(probes, level: str = "episode"):
 
 
 def _read_jsonl(path: Path) -> list[dict]:
-    if not path.is_file():
+    if not resolve_table(path).is_file():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [json.loads(line) for line in read_table_text(path).splitlines() if line.strip()]
 
 
 def write_summary(
