@@ -152,3 +152,16 @@ def test_the_settings_the_pages_state_are_the_committed_runs():
     assert f"h {deter}, MLPs {hidden} x {layers}," in caveats
     assert f"a context encoder {encoder} wide and a forward model {forward} wide" in caveats
     assert f"K = {window} (paper" in caveats and f"action repeat {repeat} (paper" in caveats
+
+
+def test_the_study_page_mean_returns_are_the_committed_episodes():
+    pd = pytest.importorskip("pandas")
+    table = pd.read_csv(RESULTS / "ball_in_cup_cpu" / "results.csv.gz")
+    means = table.groupby(["variant", "seed", "regime"])["return"].mean().round(1)
+    names = {"Dreamer-DR": "dreamer-dr", "cRSSM-S": "crssm-s", "DALI-S": "dali-s", "DALI-S-χ": "dali-s-x"}
+    rows = table_rows((RESULTS / "study.md").read_text(), "run")
+    assert [r[0] for r in rows] == [f"{name} s0 / s1 / s2" for name in names]
+    for label, *cells in rows:
+        variant = names[label.split(" s0")[0]]
+        for regime, cell in zip(("interpolate", "extrapolate", "mixed"), cells, strict=True):
+            assert cell == " / ".join(f"{means[variant, seed, regime]:.1f}" for seed in (0, 1, 2)), (label, regime)
