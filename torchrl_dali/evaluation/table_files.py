@@ -61,6 +61,15 @@ def open_table(path: str | os.PathLike) -> io.TextIOBase:
 
     Raises:
         FileNotFoundError: neither ``path`` nor its other form exists.
+
+    Examples:
+        >>> import tempfile
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> (folder / "results.csv.gz").write_bytes(gzip.compress(b"return\\n1.0\\n"))
+        31
+        >>> with open_table(folder / "results.csv") as f:
+        ...     f.read().splitlines()
+        ['return', '1.0']
     """
     found = resolve_table(path)
     if not found.is_file():
