@@ -3,9 +3,11 @@
 ``"small"`` is DreamerV3's *small* model (Hafner et al. 2023, Table B.1), the
 size the DALI paper uses (Appendix C): a 512-unit block-GRU recurrent state,
 512-unit 2-layer MLPs, 32 categoricals with 32 classes and a CNN of depth 32.
-``"tiny"`` keeps every piece but shrinks it, the context encoder and forward
-model included, for tests and CPU runs (about 0.2M parameters for Dreamer-DR on
-featurized walker, critic and slow critic included).
+``"tiny"`` keeps every piece but shrinks it, the context encoder included, for
+tests and CPU runs (about 0.2M parameters for Dreamer-DR on featurized walker,
+critic and slow critic included). Its forward model keeps the paper's 128 units:
+32 units made ĉ extra capacity for the current state instead of a context
+(docs/results/encoder_learning/README.md).
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class ModelSize:
 PRESETS: dict[str, ModelSize] = {
     "small": ModelSize(deter=512, hidden=512, layers=2, stoch=32, classes=32, cnn_depth=32),
     "tiny": ModelSize(
-        deter=64, hidden=64, layers=2, stoch=8, classes=8, cnn_depth=8, blocks=4, context_hidden=32, forward_hidden=32
+        deter=64, hidden=64, layers=2, stoch=8, classes=8, cnn_depth=8, blocks=4, context_hidden=32, forward_hidden=128
     ),
 }
 

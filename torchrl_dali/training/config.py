@@ -375,7 +375,6 @@ def _test(task: str) -> dict[str, Any]:
         "model": get_preset("tiny", deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, blocks=4, num_bins=41),
         "window": 4,
         "agent.encoder_hidden": 16,
-        "agent.forward_hidden": 16,
         "agent.horizon": 5,
         "agent.lr_world_model": 1e-3,
         "agent.lr_context": 1e-3,
