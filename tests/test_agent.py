@@ -248,3 +248,22 @@ def test_world_model_loss_moves_the_token_statistics_in_training_mode_only():
     agent.world_model_loss.train()
     agent.world_model_loss(sample)
     assert not torch.equal(norm.mean, before), "training never updated the encoder's token statistics"
+
+
+def test_the_context_term_weight_defaults_to_the_encoder_studys_and_the_forward_model_to_128():
+    from torchrl_dali.agent import CROSS_CONTEXT_WEIGHT
+
+    env = make_env("walker-walk")
+    agent = make_agent("dali-s-x", env, size="tiny", window=K)
+    assert agent.world_model_loss.cross_context_weight == CROSS_CONTEXT_WEIGHT == 0.1
+    assert agent.world_model_loss.cross_context_norm == "none"  # Eq. 2 reads ĉ as it is
+    assert (
+        make_agent(
+            "dali-s-x", env, size="tiny", window=K, cross_context_weight=1.0
+        ).world_model_loss.cross_context_weight
+        == 1.0
+    )
+    # The forward model is the paper's 128 wide in both size presets.
+    for size in ("tiny", "small"):
+        forward_model = make_agent("dali-s", env, size=size, window=K).forward_model
+        assert forward_model.net[0].out_features == 128, size

@@ -149,6 +149,16 @@ def test_bad_input_is_rejected_before_any_work(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
+def test_a_config_written_before_the_context_term_weight_keeps_eq2s_weight():
+    for variant, expected in (("dali-s-x", 1.0), ("dali-s", None)):
+        data = make_config(variant, "ball_in_cup-catch", preset="test").to_dict()
+        del data["agent"]["cross_context_weight"]
+        assert TrainConfig.from_dict(data).agent.cross_context_weight == expected
+    data = make_config("dali-s-x", "ball_in_cup-catch", preset="test").to_dict()
+    assert data["agent"]["cross_context_weight"] is None  # a new run: the default, CROSS_CONTEXT_WEIGHT
+    assert TrainConfig.from_dict(data).agent.cross_context_weight is None
+
+
 def test_config_round_trips_and_lists_differences():
     cfg = make_config("crssm-d", TASK, preset="cpu", overrides={"agent.horizon": 7, "model.deter": 128})
     again = TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))

@@ -42,7 +42,10 @@ from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
 from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
 
-__all__ = ["AgentConfig", "Agent", "make_agent", "make_torchrl_actor_loss"]
+__all__ = ["AgentConfig", "Agent", "make_agent", "make_torchrl_actor_loss", "CROSS_CONTEXT_WEIGHT"]
+
+#: The default weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` (Eq. 2: 1; chosen by the encoder study).
+CROSS_CONTEXT_WEIGHT = 0.1
 
 
 @dataclass(frozen=True)
@@ -54,9 +57,11 @@ class AgentConfig:
     ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
     the variant's 0 or 1), ``history`` / ``fd_targets`` / ``cross_targets`` (``None``: the loss's
     defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_FD and
-    L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``cross_context_norm`` / ``cross_context_weight``
-    (``None``: Eq. 2 as written; ``"batch"``: L_cross reads ĉ standardised over the batch; a weight on its
-    ĉ-term; see :class:`DALIWorldModelLoss`), ``shallow_input`` where a shallow
+    L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``cross_context_norm`` (``None``: ĉ as it is,
+    Eq. 2; ``"batch"``: standardised over the batch) and ``cross_context_weight`` (the weight of L_cross's
+    ĉ-term; ``None``: :data:`CROSS_CONTEXT_WEIGHT` = 0.1, not Eq. 2's 1: with weight 1 L_cross shrinks ĉ into
+    ``W_z`` and the trained encoder reads the context worse than its initial weights; the encoder study,
+    docs/results/encoder_learning/README.md), ``shallow_input`` where a shallow
     variant feeds its context: ``"posterior"`` (the paper, §4) or ``"recurrence"`` (the GRU input at every
     step instead, as the authors' code does; docs/index.md), ``posterior_context_gradient`` False (True:
     L_cross also trains φ through the shallow posterior, θ frozen, one reading of §4.3; see
@@ -515,7 +520,9 @@ def make_agent(
         fd_targets=config.fd_targets,
         cross_targets=config.cross_targets,
         cross_context_norm=config.cross_context_norm or "none",
-        cross_context_weight=1.0 if config.cross_context_weight is None else config.cross_context_weight,
+        cross_context_weight=(
+            CROSS_CONTEXT_WEIGHT if config.cross_context_weight is None else config.cross_context_weight
+        ),
         posterior_context_gradient=config.posterior_context_gradient,
         variant=variant.name,
         kl_mode="separate",

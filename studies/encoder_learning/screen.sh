@@ -14,6 +14,7 @@ declare -A RUNS=(
   [x-fw128-cw0.1]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.cross_context_weight=0.1"
   [x-fw128-fdall]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.fd_targets=all"
   [x-fw128-norm-fdall]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.cross_context_norm=batch --set agent.fd_targets=all"
+  [x-fw128-cw0.1-fdall]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.cross_context_weight=0.1 --set agent.fd_targets=all"
 )
 steps=${STEPS:-6000}
 seed=${SEED:-0}

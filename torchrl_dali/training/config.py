@@ -245,6 +245,11 @@ class TrainConfig:
         model = data.pop("model", None)
         agent = data.pop("agent", None)
         config = cls(**data)
+        if isinstance(agent, Mapping) and "cross_context_weight" not in agent:
+            # Written before the option existed: such a run trained with Eq. 2's weight 1 (now 0.1 by default).
+            weight = agent.get("lambda_cross")
+            if get_variant(config.variant).lambda_cross if weight is None else weight:
+                agent = {**agent, "cross_context_weight": 1.0}
         for key, part, part_cls in (("model", model, ModelSize), ("agent", agent, AgentConfig)):
             if part is None:
                 continue
@@ -349,7 +354,7 @@ def _cpu(task: str) -> dict[str, Any]:
         "window": 32,
         "agent.encoder_hidden": 64,
         "agent.lr_world_model": 3e-4,
-        "agent.lr_context": 3e-4,
+        "agent.lr_context": 1e-3,  # the encoder study (docs/results/encoder_learning/README.md)
         "agent.lr_actor": 1e-4,
         "agent.lr_critic": 1e-4,
         "agent.imagination_starts": 128,  # of the 16 x 32 posterior states: ~1.9x faster updates
