@@ -2,12 +2,16 @@
 
 Run from the repository root on the GPU machine::
 
-    python benchmarks/gpu_check.py --out "$OUT"          # at most --budget seconds (default 470)
+    python benchmarks/gpu_check.py --out "$OUT"          # at most --budget seconds (default 320)
+
+The default budget keeps one device call within 6 minutes with the bundle's install (benchmarks/README.md, "The
+GPU check on the device machine"), so that a second call still fits in a session's 15 minutes of device time.
 
 Parts, each in its own subprocess with its own time box (a part that runs out is killed and reported as
 ``timeout``; what it measured up to then is kept):
 
-1. ``env``: torch / CUDA / GPU / package versions, ``nvidia-smi``, the machine load;
+1. ``env``: torch / CUDA / GPU / package versions, ``nvidia-smi``, the machine load, and one rendered
+   64 x 64 walker frame (pixels need EGL there);
 2. ``tests``: ``pytest -m "cuda and not slow"`` (tests/test_cuda.py and the ``cuda`` cases of
    tests/test_agent_lean.py and tests/test_gradient_rules.py: lean vs reference update, gradient rules,
    a short ``--preset cpu --set device=cuda`` training run, its checkpoint read on the CPU);
@@ -48,11 +52,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("env", "tests", "update", "compiled", "training")
-#: Seconds per part on a GPU (the sum stays under the default budget with room for the subprocess starts).
-GPU_BOXES = {"env": 25, "tests": 140, "update": 60, "compiled": 150, "training": 85}
+#: Seconds per part on a GPU (the sum stays under the default budget with room for the subprocess starts). A part
+#: that needs more gets it in a second call, e.g. ``--parts env,compiled --box compiled=290``.
+GPU_BOXES = {"env": 25, "tests": 90, "update": 40, "compiled": 110, "training": 50}
+GPU_BUDGET = 320.0
 #: ... and in a CPU dry run (tiny sizes; the compiled part without compiling): about twice what each part took
 #: on the 2-core development machine at load 3 (11, 23, 57, 46, 47 s), the sum within the default budget.
 DRY_BOXES = {"env": 45, "tests": 90, "update": 120, "compiled": 100, "training": 100}
+DRY_BUDGET = 470.0
 #: In the order the compiled part measures them (the goal's pair first: compiling takes most of its box).
 CONFIGS = ("dali-s-x", "dreamer-dr", "torchrl-dreamer")
 NO_CUDA = "no CUDA device: torch.cuda.is_available() is False"
@@ -84,11 +91,28 @@ def part_env(args, result: dict, save) -> None:
         except Exception as error:  # a missing package is what this part is for
             result[name] = f"MISSING ({type(error).__name__}: {error})"
     result["cpus"] = os.cpu_count()
+    result["mujoco_gl"] = os.environ.get("MUJOCO_GL")
     result["torch_threads"] = torch.get_num_threads()
     result["load"] = os.getloadavg()
     if shutil.which("nvidia-smi"):
         smi = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=20)
         result["nvidia_smi"] = smi.stdout.strip()
+    save()
+    start = time.perf_counter()
+    try:  # pixels need EGL: with no libEGL there, the featurized parts fail too (dm_control imports it)
+        from dm_control import _render
+
+        from torchrl_dali.envs import make_env
+
+        env = make_env("walker-walk", modality="pixels", seed=0, image_size=64)
+        frame = env.reset()["pixels"]
+        env.close()
+        seconds = time.perf_counter() - start
+        result["render"] = (
+            f"ok: {_render.BACKEND}, frame {tuple(frame.shape)}, std {float(frame.std()):.3f}, {seconds:.1f} s"
+        )
+    except Exception as error:  # reported, and the other parts still run
+        result["render"] = f"FAILED ({type(error).__name__}: {error})"
     save()
 
 
@@ -271,7 +295,7 @@ def part_training(args, result: dict, save) -> None:
     if args.cpu_dry_run:
         preset, overrides, limit = "test", ["total_steps=80"], 60.0
     else:
-        preset, overrides, limit = "paper", ["total_steps=5000"], 50.0
+        preset, overrides, limit = "paper", ["total_steps=5000"], 30.0  # (its box: 50 s, the start included)
     overrides += [f"device={args.device}", "logger=none", "progress=false", "eval_every=0", "checkpoint_every=0"]
     result["setting"] = f"dali-s-x walker-walk --preset {preset} " + " ".join(f"--set {o}" for o in overrides)
     result["time_limit_s"] = limit
@@ -350,6 +374,7 @@ def markdown(report: dict) -> str:
         f"- torch {env.get('torch')} (CUDA {env.get('torch_cuda')}), torchrl {env.get('torchrl')}, "
         f"tensordict {env.get('tensordict')}; load {env.get('load')}; {env.get('cpus')} CPUs"
     )
+    lines.append(f"- rendering (MUJOCO_GL={env.get('mujoco_gl')}): {env.get('render', 'not tried')}")
     lines.append(f"- total {report['total_s']:.0f} s of a {report['budget_s']:.0f} s budget")
     if report.get("message"):
         lines += ["", f"**{report['message']}**"]
@@ -401,7 +426,11 @@ def markdown(report: dict) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default=os.environ.get("OUT") or "gpu_check_out", help="report folder ($OUT)")
-    parser.add_argument("--budget", type=float, default=470.0, help="seconds for everything (default 470)")
+    parser.add_argument(
+        "--budget",
+        type=float,
+        help=f"seconds for everything (default {GPU_BUDGET:.0f}; {DRY_BUDGET:.0f} for a dry run)",
+    )
     parser.add_argument("--cpu-dry-run", action="store_true", help="every part on the CPU at tiny sizes")
     parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated subset of {list(PARTS)}")
     parser.add_argument(
@@ -417,6 +446,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.part:
         return run_part(args)
+    if args.budget is None:
+        args.budget = DRY_BUDGET if args.cpu_dry_run else GPU_BUDGET
+    if args.budget <= 0:
+        parser.error(f"--budget must be positive, got {args.budget}")
 
     start = time.monotonic()
     out = Path(args.out)
