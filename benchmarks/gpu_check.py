@@ -481,6 +481,8 @@ def main(argv=None) -> int:
         if name not in PARTS or not seconds.replace(".", "", 1).isdigit():
             parser.error(f"--box {item!r}: expected PART=SECONDS with PART one of {list(PARTS)}")
         boxes[name] = float(seconds)
+    if status == 2:  # only the report of versions runs: it may take the budget (imports are slow on a busy CPU)
+        boxes["env"] = args.budget
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     env.setdefault("MUJOCO_GL", "egl")
     if args.cpu_dry_run:  # tiny models: one thread is the fastest on a shared CPU (torchrl_dali/threads.py)

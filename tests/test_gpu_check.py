@@ -25,6 +25,10 @@ def test_without_cuda_it_says_so_and_exits_2(tmp_path):
     report = json.loads((tmp_path / "gpu_check.json").read_text())
     assert report["selected"] == ["env"] and report["parts"]["env"]["status"] == "ok"
     assert report["parts"]["env"]["cuda_available"] is False
+    sys.path.insert(0, str(SCRIPT.parent))
+    import gpu_check
+
+    assert report["budget_s"] == gpu_check.GPU_BUDGET  # the default without --cpu-dry-run (benchmarks/README.md)
     assert "no CUDA device" in (tmp_path / "gpu_check.md").read_text()
 
 
@@ -39,6 +43,7 @@ def test_a_cpu_dry_run_runs_every_part_and_writes_one_report(tmp_path):
     assert report["mode"] == "cpu-dry-run" and list(parts) == ["env", "tests", "update", "compiled", "training"]
     assert {name: part["status"] for name, part in parts.items()} == dict.fromkeys(parts, "ok")
     assert parts["env"]["torch_threads"] == 1  # a dry run's tiny models: one thread unless told otherwise
+    assert parts["env"]["render"].startswith("ok: egl, frame (3, 64, 64)")  # pixels need EGL on the GPU machine
     assert parts["tests"]["returncode"] == 0 and "skipped" in parts["tests"]["summary"]  # no CUDA: all skip
     rows = parts["update"]["rows"]
     assert sorted(rows) == [
