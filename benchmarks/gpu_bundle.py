@@ -133,8 +133,8 @@ def rebuild_wheel(source: Path, target: Path, cuts: tuple[str, ...]) -> tuple[in
         ...     z.writestr("demo-1.0.dist-info/RECORD", "")
         >>> rebuild_wheel(folder / "demo-1.0-py3-none-any.whl", folder / "slim.whl", ("demo/big/",))
         (1, 1000)
-        >>> check_record(folder / "slim.whl")
-        2
+        >>> check_record(folder / "slim.whl")  # demo/__init__.py
+        1
     """
     if Path(source).resolve() == Path(target).resolve():
         raise ValueError(f"target must differ from source, got {target}")
