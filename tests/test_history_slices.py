@@ -161,11 +161,12 @@ def test_cross_targets_all_aligns_every_step_with_the_world_model_pass(env, monk
     latent = output["next", "state"][:, :-1]
     loss_z, loss_c = cross_modal_loss(contexts, latent, agent.cross_maps)
     torch.testing.assert_close(losses["loss_cross_z"].reshape(()), loss.lambda_cross * loss_z)
-    torch.testing.assert_close(losses["loss_cross_context"].reshape(()), loss.lambda_cross * loss_c)
+    weight = loss.lambda_cross * loss.cross_context_weight
+    torch.testing.assert_close(losses["loss_cross_context"].reshape(()), weight * loss_c)
     monkeypatch.undo()
-    # L_FD stays at the segment end: the value of the default ("end", "end") loss.
+    # L_FD stays at the segment end: the value of the ("end", "end") loss.
     torch.manual_seed(0)
-    default = make_agent("dali-s-x", env, size="tiny", window=6, horizon=2)
+    default = make_agent("dali-s-x", env, size="tiny", window=6, horizon=2, fd_targets="end")
     default.world_model_loss.load_state_dict(loss.state_dict())
     reference = _losses(default, sample)
     torch.testing.assert_close(losses["loss_forward_dynamics"], reference["loss_forward_dynamics"])

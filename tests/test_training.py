@@ -149,11 +149,12 @@ def test_bad_input_is_rejected_before_any_work(tmp_path):
     assert not (tmp_path / "never").exists()
 
 
-def test_a_config_written_before_the_context_term_weight_keeps_eq2s_weight():
-    for variant, expected in (("dali-s-x", 1.0), ("dali-s", None)):
+def test_a_config_written_before_the_encoder_studys_defaults_keeps_what_it_trained_with():
+    for variant, weight, targets in (("dali-s-x", 1.0, "end"), ("dali-s", None, None)):
         data = make_config(variant, "ball_in_cup-catch", preset="test").to_dict()
         del data["agent"]["cross_context_weight"]
-        assert TrainConfig.from_dict(data).agent.cross_context_weight == expected
+        agent = TrainConfig.from_dict(data).agent
+        assert (agent.cross_context_weight, agent.fd_targets) == (weight, targets), variant
     data = make_config("dali-s-x", "ball_in_cup-catch", preset="test").to_dict()
     assert data["agent"]["cross_context_weight"] is None  # a new run: the default, CROSS_CONTEXT_WEIGHT
     assert TrainConfig.from_dict(data).agent.cross_context_weight is None

@@ -56,8 +56,8 @@ class AgentConfig:
     ``forward_hidden`` 128 x ``forward_layers`` 2 (``None``: the size preset's
     ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
     the variant's 0 or 1), ``history`` / ``fd_targets`` / ``cross_targets`` (``None``: the loss's
-    defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_FD and
-    L_cross at the segment end only; ``"all"`` / ``"end"`` choose), ``cross_context_norm`` (``None``: ĉ as it is,
+    defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_cross at the
+    segment end only; ``"all"`` / ``"end"`` choose), ``cross_context_norm`` (``None``: ĉ as it is,
     Eq. 2; ``"batch"``: standardised over the batch) and ``cross_context_weight`` (the weight of L_cross's
     ĉ-term; ``None``: :data:`CROSS_CONTEXT_WEIGHT` = 0.1, not Eq. 2's 1: with weight 1 L_cross shrinks ĉ into
     ``W_z`` and the trained encoder reads the context worse than its initial weights; the encoder study,

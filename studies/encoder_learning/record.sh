@@ -10,7 +10,7 @@ for name in "$@"; do
   mkdir -p "$record" docs/results/encoder_learning/screen
   cp "$run/config.json" "$run/config_history.jsonl" "$record/"
   rm -rf "$record/scalars" && cp -r "$run/logs/scalars" "$record/"
-  tr '\r' '\n' < "$run.log" | grep -v "step/s" > "$record/train.log"
+  tr -d '\000' < "$run.log" | tr '\r' '\n' | grep -v "step/s" > "$record/train.log"
   OMP_NUM_THREADS=1 torchrl-dali analyse encoder "$run" --out "docs/results/encoder_learning/screen/$name" \
     > "docs/results/encoder_learning/screen/$name.log" 2>&1
 done

@@ -15,6 +15,8 @@ declare -A RUNS=(
   [x-fw128-fdall]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.fd_targets=all"
   [x-fw128-norm-fdall]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.cross_context_norm=batch --set agent.fd_targets=all"
   [x-fw128-cw0.1-fdall]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.cross_context_weight=0.1 --set agent.fd_targets=all"
+  # The confirmation: the settings the screen chose (decisions 1-4), spelled out for the pinned code.
+  [x-final]="--variant dali-s-x --set agent.forward_hidden=128 --set agent.cross_context_weight=0.1 --set agent.fd_targets=all --set agent.lr_context=1e-3"
 )
 steps=${STEPS:-6000}
 seed=${SEED:-0}

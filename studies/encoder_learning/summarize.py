@@ -25,8 +25,8 @@ def row(path: Path, split: str) -> str:
     goals = "yes" if g - gi >= GOAL_DELTA and swap >= GOAL_SWAP else "no"
     return (
         f"{path.parent.name:<24} {g:>6.2f} {gi:>6.2f} {g - gi:>+6.2f}   {s:>6.2f} {si:>6.2f} {s - si:>+6.2f}   "
-        f"{swap:>6.2f} {swap_i:>6.2f}   {trained['spread_between_within']:>6.2f} {initial['spread_between_within']:>6.2f}"
-        f"   {goals:>5}  {figures['env_steps']:>6}"
+        f"{swap:>6.2f} {swap_i:>6.2f}   {trained['spread_between_within']:>6.2f} "
+        f"{initial['spread_between_within']:>6.2f}   {goals:>5}  {figures['env_steps']:>6}"
     )
 
 

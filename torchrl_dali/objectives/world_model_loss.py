@@ -42,8 +42,8 @@ world-model sequence starts exactly ``K`` steps before ``t``
 same zero start): its posterior sample is reused and no extra unroll runs.
 L_FD: by default over every world-model step whose next transition is in the
 sample (``fd_targets="all"``, the sum over the K+1-step segments of
-Algorithms 1 / 3) when ``lambda_cross == 0``, and at the segment end only
-(``"end"``, Algorithms 2 / 4) otherwise. L_cross: at the segment end
+Algorithms 1 / 3), for the χ variants too (the encoder study chose it over
+Algorithm 2's segment end only, ``"end"``: docs/results/encoder_learning/README.md). L_cross: at the segment end
 (``cross_targets="end"``, the default, one reading of Algorithm 2) or at every
 world-model step whose next transition is in the sample (``"all"``, as the
 authors' code does), then against the posterior sample ``z`` of the world-model
@@ -113,7 +113,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         lambda_fd: weight of L_FD.
         history: leading steps of each sample used only for context windows
             (default: ``K - 1`` for DALI, 0 otherwise).
-        fd_targets: ``"all"`` or ``"end"`` (default: ``"all"`` if ``lambda_cross == 0`` else ``"end"``).
+        fd_targets: ``"all"`` (the default) or ``"end"``.
         cross_targets: L_cross at the segment end (``"end"``, default) or at every world-model step
             whose next transition is in the sample (``"all"``).
         cross_context_norm: how L_cross reads ``ĉ``: ``"none"`` (Eq. 2 as written, the default)
@@ -222,7 +222,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                 f"variant {variant!r}: lambda_cross={lambda_cross} needs an inferred context and cross_maps"
             )
         if fd_targets is None:
-            fd_targets = "end" if lambda_cross else "all"
+            fd_targets = "all"
         if fd_targets not in FD_TARGETS:
             raise ValueError(f"unknown fd_targets {fd_targets!r}; allowed values are {list(FD_TARGETS)}")
         cross_targets = "end" if cross_targets is None else cross_targets

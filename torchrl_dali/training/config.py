@@ -246,10 +246,13 @@ class TrainConfig:
         agent = data.pop("agent", None)
         config = cls(**data)
         if isinstance(agent, Mapping) and "cross_context_weight" not in agent:
-            # Written before the option existed: such a run trained with Eq. 2's weight 1 (now 0.1 by default).
+            # Written before the encoder study's defaults: a χ run trained with Eq. 2's weight 1 on L_cross's
+            # ĉ-term and L_FD at the segment end (now 0.1 and every step by default); keep what it trained with.
             weight = agent.get("lambda_cross")
             if get_variant(config.variant).lambda_cross if weight is None else weight:
                 agent = {**agent, "cross_context_weight": 1.0}
+                if agent.get("fd_targets") is None:
+                    agent["fd_targets"] = "end"
         for key, part, part_cls in (("model", model, ModelSize), ("agent", agent, AgentConfig)):
             if part is None:
                 continue
