@@ -12,5 +12,13 @@ from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.modules.variants import VARIANTS
 
 __version__ = "0.1.0.dev0"
+"""The package version (`PEP 440 <https://peps.python.org/pep-0440/>`_).
+
+Examples:
+    >>> import torchrl_dali
+    >>> from importlib.metadata import version
+    >>> version("torchrl-dali") == torchrl_dali.__version__
+    True
+"""
 
 __all__ = ["VARIANTS", "Agent", "AgentConfig", "ContextSet", "envs", "make_agent", "make_env", "__version__"]

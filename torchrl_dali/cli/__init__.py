@@ -25,6 +25,13 @@ COMMANDS = {
     "sweep": "launch seeds x variants x context settings of train",
     "study": "the resumable CPU study: budget, train, evaluate, report (DALI vs Dreamer-DR)",
 }
+"""The commands of ``torchrl-dali`` and their one-line help (each is a module ``torchrl_dali.cli.<name>``).
+
+Examples:
+    >>> from torchrl_dali.cli import COMMANDS
+    >>> list(COMMANDS)
+    ['train', 'evaluate', 'analyse', 'sweep', 'study']
+"""
 
 
 def _usage() -> str:

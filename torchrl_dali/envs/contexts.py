@@ -35,8 +35,29 @@ __all__ = [
 ]
 
 REGIMES = ("interpolate", "extrapolate", "mixed")
+"""The regime labels of :func:`regime`, in the order reports show them.
+
+Examples:
+    >>> from torchrl_dali.envs import REGIMES, regime
+    >>> REGIMES
+    ('interpolate', 'extrapolate', 'mixed')
+    >>> regime("walker-walk", {"gravity": 19.6}) in REGIMES
+    True
+"""
 _TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
 CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
+"""The names :meth:`ContextSet.from_name` (and ``make_env(contexts=...)``) accepts.
+
+``"default"`` is the unmodified task, ``"single_0"`` / ``"single_1"`` vary one feature, ``"double"`` both
+(100 contexts each, drawn in the training ranges), ``"evaluation"`` is the 84-context grid.
+
+Examples:
+    >>> from torchrl_dali.envs import CONTEXT_SET_NAMES, ContextSet
+    >>> CONTEXT_SET_NAMES
+    ('default', 'single_0', 'single_1', 'double', 'evaluation')
+    >>> [len(ContextSet.from_name("walker-walk", name)) for name in CONTEXT_SET_NAMES]
+    [1, 100, 100, 100, 84]
+"""
 
 
 @dataclass(frozen=True)
@@ -163,16 +184,24 @@ QUADRUPED_ACTUATOR_STRENGTH = dataclasses.replace(
     "with mjWARN_BADQACC from about 2.7 to 2.8",
 )
 
-#: The contextual tasks, ``"<domain>-<task>"``, and their features in order. Every
-#: feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
-#: (``benchmarks/probe_context_limits.py`` measures it): values outside are
-#: rejected by :func:`validate_context`, which every context set, list and grid
-#: file goes through.
 TASKS: dict[str, tuple[ContextFeature, ...]] = {
     "ball_in_cup-catch": (GRAVITY, STRING_LENGTH),
     "walker-walk": (GRAVITY, ACTUATOR_STRENGTH),
     "quadruped-walk": (GRAVITY, QUADRUPED_ACTUATOR_STRENGTH),
 }
+"""The contextual tasks, ``"<domain>-<task>"``, and their features in order.
+
+Every feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
+(``benchmarks/probe_context_limits.py`` measures it); values outside are rejected by
+:func:`validate_context`, which every context set, list and grid file goes through.
+
+Examples:
+    >>> from torchrl_dali.envs import TASKS
+    >>> sorted(TASKS)
+    ['ball_in_cup-catch', 'quadruped-walk', 'walker-walk']
+    >>> [(f.name, f.train) for f in TASKS["ball_in_cup-catch"]]
+    [('gravity', (4.9, 14.7)), ('string_length', (0.15, 0.45))]
+"""
 
 
 def task_features(task: str) -> tuple[ContextFeature, ...]:

@@ -25,8 +25,26 @@ from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, Rende
 __all__ = ["make_env", "MODALITIES", "DMC_CONTROL_STEPS"]
 
 MODALITIES = ("featurized", "pixels")
-#: Control steps of a DeepMind Control episode (every task here: 1000).
+"""The observation modalities of :func:`make_env`.
+
+``"featurized"`` is dm_control's state vector under ``"observation"``; ``"pixels"`` a ``[3, H, W]`` frame
+in [0, 1] under ``"pixels"``.
+
+Examples:
+    >>> from torchrl_dali.envs import MODALITIES
+    >>> MODALITIES
+    ('featurized', 'pixels')
+"""
 DMC_CONTROL_STEPS = 1000
+"""The control steps of a DeepMind Control episode (every task here has 1000).
+
+An episode is ``DMC_CONTROL_STEPS // action_repeat`` agent steps.
+
+Examples:
+    >>> from torchrl_dali.envs import DMC_CONTROL_STEPS
+    >>> DMC_CONTROL_STEPS, DMC_CONTROL_STEPS // 2  # agent steps at the default action repeat 2
+    (1000, 500)
+"""
 # DreamerV3's cameras for the DeepMind Control suite.
 _CAMERAS = {"quadruped": 2}
 

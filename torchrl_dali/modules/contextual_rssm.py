@@ -126,9 +126,9 @@ class ContextRSSMPriorV3(RSSMPriorV3):
 
     Args:
         context_dim: size of the context vector.
-        action_dim, hidden_dim, rnn_hidden_dim, num_categoricals, num_classes,
-        num_blocks, num_layers, prior_num_layers, norm_eps, unimix: as in
-        :class:`~torchrl.modules.RSSMPriorV3` (always ``recurrent_model="block_gru"``).
+        action_dim: as in :class:`~torchrl.modules.RSSMPriorV3` (always ``recurrent_model="block_gru"``), and
+            so are ``hidden_dim``, ``rnn_hidden_dim``, ``num_categoricals``, ``num_classes``, ``num_blocks``,
+            ``num_layers``, ``prior_num_layers``, ``norm_eps`` and ``unimix``.
 
     Examples:
         >>> import torch

@@ -66,6 +66,15 @@ PRESETS: dict[str, ModelSize] = {
         deter=64, hidden=64, layers=2, stoch=8, classes=8, cnn_depth=8, blocks=4, context_hidden=32, forward_hidden=32
     ),
 }
+"""The named model sizes: ``"small"`` (DreamerV3 *small*, the paper's) and ``"tiny"`` (CPU runs, tests).
+
+Examples:
+    >>> from torchrl_dali.modules import PRESETS
+    >>> sorted(PRESETS)
+    ['small', 'tiny']
+    >>> PRESETS["small"].deter, PRESETS["small"].stoch, PRESETS["small"].classes
+    (512, 32, 32)
+"""
 
 
 def get_preset(size: str | ModelSize, **overrides) -> ModelSize:

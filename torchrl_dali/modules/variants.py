@@ -68,6 +68,15 @@ VARIANTS: dict[str, Variant] = {
         Variant("dali-d-x", "inferred", "deep", 1.0),
     )
 }
+"""The seven variants by name: where the context comes from and where it enters.
+
+Examples:
+    >>> from torchrl_dali.modules import VARIANTS
+    >>> list(VARIANTS)
+    ['dreamer-dr', 'crssm-s', 'crssm-d', 'dali-s', 'dali-s-x', 'dali-d', 'dali-d-x']
+    >>> VARIANTS["dali-d-x"].source, VARIANTS["dali-d-x"].integration, VARIANTS["dali-d-x"].lambda_cross
+    ('inferred', 'deep', 1.0)
+"""
 
 
 def get_variant(name: str | Variant) -> Variant:
