@@ -74,6 +74,14 @@ class AgentConfig:
     Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
     given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
     1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
+
+    Examples:
+        >>> from torchrl_dali import AgentConfig, make_agent, make_env
+        >>> AgentConfig().horizon, AgentConfig().lr_context
+        (15, 0.0001)
+        >>> agent = make_agent("dali-d", make_env("walker-walk"), size="tiny", window=8, horizon=5, lr_context=3e-4)
+        >>> agent.config.horizon, agent.learning_rates["context"]
+        (5, 0.0003)
     """
 
     context_dim: int = 8
@@ -128,6 +136,23 @@ class Agent:
         param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint; with
             ``freeze_context`` the context group's do not require gradients and no optimizer gets them).
         learning_rates: the learning rate of each group.
+
+    Examples:
+        One update of a tiny DALI-S-χ on random walker-like sequences (:mod:`torchrl_dali.testing`):
+
+        >>> import torch
+        >>> from torchrl_dali import make_agent, make_env
+        >>> from torchrl_dali.testing import random_sequences
+        >>> agent = make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4)
+        >>> optimizer = agent.optimizer()  # one Adam, a parameter group (and learning rate) per module
+        >>> sample = random_sequences(2, agent.sample_length(8))  # [B, K - 1 + L]
+        >>> encoder = [p.detach().clone() for p in agent.param_groups["context"]]
+        >>> losses = agent.update(sample, optimizer)
+        >>> sorted(k for k in losses.keys() if k.startswith("loss_"))  # doctest: +NORMALIZE_WHITESPACE
+        ['loss_actor', 'loss_cross_context', 'loss_cross_z', 'loss_forward_dynamics', 'loss_model_continue',
+         'loss_model_dynamic', 'loss_model_reco', 'loss_model_representation', 'loss_model_reward', 'loss_value']
+        >>> any(not torch.equal(a, b) for a, b in zip(encoder, agent.param_groups["context"]))  # φ trained
+        True
     """
 
     variant: Variant
@@ -407,6 +432,19 @@ def make_agent(
     Raises:
         ValueError: unknown variant, size or override; a cRSSM variant whose task cannot be found; a device
             that is not available.
+
+    Examples:
+        >>> from torchrl_dali import make_agent, make_env
+        >>> env = make_env("ball_in_cup-catch", contexts="double", seed=0)
+        >>> agent = make_agent("dali-s-x", env, size="tiny", window=8)
+        >>> env = agent.prime_env(env)  # the policy's recurrent entries and K-window, reset at every episode
+        >>> td = env.rollout(10, agent.policy)  # ĉ inferred online
+        >>> td["context_embedding"].shape, td["context", "gravity"].shape  # inferred vs ground truth
+        (torch.Size([10, 8]), torch.Size([10, 1]))
+        >>> make_agent("dali-z", env)
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown variant 'dali-z'; allowed variants are ...
     """
     if device is not None:
         from torchrl_dali.training.devices import resolve_device

@@ -41,7 +41,17 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run ``torchrl-dali <command> [options]``; returns the command's exit status."""
+    """Run ``torchrl-dali <command> [options]``; returns the command's exit status.
+
+    Args:
+        argv: the arguments after ``torchrl-dali`` (``None``: ``sys.argv[1:]``).
+
+    Examples:
+        >>> from torchrl_dali.cli import main
+        >>> main(["fly"])  # bad input: a message naming it, exit status 2
+        torchrl-dali: unknown command 'fly'; allowed commands are ...
+        2
+    """
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())

@@ -88,6 +88,16 @@ class HistorySliceSampler(SliceSampler):
     Raises:
         ValueError: a negative ``history``, ``num_slices`` instead of ``slice_len``,
             ``strict_length=False`` or ``span``.
+
+    Examples:
+        >>> from torchrl_dali.data import HistorySliceSampler
+        >>> sampler = HistorySliceSampler(slice_len=16, history=15, end_key=("next", "done"), traj_key=None)
+        >>> sampler.slice_len, sampler.history  # a sample is [B, 15 + 16]
+        (16, 15)
+        >>> HistorySliceSampler(slice_len=16, history=-1)
+        Traceback (most recent call last):
+        ...
+        ValueError: history must be a non-negative integer, got -1
     """
 
     def __init__(self, *, history: int = 0, **kwargs):
@@ -189,6 +199,25 @@ class HistoryReplayBuffer(TensorDictReplayBuffer):
 
     TorchRL writes the sampler's mask into a sample after the buffer's transforms, so the
     padding happens here, right after :meth:`sample`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage
+        >>> from torchrl_dali.data import HistoryReplayBuffer, HistorySliceSampler
+        >>> rb = HistoryReplayBuffer(
+        ...     storage=LazyTensorStorage(100),
+        ...     sampler=HistorySliceSampler(slice_len=3, history=2, end_key=("next", "done"), traj_key=None),
+        ...     batch_size=2 * 3)  # 2 slices of 3 world-model steps
+        >>> steps = torch.arange(10.0).unsqueeze(-1)  # one 10-step episode
+        >>> _ = rb.extend(TensorDict({"observation": steps + 1, "is_init": steps.eq(0),
+        ...     "next": {"done": steps.eq(9)}}, [10]))
+        >>> sample = rb.sample()
+        >>> sample.shape  # 2 steps of history + 3
+        torch.Size([2, 5])
+        >>> padded = ~sample["collector", "mask"]  # history steps before the episode start
+        >>> bool(sample["observation"][padded].eq(0).all())
+        True
     """
 
     def sample(self, *args, **kwargs):

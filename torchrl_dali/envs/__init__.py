@@ -1,4 +1,15 @@
-"""Contextual DeepMind Control environments (CARL semantics, applied in place)."""
+"""Contextual DeepMind Control environments (CARL semantics, applied in place).
+
+A context (gravity, string length, actuator strength) is drawn at every reset and written into the live MuJoCo
+model; the ground truth travels with the data under ``("context", <name>)`` (docs/envs.md).
+
+Examples:
+    >>> from torchrl_dali.envs import make_env
+    >>> env = make_env("walker-walk", contexts="double", seed=0)
+    >>> td = env.rollout(3)
+    >>> td["observation"].shape, td["context", "gravity"].shape
+    (torch.Size([3, 24]), torch.Size([3, 1]))
+"""
 
 from torchrl_dali.envs import _headless  # noqa: F401  (must precede dm_control)
 from torchrl_dali.envs.contexts import (

@@ -80,6 +80,14 @@ class ContextFeature:
         upper_bound: largest allowed value (inclusive): what the task's
             simulation runs (see :data:`TASKS` and docs/envs.md).
         bounds_reason: why the allowed range ends where it does (quoted in errors).
+
+    Examples:
+        >>> from torchrl_dali.envs import task_features
+        >>> gravity = task_features("walker-walk")[0]
+        >>> gravity.name, gravity.default, gravity.train, gravity.extrapolate
+        ('gravity', 9.81, (4.9, 14.7), (0.98, 19.6))
+        >>> gravity.in_train_range(3.0), gravity.allowed_range
+        (False, '(0.0, 100.0]')
     """
 
     name: str
@@ -205,7 +213,16 @@ Examples:
 
 
 def task_features(task: str) -> tuple[ContextFeature, ...]:
-    """The context features of ``task``, in their canonical order."""
+    """The context features of ``task``, in their canonical order.
+
+    Raises:
+        ValueError: an unknown task.
+
+    Examples:
+        >>> from torchrl_dali.envs import task_features
+        >>> [f.name for f in task_features("ball_in_cup-catch")]
+        ['gravity', 'string_length']
+    """
     try:
         return TASKS[task]
     except KeyError:
@@ -213,10 +230,24 @@ def task_features(task: str) -> tuple[ContextFeature, ...]:
 
 
 def feature_names(task: str) -> tuple[str, ...]:
+    """The names of ``task``'s context features, in their canonical order (the order of every tensor).
+
+    Examples:
+        >>> from torchrl_dali.envs import feature_names
+        >>> feature_names("walker-walk")
+        ('gravity', 'actuator_strength')
+    """
     return tuple(f.name for f in task_features(task))
 
 
 def default_context(task: str) -> dict[str, float]:
+    """The context of the unmodified dm_control task.
+
+    Examples:
+        >>> from torchrl_dali.envs import default_context
+        >>> default_context("ball_in_cup-catch")
+        {'gravity': 9.81, 'string_length': 0.3}
+    """
     return {f.name: f.default for f in task_features(task)}
 
 
@@ -227,6 +258,15 @@ def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float
         TypeError: ``context`` is not a mapping.
         ValueError: a feature the task does not have, or a value that is not a
             number or lies outside the feature's allowed range.
+
+    Examples:
+        >>> from torchrl_dali.envs import validate_context
+        >>> validate_context("walker-walk", {"gravity": 3.0})
+        {'gravity': 3.0, 'actuator_strength': 1.0}
+        >>> validate_context("walker-walk", {"gravity": 0.0})
+        Traceback (most recent call last):
+        ...
+        ValueError: non-physical value 0.0 for context feature 'gravity': allowed values are ...
     """
     features = task_features(task)
     if not isinstance(context, Mapping):
@@ -245,6 +285,13 @@ def regime(task: str, context: Mapping[str, float]) -> str:
     differ from their defaults and exactly one of them lies outside its
     training range. Extrapolate: everything else (a single-factor sweep out of
     range, or both factors out of range).
+
+    Examples:
+        >>> from torchrl_dali.envs import regime
+        >>> regime("walker-walk", {"gravity": 12.0}), regime("walker-walk", {"gravity": 19.6})
+        ('interpolate', 'extrapolate')
+        >>> regime("walker-walk", {"gravity": 19.6, "actuator_strength": 1.5})
+        'mixed'
     """
     features = task_features(task)
     context = validate_context(task, context)
@@ -258,8 +305,21 @@ def regime(task: str, context: Mapping[str, float]) -> str:
 
 
 def normalize_context(task: str, values: torch.Tensor) -> torch.Tensor:
-    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over
-    the training ranges (values outside the range map outside ``[-1, 1]``)."""
+    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over the training ranges.
+
+    Values outside the range map outside ``[-1, 1]``.
+
+    Raises:
+        ValueError: the last dimension is not the task's number of features.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_dali.envs import normalize_context
+        >>> normalize_context("walker-walk", torch.tensor([[4.9, 0.5], [14.7, 1.0], [19.6, 2.0]]))
+        tensor([[-1.0000, -1.0000],
+                [ 1.0000,  0.0000],
+                [ 2.0000,  2.0000]])
+    """
     features = task_features(task)
     if values.shape[-1] != len(features):
         raise ValueError(

@@ -82,6 +82,16 @@ def counterfactual_starts(
 
     Raises:
         ValueError: no context embedding (Dreamer-DR), no observations (or actions) kept, or no step selected.
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import collect_agent_rollouts, counterfactual_starts, load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
+        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
+        >>> starts = counterfactual_starts(rollouts, "observation", stride=5)  # steps 3, 8, 13, 18 of each episode
+        >>> starts.step.tolist(), starts.context.shape
+        ([3, 8, 13, 18, 3, 8, 13, 18], torch.Size([8, 8]))
     """
     if rollouts.context_embedding is None:
         raise ValueError(f"variant {rollouts.variant!r} has no context embedding to perturb")
@@ -173,6 +183,19 @@ def analyse_counterfactuals(
     Raises:
         ValueError: bad ``actions``, ``sign`` or ``decoder_context``, no context, fewer than ``2 * folds``
             start states.
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import analyse_counterfactuals, collect_agent_rollouts, load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> run = load_run(trained_run())
+        >>> rollouts = collect_agent_rollouts(run, ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))
+        >>> analysis = analyse_counterfactuals(run, rollouts, horizon=8, stride=2, folds=2, bootstrap=20,
+        ...                                    permutations=20)
+        >>> analysis.report.table.columns.tolist()
+        ['multiple', 'sign', 'dim', 'delta', 'auc', 'ci_low', 'ci_high', 'rank']
+        >>> sorted(analysis.report.ranking())  # every dimension of ĉ, most distinguishable first
+        [0, 1, 2, 3, 4, 5, 6, 7]
     """
     if actions not in ACTIONS:
         raise ValueError(f"actions must be one of {list(ACTIONS)}, got {actions!r}")

@@ -86,6 +86,17 @@ def probe_agent(
     Raises:
         ValueError: fewer than 2 distinct Interpolate contexts, a window outside ``[1, K]``, an
             ``initial_encoder`` for rollouts without an encoder.
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run, probe_agent
+        >>> from torchrl_dali.testing import trained_run
+        >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
+        >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])
+        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
+        >>> report = probe_agent(rollouts, windows=[2, 4], holdout=0.4)
+        >>> sorted(report.scores["feature"].unique()), sorted(report.scores["split"].unique())
+        (['belief', 'c_hat'], ['extrapolate', 'fit', 'interpolate'])
     """
     pd = require("pandas")
     labels = rollouts.row_labels()
@@ -128,7 +139,22 @@ def probe_agent(
 
 
 def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title: str | None = None) -> Path:
-    """``ĉ`` vs ``h``: per-episode R² per split and factor; R² vs step (trained K); ĉ's R² vs K."""
+    """``ĉ`` vs ``h``: per-episode R² per split and factor; R² vs step (trained K); ĉ's R² vs K.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run, plot_agent_probe, probe_agent
+        >>> from torchrl_dali.testing import trained_run
+        >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
+        >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])
+        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
+        >>> report = probe_agent(rollouts, windows=[4])
+        >>> path = plot_agent_probe(report, Path(tempfile.mkdtemp()) / "probe.png")
+        >>> path.name, path.read_bytes()[1:4] == b"PNG"
+        ('probe.png', True)
+    """
     from torchrl_dali.evaluation.plots import new_figure, save_figure
 
     s, b = report.scores, report.by_step

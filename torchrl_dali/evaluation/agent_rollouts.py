@@ -56,6 +56,17 @@ class AgentRollouts:
         returns: ``[E]`` episode returns.
         encoder: the context encoder (for :meth:`reencode`), window: its trained ``K``.
         action: ``[E, T, a]`` the actions taken (kept with the observations; ``None`` if not kept).
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 19.6}])
+        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts)
+        >>> rollouts.regime, rollouts.context_embedding.shape, rollouts.belief.shape  # E = 2 episodes of T = 40 steps
+        (['interpolate', 'extrapolate'], torch.Size([2, 40, 8]), torch.Size([2, 40, 32]))
+        >>> rollouts.contexts[:, 0].tolist()  # ground-truth gravity
+        [9.81, 19.6]
     """
 
     task: str
@@ -148,6 +159,18 @@ def collect_agent_rollouts(
 
     Raises:
         ValueError: ``episodes < 1``, or ``context_indices`` not one per context.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": 4.9}, {"gravity": 14.7}])
+        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, episodes=2, max_episode_steps=20)
+        >>> rollouts.context_index, rollouts.observation.shape
+        ([0, 0, 1, 1], torch.Size([4, 20, 8]))
+        >>> bool(torch.allclose(rollouts.reencode(4), rollouts.context_embedding, atol=1e-5))  # ĉ from the tokens
+        True
     """
     from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, MIN_ROWS, EpisodeJob, run_batched_trajectories
 

@@ -91,6 +91,19 @@ class CounterfactualProtocol:
             that original and counterfactual differ only through the context.
         start: the start states, in whatever form ``imagine`` accepts.
         context: ``[N, d]`` the inferred ``ĉ`` of the start states.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_dali.evaluation import CounterfactualProtocol
+        >>> def imagine(start, c):  # [N] starts, [N, d] contexts -> [N, H = 4, 1] "observations"
+        ...     return start[:, None, None] + c[:, :1, None] * torch.arange(4.0)[None, :, None]
+        >>> protocol = CounterfactualProtocol(imagine, torch.zeros(6), torch.randn(6, 2))
+        >>> protocol.num_dims, protocol.imagine(protocol.start, protocol.context).shape
+        (2, torch.Size([6, 4, 1]))
+        >>> CounterfactualProtocol(imagine, torch.zeros(1), torch.randn(1, 2))
+        Traceback (most recent call last):
+        ...
+        ValueError: context must be [N >= 2, d], got shape (1, 2)
     """
 
     imagine: ImagineFn

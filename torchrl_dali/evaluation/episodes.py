@@ -83,7 +83,15 @@ def episode_seed(seed: int, context_index: int, episode: int) -> int:
 
 @dataclass(frozen=True)
 class EpisodeJob:
-    """One episode to run: the context's index (part of the seed), the context, the episode index."""
+    """One episode to run: the context's index (part of the seed), the context, the episode index.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import EpisodeJob
+        >>> EpisodeJob(3, {"gravity": 2.45}, episode=1)
+        EpisodeJob(context_index=3, context={'gravity': 2.45}, episode=1)
+        >>> EpisodeJob(3, {"gravity": 2.45}, 1) == EpisodeJob(3, {}, 1)  # identified by (context_index, episode)
+        True
+    """
 
     context_index: int
     context: Mapping[str, float] = field(compare=False)  # jobs compare and hash by (context_index, episode)
@@ -194,6 +202,15 @@ def run_batched_episodes(
     Raises:
         ValueError: an unknown policy name, ``num_envs`` / ``min_rows`` < 1, a job given twice, or two
             contexts under one context index.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import EpisodeJob, run_batched_episodes
+        >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(1, {"gravity": 2.45}, 0), EpisodeJob(1, {"gravity": 2.45}, 1)]
+        >>> returns = dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=2))
+        >>> sorted((job.context_index, job.episode) for job in returns)
+        [(0, 0), (1, 0), (1, 1)]
+        >>> returns == dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=3))
+        True
     """
     runs = _batched(
         policy,

@@ -99,6 +99,13 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
     Raises:
         ValueError: an unknown name or feature, a non-physical value (naming the file and the value),
             an empty or unreadable file.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import load_contexts
+        >>> len(load_contexts("walker-walk", None)), load_contexts("walker-walk", "quick").regime_counts()
+        (84, {'interpolate': 2, 'extrapolate': 2, 'mixed': 2})
+        >>> load_contexts("walker-walk", [{"gravity": 3.0}])[0]
+        {'gravity': 3.0, 'actuator_strength': 1.0}
     """
     if spec is None:
         return ContextSet.evaluation_grid(task)
@@ -193,6 +200,17 @@ class EvaluationResult:
         plan: the :class:`EvaluationPlan`.
         ran: episodes run by this call (0: everything was already there).
         files: ``{"jsonl", "csv", "json", "plan"}`` paths.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs
+        >>> from torchrl_dali.testing import trained_run
+        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
+        >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,
+        ...                        max_episode_steps=10)
+        >>> result.ran, sorted(result.files), sorted(result.table["variant"].unique())  # the agent, the random policy
+        (4, ['csv', 'json', 'jsonl', 'plan'], ['dali-s', 'random'])
     """
 
     table: Any
@@ -417,6 +435,18 @@ def evaluate_runs(
             all before any episode runs.
         RunLockedError: another process is evaluating into ``out_dir``
             (:mod:`~torchrl_dali.training.run_lock`).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs
+        >>> from torchrl_dali.testing import trained_run
+        >>> out, contexts = tempfile.mkdtemp(), ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
+        >>> result = evaluate_runs([trained_run()], out, contexts=contexts, episodes=2, max_episode_steps=10)
+        >>> result.ran, len(result.table), "normalized_score" in result.table
+        (8, 8, True)
+        >>> evaluate_runs([trained_run()], out, contexts=contexts, episodes=2, max_episode_steps=10).ran  # resumed
+        0
     """
     from torchrl_dali.evaluation.scores import normalize_scores, write_results
 

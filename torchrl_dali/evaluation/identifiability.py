@@ -306,6 +306,20 @@ def plot_probe(
         report: :func:`probe_context`'s report.
         path: the ``.png`` to write.
         window: the ``K`` of the first two panels (default: the largest).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import torch
+        >>> from torchrl_dali.evaluation import plot_probe, probe_context
+        >>> g = torch.Generator().manual_seed(0)
+        >>> contexts = (torch.rand(20, 2, generator=g) * 2 - 1).repeat_interleave(5, 0)  # 20 episodes of 5 steps
+        >>> features = contexts @ torch.randn(2, 4, generator=g) + 0.1 * torch.randn(100, 4, generator=g)
+        >>> report = probe_context(features, contexts, episode=torch.arange(20).repeat_interleave(5),
+        ...                        step=torch.arange(5).repeat(20), regime=["interpolate"] * 100)
+        >>> path = plot_probe(report, Path(tempfile.mkdtemp()) / "probe.png")
+        >>> path.name, path.read_bytes()[1:4] == b"PNG"
+        ('probe.png', True)
     """
     from torchrl_dali.evaluation.plots import new_figure, save_figure
 

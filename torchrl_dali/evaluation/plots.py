@@ -135,6 +135,18 @@ def plot_iqm(
         regimes: panels (default: those in the report, in Interpolate, Extrapolate, Mixed order).
         colors: variant -> colour.
         title: figure title (default: task and modality).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import pandas as pd
+        >>> table = pd.DataFrame({"variant": ["a"] * 4 + ["b"] * 4, "task": "walker-walk", "modality": "featurized",
+        ...                       "regime": "interpolate", "seed": [0, 0, 1, 1] * 2, "context_index": [0, 1] * 4,
+        ...                       "episode": 0, "normalized_score": [0.9, 0.8, 0.7, 0.9, 0.1, 0.2, 0.3, 0.2]})
+        >>> from torchrl_dali.evaluation import iqm_report, plot_iqm
+        >>> path = plot_iqm(iqm_report(table, reps=100), Path(tempfile.mkdtemp()) / "iqm.png")
+        >>> path.name, path.read_bytes()[1:4] == b"PNG"
+        ('iqm.png', True)
     """
     frame = _select(report, metric=metric, task=task, modality=modality)
     task, modality = _single(frame, "task", task), _single(frame, "modality", modality)
@@ -173,6 +185,18 @@ def plot_poi(
     Args:
         poi: :func:`~torchrl_dali.evaluation.aggregate.poi_report`'s DataFrame.
         path: the ``.png`` to write.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import pandas as pd
+        >>> table = pd.DataFrame({"variant": ["a"] * 4 + ["b"] * 4, "task": "walker-walk", "modality": "featurized",
+        ...                       "regime": "interpolate", "seed": [0, 0, 1, 1] * 2, "context_index": [0, 1] * 4,
+        ...                       "episode": 0, "normalized_score": [0.9, 0.8, 0.7, 0.9, 0.1, 0.2, 0.3, 0.2]})
+        >>> from torchrl_dali.evaluation import plot_poi, poi_report
+        >>> path = plot_poi(poi_report(table, variant="a", reps=100), Path(tempfile.mkdtemp()) / "poi.png")
+        >>> path.name, path.read_bytes()[1:4] == b"PNG"
+        ('poi.png', True)
     """
     frame = _select(poi, task=task, modality=modality)
     task, modality = _single(frame, "task", task), _single(frame, "modality", modality)
@@ -294,6 +318,19 @@ def plot_heatmaps(
 
     The colour scale is shared (``vmin`` / ``vmax``, default 0 to 1000 for
     returns, 0 to 1 for normalised scores, else the data's range).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import pandas as pd
+        >>> from torchrl_dali.evaluation import plot_heatmaps
+        >>> table = pd.DataFrame({"variant": "a", "task": "ball_in_cup-catch", "modality": "featurized", "seed": 0,
+        ...                       "gravity": [4.9, 14.7, 0.98], "string_length": [0.45, 0.15, 0.6],
+        ...                       "return": [100.0, 300.0, 20.0]})  # three cells of the 8 x 7 two-factor grid
+        >>> path = plot_heatmaps(table, Path(tempfile.mkdtemp()) / "heatmaps.png", task="ball_in_cup-catch",
+        ...                      variants=["a"])
+        >>> path.name, path.read_bytes()[1:4] == b"PNG"
+        ('heatmaps.png', True)
     """
     if isinstance(variants, str):
         variants = [variants]
@@ -434,6 +471,16 @@ def plot_learning_curves(
     Args:
         curves: label (e.g. a variant) -> logs, as :func:`learning_curve_data` takes.
         path: the ``.png`` to write.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import pandas as pd
+        >>> from torchrl_dali.evaluation import plot_learning_curves
+        >>> log = pd.DataFrame({"seed": [0, 0, 1, 1], "step": [0, 10, 0, 10], "return": [0.0, 10.0, 2.0, 30.0]})
+        >>> path = plot_learning_curves({"dali-s-x": log}, Path(tempfile.mkdtemp()) / "curves.png")
+        >>> path.name, path.read_bytes()[1:4] == b"PNG"
+        ('curves.png', True)
     """
     if not curves:
         raise ValueError("no curves to plot")

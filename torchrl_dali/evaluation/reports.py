@@ -96,6 +96,18 @@ def write_reports(
 
     Raises:
         KeyError, ValueError: a variant / regime the table lacks (before any bootstrap).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs, write_reports
+        >>> from torchrl_dali.testing import trained_run
+        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
+        >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,
+        ...                        max_episode_steps=10)
+        >>> files = write_reports(result.table, tempfile.mkdtemp(), reps=50)
+        >>> all(path.is_file() for path in files.values()), sorted(files)[0]
+        (True, 'iqm')
     """
     from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
 
@@ -146,7 +158,24 @@ def write_reports(
 
 
 def report_from_file(path: str | os.PathLike, out_dir: str | os.PathLike | None = None, **kwargs) -> dict[str, Path]:
-    """:func:`write_reports` of a results file (``.jsonl`` / ``.csv`` / ``.json``); errors name the file."""
+    """:func:`write_reports` of a results file (``.jsonl`` / ``.csv`` / ``.json``); errors name the file.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs, report_from_file
+        >>> from torchrl_dali.testing import trained_run
+        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
+        >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,
+        ...                        max_episode_steps=10)
+        >>> files = report_from_file(result.files["jsonl"], tempfile.mkdtemp(), reps=50)
+        >>> all(path.is_file() for path in files.values())
+        True
+        >>> report_from_file("missing.jsonl")
+        Traceback (most recent call last):
+        ...
+        FileNotFoundError: no results file 'missing.jsonl'
+    """
     path = Path(path)
     try:
         table = read_results(path)

@@ -50,7 +50,16 @@ CHECKPOINT_DIR = "checkpoints"
 
 
 class RunLoadError(ValueError):
-    """A run or checkpoint that cannot be evaluated; the message names the file and the problem."""
+    """A run or checkpoint that cannot be evaluated; the message names the file and the problem.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import RunLoadError, load_run
+        >>> try:
+        ...     load_run("runs/no-such-run")
+        ... except RunLoadError as error:  # a ValueError
+        ...     print(error)
+        runs/no-such-run: no such run directory or checkpoint file
+    """
 
 
 @dataclass
@@ -64,6 +73,13 @@ class LoadedRun:
         agent: the :class:`~torchrl_dali.agent.Agent` with the trained weights.
         label: the name the results table uses (default: the variant).
         counters: the checkpoint's progress counters (``env_steps``, ``updates``, ...).
+
+    Examples:
+        >>> from torchrl_dali.evaluation import load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> run = load_run(trained_run(), label="mine")
+        >>> run.variant, run.task, run.modality, run.env_steps, run.label, run.state_path.name
+        ('dali-s', 'ball_in_cup-catch', 'featurized', 80, 'mine', 'state.pt')
     """
 
     path: Path
@@ -224,17 +240,18 @@ def weights_digest(agent) -> str:
     Returns:
         The first 16 hex digits of the SHA-256 of every checkpointed tensor (name, dtype, shape, bytes).
 
-    >>> import torch
-    >>> from torchrl_dali.agent import make_agent
-    >>> from torchrl_dali.envs import make_env
-    >>> agent = make_agent("dali-s", make_env("ball_in_cup-catch"), size="tiny", window=4)
-    >>> before = weights_digest(agent)
-    >>> before == weights_digest(agent), len(before)
-    (True, 16)
-    >>> with torch.no_grad():
-    ...     _ = next(agent.world_model.parameters()).add_(1.0)
-    >>> weights_digest(agent) == before
-    False
+    Examples:
+        >>> import torch
+        >>> from torchrl_dali.agent import make_agent
+        >>> from torchrl_dali.envs import make_env
+        >>> agent = make_agent("dali-s", make_env("ball_in_cup-catch"), size="tiny", window=4)
+        >>> before = weights_digest(agent)
+        >>> before == weights_digest(agent), len(before)
+        (True, 16)
+        >>> with torch.no_grad():
+        ...     _ = next(agent.world_model.parameters()).add_(1.0)
+        >>> weights_digest(agent) == before
+        False
     """
     digest = hashlib.sha256()
     for name, tensor in sorted(_checkpointed_modules(agent).state_dict().items()):
@@ -265,6 +282,17 @@ def load_run(
     Raises:
         RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
             ``variant``, or weights that do not fit the agent the config builds; the message names the file.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> run = load_run(trained_run(), task="ball_in_cup-catch")  # the test preset's micro DALI-S
+        >>> run.agent.policy.inferred, run.config.preset
+        (True, 'test')
+        >>> load_run(trained_run(), variant="dreamer-dr")
+        Traceback (most recent call last):
+        ...
+        torchrl_dali.evaluation.runs.RunLoadError: ...
     """
     from torchrl_dali.training.devices import resolve_device
     from torchrl_dali.training.loop import build_agent, build_env

@@ -445,6 +445,18 @@ def write_results(table, path: str | os.PathLike) -> Path:
     """Writes a results table as ``.csv``, ``.json`` (a list of records) or ``.jsonl`` (one record per line).
 
     Floats are written exactly (CSV: shortest round-trip representation; JSON: Python's ``repr``).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs, read_results, write_results
+        >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
+        >>> table = evaluate_runs([], tempfile.mkdtemp(), task="walker-walk", contexts=grid, episodes=1,
+        ...                       max_episode_steps=5).table  # the random policy's rows
+        >>> path = write_results(table, Path(tempfile.mkdtemp()) / "results.csv")
+        >>> read_results(path)["return"].tolist() == table["return"].tolist()  # exact round trip
+        True
     """
     path = Path(path)
     pd = _pd()
@@ -465,7 +477,20 @@ def write_results(table, path: str | os.PathLike) -> Path:
 
 
 def read_results(path: str | os.PathLike, *, validate: bool = True):
-    """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``)."""
+    """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs, read_results
+        >>> out = Path(tempfile.mkdtemp())
+        >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
+        >>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
+        >>> table = read_results(out / "results.jsonl")  # what evaluate_runs logs as it goes
+        >>> len(table), sorted(table["regime"])
+        (2, ['extrapolate', 'interpolate'])
+    """
     path = Path(path)
     pd = _pd()
     if not path.is_file():

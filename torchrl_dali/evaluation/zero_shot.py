@@ -61,6 +61,12 @@ def select_contexts(
 
     Raises:
         ValueError: an unknown regime or ``per_regime < 1``.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import select_contexts
+        >>> contexts = select_contexts("walker-walk", per_regime=2)
+        >>> len(contexts), contexts.regimes
+        (4, ('interpolate', 'interpolate', 'extrapolate', 'extrapolate'))
     """
     if per_regime < 1:
         raise ValueError(f"per_regime must be >= 1, got {per_regime}")
@@ -107,6 +113,15 @@ def evaluate(
 
     Raises:
         ValueError: ``episodes < 1`` (and whatever ``make_env`` rejects).
+
+    Examples:
+        >>> from torchrl_dali.evaluation import evaluate, select_contexts
+        >>> contexts = select_contexts("walker-walk", per_regime=1)
+        >>> results = evaluate("random", "walker-walk", contexts, max_episode_steps=10)
+        >>> [(r.regime, len(r.returns)) for r in results]
+        [('interpolate', 1), ('extrapolate', 1)]
+        >>> all(r.mean >= 0 for r in results)  # dm_control rewards lie in [0, 1] per step
+        True
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

@@ -34,6 +34,12 @@ class ModelSize:
         num_bins: two-hot bins of the reward and value heads.
         context_hidden: width of DALI's context encoder (paper: 256).
         forward_hidden: width of DALI's forward model (paper: 128).
+
+    Examples:
+        >>> from torchrl_dali.modules import ModelSize
+        >>> size = ModelSize(deter=32, hidden=32, layers=1, stoch=4, classes=4, cnn_depth=4, blocks=4)
+        >>> size.state_dim, size.feature_dim  # z is 4 x 4 one-hot, s = [z, h]
+        (16, 48)
     """
 
     deter: int

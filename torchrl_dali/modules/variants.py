@@ -32,6 +32,14 @@ class Variant:
         integration: ``"none"``, ``"shallow"`` (posterior input only) or
             ``"deep"`` (GRU input, reward / continue / decoder, actor and critic).
         lambda_cross: weight of the cross-modal loss (DALI only).
+
+    Examples:
+        >>> from torchrl_dali.modules import Variant, get_variant
+        >>> get_variant("crssm-s") == Variant("crssm-s", "ground_truth", "shallow")
+        True
+        >>> v = get_variant("dali-s-x")
+        >>> v.learns_context, v.shallow, v.lambda_cross
+        (True, True, 1.0)
     """
 
     name: str

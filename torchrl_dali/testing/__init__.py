@@ -1,4 +1,4 @@
-"""Helpers for tests and benchmarks: synthetic replay samples that need no MuJoCo.
+"""Helpers for tests, benchmarks and examples: synthetic replay samples that need no MuJoCo, and a trained micro run.
 
 >>> sample = random_sequences(2, 10, boundary=4)
 >>> sample.shape, bool(sample["is_init"][:, 4].all()), bool(sample["next", "done"][:, 3].all())
@@ -7,10 +7,49 @@
 
 from __future__ import annotations
 
+import atexit
+import functools
+import shutil
+import tempfile
+from pathlib import Path
+
 import torch
 from tensordict import TensorDict
 
-__all__ = ["random_sequences"]
+__all__ = ["random_sequences", "trained_run"]
+
+
+@functools.lru_cache(maxsize=None)
+def trained_run(variant: str = "dali-s", task: str = "ball_in_cup-catch", total_steps: int = 80) -> Path:
+    """The run directory of a ``test``-preset run, trained once per process (seconds) and removed at exit.
+
+    For examples and tests that need a trained run (:func:`~torchrl_dali.evaluation.load_run` and what
+    takes its output). The run is trained on first use; later calls with the same arguments return it again:
+    treat it as read-only.
+
+    Args:
+        variant, task: as in :func:`~torchrl_dali.training.make_config`.
+        total_steps: env steps (a multiple of the ``test`` preset's 40-step episodes).
+
+    Examples:
+        >>> from torchrl_dali.testing import trained_run
+        >>> run_dir = trained_run()
+        >>> (run_dir / "config.json").is_file(), (run_dir / "checkpoints" / "state.pt").is_file()
+        (True, True)
+        >>> trained_run() == run_dir  # trained once
+        True
+    """
+    from torchrl_dali.training import Training, make_config
+
+    root = Path(tempfile.mkdtemp(prefix="torchrl_dali_run_"))
+    atexit.register(shutil.rmtree, root, ignore_errors=True)
+    config = make_config(variant, task, preset="test", overrides={"total_steps": total_steps})
+    run = Training(config, root / f"{task}_{variant}")
+    try:
+        run.run()
+    finally:
+        run.close()
+    return root / f"{task}_{variant}"
 
 
 def random_sequences(
@@ -30,6 +69,14 @@ def random_sequences(
             ``None``: the middle.
         context: also the ground-truth ``("context", ...)`` entries (gravity 7, actuator strength 0.8).
         seed: the generator seed of the observations, actions and rewards.
+
+    Examples:
+        >>> from torchrl_dali.testing import random_sequences
+        >>> sample = random_sequences(4, 16, boundary=8)
+        >>> sample["observation"].shape, sample["action"].shape, sample["context", "gravity"][0, 0]
+        (torch.Size([4, 16, 24]), torch.Size([4, 16, 6]), tensor([7.]))
+        >>> bool(sample["next", "done"][:, 7].all()), bool(sample["is_init"][:, 8].all())
+        (True, True)
     """
     g = torch.Generator().manual_seed(seed)
     boundary = time // 2 if boundary is None else boundary

@@ -65,6 +65,16 @@ def atomic_save(obj: Any, path: str | Path) -> Path:
 
     Raises:
         NoSpaceError: the disk is full (:mod:`~torchrl_dali.training.faults`); ``path`` is left as it was.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import torch
+        >>> from torchrl_dali.training import atomic_save
+        >>> path = atomic_save({"step": 3}, os.path.join(tempfile.mkdtemp(), "sub", "state.pt"))
+        >>> torch.load(path)
+        {'step': 3}
+        >>> sorted(os.listdir(path.parent))  # no temporary file left behind
+        ['state.pt']
     """
     path = Path(path)
     with no_space_guard(path):
@@ -108,6 +118,21 @@ class CheckpointManager:
 
     Args:
         directory: the checkpoint directory (created on the first save).
+
+    Examples:
+        >>> import tempfile
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_dali.training import CheckpointManager
+        >>> directory = tempfile.mkdtemp()
+        >>> steps = TensorDict({"observation": torch.arange(4.0).unsqueeze(-1)}, [4])
+        >>> _ = CheckpointManager(directory).save({"env_steps": 4}, [steps])  # the state and the new replay steps
+        >>> manager = CheckpointManager(directory)  # e.g. in the resuming process
+        >>> state = manager.load()
+        >>> state["env_steps"], state["replay"]["count"]
+        (4, 4)
+        >>> [chunk["observation"].squeeze(-1) for chunk in manager.replay_chunks(state)]
+        [tensor([0., 1., 2., 3.])]
     """
 
     STATE = "state.pt"

@@ -162,6 +162,19 @@ class TrainConfig:
         checkpoint_every (env steps; 0: only at the end), progress (progress bar), device (of the agent and
         the updates: ``cpu``, ``cuda``, ``cuda:<i>``, ``mps``; it must exist on this machine, see
         :func:`~torchrl_dali.training.devices.resolve_device`; envs and replay stay on the CPU).
+
+    Examples:
+        Build one with :func:`make_config` (it validates); the dataclass defaults are the paper's:
+
+        >>> from torchrl_dali.training import TrainConfig, make_config
+        >>> paper = TrainConfig()
+        >>> paper.batch_size, paper.sequence_length, paper.train_ratio, paper.updates_per_env_step
+        (16, 64, 512.0, 0.5)
+        >>> cpu = make_config("dali-s-x", "walker-walk", preset="cpu")
+        >>> cpu.model.deter, cpu.window, cpu.updates_per_env_step, cpu.total_steps
+        (64, 32, 0.25, 2500)
+        >>> TrainConfig.from_dict(cpu.to_dict()) == cpu  # what config.json holds
+        True
     """
 
     variant: str = "dali-s-x"
@@ -424,6 +437,16 @@ def make_config(
 
     Raises:
         ValueError: unknown variant, task, preset, modality, context set or key, or a bad value.
+
+    Examples:
+        >>> from torchrl_dali.training import make_config
+        >>> cfg = make_config("dali-d-x", "walker-walk", preset="test", overrides={"batch_size": 2, "agent.horizon": 3})
+        >>> cfg.variant, cfg.batch_size, cfg.agent.horizon, cfg.total_steps
+        ('dali-d-x', 2, 3, 200)
+        >>> make_config("dali-s-x", "walker-walk", overrides=["agent.gamma=2"])
+        Traceback (most recent call last):
+        ...
+        ValueError: agent.gamma must be a number in (0, 1] ...
     """
     get_variant(variant)
     task_features(task)

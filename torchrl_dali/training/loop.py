@@ -117,6 +117,14 @@ class NonFiniteLossError(RuntimeError):
         update: the update (1-based, over the whole run) that produced it.
         env_steps: env steps collected when it happened.
         checkpoint_steps: env steps of the last good checkpoint (``None``: none written yet).
+
+    Examples:
+        >>> from pathlib import Path
+        >>> from torchrl_dali.training import NonFiniteLossError
+        >>> error = NonFiniteLossError("loss_model_reco", float("nan"), update=12, env_steps=600,
+        ...                            checkpoint_steps=None, checkpoint_path=Path("runs/x/checkpoints/state.pt"))
+        >>> print(error)
+        loss_model_reco is nan at update 12 (env step 600); training stopped, no checkpoint had been written yet: ...
     """
 
     def __init__(
@@ -254,6 +262,23 @@ class Training:
         NoSpaceError: the disk is full (also from :meth:`run`, at a checkpoint or log write).
         RunLockedError: another process holds ``run_dir``'s lock (:mod:`~torchrl_dali.training.run_lock`),
             which a ``Training`` holds from its construction until :meth:`close`.
+
+    Examples:
+        Train a micro Dreamer-DR for 80 env steps, then resume it with a larger budget:
+
+        >>> import tempfile
+        >>> from torchrl_dali.training import Training, make_config
+        >>> run_dir = tempfile.mkdtemp()
+        >>> config = make_config("dreamer-dr", "walker-walk", preset="test", overrides=["total_steps=80"])
+        >>> run = Training(config, run_dir)
+        >>> run.run()["env_steps"], run.checkpoints.exists()
+        (80, True)
+        >>> run.close()
+        >>> longer = make_config("dreamer-dr", "walker-walk", preset="test", overrides=["total_steps=120"])
+        >>> resumed = Training(longer, run_dir, resume=True)  # continues from the checkpoint at step 80
+        >>> resumed.run()["env_steps"]
+        120
+        >>> resumed.close()
     """
 
     @release_on_error

@@ -78,8 +78,25 @@ PIXEL_KEYS = ("pixels", ("next", "pixels"))
 def stored_keys(
     obs_key: NestedKey = "observation", context_names: Sequence[str] = (), *, episode_keys: bool = False
 ) -> list[NestedKey]:
-    """The entries a replay buffer keeps for the losses of every variant (``episode_keys``: also the
-    ``"episode"`` id and ``"step_count"`` that an ``interleaved`` buffer samples by)."""
+    """The entries a replay buffer keeps for the losses of every variant.
+
+    The policy's recurrent entries (``state``, ``belief``, the ``context_window``) are left out: the losses
+    rebuild them from the stored observations and actions.
+
+    Args:
+        obs_key: ``"observation"`` (featurized) or ``"pixels"``.
+        context_names: the task's context features (:func:`~torchrl_dali.envs.feature_names`), stored for
+            cRSSM and the probes.
+        episode_keys: also the ``"episode"`` id and ``"step_count"`` that an ``interleaved`` buffer samples by.
+
+    Examples:
+        >>> from torchrl_dali.envs import feature_names
+        >>> from torchrl_dali.training.replay import stored_keys
+        >>> stored_keys("observation", feature_names("walker-walk"))  # doctest: +NORMALIZE_WHITESPACE
+        ['observation', 'action', 'is_init', ('next', 'observation'), ('next', 'reward'), ('next', 'done'),
+         ('next', 'terminated'), ('next', 'truncated'), ('context', 'gravity'), ('next', 'context', 'gravity'),
+         ('context', 'actuator_strength'), ('next', 'context', 'actuator_strength')]
+    """
     keys: list[NestedKey] = [
         obs_key,
         "action",
@@ -98,7 +115,20 @@ def stored_keys(
 
 
 def to_storage(batch: TensorDictBase, keys: Sequence[NestedKey]) -> TensorDictBase:
-    """The stored view of collected steps: ``keys`` only, pixels as ``uint8``."""
+    """The stored view of collected steps: ``keys`` only, pixels as ``uint8`` (:func:`from_storage` undoes it).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_dali.training.replay import from_storage, to_storage
+        >>> batch = TensorDict({"pixels": torch.full((2, 3, 4, 4), 51 / 255), "action": torch.zeros(2, 1),
+        ...                     "belief": torch.zeros(2, 8)}, [2])
+        >>> stored = to_storage(batch, ["pixels", "action"])
+        >>> sorted(stored.keys()), stored["pixels"].dtype, int(stored["pixels"].max())
+        (['action', 'pixels'], torch.uint8, 51)
+        >>> torch.equal(from_storage(stored)["pixels"], batch["pixels"])  # exact: frames are k / 255
+        True
+    """
     data = batch.select(*keys)
     for key in PIXEL_KEYS:
         value = data.get(key, None)
@@ -142,6 +172,24 @@ def make_replay_buffer(
     Raises:
         ValueError: unknown storage, ``"memmap"`` without ``scratch_dir``, or a ``history`` that
             leaves no step of the ``sample_length``.
+
+    Examples:
+        The buffer of a tiny DALI agent (``K = 8``: 7 steps of window history before ``L = 16``), filled
+        with two random 40-step episodes:
+
+        >>> from torchrl_dali import make_agent, make_env
+        >>> from torchrl_dali.testing import random_sequences
+        >>> from torchrl_dali.training import make_replay_buffer
+        >>> agent = make_agent("dali-s", make_env("walker-walk"), size="tiny", window=8)
+        >>> rb = make_replay_buffer(sample_length=agent.sample_length(16), history=agent.history, batch_size=4,
+        ...                         capacity=10_000)
+        >>> _ = rb.extend(random_sequences(1, 80, boundary=40)[0])  # stored steps [80]
+        >>> sample = rb.sample()
+        >>> sample.shape  # [B, K - 1 + L]
+        torch.Size([4, 23])
+        >>> losses, _ = agent.world_model_loss(sample)
+        >>> float(losses["loss_forward_dynamics"]) > 0
+        True
     """
     if not isinstance(history, int) or isinstance(history, bool) or not 0 <= history < sample_length:
         raise ValueError(f"history must be an integer in [0, sample_length={sample_length}), got {history!r}")
