@@ -115,3 +115,18 @@ def test_planned_updates_follows_the_schedule():
     assert (cpu.total_steps, cpu.prefill_steps, cpu.updates_per_env_step) == (2500, 1000, 0.25)
     assert planned_updates(cpu) == 1 + 375
     assert numbers("2,500 (376 updates) 200K 1e-4 / 3e-5") == [2500, 376, 200_000, 1e-4, 3e-5]
+
+
+def test_index_page_claims_about_the_window():
+    import inspect
+
+    from torchrl_dali.agent import make_agent
+
+    index = (ROOT / "docs" / "index.md").read_text()
+    quoted = re.search(r"keeps the context window K = (\d+), which is `make_agent`'s own `window`", index)
+    assert quoted, "docs/index.md no longer quotes make_agent's default window: drop this check"
+    assert int(quoted.group(1)) == inspect.signature(make_agent).parameters["window"].default
+    assert "every preset has L ≥ K" in index
+    assert all(c.sequence_length >= c.window for c in CONFIGS.values()), {
+        p: (c.sequence_length, c.window) for p, c in CONFIGS.items()
+    }

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FENCE = re.compile(r"^```python\n(.*?)^```", re.M | re.S)
 NO_TEST = re.compile(r"<!--\s*no-test:(.*?)-->\s*$")
 # Pages whose blocks take more than ~20 s together (measured on one thread of a 2-core machine).
-SLOW = {"docs/training.md", "docs/compose.md", "docs/envs.md"}
+SLOW = {"docs/training.md", "docs/compose.md", "docs/envs.md", "docs/evaluation.md"}
 
 
 def pages() -> list[str]:

@@ -138,7 +138,16 @@ def to_storage(batch: TensorDictBase, keys: Sequence[NestedKey]) -> TensorDictBa
 
 
 def from_storage(sample: TensorDictBase) -> TensorDictBase:
-    """Undoes :func:`to_storage`'s pixel encoding (``uint8 -> float32 / 255``), in place."""
+    """Undoes :func:`to_storage`'s pixel encoding (``uint8 -> float32 / 255``), in place.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_dali.training.replay import from_storage
+        >>> sample = TensorDict({"pixels": torch.full((1, 3, 2, 2), 255, dtype=torch.uint8)}, [1])
+        >>> from_storage(sample)["pixels"].dtype, float(sample["pixels"].max())
+        (torch.float32, 1.0)
+    """
     for key in PIXEL_KEYS:
         value = sample.get(key, None)
         if value is not None and value.dtype == torch.uint8:
