@@ -190,8 +190,8 @@ def analyse_counterfactuals(
         >>> from torchrl_dali.testing import trained_run
         >>> run = load_run(trained_run())
         >>> rollouts = collect_agent_rollouts(run, ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))
-        >>> analysis = analyse_counterfactuals(run, rollouts, horizon=8, stride=2, folds=2, bootstrap=20,
-        ...                                    permutations=20)
+        >>> analysis = analyse_counterfactuals(run, rollouts, horizon=4, stride=5, folds=2, bootstrap=20,
+        ...                                    permutations=20, top=2)  # small: the paper's H is 64
         >>> analysis.report.table.columns.tolist()
         ['multiple', 'sign', 'dim', 'delta', 'auc', 'ci_low', 'ci_high', 'rank']
         >>> sorted(analysis.report.ranking())  # every dimension of ĉ, most distinguishable first
