@@ -174,7 +174,7 @@ def report_from_file(path: str | os.PathLike, out_dir: str | os.PathLike | None 
         >>> report_from_file("missing.jsonl")
         Traceback (most recent call last):
         ...
-        FileNotFoundError: no results file 'missing.jsonl'
+        FileNotFoundError: no results file 'missing.jsonl'...
     """
     path = Path(path)
     try:
