@@ -16,8 +16,8 @@ __all__ = ["ContextTransform", "RenderPixels", "CONTEXT_ORDERS"]
 CONTEXT_ORDERS = ("cycle", "uniform", "sequential")
 """The orders in which :class:`ContextTransform` draws contexts.
 
-``"cycle"`` (every context once per pass, a fresh random order each pass), ``"uniform"`` (an independent draw at every reset) or ``"sequential"`` (the set's
-own order, repeated: for evaluation).
+``"cycle"`` (every context once per pass, a fresh random order each pass), ``"uniform"`` (an independent
+draw at every reset) or ``"sequential"`` (the set's own order, repeated: for evaluation).
 
 Examples:
     >>> from torchrl_dali.envs import CONTEXT_ORDERS
