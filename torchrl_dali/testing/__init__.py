@@ -19,7 +19,7 @@ from tensordict import TensorDict
 __all__ = ["random_sequences", "trained_run"]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def trained_run(variant: str = "dali-s", task: str = "ball_in_cup-catch", total_steps: int = 80) -> Path:
     """The run directory of a ``test``-preset run, trained once per process (seconds) and removed at exit.
 
