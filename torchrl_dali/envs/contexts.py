@@ -35,8 +35,29 @@ __all__ = [
 ]
 
 REGIMES = ("interpolate", "extrapolate", "mixed")
+"""The regime labels of :func:`regime`, in the order reports show them.
+
+Examples:
+    >>> from torchrl_dali.envs import REGIMES, regime
+    >>> REGIMES
+    ('interpolate', 'extrapolate', 'mixed')
+    >>> regime("walker-walk", {"gravity": 19.6}) in REGIMES
+    True
+"""
 _TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
 CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
+"""The names :meth:`ContextSet.from_name` (and ``make_env(contexts=...)``) accepts.
+
+``"default"`` is the unmodified task, ``"single_0"`` / ``"single_1"`` vary one feature, ``"double"`` both
+(100 contexts each, drawn in the training ranges), ``"evaluation"`` is the 84-context grid.
+
+Examples:
+    >>> from torchrl_dali.envs import CONTEXT_SET_NAMES, ContextSet
+    >>> CONTEXT_SET_NAMES
+    ('default', 'single_0', 'single_1', 'double', 'evaluation')
+    >>> [len(ContextSet.from_name("walker-walk", name)) for name in CONTEXT_SET_NAMES]
+    [1, 100, 100, 100, 84]
+"""
 
 
 @dataclass(frozen=True)
@@ -59,6 +80,14 @@ class ContextFeature:
         upper_bound: largest allowed value (inclusive): what the task's
             simulation runs (see :data:`TASKS` and docs/envs.md).
         bounds_reason: why the allowed range ends where it does (quoted in errors).
+
+    Examples:
+        >>> from torchrl_dali.envs import task_features
+        >>> gravity = task_features("walker-walk")[0]
+        >>> gravity.name, gravity.default, gravity.train, gravity.extrapolate
+        ('gravity', 9.81, (4.9, 14.7), (0.98, 19.6))
+        >>> gravity.in_train_range(3.0), gravity.allowed_range
+        (False, '(0.0, 100.0]')
     """
 
     name: str
@@ -163,20 +192,37 @@ QUADRUPED_ACTUATOR_STRENGTH = dataclasses.replace(
     "with mjWARN_BADQACC from about 2.7 to 2.8",
 )
 
-#: The contextual tasks, ``"<domain>-<task>"``, and their features in order. Every
-#: feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
-#: (``benchmarks/probe_context_limits.py`` measures it): values outside are
-#: rejected by :func:`validate_context`, which every context set, list and grid
-#: file goes through.
 TASKS: dict[str, tuple[ContextFeature, ...]] = {
     "ball_in_cup-catch": (GRAVITY, STRING_LENGTH),
     "walker-walk": (GRAVITY, ACTUATOR_STRENGTH),
     "quadruped-walk": (GRAVITY, QUADRUPED_ACTUATOR_STRENGTH),
 }
+"""The contextual tasks, ``"<domain>-<task>"``, and their features in order.
+
+Every feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
+(``benchmarks/probe_context_limits.py`` measures it); values outside are rejected by
+:func:`validate_context`, which every context set, list and grid file goes through.
+
+Examples:
+    >>> from torchrl_dali.envs import TASKS
+    >>> sorted(TASKS)
+    ['ball_in_cup-catch', 'quadruped-walk', 'walker-walk']
+    >>> [(f.name, f.train) for f in TASKS["ball_in_cup-catch"]]
+    [('gravity', (4.9, 14.7)), ('string_length', (0.15, 0.45))]
+"""
 
 
 def task_features(task: str) -> tuple[ContextFeature, ...]:
-    """The context features of ``task``, in their canonical order."""
+    """The context features of ``task``, in their canonical order.
+
+    Raises:
+        ValueError: an unknown task.
+
+    Examples:
+        >>> from torchrl_dali.envs import task_features
+        >>> [f.name for f in task_features("ball_in_cup-catch")]
+        ['gravity', 'string_length']
+    """
     try:
         return TASKS[task]
     except KeyError:
@@ -184,10 +230,24 @@ def task_features(task: str) -> tuple[ContextFeature, ...]:
 
 
 def feature_names(task: str) -> tuple[str, ...]:
+    """The names of ``task``'s context features, in their canonical order (the order of every tensor).
+
+    Examples:
+        >>> from torchrl_dali.envs import feature_names
+        >>> feature_names("walker-walk")
+        ('gravity', 'actuator_strength')
+    """
     return tuple(f.name for f in task_features(task))
 
 
 def default_context(task: str) -> dict[str, float]:
+    """The context of the unmodified dm_control task.
+
+    Examples:
+        >>> from torchrl_dali.envs import default_context
+        >>> default_context("ball_in_cup-catch")
+        {'gravity': 9.81, 'string_length': 0.3}
+    """
     return {f.name: f.default for f in task_features(task)}
 
 
@@ -198,6 +258,15 @@ def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float
         TypeError: ``context`` is not a mapping.
         ValueError: a feature the task does not have, or a value that is not a
             number or lies outside the feature's allowed range.
+
+    Examples:
+        >>> from torchrl_dali.envs import validate_context
+        >>> validate_context("walker-walk", {"gravity": 3.0})
+        {'gravity': 3.0, 'actuator_strength': 1.0}
+        >>> validate_context("walker-walk", {"gravity": 0.0})
+        Traceback (most recent call last):
+        ...
+        ValueError: non-physical value 0.0 for context feature 'gravity': allowed values are ...
     """
     features = task_features(task)
     if not isinstance(context, Mapping):
@@ -216,6 +285,13 @@ def regime(task: str, context: Mapping[str, float]) -> str:
     differ from their defaults and exactly one of them lies outside its
     training range. Extrapolate: everything else (a single-factor sweep out of
     range, or both factors out of range).
+
+    Examples:
+        >>> from torchrl_dali.envs import regime
+        >>> regime("walker-walk", {"gravity": 12.0}), regime("walker-walk", {"gravity": 19.6})
+        ('interpolate', 'extrapolate')
+        >>> regime("walker-walk", {"gravity": 19.6, "actuator_strength": 1.5})
+        'mixed'
     """
     features = task_features(task)
     context = validate_context(task, context)
@@ -229,8 +305,21 @@ def regime(task: str, context: Mapping[str, float]) -> str:
 
 
 def normalize_context(task: str, values: torch.Tensor) -> torch.Tensor:
-    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over
-    the training ranges (values outside the range map outside ``[-1, 1]``)."""
+    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over the training ranges.
+
+    Values outside the range map outside ``[-1, 1]``.
+
+    Raises:
+        ValueError: the last dimension is not the task's number of features.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_dali.envs import normalize_context
+        >>> normalize_context("walker-walk", torch.tensor([[4.9, 0.5], [14.7, 1.0], [19.6, 2.0]]))
+        tensor([[-1.0000, -1.0000],
+                [ 1.0000,  0.0000],
+                [ 2.0000,  2.0000]])
+    """
     features = task_features(task)
     if values.shape[-1] != len(features):
         raise ValueError(

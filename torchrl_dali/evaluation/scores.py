@@ -446,6 +446,18 @@ def write_results(table, path: str | os.PathLike) -> Path:
     """Writes a results table as ``.csv``, ``.json`` (a list of records) or ``.jsonl`` (one record per line).
 
     Floats are written exactly (CSV: shortest round-trip representation; JSON: Python's ``repr``).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs, read_results, write_results
+        >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
+        >>> table = evaluate_runs([], tempfile.mkdtemp(), task="walker-walk", contexts=grid, episodes=1,
+        ...                       max_episode_steps=5).table  # the random policy's rows
+        >>> path = write_results(table, Path(tempfile.mkdtemp()) / "results.csv")
+        >>> read_results(path)["return"].tolist() == table["return"].tolist()  # exact round trip
+        True
     """
     path = Path(path)
     pd = _pd()
@@ -470,6 +482,18 @@ def read_results(path: str | os.PathLike, *, validate: bool = True):
 
     Each may be gzip-compressed (``results.csv.gz``), and either name finds it
     (:func:`~torchrl_dali.evaluation.table_files.resolve_table`): the committed results are compressed.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import evaluate_runs, read_results
+        >>> out = Path(tempfile.mkdtemp())
+        >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
+        >>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
+        >>> table = read_results(out / "results.jsonl")  # what evaluate_runs logs as it goes
+        >>> len(table), sorted(table["regime"])
+        (2, ['extrapolate', 'interpolate'])
     """
     asked = Path(path)
     path = resolve_table(asked)

@@ -36,6 +36,12 @@ class ModelSize:
         num_bins: two-hot bins of the reward and value heads.
         context_hidden: width of DALI's context encoder (paper: 256).
         forward_hidden: width of DALI's forward model (paper: 128).
+
+    Examples:
+        >>> from torchrl_dali.modules import ModelSize
+        >>> size = ModelSize(deter=32, hidden=32, layers=1, stoch=4, classes=4, cnn_depth=4, blocks=4)
+        >>> size.state_dim, size.feature_dim  # z is 4 x 4 one-hot, s = [z, h]
+        (16, 48)
     """
 
     deter: int
@@ -68,6 +74,15 @@ PRESETS: dict[str, ModelSize] = {
         deter=64, hidden=64, layers=2, stoch=8, classes=8, cnn_depth=8, blocks=4, context_hidden=32, forward_hidden=128
     ),
 }
+"""The named model sizes: ``"small"`` (DreamerV3 *small*, the paper's) and ``"tiny"`` (CPU runs, tests).
+
+Examples:
+    >>> from torchrl_dali.modules import PRESETS
+    >>> sorted(PRESETS)
+    ['small', 'tiny']
+    >>> PRESETS["small"].deter, PRESETS["small"].stoch, PRESETS["small"].classes
+    (512, 32, 32)
+"""
 
 
 def get_preset(size: str | ModelSize, **overrides) -> ModelSize:

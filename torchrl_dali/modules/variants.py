@@ -32,6 +32,14 @@ class Variant:
         integration: ``"none"``, ``"shallow"`` (posterior input only) or
             ``"deep"`` (GRU input, reward / continue / decoder, actor and critic).
         lambda_cross: weight of the cross-modal loss (DALI only).
+
+    Examples:
+        >>> from torchrl_dali.modules import Variant, get_variant
+        >>> get_variant("crssm-s") == Variant("crssm-s", "ground_truth", "shallow")
+        True
+        >>> v = get_variant("dali-s-x")
+        >>> v.learns_context, v.shallow, v.lambda_cross
+        (True, True, 1.0)
     """
 
     name: str
@@ -68,6 +76,15 @@ VARIANTS: dict[str, Variant] = {
         Variant("dali-d-x", "inferred", "deep", 1.0),
     )
 }
+"""The seven variants by name: where the context comes from and where it enters.
+
+Examples:
+    >>> from torchrl_dali.modules import VARIANTS
+    >>> list(VARIANTS)
+    ['dreamer-dr', 'crssm-s', 'crssm-d', 'dali-s', 'dali-s-x', 'dali-d', 'dali-d-x']
+    >>> VARIANTS["dali-d-x"].source, VARIANTS["dali-d-x"].integration, VARIANTS["dali-d-x"].lambda_cross
+    ('inferred', 'deep', 1.0)
+"""
 
 
 def get_variant(name: str | Variant) -> Variant:
