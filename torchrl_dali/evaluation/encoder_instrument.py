@@ -66,6 +66,16 @@ class EncoderDataSpec:
             context seed 0: the study runs' own training contexts), one episode each.
         heldout_episodes: episodes per held-out grid context (Interpolate and Extrapolate).
         seed: seed of the actions and the env.
+
+    Examples:
+        >>> from torchrl_dali.evaluation import EncoderDataSpec
+        >>> spec = EncoderDataSpec("walker-walk", max_steps=20, fit_contexts=4)
+        >>> spec.key().startswith("walker-walk_")  # the cache file's name: the task and a hash of the spec
+        True
+        >>> EncoderDataSpec(fit_contexts=2)
+        Traceback (most recent call last):
+        ...
+        ValueError: fit_contexts must be at least 4 (a probe fit on fewer extrapolates wildly), got 2
     """
 
     task: str = "ball_in_cup-catch"
@@ -263,6 +273,15 @@ def analyse_encoder(run, data: Mapping[str, TensorDict] | None = None, *, cache_
 
     Raises:
         ValueError: a variant without a context encoder, or a pixel run.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_dali.evaluation import EncoderDataSpec, analyse_encoder, encoder_dataset, load_run
+        >>> from torchrl_dali.testing import trained_run
+        >>> spec = EncoderDataSpec("ball_in_cup-catch", max_steps=40, fit_contexts=4, heldout_episodes=1)
+        >>> rows = analyse_encoder(load_run(trained_run()), encoder_dataset(spec, cache_dir=tempfile.mkdtemp()))
+        >>> sorted({row["weights"] for row in rows}), sorted(rows[0])
+        (['initial', 'trained'], ['factor', 'metric', 'split', 'value', 'weights'])
     """
     if run.agent.forward_model is None or not hasattr(run.agent.context, "encoder"):
         raise ValueError(
