@@ -117,7 +117,8 @@ def test_the_headline_table_is_the_committed_iqm():
 
 
 def run_configs() -> list[dict]:
-    paths = sorted(RESULTS.glob("**/runs/*/config.json"))
+    """The run configs of the CPU study and its side studies (the encoder study's screen varies them)."""
+    paths = sorted(RESULTS.glob("ball_in_cup_cpu*/**/runs/*/config.json"))
     assert len(paths) >= 10
     return [json.loads(p.read_text()) for p in paths]
 
