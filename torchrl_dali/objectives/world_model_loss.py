@@ -43,7 +43,8 @@ same zero start): its posterior sample is reused and no extra unroll runs.
 L_FD: by default over every world-model step whose next transition is in the
 sample (``fd_targets="all"``, the sum over the K+1-step segments of
 Algorithms 1 / 3), for the χ variants too (the encoder study chose it over
-Algorithm 2's segment end only, ``"end"``: docs/results/encoder_learning/README.md). L_cross: at the segment end
+Algorithm 2's segment end only, ``"end"``: docs/results/encoder_learning/README.md).
+L_cross: at the segment end
 (``cross_targets="end"``, the default, one reading of Algorithm 2) or at every
 world-model step whose next transition is in the sample (``"all"``, as the
 authors' code does), then against the posterior sample ``z`` of the world-model
@@ -120,7 +121,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             or ``"batch"`` (standardised over the batch: no pull on ``ĉ``'s scale; see
             :func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
         cross_context_weight: weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` relative to its
-            z-term (default 1, Eq. 2).
+            z-term (default 1, Eq. 2; :func:`~torchrl_dali.agent.make_agent` defaults to
+            :data:`~torchrl_dali.agent.CROSS_CONTEXT_WEIGHT`, 0.1).
         posterior_context_gradient: let ``ĉ_t``'s gradient through the shallow posterior
             reach L_cross (θ frozen; see the module docstring). Default False: Algorithm 2's
             ``z_t.detach()``. Needs ``lambda_cross > 0`` and a world model with
