@@ -9,7 +9,12 @@ imports from source again; every test subprocess (and every `torchrl-dali` call)
 environment's site-packages, as pip does at install by default, against only the modules the test suite
 imports (``pytest --collect-only`` and the report libraries), as Python does at first import.
 
+``--help-time`` times, in wall-clock seconds, what a user waits for ``torchrl-dali <command> --help`` against a
+bare ``python -c pass`` and ``python -c "import torchrl"`` (what the help took when the commands imported
+torchrl at the top), interleaved round by round, in the same run: the help should answer in about a second.
+
     python benchmarks/bench_imports.py [--repeats 3] [--module torchrl_dali.cli.train] [--compile-cost]
+    python benchmarks/bench_imports.py --help-time [--repeats 5]
 """
 
 from __future__ import annotations
@@ -30,6 +35,35 @@ def child_cpu_seconds(module: str, env: dict) -> float:
     subprocess.run([sys.executable, "-c", f"import {module}"], env=env, check=True)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def wall_seconds(argv: list[str], env: dict) -> float:
+    start = time.perf_counter()
+    subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - start
+
+
+def help_time(repeats: int) -> None:
+    """Wall seconds of ``--help`` of every command against a bare interpreter and an import of torchrl."""
+    env = dict(os.environ)
+    python = [sys.executable]
+    cases = {
+        "python -c pass": [*python, "-c", "pass"],
+        "torchrl-dali --help": [*python, "-m", "torchrl_dali", "--help"],
+        **{f"torchrl-dali {c} --help": [*python, "-m", "torchrl_dali", c, "--help"] for c in ("train", "analyse")},
+        "python -c 'import torchrl'": [*python, "-c", "import torchrl"],
+    }
+    for argv in cases.values():  # warm the file cache (and write bytecode) once
+        wall_seconds(argv, env)
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    for _ in range(repeats):  # interleaved, so that a change of load hits every case alike
+        for name, argv in cases.items():
+            times[name].append(wall_seconds(argv, env))
+    bare = statistics.median(times["python -c pass"])
+    print(f"wall seconds, median of {repeats}; load {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores")
+    for name, values in times.items():
+        median = statistics.median(values)
+        print(f"  {name:28s} {median:6.2f} s  ({median / bare:5.1f}x python -c pass)")
 
 
 def compile_seconds(files) -> tuple[int, float]:
@@ -72,7 +106,11 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--compile-cost", action="store_true", help="also time compiling site-packages against what the tests import"
     )
+    parser.add_argument("--help-time", action="store_true", help="time the commands' --help against python -c pass")
     args = parser.parse_args(argv)
+    if args.help_time:
+        help_time(args.repeats)
+        return 0
     base = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
     base.pop("PYTHONPYCACHEPREFIX", None)
     with tempfile.TemporaryDirectory() as empty:

@@ -124,7 +124,7 @@ def test_a_bad_grid_file_fails_evaluate_before_any_episode(grid, match, tmp_path
     def no_episodes(*args, **kwargs):
         raise AssertionError("episodes ran")
 
-    monkeypatch.setattr(cli, "evaluate_runs", no_episodes)
+    monkeypatch.setattr("torchrl_dali.evaluation.grid_evaluation.evaluate_runs", no_episodes)
     out = tmp_path / "eval"
     assert cli.main(["--out", str(out), "--task", BALL, "--no-report", "--contexts", str(path)]) == 2
     assert re.search(match, capsys.readouterr().err)

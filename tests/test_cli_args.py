@@ -39,9 +39,10 @@ def no_work(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("work started before the arguments were checked")
 
-    monkeypatch.setattr(evaluate, "evaluate_runs", forbidden)
-    monkeypatch.setattr(analyse, "collect_agent_rollouts", forbidden)
-    monkeypatch.setattr(train, "Training", forbidden)
+    # (the commands import these when they run: patched where they are defined)
+    monkeypatch.setattr("torchrl_dali.evaluation.grid_evaluation.evaluate_runs", forbidden)
+    monkeypatch.setattr("torchrl_dali.evaluation.agent_rollouts.collect_agent_rollouts", forbidden)
+    monkeypatch.setattr("torchrl_dali.training.loop.Training", forbidden)
 
 
 def exit_status(main, argv) -> int:
@@ -223,7 +224,7 @@ def test_train_prints_the_last_return_rounded(monkeypatch, tmp_path, capsys):
         def close(self):
             pass
 
-    monkeypatch.setattr(train, "Training", Finished)
+    monkeypatch.setattr("torchrl_dali.training.loop.Training", Finished)
     assert train.main(["--preset", "test", "--run-dir", str(tmp_path / "run")]) == 0
     out = capsys.readouterr().out
     assert "(last training return 33.0)" in out and "32.990" not in out
@@ -238,7 +239,8 @@ def test_evaluate_prints_the_random_return_beside_each_run(monkeypatch, runs, tm
             for v, r in (("dali-s", 300.0), ("random", 47.5))
         ]
     )
-    monkeypatch.setattr(evaluate, "evaluate_runs", lambda *a, **k: SimpleNamespace(ran=2, table=table, files={}))
+    fake = lambda *a, **k: SimpleNamespace(ran=2, table=table, files={})  # noqa: E731
+    monkeypatch.setattr("torchrl_dali.evaluation.grid_evaluation.evaluate_runs", fake)
     argv = [runs["dali-s"], "--out", str(tmp_path / "out"), "--quick", "--no-report"]
     assert evaluate.main(argv) == 0
     out = capsys.readouterr().out

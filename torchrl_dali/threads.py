@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import os
 
-import torch
-
 __all__ = ["SMALL_PRESETS", "default_threads", "set_threads"]
 
 #: Presets whose models are small enough that one thread is the fastest on a shared CPU.
@@ -44,6 +42,8 @@ def set_threads(explicit: int | None, preset: str | None = None) -> int:
         1
         >>> torch.set_num_threads(before)
     """
+    import torch  # (here, not at the top: the commands' --help must not import torch)
+
     if explicit is None and "OMP_NUM_THREADS" not in os.environ:
         explicit = default_threads(preset)
     if explicit is not None:

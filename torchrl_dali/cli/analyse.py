@@ -33,20 +33,18 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from torchrl_dali._constants import ACTIONS, DECODER_CONTEXTS, REGIMES, SIGNS
 from torchrl_dali._optional import require_extra
 from torchrl_dali.cli._args import at_least, fraction, max_episode_steps, threads
-from torchrl_dali.envs.contexts import REGIMES, ContextSet
-from torchrl_dali.evaluation.agent_counterfactual import ACTIONS, analyse_counterfactuals
-from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
-from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
-from torchrl_dali.evaluation.counterfactual import DECODER_CONTEXTS, SIGNS
-from torchrl_dali.evaluation.grid_evaluation import context_indices_of, load_contexts
-from torchrl_dali.evaluation.runs import RunLoadError, initial_context_encoder, load_run, weights_digest
-from torchrl_dali.evaluation.zero_shot import select_contexts
 from torchrl_dali.provenance import append_provenance
 from torchrl_dali.threads import set_threads
-from torchrl_dali.training.config import DMC_CONTROL_STEPS
+
+if TYPE_CHECKING:
+    from torchrl_dali.envs.contexts import ContextSet
+
+# torch, torchrl and the analyses load in the functions that use them: --help and bad arguments answer at once.
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -164,6 +162,8 @@ def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
 
     The rule of :func:`~torchrl_dali.evaluation.agent_counterfactual.counterfactual_starts`, known before any episode.
     """
+    from torchrl_dali.envs.factory import DMC_CONTROL_STEPS
+
     config, policy = run.config, run.agent.policy
     limit = config.max_episode_steps if args.max_episode_steps == "run" else args.max_episode_steps
     steps = math.ceil(DMC_CONTROL_STEPS / config.action_repeat)
@@ -185,6 +185,9 @@ def plan(run, args) -> tuple[ContextSet, int, int | None]:
     Raises:
         ValueError: counterfactual start states too few for the cross-validation folds.
     """
+    from torchrl_dali.evaluation.grid_evaluation import load_contexts
+    from torchrl_dali.evaluation.zero_shot import select_contexts
+
     counterfactual = args.analysis == "counterfactual"
     if args.contexts is not None:
         contexts = load_contexts(run.task, args.contexts)
@@ -229,6 +232,8 @@ FIT_SEED_OFFSET = 100_000
 
 def training_contexts(run, args) -> list[dict[str, float]]:
     """The first ``--fit-contexts`` contexts of the run's training set (none for ``0`` or a one-context set)."""
+    from torchrl_dali.envs.contexts import ContextSet
+
     count = args.fit_contexts if args.fit_contexts is not None else (4 if args.quick else 20)
     if count < 0:
         raise ValueError(f"--fit-contexts must be >= 0, got {count}")
@@ -248,6 +253,13 @@ def main(argv=None) -> int:
     except ImportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    from torchrl_dali.envs.contexts import ContextSet
+    from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
+    from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
+    from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+    from torchrl_dali.evaluation.grid_evaluation import context_indices_of
+    from torchrl_dali.evaluation.runs import RunLoadError, initial_context_encoder, load_run, weights_digest
+
     set_threads(args.threads)
     out = Path(args.out)
     start = time.monotonic()

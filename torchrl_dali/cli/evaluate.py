@@ -23,16 +23,12 @@ import sys
 import time
 from pathlib import Path
 
+from torchrl_dali._constants import DEFAULT_REPS, REGIMES
 from torchrl_dali._optional import require_extra
 from torchrl_dali.cli._args import at_least, max_episode_steps, threads
-from torchrl_dali.envs.contexts import REGIMES
-from torchrl_dali.evaluation.aggregate import DEFAULT_REPS
-from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
-from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
-from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
-from torchrl_dali.evaluation.scores import RANDOM_VARIANT
 from torchrl_dali.threads import set_threads
-from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLockedError
+
+# torch, torchrl and the evaluation load in main: --help and bad arguments answer at once.
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -107,6 +103,12 @@ def main(argv=None) -> int:
     except ImportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
+    from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
+    from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
+    from torchrl_dali.evaluation.scores import RANDOM_VARIANT
+    from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLockedError
+
     out = Path(args.out)
     try:
         reference = _reference(args.reference)

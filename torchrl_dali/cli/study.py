@@ -45,7 +45,7 @@ import sys
 import time
 from pathlib import Path
 
-from torchrl_dali.training.config import make_config
+# the training code (torch, torchrl) loads in the functions that use it: --help answers at once.
 
 PHASES = ("budget", "train", "evaluate", "report")
 STUDY_VARIANTS = ("dreamer-dr", "crssm-s", "dali-s", "dali-s-x")
@@ -143,6 +143,8 @@ def log_phase(out: Path, phase: str, started: float, **extra) -> None:
 
 # ---------------------------------------------------------------- budget
 def budget_config(args):
+    from torchrl_dali.training.config import make_config
+
     overrides = [
         f"total_steps={args.budget_max_steps}",
         f"eval_every={args.budget_interval}",

@@ -30,8 +30,8 @@ from torchrl_dali._optional import require
 from torchrl_dali.cli._args import threads
 from torchrl_dali.cli.local_runs import LocalRuns
 from torchrl_dali.cli.ray_connect import RayConnectError, connect
-from torchrl_dali.training.config import make_config
-from torchrl_dali.training.run_lock import EXIT_LOCKED, describe, lock_holder
+
+# the training code (torch, torchrl) loads in the functions that use it: --help and bad arguments answer at once.
 
 # The training command, run with this interpreter (a checkout or an installed package alike).
 TRAIN = ["-m", "torchrl_dali.cli.train"]
@@ -64,6 +64,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def runs(args) -> list[tuple[Path, list[str]]]:
     """``(run_dir, command)`` per combination, each config validated first (bad input fails before launching)."""
+    from torchrl_dali.training.config import make_config
+
     result = []
     for variant, contexts, modality, seed in itertools.product(
         args.variants, args.contexts, args.modalities, args.seeds
@@ -113,6 +115,8 @@ def finished(run_dir: Path) -> bool:
 def to_launch(every: list[tuple[Path, list[str]]]) -> tuple[list[tuple[Path, list[str]]], dict]:
     """The runs to launch (neither finished nor held by another process), and ``{run_dir: holder}`` of the
     held ones, each reported as running."""
+    from torchrl_dali.training.run_lock import describe, lock_holder
+
     unfinished = [(d, c) for d, c in every if not finished(d)]
     running = {d: lock_holder(d) for d, _ in unfinished}
     running = {d: holder for d, holder in running.items() if holder is not None}
@@ -123,6 +127,8 @@ def to_launch(every: list[tuple[Path, list[str]]]) -> tuple[list[tuple[Path, lis
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from torchrl_dali.training.run_lock import EXIT_LOCKED
+
     try:
         if args.launcher != "local" and not args.dry_run:
             require(args.launcher)  # fail before anything else when the launcher is not installed
@@ -179,6 +185,8 @@ def main(argv=None) -> int:
 
 def report_local(result: LocalRuns, todo: list[tuple[Path, list[str]]]) -> int:
     """Prints what the local runs did; the exit status (128 + signal when the driver was stopped)."""
+    from torchrl_dali.training.run_lock import EXIT_LOCKED
+
     groups: dict[str, list[str]] = {"finished": [], "stopped": [], "running": [], "failed": [], "not started": []}
     for run_dir, _ in todo:
         code = result.codes.get(run_dir)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from torchrl_dali._constants import REGIMES
 from torchrl_dali.envs._checks import check_int
 
 __all__ = [
@@ -34,7 +35,6 @@ __all__ = [
     "normalize_context",
 ]
 
-REGIMES = ("interpolate", "extrapolate", "mixed")
 _TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
 CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
 

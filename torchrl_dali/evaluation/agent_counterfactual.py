@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from torchrl_dali._constants import ACTIONS
 from torchrl_dali.evaluation.counterfactual import (
     DECODER_CONTEXTS,
     SIGNS,
@@ -53,11 +54,6 @@ STATE_VARIABLES: dict[str, dict[str, int]] = {
     "walker-walk": {"torso height": 14, "torso x velocity": 15},  # orientations (14), height, velocity (9)
     "quadruped-walk": {"observation 0": 0, "observation 1": 1},
 }
-
-
-#: The imagined actions: zeros (the paper's Ball-in-Cup figures), the trained actor's, or the episode's own
-#: ``a_t ... a_{t+H-2}`` (§5.3's "roll out actions a_{t:t+H}"; what the authors' code imagines).
-ACTIONS = ("zero", "policy", "recorded")
 
 
 @dataclass

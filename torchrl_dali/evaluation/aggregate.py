@@ -34,6 +34,7 @@ from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
+from torchrl_dali._constants import DEFAULT_REPS
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT, SCORE_COLUMN, results_table
@@ -48,9 +49,6 @@ __all__ = [
     "iqm_report",
     "poi_report",
 ]
-
-#: Default number of bootstrap resamples.
-DEFAULT_REPS = 2000
 
 
 def interquartile_mean(scores) -> float:

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from torchrl_dali._constants import DECODER_CONTEXTS, SIGNS
 from torchrl_dali._optional import require
 
 __all__ = [
@@ -67,15 +68,6 @@ __all__ = [
 ]
 
 ImagineFn = Callable[[Any, Tensor], Tensor]
-
-#: How ``Δ_j`` is applied: ``+Δ_j`` at every step (the paper), or ``±Δ_j`` with a random sign per step (the
-#: authors' code: github.com/frankroeder/DALI, commit 34374fb,
-#: ``contextual_mbrl/dreamer/record_counterfactual_plausibility_obs_dataset.py`` lines 84-85).
-SIGNS = ("constant", "random")
-
-#: What a deep model's decoder reads: the context given (``"shifted"`` in a counterfactual, the paper's
-#: protocol), or the start state's own ``ĉ`` (``"original"``: the shift acts through the dynamics only).
-DECODER_CONTEXTS = ("shifted", "original")
 
 
 @dataclass

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchrl_dali._constants import TRAIN_PRESETS
 from torchrl_dali.agent import AgentConfig
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, task_features
 from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, MODALITIES
@@ -400,7 +401,7 @@ def _test(task: str) -> dict[str, Any]:
 
 
 #: preset name -> function of the task giving overrides.
-PRESETS: dict[str, Callable[[str], dict[str, Any]]] = {"paper": _paper, "cpu": _cpu, "test": _test}
+PRESETS: dict[str, Callable[[str], dict[str, Any]]] = dict(zip(TRAIN_PRESETS, (_paper, _cpu, _test), strict=True))
 
 
 # ---------------------------------------------------------------- building

@@ -1,0 +1,31 @@
+"""Names the commands need before any work (argparse choices and defaults), in a module free of torch.
+
+``torchrl-dali <command> --help`` and argument errors must answer without importing torch or
+torchrl (seconds on a loaded machine). The modules that own these names re-export them:
+:data:`torchrl_dali.envs.contexts.REGIMES`, :data:`torchrl_dali.evaluation.aggregate.DEFAULT_REPS`, ...
+
+>>> from torchrl_dali._constants import TRAIN_PRESETS, REGIMES
+>>> TRAIN_PRESETS, REGIMES
+(('paper', 'cpu', 'test'), ('interpolate', 'extrapolate', 'mixed'))
+"""
+
+from __future__ import annotations
+
+__all__ = ["ACTIONS", "DECODER_CONTEXTS", "DEFAULT_REPS", "REGIMES", "SIGNS", "TRAIN_PRESETS"]
+
+#: Evaluation regimes of a context (see :func:`torchrl_dali.envs.contexts.regime`).
+REGIMES = ("interpolate", "extrapolate", "mixed")
+#: Training presets of :func:`torchrl_dali.training.config.make_config`.
+TRAIN_PRESETS = ("paper", "cpu", "test")
+#: Default number of bootstrap resamples of the rliable intervals.
+DEFAULT_REPS = 2000
+#: The counterfactual's imagined actions: zeros (the paper's Ball-in-Cup figures), the trained actor's, or the
+#: episode's own ``a_t ... a_{t+H-2}`` (§5.3's "roll out actions a_{t:t+H}"; what the authors' code imagines).
+ACTIONS = ("zero", "policy", "recorded")
+#: How the counterfactual's ``Δ_j`` is applied: ``+Δ_j`` at every step (the paper), or ``±Δ_j`` with a random
+#: sign per step (the authors' code: github.com/frankroeder/DALI, commit 34374fb,
+#: ``contextual_mbrl/dreamer/record_counterfactual_plausibility_obs_dataset.py`` lines 84-85).
+SIGNS = ("constant", "random")
+#: What a deep model's decoder reads: the context given (``"shifted"`` in a counterfactual, the paper's
+#: protocol), or the start state's own ``ĉ`` (``"original"``: the shift acts through the dynamics only).
+DECODER_CONTEXTS = ("shifted", "original")
