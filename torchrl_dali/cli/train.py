@@ -7,8 +7,9 @@
     torchrl-dali train --preset cpu --set num_envs=2 --set total_steps=3000   # two envs in lockstep
 
 Every hyper-parameter lives in ``torchrl_dali.training.config.TrainConfig``; ``--preset``
-picks a size (``paper``: DreamerV3 small with the paper's schedule; ``cpu``: a tiny model,
-minutes on a laptop; ``test``: seconds) and ``--set key=value`` changes any field
+picks a size (``paper``: DreamerV3 small with the paper's schedule, for a GPU; ``cpu``: a tiny model,
+minutes on a laptop; ``test``: seconds; without ``--preset``: ``paper`` where CUDA is available, else
+``cpu``, and a line on stderr says which) and ``--set key=value`` changes any field
 (``model.<field>``, ``agent.<field>`` for the nested ones). ``--show-config`` prints the
 resolved config and exits. Ctrl-C (or SIGTERM) stops at the next episode boundary after
 writing a checkpoint; ``--resume`` continues from the last one, and may change the optimiser
@@ -26,14 +27,15 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from torchrl_dali._constants import TRAIN_PRESETS
 from torchrl_dali.cli._args import threads
-from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
-from torchrl_dali.threads import set_threads
-from torchrl_dali.training.config import PRESETS, TrainConfig, apply_overrides, load_config_file, make_config
-from torchrl_dali.training.faults import NoSpaceError, no_space_guard
-from torchrl_dali.training.loop import NonFiniteLossError, Training
-from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLock, RunLockedError
+
+if TYPE_CHECKING:
+    from torchrl_dali.training.config import TrainConfig
+
+# torch, torchrl and the training code load in the functions that use them: --help and bad arguments answer at once.
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -46,7 +48,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--task", default=None, help="ball_in_cup-catch, walker-walk, quadruped-walk")
     parser.add_argument("--modality", default=None, help="featurized or pixels")
     parser.add_argument("--contexts", default=None, help="training contexts: default, single_0, single_1, double")
-    parser.add_argument("--preset", default=None, help=f"one of {sorted(PRESETS)} (default: paper)")
+    parser.add_argument(
+        "--preset",
+        default=None,
+        choices=TRAIN_PRESETS,
+        help="model size and schedule (default: paper where CUDA is available, else cpu)",
+    )
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument(
         "--set",
@@ -70,13 +77,48 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="torch threads (default: 1 for the test and cpu presets, torch's default for paper; "
         "OMP_NUM_THREADS, if set, is kept)",
     )
-    parser.add_argument("--random-baseline", action="store_true", help="also evaluate a uniform random policy")
+    parser.add_argument(
+        "--random-baseline",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="evaluate the uniform random policy on the same contexts and print its return beside each (default: on)",
+    )
     parser.add_argument("--show-config", action="store_true", help="print the resolved config and exit")
     return parser.parse_args(argv)
 
 
+def default_preset() -> tuple[str, str]:
+    """The preset of a run started without ``--preset``, and the line that says why.
+
+    ``paper`` (DreamerV3 small, 200,000-500,000 env steps) is made for a GPU; on a machine without CUDA
+    the default is ``cpu`` (a tiny model, 2,500 env steps), so that a bare ``torchrl-dali train`` is a
+    run of minutes, not of days.
+    """
+    import torch
+
+    if torch.cuda.is_available():
+        return "paper", "no --preset given: using the paper preset (CUDA is available)"
+    return "cpu", (
+        "no --preset given and CUDA is not available: using the cpu preset (a tiny model, a run of minutes); "
+        "--preset paper trains the paper's model"
+    )
+
+
+def paper_on_cpu_warning(config: TrainConfig) -> str | None:
+    """The warning for the ``paper`` preset on a CPU device (``None`` otherwise)."""
+    if config.preset != "paper" or not config.device.startswith("cpu"):
+        return None
+    return (
+        f"warning: the paper preset trains DreamerV3 small for {config.total_steps:,} env steps on device "
+        f"{config.device!r}: this will be very slow on a CPU (it is made for a GPU: --set device=cuda); "
+        "--preset cpu is a run of minutes"
+    )
+
+
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The config and run directory: from the command line, or from the run directory when resuming."""
+    from torchrl_dali.training.config import apply_overrides, load_config_file, make_config
+
     if args.auto_resume and args.run_dir:
         args.resume = (Path(args.run_dir) / "checkpoints" / "state.pt").is_file()
     explicit = {
@@ -90,12 +132,16 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
         if clash:
             raise ValueError(f"--resume: the command line differs from the saved run (saved, given): {clash}")
         return apply_overrides(config, args.overrides), Path(args.run_dir)
+    preset = explicit.get("preset")
+    if preset is None:
+        preset, why = default_preset()
+        print(why, file=sys.stderr)
     config = make_config(
         explicit.get("variant", "dali-s-x"),
         explicit.get("task", "ball_in_cup-catch"),
         modality=explicit.get("modality", "featurized"),
         contexts=explicit.get("contexts", "double"),
-        preset=explicit.get("preset", "paper"),
+        preset=preset,
         seed=explicit.get("seed", 0),
         overrides=args.overrides,
     )
@@ -109,6 +155,12 @@ def _rounded(value) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
+    from torchrl_dali.threads import set_threads
+    from torchrl_dali.training.faults import NoSpaceError, no_space_guard
+    from torchrl_dali.training.loop import NonFiniteLossError, Training
+    from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLock, RunLockedError
+
     try:
         config, run_dir = resolve_config(args)
     except ValueError as error:  # bad input: before any work
@@ -117,6 +169,9 @@ def main(argv=None) -> int:
     if args.show_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
+    warning = paper_on_cpu_warning(config)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
     threads_used = set_threads(args.threads, config.preset)
     try:  # one process per run directory, for the whole command (training, zero-shot, summary.json)
         _lock = RunLock(run_dir, purpose="training").acquire()  # released when main returns
@@ -161,11 +216,10 @@ def main(argv=None) -> int:
             seed=config.seed + 20_000,
         )
         results = evaluate(training.agent, config.task, contexts, **kwargs)
-        print(format_summary(results, f"zero-shot returns of {config.variant} (deterministic policy)"))
+        baseline = evaluate("random", config.task, contexts, **kwargs) if args.random_baseline else None
+        print(format_summary(results, f"zero-shot returns of {config.variant} (deterministic policy)", baseline))
         report["zero_shot"] = summarize(results)
-        if args.random_baseline:
-            baseline = evaluate("random", config.task, contexts, **kwargs)
-            print(format_summary(baseline, "uniform random policy"))
+        if baseline is not None:
             report["random"] = summarize(baseline)
     try:
         with no_space_guard(run_dir / "summary.json"):

@@ -151,12 +151,42 @@ def summarize(results: Sequence[ContextResult]) -> dict[str, dict[str, float]]:
     return summary
 
 
-def format_summary(results: Sequence[ContextResult], title: str = "zero-shot returns") -> str:
-    """A small text table: one line per context, then one per regime."""
+def format_summary(
+    results: Sequence[ContextResult],
+    title: str = "zero-shot returns",
+    baseline: Sequence[ContextResult] | None = None,
+) -> str:
+    """A small text table: one line per context, then one per regime.
+
+    Args:
+        results: the policy's returns, one :class:`ContextResult` per context.
+        title: the first line.
+        baseline: the uniform random policy's returns on the same contexts (same order), printed beside
+            each context's and each regime's mean (a return means little without it: on ``walker-walk``
+            the random policy scores about 48).
+
+    Raises:
+        ValueError: ``baseline`` is not over the same contexts as ``results``.
+
+    Examples:
+        >>> a = [ContextResult({"gravity": 9.81}, "interpolate", [20.0, 30.0])]
+        >>> b = [ContextResult({"gravity": 9.81}, "interpolate", [50.0, 40.0])]
+        >>> print(format_summary(a, "returns", baseline=b))
+        returns (random: the uniform random policy on the same contexts and episodes)
+          interpolate  gravity=9.81                             return     25.0  random     45.0  (2 episodes)
+          interpolate  mean over 1 contexts:     25.0  random:     45.0
+    """
+    if baseline is not None:
+        if [r.context for r in baseline] != [r.context for r in results]:
+            raise ValueError("the baseline must be evaluated on the same contexts, in the same order, as the results")
+        title += " (random: the uniform random policy on the same contexts and episodes)"
     lines = [title]
-    for r in results:
+    for i, r in enumerate(results):
         context = ", ".join(f"{k}={v:g}" for k, v in r.context.items())
-        lines.append(f"  {r.regime:<12} {context:<40} return {r.mean:8.1f}  ({len(r.returns)} episodes)")
+        random = "" if baseline is None else f"  random {baseline[i].mean:8.1f}"
+        lines.append(f"  {r.regime:<12} {context:<40} return {r.mean:8.1f}{random}  ({len(r.returns)} episodes)")
+    random_means = {} if baseline is None else summarize(baseline)
     for name, s in summarize(results).items():
-        lines.append(f"  {name:<12} mean over {s['contexts']} contexts: {s['mean']:8.1f}")
+        random = f"  random: {random_means[name]['mean']:8.1f}" if name in random_means else ""
+        lines.append(f"  {name:<12} mean over {s['contexts']} contexts: {s['mean']:8.1f}{random}")
     return "\n".join(lines)
