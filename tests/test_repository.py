@@ -39,6 +39,26 @@ def test_main_job_script_exists():
     assert (ROOT / script).is_file()
 
 
+def test_main_job_is_the_whole_cpu_install_then_the_run():
+    """One line: CPU torch in the range pyproject.toml allows (else ``pip install -e .`` would replace it with
+    the CUDA build), the package, then a run the train command accepts."""
+    import shlex
+
+    tomllib = pytest.importorskip("tomllib")  # (Python 3.11+)
+
+    steps = [shlex.split(step) for step in quickstart_commands()[0].split(" && ")]
+    assert [step[:2] for step in steps] == [["pip", "install"], ["pip", "install"], ["python", "examples/train.py"]]
+    torch_step, package_step, run = steps
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    torch_requirement = next(d for d in dependencies if d.startswith(("torch>", "torch=")))
+    assert torch_step[2:] == [torch_requirement, "--index-url", "https://download.pytorch.org/whl/cpu"]
+    assert package_step[2:] == ["-e", "."]
+    from torchrl_dali.cli import train
+
+    args = train.parse_args(run[2:])  # (argparse exits on an option the command does not have)
+    assert args.preset == "cpu"
+
+
 def test_no_committed_file_is_ignored():
     # a committed file that .gitignore matches (added with -f) means the next copy of its kind,
     # such as a study's run records under docs/results/**/runs/, is silently left out
