@@ -1,49 +1,116 @@
-"""Policy stepping of a tiny agent with one torch thread vs torch's default: the rule of ``torchrl_dali.threads``.
+"""One torch thread vs torch's default for this package's small models, beside busy processes: the rule of
+``torchrl_dali.threads`` and of its warning.
 
     python benchmarks/bench_threads.py [--task walker-walk] [--variant dali-s-x] [--steps 200] [--rounds 3]
+    python benchmarks/bench_threads.py --compose-loss [--updates 5] [--rounds 2] [--busy 0 1]
 
-Run it WITHOUT ``OMP_NUM_THREADS`` (torch's default is then one thread per core). One
-process; the two settings alternate round by round and each reports its median, so the
-ratio holds on a loaded machine (note the load: ``uptime``). The goal: 1 thread at least as
-fast as the default on a shared 2-core machine for the test / cpu presets.
+Default: policy stepping of a tiny agent (``env.rollout``) in this process, the two settings
+alternating round by round, each reporting its median. ``--compose-loss`` times the library user's
+own loop instead: ``examples/compose_loss.py --updates N`` run whole (its random prefill, collection
+and ``N`` rounded up to 50 updates) in a fresh process, once with ``--threads 1`` and once with
+``--threads 0`` (torch's default, one thread per core), alternating. ``--busy`` lists how many
+busy-loop processes (``while True: pass``, what a second job on the machine is) run beside the
+measurement; each count is measured in turn in the same run, so the ratios compare under the same
+background load (note it: the load average is printed).
+
+Run it WITHOUT ``OMP_NUM_THREADS`` (torch's default is then one thread per core). The goal: one thread at
+least as fast as the default on a shared 2-core machine for the test / cpu presets and the tiny size.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
+import subprocess
+import sys
 import time
+from pathlib import Path
 
-import torch
+COMPOSE_LOSS = Path(__file__).resolve().parents[1] / "examples" / "compose_loss.py"
 
-from torchrl_dali import make_agent, make_env
 
-parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-parser.add_argument("--task", default="walker-walk")
-parser.add_argument("--variant", default="dali-s-x")
-parser.add_argument("--steps", type=int, default=200)
-parser.add_argument("--rounds", type=int, default=3)
-args = parser.parse_args()
+@contextlib.contextmanager
+def busy_loops(count: int):
+    """``count`` busy-loop processes for the duration of the block."""
+    loops = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+    try:
+        time.sleep(1.0 if count else 0.0)  # let them start spinning
+        yield
+    finally:
+        for loop in loops:
+            loop.kill()
+            loop.wait()
 
-default = torch.get_num_threads()
-env = make_env(args.task, contexts="double", seed=0)
-agent = make_agent(args.variant, env, size="tiny")
-env = agent.prime_env(env)
-times: dict[int, list[float]] = {1: [], default: []}
-with torch.no_grad():
-    env.rollout(20, agent.policy)  # warm-up
+
+def policy_rounds(args, default: int) -> dict[int, list[float]]:
+    import torch
+
+    from torchrl_dali import make_agent, make_env
+
+    env = make_env(args.task, contexts="double", seed=0)
+    agent = make_agent(args.variant, env, size="tiny")
+    env = agent.prime_env(env)
+    times: dict[int, list[float]] = {1: [], default: []}
+    with torch.no_grad():
+        env.rollout(20, agent.policy)  # warm-up
+        for _ in range(args.rounds):
+            for threads in times:
+                torch.set_num_threads(threads)
+                start = time.perf_counter()
+                env.rollout(args.steps, agent.policy, break_when_any_done=False)
+                times[threads].append(time.perf_counter() - start)
+    return times
+
+
+def compose_loss_rounds(args, default: int) -> dict[int, list[float]]:
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    times: dict[int, list[float]] = {1: [], default: []}
     for _ in range(args.rounds):
         for threads in times:
-            torch.set_num_threads(threads)
+            argv = [sys.executable, str(COMPOSE_LOSS), "--updates", str(args.updates)]
+            argv += ["--threads", "1" if threads == 1 else "0"]
             start = time.perf_counter()
-            env.rollout(args.steps, agent.policy, break_when_any_done=False)
+            subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             times[threads].append(time.perf_counter() - start)
-one, many = statistics.median(times[1]), statistics.median(times[default])
-print(
-    f"{args.variant} tiny on {args.task}, {args.steps} policy steps, median of {args.rounds} rounds; "
-    f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, {os.cpu_count()} cores"
-)
-print(f"  1 thread:            {one:6.2f} s")
-print(f"  {default} threads (default): {many:6.2f} s")
-print(f"  default / 1 thread:  {many / one:6.2f}x")
+    return times
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="walker-walk")
+    parser.add_argument("--variant", default="dali-s-x")
+    parser.add_argument("--steps", type=int, default=200, help="policy steps per round")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--compose-loss", action="store_true", help="time examples/compose_loss.py in subprocesses")
+    parser.add_argument("--updates", type=int, default=5, help="--compose-loss: its --updates")
+    parser.add_argument("--busy", type=int, nargs="+", default=[0], help="busy-loop processes beside it, per part")
+    args = parser.parse_args(argv)
+    if "OMP_NUM_THREADS" in os.environ:
+        print(f"note: OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']} is set; torch's default is then that count")
+    import torch
+
+    default = torch.get_num_threads()
+    if default == 1:
+        print("torch's default is one thread here: nothing to compare")
+        return 0
+    if args.compose_loss:
+        what = f"python examples/compose_loss.py --updates {args.updates} (whole script, fresh process)"
+    else:
+        what = f"{args.variant} tiny on {args.task}, {args.steps} policy steps"
+    print(f"{what}; median of {args.rounds} rounds; {os.cpu_count()} cores, torch default {default} threads")
+    for busy in args.busy:
+        with busy_loops(busy):
+            load = os.getloadavg()[0]
+            times = (compose_loss_rounds if args.compose_loss else policy_rounds)(args, default)
+        one, many = statistics.median(times[1]), statistics.median(times[default])
+        print(f"  {busy} busy-loop process(es) beside it (load average {load:.1f} at the start):")
+        print(f"    1 thread:             {one:7.2f} s  ({', '.join(f'{t:.1f}' for t in times[1])})")
+        print(f"    {default} threads (default): {many:7.2f} s  ({', '.join(f'{t:.1f}' for t in times[default])})")
+        print(f"    default / 1 thread:   {many / one:7.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

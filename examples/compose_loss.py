@@ -29,7 +29,12 @@ parser.add_argument("--variant", default="dali-s-x")
 parser.add_argument("--task", default="walker-walk")
 parser.add_argument("--updates", type=int, default=300)
 parser.add_argument("--trainer", action="store_true", help="run the updates inside torchrl.trainers.Trainer")
+parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1; 0: torch's own default)")
 args = parser.parse_args()
+# A tiny model gains nothing from intra-op threads, and on a shared CPU torch's default (one per core) made this
+# script many times slower (benchmarks/bench_threads.py --compose-loss; torchrl_dali/threads.py): choose one.
+if args.threads:
+    torch.set_num_threads(args.threads)
 torch.manual_seed(0)
 
 # --- 1. a contextual env: a new physical context (gravity, actuator strength) every episode --------

@@ -10,6 +10,8 @@ each context, its regime and the return. Runs in about a minute on a laptop CPU.
 import argparse
 import time
 
+import torch
+
 from torchrl_dali.envs import ContextSet, make_env, regime
 
 
@@ -19,6 +21,7 @@ def main() -> None:
     parser.add_argument("--episodes-per-task", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    torch.set_num_threads(1)  # one env step at a time: more threads only wait on each other (torchrl_dali/threads.py)
 
     for task in args.tasks:
         grid = ContextSet.evaluation_grid(task)

@@ -41,6 +41,7 @@ from torchrl_dali.modules.variants import (
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
 from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
+from torchrl_dali.threads import warn_if_oversubscribed
 
 __all__ = ["AgentConfig", "Agent", "make_agent", "make_torchrl_actor_loss"]
 
@@ -573,6 +574,8 @@ def make_agent(
     agent.lean = config.lean
     if device is not None:
         agent.to(device)
+    parameters = sum(p.numel() for group in param_groups.values() for p in group)
+    warn_if_oversubscribed(parameters, device="cpu" if device is None else str(device))
     return agent
 
 

@@ -9,6 +9,20 @@ rule: one thread for those; torch's default for the ``paper`` preset (large matr
 usually on a GPU). An explicit ``--threads`` wins, and so does ``OMP_NUM_THREADS`` set
 in the environment (torch reads it at start-up).
 
+Library code changes no global state: ``import torchrl_dali`` leaves torch's threads alone.
+Instead :func:`~torchrl_dali.agent.make_agent` calls :func:`warn_if_oversubscribed` once per
+process, which warns (:class:`ThreadOversubscriptionWarning`) when all of these hold:
+
+- the agent is on the CPU and small (fewer than :data:`SMALL_MODEL_PARAMETERS` parameters: the
+  ``tiny`` size is, the paper's ``small`` is not);
+- ``OMP_NUM_THREADS`` is not set (a thread count chosen that way is the user's choice);
+- torch would use more threads than the process has CPUs free, rounded to the nearest whole CPU
+  and at least 1 (:func:`free_cpus`: the CPUs it may run on, ``os.sched_getaffinity``, less their
+  share of the 1-minute load average, ``os.getloadavg``).
+
+The fix it names: ``torch.set_num_threads(1)`` (or :func:`set_threads`) before training.
+``benchmarks/bench_threads.py --compose-loss`` measures the cost of not doing so.
+
 >>> from torchrl_dali.threads import default_threads
 >>> default_threads("cpu"), default_threads("paper"), default_threads(None)
 (1, None, 1)
@@ -16,9 +30,19 @@ in the environment (torch reads it at start-up).
 
 from __future__ import annotations
 
+import math
 import os
+import warnings
 
-__all__ = ["SMALL_PRESETS", "default_threads", "set_threads"]
+__all__ = [
+    "SMALL_MODEL_PARAMETERS",
+    "SMALL_PRESETS",
+    "ThreadOversubscriptionWarning",
+    "default_threads",
+    "free_cpus",
+    "set_threads",
+    "warn_if_oversubscribed",
+]
 
 #: Presets whose models are small enough that one thread is the fastest on a shared CPU.
 SMALL_PRESETS = ("test", "cpu")
@@ -49,3 +73,84 @@ def set_threads(explicit: int | None, preset: str | None = None) -> int:
     if explicit is not None:
         torch.set_num_threads(explicit)
     return torch.get_num_threads()
+
+
+#: A model with fewer parameters is "small": its matrix products gain nothing from intra-op threads
+#: (DALI-S-χ on walker-walk: ``tiny`` 175,459 parameters, the paper's ``small`` 10,141,507).
+SMALL_MODEL_PARAMETERS = 1_000_000
+
+
+class ThreadOversubscriptionWarning(UserWarning):
+    """torch would run a small model on more threads than the process has CPUs free."""
+
+
+_warned = False  # warn_if_oversubscribed warns once per process
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the platform has one, else every core)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def load_average() -> float:
+    """The machine's 1-minute load average (0 where the platform has none)."""
+    return os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+
+
+def free_cpus() -> float:
+    """The usable CPUs less their share of the machine's 1-minute load average (>= 0).
+
+    The load is spread over the machine's cores, so the usable CPUs carry ``load * usable / cores`` of it
+    (all of it when the process may run everywhere). It counts this process too, which at
+    :func:`~torchrl_dali.agent.make_agent` has usually just started.
+
+    Examples:
+        >>> 0.0 <= free_cpus() <= usable_cpus()
+        True
+    """
+    usable = usable_cpus()
+    cores = max(os.cpu_count() or usable, usable)
+    return max(0.0, usable - load_average() * usable / cores)
+
+
+def warn_if_oversubscribed(parameters: int, *, device: str = "cpu", stacklevel: int = 3) -> bool:
+    """Warns once per process when torch would run a small CPU model on more threads than there are CPUs free.
+
+    The rule is in this module's docstring. Returns whether it warned.
+
+    Args:
+        parameters: the model's parameter count.
+        device: where the model lives (only ``"cpu"`` can warn).
+        stacklevel: as for :func:`warnings.warn` (3: the caller of :func:`~torchrl_dali.agent.make_agent`).
+
+    Examples:
+        >>> warn_if_oversubscribed(10_141_507)  # the paper's size: threads help it
+        False
+        >>> warn_if_oversubscribed(175_459, device="cuda:0")
+        False
+    """
+    global _warned
+    if _warned or not str(device).startswith("cpu") or parameters >= SMALL_MODEL_PARAMETERS:
+        return False
+    if "OMP_NUM_THREADS" in os.environ:
+        return False
+    import torch
+
+    threads, free = torch.get_num_threads(), free_cpus()
+    allowed = max(1, math.floor(free + 0.5))
+    if threads <= allowed:
+        return False
+    _warned = True
+    warnings.warn(
+        f"torch will run this small model ({parameters:,} parameters) on {threads} threads, but this process has "
+        f"{free:.1f} CPUs free ({usable_cpus()} usable, 1-minute load average {load_average():.1f}): the threads "
+        "then wait for each other, and training runs several times slower (up to 40x measured on a busy "
+        "2-core machine). Call torch.set_num_threads(1) (or torchrl_dali.threads.set_threads(1)) before "
+        "training, or set OMP_NUM_THREADS; the torchrl-dali commands do this for you. (Shown once per process; "
+        "see torchrl_dali.threads.)",
+        ThreadOversubscriptionWarning,
+        stacklevel=stacklevel,
+    )
+    return True
