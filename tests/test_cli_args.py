@@ -247,3 +247,13 @@ def test_evaluate_prints_the_random_return_beside_each_run(monkeypatch, runs, tm
     header = next(line for line in out.splitlines() if "random_return" in line)
     row = next(line for line in out.splitlines() if line.startswith("dali-s"))
     assert header.split() == ["return", "random_return"] and row.split()[-2:] == ["300.0", "47.5"]
+
+
+def test_each_analysis_has_its_own_help(capsys):
+    helps = {}
+    for analysis in ("probe", "counterfactual"):
+        assert exit_status(analyse.main, [analysis, "--help"]) == 0
+        helps[analysis] = capsys.readouterr().out
+    assert "probe runs the trained acting policy" in helps["probe"]
+    assert "counterfactual takes real start states" in helps["counterfactual"]
+    assert "counterfactual takes" not in helps["probe"] and "probe runs" not in helps["counterfactual"]

@@ -47,6 +47,12 @@ if TYPE_CHECKING:
 # torch, torchrl and the analyses load in the functions that use them: --help and bad arguments answer at once.
 
 
+def _about(analysis: str) -> str:
+    """The module docstring's paragraph on ``analysis`` (the description of its ``--help``)."""
+    paragraph = next(p for p in __doc__.split("\n\n") if p.startswith(f"``{analysis}``"))
+    return " ".join(paragraph.replace("``", "").split())
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="torchrl-dali analyse", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="analysis", required=True)
@@ -77,7 +83,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     common.add_argument("--seed", type=int, default=0)
     common.add_argument("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
-    probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t")
+    probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t", description=_about("probe"))
     probe.add_argument("--windows", type=at_least(1), nargs="+", default=None, help="K' to re-encode ĉ with")
     probe.add_argument(
         "--fit-contexts",
@@ -94,7 +100,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="also probe c_hat_initial: ĉ from the run's encoder with its initial weights, same windows (DALI)",
     )
-    cf = sub.add_parser("counterfactual", parents=[common], help="counterfactual imagination, classifier AUCs")
+    cf = sub.add_parser(
+        "counterfactual",
+        parents=[common],
+        help="counterfactual imagination, classifier AUCs",
+        description=_about("counterfactual"),
+    )
     cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
     cf.add_argument(
         "--actions",
