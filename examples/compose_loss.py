@@ -127,9 +127,14 @@ if not args.trainer:
     collector.shutdown()
 else:
     # --- the same pieces in TorchRL's Trainer: the agent's update is the optimisation stepper ------
-    from torchrl.trainers import ReplayBufferTrainer, Trainer
+    from torchrl.trainers import Trainer
 
-    from torchrl_dali.training.torchrl_trainer import AgentOptimizationStepper, SelectStoredKeys
+    from torchrl_dali.training.torchrl_trainer import (
+        AgentOptimizationStepper,
+        ProgressLine,
+        SelectStoredKeys,
+        SliceReplayBufferTrainer,
+    )
 
     trainer = Trainer(
         collector=collector,
@@ -139,13 +144,15 @@ else:
         loss_module=agent.world_model_loss,
         optimizer=optimizer,
         optimization_stepper=AgentOptimizationStepper(agent),
-        progress_bar=False,
+        progress_bar=False,  # (its bar redraws each update twice: a log shows every line twice)
     )
     SelectStoredKeys(KEEP).register(trainer)  # "batch_process": drop the recurrent entries
-    # "batch_process": extend; "process_optim_batch": sample. The Trainer starts updating once the
-    # collector's init_random_frames (the random prefill) are in.
-    ReplayBufferTrainer(replay, batch_size=None).register(trainer)
-    trainer.train()
+    # "batch_process": extend; "process_optim_batch": sample (TorchRL's ReplayBufferTrainer without its
+    # deprecated post_loss priority hook). The Trainer starts updating once the collector's
+    # init_random_frames (the random prefill) are in.
+    SliceReplayBufferTrainer(replay, batch_size=None).register(trainer)
+    ProgressLine(lambda line: print(line, flush=True)).register(trainer)  # "post_steps": a line per batch
+    trainer.train()  # (shuts the collector down at the end)
     print(
         f"Trainer: {trainer.collected_frames} frames, {trainer._optim_count} optimisation steps "
         f"({time.time() - start:.0f} s)"

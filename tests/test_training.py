@@ -188,11 +188,19 @@ def test_zero_shot_evaluation_is_deterministic_and_per_regime():
 
 
 def test_agent_runs_inside_torchrl_trainer():
+    import warnings
+    from types import SimpleNamespace
+
     from torchrl.collectors import Collector
     from torchrl.trainers import ReplayBufferTrainer, Trainer
 
     from torchrl_dali.training.replay import make_replay_buffer, stored_keys
-    from torchrl_dali.training.torchrl_trainer import AgentOptimizationStepper, SelectStoredKeys
+    from torchrl_dali.training.torchrl_trainer import (
+        AgentOptimizationStepper,
+        ProgressLine,
+        SelectStoredKeys,
+        SliceReplayBufferTrainer,
+    )
 
     cfg = make_config("dali-s-x", TASK, preset="test")
     torch.manual_seed(0)
@@ -212,13 +220,31 @@ def test_agent_runs_inside_torchrl_trainer():
         optimization_stepper=AgentOptimizationStepper(agent),
         progress_bar=False,
     )
-    SelectStoredKeys(stored_keys("observation", ["gravity", "actuator_strength"])).register(trainer)
-    ReplayBufferTrainer(replay, batch_size=None).register(trainer)
+    lines = []
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        SelectStoredKeys(stored_keys("observation", ["gravity", "actuator_strength"])).register(trainer)
+        SliceReplayBufferTrainer(replay, batch_size=None).register(trainer)
+        ProgressLine(lines.append).register(trainer)
+    assert [str(w.message) for w in seen if issubclass(w.category, FutureWarning)] == []
+    stages = {}
+    for hook in (ReplayBufferTrainer, SliceReplayBufferTrainer):
+        ops = stages.setdefault(hook, [])
+        recorder = SimpleNamespace(register_op=lambda dest, op, ops=ops, **kw: ops.append(dest))
+        recorder.register_module = lambda name, module: None
+        hook(replay, batch_size=None).register(recorder)
+    assert stages[ReplayBufferTrainer] == ["batch_process", "process_optim_batch", "post_loss"]  # (TorchRL's)
+    assert stages[SliceReplayBufferTrainer] == ["batch_process", "process_optim_batch"]
     before = [p.detach().clone() for p in agent.param_groups["context"]]
     trainer.train()
     assert len(replay) == 80 and "belief" not in replay.storage[:1].keys()
     assert trainer._optim_count == 3 * 3  # updates start once the 40 random frames are in: batches 2, 3, 4
     assert any(not torch.equal(p, q) for p, q in zip(agent.param_groups["context"], before))
+    # one line per collected batch, each once
+    assert [line.split(",")[0] for line in lines] == ["20/80 frames", "40/80 frames", "60/80 frames", "80/80 frames"]
+    assert lines[0].startswith("20/80 frames, 0 optimisation steps (")  # no update yet: no losses
+    assert lines[-1].startswith("80/80 frames, 9 optimisation steps, world model loss ")
+    assert "loss_actor" in lines[-1] and "loss_value" in lines[-1] and len(set(lines)) == len(lines)
 
 
 def test_collected_windows_reset_per_episode_and_replay_recomputes_the_online_context():
