@@ -127,6 +127,11 @@ def probe_agent(
     return AgentProbeReport(scores, by_step, reports, rollouts.window)
 
 
+def _legend_below(ax, ncol: int) -> None:
+    """The panel's legend under its x label, outside the axes: inside, it covered a curve or a bar."""
+    ax.legend(fontsize=6, frameon=False, ncol=ncol, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+
+
 def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title: str | None = None) -> Path:
     """``ĉ`` vs ``h``: per-episode R² per split and factor; R² vs step (trained K); ĉ's R² vs K."""
     from torchrl_dali.evaluation.plots import new_figure, save_figure
@@ -162,7 +167,7 @@ def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title
     ax.set_ylim(max(-1.0, min(-0.1, float(finite.min()) if len(finite) else 0.0)), 1.05)
     ax.set_ylabel("R² (per episode, held-out contexts)")
     ax.set_title("probe R²: ĉ (solid) vs h (hatched)")
-    ax.legend(fontsize=6, frameon=False, ncol=2)
+    _legend_below(ax, ncol=2)
     ax = axes[0, 1]
     for feature in features:
         for split in splits:
@@ -183,7 +188,7 @@ def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title
     ax.set_xlabel("step within the episode")
     ax.set_ylabel("R² (mean over factors)")
     ax.set_title("R² vs step")
-    ax.legend(fontsize=6, frameon=False)
+    _legend_below(ax, ncol=2)
     if panels == 3:
         ax = axes[0, 2]
         part = s[(s["feature"] == "c_hat") & (s["factor"] == "mean") & (s["level"] == "window")]
@@ -196,7 +201,7 @@ def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title
         ax.set_xlabel("window K' (re-encoded)")
         ax.set_ylabel("R² of ĉ (per step, mean over factors)")
         ax.set_title("R² vs K")
-        ax.legend(fontsize=6, frameon=False)
+        _legend_below(ax, ncol=len(splits))
     for a in axes[0]:
         a.grid(alpha=0.3)
     if title:

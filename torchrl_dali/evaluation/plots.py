@@ -95,6 +95,10 @@ def _interval_panels(axes, frame, regimes, rows, label_column, value_column, col
             low, high, value = float(entry["ci_low"]), float(entry["ci_high"]), float(entry[value_column])
             ax.barh(y, high - low, left=low, height=0.6, color=colors[name], alpha=0.75)
             ax.vlines(value, y - 0.3, y + 0.3, color="black", linewidth=1.5)
+            if high == low:  # a tick and no bar: say why (one seed: the bootstrap over runs has nothing to resample)
+                runs = int(entry["num_runs"]) if "num_runs" in entry.index else None
+                note = "1 seed: no interval" if runs == 1 else "no interval: every resample equal"
+                ax.text(value, y - 0.33, note, ha="center", va="bottom", fontsize=6, color="dimgray")
         if reference_line is not None:
             ax.axvline(reference_line, color="grey", linestyle="--", linewidth=1)
         ax.set_yticks(range(len(rows)))
