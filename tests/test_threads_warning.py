@@ -17,6 +17,7 @@ def machine(monkeypatch):
     before = torch.get_num_threads()
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr(threads, "_warned", False)
+    monkeypatch.setattr(threads, "_chosen", False)
     torch.set_num_threads(2)
 
     def set_machine(usable: int, load: float, cores: int | None = None):
@@ -62,6 +63,12 @@ def test_no_warning_otherwise(machine, monkeypatch, usable, load, cores, paramet
         monkeypatch.setenv("OMP_NUM_THREADS", omp)
     warned, seen = caught(lambda: warn_if_oversubscribed(parameters, device=device))
     assert not warned and seen == []
+
+
+def test_an_explicit_count_is_the_users_choice(machine):
+    machine(usable=2, load=1.9)
+    threads.set_threads(2)  # e.g. torchrl-dali train --threads 2
+    assert caught(lambda: warn_if_oversubscribed(TINY)) == (False, [])
 
 
 def test_one_thread_never_warns_and_the_free_cpus_are_counted_from_the_probes(machine):

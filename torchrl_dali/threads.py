@@ -15,7 +15,8 @@ process, which warns (:class:`ThreadOversubscriptionWarning`) when all of these 
 
 - the agent is on the CPU and small (fewer than :data:`SMALL_MODEL_PARAMETERS` parameters: the
   ``tiny`` size is, the paper's ``small`` is not);
-- ``OMP_NUM_THREADS`` is not set (a thread count chosen that way is the user's choice);
+- ``OMP_NUM_THREADS`` is not set and :func:`set_threads` (``--threads``) was not given a count (a
+  thread count chosen that way is the user's choice);
 - torch would use more threads than the process has CPUs free, rounded to the nearest whole CPU
   and at least 1 (:func:`free_cpus`: the CPUs it may run on, ``os.sched_getaffinity``, less their
   share of the 1-minute load average, ``os.getloadavg``).
@@ -59,6 +60,8 @@ def default_threads(preset: str | None) -> int | None:
 def set_threads(explicit: int | None, preset: str | None = None) -> int:
     """Applies ``explicit`` if given, else :func:`default_threads` unless ``OMP_NUM_THREADS`` is set; returns the count.
 
+    An ``explicit`` count is the user's choice: :func:`warn_if_oversubscribed` then stays silent.
+
     Examples:
         >>> import torch
         >>> before = torch.get_num_threads()
@@ -68,6 +71,8 @@ def set_threads(explicit: int | None, preset: str | None = None) -> int:
     """
     import torch  # (here, not at the top: the commands' --help must not import torch)
 
+    global _chosen
+    _chosen = _chosen or explicit is not None
     if explicit is None and "OMP_NUM_THREADS" not in os.environ:
         explicit = default_threads(preset)
     if explicit is not None:
@@ -85,6 +90,7 @@ class ThreadOversubscriptionWarning(UserWarning):
 
 
 _warned = False  # warn_if_oversubscribed warns once per process
+_chosen = False  # set_threads was given an explicit count (--threads): the user's choice
 
 
 def usable_cpus() -> int:
@@ -134,7 +140,7 @@ def warn_if_oversubscribed(parameters: int, *, device: str = "cpu", stacklevel: 
     global _warned
     if _warned or not str(device).startswith("cpu") or parameters >= SMALL_MODEL_PARAMETERS:
         return False
-    if "OMP_NUM_THREADS" in os.environ:
+    if _chosen or "OMP_NUM_THREADS" in os.environ:
         return False
     import torch
 
