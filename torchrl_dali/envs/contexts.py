@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from torchrl_dali import _constants
 from torchrl_dali.envs._checks import check_int
 
 __all__ = [
@@ -34,7 +35,7 @@ __all__ = [
     "normalize_context",
 ]
 
-REGIMES = ("interpolate", "extrapolate", "mixed")
+REGIMES = _constants.REGIMES  # (torch-free there, for the commands' --help)
 """The regime labels of :func:`regime`, in the order reports show them.
 
 Examples:
