@@ -74,6 +74,7 @@ def compose_loss_rounds(args, default: int) -> dict[int, list[float]]:
             start = time.perf_counter()
             subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             times[threads].append(time.perf_counter() - start)
+            print(f"    ({threads} thread(s): {times[threads][-1]:.1f} s)", flush=True)  # (a run can take many minutes)
     return times
 
 
