@@ -54,6 +54,9 @@ def test_importing_the_package_and_the_cli_loads_no_torch():
         (["study", "--help"], 0, "usage: "),
         (["train", "--threads", "two"], 2, "--threads: must be a positive number of threads"),
         (["train", "--preset", "huge"], 2, "--preset: invalid choice: 'huge'"),
+        (["train", "--variant", "dali-q"], 2, "error: unknown variant 'dali-q'; allowed variants are"),
+        (["train", "--task", "walker-run"], 2, "error: unknown task 'walker-run'; allowed tasks are"),
+        (["train", "--contexts", "triple"], 2, "error: unknown contexts 'triple'; allowed values are"),
         (["evaluate", "--out", "x", "--episodes", "0"], 2, "--episodes: must be an integer >= 1, got '0'"),
         (["analyse", "counterfactual", "run", "--out", "x", "--sign", "up"], 2, "--sign: invalid choice: 'up'"),
     ],
@@ -75,3 +78,15 @@ def test_the_lazy_package_names_are_the_real_ones():
     assert set(torchrl_dali.__all__) <= set(dir(torchrl_dali))
     with pytest.raises(AttributeError, match="no attribute 'make_agnet'"):
         torchrl_dali.make_agnet  # noqa: B018
+
+
+def test_the_light_names_are_the_librarys():
+    from torchrl_dali import _constants
+    from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES, TASKS
+    from torchrl_dali.envs.factory import MODALITIES
+    from torchrl_dali.modules.variants import VARIANTS
+    from torchrl_dali.training.config import PRESETS
+
+    assert _constants.VARIANT_NAMES == tuple(VARIANTS) and _constants.TASK_NAMES == tuple(TASKS)
+    assert _constants.MODALITIES is MODALITIES and _constants.CONTEXT_SET_NAMES is CONTEXT_SET_NAMES
+    assert _constants.REGIMES is REGIMES and _constants.TRAIN_PRESETS == tuple(PRESETS)

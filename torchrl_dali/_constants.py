@@ -11,10 +11,29 @@ torchrl (seconds on a loaded machine). The modules that own these names re-expor
 
 from __future__ import annotations
 
-__all__ = ["ACTIONS", "DECODER_CONTEXTS", "DEFAULT_REPS", "REGIMES", "SIGNS", "TRAIN_PRESETS"]
+__all__ = [
+    "ACTIONS",
+    "CONTEXT_SET_NAMES",
+    "DECODER_CONTEXTS",
+    "DEFAULT_REPS",
+    "MODALITIES",
+    "REGIMES",
+    "SIGNS",
+    "TASK_NAMES",
+    "TRAIN_PRESETS",
+    "VARIANT_NAMES",
+]
 
 #: Evaluation regimes of a context (see :func:`torchrl_dali.envs.contexts.regime`).
 REGIMES = ("interpolate", "extrapolate", "mixed")
+#: The seven variants (:data:`torchrl_dali.modules.variants.VARIANTS`, in its order; a test keeps them equal).
+VARIANT_NAMES = ("dreamer-dr", "crssm-s", "crssm-d", "dali-s", "dali-s-x", "dali-d", "dali-d-x")
+#: The tasks (:data:`torchrl_dali.envs.contexts.TASKS`; a test keeps them equal).
+TASK_NAMES = ("ball_in_cup-catch", "walker-walk", "quadruped-walk")
+#: Observation modalities of :func:`torchrl_dali.envs.make_env`.
+MODALITIES = ("featurized", "pixels")
+#: Named context sets of :class:`torchrl_dali.envs.ContextSet`.
+CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
 #: Training presets of :func:`torchrl_dali.training.config.make_config`.
 TRAIN_PRESETS = ("paper", "cpu", "test")
 #: Default number of bootstrap resamples of the rliable intervals.

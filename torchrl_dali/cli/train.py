@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from torchrl_dali._constants import TRAIN_PRESETS
+from torchrl_dali._constants import CONTEXT_SET_NAMES, MODALITIES, TASK_NAMES, TRAIN_PRESETS, VARIANT_NAMES
 from torchrl_dali.cli._args import threads
 
 if TYPE_CHECKING:
@@ -85,6 +85,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument("--show-config", action="store_true", help="print the resolved config and exit")
     return parser.parse_args(argv)
+
+
+def unknown_name(args: argparse.Namespace) -> str | None:
+    """The error for a variant, task, modality or context set that does not exist, before torch is imported
+    (the messages of the config's own checks, which would otherwise take the seconds of that import)."""
+    if args.variant is not None and args.variant not in VARIANT_NAMES:
+        return f"unknown variant {args.variant!r}; allowed variants are {list(VARIANT_NAMES)}"
+    if args.task is not None and args.task not in TASK_NAMES:
+        return f"unknown task {args.task!r}; allowed tasks are {sorted(TASK_NAMES)}"
+    for name, allowed in (("modality", MODALITIES), ("contexts", CONTEXT_SET_NAMES)):
+        value = getattr(args, name)
+        if value is not None and value not in allowed:
+            return f"unknown {name} {value!r}; allowed values are {list(allowed)}"
+    return None
 
 
 def default_preset() -> tuple[str, str]:
@@ -155,6 +169,10 @@ def _rounded(value) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    bad = unknown_name(args)
+    if bad:
+        print(f"error: {bad}", file=sys.stderr)
+        return 2
     from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
     from torchrl_dali.threads import set_threads
     from torchrl_dali.training.faults import NoSpaceError, no_space_guard
