@@ -88,5 +88,5 @@ def test_the_light_names_are_the_librarys():
     from torchrl_dali.training.config import PRESETS
 
     assert _constants.VARIANT_NAMES == tuple(VARIANTS) and _constants.TASK_NAMES == tuple(TASKS)
-    assert _constants.MODALITIES is MODALITIES and _constants.CONTEXT_SET_NAMES is CONTEXT_SET_NAMES
+    assert _constants.MODALITIES == MODALITIES and _constants.CONTEXT_SET_NAMES == CONTEXT_SET_NAMES
     assert _constants.REGIMES is REGIMES and _constants.TRAIN_PRESETS == tuple(PRESETS)

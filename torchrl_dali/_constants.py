@@ -30,9 +30,9 @@ REGIMES = ("interpolate", "extrapolate", "mixed")
 VARIANT_NAMES = ("dreamer-dr", "crssm-s", "crssm-d", "dali-s", "dali-s-x", "dali-d", "dali-d-x")
 #: The tasks (:data:`torchrl_dali.envs.contexts.TASKS`; a test keeps them equal).
 TASK_NAMES = ("ball_in_cup-catch", "walker-walk", "quadruped-walk")
-#: Observation modalities of :func:`torchrl_dali.envs.make_env`.
+#: Observation modalities of :func:`torchrl_dali.envs.make_env` (a test keeps them equal).
 MODALITIES = ("featurized", "pixels")
-#: Named context sets of :class:`torchrl_dali.envs.ContextSet`.
+#: Named context sets of :class:`torchrl_dali.envs.ContextSet` (a test keeps them equal).
 CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
 #: Training presets of :func:`torchrl_dali.training.config.make_config`.
 TRAIN_PRESETS = ("paper", "cpu", "test")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from torchrl_dali._constants import CONTEXT_SET_NAMES, REGIMES
+from torchrl_dali._constants import REGIMES
 from torchrl_dali.envs._checks import check_int
 
 __all__ = [
@@ -36,6 +36,7 @@ __all__ = [
 ]
 
 _TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
+CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
 
 
 @dataclass(frozen=True)

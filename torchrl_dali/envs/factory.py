@@ -17,7 +17,6 @@ from torchrl.envs import (
 )
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
-from torchrl_dali._constants import MODALITIES
 from torchrl_dali.envs._checks import MAX_SEED, check_int
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_features
 from torchrl_dali.envs.indexed_physics import index_physics
@@ -25,6 +24,7 @@ from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, Rende
 
 __all__ = ["make_env", "MODALITIES", "DMC_CONTROL_STEPS"]
 
+MODALITIES = ("featurized", "pixels")
 #: Control steps of a DeepMind Control episode (every task here: 1000).
 DMC_CONTROL_STEPS = 1000
 # DreamerV3's cameras for the DeepMind Control suite.
