@@ -192,7 +192,7 @@ def test_analyse_encoder_refuses_a_variant_without_an_encoder(tmp_path, capsys):
     from torchrl_dali.training.config import make_config
     from torchrl_dali.training.loop import Training
 
-    cfg = make_config("dreamer-dr", "ball_in_cup-catch", preset="test", overrides=["total_steps=40"])
+    cfg = make_config("dreamer-dr", "ball_in_cup-catch", preset="test", overrides=["total_steps=80"])
     Training(cfg, tmp_path / "dr").run()
     assert main(["analyse", "encoder", str(tmp_path / "dr"), "--out", str(tmp_path / "out")]) == 2
     assert "variant 'dreamer-dr' has none: run it on a DALI variant" in capsys.readouterr().err
