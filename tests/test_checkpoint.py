@@ -188,3 +188,104 @@ def test_a_killed_process_resumes_to_the_same_run(tmp_path):
     steps = [int(r.split(",")[0]) for r in rows]
     # every episode logged once (with 2 envs, two episodes end together every 80 env steps)
     assert steps == [s for s in range(40 * num_envs, 401, 40 * num_envs) for _ in range(num_envs)]
+
+
+# ------------------------------------------------------------------ two generations
+def _manager_with_two_generations(directory):
+    from tensordict import TensorDict
+
+    manager = CheckpointManager(directory)
+    manager.save({"counters": {"env_steps": 3}}, [TensorDict({"x": torch.zeros(3)}, [3])])
+    manager.save({"counters": {"env_steps": 5}}, [TensorDict({"x": torch.ones(2)}, [2])])
+    return manager
+
+
+@pytest.mark.parametrize("damage", ["truncated", "zero-length", "missing"])
+def test_an_unreadable_newest_generation_falls_back_to_the_previous_one(tmp_path, damage):
+    from tensordict import TensorDict
+
+    manager = _manager_with_two_generations(tmp_path)
+    newest, previous = manager.state_path, manager.previous_path
+    assert torch.load(previous, weights_only=True)["counters"]["env_steps"] == 3
+    if damage == "truncated":
+        newest.write_bytes(newest.read_bytes()[: newest.stat().st_size // 2])
+    elif damage == "zero-length":
+        newest.write_bytes(b"")
+    else:  # killed between the two renames of a save: only state.prev.pt and the new state's temp file
+        newest.rename(tmp_path / ".state.pt.abc.tmp")
+    fresh = CheckpointManager(tmp_path)
+    with pytest.warns(RuntimeWarning, match="resuming from the previous checkpoint") as caught:
+        state = fresh.load()
+    message = str(caught[0].message)
+    assert str(newest) in message and str(previous) in message and "env step 3" in message, message
+    assert state["counters"]["env_steps"] == 3 and fresh.loaded_path == previous
+    assert [c["x"].tolist() for c in fresh.replay_chunks(state)] == [[0.0] * 3]
+    # the unreadable generation's chunk and the temp file are gone; the good generation is kept by the next save
+    assert sorted(p.name for p in (tmp_path / "replay").iterdir()) == ["chunk_000000000000_000000000003.pt"]
+    left = {"replay", "state.prev.pt"} | ({"state.pt"} if damage != "missing" else set())
+    assert {p.name for p in tmp_path.iterdir()} == left
+    fresh.save({"counters": {"env_steps": 7}}, [TensorDict({"x": torch.full((4,), 2.0)}, [4])])
+    assert torch.load(previous, weights_only=True)["counters"]["env_steps"] == 3  # not the bad file
+    assert CheckpointManager(tmp_path).load()["counters"]["env_steps"] == 7
+
+
+def test_two_unreadable_generations_name_both_files(tmp_path):
+    manager = _manager_with_two_generations(tmp_path)
+    manager.state_path.write_bytes(b"")
+    path = manager.previous_path
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(checkpoint_module.CheckpointError) as info:
+        CheckpointManager(tmp_path).load()
+    message = str(info.value)
+    assert f"{manager.state_path}: unreadable checkpoint" in message, message
+    assert f"{manager.previous_path}: unreadable checkpoint" in message, message
+
+
+def _newest_loadable_steps(directory):
+    """The env step of the generation a load would return (read-only: a load would remove the save's temp file)."""
+    for name in checkpoint_module.STATE_FILES:
+        try:
+            return checkpoint_module.read_file(directory / name)["counters"]["env_steps"]
+        except checkpoint_module.CheckpointError:
+            continue
+    return None
+
+
+def test_a_save_keeps_one_complete_generation_at_every_instant(tmp_path, monkeypatch):
+    manager = _manager_with_two_generations(tmp_path)
+    seen = []
+    real_replace = os.replace
+
+    def replace(src, dst):  # what a kill just before / after each rename of the save would leave
+        seen.append(_newest_loadable_steps(tmp_path))
+        real_replace(src, dst)
+        seen.append(_newest_loadable_steps(tmp_path))
+
+    monkeypatch.setattr(checkpoint_module.os, "replace", replace)
+    manager.save({"counters": {"env_steps": 9}})
+    monkeypatch.undo()
+    # state.pt -> state.prev.pt (env step 5 still loadable), then the new state into place
+    assert seen == [5, 5, 5, 9]
+    assert CheckpointManager(tmp_path).load()["counters"]["env_steps"] == 9
+    assert torch.load(manager.previous_path, weights_only=True)["counters"]["env_steps"] == 5
+
+
+def test_resume_from_the_previous_generation_is_the_uninterrupted_run(tmp_path):
+    overrides = ["total_steps=160", "checkpoint_every=40", "logger=csv"]
+    cfg = make_config("dali-s", "walker-walk", preset="test", overrides=overrides)
+    straight = Training(cfg, tmp_path / "straight")
+    straight.run()
+    run = Training(cfg, tmp_path / "torn")
+    run.run(max_env_steps=120)  # checkpoints at 40, 80, 120: state.pt at 120, state.prev.pt at 80
+    run.close()
+    state = run.checkpoints.state_path
+    state.write_bytes(state.read_bytes()[:1000])  # torn
+    with pytest.warns(RuntimeWarning, match=r"state\.pt: unreadable checkpoint .*state\.prev\.pt \(env step 80\)"):
+        resumed = Training(cfg, tmp_path / "torn", resume=True)
+    assert resumed.counters.env_steps == 80 and len(resumed.replay) == 80
+    resumed.run()
+    assert torch.equal(_storage(straight)["observation"], _storage(resumed)["observation"])
+    for (name, p), q in zip(straight.modules.state_dict().items(), resumed.modules.state_dict().values()):
+        assert torch.equal(p, q), name
+    logs = tmp_path / "straight" / "logs" / "scalars" / "train" / "episode_return.csv"
+    assert (tmp_path / "torn" / "logs" / "scalars" / "train" / "episode_return.csv").read_text() == logs.read_text()

@@ -77,8 +77,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The config and run directory: from the command line, or from the run directory when resuming."""
-    if args.auto_resume and args.run_dir:
-        args.resume = (Path(args.run_dir) / "checkpoints" / "state.pt").is_file()
+    if args.auto_resume and args.run_dir:  # (either generation: training.checkpoint.STATE_FILES, not imported here)
+        args.resume = any((Path(args.run_dir) / "checkpoints" / n).is_file() for n in ("state.pt", "state.prev.pt"))
     explicit = {
         k: getattr(args, k)
         for k in ("variant", "task", "modality", "contexts", "preset", "seed")
@@ -132,6 +132,7 @@ def main(argv=None) -> int:
     start = time.monotonic()
     try:
         training = Training(config, run_dir, resume=args.resume)
+        print(training.start_text(), flush=True)
         try:
             summary = training.run(handle_signals=True)
         finally:

@@ -121,12 +121,21 @@ class ContextTransform(Transform):
         self._queue = [int(i) for i in state["queue"]]
         self._rng = None if state["restart"] else _dm_control_env(self).task.random
 
-    # Transform hooks ---------------------------------------------------------
-    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
-        self._index = self._next_index()
+    @property
+    def context_index(self) -> int | None:
+        """The index in :attr:`contexts` of the current episode's context (``None`` before the first reset)."""
+        return self._index
+
+    def set_context_index(self, index: int) -> None:
+        """Makes context ``index`` the current one and applies it (an episode restored mid-way; no draw)."""
+        self._index = int(index)
         self.physics.apply(self.contexts[self._index])
         # One tensor per feature and episode, shared by all its steps.
         self._current = self._values[self._index].clone().unbind(0)
+
+    # Transform hooks ---------------------------------------------------------
+    def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
+        self.set_context_index(self._next_index())
         return tensordict
 
     def _write(self, tensordict: TensorDictBase) -> TensorDictBase:

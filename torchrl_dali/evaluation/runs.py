@@ -164,7 +164,7 @@ def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]
 
 
 def _read_state(state_path: Path) -> dict[str, Any]:
-    from torchrl_dali.training.checkpoint import FORMAT_VERSION, CheckpointError, read_file
+    from torchrl_dali.training.checkpoint import READABLE_FORMATS, CheckpointError, read_file
 
     try:
         state = read_file(state_path)  # (training's --resume reports unreadable files with the same message)
@@ -173,9 +173,9 @@ def _read_state(state_path: Path) -> dict[str, Any]:
     if not isinstance(state, dict) or "modules" not in state or "config" not in state:
         keys = sorted(state)[:8] if isinstance(state, dict) else type(state).__name__
         raise RunLoadError(f"{state_path}: not a torchrl_dali training checkpoint (it holds {keys})")
-    if state.get("format_version") != FORMAT_VERSION:
+    if state.get("format_version") not in READABLE_FORMATS:
         raise RunLoadError(
-            f"{state_path}: checkpoint format {state.get('format_version')!r}, this version reads {FORMAT_VERSION}"
+            f"{state_path}: checkpoint format {state.get('format_version')!r}, this version reads {list(READABLE_FORMATS)}"
         )
     return state
 

@@ -1,19 +1,32 @@
-"""Crash-safe checkpoints: one atomically replaced state file plus immutable replay chunks.
+"""Crash-safe checkpoints: two generations of an atomically replaced state file plus immutable replay chunks.
 
 Layout of ``<run_dir>/checkpoints/``::
 
-    state.pt                      models, optimiser, schedule, counters, RNG and env draw state,
-                                  and the list of replay chunks it covers (the commit point)
+    state.pt                      the newest generation: models, optimiser, schedule, counters, RNG and
+                                  env state, and the list of replay chunks it covers (the commit point)
+    state.prev.pt                 the generation before it (same content, one checkpoint older)
     replay/chunk_<start>_<end>.pt the steps stored in [start, end), written once, never changed
 
 Every file is written to a temporary file in the same directory, flushed,
 ``fsync``-ed and moved into place with ``os.replace`` (then the directory is
-``fsync``-ed): a process killed at any moment leaves either the old or the new
-``state.pt``, never a torn one. A checkpoint first writes the chunk of the steps
-collected since the previous one, then the state that lists it; a chunk that no
-state lists (the process died in between) is ignored and removed on the next load.
-Replay is thus saved incrementally (each step once), and restored by extending a
-fresh buffer with the chunks in order, which reproduces its storage and write cursor.
+``fsync``-ed). A checkpoint first writes the chunk of the steps collected since
+the previous one, then the new state to a temporary file; only then does
+``state.pt`` become ``state.prev.pt`` and the temporary file ``state.pt``. At
+every instant at least one complete generation is on disk, and a process killed
+at any moment leaves no torn state file.
+
+**Falling back.** When ``state.pt`` is unreadable (truncated, zero bytes, missing
+after a kill between the two renames), :meth:`CheckpointManager.load` warns, naming
+both files, and returns ``state.prev.pt``; the next checkpoint then replaces the bad
+``state.pt`` and keeps the good one. Both unreadable: a :class:`CheckpointError`
+naming both. A generation is self-consistent: its replay list is a prefix of the
+newer one's (chunks are only ever appended), and the run's logs are cut back to the
+env step of whichever generation is loaded (:func:`~torchrl_dali.training.loggers.truncate_csv_logs`),
+so a resume from the previous generation reads as an uninterrupted run from there.
+A chunk that no kept generation lists (the process died in between, or it belongs to
+the unreadable generation) is ignored and removed on the next load. Replay is thus
+saved incrementally (each step once), and restored by extending a fresh buffer with
+the chunks in order, which reproduces its storage and write cursor.
 
 >>> import tempfile, torch
 >>> from tensordict import TensorDict
@@ -23,12 +36,22 @@ fresh buffer with the chunks in order, which reproduces its storage and write cu
 >>> state = manager.load()
 >>> state["counters"]["env_steps"], [len(c) for c in manager.replay_chunks(state)]
 (4, [4])
+>>> _ = manager.save({"counters": {"env_steps": 8}}, new_steps=[steps])
+>>> _ = manager.state_path.write_bytes(b"")  # the newest generation torn (zero bytes)
+>>> import warnings
+>>> with warnings.catch_warnings(record=True) as caught:
+...     warnings.simplefilter("always")
+...     manager.load()["counters"]["env_steps"], manager.loaded_path.name
+(4, 'state.prev.pt')
+>>> "resuming from the previous checkpoint" in str(caught[0].message)
+True
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -38,9 +61,22 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_dali.training.faults import no_space_guard
 
-__all__ = ["atomic_save", "read_file", "CheckpointError", "CheckpointManager", "FORMAT_VERSION"]
+__all__ = [
+    "atomic_save",
+    "read_file",
+    "CheckpointError",
+    "CheckpointManager",
+    "FORMAT_VERSION",
+    "READABLE_FORMATS",
+    "STATE_FILES",
+]
 
-FORMAT_VERSION = 1
+#: The format written: 2 adds the mid-episode state of a run stopped by a signal (``"episode"``).
+FORMAT_VERSION = 2
+#: The formats :meth:`CheckpointManager.load` reads (1: written before the mid-episode state existed).
+READABLE_FORMATS = (1, 2)
+#: The state files of a checkpoint directory, newest first.
+STATE_FILES = ("state.pt", "state.prev.pt")
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -67,6 +103,18 @@ def atomic_save(obj: Any, path: str | Path) -> Path:
         NoSpaceError: the disk is full (:mod:`~torchrl_dali.training.faults`); ``path`` is left as it was.
     """
     path = Path(path)
+    tmp = _write_temp(obj, path)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _write_temp(obj: Any, path: Path) -> Path:
+    """``torch.save(obj)`` to a flushed, ``fsync``-ed temporary file beside ``path`` (removed on failure)."""
     with no_space_guard(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -75,13 +123,11 @@ def atomic_save(obj: Any, path: str | Path) -> Path:
                 torch.save(obj, handle)
                 handle.flush()
                 os.fsync(handle.fileno())
-            os.replace(tmp, path)
         except BaseException:
             if os.path.exists(tmp):
                 os.unlink(tmp)
             raise
-    _fsync_dir(path.parent)
-    return path
+    return Path(tmp)
 
 
 def read_file(path: str | Path, what: str = "checkpoint") -> Any:
@@ -104,30 +150,43 @@ def read_file(path: str | Path, what: str = "checkpoint") -> Any:
 
 
 class CheckpointManager:
-    """Saves and loads the checkpoint of one run under ``directory``.
+    """Saves and loads the checkpoint of one run under ``directory`` (two generations, see the module docstring).
 
     Args:
         directory: the checkpoint directory (created on the first save).
+
+    Attributes:
+        loaded_path: the state file the latest :meth:`load` returned (``state.pt``, or ``state.prev.pt`` after a
+            fall-back); ``None`` before a load.
     """
 
-    STATE = "state.pt"
+    STATE, PREVIOUS = STATE_FILES
 
     def __init__(self, directory: str | Path):
         self.directory = Path(directory)
         self.replay_dir = self.directory / "replay"
-        self.chunks: list[str] = []  # committed chunk files, in write order
+        self.chunks: list[str] = []  # committed chunk files of the newest generation, in write order
         self.count = 0  # steps they hold
+        self.loaded_path: Path | None = None
+        self._rotate = True  # whether state.pt holds a good generation to keep as state.prev.pt at the next save
 
     @property
     def state_path(self) -> Path:
+        """The newest generation's file, ``state.pt``."""
         return self.directory / self.STATE
 
+    @property
+    def previous_path(self) -> Path:
+        """The previous generation's file, ``state.prev.pt``."""
+        return self.directory / self.PREVIOUS
+
     def exists(self) -> bool:
-        """Whether a committed checkpoint is there."""
-        return self.state_path.is_file()
+        """Whether a checkpoint is there (either generation's file)."""
+        return self.state_path.is_file() or self.previous_path.is_file()
 
     def save(self, state: dict[str, Any], new_steps: Sequence[TensorDictBase] = ()) -> Path:
-        """Commits ``state`` and the replay steps collected since the previous save (or load).
+        """Commits ``state`` and the replay steps collected since the previous save (or load) as the newest
+        generation; the generation it replaces becomes ``state.prev.pt``.
 
         ``state["replay"]`` is filled in: ``{"count": steps stored so far, "chunks": [file names]}``.
         """
@@ -140,35 +199,70 @@ class CheckpointManager:
             chunks.append(name)
             count = end
         state = dict(state, replay={"count": count, "chunks": chunks}, format_version=FORMAT_VERSION)
-        path = atomic_save(state, self.state_path)
-        self.chunks, self.count = chunks, count
-        self._remove_orphans(set(chunks))
+        path = self.state_path
+        tmp = _write_temp(state, path)
+        try:
+            if self._rotate and path.is_file():  # (not an unreadable state.pt after a fall-back)
+                os.replace(path, self.previous_path)  # here only state.prev.pt is complete: load() falls back
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        _fsync_dir(self.directory)
+        self.chunks, self.count, self._rotate = chunks, count, True
+        self._remove_orphans(set(chunks))  # (the previous generation's chunks are a prefix of these)
         return path
 
     def load(self) -> dict[str, Any]:
-        """The committed state (``torch.load(weights_only=True)``, onto the CPU); removes orphan chunks and temp files.
+        """The newest readable generation (``torch.load(weights_only=True)``, onto the CPU); removes orphan chunks
+        and temp files.
+
+        Warns (``RuntimeWarning``, naming both files) when ``state.pt`` is unreadable or missing and
+        ``state.prev.pt`` is used instead.
 
         Raises:
             FileNotFoundError: no checkpoint in the directory.
-            CheckpointError: an unreadable file (truncated, random bytes), or a checkpoint of another format
+            CheckpointError: no readable generation (the message names both files and what is wrong with each):
+                an unreadable file (truncated, zero bytes, random bytes), a checkpoint of another format
                 version or without its replay list.
         """
         if not self.exists():
             raise FileNotFoundError(f"no checkpoint in {self.directory} (expected {self.state_path})")
-        state = read_file(self.state_path)
-        if not isinstance(state, dict):
-            what = type(state).__name__
-            raise CheckpointError(f"{self.state_path}: not a torchrl_dali checkpoint (it holds a {what})")
-        version = state.get("format_version")
-        if version != FORMAT_VERSION:
-            raise CheckpointError(
-                f"{self.state_path}: checkpoint format {version!r}, this version reads {FORMAT_VERSION}"
-            )
         try:
-            self.chunks, self.count = list(state["replay"]["chunks"]), int(state["replay"]["count"])
-        except (KeyError, TypeError, ValueError):
-            raise CheckpointError(f"{self.state_path}: the checkpoint has no valid replay list") from None
+            state, self._rotate = self._read(self.state_path), True
+            self.loaded_path = self.state_path
+        except CheckpointError as newest:
+            if not self.previous_path.is_file():
+                raise CheckpointError(f"{newest} (and there is no previous generation {self.previous_path})") from None
+            try:
+                state = self._read(self.previous_path)
+            except CheckpointError as previous:
+                raise CheckpointError(f"no readable checkpoint in {self.directory}: {newest}; and {previous}") from None
+            steps = (state.get("counters") or {}).get("env_steps", "?")
+            warnings.warn(
+                f"{newest}; resuming from the previous checkpoint {self.previous_path} (env step {steps}) instead "
+                f"(the work after it is collected again; the next checkpoint replaces {self.state_path})",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self._rotate = False  # keep the good generation: the next save overwrites the bad state.pt
+            self.loaded_path = self.previous_path
+        self.chunks, self.count = list(state["replay"]["chunks"]), int(state["replay"]["count"])
         self._remove_orphans(set(self.chunks))
+        return state
+
+    def _read(self, path: Path) -> dict[str, Any]:
+        """One generation, checked: a dict of a readable format with a replay list (else a CheckpointError)."""
+        state = read_file(path)
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{path}: not a torchrl_dali checkpoint (it holds a {type(state).__name__})")
+        version = state.get("format_version")
+        if version not in READABLE_FORMATS:
+            raise CheckpointError(f"{path}: checkpoint format {version!r}, this version reads {list(READABLE_FORMATS)}")
+        try:
+            list(state["replay"]["chunks"]), int(state["replay"]["count"])
+        except (KeyError, TypeError, ValueError):
+            raise CheckpointError(f"{path}: the checkpoint has no valid replay list") from None
         return state
 
     def replay_chunks(self, state: dict[str, Any]) -> Iterator[TensorDictBase]:

@@ -10,6 +10,12 @@ reset makes that reset draw the same context and initial state. The physics
 needs nothing else: a dm_control reset clears the simulation, and contexts are
 applied relative to the unmodified model.
 
+A run stopped by a signal checkpoints where it stands, mid-episode: :func:`episode_state`
+records the episode in progress (MuJoCo's full integration state, ``mjSTATE_INTEGRATION``,
+which restores bitwise identical dynamics; dm_control's step counter; the episode's context;
+the task's random state and context queue as they are now), and :func:`restore_episode_state`
+puts it into a freshly built env, which then continues the episode step for step.
+
 With several envs (TorchRL ``SerialEnv`` / ``ParallelEnv``), each sub-env is a
 :class:`DrawStateEnv`: its own ``ResetSnapshot``, read and restored through the
 batched env's method dispatch (:func:`draw_snapshots`, :func:`restore_draw_snapshots`),
@@ -55,6 +61,10 @@ __all__ = [
     "restore_rng",
     "preserve_rng",
     "find_transform",
+    "episode_state",
+    "restore_episode_state",
+    "episode_states",
+    "restore_episode_states",
 ]
 
 
@@ -69,13 +79,18 @@ def find_transform(env: EnvBase, kind: type) -> Transform | None:
     return None
 
 
-def _base(env: EnvBase):
+def _dm_env(env: EnvBase):
+    """The dm_control environment under a (transformed) TorchRL dm_control env."""
     while isinstance(env, TransformedEnv):
         env = env.base_env
-    task = getattr(getattr(env, "_env", None), "task", None)
-    if task is None:
+    dm_env = getattr(env, "_env", None)
+    if getattr(dm_env, "task", None) is None:
         raise TypeError(f"expected a (transformed) dm_control env, got {type(env).__name__}")
-    return task
+    return dm_env
+
+
+def _base(env: EnvBase):
+    return _dm_env(env).task
 
 
 def _np_state(state: tuple) -> dict[str, Any]:
@@ -111,6 +126,51 @@ def restore_draw_state(env: EnvBase, state: dict[str, Any]) -> None:
     contexts = find_transform(env, ContextTransform)
     if contexts is not None:
         contexts.load_draw_state(state)
+
+
+def episode_state(env: EnvBase) -> dict[str, Any]:
+    """The episode in progress in ``env`` (``torch.load(weights_only=True)``-safe): MuJoCo's integration state,
+    dm_control's step counter, the context index and the current :func:`draw_state`."""
+    import mujoco
+
+    dm_env = _dm_env(env)
+    model, data = dm_env.physics.model.ptr, dm_env.physics.data.ptr
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    physics = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, physics, spec)
+    contexts = find_transform(env, ContextTransform)
+    return {
+        "physics": torch.from_numpy(physics),
+        "step_count": int(dm_env._step_count),
+        "reset_next_step": bool(dm_env._reset_next_step),
+        "context": None if contexts is None else contexts.context_index,
+        "draw": draw_state(env),
+    }
+
+
+def restore_episode_state(env: EnvBase, state: dict[str, Any]) -> None:
+    """Puts the episode :func:`episode_state` recorded into ``env`` (built like the recorded one and reset once):
+    its next step continues that episode exactly.
+
+    Raises:
+        ValueError: the recorded physics state does not fit ``env``'s model.
+    """
+    import mujoco
+
+    dm_env = _dm_env(env)
+    contexts = find_transform(env, ContextTransform)
+    if contexts is not None and state["context"] is not None:
+        contexts.set_context_index(state["context"])  # the episode's physical parameters, before its state
+    model, data = dm_env.physics.model.ptr, dm_env.physics.data.ptr
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    physics = state["physics"].numpy()
+    if physics.shape != (mujoco.mj_stateSize(model, spec),):
+        raise ValueError(f"a physics state of {physics.shape[0]} values does not fit this env's model")
+    mujoco.mj_setState(model, data, physics, spec)
+    # dm_control's (legacy) step ends with mj_step1 and starts the next with mj_step2: recompute what step1 gives
+    mujoco.mj_step1(model, data)
+    dm_env._step_count, dm_env._reset_next_step = state["step_count"], state["reset_next_step"]
+    restore_draw_state(env, state["draw"])
 
 
 class ResetSnapshot(Transform):
@@ -163,6 +223,14 @@ class DrawStateEnv(TransformedEnv):
         """Makes the next reset draw what the recorded one drew (:func:`restore_draw_state`)."""
         restore_draw_state(self, state)
 
+    def episode_state(self) -> dict[str, Any]:
+        """This env's episode in progress (:func:`episode_state`)."""
+        return episode_state(self)
+
+    def load_episode_state(self, state: dict[str, Any]) -> None:
+        """Continues the recorded episode (:func:`restore_episode_state`)."""
+        restore_episode_state(self, state)
+
 
 def draw_snapshots(env: BatchedEnvBase) -> list[dict[str, Any] | None]:
     """Every sub-env's :meth:`DrawStateEnv.draw_snapshot`, in env order."""
@@ -181,6 +249,23 @@ def restore_draw_snapshots(env: BatchedEnvBase, states: list[dict[str, Any]]) ->
         env.start()
     for index, state in enumerate(states):
         env[index].load_draw_snapshot(state)
+
+
+def episode_states(env: BatchedEnvBase) -> list[dict[str, Any]]:
+    """Every sub-env's :meth:`DrawStateEnv.episode_state`, in env order."""
+    return list(env.episode_state())
+
+
+def restore_episode_states(env: BatchedEnvBase, states: list[dict[str, Any]]) -> None:
+    """Restores each sub-env's episode in progress (:func:`restore_episode_state`).
+
+    Raises:
+        ValueError: not one state per env.
+    """
+    if len(states) != env.num_workers:
+        raise ValueError(f"got {len(states)} episode states for {env.num_workers} envs")
+    for index, state in enumerate(states):
+        env[index].load_episode_state(state)
 
 
 def capture_rng() -> dict[str, Any]:

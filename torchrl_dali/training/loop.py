@@ -19,25 +19,34 @@
 - logging, periodic evaluation on training contexts, a progress display, NaN / inf
   detection, and checkpoints.
 
-**Resume semantics.** A checkpoint is written only at the end of a collected batch
-that ends an episode (``frames_per_batch`` divides the episode length, so every few
-batches do). It holds the models, optimiser, schedule, counters, logging
-accumulators, the global random states, the replay contents (incremental chunks,
-:mod:`torchrl_dali.training.checkpoint`) and the env's *draw state*: the task random
-state and context queue as they were just before the reset that opened the next
-episode (:mod:`torchrl_dali.training.env_state`), one per env. With several envs the
-episodes run in lockstep (dm_control episodes have a fixed length and no terminal
-states), so a batch that ends an episode ends one in every env. Resuming builds everything afresh,
-loads that state, restores the draw state so that the new collector's first reset
-opens the very same episode (same context, same initial state), then restores the
-random states: the resumed run continues the interrupted one step for step (same
-buffer, same samples, same losses on one CPU thread), no collected step is lost and no
-episode is counted twice. The steps collected after the last checkpoint by a killed
-process are collected again, identically. Checkpointing the in-progress episode
-instead (physics state, step counter, the policy's recurrent state and window, the
-collector's carried tensordict) would touch far more private state for no gain,
-and marking it truncated would make the resumed run differ from the uninterrupted one.
+**Resume semantics.** The periodic checkpoints (``checkpoint_every``) are written at
+the end of a collected batch that ends an episode (``frames_per_batch`` divides the
+episode length, so every few batches do). One holds the models, optimiser, schedule,
+counters, logging accumulators, the global random states, the replay contents
+(incremental chunks, :mod:`torchrl_dali.training.checkpoint`, which keeps the previous
+generation too) and the env's *draw state*: the task random state and context queue as
+they were just before the reset that opened the next episode
+(:mod:`torchrl_dali.training.env_state`), one per env. With several envs the episodes run
+in lockstep (dm_control episodes have a fixed length and no terminal states), so a batch
+that ends an episode ends one in every env. Resuming builds everything afresh, loads that
+state, restores the draw state so that the new collector's first reset opens the very same
+episode (same context, same initial state), then restores the random states: the resumed
+run continues the interrupted one step for step (same buffer, same samples, same losses on
+one CPU thread), no collected step is lost and no episode is counted twice. The steps
+collected after the last checkpoint by a killed process are collected again, identically.
 
+**Stop signals** (``run(handle_signals=True)``, as ``torchrl-dali train`` does): SIGTERM or
+SIGINT stops the run at the next safe point, before the next update or at the end of the
+batch being collected, so within a scheduler's grace period (SLURM and submitit kill about
+30 s after their SIGTERM), and writes a checkpoint *there*, mid-episode and mid-way through
+a batch's updates if need be. Besides the above, it then holds the episode in progress:
+each env's MuJoCo integration state, step counter and context
+(:func:`~torchrl_dali.training.env_state.episode_state`), and the collector's carried
+tensordict (the policy's recurrent state and context window, step counts, returns so far);
+the counters record what is left of the batch's work (:attr:`Counters.phase`: updates still
+owed, an evaluation or probe abandoned by the signal). A resume restores the episode into
+the fresh envs and collector, finishes that batch's work, and goes on: the same run, step for
+step, as the uninterrupted one. The periodic checkpoints keep their schedule.
 >>> import tempfile
 >>> from torchrl_dali.training.config import make_config
 >>> cfg = make_config("dreamer-dr", "walker-walk", preset="test", overrides=["total_steps=80"])
@@ -55,6 +64,7 @@ import json
 import os
 import random
 import signal
+import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -63,7 +73,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
@@ -82,9 +92,13 @@ from torchrl_dali.training.env_state import (
     ResetSnapshot,
     capture_rng,
     draw_snapshots,
+    episode_state,
+    episode_states,
     preserve_rng,
     restore_draw_snapshots,
     restore_draw_state,
+    restore_episode_state,
+    restore_episode_states,
     restore_rng,
 )
 from torchrl_dali.training.faults import no_space_guard
@@ -175,6 +189,13 @@ class Counters:
     checkpoint_steps: int | None = None
     next_episode: int = 0  # the next replay episode id (num_envs > 1)
     next_probe: int = 0  # env step of the next probe of ĉ (context_monitor)
+    # Where the work on the latest collected batch stands ("": done; "train", "evaluate", "probe": a signal stopped
+    # it there and a resume finishes it first), its updates still to do, its update count and whether it ended an
+    # episode.
+    phase: str = ""
+    owed_updates: int = 0
+    batch_updates: int = 0
+    batch_boundary: bool = False
 
 
 def build_env(config: TrainConfig, seed: int | None = None):
@@ -268,12 +289,14 @@ class Training:
         state = None
         changes: dict[str, list] = {}  # resumable keys changed on resume (recorded in config_history.jsonl)
         if resume:
-            state = self.checkpoints.load()  # (an unreadable file: a ValueError naming it)
-            changes = resumed_config_changes(state, self.checkpoints.state_path, cfg, self.run_dir)
+            state = self.checkpoints.load()  # (state.pt unreadable: state.prev.pt and a warning; both: a ValueError)
+            changes = resumed_config_changes(state, self.checkpoints.loaded_path, cfg, self.run_dir)
         elif self.checkpoints.exists():
             raise FileExistsError(
                 f"{self.run_dir} already holds a checkpoint: resume it (--resume) or pick another run directory"
             )
+        #: the state file this run continues from (``None``: a fresh start)
+        self.resumed_from: Path | None = self.checkpoints.loaded_path if state is not None else None
         self.counters = Counters(
             next_log=cfg.log_every,
             next_eval=cfg.eval_every or 0,
@@ -284,7 +307,7 @@ class Training:
             try:
                 self.counters = Counters(**state["counters"])
             except TypeError as error:
-                where = self.checkpoints.state_path
+                where = self.checkpoints.loaded_path
                 raise ValueError(f"{where}: invalid counters in the checkpoint: {error}") from None
         saved_id = (state or {}).get("logger", {}).get("run_id")
         self._run_id = saved_id or f"{self.run_dir.name}-{os.getpid()}-{int(time.time())}"
@@ -349,7 +372,10 @@ class Training:
         self._rng: dict[str, Any] | None = None  # to restore after building the collector
         self._collected = False
         self._stop_requested = False
+        self._abort_ok = False  # a stop signal may abandon the work in progress (an evaluation, a probe)
         self._mid_episode = False
+        self._episode_state: dict[str, Any] | None = None  # the episode in progress at a signal's checkpoint
+        self._session_updates = self._session_batches = 0  # (this process's counts: the stop time estimate)
         self._warned_lockstep = False
         #: wall seconds per phase of the loop in this process (collect, store, update, log_eval, checkpoint)
         self.timings = dict.fromkeys(("collect", "store", "update", "log_eval", "checkpoint"), 0.0)
@@ -369,6 +395,26 @@ class Training:
         record_session(self.run_dir, "resume" if state is not None else "start", self.counters.env_steps, changes)
 
     # ------------------------------------------------------------------ state
+    def start_text(self) -> str:
+        """One line saying where this run starts: the checkpoint file, env step and update count it continues
+        from (and where in an episode or a batch's updates, for a run a signal stopped), or that it starts fresh."""
+        c = self.counters
+        if self.resumed_from is None:
+            return f"starting fresh: no checkpoint in {self.checkpoints.directory}"
+        where = []
+        if self._episode_state is not None:
+            steps = self._episode_state["carrier"]["data"].get("step_count")
+            where.append("mid-episode" if steps is None else f"mid-episode, step {int(steps.reshape(-1)[0])}")
+        if c.owed_updates:
+            where.append(f"{c.owed_updates} of the last batch's {c.batch_updates} updates to do")
+        elif c.phase:
+            where.append(f"the last batch's {'evaluation' if c.phase == 'evaluate' else c.phase} to redo")
+        detail = f" ({'; '.join(where)})" if where else ""
+        return (
+            f"resuming from {self.resumed_from}: env step {c.env_steps}{detail}, {c.updates} updates, "
+            f"{c.episodes} episodes"
+        )
+
     def _write_config(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         tmp = self.run_dir / ".config.json.tmp"
@@ -389,10 +435,11 @@ class Training:
             "log": {"keys": self.loss_keys, "sum": self._loss_sum, "count": self._loss_count},
             "eval_history": [list(e) for e in self.eval_history],
             "logger": {"run_id": self._run_id},
+            "episode": self._episode_state,
         }
 
     def _load(self, state: dict[str, Any]) -> None:
-        path = self.checkpoints.state_path
+        path = self.checkpoints.loaded_path
         try:
             self.modules.load_state_dict(state["modules"])
             load_optimizer_state(self.optimizer, state["optimizer"])  # the config's lr / eps (may change on resume)
@@ -409,7 +456,10 @@ class Training:
         envs = state["env"]
         if isinstance(envs, dict):  # (checkpoints of single-env runs before num_envs existed)
             envs = [envs]
-        if envs is not None and all(e is not None for e in envs):
+        self._episode_state = state.get("episode")  # a run stopped mid-episode: restored by _make_collector
+        if self._episode_state is not None:
+            self._episode_ids = self._episode_state["episode_ids"].clone()
+        elif envs is not None and all(e is not None for e in envs):
             if len(envs) != self.config.num_envs:
                 raise ValueError(
                     f"the checkpoint holds the draw states of {len(envs)} envs, not {self.config.num_envs}"
@@ -421,14 +471,46 @@ class Training:
         self.eval_history = [tuple(e) for e in state["eval_history"]]
         self._rng = state["rng"]
 
-    def save(self) -> Path:
-        """Writes a checkpoint (call at an episode boundary only: :meth:`run` does)."""
+    def save(self, collector: Collector | None = None) -> Path:
+        """Writes a checkpoint: at an episode boundary, or (``collector``: the one running) where the loop stands,
+        with the episode in progress (:meth:`run` calls it)."""
+        self._episode_state = None if collector is None else self._capture_episode(collector)
         self.counters.checkpoint_steps = self.counters.env_steps
         self.counters.elapsed += time.monotonic() - self._session_start
         self._session_start = time.monotonic()
         path = self.checkpoints.save(self.state_dict(), self.pending)
         self.pending = []
         return path
+
+    def _capture_episode(self, collector: Collector) -> dict[str, Any]:
+        """The episode in progress: each env's (:mod:`~torchrl_dali.training.env_state`), the collector's carried
+        tensordict (the policy's recurrent state and window, step counts, returns so far) and the episode ids."""
+        carrier = collector._carrier  # (TorchRL's name for the tensordict carried from one step to the next)
+        envs = [episode_state(self.env)] if self.snapshot is not None else episode_states(self.env.base_env)
+        return {
+            "envs": envs,
+            "carrier": {"batch_size": list(carrier.batch_size), "data": carrier.to_dict()},
+            "episode_ids": self._episode_ids.clone(),
+        }
+
+    def _restore_episode(self, collector: Collector) -> None:
+        """Puts :attr:`_episode_state` into the envs and ``collector`` (built, hence reset once, just before)."""
+        saved = self._episode_state
+        envs = saved["envs"]
+        if len(envs) != self.config.num_envs:
+            raise ValueError(f"the checkpoint holds the episodes of {len(envs)} envs, not {self.config.num_envs}")
+        if self.snapshot is not None:
+            restore_episode_state(self.env, envs[0])
+        else:
+            restore_episode_states(self.env.base_env, envs)
+        carrier = TensorDict.from_dict(saved["carrier"]["data"], batch_size=saved["carrier"]["batch_size"])
+        missing = set(collector._carrier.keys(True, True)) - set(carrier.keys(True, True))
+        if missing:
+            raise ValueError(
+                f"the checkpoint's episode in progress does not fit the collector of this run: it lacks "
+                f"{sorted(map(str, missing))}"
+            )
+        collector._carrier.update(carrier)  # (with the last step's action, which a fresh reset has not)
 
     def _draw_states(self) -> list[dict[str, Any] | None] | None:
         """Each env's draw state before its latest reset (``None``: not reset yet)."""
@@ -455,7 +537,7 @@ class Training:
     # ------------------------------------------------------------------ loop
     def _make_collector(self) -> Collector:
         cfg, c = self.config, self.counters
-        states = self._draw_states() if self._collected else None
+        states = self._draw_states() if self._collected and self._episode_state is None else None
         if states is not None:
             # A previous run() left the envs reset into their next episodes: the new collector resets them
             # again, so make that reset draw the same episodes.
@@ -473,6 +555,8 @@ class Training:
             env_device="cpu",
             storing_device="cpu",
         )
+        if self._episode_state is not None:  # a run stopped mid-episode: continue that episode, not the new one
+            self._restore_episode(collector)
         restore_rng(rng)  # building the collector (a reset, a policy probe) must not move the streams
         self._rng = None
         self._collected = True
@@ -489,8 +573,11 @@ class Training:
             time_limit: stop after the collected batch during which this many seconds have passed, at
                 once (a checkpoint is written only if that batch ends an episode; the last one stays
                 valid otherwise). For time-budgeted benchmarks.
-            handle_signals: on SIGINT / SIGTERM, finish up to the next episode boundary, checkpoint and
-                return (a second signal interrupts at once, keeping the last checkpoint).
+            handle_signals: on SIGINT / SIGTERM, stop at the next safe point, write a checkpoint there
+                (mid-episode if need be) and return; a resume continues exactly as the uninterrupted run.
+                The safe points: before each update, and after each collected batch; an evaluation or
+                probe in progress is abandoned (and redone on resume). A second signal interrupts at
+                once (``KeyboardInterrupt``), keeping the last checkpoint. See the module docstring.
 
         Returns:
             A summary: ``env_steps``, ``updates``, ``episodes``, ``last_return``, ``finished``,
@@ -507,59 +594,103 @@ class Training:
                 "this run stopped mid-episode (time_limit): continue from its last checkpoint with "
                 "Training(config, run_dir, resume=True)"
             )
-        if c.env_steps >= cfg.total_steps:
+        if c.env_steps >= cfg.total_steps and not c.phase:
             return self.summary(stopped=False)
+        self._stop_requested = False
         previous_handlers = self._install_signals() if handle_signals else None
         progress = Progress(cfg.total_steps, c.env_steps, enabled=cfg.progress)
-        collector = self._make_collector()
+        collector = self._make_collector() if c.env_steps < cfg.total_steps else None
         stopped = False
         timings = self.timings
         clock = time.perf_counter
         try:
             batch_start = clock()
-            for data in collector:
+            if c.phase:  # a signal stopped the work on the last batch: finish it first
+                stopped = self._finish_batch(collector, progress, max_env_steps, deadline, batch_start)
+            for data in collector if collector is not None and not stopped else ():
                 t_collected = clock()
+                timings["collect"] += t_collected - batch_start
+                self._session_batches += 1
                 at_boundary = self._observe(data)
-                t_stored = clock()
                 n_updates = 0
                 if c.env_steps >= cfg.prefill_steps:
                     n_updates = self.schedule(c.env_steps) + (cfg.pretrain_updates if c.updates == 0 else 0)
-                    self._train(n_updates)
-                t_updated = clock()
-                self._maybe_log(progress, n_updates, t_updated - t_stored, t_updated - batch_start)
-                self._maybe_evaluate(progress)
-                self._maybe_probe()
-                t_logged = clock()
-                stop = self._stop_requested or (max_env_steps is not None and c.env_steps >= max_env_steps)
-                end = c.env_steps >= cfg.total_steps
-                if at_boundary and (end or stop or (cfg.checkpoint_every and c.env_steps >= c.next_checkpoint)):
-                    c.next_checkpoint = c.env_steps + cfg.checkpoint_every  # before save: a resume must not add one
-                    self.save()
-                t_saved = clock()
-                spans = {
-                    "collect": (batch_start, t_collected),
-                    "store": (t_collected, t_stored),
-                    "update": (t_stored, t_updated),
-                    "log_eval": (t_updated, t_logged),
-                    "checkpoint": (t_logged, t_saved),
-                }
-                for phase, (begin, finish) in spans.items():
-                    timings[phase] += finish - begin
-                batch_start = t_saved
-                if at_boundary and stop and not end:
+                c.phase, c.owed_updates, c.batch_updates, c.batch_boundary = "train", n_updates, n_updates, at_boundary
+                timings["store"] += clock() - t_collected
+                if self._finish_batch(collector, progress, max_env_steps, deadline, batch_start):
                     stopped = True
                     break
-                if deadline is not None and time.monotonic() >= deadline and not end:
-                    stopped = True
-                    self._mid_episode = not at_boundary
-                    break
+                batch_start = clock()
         finally:
-            collector.shutdown(close_env=False)
+            if collector is not None:
+                collector.shutdown(close_env=False)
             progress.close()
             if previous_handlers is not None:
                 for sig, handler in previous_handlers.items():
                     signal.signal(sig, handler)
         return self.summary(stopped=stopped)
+
+    def _finish_batch(
+        self,
+        collector: Collector | None,
+        progress: Progress,
+        max_env_steps: int | None,
+        deadline: float | None,
+        batch_start: float,
+    ) -> bool:
+        """The work on the latest collected batch, from where :attr:`Counters.phase` says it stands: the owed
+        updates, logging, evaluation, probe, checkpoint. ``True``: the run stops here (a signal, ``max_env_steps``
+        or ``time_limit``), with a checkpoint where it stands if a signal asked for the stop."""
+        cfg, c, timings, clock = self.config, self.counters, self.timings, time.perf_counter
+        at_boundary = c.batch_boundary
+        t_start = clock()
+        if c.phase == "train":
+            done = self._train(c.owed_updates)
+            c.owed_updates -= done
+            t_updated = clock()
+            timings["update"] += t_updated - t_start
+            if c.owed_updates:  # a signal before one of the updates
+                return self._stop_here(collector, at_boundary)
+            self._maybe_log(progress, c.batch_updates, done, t_updated - t_start, t_updated - batch_start)
+            c.phase = "evaluate"
+        t_logged = clock()
+        try:
+            if c.phase == "evaluate":
+                self._maybe_evaluate(progress)
+                c.phase = "probe"
+            if c.phase == "probe":
+                self._maybe_probe()
+                c.phase = ""
+        except _Abandoned:  # a signal during the evaluation or probe: redone on resume
+            timings["log_eval"] += clock() - t_logged
+            return self._stop_here(collector, at_boundary)
+        t_evaluated = clock()
+        timings["log_eval"] += t_evaluated - t_logged
+        c.owed_updates, c.batch_updates, c.batch_boundary = 0, 0, False
+        stop = self._stop_requested or (max_env_steps is not None and c.env_steps >= max_env_steps)
+        end = c.env_steps >= cfg.total_steps
+        if at_boundary and (end or stop or (cfg.checkpoint_every and c.env_steps >= c.next_checkpoint)):
+            c.next_checkpoint = c.env_steps + cfg.checkpoint_every  # before save: a resume must not add one
+            self.save()
+        timings["checkpoint"] += clock() - t_evaluated
+        if end:
+            return False
+        if at_boundary and stop:
+            return True
+        if self._stop_requested:  # mid-episode
+            return self._stop_here(collector, at_boundary)
+        if deadline is not None and time.monotonic() >= deadline:
+            self._mid_episode = not at_boundary
+            return True
+        return False
+
+    def _stop_here(self, collector: Collector | None, at_boundary: bool) -> bool:
+        """The checkpoint of a stop asked for by a signal, where the loop stands (the episode in progress with it,
+        unless the latest batch ended one); ``next_checkpoint`` stays, as in the uninterrupted run."""
+        start = time.perf_counter()
+        self.save(None if at_boundary else collector)
+        self.timings["checkpoint"] += time.perf_counter() - start
+        return True
 
     def summary(self, stopped: bool = False) -> dict[str, Any]:
         c = self.counters
@@ -625,17 +756,21 @@ class Training:
         self._episode_ids = ids[:, -1].clone()
         return ids
 
-    def _train(self, n: int) -> None:
-        """``n`` updates; one finiteness check over all their losses."""
-        if n <= 0:
-            return
+    def _train(self, n: int) -> int:
+        """Up to ``n`` updates, fewer if a stop signal comes before one; one finiteness check over all their losses.
+        Returns the updates done."""
         rows = []
-        for _ in range(n):
+        for _ in range(max(n, 0)):
+            if self._stop_requested:
+                break
             sample = from_storage(self.replay.sample()).to(self.device)
             losses = self.agent.update(sample, self.optimizer)
             if self.loss_keys is None:
                 self.loss_keys = [k for k in losses.keys() if k.startswith("loss_")]
             rows.append(torch.stack([losses.get(k).reshape(()) for k in self.loss_keys]))
+        if not rows:
+            return 0
+        n = len(rows)
         stacked = torch.stack(rows).cpu()
         if not torch.isfinite(stacked).all():
             bad = (~torch.isfinite(stacked)).nonzero()[0].tolist()
@@ -649,18 +784,24 @@ class Training:
                 self.config,
             )
         self.counters.updates += n
-        total = stacked.sum(0)
-        self._loss_sum = total if self._loss_sum is None else self._loss_sum + total
+        for row in stacked:  # row by row: the same sums whether a signal split the batch's updates or not
+            self._loss_sum = row.clone() if self._loss_sum is None else self._loss_sum + row
         self._loss_count += n
         self._last_losses = stacked.mean(0)
         if self.loss_history is not None:
             self.loss_history.append(stacked)
+        self._session_updates += n
+        return n
 
-    def _maybe_log(self, progress: Progress, n_updates: int, update_time: float, batch_time: float) -> None:
+    def _maybe_log(
+        self, progress: Progress, batch_updates: int, done: int, update_time: float, batch_time: float
+    ) -> None:
+        """Progress, and every ``log_every`` env steps the logger's rows; ``batch_updates``: the batch's updates,
+        ``done``: those this session ran, in ``update_time`` seconds (fewer after a resume mid-way through)."""
         cfg, c = self.config, self.counters
         fields: dict[str, Any] = {"upd": c.updates}
-        if n_updates and update_time > 0:
-            fields["upd/s"] = n_updates / update_time
+        if batch_updates and done and update_time > 0:
+            fields["upd/s"] = done / update_time
         if c.last_return is not None:
             fields["return"] = c.last_return
         if self._probe_text:
@@ -693,8 +834,8 @@ class Training:
         cfg, c = self.config, self.counters
         if not cfg.eval_every or c.env_steps < c.next_eval or c.env_steps < cfg.prefill_steps:
             return  # (nothing to see during the random prefill)
+        mean = self._abortable(self.evaluate_training_contexts)
         c.next_eval = c.env_steps + cfg.eval_every
-        mean = self.evaluate_training_contexts()
         self.eval_history.append((c.env_steps, mean))
         if self.logger is not None:
             self.logger.log_scalar("eval/return", mean, step=c.env_steps)
@@ -708,8 +849,8 @@ class Training:
         if self.monitor is None or c.env_steps < c.next_probe:
             return
         start = time.perf_counter()
+        self.probe_scores = self._abortable(self.monitor.probe_replay, self.replay, c.env_steps, self.config, self.device)
         c.next_probe = c.env_steps + self.config.probe_interval
-        self.probe_scores = self.monitor.probe_replay(self.replay, c.env_steps, self.config, self.device)
         self._probe_text = progress_text(self.probe_scores) or self._probe_text
         if self.logger is not None:
             for key, value in self.probe_scores.items():
@@ -733,6 +874,17 @@ class Training:
             )
         return float(np.mean([r.mean for r in results]))
 
+    def _abortable(self, work, *args):
+        """``work(*args)``, abandoned (:class:`_Abandoned`) if a stop signal comes before or during it; record its
+        result only after this returns (a signal then finds nothing half-recorded)."""
+        if self._stop_requested:
+            raise _Abandoned
+        self._abort_ok = True
+        try:
+            return work(*args)
+        finally:
+            self._abort_ok = False
+
     def _install_signals(self) -> dict:
         previous = {}
 
@@ -740,7 +892,35 @@ class Training:
             if self._stop_requested:
                 raise KeyboardInterrupt
             self._stop_requested = True
+            sys.stderr.write(self._stop_text(signal.Signals(signum).name) + "\n")
+            sys.stderr.flush()
+            if self._abort_ok:
+                self._abort_ok = False
+                raise _Abandoned
 
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, handler)
         return previous
+
+    def _stop_text(self, name: str) -> str:
+        """What a first stop signal does, and what a second one loses."""
+        t, c = self.timings, self.counters
+        waits = []
+        if self._session_updates:
+            waits.append(f"one update takes ~{t['update'] / self._session_updates:.1f} s")
+        if self._session_batches:
+            waits.append(f"collecting a batch ~{t['collect'] / self._session_batches:.1f} s")
+        measured = f" ({', '.join(waits)})" if waits else ""
+        last = (
+            "all the work so far (no checkpoint yet)"
+            if c.checkpoint_steps is None
+            else f"the work since the checkpoint of env step {c.checkpoint_steps}"
+        )
+        return (
+            f"{name} received: stopping at the next update or batch end{measured}, with a checkpoint there "
+            f"(mid-episode if need be: a resume continues exactly); a second signal stops at once and loses {last}"
+        )
+
+
+class _Abandoned(BaseException):
+    """An evaluation or probe interrupted by a stop signal (a ``BaseException``: no ``except Exception`` hides it)."""
