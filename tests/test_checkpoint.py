@@ -289,3 +289,27 @@ def test_resume_from_the_previous_generation_is_the_uninterrupted_run(tmp_path):
         assert torch.equal(p, q), name
     logs = tmp_path / "straight" / "logs" / "scalars" / "train" / "episode_return.csv"
     assert (tmp_path / "torn" / "logs" / "scalars" / "train" / "episode_return.csv").read_text() == logs.read_text()
+
+
+def test_the_cli_says_where_it_starts_or_resumes_from(tmp_path, capsys, recwarn):
+    from torchrl_dali.cli import train as train_cli
+
+    run_dir = tmp_path / "run"
+    args = ["--variant", "dreamer-dr", "--task", "walker-walk", "--preset", "test", "--run-dir", str(run_dir)]
+    sets = ["--set", "checkpoint_every=40", "--set", "zero_shot_per_regime=0"]
+    assert train_cli.main([*args, *sets, "--set", "total_steps=80", "--auto-resume"]) == 0
+    assert f"starting fresh: no checkpoint in {run_dir / 'checkpoints'}\n" in capsys.readouterr().out
+    updates = torch.load(run_dir / "checkpoints" / "state.pt", weights_only=True)["counters"]["updates"]
+    assert updates > 0
+
+    assert train_cli.main([*args, *sets, "--set", "total_steps=120", "--auto-resume"]) == 0
+    expected = f"resuming from {run_dir / 'checkpoints' / 'state.pt'}: env step 80, {updates} updates, 2 episodes\n"
+    assert expected in capsys.readouterr().out
+
+    state = run_dir / "checkpoints" / "state.pt"  # now env step 120; state.prev.pt: 80
+    state.write_bytes(b"")
+    assert train_cli.main([*args, *sets, "--set", "total_steps=160", "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert f"resuming from {run_dir / 'checkpoints' / 'state.prev.pt'}: env step 80, {updates} updates" in out, out
+    assert any(str(state) in str(w.message) and "state.prev.pt" in str(w.message) for w in recwarn), recwarn.list
+    assert "trained: 160 env steps" in out

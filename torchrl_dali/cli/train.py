@@ -10,8 +10,10 @@ Every hyper-parameter lives in ``torchrl_dali.training.config.TrainConfig``; ``-
 picks a size (``paper``: DreamerV3 small with the paper's schedule; ``cpu``: a tiny model,
 minutes on a laptop; ``test``: seconds) and ``--set key=value`` changes any field
 (``model.<field>``, ``agent.<field>`` for the nested ones). ``--show-config`` prints the
-resolved config and exits. Ctrl-C (or SIGTERM) stops at the next episode boundary after
-writing a checkpoint; ``--resume`` continues from the last one, and may change the optimiser
+resolved config and exits. Ctrl-C (or SIGTERM) stops before the next update or at the end of
+the batch being collected, writing a checkpoint there, mid-episode if need be (a second signal
+stops at once, keeping the last checkpoint); ``--resume`` continues from the last one (and says
+which file and env step), exactly as the uninterrupted run would have, and may change the optimiser
 settings (``--resume --set agent.lr_world_model=3e-5`` after a NaN / inf stop; see
 ``torchrl_dali.training.resume``). Bad input exits with status 2, a NaN / inf loss or a full disk with 1.
 
@@ -143,6 +145,13 @@ def main(argv=None) -> int:
     except (NonFiniteLossError, NoSpaceError) as error:  # the last good checkpoint is kept
         print(f"error: {error}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # a second stop signal (or Ctrl-C before training started): at once
+        print(
+            f"interrupted: the last checkpoint in {run_dir / 'checkpoints'} is kept (if any); continue with: "
+            f"torchrl-dali train --run-dir {run_dir} --auto-resume",
+            file=sys.stderr,
+        )
+        return 130
     print(
         f"trained: {summary['env_steps']} env steps, {summary['updates']} updates, {summary['episodes']} episodes "
         f"in {time.monotonic() - start:.0f} s (last training return {_rounded(summary['last_return'])})",
