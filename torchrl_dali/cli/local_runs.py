@@ -3,8 +3,8 @@
 - every command starts in a new session (``start_new_session``): a Ctrl-C in the terminal reaches
   the driver only, which passes it on;
 - on Linux, the child asks the kernel (``prctl(PR_SET_PDEATHSIG)``) for a SIGTERM when the driver
-  dies, ``kill -9`` included: ``torchrl-dali train`` then stops at the next episode boundary with a
-  checkpoint, and a rerun of the sweep finds no orphan (while the child is still stopping, the rerun
+  dies, ``kill -9`` included: ``torchrl-dali train`` then stops before its next update or at the end of
+  the batch it collects, with a checkpoint there (mid-episode if need be), and a rerun of the sweep finds no orphan (while the child is still stopping, the rerun
   sees its run directory locked and reports it as running);
 - the driver's first SIGINT / SIGTERM / SIGHUP sends SIGTERM to each running command and waits for
   them (no new command starts); a second one kills their process groups; when a command exits, what

@@ -1,6 +1,6 @@
 """What a resumed run needs to replay the environment and the random streams exactly.
 
-A checkpoint is taken only at an episode boundary (see :mod:`torchrl_dali.training.loop`).
+A periodic checkpoint is taken at an episode boundary (see :mod:`torchrl_dali.training.loop`).
 By then the collector has already reset the env for the next episode: that reset
 drew the next context (``ContextTransform``) and the initial state (dm_control's
 task) from the task's random state. :class:`ResetSnapshot` records that random
