@@ -130,7 +130,23 @@ def restore_draw_state(env: EnvBase, state: dict[str, Any]) -> None:
 
 def episode_state(env: EnvBase) -> dict[str, Any]:
     """The episode in progress in ``env`` (``torch.load(weights_only=True)``-safe): MuJoCo's integration state,
-    dm_control's step counter, the context index and the current :func:`draw_state`."""
+    dm_control's step counter, the context index and the current :func:`draw_state`.
+
+    Example:
+        >>> import torch
+        >>> from torchrl_dali.envs import make_env
+        >>> env = make_env("walker-walk", contexts="double", seed=0)
+        >>> td = env.rollout(10, break_when_any_done=False)[-1]["next"]  # 10 steps into an episode
+        >>> other = make_env("walker-walk", contexts="double", seed=7)
+        >>> _ = other.reset()
+        >>> restore_episode_state(other, episode_state(env))
+        >>> action = torch.full(env.action_spec.shape, 0.5)
+        >>> a, b = env.step(td.clone().set("action", action)), other.step(td.clone().set("action", action))
+        >>> torch.equal(a["next", "observation"], b["next", "observation"])
+        True
+        >>> float(b["next", "context", "gravity"]) == float(td["context", "gravity"])
+        True
+    """
     import mujoco
 
     dm_env = _dm_env(env)

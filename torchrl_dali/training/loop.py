@@ -47,6 +47,7 @@ the counters record what is left of the batch's work (:attr:`Counters.phase`: up
 owed, an evaluation or probe abandoned by the signal). A resume restores the episode into
 the fresh envs and collector, finishes that batch's work, and goes on: the same run, step for
 step, as the uninterrupted one. The periodic checkpoints keep their schedule.
+
 >>> import tempfile
 >>> from torchrl_dali.training.config import make_config
 >>> cfg = make_config("dreamer-dr", "walker-walk", preset="test", overrides=["total_steps=80"])
