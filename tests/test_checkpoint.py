@@ -165,7 +165,7 @@ def test_a_killed_process_resumes_to_the_same_run(tmp_path):
     time.sleep(1.0)  # let it run past the checkpoint
     victim.send_signal(signal.SIGKILL)
     victim.wait(timeout=60)
-    # Ctrl-C on the resumed run: it stops at the next episode boundary, with a checkpoint.
+    # Ctrl-C on the resumed run: it stops within an update or a batch, with a checkpoint there (mid-episode).
     interrupted = _train(tmp_path / "killed", "--resume", num_envs=num_envs)
     committed = state.stat().st_mtime_ns
     while state.stat().st_mtime_ns == committed and time.time() < deadline:  # training again
