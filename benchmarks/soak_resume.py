@@ -110,7 +110,7 @@ def _same_rows(name: str, a: list[str] | None, b: list[str] | None) -> bool:
         return True
     if a is None or b is None or len(a) != len(b) or not name.startswith(PROBE):
         return False
-    pairs = [(x.split(","), y.split(",")) for x, y in zip(a, b)]
+    pairs = [(x.split(","), y.split(",")) for x, y in zip(a, b, strict=True)]
     return all(
         x[0] == y[0] and math.isclose(float(x[1]), float(y[1]), rel_tol=PROBE_RTOL, abs_tol=PROBE_RTOL)
         for x, y in pairs
@@ -131,7 +131,7 @@ def compare(a: Path, b: Path) -> dict[str, str]:
     keys = ("env_steps", "updates", "episodes", "last_return")
     counters = [{k: s["counters"][k] for k in keys} for s in states]
     out["counters"] = "match" if counters[0] == counters[1] else f"{counters[0]} vs {counters[1]}"
-    replays = [torch.cat(list(m.replay_chunks(s))) for m, s in zip(managers, states)]
+    replays = [torch.cat(list(m.replay_chunks(s))) for m, s in zip(managers, states, strict=True)]
     if replays[0].shape != replays[1].shape:
         out["replay"] = f"{replays[0].shape[0]} vs {replays[1].shape[0]} steps"
     else:
@@ -141,7 +141,9 @@ def compare(a: Path, b: Path) -> dict[str, str]:
     names = sorted(set(logs[0]) | set(logs[1]))
     bad = [k for k in names if not _same_rows(k, logs[0].get(k), logs[1].get(k))]
     rows = sum(len(v) for v in logs[0].values())
-    close = sum(x != y for k, v in logs[0].items() if k.startswith(PROBE) for x, y in zip(v, logs[1].get(k) or []))
+    close = sum(
+        x != y for k, v in logs[0].items() if k.startswith(PROBE) for x, y in zip(v, logs[1].get(k) or [], strict=False)
+    )
     detail = f"; {close} rows of {PROBE} equal to {PROBE_RTOL:g} relative, not bit for bit" if close else ""
     out["logs"] = f"match ({len(logs[0])} files, {rows} rows{detail})" if not bad else f"differ: {bad}"
     summaries = [json.loads((d / "summary.json").read_text()) for d in (a, b)]
@@ -168,8 +170,13 @@ def main(argv=None) -> int:
     start = time.monotonic()
     straight, killed = workdir / "straight", workdir / "killed"
     with open(log, "a") as out:
-        code = subprocess.run(train_command(straight, args.total_steps, args.variant), stdout=out,
-                              stderr=subprocess.STDOUT, env=_env(), cwd=ROOT).returncode
+        code = subprocess.run(
+            train_command(straight, args.total_steps, args.variant),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=_env(),
+            cwd=ROOT,
+        ).returncode
     if code != 0:
         print(f"FAIL: the uninterrupted run exited with {code} (see {log})")
         return 2
@@ -183,19 +190,25 @@ def main(argv=None) -> int:
         return 2
     results = compare(straight, killed)
 
-    print(f"soak_resume: {args.variant} walker-walk, test preset, {args.total_steps} env steps, seed {args.seed}, "
-          f"{args.kills} kills (kill -9), resumed with --auto-resume")
+    print(
+        f"soak_resume: {args.variant} walker-walk, test preset, {args.total_steps} env steps, seed {args.seed}, "
+        f"{args.kills} kills (kill -9), resumed with --auto-resume"
+    )
     print(f"uninterrupted run: {straight_time:.0f} s; all sessions: {time.monotonic() - start:.0f} s")
     print("kill  target step  delay s  killed after s  logged step at kill")
     for i, k in enumerate(kills, 1):
         note = "  (finished before the kill)" if k["finished_first"] else ""
-        print(f"{i:>4}  {k['target_step']:>11}  {k['delay_s']:>7.2f}  {k['killed_after_s']:>14.1f}  "
-              f"{k['logged_step']:>19}{note}")
+        print(
+            f"{i:>4}  {k['target_step']:>11}  {k['delay_s']:>7.2f}  {k['killed_after_s']:>14.1f}  "
+            f"{k['logged_step']:>19}{note}"
+        )
     for what, verdict in results.items():
         print(f"{what:>18}: {verdict}")
     ok = all(v.startswith("match") for v in results.values())
-    print(("PASS" if ok else "FAIL") + f": weights, replay and logs {'identical to' if ok else 'differ from'} "
-          f"the uninterrupted run after {args.kills} kills")
+    print(
+        ("PASS" if ok else "FAIL") + f": weights, replay and logs {'identical to' if ok else 'differ from'} "
+        f"the uninterrupted run after {args.kills} kills"
+    )
     if ok and args.workdir is None:
         shutil.rmtree(workdir, ignore_errors=True)
     elif not ok:

@@ -85,10 +85,15 @@ def _assert_same_run(straight, losses_before, resumed):
 
 @pytest.mark.parametrize(
     ("num_envs", "stop"),
-    [(1, "update"), pytest.param(1, "evaluation", marks=pytest.mark.slow), pytest.param(2, "update", marks=pytest.mark.slow)],
+    [
+        (1, "update"),
+        pytest.param(1, "evaluation", marks=pytest.mark.slow),
+        pytest.param(2, "update", marks=pytest.mark.slow),
+    ],
 )
-def test_a_signal_checkpoints_mid_episode_and_the_resume_is_the_uninterrupted_run(tmp_path, monkeypatch, num_envs,
-                                                                                   stop):
+def test_a_signal_checkpoints_mid_episode_and_the_resume_is_the_uninterrupted_run(
+    tmp_path, monkeypatch, num_envs, stop
+):
     total = "total_steps=160" if num_envs == 2 else "total_steps=120"
     overrides = [*SETTINGS, total, f"num_envs={num_envs}", "eval_every=60" if stop == "evaluation" else "eval_every=0"]
     config = make_config("dali-s-x", TASK, preset="test", overrides=overrides)

@@ -175,7 +175,8 @@ def _read_state(state_path: Path) -> dict[str, Any]:
         raise RunLoadError(f"{state_path}: not a torchrl_dali training checkpoint (it holds {keys})")
     if state.get("format_version") not in READABLE_FORMATS:
         raise RunLoadError(
-            f"{state_path}: checkpoint format {state.get('format_version')!r}, this version reads {list(READABLE_FORMATS)}"
+            f"{state_path}: checkpoint format {state.get('format_version')!r}, "
+            f"this version reads {list(READABLE_FORMATS)}"
         )
     return state
 

@@ -850,7 +850,9 @@ class Training:
         if self.monitor is None or c.env_steps < c.next_probe:
             return
         start = time.perf_counter()
-        self.probe_scores = self._abortable(self.monitor.probe_replay, self.replay, c.env_steps, self.config, self.device)
+        self.probe_scores = self._abortable(
+            self.monitor.probe_replay, self.replay, c.env_steps, self.config, self.device
+        )
         c.next_probe = c.env_steps + self.config.probe_interval
         self._probe_text = progress_text(self.probe_scores) or self._probe_text
         if self.logger is not None:
