@@ -33,7 +33,9 @@ straight-through samples differ and no comparison is possible). Then the options
 (ABC ABC ...), after one untimed update each; the table gives median wall and process-CPU seconds and the
 ratios to ``lean`` from the same run. The ``uptime`` load before and after is recorded.
 
-Run (from the repository root; about 25 minutes with the ``small`` preset and its compiles on a shared 2-core CPU)::
+Run (from the repository root). The eager ``cpu`` options take ~15 minutes on a 2-core CPU at load 15. Each compile
+takes longer: the scan compiled in 29 minutes cold and 10 minutes with TorchInductor's cache, at ~5 % of a core.
+The whole-update compiles had not finished after an hour there. Run::
 
     OMP_NUM_THREADS=1 nice -n 10 python benchmarks/bench_lean_stack.py --presets cpu,small --json lean_stack.json
 
@@ -356,7 +358,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--options", default=None, help=f"comma-separated subset of {', '.join(OPTIONS)}")
     parser.add_argument("--rounds", type=int, default=None, help="timed rounds (default per preset: cpu 15, small 3)")
     parser.add_argument("--variant", default="dali-s-x")
-    parser.add_argument("--compile-timeout", type=float, default=900.0, help="seconds per compile (0: no limit)")
+    parser.add_argument("--compile-timeout", type=float, default=3600.0, help="seconds per compile (0: no limit)")
     parser.add_argument("--json", default=None, metavar="PATH", help="write the results as JSON")
     parser.add_argument(
         "--report", nargs="+", metavar="JSON", help="print one table from saved runs (each ratio from its own run)"
