@@ -75,6 +75,7 @@ def restore_torch_settings():
     torch._inductor.config.fallback_random = fallback
 
 
+@pytest.mark.slow  # a real update per option: ~81 s at load 15
 def test_the_benchmark_runs_on_the_test_preset_with_a_ratio_and_a_difference_per_option(
     tmp_path, restore_torch_settings, capsys
 ):
