@@ -217,6 +217,9 @@ def test_train_prints_the_last_return_rounded(monkeypatch, tmp_path, capsys):
         def __init__(self, config, run_dir, resume=False):
             self.agent = None
 
+        def start_text(self):
+            return "starting fresh"
+
         def run(self, handle_signals=False):
             summary = dict(env_steps=200, updates=80, episodes=4, last_return=32.99028396606445, stopped=True)
             return summary

@@ -15,6 +15,9 @@ class NoTraining:
     def __init__(self, config, run_dir, resume=False):
         self.agent = None
 
+    def start_text(self):
+        return "starting fresh"
+
     def run(self, handle_signals=False):
         return dict(env_steps=0, updates=0, episodes=0, last_return=None, stopped=True)
 
