@@ -22,8 +22,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from torchrl_dali.objectives.functional import forward_dynamics_loss
-
 __all__ = ["FDRows", "forward_dynamics_rows", "context_swap_test", "context_spread"]
 
 
@@ -84,10 +82,11 @@ def _episode_means(rows: FDRows) -> Tensor:
 
 
 def _losses(forward_model: nn.Module, rows: FDRows, context: Tensor) -> Tensor:
-    """L_FD per episode, ``[E]``, with ``context`` (``[E, T', C]``) in the forward model."""
+    """L_FD per episode, ``[E]``, with ``context`` (``[E, T', C]``) in the forward model (masked by ``rows.valid``)."""
     target = forward_model.standardize_delta(rows.next_observation - rows.observation)
-    prediction = forward_model(rows.observation, rows.action, context)
-    return torch.stack([forward_dynamics_loss(prediction[e], target[e], rows.valid[e]) for e in range(len(prediction))])
+    error = (forward_model(rows.observation, rows.action, context) - target).pow(2).sum(-1)  # [E, T']
+    weight = rows.valid.to(error.dtype)
+    return (error * weight).sum(1) / weight.sum(1).clamp_min(1.0)
 
 
 @torch.no_grad()
