@@ -4,8 +4,9 @@
   the driver only, which passes it on;
 - on Linux, the child asks the kernel (``prctl(PR_SET_PDEATHSIG)``) for a SIGTERM when the driver
   dies, ``kill -9`` included: ``torchrl-dali train`` then stops before its next update or at the end of
-  the batch it collects, with a checkpoint there (mid-episode if need be), and a rerun of the sweep finds no orphan (while the child is still stopping, the rerun
-  sees its run directory locked and reports it as running);
+  the batch it collects, with a checkpoint there (mid-episode if need be), and a rerun of the sweep
+  finds no orphan (while the child is still stopping, the rerun sees its run directory locked and
+  reports it as running);
 - the driver's first SIGINT / SIGTERM / SIGHUP sends SIGTERM to each running command and waits for
   them (no new command starts); a second one kills their process groups; when a command exits, what
   it left in its group is killed too.
