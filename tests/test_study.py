@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from torchrl_dali.cli import study
-from torchrl_dali.evaluation.study_report import collect_probe_scores, write_summary
+from torchrl_dali.evaluation.study_report import collect_encoder_figures, collect_probe_scores, write_summary
 
 TASK = "ball_in_cup-catch"
 
@@ -60,6 +60,32 @@ def _argv(tmp_path):
             "--out", str(tmp_path / "out"), "--runs-dir", str(tmp_path / "runs")]  # fmt: skip
 
 
+def test_a_control_trains_its_variant_with_its_settings_under_its_own_label(tmp_path):
+    args = _args(tmp_path, "--variants", "dali-s-frozen", "dreamer-dr", "--encoder")
+    runs = study.planned_runs(args, 80)
+    assert [(v, s) for v, s, _ in runs] == [("dali-s-frozen", 0), ("dali-s-frozen", 1), ("dreamer-dr", 0),
+                                            ("dreamer-dr", 1)]  # fmt: skip
+    assert runs[0][2].name == f"{TASK}_dali-s-frozen_featurized_double_s0"
+    control = study.sweeps(args, 80)[1]
+    assert control[control.index("--variants") + 1] == "dali-s" and control[control.index("--label") + 1] == (
+        "dali-s-frozen"
+    )
+    assert "agent.freeze_context=true" in control and "agent.freeze_context=true" not in study.sweeps(args, 80)[0]
+    # Its command trains dali-s, frozen; the evaluation labels it; only it gets the encoder instrument.
+    command = dict(study.sweep_runs(args, 80))[runs[0][2]]
+    assert command[command.index("--variant") + 1] == "dali-s" and "agent.freeze_context=true" in command
+    assert f"dali-s-frozen={runs[0][2]}" in study.evaluate_argv(args, runs) and str(runs[2][2]) in (
+        study.evaluate_argv(args, runs)
+    )
+    assert [study.has_encoder(v) for v in ("dali-s-frozen", "dali-s-x", "crssm-s", "dreamer-dr")] == [
+        True, True, False, False]  # fmt: skip
+    jobs = study.analysis_jobs(args, runs, probes=True)
+    assert sorted(j.run_dir.name.split("_")[0] for j in jobs) == ["encoder", "encoder", "evaluate"] + ["probe"] * 4
+    assert "encoder instrument 0/2 done" in "\n".join(
+        study.plan(_args(tmp_path, "--variants", "dali-s-frozen", "--encoder", "--steps", "80"))
+    )
+
+
 def test_evaluation_waits_for_unfinished_runs_and_bad_input_is_rejected(tmp_path, capsys):
     assert study.main([*_argv(tmp_path), "--steps", "80", "--phases", "evaluate"]) == 2
     assert "runs not finished yet (run --phases train)" in capsys.readouterr().err
@@ -67,6 +93,10 @@ def test_evaluation_waits_for_unfinished_runs_and_bad_input_is_rejected(tmp_path
     assert "--episodes must be a positive integer, got 0" in capsys.readouterr().err
     assert study.main([*_argv(tmp_path), "--budget-minutes", "0", "--dry-run"]) == 2
     assert "--budget-minutes must be positive, got 0.0" in capsys.readouterr().err
+    assert study.main([*_argv(tmp_path), "--variants", "dali-s-chi", "--dry-run"]) == 2
+    assert "unknown variants ['dali-s-chi']: the study knows dreamer-dr, crssm-s" in capsys.readouterr().err
+    assert study.main([*_argv(tmp_path), "--cf-variants", "dali-s", "--dry-run"]) == 2
+    assert "--cf-variants ['dali-s'] are not among --variants ['dreamer-dr', 'dali-s-x']" in capsys.readouterr().err
 
 
 def test_best_seed_and_the_summary_tables(tmp_path):
@@ -80,6 +110,8 @@ def test_best_seed_and_the_summary_tables(tmp_path):
     )
     assert study.best_seed_run(table, "dali-s-x", runs) == tmp_path / "b"
     assert study.best_seed_run(table, "dali-d", runs) is None
+    # Over several variants: the best (variant, seed) pair, not the best seed of the first variant.
+    assert study.best_seed_run(table, ["dali-s-x", "dreamer-dr"], runs) == tmp_path / "c"
     # Probe tables of two runs: ĉ at the trained K only (not the re-encoded K' = 1), h for both, no "fit" rows.
     probe = tmp_path / "probe"
     rows = []
@@ -111,7 +143,15 @@ def test_best_seed_and_the_summary_tables(tmp_path):
         }  # fmt: skip
     ).to_csv(out / "iqm.csv", index=False)
     study.log_phase(out, "evaluate", 0.0)
-    text = write_summary(out, probes=scores).read_text()
+    enc = tmp_path / "encoder"
+    figures = {"interpolate": {"r2_episode/gravity": 0.6, "swap_ratio": 1.5}}
+    (enc / "dali").mkdir(parents=True)
+    (enc / "dali" / "encoder.json").write_text(json.dumps({"trained": figures, "initial": {
+        "interpolate": {"r2_episode/gravity": 0.25, "swap_ratio": 1.0}}}))  # fmt: skip
+    encoder = collect_encoder_figures({"dali": ("dali-s-x", 0), "dr": ("dreamer-dr", 0)}, enc)
+    assert list(encoder["delta"]) == pytest.approx([0.35, 0.5]) and set(encoder["run"]) == {"dali"}
+    text = write_summary(out, probes=scores, encoder=encoder).read_text()
+    assert "| dali-s-x | 0 | interpolate | 0.60 / 0.25 | 1.50 / 1.00 |" in text
     assert "| interpolate | dali-s-x | iqm | 0.372 | 0.300 | 0.450 | 3 | 5 |" in text
     assert "| dali-s-x | c_hat | gravity | 0.800 | 0.800 |" in text  # columns in regime order
     record = json.loads((out / "study_log.jsonl").read_text())
@@ -124,18 +164,20 @@ def test_best_seed_and_the_summary_tables(tmp_path):
 def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(tmp_path, capsys):
     grid = tmp_path / "grid.json"
     grid.write_text(json.dumps([{"gravity": 9.81, "string_length": 0.3}, {"gravity": 14.7, "string_length": 0.15}]))
-    argv = ["--preset", "test", "--variants", "dreamer-dr", "dali-s-x", "--seeds", "0",
+    argv = ["--preset", "test", "--variants", "dreamer-dr", "dali-s-x", "dali-s-frozen", "--seeds", "0",
             "--out", str(tmp_path / "out"), "--runs-dir", str(tmp_path / "runs"),
             "--budget-max-steps", "80", "--budget-interval", "40", "--budget-contexts", "1",
             "--budget-episodes", "1", "--target", "1e9", "--eval-contexts", str(grid), "--episodes", "1",
             "--reps", "20", "--probe-fit-contexts", "4", "--cf-horizon", "5", "--cf-episodes", "2",
-            "--cf-stride", "5", "--quick-analyses", "--jobs", "1"]  # fmt: skip
+            "--cf-stride", "5", "--quick-analyses", "--encoder", "--cf-variants", "dali-s-x", "dali-s-frozen",
+            "--jobs", "1"]  # fmt: skip
     assert study.main(argv) == 0
     out = tmp_path / "out"
     # Each run was evaluated and probed as soon as it was trained, so the evaluate phase ran no episode.
-    names = [f"{TASK}_{variant}_featurized_double_s0" for variant in ("dreamer-dr", "dali-s-x")]
+    names = [f"{TASK}_{variant}_featurized_double_s0" for variant in ("dreamer-dr", "dali-s-x", "dali-s-frozen")]
     logs = tmp_path / "runs" / study.JOB_LOGS
-    expected = sorted(f"{job}_{name}" for job in ("evaluate", "probe") for name in names)
+    expected = sorted([f"{job}_{name}" for job in ("evaluate", "probe") for name in names]
+                      + [f"encoder_{name}" for name in names[1:]])  # fmt: skip
     assert sorted(p.name for p in logs.iterdir()) == expected
     assert "ran 2 episodes" in (logs / f"evaluate_{names[1]}" / "stdout.log").read_text()
     assert "ran 0 episodes" in capsys.readouterr().out
@@ -143,12 +185,18 @@ def test_the_study_runs_every_phase_on_tiny_data_and_a_rerun_skips_what_is_done(
     assert budget["done"] and budget["reached_at"] is None and [r["env_steps"] for r in budget["curve"]] == [40, 80]
     assert budget["steps"] == 80 and budget["random_return"] >= 0
     results = pd.read_csv(out / "results.csv")
-    assert set(results["variant"]) == {"dreamer-dr", "dali-s-x", "random"} and len(results) == 3 * 2
-    for name in ("iqm.csv", "poi.csv", "probe.csv", "summary.md", "figures/iqm_ball_in_cup-catch_featurized.png"):
+    assert set(results["variant"]) == {"dreamer-dr", "dali-s-x", "dali-s-frozen", "random"} and len(results) == 4 * 2
+    for name in ("iqm.csv", "poi.csv", "probe.csv", "encoder.csv", "summary.md",
+                 "figures/iqm_ball_in_cup-catch_featurized.png"):  # fmt: skip
         assert (out / name).is_file(), name
     probes = pd.read_csv(out / "probe.csv")
     assert set(zip(probes["variant"], probes["feature"])) == {
-        ("dreamer-dr", "belief"), ("dali-s-x", "belief"), ("dali-s-x", "c_hat")}  # fmt: skip
+        ("dreamer-dr", "belief"), ("dali-s-x", "belief"), ("dali-s-x", "c_hat"), ("dali-s-frozen", "belief"),
+        ("dali-s-frozen", "c_hat")}  # fmt: skip
+    # The control's context group never trained: its instrument's trained figures are its initial ones.
+    encoder = pd.read_csv(out / "encoder.csv")
+    frozen = encoder[encoder["variant"] == "dali-s-frozen"]
+    assert len(frozen) and (frozen["delta"].abs() < 1e-9).all() and (encoder["variant"] == "dali-s-x").any()
     assert (out / "counterfactual" / "counterfactual.csv").is_file() or (out / "counterfactual" / "error.txt").is_file()
     phases = [json.loads(line)["phase"] for line in (out / "study_log.jsonl").read_text().splitlines()]
     assert phases == ["budget", "train", "evaluate", "report"]

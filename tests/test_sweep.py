@@ -62,6 +62,15 @@ def _wait(condition, seconds: float) -> bool:
     return condition()
 
 
+def test_a_label_names_the_runs_of_one_variant_and_is_refused_for_several(tmp_path, capsys):
+    labelled = sweep.runs(sweep.parse_args([*ARGS, "--sweep-dir", str(tmp_path), "--label", "dr-control"]))
+    assert [d.name for d, _ in labelled] == [f"walker-walk_dr-control_featurized_double_s{s}" for s in (0, 1)]
+    assert labelled[0][1][labelled[0][1].index("--variant") + 1] == "dreamer-dr"  # it still trains the variant
+    argv = [*ARGS, "--variants", "dreamer-dr", "dali-s", "--label", "x", "--sweep-dir", str(tmp_path)]
+    assert sweep.main(argv) == 2
+    assert "--label names the runs of one variant, got --variants dreamer-dr dali-s" in capsys.readouterr().err
+
+
 def test_locked_runs_are_reported_as_running_and_finished_ones_skipped(tmp_path, capsys):
     argv = [*ARGS, "--sweep-dir", str(tmp_path), "--dry-run"]
     with RunLock(_run_dir(tmp_path, 0)):

@@ -49,6 +49,9 @@ from pathlib import Path
 
 PHASES = ("budget", "train", "evaluate", "report")
 STUDY_VARIANTS = ("dreamer-dr", "crssm-s", "dali-s", "dali-s-x")
+#: Controls: a label that --variants accepts -> (the variant it trains, the settings it adds). Their runs
+#: are named and reported under the label.
+CONTROLS = {"dali-s-frozen": ("dali-s", ("agent.freeze_context=true",))}
 #: The variant whose PoI against the others is reported, and whose best seed gets the counterfactuals.
 HEADLINE = "dali-s-x"
 BASELINE = "dreamer-dr"
@@ -89,6 +92,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         default="default",
         help="as analyse counterfactual --contexts (default: the task's default context, as the authors' code)",
     )
+    parser.add_argument(
+        "--cf-variants",
+        nargs="+",
+        default=[HEADLINE],
+        help=f"the counterfactual runs on the best seed of these variants (default {HEADLINE})",
+    )
     parser.add_argument("--cf-episodes", type=int, default=84, help="counterfactual episodes per context")
     parser.add_argument(
         "--cf-stride",
@@ -96,6 +105,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=CF_STRIDE,
         help=f"steps between start states (default {CF_STRIDE}: with 84 episodes 840 on ball_in_cup's cpu preset, "
         "the paper 2,500)",
+    )
+    parser.add_argument(
+        "--encoder",
+        action="store_true",
+        help="the report adds the encoder instrument (analyse encoder) of every run with a context encoder",
     )
     parser.add_argument("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
     parser.add_argument("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
@@ -239,26 +253,47 @@ def train_steps(args) -> int:
     return int(budget["steps"])
 
 
-def sweep_argv(args, steps: int) -> list[str]:
-    argv = ["--task", args.task, "--variants", *args.variants, "--seeds", *map(str, args.seeds)]
+def sweep_argv(args, steps: int, control: str | None = None) -> list[str]:
+    """The sweep of the study's variants, or with ``control`` the sweep of that control's runs."""
+    if control is None:
+        variants, extra = [v for v in args.variants if v not in CONTROLS], ()
+    else:
+        variant, extra = CONTROLS[control]
+        variants = [variant]
+    argv = ["--task", args.task, "--variants", *variants, "--seeds", *map(str, args.seeds)]
     argv += ["--contexts", args.contexts, "--preset", args.preset, "--sweep-dir", str(args.runs_dir)]
     argv += ["--jobs", str(args.jobs), "--threads", str(args.threads), "--set", f"total_steps={steps}"]
-    for item in args.overrides:
+    for item in (*args.overrides, *extra):
         argv += ["--set", item]
-    return argv
+    return argv + (["--label", control] if control else [])
+
+
+def sweeps(args, steps: int) -> list[list[str]]:
+    """The argv of every sweep the train phase runs: the variants', then one per control."""
+    plain = [] if all(v in CONTROLS for v in args.variants) else [sweep_argv(args, steps)]
+    return plain + [sweep_argv(args, steps, control=v) for v in args.variants if v in CONTROLS]
+
+
+def sweep_runs(args, steps: int) -> list[tuple[Path, list[str]]]:
+    """``(run_dir, command)`` of every run of the train phase, in the order of :func:`sweeps`."""
+    from torchrl_dali.cli import sweep
+
+    return [run for argv in sweeps(args, steps) for run in sweep.runs(sweep.parse_args(argv))]
 
 
 def planned_runs(args, steps: int) -> list[tuple[str, int, Path]]:
-    """``(variant, seed, run_dir)`` of the train phase (configs validated)."""
-    from torchrl_dali.cli import sweep
-
-    runs = sweep.runs(sweep.parse_args(sweep_argv(args, steps)))
-    combos = [(v, s) for v in args.variants for s in args.seeds]  # sweep's order (one context set, one modality)
-    return [(v, s, d) for (v, s), (d, _) in zip(combos, runs, strict=True)]
+    """``(variant, seed, run_dir)`` of the train phase in ``--variants`` order (configs validated); a
+    control's runs under its label."""
+    plain = [v for v in args.variants if v not in CONTROLS]
+    order = plain + [v for v in args.variants if v in CONTROLS]  # the order of sweeps(): sweep's within each
+    combos = [(v, s) for v in order for s in args.seeds]  # (one context set, one modality)
+    runs = [(v, s, d) for (v, s), (d, _) in zip(combos, sweep_runs(args, steps), strict=True)]
+    return sorted(runs, key=lambda run: args.variants.index(run[0]))  # stable: seeds stay in order
 
 
 def evaluate_argv(args, runs, workers: int | None = None, report: bool = True) -> list[str]:
-    argv = [str(d) for _, _, d in runs] + ["--out", str(args.out), "--episodes", str(args.episodes)]
+    argv = [f"{v}={d}" if v in CONTROLS else str(d) for v, _, d in runs]  # a control's rows under its label
+    argv += ["--out", str(args.out), "--episodes", str(args.episodes)]
     argv += ["--workers", str(workers or args.jobs), "--threads", str(args.threads), "--variants", *args.variants]
     if not report:
         argv += ["--no-report"]
@@ -291,6 +326,22 @@ def probed(args, run_dir: Path) -> bool:
     return (args.out / "probe" / run_dir.name / "probe.csv").is_file()
 
 
+def has_encoder(variant: str) -> bool:
+    """Whether the runs of ``variant`` (or of the control of that name) have a context encoder."""
+    from torchrl_dali.modules.variants import get_variant
+
+    return get_variant(CONTROLS.get(variant, (variant,))[0]).learns_context
+
+
+def encoder_argv(args, run_dir: Path) -> list[str]:
+    argv = ["encoder", str(run_dir), "--out", str(args.out / "encoder" / run_dir.name), "--threads", str(args.threads)]
+    return argv + (["--fit-contexts", "4", "--episodes", "1"] if args.quick_analyses else [])
+
+
+def encoded(args, run_dir: Path) -> bool:
+    return (args.out / "encoder" / run_dir.name / "encoder.json").is_file()
+
+
 def _module(name: str, argv: list[str]) -> list[str]:
     return [sys.executable, "-m", f"torchrl_dali.cli.{name}", *argv]
 
@@ -306,6 +357,9 @@ def analysis_jobs(args, runs, probes: bool) -> list:
     if probes:
         jobs += [Job(logs / f"probe_{d.name}", _module("analyse", probe_argv(args, d))) for _, _, d in runs
                  if not probed(args, d)]  # fmt: skip
+    if probes and args.encoder:
+        jobs += [Job(logs / f"encoder_{d.name}", _module("analyse", encoder_argv(args, d))) for v, _, d in runs
+                 if has_encoder(v) and not encoded(args, d)]  # fmt: skip
     return jobs
 
 
@@ -321,7 +375,7 @@ def train_and_analyse(args, steps: int, runs) -> int:
     from torchrl_dali.cli.local_runs import LocalRuns
 
     probes = "report" in args.phases
-    todo, _ = sweep.to_launch(sweep.runs(sweep.parse_args(sweep_argv(args, steps))))
+    todo, _ = sweep.to_launch(sweep_runs(args, steps))
     by_dir = {run[2]: run for run in runs}
 
     def then(run_dir: Path, code: int) -> list:
@@ -349,14 +403,16 @@ def finished_run(run_dir: Path) -> bool:
     return finished(run_dir)
 
 
-def best_seed_run(table, variant: str, runs) -> Path | None:
-    """The run directory of ``variant``'s seed with the highest mean normalised score (or return)."""
-    rows = table[table["variant"] == variant]
+def best_seed_run(table, variants, runs) -> Path | None:
+    """The run directory of the (variant, seed) among ``variants`` (a name or several) with the highest mean
+    normalised score (or return)."""
+    variants = [variants] if isinstance(variants, str) else list(variants)
+    rows = table[table["variant"].isin(variants)]
     if rows.empty:
         return None
     column = "normalized_score" if "normalized_score" in rows.columns else "return"
-    best = int(rows.groupby("seed")[column].mean().idxmax())
-    return next(d for v, s, d in runs if v == variant and s == best)
+    variant, seed = rows.groupby(["variant", "seed"])[column].mean().idxmax()
+    return next(d for v, s, d in runs if v == variant and s == int(seed))
 
 
 def _call(main, argv: list[str], what: str) -> None:
@@ -368,13 +424,15 @@ def _call(main, argv: list[str], what: str) -> None:
 def run_report(args, runs) -> list[Path]:
     from torchrl_dali.cli import analyse
     from torchrl_dali.evaluation.scores import read_results
-    from torchrl_dali.evaluation.study_report import collect_probe_scores, write_summary
+    from torchrl_dali.evaluation.study_report import collect_encoder_figures, collect_probe_scores, write_summary
 
-    for _, _, run_dir in runs:
+    for variant, _, run_dir in runs:
         if not probed(args, run_dir):
             _call(analyse.main, probe_argv(args, run_dir), f"the probe of {run_dir}")
+        if args.encoder and has_encoder(variant) and not encoded(args, run_dir):
+            _call(analyse.main, encoder_argv(args, run_dir), f"the encoder instrument of {run_dir}")
     table = read_results(args.out / "results.csv")
-    best = best_seed_run(table, HEADLINE, runs)
+    best = best_seed_run(table, args.cf_variants, runs)
     failed = args.out / "counterfactual" / "error.txt"
     if best is not None and not (args.out / "counterfactual" / "counterfactual.csv").is_file():
         try:
@@ -384,10 +442,17 @@ def run_report(args, runs) -> list[Path]:
             failed.parent.mkdir(parents=True, exist_ok=True)
             failed.write_text(f"{error}\n")
             print(f"warning: {error}", file=sys.stderr)
-    probes = collect_probe_scores({run_dir.name: (v, s) for v, s, run_dir in runs}, args.out / "probe")
+    names = {run_dir.name: (v, s) for v, s, run_dir in runs}
+    probes = collect_probe_scores(names, args.out / "probe")
     probes.to_csv(args.out / "probe.csv", index=False)
-    summary = write_summary(args.out, probes=probes, best_run=best, headline=HEADLINE, baseline=BASELINE)
-    return [args.out / "probe.csv", summary]
+    files = [args.out / "probe.csv"]
+    encoder = collect_encoder_figures(names, args.out / "encoder") if args.encoder else None
+    if encoder is not None:
+        encoder.to_csv(args.out / "encoder.csv", index=False)
+        files.append(args.out / "encoder.csv")
+    summary = write_summary(args.out, probes=probes, encoder=encoder, best_run=best, headline=HEADLINE,
+                            baseline=BASELINE, cf_variants=args.cf_variants)  # fmt: skip
+    return [*files, summary]
 
 
 def plan(args) -> list[str]:
@@ -426,9 +491,11 @@ def plan(args) -> list[str]:
     if "report" in args.phases:
         done_probes = sum(probed(args, d) for _, _, d in runs)
         cf = (args.out / "counterfactual" / "counterfactual.csv").is_file()
+        with_encoder = [d for v, _, d in runs if has_encoder(v)] if args.encoder else []
+        encoders = f"encoder instrument {sum(encoded(args, d) for d in with_encoder)}/{len(with_encoder)} done; "
         lines.append(
-            f"report: probes {done_probes}/{len(runs)} done; counterfactual on the best {HEADLINE} seed "
-            f"{'done' if cf else 'to do'}; summary.md"
+            f"report: probes {done_probes}/{len(runs)} done; {encoders if args.encoder else ''}counterfactual on the "
+            f"best seed of {' / '.join(args.cf_variants)} {'done' if cf else 'to do'}; summary.md"
         )
     return lines
 
@@ -451,9 +518,13 @@ def main(argv=None) -> int:
                 raise ValueError(f"{name} must be a positive integer, got {value}")
         if args.budget_minutes <= 0:
             raise ValueError(f"--budget-minutes must be positive, got {args.budget_minutes}")
-        unknown = [v for v in args.variants if v not in set(STUDY_VARIANTS) | {"crssm-d", "dali-d", "dali-d-x"}]
+        known = (*STUDY_VARIANTS, "crssm-d", "dali-d", "dali-d-x", *CONTROLS)
+        unknown = [v for v in args.variants if v not in known]
         if unknown:
-            raise ValueError(f"unknown variants {unknown}")
+            raise ValueError(f"unknown variants {unknown}: the study knows {', '.join(known)}")
+        stray = [v for v in args.cf_variants if v not in args.variants]
+        if stray and args.cf_variants != [HEADLINE]:  # the default only does nothing without its variant
+            raise ValueError(f"--cf-variants {stray} are not among --variants {args.variants}")
         lines = plan(args)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
@@ -490,7 +561,8 @@ def main(argv=None) -> int:
                 if code:
                     raise RuntimeError(f"the sweep failed with exit code {code}")
             else:
-                _call(sweep.main, sweep_argv(args, steps), "the sweep")
+                for argv in sweeps(args, steps):
+                    _call(sweep.main, argv, "the sweep")
             log_phase(args.out, "train", started, steps=steps, runs=[str(d) for _, _, d in runs])
         missing = [str(d) for _, _, d in runs if not finished_run(d)]
         if missing and ("evaluate" in args.phases or "report" in args.phases):

@@ -7,8 +7,8 @@
     torchrl-dali sweep ... --dry-run           # print the commands only
 
 Every run gets its own directory ``<sweep-dir>/<task>_<variant>_<modality>_<contexts>_s<seed>``
-and is started with ``--auto-resume``: launching the same sweep again (or a cluster
-requeueing a preempted job) resumes the runs that have a checkpoint and skips the
+(``--label`` in place of the variant) and is started with ``--auto-resume``: launching the
+same sweep again (or a cluster requeueing a preempted job) resumes the runs that have a checkpoint and skips the
 finished ones. A run whose directory another process holds (its lock, see
 ``torchrl_dali.training.run_lock``) is reported as running and not launched again. The local
 launcher runs each command in its own process group, tied to the driver: Ctrl-C or SIGTERM
@@ -47,6 +47,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--preset", default="paper")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--sweep-dir", default="runs/sweep")
+    parser.add_argument(
+        "--label",
+        default=None,
+        help="the name of the run directories in place of the variant's (one variant only; e.g. a control "
+        "run with --set)",
+    )
     parser.add_argument("--launcher", choices=["local", "submitit", "ray"], default="local")
     parser.add_argument("--jobs", type=int, default=1, help="local: runs at a time")
     parser.add_argument("--threads", type=threads, default=1, help="torch threads per run (default 1)")
@@ -66,6 +72,8 @@ def runs(args) -> list[tuple[Path, list[str]]]:
     """``(run_dir, command)`` per combination, each config validated first (bad input fails before launching)."""
     from torchrl_dali.training.config import make_config
 
+    if args.label is not None and len(args.variants) != 1:
+        raise ValueError(f"--label names the runs of one variant, got --variants {' '.join(args.variants)}")
     result = []
     for variant, contexts, modality, seed in itertools.product(
         args.variants, args.contexts, args.modalities, args.seeds
@@ -79,7 +87,7 @@ def runs(args) -> list[tuple[Path, list[str]]]:
             seed=seed,
             overrides=args.overrides,
         )
-        run_dir = Path(args.sweep_dir) / f"{args.task}_{variant}_{modality}_{contexts}_s{seed}"
+        run_dir = Path(args.sweep_dir) / f"{args.task}_{args.label or variant}_{modality}_{contexts}_s{seed}"
         command = [
             sys.executable,
             *TRAIN,

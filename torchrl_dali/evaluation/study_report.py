@@ -3,7 +3,8 @@
 :func:`collect_probe_scores` stacks the per-run probe tables (``analyse probe``'s ``probe.csv``)
 into one; :func:`write_summary` writes ``summary.md``: the machine and commit of every phase,
 the budget curve, the IQM per regime with 95 % CIs and the PoI (``iqm.csv`` / ``poi.csv`` of
-``evaluate``), the probe R² per variant and regime, and the counterfactual AUCs. Files that do
+``evaluate``), the probe R² per variant and regime, the encoder instrument's figures per run (trained
+next to initial weights, :func:`collect_encoder_figures`), and the counterfactual AUCs. Files that do
 not exist yet are reported as not run; no number is made up.
 
 >>> import pandas as pd
@@ -21,7 +22,14 @@ from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES
 from torchrl_dali.evaluation.table_files import read_table_text, resolve_table
 
-__all__ = ["collect_probe_scores", "markdown_table", "probe_table", "write_summary"]
+__all__ = [
+    "collect_encoder_figures",
+    "collect_probe_scores",
+    "encoder_table",
+    "markdown_table",
+    "probe_table",
+    "write_summary",
+]
 
 
 def markdown_table(frame, digits: int = 3) -> str:
@@ -63,6 +71,50 @@ def collect_probe_scores(runs: Mapping[str, tuple[str, int]], probe_dir: str | P
     return pd.concat(frames, ignore_index=True)[columns]
 
 
+def collect_encoder_figures(runs: Mapping[str, tuple[str, int]], encoder_dir: str | Path):
+    """The encoder instrument's headline figures of every run, trained next to initial weights, one DataFrame.
+
+    Args:
+        runs: run directory name -> ``(variant, seed)``.
+        encoder_dir: the folder holding ``<run name>/encoder.json`` (``analyse encoder``'s).
+
+    Returns:
+        Columns ``variant, seed, run, split, figure, trained, initial, delta``; runs whose instrument has
+        not run are left out.
+    """
+    pd = require("pandas")
+    rows = []
+    for name, (variant, seed) in runs.items():
+        path = Path(encoder_dir) / name / "encoder.json"
+        if not path.is_file():
+            continue
+        figures = json.loads(path.read_text())
+        for split, values in figures["trained"].items():
+            for figure, trained in values.items():
+                initial = figures["initial"][split][figure]
+                rows.append(dict(variant=variant, seed=seed, run=name, split=split, figure=figure, trained=trained,
+                                 initial=initial, delta=trained - initial))  # fmt: skip
+    return pd.DataFrame(rows, columns=["variant", "seed", "run", "split", "figure", "trained", "initial", "delta"])
+
+
+#: The encoder instrument's figures in the summary (per run and split).
+ENCODER_FIGURES = ("r2_episode/gravity", "r2_episode/string_length", "swap_ratio", "spread_between_within")
+
+
+def encoder_table(encoder):
+    """One row per run and split: each of :data:`ENCODER_FIGURES` trained / initial weights."""
+    pd = require("pandas")
+    rows = []
+    for (variant, seed, split), part in encoder.groupby(["variant", "seed", "split"], sort=False):
+        by = part.set_index("figure")
+        row = {"variant": variant, "seed": seed, "split": split}
+        for figure in ENCODER_FIGURES:
+            if figure in by.index:
+                row[figure] = f"{by.at[figure, 'trained']:.2f} / {by.at[figure, 'initial']:.2f}"
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def probe_table(probes, level: str = "episode"):
     """Mean (over seeds) R² per variant, feature and factor (rows) and regime (columns)."""
     part = probes[probes["level"] == level]
@@ -81,9 +133,11 @@ def write_summary(
     out_dir: str | Path,
     *,
     probes=None,
+    encoder=None,
     best_run: str | Path | None = None,
     headline: str = "dali-s-x",
     baseline: str = "dreamer-dr",
+    cf_variants=None,
 ) -> Path:
     """Writes ``out_dir/summary.md`` from the files the phases wrote there; returns its path."""
     pd = require("pandas")
@@ -155,7 +209,21 @@ def write_summary(
     else:
         lines += ["Not run yet.", ""]
 
-    lines += [f"## Counterfactual AUC (best {headline} seed)", ""]
+    if encoder is not None:
+        lines += ["## Encoder instrument (trained / initial weights, fixed random-action episodes)", ""]
+        if len(encoder):
+            lines += [
+                "Per-episode ridge R² of ĉ per factor; swap ratio: L_FD with another context's mean ĉ over L_FD "
+                "with the episode's own (1.0: the forward model ignores ĉ); ĉ's std between over within episodes.",
+                "",
+                markdown_table(encoder_table(encoder)),
+                "",
+            ]
+        else:
+            lines += ["Not run yet.", ""]
+
+    best_of = " / ".join(cf_variants or [headline])
+    lines += [f"## Counterfactual AUC (best seed of {best_of})", ""]
     cf = out / "counterfactual" / "counterfactual.csv"
     failed = out / "counterfactual" / "error.txt"
     if cf.is_file():
