@@ -3,7 +3,7 @@
 ``collect_agent_rollouts`` (``torchrl-dali analyse probe`` / ``counterfactual``) keeps, per step,
 what the acting policy computed (``h_t``, ``ĉ_t``, tokens, observations). It used to run one env
 per context and ``env.rollout`` one episode at a time with a batch-1 policy
-(:func:`torchrl_dali.evaluation.reference_episodes.reference_rollouts`, kept as the baseline);
+(``reference_rollouts`` of ``tests/reference_episodes.py``, kept as the baseline);
 it now goes through the evaluation's batched runner (``--envs`` envs at once). Both are timed
 here in the same process, interleaved, on the same contexts and episodes, and the tensors are
 compared (the padded batch changes the policy's last bits, which the physics then amplifies).
@@ -18,17 +18,20 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the former loop: tests/reference_episodes.py
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from reference_episodes import reference_rollouts  # noqa: E402
 
 from torchrl_dali.envs import ContextSet, make_env  # noqa: E402
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts  # noqa: E402
-from torchrl_dali.evaluation.reference_episodes import reference_rollouts  # noqa: E402
 
 
 def pick_contexts(task: str, count: int) -> ContextSet:

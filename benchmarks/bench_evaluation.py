@@ -33,9 +33,9 @@ start-up (spawned workers import torch and load the run). It checks the pool wro
 rows and prints the ratio.
 
 ``--batched`` times the episode runner every evaluation uses
-(:func:`torchrl_dali.evaluation.episodes.run_batched_episodes`: ``--envs`` envs stepped together,
+(:func:`torchrl_dali.envs.episodes.run_batched_episodes`: ``--envs`` envs stepped together,
 one batched policy call per step) against the former serial path
-(:func:`torchrl_dali.evaluation.reference_episodes.reference_episodes`: one env per context, one
+(``reference_episodes`` of ``tests/reference_episodes.py``: one env per context, one
 episode at a time, a batch-1 policy), in the same run, for each ``--tasks`` x ``--modalities``,
 env creation included in both. It also times raw ``DMControlEnv`` stepping at the same action
 repeat (random actions, featurized: the stretch goal's yardstick), counts the rows that equal
@@ -58,7 +58,9 @@ import argparse
 import functools
 import os
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torchrl_dali.envs  # noqa: F401  (sets MUJOCO_GL before dm_control loads)
 
@@ -224,8 +226,10 @@ def bench_batched(args) -> None:
     """Batched runner vs the former serial path (and raw DMControlEnv), per task, modality and ``--envs``."""
     from torchrl.envs.libs.dm_control import DMControlEnv
 
-    from torchrl_dali.evaluation.episodes import EpisodeJob, episode_steps, run_batched_episodes
-    from torchrl_dali.evaluation.reference_episodes import reference_episodes
+    from torchrl_dali.envs.episodes import EpisodeJob, episode_steps, run_batched_episodes
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the former loop
+    from reference_episodes import reference_episodes
 
     torch.set_num_threads(args.main_threads)
     per_episode = episode_steps(args.action_repeat, args.max_steps)
@@ -408,7 +412,7 @@ def main():
     parser.add_argument("--floor", action="store_true", help="only dm_control's own env.step rate of --tasks")
     args = parser.parse_args()
     if args.floor:
-        from torchrl_dali.evaluation.episodes import episode_steps
+        from torchrl_dali.envs.episodes import episode_steps
 
         full_episode = episode_steps(args.action_repeat, None)
         for task in args.tasks:

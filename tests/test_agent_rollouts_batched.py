@@ -1,5 +1,7 @@
 """collect_agent_rollouts through the batched runner: the former one-env loop's tensors, independent of the batch."""
 
+import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -7,10 +9,12 @@ import torch
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs.episodes import EpisodeJob, run_batched_trajectories
 from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
-from torchrl_dali.evaluation.episodes import EpisodeJob, run_batched_trajectories
-from torchrl_dali.evaluation.reference_episodes import reference_rollouts
 from torchrl_dali.training import make_config
+
+sys.path.insert(0, str(Path(__file__).parent))
+from reference_episodes import reference_rollouts  # noqa: E402  (tests/reference_episodes.py: the former loop)
 
 TASK = "ball_in_cup-catch"
 STEPS = 12

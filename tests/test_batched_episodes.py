@@ -1,12 +1,17 @@
 """The batched episode runner: the former rows exactly, rows independent of the batch, resumable, pixels."""
 
+import sys
+from pathlib import Path
+
 import pytest
 import torch
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import ContextSet, make_env
-from torchrl_dali.evaluation.episodes import EpisodeJob, run_batched_episodes
-from torchrl_dali.evaluation.reference_episodes import reference_episodes
+from torchrl_dali.envs.episodes import EpisodeJob, run_batched_episodes
+
+sys.path.insert(0, str(Path(__file__).parent))
+from reference_episodes import reference_episodes  # noqa: E402  (tests/reference_episodes.py: the former loop)
 
 WALKER = "walker-walk"
 BALL = "ball_in_cup-catch"

@@ -1,7 +1,8 @@
 """Contextual DeepMind Control environments (CARL semantics, applied in place).
 
 A context (gravity, string length, actuator strength) is drawn at every reset and written into the live MuJoCo
-model; the ground truth travels with the data under ``("context", <name>)`` (docs/envs.md).
+model; the ground truth travels with the data under ``("context", <name>)`` (docs/envs.md). The episode runner
+(:func:`run_batched_episodes`) runs whole episodes of these envs, many at once, for evaluations and analyses.
 
 Examples:
     >>> from torchrl_dali.envs import make_env
@@ -25,7 +26,8 @@ from torchrl_dali.envs.contexts import (
     task_features,
     validate_context,
 )
-from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, MODALITIES, make_env
+from torchrl_dali.envs.episodes import EpisodeJob, run_batched_episodes, run_batched_trajectories
+from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, MODALITIES, EpisodeEnv, make_env
 from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
 
 __all__ = [
@@ -38,12 +40,16 @@ __all__ = [
     "ContextFeature",
     "ContextSet",
     "ContextTransform",
+    "EpisodeEnv",
+    "EpisodeJob",
     "RenderPixels",
     "default_context",
     "feature_names",
     "make_env",
     "normalize_context",
     "regime",
+    "run_batched_episodes",
+    "run_batched_trajectories",
     "task_features",
     "validate_context",
 ]

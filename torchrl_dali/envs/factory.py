@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from typing import NamedTuple
 
+import numpy as np
+import torch
+from tensordict import TensorDictBase
 from torchrl.envs import (
     CatTensors,
     Compose,
@@ -22,7 +26,7 @@ from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_featu
 from torchrl_dali.envs.indexed_physics import index_physics
 from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
 
-__all__ = ["make_env", "MODALITIES", "DMC_CONTROL_STEPS"]
+__all__ = ["make_env", "EpisodeEnv", "MODALITIES", "DMC_CONTROL_STEPS"]
 
 MODALITIES = ("featurized", "pixels")
 """The observation modalities of :func:`make_env`.
@@ -110,6 +114,171 @@ def make_env(
         >>> sorted(td["context"].keys())
         ['gravity', 'string_length']
     """
+    return _build(
+        task,
+        modality=modality,
+        contexts=contexts,
+        seed=seed,
+        action_repeat=action_repeat,
+        order=order,
+        observe_context=observe_context,
+        image_size=image_size,
+        fast_render=fast_render,
+        context_seed=context_seed,
+        max_episode_steps=max_episode_steps,
+    ).env
+
+
+class EpisodeEnv:
+    """A :func:`make_env` env for whole episodes: reset through TorchRL, stepped by hand as its transforms would.
+
+    :meth:`start` makes a context of the set current (set, not drawn), optionally reseeds the env
+    (its reset then already sees the context) and resets through the TorchRL env, whose transforms
+    write the first observation, ``("context", <name>)`` and ``"is_init"``. :meth:`step` repeats an
+    action on the dm_control env under it as ``DMControlWrapper`` does and assembles the observation
+    as :func:`make_env`'s transforms do: featurized, dm_control's state vector cast to float32
+    (``CatTensors`` then ``DoubleToFloat``); pixels, the ``RenderPixels`` frame through
+    ``ToTensorImage``. The episode ends with dm_control's time limit or after ``max_episode_steps``
+    (``StepCounter``). Its observations and rewards equal the TorchRL env's bit for bit
+    (``tests/test_episode_env.py``), at a fraction of TorchRL's per-step cost: this is what
+    :func:`~torchrl_dali.envs.episodes.run_batched_episodes` steps, one per slot.
+
+    Args:
+        task, modality, action_repeat, max_episode_steps, image_size: as :func:`make_env`.
+        contexts: the contexts :meth:`start` picks from (by index).
+        seed: seeds the env once at construction (``None``: unseeded).
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchrl_dali.envs import ContextSet, EpisodeEnv
+        >>> env = EpisodeEnv("walker-walk", ContextSet("walker-walk", [{}, {"gravity": 2.45}]), max_episode_steps=3)
+        >>> first = env.start(1, seed=7)
+        >>> round(float(first["context", "gravity"]), 4), float(-env.physics.model.opt.gravity[2])
+        (2.45, 2.45)
+        >>> [env.step(np.zeros(6))[1] for _ in range(3)]  # (observation, last): the episode ends at the cap
+        [False, False, True]
+        >>> env.close()
+    """
+
+    def __init__(
+        self,
+        task: str,
+        contexts: ContextSet,
+        *,
+        modality: str = "featurized",
+        action_repeat: int = 2,
+        max_episode_steps: int | None = None,
+        image_size: int = 64,
+        seed: int | None = None,
+    ):
+        if not isinstance(contexts, ContextSet):
+            raise TypeError(f"contexts must be a ContextSet, got {type(contexts).__name__}")
+        built = _build(
+            task,
+            modality=modality,
+            contexts=contexts,
+            seed=seed,
+            action_repeat=action_repeat,
+            order="sequential",
+            observe_context=False,
+            image_size=image_size,
+            fast_render=True,
+            context_seed=0,
+            max_episode_steps=max_episode_steps,
+        )
+        self.env, self.contexts = built.env, contexts
+        self.action_repeat, self.max_episode_steps = action_repeat, max_episode_steps
+        self.obs_key = "observation" if modality == "featurized" else "pixels"
+        self._built = built
+        self.rewards: list[float] = []
+        self.steps = 0
+
+    @property
+    def action_spec(self):
+        return self.env.action_spec
+
+    @property
+    def physics(self):
+        """The dm_control physics the episodes run on (the context is applied to its model in place)."""
+        return self._built.dm_env.physics
+
+    def start(self, index: int, seed: int | None = None) -> TensorDictBase:
+        """Resets into context ``index`` of :attr:`contexts`; ``seed``: reseed the env first (a TorchRL ``set_seed``).
+
+        Raises:
+            ValueError: ``index`` is not a position in :attr:`contexts`.
+        """
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < len(self.contexts):
+            # (a negative index would pick from the end: refused)
+            raise ValueError(
+                f"index must be an integer in [0, {len(self.contexts)}) (a context of the set), got {index!r}"
+            )
+        context = self._built.context
+        if seed is not None:
+            # set_seed resets the base env at once: give that reset the episode's physics too
+            context.physics.apply(self.contexts[int(index)])
+            self.env.set_seed(seed)
+        context.load_draw_state({"queue": [int(index)], "restart": False})
+        self.rewards, self.steps = [], 0
+        return self.env.reset()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray | torch.Tensor, bool]:
+        """Steps ``action`` (float64) ``action_repeat`` times; returns the observation and whether the episode ended.
+
+        The observation is the float32 state vector (featurized, a NumPy array) or the ``[3, H, W]`` float32 frame
+        (pixels, a tensor); the reward is appended to :attr:`rewards`.
+        """
+        built = self._built
+        reward, last = 0, False
+        for _ in range(self.action_repeat):
+            timestep = built.dm_env.step(action)
+            if timestep.reward is not None:
+                reward = reward + timestep.reward
+            if timestep.last():
+                last = True
+                break
+        self.rewards.append(reward)
+        self.steps += 1
+        if built.render is None:
+            parts = [np.asarray(timestep.observation[k], np.float64).reshape(-1) for k in built.state_keys]
+            obs = np.concatenate(parts).astype(np.float32)
+        else:
+            obs = built.to_image._apply_transform(built.render._render())
+        return obs, last or (self.max_episode_steps is not None and self.steps >= self.max_episode_steps)
+
+    def episode_return(self) -> float:
+        """The sum of the episode's rewards, as the TorchRL env's: float64 per step, float32 after ``DoubleToFloat``."""
+        return float(torch.tensor(self.rewards, dtype=torch.float64).float().reshape(-1, 1).sum())
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class _Built(NamedTuple):
+    """A :func:`make_env` env and the pieces of its pipeline that :class:`EpisodeEnv` steps by hand."""
+
+    env: TransformedEnv
+    dm_env: object  # the dm_control environment under the TorchRL wrapper
+    context: ContextTransform
+    state_keys: list[str]  # dm_control's observation entries, concatenated in this order (featurized)
+    render: RenderPixels | None  # pixels: the frame, then ToTensorImage
+    to_image: ToTensorImage | None
+
+
+def _build(
+    task,
+    *,
+    modality,
+    contexts,
+    seed,
+    action_repeat,
+    order,
+    observe_context,
+    image_size,
+    fast_render,
+    context_seed,
+    max_episode_steps,
+) -> _Built:
     task_features(task)  # validates the task name
     if modality not in MODALITIES:
         raise ValueError(f"unknown modality {modality!r}; allowed modalities are {list(MODALITIES)}")
@@ -140,7 +309,9 @@ def make_env(
     state_keys = list(base.observation_spec.keys())
     context_keys = [("context", name) for name in contexts.names]
 
-    transforms = [ContextTransform(contexts, order=order)]
+    context = ContextTransform(contexts, order=order)
+    transforms = [context]
+    render = to_image = None
     if modality == "featurized":
         cat_keys = state_keys + (context_keys if observe_context else [])
         transforms += [
@@ -149,16 +320,14 @@ def make_env(
         ]
     else:
         camera = _CAMERAS.get(domain, 0)
-        transforms += [
-            RenderPixels(image_size, image_size, camera_id=camera, fast=fast_render),
-            ExcludeTransform(*state_keys),
-            ToTensorImage(in_keys=["pixels"]),
-        ]
+        render = RenderPixels(image_size, image_size, camera_id=camera, fast=fast_render)
+        to_image = ToTensorImage(in_keys=["pixels"])
+        transforms += [render, ExcludeTransform(*state_keys), to_image]
     transforms += [DoubleToFloat(), InitTracker(), StepCounter(max_steps=max_episode_steps), RewardSum()]
     env = TransformedEnv(base, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)
-    return env
+    return _Built(env, dm_env, context, state_keys, render, to_image)
 
 
 def _check_frame_size(physics, image_size: int) -> None:

@@ -10,7 +10,6 @@ from torchrl_dali.evaluation.agent_rollouts import AgentRollouts, collect_agent_
 from torchrl_dali.evaluation.aggregate import iqm_report, poi_report
 from torchrl_dali.evaluation.counterfactual import CounterfactualProtocol, rank_dimensions, world_model_imagination
 from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, analyse_encoder, encoder_dataset
-from torchrl_dali.evaluation.episodes import EpisodeJob, run_batched_episodes
 from torchrl_dali.evaluation.grid_evaluation import EvaluationResult, evaluate_runs, load_contexts
 from torchrl_dali.evaluation.identifiability import plot_probe, probe_context
 from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
@@ -32,7 +31,6 @@ __all__ = [
     "AgentRollouts",
     "CounterfactualProtocol",
     "EncoderDataSpec",
-    "EpisodeJob",
     "EvaluationResult",
     "LoadedRun",
     "RunLoadError",
@@ -63,7 +61,6 @@ __all__ = [
     "probe_context",
     "r2_score",
     "rank_dimensions",
-    "run_batched_episodes",
     "read_results",
     "result_row",
     "results_table",

@@ -2,7 +2,7 @@
 
 :func:`collect_agent_rollouts` runs the agent's acting policy (deterministic actions, as in
 the zero-shot evaluation, episodes seeded by
-:func:`~torchrl_dali.evaluation.grid_evaluation.episode_seed`) for ``episodes`` episodes under
+:func:`~torchrl_dali.envs.episodes.episode_seed`) for ``episodes`` episodes under
 each context and keeps, per step, the context embedding ``ĉ_t`` the policy acted with (DALI:
 the encoder on the K-token window; cRSSM: the normalised ground truth), the recurrent state
 ``h_t`` (every variant), the newest context token ``[o_t, a_{t-1}]`` (DALI; for pixels the
@@ -142,7 +142,7 @@ def collect_agent_rollouts(
     """Runs a trained agent's acting policy and keeps what it computes (see the module docstring).
 
     The episodes go through the evaluation's batched runner
-    (:func:`~torchrl_dali.evaluation.episodes.run_batched_trajectories`): the same seeds, streams
+    (:func:`~torchrl_dali.envs.episodes.run_batched_trajectories`): the same seeds, streams
     and numerics as the zero-shot evaluation's episodes, ``num_envs`` of them stepped at once.
 
     Args:
@@ -172,7 +172,7 @@ def collect_agent_rollouts(
         >>> bool(torch.allclose(rollouts.reencode(4), rollouts.context_embedding, atol=1e-5))  # ĉ from the tokens
         True
     """
-    from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, MIN_ROWS, EpisodeJob, run_batched_trajectories
+    from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, MIN_ROWS, EpisodeJob, run_batched_trajectories
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")

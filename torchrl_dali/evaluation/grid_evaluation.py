@@ -21,7 +21,7 @@ runs each run, and the uniform-random policy that the normalisation needs, for
   ``random_return``, ``reference_return`` and ``normalized_score``.
 
 **Episodes.** Every run's missing (context, episode) pairs go through
-:func:`~torchrl_dali.evaluation.episodes.run_batched_episodes`: ``envs`` envs stepped at once,
+:func:`~torchrl_dali.envs.episodes.run_batched_episodes`: ``envs`` envs stepped at once,
 one batched policy call per step, each finished episode's row appended at once.
 
 **Seeding.** Episode ``e`` under context ``i`` runs from env seed and latent-sampling seed
@@ -63,7 +63,7 @@ import torch
 from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
-from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
+from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
 from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run, weights_digest
 from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
 from torchrl_dali.provenance import append_provenance
@@ -236,7 +236,7 @@ def run_episodes(
 ):
     """Yields ``(episode, return)`` for each episode index of one context, each seeded by :func:`episode_seed`.
 
-    A one-context call of :func:`~torchrl_dali.evaluation.episodes.run_batched_episodes` (the episodes
+    A one-context call of :func:`~torchrl_dali.envs.episodes.run_batched_episodes` (the episodes
     come out as they finish).
 
     Args:

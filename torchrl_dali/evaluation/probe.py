@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from torch import Tensor, nn
 
 from torchrl_dali.data.windows import context_tokens, sliding_windows
-from torchrl_dali.envs import ContextSet, make_env, normalize_context
+from torchrl_dali.envs import ContextSet, normalize_context
 from torchrl_dali.objectives.functional import forward_dynamics_loss
 
 __all__ = [
@@ -110,44 +110,81 @@ def collect_random_episodes(
     contexts: ContextSet,
     *,
     episodes_per_context: int = 1,
-    max_steps: int = 500,
+    max_steps: int | None = None,
     seed: int = 0,
     action_repeat: int = 2,
 ) -> TensorDict:
     """Uniform-random-action episodes, ``episodes_per_context`` under every context of the set.
+
+    The episode runner's one stream (:func:`~torchrl_dali.envs.episodes.run_batched_trajectories`,
+    ``seeding="stream"``): the episodes run one after the other in one env seeded once with ``seed``,
+    the actions drawn from one generator seeded with ``seed``.
+
+    Args:
+        task: the task.
+        contexts: the contexts (cycled in order: every context once, then again).
+        episodes_per_context: episodes under each context.
+        max_steps: steps per episode, at most the task's episode (``None``: the full episode).
+        seed: seed of the env and the actions.
+        action_repeat: physics control steps per agent step.
 
     Returns:
         A ``[E, max_steps]`` TensorDict (``E = len(contexts) * episodes_per_context``,
         contexts cycled in order) with ``"observation"``, ``"action"``,
         ``"is_init"``, ``("next", "observation")`` and ``"context_value"``
         (the raw ground truth in the set's feature order, ``[E, max_steps, n_features]``).
+
+    Raises:
+        ValueError: ``episodes_per_context`` or ``action_repeat`` < 1, or ``max_steps`` outside
+            ``[1, the task's episode]``.
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": 3.0}, {"gravity": 15.0}])
+        >>> data = collect_random_episodes("ball_in_cup-catch", contexts, episodes_per_context=2, max_steps=10)
+        >>> data.batch_size, data["context_value"][:, 0, 0].tolist()
+        (torch.Size([4, 10]), [3.0, 15.0, 3.0, 15.0])
     """
-    env = make_env(task, contexts=contexts, seed=seed, order="sequential", action_repeat=action_repeat)
-    spec = env.action_spec
-    low, high = spec.space.low, spec.space.high
-    generator = torch.Generator().manual_seed(seed)
+    from torchrl_dali.envs.episodes import EpisodeJob, episode_steps, run_batched_trajectories
 
-    def policy(td):
-        td["action"] = low + (high - low) * torch.rand(low.shape, generator=generator)
-        return td
-
-    episodes = []
-    for _ in range(len(contexts) * episodes_per_context):
-        td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
-        value = torch.cat([td["context", name] for name in contexts.names], dim=-1)
-        episodes.append(
-            TensorDict(
-                {
-                    "observation": td["observation"],
-                    "action": td["action"],
-                    "is_init": td["is_init"],
-                    ("next", "observation"): td["next", "observation"],
-                    "context_value": value,
-                },
-                batch_size=td.batch_size,
-            )
+    if isinstance(episodes_per_context, bool) or not isinstance(episodes_per_context, int) or episodes_per_context < 1:
+        raise ValueError(f"episodes_per_context must be a positive integer, got {episodes_per_context!r}")
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
+        raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
+    full = episode_steps(action_repeat, None)
+    if max_steps is None:
+        max_steps = full
+    elif isinstance(max_steps, bool) or not isinstance(max_steps, int) or not 1 <= max_steps <= full:
+        raise ValueError(
+            f"max_steps must be None or an integer in [1, {full}] (the task's episode at action_repeat "
+            f"{action_repeat}), got {max_steps!r}"
         )
-    env.close()
+    names = contexts.names
+    keys = {
+        "observation": "observation",
+        "action": "action",
+        "is_init": "is_init",
+        "next_observation": ("next", "observation"),
+        "context_value": lambda td: torch.cat([td["context", name] for name in names], dim=-1),
+    }
+    n = len(contexts)
+    jobs = [EpisodeJob(k % n, contexts[k % n], k // n) for k in range(n * episodes_per_context)]
+    order = {job: k for k, job in enumerate(jobs)}
+    episodes: list = [None] * len(jobs)
+    runs = run_batched_trajectories(
+        "random",
+        jobs,
+        keys,
+        task=task,
+        action_repeat=action_repeat,
+        max_episode_steps=max_steps,
+        seed=seed,
+        num_envs=1,
+        seeding="stream",
+    )
+    for job, _, steps in runs:
+        steps.rename_key_("next_observation", ("next", "observation"))
+        episodes[order[job]] = steps
     return torch.stack(episodes)
 
 

@@ -3,7 +3,7 @@
 The contexts are usually a few of the task's evaluation grid
 (:meth:`ContextSet.evaluation_grid`), picked per regime by :func:`select_contexts`;
 :func:`evaluate` runs every (context, episode) through
-:func:`~torchrl_dali.evaluation.episodes.run_batched_episodes` (the episode runner of
+:func:`~torchrl_dali.envs.episodes.run_batched_episodes` (the episode runner of
 ``evaluate_runs`` too: ``num_envs`` envs at once, one batched policy call per step) and
 returns one :class:`ContextResult` per context; :func:`summarize` averages per regime.
 Acting is deterministic (the actor's mode); the world model's latent is still sampled, from
@@ -30,7 +30,7 @@ import numpy as np
 
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import REGIMES, regime
-from torchrl_dali.evaluation.episodes import DEFAULT_NUM_ENVS, EpisodeJob, run_batched_episodes
+from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, run_batched_episodes
 
 __all__ = ["ContextResult", "select_contexts", "evaluate", "summarize", "format_summary"]
 

@@ -1,12 +1,14 @@
 """The former episode loops (one env per context, one episode at a time, a batch-1 policy), kept as references.
 
-No evaluation or analysis runs them: :func:`~torchrl_dali.evaluation.episodes.run_batched_episodes`
-(returns) and :func:`~torchrl_dali.evaluation.episodes.run_batched_trajectories` (per-step
-entries, for the probe and the counterfactuals) are the one episode runner. They stay as the
+No evaluation or analysis runs them: :func:`~torchrl_dali.envs.episodes.run_batched_episodes`
+(returns) and :func:`~torchrl_dali.envs.episodes.run_batched_trajectories` (per-step
+entries, for the probe and the counterfactuals) are the one episode runner. They live beside the tests as the
 oracles of ``tests/test_batched_episodes.py`` and ``tests/test_agent_rollouts_batched.py`` (the
 batched runner with one env and ``min_rows=1`` must give their rows and tensors exactly) and as
 the baselines ``benchmarks/bench_evaluation.py`` and ``benchmarks/bench_agent_rollouts.py`` time
-the batched runner against.
+the batched runner against (both put tests/ on ``sys.path`` to import this file);
+:func:`reference_random_episodes`, the former ``collect_random_episodes`` loop, is the oracle of the
+runner's one-stream seeding (``tests/test_episode_runner.py``).
 
 >>> dict(reference_episodes("random", task="walker-walk", context={}, context_index=0, episodes=[0],
 ...                         max_episode_steps=5)).keys()
@@ -19,9 +21,10 @@ from collections.abc import Iterator, Mapping, Sequence
 
 import torch
 
-from torchrl_dali.evaluation.episodes import RANDOM, context_env, episode_seed, episode_steps
+from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.envs.episodes import RANDOM, episode_seed, episode_steps
 
-__all__ = ["reference_episodes", "reference_rollouts"]
+__all__ = ["reference_episodes", "reference_rollouts", "reference_random_episodes"]
 
 
 def reference_episodes(
@@ -83,6 +86,39 @@ def reference_rollouts(run, contexts, *, episodes: int = 1, max_episode_steps: i
     return {name: torch.stack(values) for name, values in out.items() if values}
 
 
+def reference_random_episodes(task, contexts, *, episodes_per_context=1, max_steps=500, seed=0, action_repeat=2):
+    """The former ``collect_random_episodes`` loop: one env seeded once, ``env.rollout`` per episode, one generator."""
+    from tensordict import TensorDict
+
+    env = make_env(task, contexts=contexts, seed=seed, order="sequential", action_repeat=action_repeat)
+    spec = env.action_spec
+    low, high = spec.space.low, spec.space.high
+    generator = torch.Generator().manual_seed(seed)
+
+    def policy(td):
+        td["action"] = low + (high - low) * torch.rand(low.shape, generator=generator)
+        return td
+
+    episodes = []
+    for _ in range(len(contexts) * episodes_per_context):
+        td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
+        value = torch.cat([td["context", name] for name in contexts.names], dim=-1)
+        episodes.append(
+            TensorDict(
+                {
+                    "observation": td["observation"],
+                    "action": td["action"],
+                    "is_init": td["is_init"],
+                    ("next", "observation"): td["next", "observation"],
+                    "context_value": value,
+                },
+                batch_size=td.batch_size,
+            )
+        )
+    env.close()
+    return torch.stack(episodes)
+
+
 def _seeded_rollout(env, policy, seed: int, steps: int):
     """One deterministic episode: ``env.set_seed(seed)``, ``torch.manual_seed(seed)``, ``env.rollout``."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -91,3 +127,18 @@ def _seeded_rollout(env, policy, seed: int, steps: int):
     with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         torch.manual_seed(seed)
         return env.rollout(steps, policy, break_when_any_done=True, auto_cast_to_device=True)
+
+
+def context_env(task, modality, context, action_repeat, max_episode_steps, seed, primer=None):
+    """A ``make_env`` env of one context (seeded; with the recurrent policy's ``primer`` appended)."""
+    env = make_env(
+        task,
+        modality=modality,
+        contexts=ContextSet(task, [context]),
+        seed=seed,
+        action_repeat=action_repeat,
+        max_episode_steps=max_episode_steps,
+    )
+    if primer is not None:
+        env.append_transform(primer)
+    return env

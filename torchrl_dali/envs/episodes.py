@@ -1,4 +1,4 @@
-"""The one episode runner of every evaluation: ``num_envs`` envs stepped at once, one batched policy call per step.
+"""The one episode runner: ``num_envs`` envs stepped at once, one batched policy call per step.
 
 :func:`run_batched_episodes` takes a list of :class:`EpisodeJob` (context, episode) and yields
 ``(job, return)`` as episodes finish. ``num_envs`` slots, each a :func:`~torchrl_dali.envs.make_env`
@@ -26,15 +26,19 @@ whatever ``num_envs`` and whichever jobs share its batch. A policy acting on mor
 ``min_rows`` is exactly as deterministic; a stochastic actor (``deterministic=False``) draws
 from the global stream, seeded once, and is not invariant.
 
-**Why not ``SerialEnv``.** The slots are stepped by hand: the dm_control env under each
-``make_env`` env, the action repeated as ``DMControlWrapper`` repeats it, the observation
-assembled as ``make_env``'s transforms assemble it (featurized: the state vector; pixels: its
-``RenderPixels`` / ``ToTensorImage``), while every reset goes through the ``make_env`` env itself
-(tests check the rows equal the ``make_env`` path's bit for bit). TorchRL's per-env step cost
-set the pace otherwise: with random actions and no policy, a ``SerialEnv`` of 16 ``make_env``
-envs stepped 948 env steps/s (walker), about as many as one ``make_env`` env (916) and half as
-many as this runner with a tiny Dreamer-DR policy (1811; ``benchmarks/bench_evaluation.py --batched``,
-docs/evaluation.md).
+**Why not ``SerialEnv``.** Each slot is an :class:`~torchrl_dali.envs.factory.EpisodeEnv`: a
+``make_env`` env reset through TorchRL and stepped by hand on the dm_control env under it, the
+observation assembled as ``make_env``'s transforms assemble it (that knowledge lives in
+``factory.py`` beside ``make_env``; tests check the rows equal the ``make_env`` path's bit for bit).
+TorchRL's per-env step cost set the pace otherwise: with random actions and no policy, a
+``SerialEnv`` of 16 ``make_env`` envs stepped 948 env steps/s (walker), about as many as one
+``make_env`` env (916) and half as many as this runner with a tiny Dreamer-DR policy (1811;
+``benchmarks/bench_evaluation.py --batched``, docs/evaluation.md).
+
+**One stream** (``seeding="stream"``): the probe's random-action datasets run their episodes one
+after the other in one env seeded once with ``seed``, their actions drawn from one generator seeded
+once, so each episode continues the env's and the generator's streams (the former
+``collect_random_episodes`` loop's arrays, bit for bit).
 
 >>> from torchrl_dali.envs import ContextSet
 >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
@@ -57,13 +61,13 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_dali.envs import DMC_CONTROL_STEPS, ContextSet, make_env
+from torchrl_dali.envs.contexts import ContextSet
+from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, EpisodeEnv
 
 __all__ = [
     "EpisodeJob",
     "episode_seed",
     "episode_steps",
-    "context_env",
     "run_batched_episodes",
     "run_batched_trajectories",
     "DEFAULT_NUM_ENVS",
@@ -71,6 +75,8 @@ __all__ = [
 ]
 
 RANDOM = "random"
+#: how episodes are seeded: each by its own ``episode_seed``, or all from one stream (see above)
+SEEDINGS = ("episode", "stream")
 DEFAULT_NUM_ENVS = 16
 #: the fewest rows a policy call acts on (see "Batch-size invariance" above)
 MIN_ROWS = 8
@@ -86,7 +92,7 @@ class EpisodeJob:
     """One episode to run: the context's index (part of the seed), the context, the episode index.
 
     Examples:
-        >>> from torchrl_dali.evaluation import EpisodeJob
+        >>> from torchrl_dali.envs import EpisodeJob
         >>> EpisodeJob(3, {"gravity": 2.45}, episode=1)
         EpisodeJob(context_index=3, context={'gravity': 2.45}, episode=1)
         >>> EpisodeJob(3, {"gravity": 2.45}, 1) == EpisodeJob(3, {}, 1)  # identified by (context_index, episode)
@@ -96,62 +102,6 @@ class EpisodeJob:
     context_index: int
     context: Mapping[str, float] = field(compare=False)  # jobs compare and hash by (context_index, episode)
     episode: int = 0
-
-
-class _Slot:
-    """One ``make_env`` env: reset through TorchRL, stepped by hand (see the module docstring)."""
-
-    def __init__(self, env, positions: Mapping[int, int], modality: str, max_steps: int | None):
-        self.env, self.positions, self.max_steps = env, positions, max_steps
-        self.dm = env.base_env._env
-        self.frame_skip = env.base_env.wrapper_frame_skip
-        transforms = list(env.transform)
-        self.context_transform = transforms[0]
-        if modality == "featurized":
-            self.state_keys = list(transforms[1].in_keys)  # the CatTensors of make_env
-            self.render = self.to_image = None
-        else:
-            self.render = next(t for t in transforms if type(t).__name__ == "RenderPixels")
-            self.to_image = next(t for t in transforms if type(t).__name__ == "ToTensorImage")
-        self.job: EpisodeJob | None = None
-        self.rewards: list[float] = []
-        self.steps = 0
-
-    def start(self, job: EpisodeJob, seed: int) -> TensorDict:
-        """Resets into ``job``: its context applied, then the env seeded with the episode seed, as before."""
-        self.job, self.rewards, self.steps = job, [], 0
-        transform = self.context_transform
-        # the seed's own reset (DMControlWrapper.set_seed resets) already sees the job's physics
-        transform.physics.apply(job.context)
-        self.env.set_seed(episode_seed(seed, job.context_index, job.episode))
-        transform.load_draw_state({"queue": [self.positions[job.context_index]], "restart": False})
-        return self.env.reset()
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray | torch.Tensor, bool]:
-        """Repeats ``action`` as DMControlWrapper does; returns the observation and whether the episode ended.
-
-        The observation is the float64 state vector (featurized; the caller casts it to float32 as
-        ``DoubleToFloat`` does) or the float32 frame (pixels).
-        """
-        reward, last = 0, False
-        for _ in range(self.frame_skip):
-            timestep = self.dm.step(action)
-            if timestep.reward is not None:
-                reward = reward + timestep.reward
-            if timestep.last():
-                last = True
-                break
-        self.rewards.append(reward)
-        self.steps += 1
-        if self.render is None:
-            obs = np.concatenate([np.asarray(timestep.observation[k], np.float64).reshape(-1) for k in self.state_keys])
-        else:
-            obs = self.to_image._apply_transform(self.render._render())
-        return obs, last or (self.max_steps is not None and self.steps >= self.max_steps)
-
-    def episode_return(self) -> float:
-        # the old rollout's ("next", "reward"): float64 per step, float32 after DoubleToFloat, summed as [T, 1]
-        return float(torch.tensor(self.rewards, dtype=torch.float64).float().reshape(-1, 1).sum())
 
 
 def _random_actions(spec):
@@ -185,6 +135,7 @@ def run_batched_episodes(
     num_envs: int = DEFAULT_NUM_ENVS,
     deterministic: bool = True,
     min_rows: int = MIN_ROWS,
+    seeding: str = "episode",
 ) -> Iterator[tuple[EpisodeJob, float]]:
     """Runs ``jobs`` on ``num_envs`` envs at once; yields ``(job, return)`` as episodes finish.
 
@@ -198,13 +149,15 @@ def run_batched_episodes(
         num_envs: envs stepped together (fewer when there are fewer jobs).
         deterministic: act with the actor's mode (``False``: sample; not invariant to the batch).
         min_rows: the fewest rows a policy call acts on (idle rows pad it).
+        seeding: ``"episode"`` (each episode seeded by :func:`episode_seed`) or ``"stream"`` (the jobs in
+            order in one env seeded once by ``seed``, one generator: needs ``num_envs=1``; :data:`SEEDINGS`).
 
     Raises:
-        ValueError: an unknown policy name, ``num_envs`` / ``min_rows`` < 1, a job given twice, or two
-            contexts under one context index.
+        ValueError: an unknown policy name or seeding, ``num_envs`` / ``min_rows`` < 1, ``num_envs > 1`` with
+            ``seeding="stream"``, a job given twice, or two contexts under one context index.
 
     Examples:
-        >>> from torchrl_dali.evaluation import EpisodeJob, run_batched_episodes
+        >>> from torchrl_dali.envs import EpisodeJob, run_batched_episodes
         >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(1, {"gravity": 2.45}, 0), EpisodeJob(1, {"gravity": 2.45}, 1)]
         >>> returns = dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=2))
         >>> sorted((job.context_index, job.episode) for job in returns)
@@ -225,6 +178,7 @@ def run_batched_episodes(
         num_envs,
         deterministic,
         min_rows,
+        seeding,
     )
     for job, value, _ in runs:
         yield job, value
@@ -244,25 +198,34 @@ def run_batched_trajectories(
     num_envs: int = DEFAULT_NUM_ENVS,
     deterministic: bool = True,
     min_rows: int = MIN_ROWS,
+    seeding: str = "episode",
 ) -> Iterator[tuple[EpisodeJob, float, TensorDict]]:
     """:func:`run_batched_episodes`, also keeping what the policy saw and computed at every step.
 
     Yields ``(job, return, steps)``: ``steps`` is a ``[T]`` TensorDict of entries of the policy's
-    tensordict, read just after each call (the observation, ``"is_init"``, the recurrent state it
-    computed, ``("next", window)``...), as ``env.rollout(..., policy)`` records them. ``keys`` names
-    them (a sequence of keys), or maps each name of ``steps`` to a key or to a function of the
-    ``[rows]`` tensordict (e.g. ``lambda td: td["next", "context_window"][:, -1]``: keep only what
-    is needed; a kept entry lives until its episode ends). The episodes, their seeds and their
-    numerics are those of :func:`run_batched_episodes`, whose other arguments it takes.
+    tensordict, read just after each call (the observation, ``"is_init"``, ``"action"``, the recurrent
+    state it computed, ``("next", window)``...), as ``env.rollout(..., policy)`` records them, and
+    ``("next", "observation")`` (or ``("next", "pixels")``): the observation the step returned.
+    ``keys`` names them (a sequence of keys), or maps each name of ``steps`` to a key or to a
+    function of the ``[rows]`` tensordict (e.g. ``lambda td: td["next", "context_window"][:, -1]``:
+    keep only what is needed; a kept entry lives until its episode ends). The episodes, their seeds
+    and their numerics are those of :func:`run_batched_episodes`, whose other arguments it takes.
 
     Raises:
         ValueError: no entry to keep, or any of :func:`run_batched_episodes`' errors.
         KeyError: an entry the policy's tensordict does not have (naming the ones it has).
 
-    >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(0, {}, 1)]
-    >>> runs = run_batched_trajectories("random", jobs, ["observation"], task="walker-walk", max_episode_steps=5)
-    >>> [(job.episode, steps["observation"].shape) for job, _, steps in sorted(runs, key=lambda r: r[0].episode)]
-    [(0, torch.Size([5, 24])), (1, torch.Size([5, 24]))]
+    Examples:
+        >>> from torchrl_dali.envs import EpisodeJob, run_batched_trajectories
+        >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(0, {}, 1)]
+        >>> keys = {"obs": "observation", "next_obs": ("next", "observation")}
+        >>> runs = run_batched_trajectories("random", jobs, keys, task="walker-walk", max_episode_steps=5)
+        >>> runs = sorted(runs, key=lambda run: run[0].episode)
+        >>> [(job.episode, steps["obs"].shape) for job, _, steps in runs]
+        [(0, torch.Size([5, 24])), (1, torch.Size([5, 24]))]
+        >>> steps = runs[0][2]
+        >>> bool((steps["next_obs"][:-1] == steps["obs"][1:]).all())  # o_{t+1} is the next step's o_t
+        True
     """
     keys = tuple(keys.items()) if isinstance(keys, Mapping) else tuple((key, key) for key in keys)
     if not keys:
@@ -280,6 +243,7 @@ def run_batched_trajectories(
         num_envs,
         deterministic,
         min_rows,
+        seeding,
     )
 
 
@@ -296,14 +260,19 @@ def _batched(
     num_envs,
     deterministic,
     min_rows,
+    seeding,
 ):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     if isinstance(policy, str) and policy != RANDOM:
         raise ValueError(f"unknown policy {policy!r}: pass a policy or {RANDOM!r}")
+    if seeding not in SEEDINGS:
+        raise ValueError(f"unknown seeding {seeding!r}; allowed values are {list(SEEDINGS)}")
     for name, value in (("num_envs", num_envs), ("min_rows", min_rows)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    if seeding == "stream" and num_envs != 1:
+        raise ValueError(f'seeding="stream" runs the episodes in turn in one env: num_envs must be 1, got {num_envs}')
     if len(set(jobs)) != len(jobs):
         raise ValueError("a (context_index, episode) job is given twice")
     if not jobs:
@@ -317,39 +286,59 @@ def _batched(
             )
     contexts = ContextSet(task, list(unique.values()))
     positions = {index: k for k, index in enumerate(unique)}
+    stream = seeding == "stream"
     n = min(num_envs, len(jobs))
     slots = []
     try:
         for _ in range(n):
-            env = make_env(
-                task,
-                modality=modality,
-                contexts=contexts,
-                order="sequential",
-                action_repeat=action_repeat,
-                max_episode_steps=max_episode_steps,
+            slots.append(
+                EpisodeEnv(
+                    task,
+                    contexts,
+                    modality=modality,
+                    action_repeat=action_repeat,
+                    max_episode_steps=max_episode_steps,
+                    seed=seed if stream else None,
+                )
             )
-            slots.append(_Slot(env, positions, modality, max_episode_steps))
         mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
         rows = max(n, 1 if isinstance(policy, str) else min_rows)
         with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
             torch.manual_seed(seed)  # only a stochastic actor or a policy without per-row streams draws from it
-            yield from _run(policy, slots, list(jobs), seed, primer, rows, keys)
+            yield from _run(policy, slots, list(jobs), positions, seed, stream, primer, rows, keys)
     finally:
         for slot in slots:
-            slot.env.close()
+            slot.close()
 
 
-def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[EpisodeJob, float, TensorDict | None]]:
+def _uniform_size(policy) -> int | None:
+    """The posterior uniforms per row of a policy that takes them under ``policy.uniform_key`` (else ``None``)."""
+    if not getattr(policy, "uniform_key", None):
+        return None
+    posterior = getattr(getattr(getattr(policy, "world_model", None), "nets", None), "posterior", None)
+    return getattr(posterior, "num_categoricals", None)
+
+
+def _run(
+    policy, slots, pending, positions, seed, stream, primer, rows, keys
+) -> Iterator[tuple[EpisodeJob, float, TensorDict | None]]:
     random = isinstance(policy, str)
-    random_action = _random_actions(slots[0].env.action_spec) if random else None
-    obs_key = "pixels" if slots[0].render is not None else "observation"
+    random_action = _random_actions(slots[0].action_spec) if random else None
+    obs_key = slots[0].obs_key
+    next_names = [name for name, read in keys if read == ("next", obs_key)]  # the step's observation
+    keys = tuple((name, read) for name, read in keys if name not in next_names)
     device = torch.device("cpu") if random else _policy_device(policy)
-    first = slots[0].start(pending[0], seed)
+    jobs: list[EpisodeJob | None] = [None] * len(slots)
+
+    def start(i: int, job: EpisodeJob):
+        jobs[i] = job
+        episode = None if stream else episode_seed(seed, job.context_index, job.episode)
+        return slots[i].start(positions[job.context_index], seed=episode)
+
+    first = start(0, pending[0])
     # the observations are gathered on the host, row by row, and go to the policy's device once per step
     host = first[obs_key].expand(rows, *first[obs_key].shape).clone()
-    # a slot steps float64 state vectors (featurized) or float32 frame tensors (pixels); numpy's row writes
-    # into the same memory cast float64 to float32 as DoubleToFloat does
+    # a slot steps float32 state vectors (featurized, NumPy) or float32 frame tensors (pixels)
     step_rows = host.numpy() if obs_key == "observation" else host
     td = TensorDict({obs_key: host}, [rows])
     td["is_init"] = torch.ones(rows, 1, dtype=torch.bool)
@@ -358,16 +347,19 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
     if primer is not None:
         td.update(primer.primers.zero((rows,)))
     td = td.to(device)
-    posterior = getattr(getattr(getattr(policy, "world_model", None), "nets", None), "posterior", None)
-    categoricals = getattr(posterior, "num_categoricals", None) if getattr(policy, "uniform_key", None) else None
+    categoricals = _uniform_size(policy)
     primer_keys = list(primer.primers.keys(True, True)) if primer is not None else []
     generators = [torch.Generator() for _ in slots]
+    if stream:  # one generator for all the episodes, seeded once
+        generators[0].manual_seed(seed)
     queue = iter(pending)
     next(queue)
-    kept: list[dict] = [{name: [] for name, _ in keys} for _ in slots]  # per slot: each entry's per-step rows
+    names = [name for name, _ in keys] + next_names
+    kept: list[dict] = [{name: [] for name in names} for _ in slots]  # per slot: each entry's per-step rows
 
     def load(i: int, job: EpisodeJob, out) -> None:
-        generators[i].manual_seed(episode_seed(seed, job.context_index, job.episode))
+        if not stream:
+            generators[i].manual_seed(episode_seed(seed, job.context_index, job.episode))
         host[i] = out[obs_key]
         td["is_init"][i] = True
         if "context" in out.keys():
@@ -376,15 +368,19 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
             td.get(key)[i].zero_()
 
     load(0, pending[0], first)
-    for i, slot in enumerate(slots[1:], 1):
+    for i in range(1, len(slots)):
         job = next(queue)
-        load(i, job, slot.start(job, seed))
+        load(i, job, start(i, job))
     td.set(obs_key, host.to(device))
     active = list(range(len(slots)))
-    while active:
+    while active:  # every episode ends: dm_control's time limit, or max_episode_steps
         if random:
             action = torch.stack([random_action(generators[i]) for i in active])
             actions = dict(zip(active, action.double().numpy(), strict=True))
+            if keys:
+                full = torch.zeros(rows, *action.shape[1:], dtype=action.dtype)
+                full[active] = action
+                td.set("action", full)
             _keep(td, keys, active, kept)
         else:
             if categoricals is not None:
@@ -405,14 +401,16 @@ def _run(policy, slots, pending, seed, primer, rows, keys) -> Iterator[tuple[Epi
         for i in active:
             slot = slots[i]
             obs, done = slot.step(actions[i])
+            for name in next_names:
+                kept[i][name].append(torch.as_tensor(obs))
             if not done:
                 step_rows[i] = obs
                 still.append(i)
                 continue
-            yield slot.job, slot.episode_return(), _trajectory(kept[i], keys)
+            yield jobs[i], slot.episode_return(), _trajectory(kept[i], names)
             job = next(queue, None)
             if job is not None:
-                load(i, job, slot.start(job, seed))
+                load(i, job, start(i, job))
                 still.append(i)
         td.set(obs_key, host.to(device))
         active = still
@@ -431,11 +429,10 @@ def _keep(td: TensorDict, keys, active, kept) -> None:
             kept[i][name].append(value[i].clone())
 
 
-def _trajectory(kept: dict, keys) -> TensorDict | None:
+def _trajectory(kept: dict, names) -> TensorDict | None:
     """The finished episode's ``[T]`` TensorDict (its lists emptied for the slot's next job)."""
-    if not keys:
+    if not names:
         return None
-    names = [name for name, _ in keys]
     steps = TensorDict({name: torch.stack(kept[name]) for name in names}, [len(kept[names[0]])])
     for name in names:
         kept[name] = []
@@ -446,18 +443,3 @@ def episode_steps(action_repeat: int, max_episode_steps: int | None) -> int:
     """Agent steps of one episode (the task's 1000 control steps over the action repeat, or the cap)."""
     steps = math.ceil(DMC_CONTROL_STEPS / action_repeat)
     return steps if max_episode_steps is None else min(steps, max_episode_steps)
-
-
-def context_env(task, modality, context, action_repeat, max_episode_steps, seed, primer=None):
-    """A ``make_env`` env of one context (seeded; with the recurrent policy's ``primer`` appended)."""
-    env = make_env(
-        task,
-        modality=modality,
-        contexts=ContextSet(task, [context]),
-        seed=seed,
-        action_repeat=action_repeat,
-        max_episode_steps=max_episode_steps,
-    )
-    if primer is not None:
-        env.append_transform(primer)
-    return env
