@@ -40,6 +40,10 @@ def test_an_episode_ends_at_max_steps_and_at_the_time_limit():
     env.start(0, seed=0)
     lasts = [env.step(np.zeros(6))[1] for _ in range(5)]
     assert lasts == [False] * 4 + [True] and env.steps == 5 and len(env.rewards) == 5
+    with pytest.raises(RuntimeError, match=r"no episode is running: start\(\) one"):
+        env.step(np.zeros(6))  # (dm_control would silently reset and go on)
+    env.start(0)
+    assert env.steps == 0 and not env.step(np.zeros(6))[1]
     env.close()
     env = EpisodeEnv(WALKER, ContextSet(WALKER, [{}]), action_repeat=100)  # 1000 control steps: 10 agent steps
     env.start(0, seed=0)

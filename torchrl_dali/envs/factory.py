@@ -140,7 +140,7 @@ class EpisodeEnv:
     (``CatTensors`` then ``DoubleToFloat``); pixels, the ``RenderPixels`` frame through
     ``ToTensorImage``. The episode ends with dm_control's time limit or after ``max_episode_steps``
     (``StepCounter``). Its observations and rewards equal the TorchRL env's bit for bit
-    (``tests/test_episode_env.py``), at a fraction of TorchRL's per-step cost: this is what
+    (``tests/test_episode_runner.py``), at a fraction of TorchRL's per-step cost: this is what
     :func:`~torchrl_dali.envs.episodes.run_batched_episodes` steps, one per slot.
 
     Args:
@@ -192,6 +192,7 @@ class EpisodeEnv:
         self._built = built
         self.rewards: list[float] = []
         self.steps = 0
+        self._running = False  # an episode was started and has not ended
 
     @property
     def action_spec(self):
@@ -219,7 +220,7 @@ class EpisodeEnv:
             context.physics.apply(self.contexts[int(index)])
             self.env.set_seed(seed)
         context.load_draw_state({"queue": [int(index)], "restart": False})
-        self.rewards, self.steps = [], 0
+        self.rewards, self.steps, self._running = [], 0, True
         return self.env.reset()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray | torch.Tensor, bool]:
@@ -227,7 +228,12 @@ class EpisodeEnv:
 
         The observation is the float32 state vector (featurized, a NumPy array) or the ``[3, H, W]`` float32 frame
         (pixels, a tensor); the reward is appended to :attr:`rewards`.
+
+        Raises:
+            RuntimeError: no episode running (none started, or it ended: :meth:`start` the next one).
         """
+        if not self._running:
+            raise RuntimeError("no episode is running: start() one before stepping (and after each episode ends)")
         built = self._built
         reward, last = 0, False
         for _ in range(self.action_repeat):
@@ -244,7 +250,9 @@ class EpisodeEnv:
             obs = np.concatenate(parts).astype(np.float32)
         else:
             obs = built.to_image._apply_transform(built.render._render())
-        return obs, last or (self.max_episode_steps is not None and self.steps >= self.max_episode_steps)
+        last = last or (self.max_episode_steps is not None and self.steps >= self.max_episode_steps)
+        self._running = not last
+        return obs, last
 
     def episode_return(self) -> float:
         """The sum of the episode's rewards, as the TorchRL env's: float64 per step, float32 after ``DoubleToFloat``."""
