@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Copies what the encoder study rerun (docs/results/encoder_study.md) has finished so far into this
+# checkout, for committing: its OUT folder (episode log gzip-compressed; the study itself keeps
+# appending to the uncompressed one; results.json, the same rows as results.csv, is left out) and the record of every finished run (config, scalar logs, the
+# training log without its progress bar). Checkpoints stay under the runs folder, not committed.
+# Usage: studies/encoder_learning/sync_study.sh [STUDY_CHECKOUT] [RUNS_DIR]
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+src="${1:-/work/wt-study}/docs/results/encoder_learning/study" runs="${2:-/work/runs/encoder_study}"
+out=docs/results/encoder_learning/study
+mkdir -p "$out/runs"
+(cd "$src" && find . -type f ! -name results.jsonl ! -name results.csv ! -name results.json ! -name .lock) | while read -r f; do
+  mkdir -p "$out/$(dirname "$f")" && cp -p "$src/$f" "$out/$f"
+done
+[ -f "$src/results.jsonl" ] && gzip -9 -n -c "$src/results.jsonl" > "$out/results.jsonl.gz"
+[ -f "$src/results.csv" ] && gzip -9 -n -c "$src/results.csv" > "$out/results.csv.gz"
+for run in "$runs"/*/; do
+  name=$(basename "$run")
+  grep -q '"finished": true' "$run/summary.json" 2>/dev/null || continue
+  record="$out/runs/$name"
+  mkdir -p "$record"
+  cp "$run/config.json" "$run/config_history.jsonl" "$run/summary.json" "$record/"
+  rm -rf "$record/scalars" && cp -r "$run/logs/scalars" "$record/"
+  tr -d '\000' < "$run/stdout.log" | tr '\r' '\n' | grep -v "step/s" > "$record/train.log" || true
+done
+cp "$runs/../encoder_study.log" "$out/study_driver.log" 2>/dev/null || true
+du -sh "$out"
