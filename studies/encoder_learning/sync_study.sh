@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Copies what the encoder study rerun (docs/results/encoder_study.md) has finished so far into this
 # checkout, for committing: its OUT folder (episode log gzip-compressed; the study itself keeps
-# appending to the uncompressed one; results.json, the same rows as results.csv, is left out) and the record of every finished run (config, scalar logs, the
-# training log without its progress bar). Checkpoints stay under the runs folder, not committed.
+# appending to the uncompressed one; results.json, the rows of results.csv again, is left out) and
+# the record of every finished run (config, scalar logs, the training log without its progress bar). Checkpoints stay under the runs folder, not committed.
 # Usage: studies/encoder_learning/sync_study.sh [STUDY_CHECKOUT] [RUNS_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
