@@ -1,6 +1,6 @@
 """How much the in-training probe of ĉ swings with its random split, on a trained run's replay.
 
-    OMP_NUM_THREADS=1 python benchmarks/bench_monitor_spread.py RUN_DIR [--seeds 20] [--episodes 16]
+    OMP_NUM_THREADS=1 python studies/reports/monitor_spread.py RUN_DIR [--seeds 20] [--episodes 16]
 
 Reads the last ``--episodes`` whole episodes of the run's stored replay (a copy of the run
 directory is opened, so the run is not touched), encodes ĉ once with its trained encoder, and

@@ -1,6 +1,6 @@
 """Whether counterfactual AUCs follow the size of the shift: per analysis, Spearman of Δ_j and AUC_j.
 
-    python benchmarks/counterfactual_spread.py OUT [OUT ...]     # folders of `analyse counterfactual`
+    python studies/reports/counterfactual_spread.py OUT [OUT ...]     # folders of `analyse counterfactual`
 
 The shift of ĉ_j is a multiple of its spread σ(ĉ_j) (``delta`` in ``counterfactual.csv``). Where
 ĉ reaches every imagined transition every dimension can separate, and the AUCs may then just

@@ -1,6 +1,6 @@
-"""The ĉ of a trained run's stored replay, for the benchmarks that study it (a copy of the run is opened).
+"""The ĉ of a trained run's stored replay, for the study reports that read it (a copy of the run is opened).
 
-from _run_replay import opened_run, replay_features   # benchmarks/ is on sys.path when a script there runs
+from _run_replay import opened_run, replay_features   # studies/reports/ is on sys.path when a script there runs
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """How much a trained shallow posterior reads ĉ: KL of q(z | h, e(o), ĉ) under a shift of ĉ, on replay samples.
 
-    OMP_NUM_THREADS=1 python benchmarks/posterior_context_sensitivity.py RUN_DIR [RUN_DIR ...] [--batches 8]
+    OMP_NUM_THREADS=1 python studies/reports/posterior_context_sensitivity.py RUN_DIR [RUN_DIR ...] [--batches 8]
 
 For each run (a copy of the run directory, ``_run_replay.opened_run``; DALI-S / DALI-S-χ with ĉ in the posterior),
 draws ``--batches`` replay samples with the run's sampler and seed, runs the world-model loss's pass

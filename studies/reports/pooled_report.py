@@ -8,7 +8,7 @@ A table may be gzip-compressed, as the committed ones are; ``results.csv`` finds
 
 Run:
 
-    python benchmarks/pooled_report.py docs/results/ball_in_cup_cpu/results.csv.gz \\
+    python studies/reports/pooled_report.py docs/results/ball_in_cup_cpu/results.csv.gz \\
         docs/results/ball_in_cup_cpu/posterior_gradient/evaluation/results.csv.gz \\
         --variant dali-s-x-posterior-gradient --baselines dali-s-x dreamer-dr
 """

@@ -1,6 +1,6 @@
 """IQM per regime of each seed alone, from an evaluation's ``results.csv`` (no CI: one run per variant).
 
-    python benchmarks/seed_iqm.py docs/results/ball_in_cup_cpu/results.csv.gz [--seeds 0 1 2]
+    python studies/reports/seed_iqm.py docs/results/ball_in_cup_cpu/results.csv.gz [--seeds 0 1 2]
 
 ``torchrl-dali evaluate`` reports IQMs over all seeds of a variant; this prints them per seed,
 each computed by :func:`~torchrl_dali.evaluation.aggregate.iqm_report` over that seed's rows and

@@ -1,6 +1,6 @@
 """Whether trained runs kept their context group at its initial weights (``agent.freeze_context``).
 
-    python benchmarks/frozen_context_check.py runs/frozen_context/<run> [<run> ...]
+    python studies/reports/frozen_context_check.py runs/frozen_context/<run> [<run> ...]
 
 For each run, builds the agent a new run of its ``config.json`` starts from (``seeded_env_and_agent``)
 and compares it, parameter group by parameter group, with the last checkpoint (resumed from a copy:

@@ -13,7 +13,7 @@ and the critic.)
 Run (needs ``pip install jax``, not a dependency of this package; ``ninjax.py`` is a single file):
 
     git clone https://github.com/frankroeder/DALI && git -C DALI checkout 34374fb
-    python benchmarks/authors_optimizer_scope.py DALI/dreamerv3_compat/dreamerv3/ninjax.py
+    python studies/reports/authors_optimizer_scope.py DALI/dreamerv3_compat/dreamerv3/ninjax.py
 """
 
 from __future__ import annotations

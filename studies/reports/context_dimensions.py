@@ -1,6 +1,6 @@
 """Which ĉ dimension tracks which context factor, on a trained run's replay.
 
-    OMP_NUM_THREADS=1 python benchmarks/context_dimensions.py RUN_DIR [--episodes 60]
+    OMP_NUM_THREADS=1 python studies/reports/context_dimensions.py RUN_DIR [--episodes 60]
 
 Reads the last ``--episodes`` whole episodes of the run's stored replay (a copy of the run
 directory is opened, so the run is not touched), encodes ĉ with its trained encoder (the

@@ -1,6 +1,6 @@
 """Trained ĉ against the same run's initial encoder, from probes written with ``--initial-encoder``.
 
-    python benchmarks/initial_encoder_report.py docs/results/ball_in_cup_cpu/*/initial_encoder_probe/*/probe.csv
+    python studies/reports/initial_encoder_report.py docs/results/ball_in_cup_cpu/*/initial_encoder_probe/*/probe.csv
 
 For each ``probe.csv`` (``torchrl-dali analyse probe RUN --initial-encoder``), prints the per-episode R²
 of ``c_hat`` and ``c_hat_initial`` at the trained K per regime and factor, then, per regime, in how many
