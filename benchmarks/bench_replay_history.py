@@ -7,17 +7,18 @@ from any start, ``K - 1`` history steps gathered by index and zero-padded before
 Same storage, same ``B x T`` output; paper sizes ``B = 16, L = K = 64``, 500-step episodes,
 featurized walker-sized steps (24 + 6 floats) and 64 x 64 uint8 pixels; contiguous storage
 (one env) and the fragmented index (``--envs 2``, episodes interleaved in chunks). Prints the
-median milliseconds per sample over interleaved rounds and the ratio new / baseline.
+median milliseconds per sample over interleaved rounds (``harness.py``) and the ratio new / baseline;
+``--json OUT`` also writes them, every round's seconds and the load.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_replay_history.py            # ~1 min
+    OMP_NUM_THREADS=1 python benchmarks/bench_replay_history.py --episodes 2 --rounds 3   # seconds
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
+import harness
 import torch
 from tensordict import TensorDict
 
@@ -55,11 +56,17 @@ def episodes(num: int, length: int, pixels: bool, envs: int) -> TensorDict:
     return torch.cat(parts)
 
 
-def main() -> int:
+def check_shape(sample: TensorDict, shape: tuple[int, int]) -> None:
+    assert sample.shape == shape, (sample.shape, shape)
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--rounds", type=int, default=30)
-    args = parser.parse_args()
+    harness.add_json_argument(parser)
+    args = parser.parse_args(argv)
+    record = harness.Record("bench_replay_history.py", args)
     B, L, K, length = 16, 64, 64, 500
     T = K - 1 + L
     print(f"B={B} L={L} K={K} T={T}, {args.episodes} episodes of {length} steps; ms per sample (median)")
@@ -72,19 +79,16 @@ def main() -> int:
                     sample_length=T, history=history, batch_size=B, capacity=len(data), interleaved=envs > 1
                 )
                 rb.extend(data)
-                rb.sample()  # warm-up (builds the fragmented index)
                 buffers[name] = rb
-            times = {name: [] for name in buffers}
-            for _ in range(args.rounds):
-                for name, rb in buffers.items():
-                    start = time.perf_counter()
-                    sample = rb.sample()
-                    times[name].append(time.perf_counter() - start)
-                    assert sample.shape == (B, T)
-            base, new = (statistics.median(times[n]) * 1e3 for n in ("baseline", "history"))
+
+            fns = {name: (lambda rb=rb: check_shape(rb.sample(), (B, T))) for name, rb in buffers.items()}
+            times = harness.interleaved_rounds(fns, args.rounds, warmup=1)  # warm-up builds the fragmented index
             kind = "pixels" if pixels else "featurized"
             layout = "fragmented (2 envs)" if envs > 1 else "contiguous"
+            rows = record.add_timing(f"{kind} {layout}", times, baseline="baseline")
+            base, new = (rows[n]["median_wall"] * 1e3 for n in ("baseline", "history"))
             print(f"{kind:10s} {layout:20s} baseline {base:7.2f}  history {new:7.2f}  ratio {new / base:.2f}")
+    record.write(args.json)
     return 0
 
 

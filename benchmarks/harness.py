@@ -3,9 +3,12 @@
 A benchmark hands :func:`interleaved_rounds` one callable per option; each round calls every option once, in
 the same order (ABC ABC ...), so that a shared machine's load falls on all options alike. :func:`summarize`
 gives each option's median wall-clock and process-CPU seconds and its ratio to a baseline measured in the
-same run. :func:`max_abs_difference` compares what two options computed (a faster path that computes
+same run (:func:`per_round_ratios`: the median of the ratios within each round, steadier when the load
+drifts). :func:`max_abs_difference` compares what two options computed (a faster path that computes
 something else does not count). :func:`load_average` records the machine's load (``uptime``) before and
-after; :func:`write_json` stores the result.
+after; :func:`write_json` stores the result. A script's ``--json OUT`` (:func:`add_json_argument`) writes a
+:class:`Record`: the script, its arguments, torch's version and threads, the load before and after, and each
+table it printed. The goals the suite measures against are ``goals.GOALS`` (``python benchmarks/goals.py`` prints them).
 
 >>> import time
 >>> times = interleaved_rounds({"a": lambda: None, "b": lambda: time.sleep(0.002)}, rounds=3, warmup=0)
@@ -18,20 +21,29 @@ after; :func:`write_json` stores the result.
 
 from __future__ import annotations
 
+import argparse
+import datetime
 import json
 import math
 import os
+import platform
 import statistics
 import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # torch is not imported here: a benchmark of subprocesses or imports need not load it
+    import torch
 
 __all__ = [
     "interleaved_rounds",
     "summarize",
+    "per_round_ratios",
+    "add_json_argument",
+    "Record",
     "max_abs_difference",
     "load_average",
     "write_json",
@@ -88,6 +100,29 @@ def summarize(times: Mapping[str, Mapping[str, list[float]]], baseline: str) -> 
     }
 
 
+def per_round_ratios(
+    times: Mapping[str, Mapping[str, list[float]]], baseline: str, clock: str = "wall"
+) -> dict[str, float]:
+    """The median over rounds of ``option / baseline`` within the same round (> 1: slower).
+
+    Raises:
+        KeyError: ``baseline`` is not one of the timed options, or ``clock`` is not one of their clocks.
+
+    Examples:
+        >>> per_round_ratios({"a": {"wall": [1.0, 2.0, 4.0]}, "b": {"wall": [2.0, 4.0, 4.0]}}, baseline="a")
+        {'a': 1.0, 'b': 2.0}
+    """
+    if baseline not in times:
+        raise KeyError(f"baseline {baseline!r} was not timed; timed options are {sorted(times)}")
+    if clock not in times[baseline]:
+        raise KeyError(f"clock {clock!r} was not recorded; recorded clocks are {sorted(times[baseline])}")
+    base = times[baseline][clock]
+    return {
+        name: statistics.median(value / ref for value, ref in zip(clocks[clock], base, strict=True))
+        for name, clocks in times.items()
+    }
+
+
 def max_abs_difference(reference: Mapping[str, torch.Tensor], other: Mapping[str, torch.Tensor]) -> dict[str, float]:
     """Largest absolute and relative (to the reference tensor's largest magnitude) difference over shared keys.
 
@@ -141,8 +176,83 @@ def write_json(path: str | os.PathLike, payload: object) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(clean(payload), indent=2) + "\n")
+    path.write_text(json.dumps(clean(payload), indent=2, default=str) + "\n")
     return path
+
+
+def add_json_argument(parser: argparse.ArgumentParser) -> None:
+    """Adds the suite's ``--json OUT`` option (default ``None``: nothing written) to a script's parser."""
+    parser.add_argument(
+        "--json",
+        metavar="OUT",
+        default=None,
+        help="also write what is printed, the arguments and the machine's load before and after to OUT (JSON)",
+    )
+
+
+class Record:
+    """What one run of a benchmark writes with ``--json``: the script, its arguments, the machine, its tables.
+
+    The load is read when the record is made (``load_before``) and again when it is written (``load_after``).
+    Each :meth:`add` stores one printed table under its name; :meth:`add_timing` stores a table of
+    :func:`summarize` with the per-round seconds it came from.
+
+    Examples:
+        >>> import json, tempfile
+        >>> record = Record("bench_x.py", {"rounds": 3})
+        >>> times = {"old": {"wall": [2.0, 2.0, 2.0], "cpu": [1.0] * 3}, "new": {"wall": [1.0] * 3, "cpu": [1.0] * 3}}
+        >>> record.add_timing("update", times, baseline="old")["new"]["ratio_wall"]
+        0.5
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     saved = json.loads(record.write(f"{folder}/x.json").read_text())
+        >>> saved["benchmark"], saved["args"], sorted(saved["tables"]["update"])
+        ('bench_x.py', {'rounds': 3}, ['baseline', 'rows', 'times'])
+        >>> "load_before" in saved and "load_after" in saved
+        True
+    """
+
+    def __init__(self, benchmark: str, args: argparse.Namespace | Mapping[str, object] | None = None):
+        arguments = vars(args) if isinstance(args, argparse.Namespace) else dict(args or {})
+        torch = sys.modules.get("torch")  # the versions of a benchmark that loaded torch; None otherwise
+        self.payload: dict[str, object] = {
+            "benchmark": benchmark,
+            "argv": sys.argv[1:],
+            "args": arguments,
+            "started": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "python": platform.python_version(),
+            "torch": torch.__version__ if torch else None,
+            "torch_threads": torch.get_num_threads() if torch else None,
+            "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+            "load_before": load_average(),
+            "tables": {},
+        }
+
+    @property
+    def tables(self) -> dict[str, object]:
+        return self.payload["tables"]
+
+    def add(self, name: str, rows: object, **info: object) -> object:
+        """Stores ``rows`` (any JSON-able value: a list of row dicts, a dict of options) as table ``name``."""
+        if name in self.tables:
+            raise ValueError(f"table {name!r} is already in the record; tables so far: {sorted(self.tables)}")
+        self.tables[name] = {"rows": rows, **info}
+        return rows
+
+    def add_timing(
+        self, name: str, times: Mapping[str, Mapping[str, list[float]]], baseline: str, **info: object
+    ) -> dict[str, dict[str, float]]:
+        """Stores and returns ``summarize(times, baseline)``, with ``times`` (every round's seconds) beside it."""
+        rows = summarize(times, baseline)
+        self.add(name, rows, baseline=baseline, times={k: dict(v) for k, v in times.items()}, **info)
+        return rows
+
+    def write(self, path: str | os.PathLike | None) -> Path | None:
+        """Reads the load again and writes the record to ``path`` (nothing when ``path`` is ``None``)."""
+        if path is None:
+            return None
+        self.payload["load_after"] = load_average()
+        self.payload["finished"] = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+        return write_json(path, self.payload)
 
 
 def format_table(rows: Iterable[Mapping[str, object]], columns: Iterable[tuple[str, str, str]]) -> str:
