@@ -11,18 +11,20 @@ compared (the padded batch changes the policy's last bits, which the physics the
     OMP_NUM_THREADS=1 python benchmarks/bench_agent_rollouts.py --run runs/study_ball_in_cup-catch/<run> \\
         --contexts 16 --max-steps 200
 
-Without ``--run`` it uses an untrained ``--variant`` agent of the ``test`` preset's shape.
+Without ``--run`` it uses an untrained ``--variant`` agent of the ``test`` preset's shape. The rounds
+interleave the two (``harness.py``); ``--json OUT`` also writes the medians, every round and the load.
+The quickest run: ``--contexts 2 --max-steps 20 --envs 2 --repeats 1``.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import time
 from types import SimpleNamespace
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import harness  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
@@ -52,7 +54,7 @@ def load(args):
     return SimpleNamespace(config=config, agent=agent)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--run", default=None, help="a trained run directory (default: an untrained agent)")
     parser.add_argument("--task", default="ball_in_cup-catch", help="without --run")
@@ -63,35 +65,38 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=200, help="agent steps per episode (None: full)")
     parser.add_argument("--envs", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=2)
-    args = parser.parse_args()
+    harness.add_json_argument(parser)
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    record = harness.Record("bench_agent_rollouts.py", args)
     run = load(args)
     contexts = pick_contexts(run.config.task, args.contexts)
     steps = len(contexts) * args.episodes * args.max_steps
     kwargs = dict(episodes=args.episodes, max_episode_steps=args.max_steps)
-    times = {"former loop": [], "batched": []}
-    for _ in range(args.repeats):
-        start = time.perf_counter()
-        old = reference_rollouts(run, contexts, **kwargs)
-        times["former loop"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        new = collect_agent_rollouts(run, contexts, num_envs=args.envs, **kwargs)
-        times["batched"].append(time.perf_counter() - start)
+    out = {}
+    fns = {
+        "former loop": lambda: out.update(old=reference_rollouts(run, contexts, **kwargs)),
+        "batched": lambda: out.update(new=collect_agent_rollouts(run, contexts, num_envs=args.envs, **kwargs)),
+    }
+    times = harness.interleaved_rounds(fns, args.repeats, warmup=0)
+    old, new = out["old"], out["new"]
     load_avg = os.getloadavg()[0]
     print(
         f"agent rollouts: {run.config.variant} on {run.config.task}, {len(contexts)} contexts x {args.episodes} "
         f"episodes x {args.max_steps} steps, {args.envs} envs, 1 thread, load {load_avg:.1f}"
     )
-    base = float(np.median(times["former loop"]))
-    for name, values in times.items():
-        t = float(np.median(values))
-        print(f"  {name:12s} {t:7.1f} s  {steps / t:7.0f} steps/s  {base / t:5.2f}x")
+    rows = record.add_timing("rollouts", times, baseline="former loop", env_steps=steps)
+    for name, row in rows.items():
+        t = row["median_wall"]
+        print(f"  {name:12s} {t:7.1f} s  {steps / t:7.0f} steps/s  {1 / row['ratio_wall']:5.2f}x")
     gap = (new.belief - old["belief"]).abs().amax(dim=(0, 2))  # [T]: the largest |h_t| difference per step
     print(
         f"  h_t batched vs former: largest difference {gap[:5].max():.1e} over the first 5 steps, "
         f"{gap.max():.1e} over all (|h_t| up to {old['belief'].abs().max():.2f}); rounding differences of the "
         f"padded batch grow through the physics, so expect equal statistics, not equal steps"
     )
+    record.add("h_t difference", {"first_5_steps": float(gap[:5].max()), "all_steps": float(gap.max())})
+    record.write(args.json)
 
 
 if __name__ == "__main__":

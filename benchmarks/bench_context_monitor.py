@@ -8,7 +8,8 @@ reports the wall time of the probes (reading the replay, encoding, the ridge fit
 test, logging) against the loop's, and the swap test's own share (``context/swap_ratio``). The
 probe draws no random number, so the run trains exactly as with ``probe_every=0``
 (tests/test_context_monitor.py checks the weights): the loop without it takes ``loop - probe``,
-and the ratio printed is ``loop / (loop - probe)``.
+and the ratio printed is ``loop / (loop - probe)``. ``--json OUT`` also writes the figures and the load
+(``harness.py``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import tempfile
 import time
 
+import harness
 import torch
 
 from torchrl_dali.training.config import make_config
@@ -29,7 +31,9 @@ parser.add_argument("--task", default="ball_in_cup-catch")
 parser.add_argument("--preset", default="cpu")
 parser.add_argument("--steps", type=int, default=3000, help="env steps of the run")
 parser.add_argument("--set", dest="overrides", action="append", default=[])
+harness.add_json_argument(parser)
 args = parser.parse_args()
+record = harness.Record("bench_context_monitor.py", args)
 
 cfg = make_config(
     args.variant,
@@ -87,3 +91,17 @@ print(
     f"{100 * run.monitor_time / loop:.2f} % of the loop; loop with / without the monitor: "
     f"{loop / (loop - run.monitor_time):.4f}"
 )
+record.add(
+    "monitor",
+    {
+        "loop_s": loop,
+        "wall_s": wall,
+        "probes": [{"env_steps": step, "seconds": seconds, "scores": scores} for step, seconds, scores in probes],
+        "monitor_s": run.monitor_time,
+        "share_of_loop": run.monitor_time / loop,
+        "full_probe_s": times,
+        "full_probe_swap_s": swap_times,
+        "full_probe_share_of_interval": min(times) / per_interval,
+    },
+)
+record.write(args.json)

@@ -21,7 +21,9 @@ c. pixel steps/s of ``make_env("ball_in_cup-catch", modality="pixels")``
    (64x64, action repeat 2) with ``fast_render=True`` vs ``False`` (dm_control's
    default quality: MSAA, shadows, reflections).
 
-Run (about 1-2 minutes on 2 CPU cores with the defaults)::
+Rounds interleave through ``harness.py``; ``--json OUT`` also writes every round, the medians, the
+per-round ratios and the load. Run (about 1-2 minutes on 2 CPU cores with the defaults; the quickest:
+``--steps 50 --pixel-steps 4 --rebuilds 1 --repeats 2``)::
 
     OMP_NUM_THREADS=1 python benchmarks/bench_envs.py
     OMP_NUM_THREADS=1 python benchmarks/bench_envs.py --breakdown --profile
@@ -45,6 +47,7 @@ from collections.abc import Callable
 import torchrl_dali.envs  # noqa: F401  (sets MUJOCO_GL before dm_control loads)
 
 # isort: split
+import harness
 import numpy as np
 import torch
 from dm_control import suite
@@ -72,15 +75,16 @@ GOAL_CONTEXT_SPEEDUP = 100.0
 
 
 # Measurement helpers -----------------------------------------------------------
-def interleaved(cases: dict[str, Callable[[], None]], repeats: int) -> dict[str, list[float]]:
-    """Seconds of each call of each case, the cases run round-robin."""
-    times = {name: [] for name in cases}
-    for _ in range(repeats):
-        for name, fn in cases.items():
-            start = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - start)
-    return times
+def interleaved(
+    cases: dict[str, Callable[[], None]], repeats: int, record: harness.Record, table: str, baseline: str
+) -> dict[str, list[float]]:
+    """Seconds of each call of each case, the cases run round-robin (``harness.interleaved_rounds``).
+
+    The rounds, their medians and the per-round ratios to ``baseline`` go into ``record`` as ``table``.
+    """
+    rounds = harness.interleaved_rounds(cases, repeats, warmup=0)
+    record.add_timing(table, rounds, baseline, per_round_ratio_wall=harness.per_round_ratios(rounds, baseline))
+    return {name: clocks["wall"] for name, clocks in rounds.items()}
 
 
 def median(values: list[float]) -> float:
@@ -88,13 +92,14 @@ def median(values: list[float]) -> float:
 
 
 def paired(times: dict[str, list[float]], num: str, den: str, scale: float = 1.0) -> float:
-    """Median over rounds of ``scale * times[num] / times[den]``.
+    """Median over rounds of ``scale * times[num] / times[den]`` (``harness.per_round_ratios``).
 
     The cases of one round ran back to back, so a burst of load from other
     processes hits both sides of a pair: the ratio is steadier than the ratio
     of the two medians.
     """
-    return median([scale * a / b for a, b in zip(times[num], times[den], strict=True)])
+    pair = {num: {"wall": times[num]}, den: {"wall": times[den]}}
+    return scale * harness.per_round_ratios(pair, baseline=den)[num]
 
 
 def iqr(values: list[float]) -> str:
@@ -173,7 +178,7 @@ def rollout_case(env, steps: int, seed: int) -> Callable[[], None]:
     return run
 
 
-def bench_state(args) -> None:
+def bench_state(args, record: harness.Record) -> None:
     torch.manual_seed(args.seed)
     make = make_env("walker-walk", contexts="double", action_repeat=1, seed=args.seed)
     by_hand = walker_pipeline(with_context=False, seed=args.seed)
@@ -195,7 +200,7 @@ def bench_state(args) -> None:
     cases["make_env minus ContextTransform"] = rollout_case(by_hand, args.steps, args.seed)
     cases["make_env(contexts='double')"] = rollout_case(make, args.steps, args.seed)
 
-    times = interleaved(cases, args.repeats)
+    times = interleaved(cases, args.repeats, record, "a. state steps", baseline="DMControlEnv")
     per_step = {name: median(t) / args.steps for name, t in times.items()}
     rows = []
     for name, t in per_step.items():
@@ -299,7 +304,7 @@ def max_model_difference(a, b) -> tuple[float, str]:
     return worst, where
 
 
-def bench_context_change(args) -> None:
+def bench_context_change(args, record: harness.Record) -> None:
     contexts = ContextSet.from_name("ball_in_cup-catch", "double", seed=args.seed)
     env = suite.load("ball_in_cup", "catch", task_kwargs={"random": args.seed})
     setter = ContextualPhysics(env, "ball_in_cup-catch")
@@ -321,7 +326,8 @@ def bench_context_change(args) -> None:
         for _ in range(n_apply // 10):
             env.reset()
 
-    times = interleaved({"apply": apply, "rebuild": rebuild, "reset": reset}, args.repeats)
+    cases = {"apply": apply, "rebuild": rebuild, "reset": reset}
+    times = interleaved(cases, args.repeats, record, "b. context change", baseline="apply")
     t_apply = median(times["apply"]) / n_apply
     t_rebuild = median(times["rebuild"]) / n_rebuild
     t_reset = median(times["reset"]) / (n_apply // 10)
@@ -361,13 +367,13 @@ def bench_context_change(args) -> None:
 
 
 # c. Pixel throughput ---------------------------------------------------------------------
-def bench_pixels(args) -> None:
+def bench_pixels(args, record: harness.Record) -> None:
     torch.manual_seed(args.seed)
     cases = {}
     for fast in (True, False):
         env = make_env("ball_in_cup-catch", modality="pixels", fast_render=fast, image_size=64, seed=args.seed)
         cases[f"fast_render={fast}"] = rollout_case(env, args.pixel_steps, args.seed)
-    times = interleaved(cases, args.repeats)
+    times = interleaved(cases, args.repeats, record, "c. pixel steps", baseline="fast_render=False")
     per_step = {name: median(t) / args.pixel_steps for name, t in times.items()}
     print_table(
         f"c. pixels, ball_in_cup-catch, 64x64, action repeat 2, random actions "
@@ -388,7 +394,7 @@ def bench_pixels(args) -> None:
     print(f"fast_render=True / fast_render=False = {ratio:.1f}x steps/s")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=500, help="steps per state-based measurement")
     parser.add_argument("--pixel-steps", type=int, default=40, help="agent steps per pixel measurement")
@@ -404,17 +410,20 @@ def main() -> None:
     )
     parser.add_argument("--breakdown", action="store_true", help="cost of each standard TorchRL transform")
     parser.add_argument("--profile", action="store_true", help="cProfile of make_env's rollout")
-    args = parser.parse_args()
+    harness.add_json_argument(parser)
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
+    record = harness.Record("bench_envs.py", args)
     print(f"torchrl_dali environment benchmark (torch {torch.__version__}, threads {torch.get_num_threads()})")
     start = time.perf_counter()
     if "state" in args.only:
-        bench_state(args)
+        bench_state(args, record)
     if "context" in args.only:
-        bench_context_change(args)
+        bench_context_change(args, record)
     if "pixels" in args.only:
-        bench_pixels(args)
+        bench_pixels(args, record)
     print(f"\ntotal {time.perf_counter() - start:.0f} s")
+    record.write(args.json)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ that goes for one policy:
   ``N`` contiguous shards (worker ``w`` runs shard ``w`` sequentially, seed
   ``seed + w``); the policy acts on the ``[N]`` batch once per step.
 
-Each case is timed in ``--repeats`` rounds, interleaved, after a warm-up
+Each case is timed in ``--repeats`` rounds, interleaved (``harness.py``; ``--json OUT`` also writes
+every round, the medians and the load), after a warm-up
 episode; the table gives the median episodes/s, agent steps/s and the speed-up
 over serial, plus the ``ParallelEnv`` start-up time (process spawn, paid once
 per evaluation). Each case also checks that every requested context was run
@@ -63,6 +64,7 @@ import time
 import torchrl_dali.envs  # noqa: F401  (sets MUJOCO_GL before dm_control loads)
 
 # isort: split
+import harness
 import numpy as np
 import torch
 from torchrl.envs import ParallelEnv, StepCounter, TransformedEnv
@@ -406,7 +408,12 @@ def main():
     parser.add_argument("--tasks", nargs="+", default=["walker-walk"], help="--batched: tasks")
     parser.add_argument("--modalities", nargs="+", default=["featurized"], help="--batched: modalities")
     parser.add_argument("--floor", action="store_true", help="only dm_control's own env.step rate of --tasks")
+    harness.add_json_argument(parser)
     args = parser.parse_args()
+    if args.json and (args.floor or args.batched or args.pool):
+        parser.error(
+            "--json records the default serial / ParallelEnv comparison only, not --floor, --batched or --pool"
+        )
     if args.floor:
         from torchrl_dali.evaluation.episodes import episode_steps
 
@@ -436,12 +443,9 @@ def main():
         expected = {grid_index(args.task)[_key(c)]: args.episodes for c in contexts}
         if counts != expected:
             raise RuntimeError(f"{case.name}: episodes per context {counts}, expected {expected}")
-    times = {case.name: [] for case in cases}
-    for _ in range(args.repeats):
-        for case in cases:
-            start = time.perf_counter()
-            case.run(record=case is cases[0] and args.out is not None)
-            times[case.name].append(time.perf_counter() - start)
+    fns = {case.name: (lambda case=case: case.run(record=case is cases[0] and args.out is not None)) for case in cases}
+    rounds = harness.interleaved_rounds(fns, args.repeats, warmup=0)  # the warm-up pass is above
+    times = {name: clocks["wall"] for name, clocks in rounds.items()}
 
     episodes = len(contexts) * args.episodes
     steps = episodes * cases[0].episode_steps
@@ -465,6 +469,10 @@ def main():
         f"the full protocol (84 contexts x 50 full episodes) at the best steps/s: {full / 60:.0f} min per agent, "
         f"seed and modality"
     )
+    record = harness.Record("bench_evaluation.py", args)
+    record.add_timing("passes", rounds, baseline="serial", episodes=episodes, agent_steps=steps)
+    record.add("startup_s", {case.name: case.startup for case in cases})
+    record.write(args.json)
     if args.out:
         ResultsLog(args.out).append(cases[0].rows)
         print(f"wrote {len(cases[0].rows)} rows to {args.out}")

@@ -15,6 +15,9 @@ torchrl at the top), interleaved round by round, in the same run: the help shoul
 
     python benchmarks/bench_imports.py [--repeats 3] [--module torchrl_dali.cli.train] [--compile-cost]
     python benchmarks/bench_imports.py --help-time [--repeats 5]
+
+The cases alternate round by round (``harness.py``); ``--json OUT`` also writes every round, the medians and
+the load. The quickest run: ``--help-time --repeats 1``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import harness
+
 
 def child_cpu_seconds(module: str, env: dict) -> float:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -37,13 +42,7 @@ def child_cpu_seconds(module: str, env: dict) -> float:
     return (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def wall_seconds(argv: list[str], env: dict) -> float:
-    start = time.perf_counter()
-    subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL)
-    return time.perf_counter() - start
-
-
-def help_time(repeats: int) -> None:
+def help_time(repeats: int, record: harness.Record) -> None:
     """Wall seconds of ``--help`` of every command against a bare interpreter and an import of torchrl."""
     env = dict(os.environ)
     python = [sys.executable]
@@ -53,17 +52,17 @@ def help_time(repeats: int) -> None:
         **{f"torchrl-dali {c} --help": [*python, "-m", "torchrl_dali", c, "--help"] for c in ("train", "analyse")},
         "python -c 'import torchrl'": [*python, "-c", "import torchrl"],
     }
-    for argv in cases.values():  # warm the file cache (and write bytecode) once
-        wall_seconds(argv, env)
-    times: dict[str, list[float]] = {name: [] for name in cases}
-    for _ in range(repeats):  # interleaved, so that a change of load hits every case alike
-        for name, argv in cases.items():
-            times[name].append(wall_seconds(argv, env))
-    bare = statistics.median(times["python -c pass"])
+    fns = {
+        name: (lambda argv=argv: subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL))
+        for name, argv in cases.items()
+    }
+    # one untimed round warms the file cache (and writes bytecode); then interleaved, so that a change of load
+    # hits every case alike
+    rounds = harness.interleaved_rounds(fns, repeats, warmup=1)
+    rows = record.add_timing("help", rounds, baseline="python -c pass")
     print(f"wall seconds, median of {repeats}; load {os.getloadavg()[0]:.1f}, {os.cpu_count()} cores")
-    for name, values in times.items():
-        median = statistics.median(values)
-        print(f"  {name:28s} {median:6.2f} s  ({median / bare:5.1f}x python -c pass)")
+    for name, row in rows.items():
+        print(f"  {name:28s} {row['median_wall']:6.2f} s  ({row['ratio_wall']:5.1f}x python -c pass)")
 
 
 def compile_seconds(files) -> tuple[int, float]:
@@ -78,7 +77,7 @@ def compile_seconds(files) -> tuple[int, float]:
     return count, time.process_time() - start
 
 
-def compile_cost() -> None:
+def compile_cost(record: harness.Record) -> None:
     import contextlib
     import io
     import sysconfig
@@ -97,6 +96,7 @@ def compile_cost() -> None:
     for name, files in sets.items():
         count, seconds = compile_seconds(files)
         print(f"  {name}: {count} files, {seconds:.1f} CPU s")
+        record.add(f"compile: {name}", {"files": count, "cpu_s": seconds})
 
 
 def main(argv=None) -> int:
@@ -107,25 +107,30 @@ def main(argv=None) -> int:
         "--compile-cost", action="store_true", help="also time compiling site-packages against what the tests import"
     )
     parser.add_argument("--help-time", action="store_true", help="time the commands' --help against python -c pass")
+    harness.add_json_argument(parser)
     args = parser.parse_args(argv)
+    record = harness.Record("bench_imports.py", args)
     if args.help_time:
-        help_time(args.repeats)
+        help_time(args.repeats, record)
+        record.write(args.json)
         return 0
     base = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
     base.pop("PYTHONPYCACHEPREFIX", None)
     with tempfile.TemporaryDirectory() as empty:
         without = dict(base, PYTHONPYCACHEPREFIX=empty)
-        rows = {"with bytecode": [], "without bytecode": []}
-        for _ in range(args.repeats):  # interleaved, so that a change of load hits both alike
-            rows["with bytecode"].append(child_cpu_seconds(args.module, base))
-            rows["without bytecode"].append(child_cpu_seconds(args.module, without))
+        rows = {"with bytecode": [], "without bytecode": []}  # the children's CPU seconds, the measure here
+        envs = {"with bytecode": base, "without bytecode": without}
+        fns = {name: (lambda name=name: rows[name].append(child_cpu_seconds(args.module, envs[name]))) for name in rows}
+        rounds = harness.interleaved_rounds(fns, args.repeats, warmup=0)  # interleaved: a change of load hits both
     print(f"import {args.module}: CPU seconds (user + system), median of {args.repeats}; load {os.getloadavg()[0]:.1f}")
     for name, times in rows.items():
         print(f"  {name:17s} {statistics.median(times):6.2f} s  ({', '.join(f'{t:.2f}' for t in times)})")
     ratio = statistics.median(rows["without bytecode"]) / statistics.median(rows["with bytecode"])
     print(f"  without / with: {ratio:.2f}x")
+    record.add_timing("import", rounds, baseline="with bytecode", child_cpu=rows, child_cpu_ratio=ratio)
     if args.compile_cost:
-        compile_cost()
+        compile_cost(record)
+    record.write(args.json)
     return 0
 
 

@@ -11,8 +11,9 @@ in this process, or parallel, ``ParallelEnv`` with one worker process per env), 
   collection, storing and the train-ratio updates (which do not depend on N: the schedule counts
   every env's steps).
 
-Ratios are against the single env measured in the same run. ``--pixels`` measures collection
-only, on pixels (rendering is the env's main cost there).
+Ratios are against the single env measured in the same run; ``--json OUT`` also writes them and the load
+(``harness.py``). The settings run one after the other, not in rounds: each builds its own envs. ``--pixels``
+measures collection only, on pixels (rendering is the env's main cost there).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import argparse
 import tempfile
 import time
 
+import harness
 import torch
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
@@ -40,6 +42,7 @@ parser.add_argument("--loop-envs", type=int, nargs="+", default=[2], help="env c
 parser.add_argument("--no-loop", action="store_true")
 parser.add_argument("--pixels", action="store_true", help="pixels, collection only")
 parser.add_argument("--set", dest="overrides", action="append", default=[])
+harness.add_json_argument(parser)
 args = parser.parse_args()
 
 PER_ENV = 50  # env steps per env and batch (divides every task's 500-step episode)
@@ -115,6 +118,8 @@ def main() -> None:
         f"{args.variant} on {args.task} ({'pixels' if args.pixels else 'featurized'}), preset {args.preset}, "
         f"{PER_ENV} steps per env and batch, torch threads {torch.get_num_threads()}"
     )
+    record = harness.Record("bench_parallel_envs.py", args)
+    collection, loop = [], []
     print("collection (Collector + batched acting policy, no updates):")
     base = None
     for n, backend in settings:
@@ -122,6 +127,8 @@ def main() -> None:
         base = base or rate
         label = "1 env" if n == 1 else f"{n} envs {backend}"
         print(f"  {label:<18} {rate:8.1f} env steps/s   ratio vs 1 env {rate / base:5.2f}", flush=True)
+        collection.append({"envs": n, "backend": backend, "env_steps_per_s": rate, "ratio_vs_1_env": rate / base})
+    record.add("collection", collection)
 
     if not (args.no_loop or args.pixels):
         print("full loop (Training.run, one batch after the prefill, with its train-ratio updates):")
@@ -135,6 +142,9 @@ def main() -> None:
                 f"ratio vs 1 env {steps / base:5.2f}",
                 flush=True,
             )
+            loop.append({"envs": n, "backend": backend, "env_steps_per_s": steps, "updates_per_s": updates})
+        record.add("full loop", loop)
+    record.write(args.json)
 
 
 if __name__ == "__main__":  # (ParallelEnv workers are spawned: they import this module)

@@ -13,6 +13,9 @@ busy-loop processes (``while True: pass``, what a second job on the machine is) 
 measurement; each count is measured in turn in the same run, so the ratios compare under the same
 background load (note it: the load average is printed).
 
+The rounds interleave the two settings (``harness.py``); ``--json OUT`` also writes every round, the medians
+and the load. The quickest run: ``--steps 20 --rounds 1``.
+
 Run it WITHOUT ``OMP_NUM_THREADS`` (torch's default is then one thread per core). The goal: one thread at
 least as fast as the default on a shared 2-core machine for the test / cpu presets and the tiny size.
 """
@@ -22,11 +25,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import harness
 
 COMPOSE_LOSS = Path(__file__).resolve().parents[1] / "examples" / "compose_loss.py"
 
@@ -44,7 +48,7 @@ def busy_loops(count: int):
             loop.wait()
 
 
-def policy_rounds(args, default: int) -> dict[int, list[float]]:
+def policy_rounds(args, default: int) -> dict[int, dict[str, list[float]]]:
     import torch
 
     from torchrl_dali import make_agent, make_env
@@ -52,30 +56,30 @@ def policy_rounds(args, default: int) -> dict[int, list[float]]:
     env = make_env(args.task, contexts="double", seed=0)
     agent = make_agent(args.variant, env, size="tiny")
     env = agent.prime_env(env)
-    times: dict[int, list[float]] = {1: [], default: []}
+
+    def rollout(threads: int) -> None:
+        torch.set_num_threads(threads)
+        env.rollout(args.steps, agent.policy, break_when_any_done=False)
+
     with torch.no_grad():
         env.rollout(20, agent.policy)  # warm-up
-        for _ in range(args.rounds):
-            for threads in times:
-                torch.set_num_threads(threads)
-                start = time.perf_counter()
-                env.rollout(args.steps, agent.policy, break_when_any_done=False)
-                times[threads].append(time.perf_counter() - start)
+        times = harness.interleaved_rounds({n: (lambda n=n: rollout(n)) for n in (1, default)}, args.rounds, warmup=0)
+    torch.set_num_threads(default)
     return times
 
 
-def compose_loss_rounds(args, default: int) -> dict[int, list[float]]:
+def compose_loss_rounds(args, default: int) -> dict[int, dict[str, list[float]]]:
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    times: dict[int, list[float]] = {1: [], default: []}
-    for _ in range(args.rounds):
-        for threads in times:
-            argv = [sys.executable, str(COMPOSE_LOSS), "--updates", str(args.updates)]
-            argv += ["--threads", "1" if threads == 1 else "0"]
-            start = time.perf_counter()
-            subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            times[threads].append(time.perf_counter() - start)
-            print(f"    ({threads} thread(s): {times[threads][-1]:.1f} s)", flush=True)  # (a run can take many minutes)
-    return times
+
+    def whole_script(threads: int) -> None:
+        argv = [sys.executable, str(COMPOSE_LOSS), "--updates", str(args.updates)]
+        argv += ["--threads", "1" if threads == 1 else "0"]
+        start = time.perf_counter()
+        subprocess.run(argv, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        print(f"    ({threads} thread(s): {time.perf_counter() - start:.1f} s)", flush=True)  # a run can take minutes
+
+    fns = {n: (lambda n=n: whole_script(n)) for n in (1, default)}
+    return harness.interleaved_rounds(fns, args.rounds, warmup=0)
 
 
 def main(argv=None) -> int:
@@ -87,12 +91,14 @@ def main(argv=None) -> int:
     parser.add_argument("--compose-loss", action="store_true", help="time examples/compose_loss.py in subprocesses")
     parser.add_argument("--updates", type=int, default=5, help="--compose-loss: its --updates")
     parser.add_argument("--busy", type=int, nargs="+", default=[0], help="busy-loop processes beside it, per part")
+    harness.add_json_argument(parser)
     args = parser.parse_args(argv)
     if "OMP_NUM_THREADS" in os.environ:
         print(f"note: OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']} is set; torch's default is then that count")
     import torch
 
     default = torch.get_num_threads()
+    record = harness.Record("bench_threads.py", args)
     if default == 1:
         print("torch's default is one thread here: nothing to compare")
         return 0
@@ -105,11 +111,14 @@ def main(argv=None) -> int:
         with busy_loops(busy):
             load = os.getloadavg()[0]
             times = (compose_loss_rounds if args.compose_loss else policy_rounds)(args, default)
-        one, many = statistics.median(times[1]), statistics.median(times[default])
+        rows = record.add_timing(f"{busy} busy", times, baseline=1, busy=busy, load_at_start=load)
+        one, many = rows[1]["median_wall"], rows[default]["median_wall"]
         print(f"  {busy} busy-loop process(es) beside it (load average {load:.1f} at the start):")
-        print(f"    1 thread:             {one:7.2f} s  ({', '.join(f'{t:.1f}' for t in times[1])})")
-        print(f"    {default} threads (default): {many:7.2f} s  ({', '.join(f'{t:.1f}' for t in times[default])})")
+        print(f"    1 thread:             {one:7.2f} s  ({', '.join(f'{t:.1f}' for t in times[1]['wall'])})")
+        rounds = ", ".join(f"{t:.1f}" for t in times[default]["wall"])
+        print(f"    {default} threads (default): {many:7.2f} s  ({rounds})")
         print(f"    default / 1 thread:   {many / one:7.2f}x")
+    record.write(args.json)
     return 0
 
 

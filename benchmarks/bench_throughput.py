@@ -10,9 +10,11 @@ Measures, in one process (after a random prefill):
 - **loop**: ``Training.run`` over ``--loop-steps`` env steps (collection, storing, the
   train-ratio updates, logging; the final checkpoint is timed apart).
 
-Rounds of update / sample / acting are interleaved and their medians reported. The
+Rounds of update / sample / acting are interleaved (``harness.py``) and their medians reported. The
 collection overhead is the loop's wall time over the time its updates alone take
-(``updates x median update time``): 1.0 means collection is free.
+(``updates x median update time``): 1.0 means collection is free. ``--json OUT`` also writes every round,
+the loop's figures and the load. The quickest run: ``--preset test --updates 1 --acting-steps 20 --rounds 1
+--loop-steps 20``.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import statistics
 import tempfile
 import time
 
+import harness
 import torch
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
@@ -39,7 +42,9 @@ parser.add_argument("--acting-steps", type=int, default=200, help="policy env st
 parser.add_argument("--rounds", type=int, default=3)
 parser.add_argument("--loop-steps", type=int, default=200, help="env steps of the full-loop measurement")
 parser.add_argument("--set", dest="overrides", action="append", default=[])
+harness.add_json_argument(parser)
 args = parser.parse_args()
+record = harness.Record("bench_throughput.py", args)
 torch.set_num_threads(torch.get_num_threads())
 
 cfg = make_config(
@@ -71,21 +76,24 @@ collector = Collector(
 )
 batches = iter(collector)
 next(batches)  # warm-up
-update_times, sample_times, acting_rates = [], [], []
-for _ in range(args.rounds):
-    start = time.perf_counter()
+
+
+def update_round() -> None:
     for _ in range(args.updates):
         agent.update(from_storage(run.replay.sample()), optimizer)
-    update_times.append((time.perf_counter() - start) / args.updates)
-    start = time.perf_counter()
+
+
+def sample_round() -> None:
     for _ in range(args.updates):
         from_storage(run.replay.sample())
-    sample_times.append((time.perf_counter() - start) / args.updates)
-    start = time.perf_counter()
-    next(batches)
-    acting_rates.append(args.acting_steps / (time.perf_counter() - start))
+
+
+fns = {"update": update_round, "sample": sample_round, "acting": lambda: next(batches)}
+rounds = harness.interleaved_rounds(fns, args.rounds, warmup=0)
 collector.shutdown()
-update, sample, acting = (statistics.median(x) for x in (update_times, sample_times, acting_rates))
+update, sample = (statistics.median(rounds[n]["wall"]) / args.updates for n in ("update", "sample"))
+acting = statistics.median(args.acting_steps / t for t in rounds["acting"]["wall"])
+record.add_timing("rounds", rounds, baseline="update", updates_per_round=args.updates)
 
 updates_before, steps_before = run.counters.updates, run.counters.env_steps
 run.timings = dict.fromkeys(run.timings, 0.0)
@@ -112,3 +120,18 @@ print(
     f"collection overhead: loop time / its update time = {loop_time / phases['update']:.3f}; "
     f"vs the pure update step (median above) = {loop_time / (loop_updates * update):.3f}"
 )
+record.add(
+    "loop",
+    {
+        "updates_per_s": 1 / update,
+        "acting_env_steps_per_s": acting,
+        "loop_env_steps": loop_steps,
+        "loop_updates": loop_updates,
+        "loop_s": loop_time,
+        "loop_cpu_s": loop_cpu,
+        "phases_s": dict(phases),
+        "overhead_vs_loop_updates": loop_time / phases["update"],
+        "overhead_vs_update_step": loop_time / (loop_updates * update),
+    },
+)
+record.write(args.json)
