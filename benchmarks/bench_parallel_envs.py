@@ -13,7 +13,9 @@ in this process, or parallel, ``ParallelEnv`` with one worker process per env), 
 
 Ratios are against the single env measured in the same run; ``--json OUT`` also writes them and the load
 (``harness.py``). The settings run one after the other, not in rounds: each builds its own envs. ``--pixels``
-measures collection only, on pixels (rendering is the env's main cost there).
+measures collection only, on pixels (rendering is the env's main cost there). The quickest run:
+``--envs 2 --backends serial --acting-batches 1 --no-loop`` (not ``--preset test``: its 40-step episodes
+do not fit the 50-step batches).
 """
 
 from __future__ import annotations
