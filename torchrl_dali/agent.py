@@ -38,8 +38,8 @@ from torchrl_dali.modules.variants import (
     check_shallow_input,
     get_variant,
 )
-from torchrl_dali.modules.world_model import ContextWorldModel
-from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
+from torchrl_dali.modules.world_model import ContextWorldModel, check_rollout_backend
+from torchrl_dali.objectives.behaviour import DALIActorLoss
 from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
 from torchrl_dali.threads import warn_if_oversubscribed
 
@@ -77,8 +77,9 @@ class AgentConfig:
     ``imagination_starts`` ``None`` (imagine from every posterior state of the
     replay sample, as DreamerV3; an integer: from a random subset of that many,
     drawn anew at each update: cheaper, not in the paper).
-    Evaluation: ``lean`` True (:attr:`Agent.lean`: the lean evaluation paths,
-    same results as TorchRL's modules up to float rounding; False: TorchRL's modules).
+    Recurrence: ``rollout_backend`` ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"``
+    (its ``compile_rollout("scan")``: the same values and draws, compiled at the first update;
+    :meth:`ContextWorldModel.set_rollout_backend`).
     Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
     given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
     1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
@@ -117,7 +118,7 @@ class AgentConfig:
     slow_critic_tau: float = 0.02
     slow_critic_regularization: float = 1.0
     imagination_starts: int | None = None
-    lean: bool = True
+    rollout_backend: str = "loop"
     lr_world_model: float = 1e-4
     lr_context: float = 1e-4
     lr_actor: float = 3e-5
@@ -141,7 +142,7 @@ class Agent:
         actor, critic: the behaviour networks.
         policy: the acting :class:`ContextPolicy` (a TensorDictModule for collectors).
         world_model_loss: :class:`DALIWorldModelLoss` (world model + context losses).
-        actor_loss: :class:`DALIActorLoss`; value_loss: :class:`DALIValueLoss` (TorchRL's ``DreamerV3ValueLoss``).
+        actor_loss: :class:`DALIActorLoss`; value_loss: TorchRL's ``DreamerV3ValueLoss``.
         target_updater: the slow critic's ``SoftUpdate``.
         param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint; with
             ``freeze_context`` the context group's do not require gradients and no optimizer gets them).
@@ -183,27 +184,6 @@ class Agent:
     learning_rates: dict[str, float] = field(default_factory=dict)
     _forward_backward_fn: object = field(default=None, repr=False)
     _graphed: bool = field(default=False, repr=False)  # the gradients are static buffers of a CUDA graph
-
-    @property
-    def lean(self) -> bool:
-        """Whether the update evaluates its networks on the lean paths (the default).
-
-        Lean: the posterior rollout and the imagined prior steps as
-        :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM`, the actor and the
-        critics as :class:`~torchrl_dali.modules.actor_critic.LeanActor` /
-        ``LeanCritic``. They compute the same values, gradients and random draws
-        as TorchRL's modules called step by step (up to floating-point summation
-        order) with far fewer operators; set ``agent.lean = False`` for TorchRL's
-        own evaluation (e.g. to check a result or to time the difference).
-        """
-        return self.world_model.lean_rssm
-
-    @lean.setter
-    def lean(self, value: bool) -> None:
-        value = bool(value)
-        self.world_model.lean_rssm = value
-        self.actor_loss.lean = self.actor_loss.imagination.lean = self.value_loss.lean = value
-        self.world_model_loss.lean = value
 
     def modules(self) -> nn.ModuleDict:
         """Every module of the agent in one :class:`~torch.nn.ModuleDict` (shared parameters appear once)."""
@@ -371,7 +351,8 @@ class Agent:
                 device (move it first: :meth:`to`).
         """
         if scope == "steps":
-            self.world_model.rollout.compile_rollout("step", **compile_kwargs)
+            if self.world_model.rollout_backend == "loop":  # the "scan" backend is compiled already
+                self.world_model.rollout.compile_rollout("step", **compile_kwargs)
             self.actor_loss.compile_imagination(**compile_kwargs)
         elif scope == "update":
             self._forward_backward_fn = torch.compile(self.forward_backward, **compile_kwargs)
@@ -466,6 +447,7 @@ def make_agent(
     if unknown:
         raise ValueError(f"unknown make_agent overrides {unknown}; allowed overrides are {sorted(fields)}")
     config = AgentConfig(**overrides)
+    check_rollout_backend(config.rollout_backend)
     check_shallow_input(variant, config.shallow_input)
     check_posterior_context_gradient(
         variant, config.posterior_context_gradient, config.shallow_input, config.lambda_cross
@@ -584,7 +566,7 @@ def make_agent(
         imagination_starts=config.imagination_starts,
     )
     actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=config.gamma, lmbda=config.lmbda)
-    value_loss = DALIValueLoss(
+    value_loss = DreamerV3ValueLoss(
         critic,
         value_loss="two_hot",
         num_value_bins=size.num_bins,
@@ -630,7 +612,7 @@ def make_agent(
         param_groups=param_groups,
         learning_rates=learning_rates,
     )
-    agent.lean = config.lean
+    world_model.set_rollout_backend(config.rollout_backend)
     if device is not None:
         agent.to(device)
     parameters = sum(p.numel() for group in param_groups.values() for p in group)

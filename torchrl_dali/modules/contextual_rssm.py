@@ -4,8 +4,13 @@ Deep integration feeds the context to the sequence model,
 ``h_t = f_θ(h_{t-1}, z_{t-1}, a_{t-1}, c_t)`` (paper §4.3, Appendix A.3); so
 does shallow integration with ``shallow_input="recurrence"`` (the authors'
 placement, instead of the posterior).
-TorchRL's :class:`~torchrl.modules.RSSMPriorV3` has no such input, so this
-module extends it in the one place that needs it:
+TorchRL's :class:`~torchrl.modules.RSSMPriorV3` has no such input, so the
+context travels as part of the prior's per-step input: the prior reads
+``[a_t, c_t]`` (:func:`prior_input`) where TorchRL's reads ``a_t``. TorchRL's
+:class:`~torchrl.modules.RSSMRolloutV3` then runs the recurrence unchanged,
+eager or under ``compile_rollout("scan")``; like the action, the context input
+is zeroed at an episode's first step (``"is_init"``), where the state, the
+belief and the action are.
 
 - :class:`ContextBlockGRU` is TorchRL's block GRU with a fourth input
   projection (``Linear -> RMSNorm -> SiLU``, like the belief, state and action
@@ -14,17 +19,13 @@ module extends it in the one place that needs it:
   squashing ``a / max(|a|, 1)``, which would saturate context values beyond
   ``±1`` (e.g. extrapolation contexts);
 - :class:`ContextRSSMPriorV3` is :class:`~torchrl.modules.RSSMPriorV3` with
-  that GRU and a ``context`` argument;
+  that GRU, its input ``[a, c]``;
 - :class:`ContextRSSMRolloutV3` is :class:`~torchrl.modules.RSSMRolloutV3`
-  whose tensor path passes the per-step context to the prior.
+  that accepts that prior on its tensor path.
 
 The paper's shallow integration needs none of this: the context is concatenated to the
 observation embedding, and TorchRL's posterior and rollout are used as they are.
-
-This file imports TorchRL private helpers (``_DreamerV3BlockGRU``,
-``_DreamerV3RMSNorm``, ``_dreamer_v3_block_gru_update``,
-``_straight_through_categorical``, ``_dreamer_v3_init``); it is the only place
-in the package that does.
+The private TorchRL names come from :mod:`torchrl_dali._torchrl_private`.
 """
 
 from __future__ import annotations
@@ -33,24 +34,37 @@ import torch
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.modules.models.model_based import (
-    RSSMPosteriorV3,
-    RSSMPriorV3,
-    _dreamer_v3_block_gru_update,
-    _dreamer_v3_init,
-    _DreamerV3BlockGRU,
-    _DreamerV3BlockLinear,
-    _DreamerV3RMSNorm,
-    _straight_through_categorical,
+from torchrl.modules.models.model_based import RSSMPosteriorV3, RSSMPriorV3, RSSMRolloutV3
+
+from torchrl_dali._torchrl_private import (
+    DreamerV3BlockGRUBase,
+    DreamerV3BlockLinear,
+    DreamerV3RMSNorm,
+    block_gru_update,
+    dreamer_v3_init,
 )
 
-from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
-
-__all__ = ["ContextBlockGRU", "ContextRSSMPriorV3", "ContextRSSMRolloutV3"]
+__all__ = ["ContextBlockGRU", "ContextRSSMPriorV3", "ContextRSSMRolloutV3", "prior_input"]
 
 
-class ContextBlockGRU(_DreamerV3BlockGRU):
+def prior_input(action: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+    """The per-step input of a :class:`ContextRSSMPriorV3`: ``[a, c]``, the context detached.
+
+    Examples:
+        >>> import torch
+        >>> prior_input(torch.ones(3, 1), torch.zeros(3, 2)).shape
+        torch.Size([3, 3])
+    """
+    if not action.is_floating_point():
+        action = action.to(context.dtype)
+    return torch.cat([action, context.detach().to(action.dtype)], -1)
+
+
+class ContextBlockGRU(DreamerV3BlockGRUBase):
     """TorchRL's DreamerV3 block GRU with a detached context input.
+
+    Its third input is :func:`prior_input`'s ``[a, c]``: the first ``action_dim`` features
+    are the action, the last ``context_dim`` the context.
 
     Args:
         context_dim: size of the context vector.
@@ -61,7 +75,7 @@ class ContextBlockGRU(_DreamerV3BlockGRU):
         >>> import torch
         >>> gru = ContextBlockGRU(context_dim=2, state_dim=4, action_dim=1, hidden_dim=8,
         ...                       belief_dim=8, num_blocks=2, num_layers=1, norm_eps=1e-4)
-        >>> gru(torch.zeros(3, 4), torch.zeros(3, 8), torch.zeros(3, 1), torch.ones(3, 2)).shape
+        >>> gru(torch.zeros(3, 4), torch.zeros(3, 8), prior_input(torch.zeros(3, 1), torch.ones(3, 2))).shape
         torch.Size([3, 8])
     """
 
@@ -88,21 +102,21 @@ class ContextBlockGRU(_DreamerV3BlockGRU):
             norm_eps=norm_eps,
             device=device,
         )
+        self.action_dim = action_dim
         self.context_dim = context_dim
         self.context_projection = nn.Sequential(
             nn.Linear(context_dim, hidden_dim, device=device),
-            _DreamerV3RMSNorm(hidden_dim, norm_eps, device=device),
+            DreamerV3RMSNorm(hidden_dim, norm_eps, device=device),
             nn.SiLU(),
         )
-        self.context_projection.apply(_dreamer_v3_init)
+        self.context_projection.apply(dreamer_v3_init)
         # The first dynamics layer reads the four projections of every block.
-        self.hidden_layers[0] = _DreamerV3BlockLinear(
+        self.hidden_layers[0] = DreamerV3BlockLinear(
             belief_dim + 4 * hidden_dim * num_blocks, belief_dim, num_blocks, device=device
         )
 
-    def forward(
-        self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor, context: torch.Tensor
-    ) -> torch.Tensor:
+    def forward(self, state: torch.Tensor, belief: torch.Tensor, action_context: torch.Tensor) -> torch.Tensor:
+        action, context = action_context.split([self.action_dim, self.context_dim], -1)
         action = action / action.detach().abs().clamp_min(1)
         features = torch.cat(
             [
@@ -113,7 +127,7 @@ class ContextBlockGRU(_DreamerV3BlockGRU):
             ],
             -1,
         )
-        return _dreamer_v3_block_gru_update(
+        return block_gru_update(
             features, belief, self.hidden_layers, self.gates, num_blocks=self.num_blocks, update_bias=-1.0
         )
 
@@ -121,8 +135,9 @@ class ContextBlockGRU(_DreamerV3BlockGRU):
 class ContextRSSMPriorV3(RSSMPriorV3):
     """:class:`~torchrl.modules.RSSMPriorV3` (block GRU) whose recurrence also reads a context.
 
-    ``prior(state, belief, action, context) -> (prior_logits, state, belief)``;
-    the context is detached inside the GRU.
+    ``prior(state, belief, prior_input(action, context)) -> (prior_logits, state, belief)``,
+    TorchRL's call with ``[a, c]`` (:func:`prior_input`) in place of ``a``; the context is
+    detached inside the GRU.
 
     Args:
         context_dim: size of the context vector.
@@ -134,7 +149,8 @@ class ContextRSSMPriorV3(RSSMPriorV3):
         >>> import torch
         >>> prior = ContextRSSMPriorV3(context_dim=2, action_dim=1, hidden_dim=8, rnn_hidden_dim=8,
         ...                            num_categoricals=2, num_classes=2, num_blocks=2)
-        >>> logits, state, belief = prior(torch.zeros(3, 4), torch.zeros(3, 8), torch.zeros(3, 1), torch.ones(3, 2))
+        >>> step_input = prior_input(torch.zeros(3, 1), torch.ones(3, 2))
+        >>> logits, state, belief = prior(torch.zeros(3, 4), torch.zeros(3, 8), step_input)
         >>> logits.shape, state.shape, belief.shape
         (torch.Size([3, 2, 2]), torch.Size([3, 4]), torch.Size([3, 8]))
     """
@@ -183,35 +199,17 @@ class ContextRSSMPriorV3(RSSMPriorV3):
             device=device,
         )
 
-    def forward(self, state, belief, action, context, *, _uniform=None):
-        prior_logits, belief = self._belief_and_logits(state, belief, action, context)
-        state = _straight_through_categorical(prior_logits, self.unimix, uniform=_uniform)
-        return prior_logits, state.flatten(-2), belief
 
-    def _belief_and_logits(self, state, belief, action, context):
-        belief = self._update_belief(state, belief, action, context)
-        logits = self.rnn_to_prior_projector(belief)
-        return logits.unflatten(-1, (self.num_categoricals, self.num_classes)), belief
+class ContextRSSMRolloutV3(RSSMRolloutV3):
+    """:class:`~torchrl.modules.RSSMRolloutV3` for a :class:`ContextRSSMPriorV3`.
 
-    def _update_belief(self, state, belief, action, context):
-        if not action.is_floating_point():
-            action = action.to(belief.dtype)
-        return self.rnn(state, belief, action, context)
-
-
-class ContextRSSMRolloutV3(FusedRSSMRolloutV3):
-    """:class:`~torchrl.modules.RSSMRolloutV3` for a prior that also reads a context.
-
-    The prior module's in_keys are ``["state", "belief", action_key,
-    context_key]``; with the standard DreamerV3 output keys the rollout runs on
-    tensors (one Python loop, no per-step TensorDict work), otherwise on
-    TensorDicts, as TorchRL's. The context of step ``t`` is read from
-    ``context_key`` at ``t`` (by default ``("next", "context_embedding")``:
-    the context of the observation whose latent step ``t`` computes). The
-    higher-order ``"scan"`` backend is not supported. As
-    :class:`~torchrl_dali.modules.fused_rssm.FusedRSSMRolloutV3`, the tensor
-    path runs the lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM`
-    evaluation unless ``lean = False``.
+    TorchRL's rollout, eager (its tensor loop) or compiled
+    (:meth:`~torchrl.modules.RSSMRolloutV3.compile_rollout`, ``"step"`` or
+    ``"scan"``): the prior's third in_key holds :func:`prior_input`'s ``[a_t, c_t]``
+    (by default ``"action_context"``: the action of step ``t`` and the context of
+    the observation whose latent step ``t`` computes, ``("next", "context_embedding")``),
+    zeroed at a reset step as TorchRL zeroes the action. The one change to TorchRL's
+    class: its tensor path also accepts a subclass of ``RSSMPriorV3``.
 
     Examples:
         >>> import torch
@@ -221,7 +219,7 @@ class ContextRSSMRolloutV3(FusedRSSMRolloutV3):
         >>> prior = TensorDictModule(
         ...     ContextRSSMPriorV3(context_dim=2, action_dim=1, hidden_dim=8, rnn_hidden_dim=8,
         ...                        num_categoricals=2, num_classes=2, num_blocks=2),
-        ...     in_keys=["state", "belief", "action", ("next", "context_embedding")],
+        ...     in_keys=["state", "belief", "action_context"],
         ...     out_keys=[("next", "prior_logits"), ("next", "state"), ("next", "belief")])
         >>> posterior = TensorDictModule(
         ...     RSSMPosteriorV3(hidden_dim=8, num_categoricals=2, num_classes=2, rnn_hidden_dim=8, obs_embed_dim=3),
@@ -229,9 +227,8 @@ class ContextRSSMRolloutV3(FusedRSSMRolloutV3):
         ...     out_keys=[("next", "posterior_logits"), ("next", "state")])
         >>> rollout = ContextRSSMRolloutV3(prior, posterior)
         >>> td = TensorDict({"state": torch.zeros(2, 5, 4), "belief": torch.zeros(2, 5, 8),
-        ...                  "action": torch.randn(2, 5, 1),
-        ...                  "next": {"encoded_latents": torch.randn(2, 5, 3),
-        ...                           "context_embedding": torch.randn(2, 5, 2)}}, [2, 5])
+        ...                  "action_context": prior_input(torch.randn(2, 5, 1), torch.randn(2, 5, 2)),
+        ...                  "next": {"encoded_latents": torch.randn(2, 5, 3)}}, [2, 5])
         >>> rollout(td)["next", "belief"].shape
         torch.Size([2, 5, 8])
     """
@@ -241,97 +238,22 @@ class ContextRSSMRolloutV3(FusedRSSMRolloutV3):
         rssm_prior: TensorDictModule,
         rssm_posterior: TensorDictModule,
         reset_key: NestedKey | None = "is_init",
-        action_key: NestedKey = "action",
-        context_key: NestedKey = ("next", "context_embedding"),
+        action_key: NestedKey = "action_context",
     ):
+        if not isinstance(rssm_prior.module, ContextRSSMPriorV3):
+            raise TypeError(f"{type(self).__name__} needs a ContextRSSMPriorV3 prior, got {type(rssm_prior.module)}")
         super().__init__(rssm_prior, rssm_posterior, reset_key=reset_key, action_key=action_key)
-        self.context_key = unravel_key(context_key)
-        keys = [unravel_key(k) for k in rssm_prior.in_keys]
-        if keys[-1] != self.context_key:
-            raise ValueError(
-                f"the prior's last in_key must be the context key {self.context_key!r}, got {rssm_prior.in_keys}"
-            )
-        self._fast_path = (
-            isinstance(rssm_prior.module, ContextRSSMPriorV3)
-            and type(rssm_posterior.module) is RSSMPosteriorV3
-            and keys == ["state", "belief", self.action_key, self.context_key]
-            and [unravel_key(k) for k in rssm_prior.out_keys]
-            == [("next", "prior_logits"), ("next", "state"), ("next", "belief")]
-            and [unravel_key(k) for k in rssm_posterior.in_keys] == [("next", "belief"), ("next", "encoded_latents")]
-            and [unravel_key(k) for k in rssm_posterior.out_keys] == [("next", "posterior_logits"), ("next", "state")]
+
+    def _check_fast_path(self) -> bool:
+        # TorchRL's test, with isinstance in place of `type(prior) is RSSMPriorV3` (see torchrl_dali._torchrl_private).
+        def keys(module_keys):
+            return [unravel_key(key) for key in module_keys]
+
+        return (
+            isinstance(self.rssm_prior.module, ContextRSSMPriorV3)
+            and type(self.rssm_posterior.module) is RSSMPosteriorV3
+            and keys(self.rssm_prior.in_keys) == ["state", "belief", self.action_key]
+            and keys(self.rssm_prior.out_keys) == [("next", "prior_logits"), ("next", "state"), ("next", "belief")]
+            and keys(self.rssm_posterior.in_keys) == [("next", "belief"), ("next", "encoded_latents")]
+            and keys(self.rssm_posterior.out_keys) == [("next", "posterior_logits"), ("next", "state")]
         )
-
-    def _forward_fast(self, tensordict):
-        action = tensordict.get(self.action_key)
-        embedding = tensordict.get(("next", "encoded_latents"))
-        context = tensordict.get(self.context_key)
-        state = tensordict.get("state")[..., 0, :].contiguous()
-        belief = tensordict.get("belief")[..., 0, :].contiguous()
-        reset = tensordict.get(self.reset_key, None) if self.reset_key is not None else None
-        if reset is None:
-            reset = torch.zeros_like(action[..., :1], dtype=torch.bool)
-        while reset.ndim > action.ndim and reset.shape[-1] == 1:
-            reset = reset.squeeze(-1)
-        while reset.ndim < action.ndim:
-            reset = reset.unsqueeze(-1)
-        outputs = self._loop(state, belief, action, embedding, reset, context)
-        output = tensordict.exclude(*self.out_keys)
-        for key, value in zip(
-            [
-                "state",
-                "belief",
-                self.action_key,
-                ("next", "prior_logits"),
-                ("next", "posterior_logits"),
-                ("next", "state"),
-                ("next", "belief"),
-            ],
-            outputs,
-            strict=True,
-        ):
-            output.set(key, value)
-        return output
-
-    def _step(self, state, belief, action_t, embedding_t, reset_t, context_t):
-        prior_net = self.rssm_prior.module
-        posterior_net = self.rssm_posterior.module
-        state = torch.where(reset_t, 0, state)
-        belief = torch.where(reset_t, 0, belief)
-        action_t = torch.where(reset_t, 0, action_t)
-        prior_logits_t, next_belief = prior_net._belief_and_logits(state, belief, action_t, context_t)
-        posterior_logits_t = posterior_net._logits(next_belief, embedding_t)
-        return state, belief, action_t, prior_logits_t, next_belief, posterior_logits_t
-
-    def _loop(self, state, belief, action, embedding, reset, context=None):
-        if context is None:
-            raise ValueError(f"{type(self).__name__} needs the context {self.context_key!r}")
-        posterior_net = self.rssm_posterior.module
-        step = self._step_fn or self._step
-        time = action.shape[-2]
-        # Same random stream layout as TorchRL's rollout (one prior and one posterior draw per step).
-        uniforms = torch.rand(time, 2, *action.shape[:-2], posterior_net.num_categoricals, device=action.device)
-        if self.uses_lean_path():
-            return self._lean_loop(state, belief, action, embedding, reset, context, uniforms)
-        outs = [[] for _ in range(7)]
-        for t in range(time):
-            masked_state, masked_belief, action_t, prior_logits_t, belief, posterior_logits_t = step(
-                state, belief, action[..., t, :], embedding[..., t, :], reset[..., t, :], context[..., t, :]
-            )
-            state = _straight_through_categorical(posterior_logits_t, posterior_net.unimix, uniforms[t, 1])
-            state = state.flatten(-2)
-            for bucket, value in zip(
-                outs,
-                (masked_state, masked_belief, action_t, prior_logits_t, posterior_logits_t, state, belief),
-                strict=True,
-            ):
-                bucket.append(value)
-        dims = (-2, -2, -2, -3, -3, -2, -2)
-        return tuple(torch.stack(bucket, dim) for bucket, dim in zip(outs, dims, strict=True))
-
-    def _scan(self, *args, **kwargs):
-        raise NotImplementedError(f"{type(self).__name__} does not support the 'scan' backend; use scope='step'")
-
-    def compile_rollout(self, scope="step", **kwargs):
-        if scope != "step":
-            raise ValueError(f"{type(self).__name__} only supports compile_rollout(scope='step'), got {scope!r}")
-        return super().compile_rollout(scope, **kwargs)

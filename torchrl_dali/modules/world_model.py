@@ -7,18 +7,21 @@ key, ``("next", "context_embedding")`` by default, and enters
 - nowhere (``integration="none"``): the model *is* TorchRL's DreamerV3 world
   model (its encoder, :class:`~torchrl.modules.RSSMPriorV3`,
   :class:`~torchrl.modules.RSSMPosteriorV3`, :class:`~torchrl.modules.RSSMRolloutV3`,
-  DreamerV3 MLP / image heads, two-hot reward), its rollout evaluated by the
-  lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` (same parameters and
-  results, fewer operators; :attr:`ContextWorldModel.lean_rssm` ``= False``
-  restores TorchRL's step-by-step evaluation);
+  DreamerV3 MLP / image heads, two-hot reward);
 - the posterior only (``"shallow"``): ``q(z_t | h_t, o_t, c_t)``, by
   concatenating the context to the observation embedding; TorchRL's posterior
   and rollout are used unchanged. ``shallow_input="recurrence"`` instead feeds
   it to the recurrence only, ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1}, c_t)``, as
   the authors' code does for its shallow DALI (docs/index.md);
 - the recurrence and the heads (``"deep"``): ``h_t = f(h_{t-1}, z_{t-1},
-  a_{t-1}, c_t)`` (:class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMPriorV3`)
-  and the reward, continue and decoder inputs ``[z_t, h_t, c_t]``.
+  a_{t-1}, c_t)`` (:class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMPriorV3`,
+  its per-step input ``"action_context"`` = ``[a_t, c_t]``, rolled out by TorchRL's
+  :class:`~torchrl.modules.RSSMRolloutV3`) and the reward, continue and decoder inputs
+  ``[z_t, h_t, c_t]``.
+
+:meth:`ContextWorldModel.set_rollout_backend` picks how TorchRL's rollout runs the
+recurrence: its eager tensor loop (``"loop"``, the default) or its compiled
+higher-order scan (``"scan"``, ``compile_rollout("scan")``).
 
 The context is detached where it enters (the first module of the sequence
 replaces it by a detached copy, and the deep GRU detaches it again): world-model
@@ -46,21 +49,28 @@ from torchrl.modules import (
     DreamerV3MLP,
     RSSMPosteriorV3,
     RSSMPriorV3,
+    RSSMRolloutV3,
     SymExpTwoHot,
 )
 from torchrl.objectives import symexp, symlog
 
 from torchrl_dali.modules.actor_critic import _at_least_float32
-from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3
-from torchrl_dali.modules.fused_rssm import FusedRSSMRolloutV3
-from torchrl_dali.modules.lean_mlp import MLPHeads
+from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3, prior_input
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import SHALLOW_INPUTS
 
-__all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS", "SHALLOW_INPUTS"]
+__all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS", "ROLLOUT_BACKENDS", "SHALLOW_INPUTS"]
 
 INTEGRATIONS = ("none", "shallow", "deep")
+#: How TorchRL's ``RSSMRolloutV3`` runs the recurrence: its eager loop, or ``compile_rollout("scan")``.
+ROLLOUT_BACKENDS = ("loop", "scan")
 _CNN_MULTS = (2, 3, 4, 4)
+
+
+def check_rollout_backend(backend: str, name: str = "rollout_backend") -> None:
+    """Raises ``ValueError`` naming ``backend`` and :data:`ROLLOUT_BACKENDS` unless it is one of them."""
+    if not isinstance(backend, str) or backend not in ROLLOUT_BACKENDS:
+        raise ValueError(f"unknown {name} {backend!r}; allowed values are {list(ROLLOUT_BACKENDS)}")
 
 
 class SymlogMLPEncoder(nn.Module):
@@ -241,21 +251,22 @@ class ContextWorldModel(TensorDictSequential):
             )
         else:
             modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "encoded_latents")]))
-        prior_keys = ["state", "belief", action_key] + ([ctx] if in_recurrence else [])
+        step_key = action_key
+        if in_recurrence:
+            step_key = "action_context"
+            modules.append(TensorDictModule(prior_input, in_keys=[action_key, ctx], out_keys=[step_key]))
         prior_module = TensorDictModule(
-            prior, in_keys=prior_keys, out_keys=[("next", "prior_logits"), ("next", "state"), ("next", "belief")]
+            prior,
+            in_keys=["state", "belief", step_key],
+            out_keys=[("next", "prior_logits"), ("next", "state"), ("next", "belief")],
         )
         posterior_module = TensorDictModule(
             posterior,
             in_keys=[("next", "belief"), ("next", "encoded_latents")],
             out_keys=[("next", "posterior_logits"), ("next", "state")],
         )
-        if in_recurrence:
-            rollout = ContextRSSMRolloutV3(
-                prior_module, posterior_module, reset_key=reset_key, action_key=action_key, context_key=ctx
-            )
-        else:
-            rollout = FusedRSSMRolloutV3(prior_module, posterior_module, reset_key=reset_key, action_key=action_key)
+        rollout_class = ContextRSSMRolloutV3 if in_recurrence else RSSMRolloutV3
+        rollout = rollout_class(prior_module, posterior_module, reset_key=reset_key, action_key=step_key)
         modules.append(rollout)
         latent_modules = list(modules)
         if pixels:
@@ -307,18 +318,35 @@ class ContextWorldModel(TensorDictSequential):
         self.__dict__["rollout"] = rollout
 
     @property
-    def lean_rssm(self) -> bool:
-        """Whether the posterior rollout runs the lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM`.
+    def rollout_backend(self) -> str:
+        """How TorchRL's rollout runs the recurrence: ``"loop"`` (eager, the default) or ``"scan"``."""
+        return self.__dict__.get("_rollout_backend", "loop")
 
-        On by default (same results as TorchRL's step-by-step modules up to
-        floating-point summation order, fewer operators); ``False`` gives
-        TorchRL's own evaluation.
+    def set_rollout_backend(self, backend: str) -> None:
+        """Runs the posterior rollout as TorchRL's eager loop (``"loop"``) or ``compile_rollout("scan")``.
+
+        ``"scan"`` compiles TorchRL's higher-order scan (minutes on a CPU at the first call) with
+        inductor's ``fallback_random``, so that the compiled scan draws the eager loop's uniforms:
+        both backends give the same samples and values, up to float rounding.
+
+        Raises:
+            ValueError: a backend not in :data:`ROLLOUT_BACKENDS`.
+
+        Examples:
+            >>> wm = ContextWorldModel((5,), 2, size="tiny")
+            >>> wm.set_rollout_backend("scan"), wm.rollout_backend
+            (None, 'scan')
+            >>> wm.set_rollout_backend("triton")
+            Traceback (most recent call last):
+            ...
+            ValueError: unknown rollout_backend 'triton'; allowed values are ['loop', 'scan']
         """
-        return self.rollout.lean
-
-    @lean_rssm.setter
-    def lean_rssm(self, value: bool) -> None:
-        self.rollout.lean = bool(value)
+        check_rollout_backend(backend)
+        if backend == "scan":
+            self.rollout.compile_rollout("scan", options={"fallback_random": True})
+        else:
+            self.rollout.compile_rollout("step", compile=False)  # TorchRL's eager loop, uncompiled
+        self.__dict__["_rollout_backend"] = backend
 
     # Tensor-level helpers (acting policy, imagination, context unroll) -------
     @property
@@ -340,58 +368,18 @@ class ContextWorldModel(TensorDictSequential):
     def transition(self, state, belief, action, context=None):
         """One prior step ``(z, h, a[, c]) -> (prior_logits, z', h')`` (a straight-through sample)."""
         if self.context_in_recurrence:
-            return self.nets.prior(state, belief, action, context)
+            return self.nets.prior(state, belief, prior_input(action, context))
         return self.nets.prior(state, belief, action)
 
     def update_belief(self, state, belief, action, context=None):
         """The recurrence only, ``h' = f(h, z, a[, c])`` (the acting path: no prior sample)."""
         if self.context_in_recurrence:
-            return self.nets.prior._update_belief(state, belief, action, context)
+            return self.nets.prior._update_belief(state, belief, prior_input(action, context))
         return self.nets.prior._update_belief(state, belief, action)
 
     def head_inputs(self, state, belief, context=None) -> tuple[torch.Tensor, ...]:
         """The inputs of the reward / continue / decoder heads: ``(z, h[, c])``."""
         return (state, belief, context.detach()) if self.deep else (state, belief)
-
-    # Lean evaluation (DALIWorldModelLoss's lean path) ---------------------------
-    def supports_lean_heads(self) -> bool:
-        """Whether :meth:`lean_heads` can evaluate the MLP heads as one :class:`~torchrl_dali.modules.lean_mlp.MLPHeads`
-        node (the reward and continue heads, and a featurized model's decoder: DreamerV3 MLPs in float32 / float64)."""
-        nets = self.nets
-        return MLPHeads.supports(nets.reward, nets.cont, *([] if self.pixels else [nets.decoder]))
-
-    def lean_embed(self, observation: torch.Tensor) -> torch.Tensor:
-        """:meth:`embed` with a featurized encoder's MLP as one :class:`~torchrl_dali.modules.lean_mlp.MLPHeads` node
-        (same values and gradients up to summation order); a CNN encoder runs as it is."""
-        encoder = self.nets.encoder
-        if isinstance(encoder, SymlogMLPEncoder) and MLPHeads.supports(encoder.mlp):
-            return MLPHeads.run([encoder.mlp], symlog(observation))[0]
-        return encoder(observation)
-
-    def lean_heads(self, state, belief, context=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The heads at ``[z, h(, c)]``: ``(decoder output, reward logits, continue logit)``.
-
-        What the TensorDict modules compute (the decoder output of a featurized
-        model is the *symlog* reconstruction, ``("next", "reco_symlog_observation")``),
-        with the MLP heads as one :class:`~torchrl_dali.modules.lean_mlp.MLPHeads`
-        node reading one concatenation (:meth:`supports_lean_heads` must hold);
-        a CNN decoder runs as it is. The context (deep integration) is detached.
-
-        Examples:
-            >>> import torch
-            >>> wm = ContextWorldModel((5,), 2, size="tiny", integration="deep", context_dim=3)
-            >>> z, h, c = torch.randn(4, wm.size.state_dim), torch.randn(4, wm.size.deter), torch.randn(4, 3)
-            >>> reco, reward, cont = wm.lean_heads(z, h, c)
-            >>> torch.allclose(reco, wm.nets.decoder(z, h, c), atol=1e-6), reward.shape, cont.shape
-            (True, torch.Size([4, 255]), torch.Size([4, 1]))
-        """
-        inputs = self.head_inputs(state, belief, context)
-        nets = self.nets
-        features = torch.cat(inputs, -1)
-        if self.pixels:
-            reward, cont = MLPHeads.run([nets.reward, nets.cont], features)
-            return nets.decoder(features), reward, cont
-        return MLPHeads.run([nets.decoder, nets.reward, nets.cont], features)
 
     def extra_repr(self) -> str:
         placement = f", shallow_input={self.shallow_input!r}" if self.shallow_input != "posterior" else ""

@@ -16,24 +16,12 @@ TensorDict operations per step). Here the imagination is one tensor loop that
   ``DreamerEnv.rollout`` (one actor sample, then one prior sample per step),
   and computes rewards and continuations of all imagined states in one batched
   call each (they depend on the state only);
-- by default (:attr:`DALIActorLoss.lean`) evaluates the actor with
-  :class:`~torchrl_dali.modules.actor_critic.LeanActor` (plain tensors, the
-  same ``Normal.rsample`` draws, the log-probabilities and the analytic entropy
-  of all steps in one call) and the held-out critic with
-  :class:`~torchrl_dali.modules.actor_critic.LeanCritic`, and
-  (:attr:`Imagination.lean`) the prior steps with the lean
-  :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` evaluation of the same
-  prior; actors and critics of other layouts go through their TensorDict modules.
+- evaluates the actor, the prior and the held-out critic as TorchRL's modules
+  (the actor and critic TensorDict modules, the prior network per step).
 
-For Dreamer-DR it gives TorchRL's loss: exactly with the TensorDict path or
-the lean actor alone, and to ~1e-15 in float64 with the lean prior, whose other
-summation order the symexp'd rewards amplify in float32 (tests/test_agent.py,
-tests/test_lean_behaviour.py).
-
-The value loss :class:`DALIValueLoss` is TorchRL's
-:class:`~torchrl.objectives.DreamerV3ValueLoss` with the critic and the slow
-critic evaluated as :class:`~torchrl_dali.modules.actor_critic.LeanCritic`:
-the imagined data hold the critic's inputs (context included).
+For Dreamer-DR it gives TorchRL's loss exactly (tests/test_agent.py). The value
+loss is TorchRL's :class:`~torchrl.objectives.DreamerV3ValueLoss` as it is: the
+imagined data hold the critic's inputs (context included).
 
 Gradient rules: the world model is held out (``hold_out_net``) during
 imagination, the start states and ``ĉ`` are detached, and the critic is held
@@ -43,7 +31,6 @@ loss (on detached imagined data) the critic only.
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -53,14 +40,14 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.distributions.utils import has_analytic_entropy, rsample_and_log_prob
-from torchrl.objectives import DreamerV3ActorLoss, DreamerV3ValueLoss, two_hot_encode
+from torchrl.objectives import DreamerV3ActorLoss
 from torchrl.objectives.utils import hold_out_net
 
-from torchrl_dali.modules.actor_critic import LeanActor, LeanCritic, _at_least_float32
-from torchrl_dali.modules.fused_rssm import FusedRSSM
+from torchrl_dali.modules.actor_critic import _at_least_float32
+from torchrl_dali.modules.contextual_rssm import prior_input
 from torchrl_dali.modules.world_model import ContextWorldModel
 
-__all__ = ["DALIActorLoss", "DALIValueLoss", "Imagination"]
+__all__ = ["DALIActorLoss", "Imagination"]
 
 
 def _match_trailing_dim(source: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -100,36 +87,11 @@ class Imagination(nn.Module):
         self.recurrent_context = world_model.context_in_recurrence
         self.use_continuation = use_continuation
         self._step_fn = None
-        #: Imagine with :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` (see :meth:`lean_steps`).
-        self.lean = True
-        self._fused = None
-
-    @contextlib.contextmanager
-    def lean_steps(self, context=None):
-        """Within it, :meth:`step` runs the lean :class:`~torchrl_dali.modules.fused_rssm.FusedRSSM` prior.
-
-        Its weights (and the fixed context's projection) are laid out once, on
-        entry; the results and the random draws are the prior module's, up to
-        floating-point summation order (float32 rounding that the decoded
-        rewards' ``symexp`` amplifies: compare in float64).
-        Does nothing when :attr:`lean` is off or the prior is not supported.
-        """
-        if self.lean and FusedRSSM.supports(self.prior):
-            fused = FusedRSSM(self.prior, with_action=True)
-            self._fused = (fused, fused.shared(context if self.recurrent_context else None))
-        try:
-            yield
-        finally:
-            self._fused = None
 
     def step(self, state, belief, action, context=None):
         """One imagined step: a prior sample ``(z', h')``."""
-        if self._fused is not None:
-            fused, shared = self._fused
-            _, state, belief = fused.prior_step(state, belief, action, shared=shared)
-            return state, belief
         if self.recurrent_context:
-            _, state, belief = self.prior(state, belief, action, context)
+            _, state, belief = self.prior(state, belief, prior_input(action, context))
         else:
             _, state, belief = self.prior(state, belief, action)
         return state, belief
@@ -191,8 +153,6 @@ class DALIActorLoss(DreamerV3ActorLoss):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    #: Imagine with the :class:`~torchrl_dali.modules.actor_critic.LeanActor` (plain tensors) where it applies.
-    lean: bool = True
 
     def __init__(
         self,
@@ -252,42 +212,13 @@ class DALIActorLoss(DreamerV3ActorLoss):
     def compile_imagination(self, **compile_kwargs) -> None:
         """Compiles one imagination step (actor + prior) with :func:`torch.compile` (``dynamic=False`` by default).
 
-        The compiled step draws its random numbers differently from eager mode. It is the
-        TensorDict step (the actor module, then the prior module): the lean paths are eager only.
+        The compiled step draws its random numbers differently from eager mode.
         """
         compile_kwargs.setdefault("dynamic", False)
         self._step_fn = torch.compile(self._imagine_step, **compile_kwargs)
 
-    def lean_actor(self) -> LeanActor | None:
-        """The :class:`~torchrl_dali.modules.actor_critic.LeanActor` the next call imagines with, or None.
-
-        None (the TensorDict path: the actor module called on a TensorDict per
-        step) when :attr:`lean` is off, the imagination step is compiled, or
-        the actor is not one :meth:`LeanActor.supports` (or reads other keys).
-        """
-        if not self.lean or self._step_fn is not None or not LeanActor.supports(self.actor_model):
-            return None
-        keys = self.tensor_keys
-        expected = [keys.state, keys.belief] + ([keys.context_embedding] if self.deep else [])
-        if list(self.actor_model.module[0].in_keys) != expected:
-            return None
-        return LeanActor(self.actor_model)
-
-    def _lean_critic(self, fake_data: TensorDictBase) -> LeanCritic | None:
-        """The critic held out (detached weights) as a :class:`LeanCritic`, where it applies (:attr:`lean`)."""
-        if not self.lean or not LeanCritic.supports(self.value_model):
-            return None
-        critic = self.value_model
-        if critic.module[1].out_keys[0] != self.tensor_keys.value:
-            return None
-        nxt = fake_data.get("next")
-        if any(key not in nxt.keys(True) or key not in fake_data.keys(True) for key in critic.module[0].in_keys):
-            return None
-        return LeanCritic(critic, detach=True)
-
     def imagine(self, start: TensorDictBase) -> TensorDictBase:
         """Imagined trajectories ``[*N, H]`` from start states ``[*N]`` (keys as ``DreamerEnv.rollout``'s)."""
-        lean_actor = self.lean_actor()
         keys = self.tensor_keys
         state = start.get(keys.state).detach()
         belief = start.get(keys.belief).detach()
@@ -302,21 +233,12 @@ class DALIActorLoss(DreamerV3ActorLoss):
             context = context.detach()
         steps, states, beliefs = [], [state], [belief]
         step_fn = self._step_fn or self._imagine_step
-        lean = self.imagination.lean_steps(context) if self._step_fn is None else contextlib.nullcontext()
         with hold_out_net(self.imagination), set_exploration_type(ExplorationType.RANDOM):
-            with lean:
-                for _ in range(self.imagination_horizon):
-                    if lean_actor:
-                        inputs = (state, belief, context) if self.deep else (state, belief)
-                        loc, scale = lean_actor.dist_params(*inputs)
-                        action = lean_actor.sample(loc, scale)
-                        state, belief = self.imagination.step(state, belief, action, context)
-                        steps.append((loc, scale, action))
-                    else:
-                        step, state, belief = step_fn(state, belief, context)
-                        steps.append(step)
-                    states.append(state)
-                    beliefs.append(belief)
+            for _ in range(self.imagination_horizon):
+                step, state, belief = step_fn(state, belief, context)
+                steps.append(step)
+                states.append(state)
+                beliefs.append(belief)
             all_states = torch.stack(states, -2)  # s_0 .. s_H
             all_beliefs = torch.stack(beliefs, -2)
             all_context = None
@@ -324,24 +246,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
                 all_context = context.unsqueeze(-2).expand(*context.shape[:-1], self.imagination_horizon + 1, -1)
             reward, cont = self.imagination.reward_and_continuation(all_states, all_beliefs, all_context)
         batch = (*start.batch_size, self.imagination_horizon)
-        if lean_actor:
-            loc, scale, action = (torch.stack(values, -2) for values in zip(*steps, strict=True))
-            imagined = TensorDict(
-                {
-                    keys.state: all_states[..., :-1, :],
-                    keys.belief: all_beliefs[..., :-1, :],
-                    "loc": loc,
-                    "scale": scale,
-                    keys.action: action,
-                },
-                batch,
-            )
-            if all_context is not None:
-                imagined.set(keys.context_embedding, all_context[..., :-1, :])
-            if lean_actor.log_prob_key is not None:
-                imagined.set(lean_actor.log_prob_key, LeanActor.log_prob(action, loc, scale))
-        else:
-            imagined = torch.stack(steps, len(start.batch_size))
+        imagined = torch.stack(steps, len(start.batch_size))
         false = torch.zeros(*batch, 1, dtype=torch.bool, device=state.device)
         nxt = TensorDict(
             {
@@ -367,15 +272,10 @@ class DALIActorLoss(DreamerV3ActorLoss):
         # As DreamerV3ActorLoss.forward, with self.imagine() in place of DreamerEnv.rollout.
         keys = self.tensor_keys
         fake_data = self.imagine(tensordict)
-        lean_actor = self.lean_actor()  # the actor imagine() evaluated (it reads the same flags)
-        critic = self._lean_critic(fake_data)
-        if critic is not None:
-            next_value = critic.value(critic.logits(*(fake_data.get(("next", key)) for key in critic.in_keys)))
-        else:
-            next_tensordict = fake_data.get("next").select(*self.value_model.in_keys, strict=False)
-            with hold_out_net(self.value_model):
-                next_tensordict = self.value_model(next_tensordict)
-            next_value = next_tensordict.get(keys.value)
+        next_tensordict = fake_data.get("next").select(*self.value_model.in_keys, strict=False)
+        with hold_out_net(self.value_model):
+            next_tensordict = self.value_model(next_tensordict)
+        next_value = next_tensordict.get(keys.value)
         reward = fake_data.get(("next", keys.reward))
         continuation = fake_data.get(("next", keys.continuation), None)
         root_continuation = fake_data.get(keys.continuation, None)
@@ -391,22 +291,16 @@ class DALIActorLoss(DreamerV3ActorLoss):
         discount = discount.detach()
         fake_data.set(keys.discount_weight, discount)
 
-        if lean_actor and (self.use_reinforce or self.entropy_bonus > 0):
-            _, scale = dist = lean_actor.dist_params(*(fake_data.get(key).detach() for key in lean_actor.in_keys))
-        elif self.use_reinforce or self.entropy_bonus > 0:
+        if self.use_reinforce or self.entropy_bonus > 0:
             actor_inputs = fake_data.select(*self.actor_model.in_keys, strict=False).detach()
             policy_distribution = self.actor_model.get_dist(actor_inputs)
         if self.use_reinforce:
             action = fake_data.get(keys.action).detach()
-            log_prob = LeanActor.log_prob(action, *dist) if lean_actor else policy_distribution.log_prob(action)
-            log_prob = _match_trailing_dim(log_prob, lambda_target)
-            if critic is not None:
-                baseline = critic.value(critic.logits(*(fake_data.get(key) for key in critic.in_keys)))
-            else:
-                with hold_out_net(self.value_model):
-                    baseline_td = fake_data.select(*self.value_model.in_keys, strict=False)
-                    self.value_model(baseline_td)
-                baseline = baseline_td.get(keys.value)
+            log_prob = _match_trailing_dim(policy_distribution.log_prob(action), lambda_target)
+            with hold_out_net(self.value_model):
+                baseline_td = fake_data.select(*self.value_model.in_keys, strict=False)
+                self.value_model(baseline_td)
+            baseline = baseline_td.get(keys.value)
             advantage = (lambda_target - baseline).detach()
             return_scale = self._return_scale(lambda_target)
             actor_loss = -(discount * log_prob * advantage / return_scale).mean()
@@ -414,9 +308,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
             return_scale = self._return_scale(lambda_target)
             actor_loss = -(discount * lambda_target / return_scale).mean()
         if self.entropy_bonus > 0:
-            if lean_actor:
-                entropy = LeanActor.entropy(scale)
-            elif has_analytic_entropy(policy_distribution):
+            if has_analytic_entropy(policy_distribution):
                 entropy = policy_distribution.entropy()
             else:
                 _, entropy_log_prob = rsample_and_log_prob(policy_distribution)
@@ -440,79 +332,4 @@ class DALIActorLoss(DreamerV3ActorLoss):
             },
             [],
         )
-        return losses, fake_data.data
-
-
-class DALIValueLoss(DreamerV3ValueLoss):
-    """TorchRL's DreamerV3 value loss, evaluating the critic and the slow critic with plain tensors.
-
-    Same arguments, outputs and results as :class:`~torchrl.objectives.DreamerV3ValueLoss`
-    (two-hot cross entropy to the λ-returns plus the slow-critic regulariser, discount-weighted);
-    for a two-hot loss and a critic :meth:`LeanCritic.supports <torchrl_dali.modules.actor_critic.LeanCritic.supports>`
-    (:func:`~torchrl_dali.modules.actor_critic.make_critic`'s), it reads the critic's and the slow critic's
-    parameters directly instead of swapping them into the module per call, and skips the decoding of the
-    critic's own prediction. :attr:`lean` off, or another critic, runs TorchRL's forward.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> from torchrl_dali.modules.actor_critic import make_critic
-        >>> critic = make_critic(6, hidden=8, layers=1, num_bins=5)
-        >>> loss = DALIValueLoss(critic, value_loss="two_hot", num_value_bins=5, slow_critic_regularization=1.0)
-        >>> data = TensorDict({"state": torch.randn(3, 4), "belief": torch.randn(3, 2),
-        ...                    "lambda_target": torch.randn(3, 1)}, [3])
-        >>> lean = loss(data)[0]
-        >>> loss.lean = False
-        >>> torch.testing.assert_close(lean["loss_value"], loss(data)[0]["loss_value"])
-    """
-
-    #: Evaluate the critics with :class:`~torchrl_dali.modules.actor_critic.LeanCritic` where it applies.
-    lean: bool = True
-
-    def _lean_applies(self, fake_data: TensorDictBase) -> bool:
-        if not self.lean or self.value_loss != "two_hot" or not LeanCritic.supports(self.value_model):
-            return False
-        net, decoder = self.value_model.module
-        keys = self.tensor_keys
-        if net.out_keys[0] != keys.value_logits or decoder.out_keys[0] != keys.value:
-            return False
-        return all(key in fake_data.keys(True) for key in net.in_keys)
-
-    def forward(self, fake_data: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        if not self._lean_applies(fake_data):
-            return super().forward(fake_data)
-        # As DreamerV3ValueLoss.forward (two-hot), with the critics evaluated as LeanCritic.
-        keys = self.tensor_keys
-        critic = LeanCritic(self.value_model, self.value_model_params)
-        inputs = [fake_data.get(key) for key in critic.in_keys]
-        log_probs = torch.log_softmax(critic.logits(*inputs), dim=-1)
-        target = fake_data.get("lambda_target").squeeze(-1)
-        if log_probs.shape[-1] != self.value_bins.shape[0]:
-            raise ValueError(
-                f"value_loss='two_hot' expects the value head to output logits over "
-                f"{self.value_bins.shape[0]} bins, got trailing dim {log_probs.shape[-1]}."
-            )
-        provided_discount = fake_data.get(keys.discount_weight, None)
-        if provided_discount is not None:
-            discount = provided_discount.squeeze(-1)
-        elif self.discount_loss and target.ndim >= 2:
-            discount = self._resolved_gamma() * torch.ones_like(target)
-            discount[..., 0] = 1
-            discount = discount.cumprod(dim=-1)
-        else:
-            discount = torch.ones_like(target)
-        loss = -(two_hot_encode(target, self.value_bins) * log_probs).sum(-1)
-        if self.slow_critic_regularization:
-            with torch.no_grad():
-                slow = LeanCritic(self.value_model, self.target_value_model_params)
-                slow_value = slow.value(slow.logits(*inputs)).squeeze(-1)
-            slow_loss = -(two_hot_encode(slow_value, self.value_bins) * log_probs).sum(-1)
-            loss = loss + self.slow_critic_regularization * slow_loss
-        else:
-            slow_loss = torch.zeros_like(loss)
-        losses = TensorDict(
-            loss_value=self._reduce_loss(discount * loss),
-            value_slow_loss=self._reduce_loss(discount * slow_loss).detach(),
-        )
-        self._clear_weakrefs(fake_data, losses)
         return losses, fake_data.data

@@ -18,11 +18,7 @@ batch dimension: :meth:`DALIWorldModelLoss.check_sample`) whose first
    terms (reconstruction, two-hot reward, continue, dynamics / representation
    KL with free bits) on the last ``L`` steps, ``h`` and ``z`` starting at zero
    at the first of them (Algorithms 1-4: ``h_0 = 0``). φ gets no gradient:
-   ``ĉ`` is detached. With :attr:`DALIWorldModelLoss.lean` (the default) the
-   same terms, outputs and gradients come from a lean evaluation: the encoder
-   and the heads as :class:`~torchrl_dali.modules.lean_mlp.MLPHeads` nodes on
-   plain tensors (:meth:`ContextWorldModel.lean_heads`), the loss terms as
-   single autograd nodes (:mod:`torchrl_dali.objectives.lean_model_terms`).
+   ``ĉ`` is detached.
 3. **Context learning** (φ = encoder + forward model, and ``W_z``, ``W_ĉ``):
    ``loss_forward_dynamics`` = L_FD and ``loss_cross_z`` + ``loss_cross_context``
    = λ_cross · L_cross, the unroll of Algorithms 2 / 4. θ gets no gradient.
@@ -69,17 +65,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.objectives import DreamerV3ModelLoss, categorical_kl_balanced, symexp, symlog
+from torchrl.objectives import DreamerV3ModelLoss
 
-from torchrl_dali.modules.actor_critic import _at_least_float32
+from torchrl_dali._torchrl_private import unimix_probs
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
-from torchrl_dali.modules.fused_rssm import unimix_probs
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, forward_dynamics_loss
-from torchrl_dali.objectives.lean_model_terms import kl_terms, symlog_reconstruction, two_hot_loss
 
 __all__ = ["DALIWorldModelLoss"]
 
@@ -131,7 +125,6 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         zero_initial_state: zero ``"state"`` and ``"belief"`` of the input
             (``h`` and ``z`` start at zero at the first world-model step).
         variant: the variant's name, for error messages.
-        lean: evaluate the world-model terms on the lean path (see :attr:`lean`).
         **kwargs: :class:`~torchrl.objectives.DreamerV3ModelLoss` keywords.
 
     Examples:
@@ -205,11 +198,9 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         fd_feature_reduction: str = "sum",
         zero_initial_state: bool = True,
         variant: str = "dali",
-        lean: bool = True,
         **kwargs,
     ):
         super().__init__(world_model, **kwargs)
-        self.lean = bool(lean)
         integration = getattr(world_model, "integration", "none")
         if (context is None) != (integration == "none"):
             raise ValueError(
@@ -376,152 +367,10 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         return probs + (sample.detach() - probs).detach()
 
     # ------------------------------------------------------------------ world-model terms
-    lean: bool = True
-    """Whether :meth:`model_loss` runs the lean evaluation (default True; see :meth:`uses_lean_path`).
-
-    It computes TorchRL's :class:`~torchrl.objectives.DreamerV3ModelLoss` terms
-    and world-model output (same keys, values and gradients up to floating-point
-    summation order) with far fewer operators; ``False`` runs TorchRL's forward.
-    """
-
-    _WORLD_MODEL_KEYS = {
-        "prior_logits": "prior_logits",
-        "posterior_logits": "posterior_logits",
-        "reward_logits": "reward_logits",
-        "reward": "reward",
-        "continue_pred": "continue_pred",
-    }
-
-    def uses_lean_path(self) -> bool:
-        """Whether the next :meth:`model_loss` runs the lean evaluation.
-
-        It needs :attr:`lean`, a :class:`ContextWorldModel` whose heads pass
-        :meth:`ContextWorldModel.supports_lean_heads`, the key layout that
-        model writes (one observation / reconstruction pair: ``pixels`` = its
-        ``obs_key``, ``reco_pixels`` = its ``reco_key``) and the two-hot reward
-        with the model's number of bins; TorchRL's forward runs otherwise.
-        """
-        wm, keys = self.world_model, self.tensor_keys
-        if not (self.lean and isinstance(wm, ContextWorldModel) and self.reward_two_hot):
-            return False
-        symlog_flags = self.reco_symlog if isinstance(self.reco_symlog, list) else [self.reco_symlog]
-        return (
-            not isinstance(keys.pixels, list)
-            and not isinstance(keys.reco_pixels, list)
-            and len(symlog_flags) == 1
-            and unravel_key(keys.pixels) == unravel_key(wm.obs_key)
-            and unravel_key(keys.reco_pixels) == unravel_key(wm.reco_key)
-            and all(unravel_key(getattr(keys, name)) == key for name, key in self._WORLD_MODEL_KEYS.items())
-            and unravel_key(keys.true_reward) != "reward"
-            and (wm.integration == "none" or unravel_key(keys.context_embedding) == unravel_key(wm.context_key))
-            and self.num_reward_bins == wm.size.num_bins == wm.nets.reward_decoder.num_bins
-            and wm.supports_lean_heads()
-        )
-
     def model_loss(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
         """TorchRL's :meth:`DreamerV3ModelLoss.forward <torchrl.objectives.DreamerV3ModelLoss.forward>` on a
-        world-model sample (lean when :meth:`uses_lean_path`): ``(losses, world-model output)``."""
-        if not self.uses_lean_path():
-            return super().forward(tensordict)
-        return self._lean_model_loss(tensordict)
-
-    def _lean_model_loss(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        keys, wm = self.tensor_keys, self.world_model
-        # TorchRL's forward: fresh containers, the true reward renamed, then the world model's modules.
-        tensordict = tensordict.select(*tensordict.keys(True, True))
-        tensordict.rename_key_(_next(keys.reward), _next(keys.true_reward))
-        context = None
-        if wm.integration != "none":
-            context_key = _next(wm.context_key)
-            context = tensordict.get(context_key).detach()
-            tensordict.set(context_key, context)
-        embedding = wm.lean_embed(tensordict.get(_next(wm.obs_key)))
-        if wm.context_in_posterior:
-            tensordict.set(("next", "obs_embedding"), embedding)
-            embedding = wm.posterior_input(embedding, context)
-        tensordict.set(("next", "encoded_latents"), embedding)
-        tensordict = wm.rollout(tensordict)
-        decoded, reward_logits, continue_pred = wm.lean_heads(
-            tensordict.get(("next", "state")), tensordict.get(("next", "belief")), context
-        )
-        reward_logits = _at_least_float32(reward_logits)
-
-        # Reconstruction (one head) -------------------------------------------
-        batch_dims = tensordict.batch_dims
-        use_symlog = self.reco_symlog[0] if isinstance(self.reco_symlog, list) else self.reco_symlog
-        target = tensordict.get(_next(keys.pixels)).contiguous()
-        if wm.pixels:
-            reconstruction = decoded
-        else:
-            tensordict.set(("next", "reco_symlog_observation"), decoded)
-        if not wm.pixels and use_symlog:
-            reco_loss, reconstruction = symlog_reconstruction(
-                decoded, target, batch_dims, self.reco_loss, self.global_average
-            )
-            if not self.detach_output:
-                reconstruction = symexp(decoded)
-        else:
-            if not wm.pixels:
-                reconstruction = symexp(decoded)
-            reco_loss = self._plain_reconstruction(target, reconstruction.contiguous(), use_symlog, batch_dims)
-        tensordict.set(_next(wm.reco_key), reconstruction)
-
-        # Reward -----------------------------------------------------------------
-        true_reward = tensordict.get(_next(keys.true_reward))
-        decode_bins = wm.nets.reward_decoder.bins if self.detach_output else None
-        reward_loss, reward = two_hot_loss(reward_logits, true_reward, self.reward_bins, decode_bins)
-        if reward is None:
-            reward = wm.nets.reward_decoder.decode(reward_logits)
-        tensordict.set(("next", "reward_logits"), reward_logits)
-        tensordict.set(("next", "reward"), reward.unsqueeze(-1))
-        tensordict.set(("next", "continue_pred"), continue_pred)
-
-        # KL ---------------------------------------------------------------------
-        posterior_logits = tensordict.get(("next", "posterior_logits"))
-        prior_logits = tensordict.get(("next", "prior_logits"))
-        td_out = TensorDict(
-            loss_model_reco=self.lambda_reco * reco_loss.unsqueeze(-1),
-            loss_model_reward=self.lambda_reward * reward_loss.unsqueeze(-1),
-        )
-        if self.kl_mode == "separate":
-            dynamic, representation = kl_terms(posterior_logits, prior_logits, self.free_bits, self.unimix)
-            td_out.set("loss_model_dynamic", self.lambda_kl * self.lambda_dynamic * dynamic.unsqueeze(-1))
-            td_out.set(
-                "loss_model_representation",
-                self.lambda_kl * self.lambda_representation * representation.unsqueeze(-1),
-            )
-        else:
-            kl = categorical_kl_balanced(posterior_logits, prior_logits, alpha=self.kl_alpha, free_bits=self.free_bits)
-            td_out.set("loss_model_kl", self.lambda_kl * kl.unsqueeze(-1))
-
-        # Continue ---------------------------------------------------------------
-        if self.lambda_continue > 0:
-            terminated = tensordict.get(_next(keys.terminated), None)
-            if terminated is None:
-                terminated = tensordict.get(_next(keys.done), None)
-            if terminated is not None:
-                continue_target = (~terminated).float() * self.continue_target_scale
-                continue_loss = torch.nn.functional.binary_cross_entropy_with_logits(
-                    continue_pred.squeeze(-1), continue_target.squeeze(-1)
-                ).unsqueeze(-1)
-                td_out.set("loss_model_continue", self.lambda_continue * continue_loss)
-
-        self._clear_weakrefs(tensordict, td_out)
-        return td_out, tensordict.data if self.detach_output else tensordict
-
-    def _plain_reconstruction(self, target, prediction, use_symlog: bool, batch_dims: int) -> torch.Tensor:
-        """TorchRL's reconstruction term of one head, as its forward computes it."""
-        if use_symlog:
-            target, prediction = symlog(target), symlog(prediction)
-        else:
-            if not target.is_floating_point():
-                target = target.float() / 255.0
-            prediction = prediction.float()
-        error = target - prediction
-        reconstruction = error.pow(2) if self.reco_loss == "l2" else error.abs()
-        if not self.global_average:
-            reconstruction = reconstruction.reshape(*target.shape[:batch_dims], -1).sum(-1)
-        return reconstruction.mean()
+        world-model sample: ``(losses, world-model output)``."""
+        return super().forward(tensordict)
 
     # ------------------------------------------------------------------ forward
     def check_sample(self, tensordict: TensorDictBase) -> None:

@@ -132,8 +132,8 @@ class TrainConfig:
         agent (:class:`AgentConfig`: context sizes, KL / behaviour settings, learning rates
         incl. the context encoder's ``lr_context`` = α_g, gradient clips), compile (``none``: eager;
         ``steps`` / ``update``: :meth:`Agent.compile`, opt-in; ``update`` took about 6 min to compile on a
-        2-core CPU, then made a tiny lean DALI-S-χ update 1.4-1.6x faster; compiled random draws differ from
-        eager ones; ``update+cudagraphs``: CUDA only, the compiled update recorded as a CUDA graph).
+        2-core CPU; compiled random draws differ from eager ones;
+        ``update+cudagraphs``: CUDA only, the compiled update recorded as a CUDA graph).
     Schedule (Algorithm 1):
         total_steps (``None``: per task, :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes),
         prefill_episodes (``S`` random-policy seed episodes, 5; with several envs rounded up to a
@@ -267,6 +267,9 @@ class TrainConfig:
                 agent = {**agent, "cross_context_weight": 1.0}
                 if agent.get("fd_targets") is None:
                     agent["fd_targets"] = "end"
+        if isinstance(agent, Mapping) and "lean" in agent:
+            # Written before the lean stack was retired (issue 27): it computed TorchRL's path's values.
+            agent = {key: value for key, value in agent.items() if key != "lean"}
         for key, part, part_cls in (("model", model, ModelSize), ("agent", agent, AgentConfig)):
             if part is None:
                 continue

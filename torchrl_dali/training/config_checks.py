@@ -159,7 +159,6 @@ AGENT_BOUNDS: dict[str, Bound] = {
     "slow_critic_tau": _float(0, 1, low_open=True),
     "slow_critic_regularization": _WEIGHT,
     "imagination_starts": _int(1, optional=True),
-    "lean": Bound(bool),
     "lr_world_model": _RATE,
     "lr_context": _RATE,
     "lr_actor": _RATE,
@@ -189,7 +188,8 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 def check_ranges(config) -> None:
     """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then
-    ``agent.fd_targets``, ``agent.cross_targets``, ``agent.cross_context_norm``, ``agent.shallow_input``,
+    ``agent.fd_targets``, ``agent.cross_targets``, ``agent.cross_context_norm``, ``agent.rollout_backend``,
+    ``agent.shallow_input``,
     ``agent.posterior_context_gradient``,
     ``agent.freeze_context`` and the context-loss settings a variant has nothing for
     (:func:`~torchrl_dali.modules.variants.check_context_settings`).
@@ -219,7 +219,9 @@ def check_ranges(config) -> None:
         check_posterior_context_gradient,
         check_shallow_input,
     )
+    from torchrl_dali.modules.world_model import check_rollout_backend
 
+    check_rollout_backend(getattr(config.agent, "rollout_backend", "loop"), name="agent.rollout_backend")
     shallow_input = getattr(config.agent, "shallow_input", "posterior")
     check_shallow_input(config.variant, shallow_input, name="agent.shallow_input")
     check_posterior_context_gradient(
