@@ -7,7 +7,7 @@ and runs ``ContextEncoder.forward``; the fast path
 (``InferredContext.sequence_contexts`` -> ``ContextEncoder.encode_sequence``)
 projects each token once, gathers the projected tokens into the windows and,
 without gradients, runs the block in cache-sized chunks that reuse their
-buffers. Shapes: the lean DALI-S-χ update (batch 16, T = 127, H = K - 2 = 62,
+buffers. Shapes: the cheap-settings DALI-S-χ update (batch 16, T = 127, H = K - 2 = 62,
 K = 64, featurized walker: observation 24 + action 6), at the ``tiny`` (encoder
 width 32) and ``small`` (256) presets. Rows: no gradient (the loss's ĉ of the
 world-model steps, and ``context_embeddings``), and with gradient, forward +
@@ -15,7 +15,7 @@ backward (the ``fd_targets="all"`` pass of DALI-S / DALI-D). CPU time
 (``time.process_time``), interleaved rounds (the machine may be shared), best
 round; the two paths' outputs are checked equal first.
 
-``--in-update`` also times whole lean DALI-S-χ updates (``bench_update.py``'s,
+``--in-update`` also times whole cheap-settings DALI-S-χ updates (``bench_update.py``'s,
 tiny preset, batch 16 x 64) with ``InferredContext.sequence_contexts`` swapped
 between the two paths in alternating blocks of updates, and the time spent in
 that call.
@@ -71,7 +71,7 @@ def cpu_ms(fn, grad: bool) -> float:
 
 
 def in_update(rounds: int, block: int = 4) -> None:
-    """Lean DALI-S-χ updates with the context pass on either path, alternating blocks (one settling update each)."""
+    """Cheap DALI-S-χ updates with the context pass on either path, alternating blocks (one settling update each)."""
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     import bench_update
 
@@ -88,7 +88,7 @@ def in_update(rounds: int, block: int = 4) -> None:
 
         return call
 
-    update = bench_update.Update("dali-s-x", "tiny", overrides=bench_update.lean_overrides("dali-s-x"))
+    update = bench_update.Update("dali-s-x", "tiny", overrides=bench_update.cheap_overrides("dali-s-x"))
     batch = bench_update.synthetic_sample(16, update.agent.sample_length(64))
     times = {path: ([], []) for path in paths}
     try:
@@ -104,7 +104,7 @@ def in_update(rounds: int, block: int = 4) -> None:
     finally:
         InferredContext.sequence_contexts = paths["fast"]
     (ref_u, ref_c), (new_u, new_c) = ([min(v) * 1e3 for v in times[p]] for p in paths)
-    print(f"lean dali-s-x update (tiny, 16 x 64, T = {batch.shape[-1]}), best of {rounds * block} per path, CPU ms:")
+    print(f"cheap dali-s-x update (tiny, 16 x 64, T = {batch.shape[-1]}), best of {rounds * block} per path, CPU ms:")
     print(f"  context pass    reference {ref_c:7.1f}   fast {new_c:7.1f}   {ref_c / new_c:5.2f}x")
     print(f"  whole update    reference {ref_u:7.1f}   fast {new_u:7.1f}   {ref_u / new_u:5.2f}x")
 
@@ -115,11 +115,11 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--window", type=int, default=64)
     parser.add_argument("--skip-small", action="store_true", help="only the tiny preset")
-    parser.add_argument("--in-update", action="store_true", help="also time whole lean DALI-S-χ updates")
+    parser.add_argument("--in-update", action="store_true", help="also time whole cheap-settings DALI-S-χ updates")
     args = parser.parse_args()
     K = args.window
     H = K - 2
-    T = H + K + 1  # the lean DALI-S-χ sample: history K - 2, then K + 1 world-model steps
+    T = H + K + 1  # the cheap-settings DALI-S-χ sample: history K - 2, then K + 1 world-model steps
     inputs = sample(args.batch, T)
     rows = [("tiny", False), ("tiny", True)] + ([] if args.skip_small else [("small", False)])
     print(f"batch {args.batch}, T = {T}, H = {H}, K = {K}, tokens {OBS} + {ACT}; threads {torch.get_num_threads()}")

@@ -16,20 +16,17 @@ Prints, for featurized walker-walk sizes (observation 24, action 6):
 3. ``tiny`` preset: updates per second at batch 16 x sequence 64 and 16 x 16
    (by wall clock and by process CPU time) and the ratio to TorchRL's recipe
    (goal: >= 5x), for the default settings (every variant imagines from all
-   ``B x L`` posterior states, as DreamerV3) and for the opt-in *lean* settings
+   ``B x L`` posterior states, as DreamerV3) and for the opt-in *cheap* settings
    (``imagination_starts``: a random subset of 128 start states; ``history=K-2``
-   for the -x variants, see :data:`LEAN_STARTS`); every variant evaluates its
-   networks on the lean paths (``Agent.lean``, the default: ``FusedRSSM``
-   posterior rollout and imagined prior, ``LeanActor`` / ``LeanCritic``; same
-   results), TorchRL's recipe with TorchRL's own modules step by step, and the
-   ``(reference paths)`` rows (``agent.lean = False``) isolate that speed-up;
-   then the time split of one DALI-S-χ update, default and lean, and the
+   for the -x variants, see :data:`CHEAP_STARTS`); every configuration runs TorchRL's
+   modules (the lean stack, the default before issue 27, is retired);
+   then the time split of one DALI-S-χ update, default and cheap, and the
    heaviest operators;
 4. optionally (``--compile SECONDS``, ``--compile-scopes``), ``Agent.compile("steps")``
-   (one world-model rollout step, the lean one included, and one imagination step compiled) and
+   (one world-model rollout step and one imagination step compiled) and
    ``Agent.compile("update")`` (the whole forward + backward), each in a
    subprocess bounded to ``SECONDS``: the compiling update's time and the
-   speed-up (CPU time), default and lean.
+   speed-up (CPU time), default and cheap.
 
 Run with ``OMP_NUM_THREADS=1 python benchmarks/bench_update.py`` (about 5
 minutes on a 2-core CPU, longer when it is shared; ``--repeats 1`` or
@@ -50,9 +47,6 @@ import torch
 from tensordict import TensorDict
 
 OBS, ACT = 24, 6
-#: How an update evaluates its networks (``Agent.lean``): "lean" (the default: FusedRSSM rollout and imagined
-#: prior, LeanActor / LeanCritic) or "reference" (TorchRL's modules step by step; same results up to rounding).
-EVALUATIONS = ("lean", "reference")
 SMALL_CONFIGS = ["torchrl-dreamer", "dreamer-dr", "dali-s", "dali-s-x", "dali-d", "dali-d-x"]
 PAPER_PARAMS = {"dreamer-dr": 15.73e6, "dali-s": 16.45e6}
 
@@ -104,7 +98,6 @@ class Update:
         size: str,
         window: int = 64,
         overrides: dict | None = None,
-        evaluation: str = "lean",
         device: str | None = None,
     ):
         from torchrl.objectives import DreamerV3ModelLoss
@@ -115,10 +108,6 @@ class Update:
         self.agent = make_agent(variant, _env(), size=size, window=window, device=device, **(overrides or {}))
         self.optimizer = self.agent.optimizer()
         self.torchrl = config == "torchrl-dreamer"
-        # TorchRL's recipe always runs TorchRL's own step-by-step modules (its value loss included).
-        if evaluation not in EVALUATIONS:
-            raise ValueError(f"unknown evaluation {evaluation!r}; allowed values are {list(EVALUATIONS)}")
-        self.agent.lean = evaluation == "lean" and not self.torchrl
         if self.torchrl:
             agent = self.agent
             self.model_loss = DreamerV3ModelLoss(
@@ -265,18 +254,18 @@ def small_timings(repeats: int) -> None:
     print(f"   peak resident memory of this process so far: {peak:.0f} MB")
 
 
-#: The lean settings (opt-in, they change what an update computes; see ``AgentConfig``): imagination
+#: The cheap settings (opt-in, they change what an update computes; see ``AgentConfig``): imagination
 #: from a random subset of the posterior states instead of all ``B x L`` (DreamerV3), and for
 #: lambda_cross > 0 ``history = K - 2``, with which the world-model pass starts exactly ``K`` steps before
 #: the context segment's end, so that L_cross reuses its posterior sample instead of a second K-step unroll
 #: (the same replay slice of 2K - 1 steps, one more world-model step; the window of the first world-model
 #: step then starts at the slice's first token, whose previous action is unknown and zero, so that one ĉ
 #: can differ from the one the policy computed online).
-LEAN_STARTS = 128
+CHEAP_STARTS = 128
 
 
-def lean_overrides(config: str, window: int = 64) -> dict:
-    overrides = {"imagination_starts": LEAN_STARTS}
+def cheap_overrides(config: str, window: int = 64) -> dict:
+    overrides = {"imagination_starts": CHEAP_STARTS}
     if config.endswith("-x"):
         overrides["history"] = window - 2
     return overrides
@@ -297,25 +286,23 @@ def _rounds(entries: dict, repeats: int) -> dict:
     return {name: (min(wall[name]), min(cpu[name])) for name in entries}
 
 
-#: (row, configuration, lean settings, evaluation); "(reference paths)" rows isolate the lean evaluation's speed-up.
+#: (row, configuration, cheap settings).
 TINY_CONFIGS = [
-    ("torchrl-dreamer", "torchrl-dreamer", None, "reference"),
-    ("dreamer-dr", "dreamer-dr", None, "lean"),
-    ("dali-s", "dali-s", None, "lean"),
-    ("dali-s-x", "dali-s-x", None, "lean"),
-    ("dali-s-x (reference paths)", "dali-s-x", None, "reference"),
-    ("dali-d-x", "dali-d-x", None, "lean"),
-    ("dreamer-dr lean", "dreamer-dr", "lean", "lean"),
-    ("dali-s-x lean", "dali-s-x", "lean", "lean"),
-    ("dali-s-x lean (reference paths)", "dali-s-x", "lean", "reference"),
-    ("dali-d-x lean", "dali-d-x", "lean", "lean"),
+    ("torchrl-dreamer", "torchrl-dreamer", False),
+    ("dreamer-dr", "dreamer-dr", False),
+    ("dali-s", "dali-s", False),
+    ("dali-s-x", "dali-s-x", False),
+    ("dali-d-x", "dali-d-x", False),
+    ("dreamer-dr cheap", "dreamer-dr", True),
+    ("dali-s-x cheap", "dali-s-x", True),
+    ("dali-d-x cheap", "dali-d-x", True),
 ]
 
 
 def tiny_timings(repeats: int) -> None:
     print("\n== tiny preset (about 0.2M parameters), eager, 1 thread, K = 64 ==")
     print(
-        f"   lean: imagination_starts={LEAN_STARTS} (of B x L), and history=K-2 for the -x variants "
+        f"   cheap: imagination_starts={CHEAP_STARTS} (of B x L), and history=K-2 for the -x variants "
         "(L_cross reuses the world-model pass)"
     )
     print(
@@ -325,9 +312,9 @@ def tiny_timings(repeats: int) -> None:
     )
     for length in (64, 16):
         entries = {}
-        for name, config, lean, evaluation in TINY_CONFIGS:
+        for name, config, cheap in TINY_CONFIGS:
             torch.manual_seed(0)
-            update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None, evaluation=evaluation)
+            update = Update(config, "tiny", overrides=cheap_overrides(config) if cheap else None)
             entries[name] = (update, synthetic_sample(16, update.sample_length(length)))
         best = _rounds(entries, repeats)
         base_wall, base_cpu = best["torchrl-dreamer"]
@@ -349,57 +336,16 @@ def tiny_timings(repeats: int) -> None:
         "world-model steps at 16 x 16 too)"
     )
     isolated_timings()
-    rssm_rollout_costs()
     phases("dali-s-x")
-    phases("dali-s-x", lean=True)
+    phases("dali-s-x", cheap=True)
 
 
-def rssm_rollout_costs(repeats: int = 5) -> None:
-    """The posterior rollout alone (tiny, 16 x 64, forward + backward): FusedRSSM vs TorchRL's modules."""
-    from bench_rssm import rollout_case
-    from torch.profiler import ProfilerActivity, profile
-
-    batch, time_steps = 16, 64
-    print(f"\n  RSSM posterior rollout alone (tiny, {batch} x {time_steps}, forward + backward, CPU time):")
-    for integration in ("none", "deep"):
-        wm, td = rollout_case("tiny", integration, batch, time_steps)
-
-        def run(lean, wm=wm, td=td):
-            wm.lean_rssm = lean
-            out = wm.rollout(td)
-            keys = [("next", "prior_logits"), ("next", "posterior_logits"), ("next", "belief")]
-            sum(out.get(key).square().mean() for key in keys).backward()
-
-        cpu = {True: [], False: []}
-        for lean in cpu:
-            run(lean)
-        for _ in range(repeats):
-            for lean in cpu:
-                c0 = time.process_time()
-                run(lean)
-                cpu[lean].append(time.process_time() - c0)
-        ops = {}
-        for lean in cpu:
-            wm.lean_rssm = lean
-            with profile(activities=[ProfilerActivity.CPU]) as forward:
-                wm.rollout(td)
-            with profile(activities=[ProfilerActivity.CPU]) as both:
-                run(lean)
-            ops[lean] = [sum(e.count for e in p.key_averages() if e.key.startswith("aten::")) for p in (forward, both)]
-        for lean, label in ((False, "TorchRL modules"), (True, "FusedRSSM")):
-            print(
-                f"    {integration:<5} {label:<16} {1000 * min(cpu[lean]):6.1f} ms  "
-                f"aten calls per step: {ops[lean][0] / time_steps:4.0f} forward, {ops[lean][1] / time_steps:5.0f} "
-                f"forward + backward" + (f"   speed-up {min(cpu[False]) / min(cpu[True]):.2f}x" if lean else "")
-            )
-
-
-def phases(config: str, lean: bool = False) -> None:
+def phases(config: str, cheap: bool = False) -> None:
     """Where the time of one tiny update goes (batch 16 x 64)."""
     from torch.profiler import ProfilerActivity, profile
 
     torch.manual_seed(0)
-    update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None)
+    update = Update(config, "tiny", overrides=cheap_overrides(config) if cheap else None)
     agent = update.agent
     sample = synthetic_sample(16, update.sample_length(64))
     update(sample)
@@ -425,7 +371,7 @@ def phases(config: str, lean: bool = False) -> None:
             lambda: (agent.clip_gradients(), update.optimizer.step(), agent.target_updater.step()),
         )
     whole = sum(clock.values())
-    label = f"{config}{' lean' if lean else ''}"
+    label = f"{config}{' cheap' if cheap else ''}"
     print(f"\n  time split of one {label} update (tiny, 16 x 64, CPU time): {whole / 2:.3f} s")
     for name, seconds in clock.items():
         print(f"    {name:<34} {seconds / 2:6.3f} s  {100 * seconds / whole:5.1f}%")
@@ -438,12 +384,12 @@ def phases(config: str, lean: bool = False) -> None:
     print("\n".join("    " + line for line in table.splitlines()))
 
 
-def compile_worker(config: str, length: int, scope: str, lean: bool = False, repeats: int = 3) -> dict:
+def compile_worker(config: str, length: int, scope: str, cheap: bool = False, repeats: int = 3) -> dict:
     torch.manual_seed(0)
     # TorchRL's recipe (eager) runs in this process too, interleaved: a same-process ratio.
     baseline = Update("torchrl-dreamer", "tiny")
     baseline_entry = (baseline, synthetic_sample(16, baseline.sample_length(length)))
-    update = Update(config, "tiny", overrides=lean_overrides(config) if lean else None)
+    update = Update(config, "tiny", overrides=cheap_overrides(config) if cheap else None)
     sample = synthetic_sample(16, update.sample_length(length))
     eager = _rounds({"eager": (update, sample), "torchrl": baseline_entry}, repeats)
     if scope == "none":  # eager only (isolated_timings)
@@ -467,14 +413,14 @@ def isolated_timings() -> None:
     """Each configuration in its own process, only TorchRL's recipe beside it (interleaved, best of 5 rounds).
 
     The main tiny table keeps eleven configurations alive in one process, whose memory and caches
-    the overhead-bound lean updates feel more than TorchRL's recipe; one agent per process is what a run sees.
+    the overhead-bound cheap updates feel more than TorchRL's recipe; one agent per process is what a run sees.
     """
     print("\n  one configuration per process beside TorchRL's recipe (tiny, 16 x 64, CPU time, best of 5):")
-    for config, lean in (("dreamer-dr", True), ("dali-s-x", True), ("dali-d-x", True), ("dali-s-x", False)):
-        args = ["--compile-worker", config, "--scope", "none", "--length", "64"] + (["--lean"] if lean else [])
+    for config, cheap in (("dreamer-dr", True), ("dali-s-x", True), ("dali-d-x", True), ("dali-s-x", False)):
+        args = ["--compile-worker", config, "--scope", "none", "--length", "64"] + (["--cheap"] if cheap else [])
         row = _spawn(args)
         eager, torchrl = row["eager"][1], row["torchrl"]
-        label = f"{config}{' lean' if lean else ''}"
+        label = f"{config}{' cheap' if cheap else ''}"
         print(
             f"    {label:<16} {eager * 1000:6.1f} ms ({1 / eager:5.2f} upd/s)   "
             f"torchrl-dreamer {torchrl * 1000:6.1f} ms   x torchrl {torchrl / eager:5.2f}",
@@ -485,10 +431,10 @@ def isolated_timings() -> None:
 def compile_timings(budget: float, scopes: tuple[str, ...] = ("steps", "update")) -> None:
     print(f"\n== torch.compile (tiny, batch 16 x 64), each run bounded to {budget:.0f} s; CPU seconds/update ==")
     for scope in scopes:
-        for config, lean in (("dreamer-dr", False), ("dali-s-x", False), ("dreamer-dr", True), ("dali-s-x", True)):
-            label = f"{config}{' lean' if lean else ''}"
+        for config, cheap in (("dreamer-dr", False), ("dali-s-x", False), ("dreamer-dr", True), ("dali-s-x", True)):
+            label = f"{config}{' cheap' if cheap else ''}"
             t0 = time.perf_counter()
-            args = ["--compile-worker", config, "--scope", scope, "--length", "64"] + (["--lean"] if lean else [])
+            args = ["--compile-worker", config, "--scope", scope, "--length", "64"] + (["--cheap"] if cheap else [])
             row = _spawn(args, timeout=budget)
             if row is None:
                 print(f"  {scope:<6} {label:<15} did not finish compiling within {time.perf_counter() - t0:.0f} s")
@@ -522,11 +468,11 @@ def main() -> None:
     parser.add_argument("--compile-worker", help=argparse.SUPPRESS)
     parser.add_argument("--scope", default="steps", help=argparse.SUPPRESS)
     parser.add_argument("--length", type=int, default=64, help=argparse.SUPPRESS)
-    parser.add_argument("--lean", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--cheap", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.compile_worker:
         repeats = 5 if args.scope == "none" else 3
-        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope, args.lean, repeats)))
+        print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope, args.cheap, repeats)))
         return
     print(
         f"torch {torch.__version__}, threads {torch.get_num_threads()}, "

@@ -13,12 +13,12 @@ Parts, each in its own subprocess with its own time box (a part that runs out is
 1. ``env``: torch / CUDA / GPU / package versions, ``nvidia-smi``, the machine load, and one rendered
    64 x 64 walker frame (pixels need EGL there);
 2. ``tests``: ``pytest -m "cuda and not slow"`` (tests/test_cuda.py and the ``cuda`` cases of
-   tests/test_agent_lean.py and tests/test_gradient_rules.py: lean vs reference update, gradient rules,
+   tests/test_rollout_backend.py and tests/test_gradient_rules.py: compiled vs eager update, gradient rules,
    a short ``--preset cpu --set device=cuda`` training run, its checkpoint read on the CPU);
 3. ``update``: ms per full update (forward, backward, clipping, Adam, slow critic) at the small preset,
    batch 16 x 64 (``benchmarks/bench_update.py``'s cases) for TorchRL's own DreamerV3 losses
-   (``torchrl-dreamer``), ``dreamer-dr`` and ``dali-s-x``; this package's two on the lean paths
-   (``Agent.lean``, the default) and on TorchRL's modules (``reference``); eager, and peak GPU memory;
+   (``torchrl-dreamer``), ``dreamer-dr`` and ``dali-s-x`` (this package's losses on TorchRL's modules);
+   eager, and peak GPU memory;
 4. ``compiled``: the same three, compiled and CUDA-graphed as TorchRL 0.15's DreamerV3 recipe does
    (``Agent.compile("update+cudagraphs")``: ``torch.compile`` of the forward + backward inside
    tensordict's ``CudaGraphModule``): the compile time apart (the first calls), then ms per compiled call
@@ -144,13 +144,13 @@ def _sizes(args) -> tuple[str, int, int, int]:
     return ("tiny", 2, 8, 8) if args.cpu_dry_run else ("small", 16, 64, 64)
 
 
-def _make(config: str, evaluation: str, args):
+def _make(config: str, args):
     import torch
     from bench_update import Update, synthetic_sample
 
     size, batch, length, window = _sizes(args)
     torch.manual_seed(0)
-    update = Update(config, size, window=window, evaluation=evaluation, device=args.device)
+    update = Update(config, size, window=window, device=args.device)
     sample = synthetic_sample(batch, update.sample_length(length)).to(args.device)
     return update, sample
 
@@ -169,18 +169,15 @@ def part_update(args, result: dict, save) -> None:
     device = torch.device(args.device)
     size, batch, length, window = _sizes(args)
     result["setting"] = f"{size} preset, batch {batch} x {length}, K = {window}, eager"
-    cases = [("torchrl-dreamer", "reference")] + [
-        (c, e) for c in ("dreamer-dr", "dali-s-x") for e in ("lean", "reference")
-    ]
     repeats = 2 if args.cpu_dry_run else 10
     rows = result.setdefault("rows", {})
-    for config, evaluation in cases:
-        update, sample = _make(config, evaluation, args)
+    for config in ("torchrl-dreamer", "dreamer-dr", "dali-s-x"):
+        update, sample = _make(config, args)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         first = _timed(update, sample, device)
         times = [_timed(update, sample, device) for _ in range(repeats)]
-        rows[f"{config} ({evaluation})"] = {
+        rows[config] = {
             "first_ms": first,
             "median_ms": statistics.median(times),
             "min_ms": min(times),
@@ -188,9 +185,9 @@ def part_update(args, result: dict, save) -> None:
         }
         save()
         del update, sample
-    base = rows.get("dreamer-dr (lean)", {}).get("median_ms")
+    base = rows.get("dreamer-dr", {}).get("median_ms")
     ratios = {name: row["median_ms"] / base for name, row in rows.items()} if base else {}
-    result["x_dreamer_dr_lean"] = ratios
+    result["x_dreamer_dr"] = ratios
     save()
 
 
@@ -245,10 +242,9 @@ def part_compiled(args, result: dict, save) -> None:
         torch.compile = lambda fn, **kwargs: fn
         result["note"] = "dry run: torch.compile replaced by the identity (the wiring is checked, not the compiler)"
     for config in CONFIGS:
-        evaluation = "reference" if config == "torchrl-dreamer" else "lean"
-        update, sample = _make(config, evaluation, args)
+        update, sample = _make(config, args)
         agent, optimizer = update.agent, update.optimizer
-        row = rows.setdefault(f"{config} ({evaluation})", {})
+        row = rows.setdefault(config, {})
         if config == "torchrl-dreamer":
             row["note"] = _graph_torchrl(update, device, warmup, scan=not args.cpu_dry_run, **compile_kwargs)
         elif graphs:
@@ -388,9 +384,9 @@ def markdown(report: dict) -> str:
     update = report["parts"].get("update", {})
     if update.get("rows"):
         lines += ["", f"## update ({update.get('setting')})", ""]
-        lines += ["| config | ms/update (median) | min | first | x dreamer-dr lean | peak MiB |"]
+        lines += ["| config | ms/update (median) | min | first | x dreamer-dr | peak MiB |"]
         lines += ["|---|---|---|---|---|---|"]
-        ratios = update.get("x_dreamer_dr_lean", {})
+        ratios = update.get("x_dreamer_dr", {})
         for name, row in update["rows"].items():
             lines.append(
                 f"| {name} | {_fmt(row['median_ms'])} | {_fmt(row['min_ms'])} | {_fmt(row['first_ms'])} | "

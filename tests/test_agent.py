@@ -101,27 +101,23 @@ def test_ground_truth_context_is_normalised_and_required():
 
 
 @pytest.mark.torch_compat
-@pytest.mark.parametrize("path", ["reference", "lean actor", "lean"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["float32", "float64"])
 @pytest.mark.parametrize("use_reinforce", [False, True])
-def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, float64_rms_norm):
+def test_dreamer_dr_actor_loss_is_torchrls(dtype, use_reinforce, float64_rms_norm):
     """DALIActorLoss (tensor imagination) gives TorchRL's DreamerV3ActorLoss (DreamerEnv imagination).
 
-    ``reference`` (the actor called on a TensorDict per step, TorchRL's prior module) and ``lean actor``
-    (the LeanActor / LeanCritic tensor path) run in float32. Their results may differ from TorchRL's by an
-    ulp (another evaluation order, and torch's kernels differ between versions and thread counts); the
-    symexp'd rewards (here up to ~3e6) amplify that to ~6e-6 relative, so each tensor is compared at
-    ``1e-5`` of its largest entry (measured worst 8e-7 on torch 2.13 and 2.14). ``lean`` (the default:
-    the FusedRSSM prior too) is compared in float64, where the orders agree to ~1e-15, at 1e-10.
+    The actor is called on a TensorDict per step and the prior is TorchRL's module, as in TorchRL's loss.
+    In float32 the results may differ from TorchRL's by an ulp (another evaluation order, and torch's
+    kernels differ between versions and thread counts); the symexp'd rewards (here up to ~3e6) amplify
+    that to ~6e-6 relative, so each tensor is compared at ``1e-5`` of its largest entry (measured worst
+    8e-7 on torch 2.13 and 2.14); in float64 at 1e-10.
     """
     torch.manual_seed(0)
     agent = make_agent("dreamer-dr", make_env("walker-walk"), size="tiny", use_reinforce=use_reinforce)
-    agent.actor_loss.lean = path != "reference"
-    agent.actor_loss.imagination.lean = path == "lean"
     with torch.no_grad():  # non-trivial rewards, continuations and values
         for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
             for p in net.parameters():
                 p.normal_(0, 0.3)
-    dtype = torch.float32
 
     def tolerance(ref):
         if not ref.is_floating_point():
@@ -130,12 +126,10 @@ def test_dreamer_dr_actor_loss_is_torchrls(path, use_reinforce, float64_rms_norm
             return {"rtol": 1e-10, "atol": 1e-10}
         return {"rtol": 1e-5, "atol": 1e-5 * float(ref.detach().abs().max())}
 
-    if path == "lean":
+    if dtype == torch.float64:
         for module in (agent.world_model, agent.actor, agent.critic, agent.actor_loss):
             module.double()
-        dtype = torch.float64
     reference = make_torchrl_actor_loss(agent).to(dtype)
-    assert (agent.actor_loss.lean_actor() is not None) == (path != "reference")
     start = TensorDict(
         {
             "state": torch.zeros(6, agent.size.state_dim, dtype=dtype),

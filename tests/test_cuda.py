@@ -1,5 +1,5 @@
 """On a CUDA device (skipped without one; ``pytest -m cuda`` selects these and the ``cuda`` cases of
-tests/test_agent_lean.py and tests/test_gradient_rules.py): a short training run of the command line, its
+tests/test_rollout_backend.py and tests/test_gradient_rules.py): a short training run of the command line, its
 checkpoint read on the CPU and evaluated on both devices, and the CUDA-graphed update."""
 
 import json
@@ -81,7 +81,7 @@ def test_a_cuda_checkpoint_loads_and_evaluates_on_the_cpu_and_on_cuda(cuda_run):
 
 @pytest.mark.slow
 def test_the_cuda_graphed_update_equals_eager_where_it_is_deterministic():
-    """As tests/test_agent_lean.py's compiled test: random draws differ, L_FD and the context grads must not."""
+    """As tests/test_rollout_backend.py's compiled test: random draws differ, L_FD and the context grads must not."""
     torch.manual_seed(0)
     agent = make_agent(
         "dali-s", make_env("walker-walk"), size="tiny", window=4, horizon=3, imagination_starts=8, device="cuda"

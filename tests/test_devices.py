@@ -59,13 +59,9 @@ def _tensors(tree):
     return [v for v in tree.values(True, True) if isinstance(v, torch.Tensor)]
 
 
-@pytest.mark.parametrize(
-    ("name", "lean"),
-    [("dreamer-dr", False), ("crssm-s", True), ("dali-s-x", True), ("dali-s-x", False), ("dali-d-x", True)],
-    ids=["dreamer-dr-torchrl", "crssm-s-lean", "dali-s-x-lean", "dali-s-x-torchrl", "dali-d-x-lean"],
-)
-def test_a_whole_update_and_an_acting_step_stay_on_the_agent_device(name, lean, swap_params):
-    agent = make_agent(name, make_env("walker-walk"), size="tiny", window=4, imagination_starts=8, lean=lean)
+@pytest.mark.parametrize("name", ["dreamer-dr", "crssm-s", "dali-s-x", "dali-d-x"])
+def test_a_whole_update_and_an_acting_step_stay_on_the_agent_device(name, swap_params):
+    agent = make_agent(name, make_env("walker-walk"), size="tiny", window=4, imagination_starts=8)
     optimizer_params = [id(p) for group in agent.param_groups.values() for p in group]
     assert agent.to("meta") is agent and agent.device == torch.device("meta")
     assert [id(p) for group in agent.param_groups.values() for p in group] == optimizer_params

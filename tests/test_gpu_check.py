@@ -46,16 +46,10 @@ def test_a_cpu_dry_run_runs_every_part_and_writes_one_report(tmp_path):
     assert parts["env"]["render"].startswith("ok: egl, frame (3, 64, 64)")  # pixels need EGL on the GPU machine
     assert parts["tests"]["returncode"] == 0 and "skipped" in parts["tests"]["summary"]  # no CUDA: all skip
     rows = parts["update"]["rows"]
-    assert sorted(rows) == [
-        "dali-s-x (lean)",
-        "dali-s-x (reference)",
-        "dreamer-dr (lean)",
-        "dreamer-dr (reference)",
-        "torchrl-dreamer (reference)",
-    ]
+    assert sorted(rows) == ["dali-s-x", "dreamer-dr", "torchrl-dreamer"]
     assert all(row["median_ms"] > 0 for row in rows.values())
-    assert parts["update"]["x_dreamer_dr_lean"]["dreamer-dr (lean)"] == 1.0
-    assert list(parts["compiled"]["rows"]) == ["dali-s-x (lean)", "dreamer-dr (lean)", "torchrl-dreamer (reference)"]
+    assert parts["update"]["x_dreamer_dr"]["dreamer-dr"] == 1.0
+    assert list(parts["compiled"]["rows"]) == ["dali-s-x", "dreamer-dr", "torchrl-dreamer"]
     assert all(row["compiled_ms"] > 0 and row["phase"] == "done" for row in parts["compiled"]["rows"].values())
     training = parts["training"]
     assert training["env_steps"] == 80 and training["updates"] > 0 and training["updates_per_s"] > 0

@@ -243,12 +243,11 @@ def _length(agent, segment):
     return (K - 2) + K + 1 if segment == "end-reuse" else max(agent.sample_length(L), 2 * K - 1)
 
 
-def _losses(env, segment, gradient, lean=True, zero_w_z=False):
+def _losses(env, segment, gradient, zero_w_z=False):
     torch.manual_seed(0)
     agent = make_agent(
         "dali-s-x", env, size="tiny", window=K, horizon=4, posterior_context_gradient=gradient, **SEGMENTS[segment]
     )
-    agent.lean = lean
     if zero_w_z:
         with torch.no_grad():
             for p in agent.cross_maps.w_z.parameters():
@@ -304,19 +303,6 @@ def test_the_frozen_posterior_is_the_world_models_posterior(env):
     state = output["next", "state"]
     z = loss.posterior_sample_through_context(output["next", "belief"], output["next", "obs_embedding"], context, state)
     torch.testing.assert_close(z, state)
-
-
-def test_the_lean_and_torchrl_paths_give_the_same_context_gradients(env):
-    grads = []
-    for lean in (True, False):
-        agent, losses = _losses(env, "end-unroll", gradient=True, lean=lean)
-        assert agent.world_model_loss.uses_lean_path() is lean
-        _zero(agent)
-        (losses["loss_cross_z"] + losses["loss_cross_context"]).backward()
-        grads.append([p.grad.clone() for p in agent.param_groups["context"] if p.grad is not None])
-    assert len(grads[0]) == len(grads[1]) > 0
-    for lean, ref in zip(*grads, strict=True):
-        torch.testing.assert_close(lean, ref, rtol=1e-5, atol=1e-5 * float(ref.abs().max()))
 
 
 @pytest.mark.parametrize(

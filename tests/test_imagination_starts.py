@@ -1,4 +1,4 @@
-"""The lean-update options: imagination from a random subset of start states (``imagination_starts``)."""
+"""Imagination from a random subset of start states (``imagination_starts``)."""
 
 import pytest
 import torch

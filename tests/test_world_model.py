@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from torchrl.modules import RSSMPriorV3
 
 from torchrl_dali.agent import make_agent
-from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3
+from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, prior_input
 from torchrl_dali.modules.presets import PRESETS, get_preset
 from torchrl_dali.modules.world_model import ContextWorldModel
 
@@ -128,8 +128,9 @@ def test_deep_context_enters_the_recurrence_and_the_heads(models):
             out1 = net.model[:-1](torch.cat(wm.head_inputs(z, h, c1.expand(3, 5, -1)), -1))
             out2 = net.model[:-1](torch.cat(wm.head_inputs(z, h, c2.expand(3, 5, -1)), -1))
         assert not torch.allclose(out1, out2), type(net).__name__
-    # Readers: the detaching module, the rollout (its prior), the decoder, reward and continue heads.
-    assert _context_readers(wm) == ["TensorDictModule", "ContextRSSMRolloutV3"] + ["TensorDictModule"] * 3
+    # Readers: the detaching module, the prior's [a, ĉ] input, the decoder, reward and continue heads.
+    assert _context_readers(wm) == ["TensorDictModule"] * 5
+    assert type(wm.rollout).__name__ == "ContextRSSMRolloutV3" and wm.rollout.action_key == "action_context"
 
 
 def test_shallow_recurrence_context_enters_the_recurrence_only():
@@ -155,8 +156,8 @@ def test_shallow_recurrence_context_enters_the_recurrence_only():
         torch.testing.assert_close(
             net(*wm.head_inputs(z, h, c1.expand(3, 5, -1))), net(*wm.head_inputs(z, h, c2.expand(3, 5, -1)))
         )
-    # Readers: the detaching module and the rollout (its prior) only.
-    assert _context_readers(wm) == ["TensorDictModule", "ContextRSSMRolloutV3"]
+    # Readers: the detaching module and the prior's [a, ĉ] input only.
+    assert _context_readers(wm) == ["TensorDictModule", "TensorDictModule"]
     assert "shallow_input='recurrence'" in wm.extra_repr()
 
 
@@ -165,7 +166,7 @@ def test_deep_recurrence_detaches_the_context():
         context_dim=2, action_dim=1, hidden_dim=8, rnn_hidden_dim=8, num_categoricals=2, num_classes=2, num_blocks=2
     )
     context = torch.randn(3, 2, requires_grad=True)
-    _, state, belief = prior(torch.zeros(3, 4), torch.zeros(3, 8), torch.zeros(3, 1), context)
+    _, state, belief = prior(torch.zeros(3, 4), torch.zeros(3, 8), prior_input(torch.zeros(3, 1), context))
     (belief.sum() + state.sum()).backward()
     assert context.grad is None
     assert prior.rnn.context_projection[0].weight.grad.abs().sum() > 0  # θ still learns from c
@@ -196,15 +197,19 @@ def test_world_model_detaches_a_context_with_gradient(models):
 def test_deep_fast_and_tensordict_rollouts_agree(models):
     wm = models["deep"]
     td = _sample(wm, context=torch.randn(CTX))
+    inputs = list(wm.module)[: list(wm.module).index(wm.rollout)]  # ĉ detached, e(o), [a, ĉ]
+    with torch.no_grad():
+        for module in inputs:
+            td = module(td)
     torch.manual_seed(3)
     with torch.no_grad():
-        fast = wm.rollout(wm.module[1](wm.module[0](td.clone())))
+        fast = wm.rollout(td.clone())
     assert wm.rollout._fast_path
     wm.rollout._fast_path = False
     try:
         torch.manual_seed(3)
         with torch.no_grad():
-            slow = wm.rollout(wm.module[1](wm.module[0](td.clone())))
+            slow = wm.rollout(td.clone())
     finally:
         wm.rollout._fast_path = True
     for key in [("next", "belief"), ("next", "posterior_logits")]:
