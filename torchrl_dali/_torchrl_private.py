@@ -25,9 +25,17 @@ package imports a private TorchRL name.
   straight-through sample from them. TorchRL would need to export it (as it exports
   ``two_hot_encode``).
 
-Subclassing :class:`~torchrl.modules.RSSMRolloutV3` also overrides one private method,
-``_check_fast_path`` (TorchRL's accepts the exact class ``RSSMPriorV3`` only, not a
-subclass); TorchRL would need an ``isinstance`` test there.
+Private *methods* of public TorchRL classes cannot move here; they are used in three places:
+
+- ``RSSMRolloutV3._check_fast_path`` is overridden by
+  :class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMRolloutV3` (TorchRL's accepts the
+  exact class ``RSSMPriorV3`` only, not a subclass); TorchRL would need an ``isinstance`` test.
+- ``RSSMPriorV3._update_belief`` (the recurrence without the prior head) is the acting path's
+  step (:meth:`~torchrl_dali.modules.world_model.ContextWorldModel.update_belief`), as TorchRL's
+  own ``RSSMStateEstimatorV3`` uses it; TorchRL would need it public.
+- ``DreamerV3ActorLoss._return_scale`` (the percentile return normalisation) is called by
+  :class:`~torchrl_dali.objectives.behaviour.DALIActorLoss`, whose forward is TorchRL's with
+  its own imagination; TorchRL would need an imagination hook (or a public ``return_scale``).
 
 Examples:
     >>> import torch
