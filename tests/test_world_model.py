@@ -128,8 +128,8 @@ def test_deep_context_enters_the_recurrence_and_the_heads(models):
             out1 = net.model[:-1](torch.cat(wm.head_inputs(z, h, c1.expand(3, 5, -1)), -1))
             out2 = net.model[:-1](torch.cat(wm.head_inputs(z, h, c2.expand(3, 5, -1)), -1))
         assert not torch.allclose(out1, out2), type(net).__name__
-    # Readers: the detaching module, the prior's [a, ĉ] input, the decoder, reward and continue heads.
-    assert _context_readers(wm) == ["TensorDictModule"] * 5
+    # Readers: the detaching module (it also writes the prior's [a, ĉ]), the decoder, reward and continue heads.
+    assert _context_readers(wm) == ["TensorDictModule"] * 4
     assert type(wm.rollout).__name__ == "ContextRSSMRolloutV3" and wm.rollout.action_key == "action_context"
 
 
@@ -156,8 +156,8 @@ def test_shallow_recurrence_context_enters_the_recurrence_only():
         torch.testing.assert_close(
             net(*wm.head_inputs(z, h, c1.expand(3, 5, -1))), net(*wm.head_inputs(z, h, c2.expand(3, 5, -1)))
         )
-    # Readers: the detaching module and the prior's [a, ĉ] input only.
-    assert _context_readers(wm) == ["TensorDictModule", "TensorDictModule"]
+    # Readers: the detaching module only (it also writes the prior's [a, ĉ]).
+    assert _context_readers(wm) == ["TensorDictModule"]
     assert "shallow_input='recurrence'" in wm.extra_repr()
 
 
@@ -197,7 +197,7 @@ def test_world_model_detaches_a_context_with_gradient(models):
 def test_deep_fast_and_tensordict_rollouts_agree(models):
     wm = models["deep"]
     td = _sample(wm, context=torch.randn(CTX))
-    inputs = list(wm.module)[: list(wm.module).index(wm.rollout)]  # ĉ detached, e(o), [a, ĉ]
+    inputs = list(wm.module)[: list(wm.module).index(wm.rollout)]  # ĉ detached with [a, ĉ], then e(o)
     with torch.no_grad():
         for module in inputs:
             td = module(td)

@@ -95,6 +95,11 @@ def _detach(value: torch.Tensor) -> torch.Tensor:
     return value.detach()
 
 
+def _detach_and_prior_input(context: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    context = context.detach()
+    return context, prior_input(action, context)
+
+
 def _concat_detached(embedding: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
     return torch.cat([embedding, context.detach().to(embedding.dtype)], -1)
 
@@ -238,7 +243,14 @@ class ContextWorldModel(TensorDictSequential):
         obs_next = nxt(obs_key)
         head_keys = [("next", "state"), ("next", "belief")] + ([ctx] if deep else [])
         modules = []
-        if integration != "none":
+        # The recurrence's per-step input [a, ĉ] is written by the first module, with the detached ĉ, so that
+        # the module indices (and checkpoints' parameter names) are the same for every variant.
+        step_key = "action_context" if in_recurrence else action_key
+        if in_recurrence:
+            modules.append(
+                TensorDictModule(_detach_and_prior_input, in_keys=[ctx, action_key], out_keys=[ctx, step_key])
+            )
+        elif integration != "none":
             modules.append(TensorDictModule(_detach, in_keys=[ctx], out_keys=[ctx]))
         if in_posterior:
             modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "obs_embedding")]))
@@ -251,10 +263,6 @@ class ContextWorldModel(TensorDictSequential):
             )
         else:
             modules.append(TensorDictModule(encoder, in_keys=[obs_next], out_keys=[("next", "encoded_latents")]))
-        step_key = action_key
-        if in_recurrence:
-            step_key = "action_context"
-            modules.append(TensorDictModule(prior_input, in_keys=[action_key, ctx], out_keys=[step_key]))
         prior_module = TensorDictModule(
             prior,
             in_keys=["state", "belief", step_key],
