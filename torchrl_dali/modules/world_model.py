@@ -352,8 +352,8 @@ class ContextWorldModel(TensorDictSequential):
         check_rollout_backend(backend)
         if backend == "scan":
             self.rollout.compile_rollout("scan", options={"fallback_random": True})
-        else:
-            self.rollout.compile_rollout("step", compile=False)  # TorchRL's eager loop, uncompiled
+        elif self.rollout_backend == "scan":
+            self.rollout.compile_rollout("step", compile=False)  # back to TorchRL's eager loop, uncompiled
         self.__dict__["_rollout_backend"] = backend
 
     # Tensor-level helpers (acting policy, imagination, context unroll) -------
