@@ -1,4 +1,4 @@
-"""``Agent.lean``: one switch for every lean evaluation path, and a whole update that does not depend on it."""
+"""Agent options on TorchRL's path: the recurrence backend, old configs' retired keys, opt-in compilation."""
 
 import pytest
 import torch
@@ -6,9 +6,9 @@ from tensordict import TensorDict
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
+from torchrl_dali.training.config import TrainConfig, make_config
 
 OBS, ACT = 24, 6
-TIGHT = {"rtol": 1e-9, "atol": 1e-10}
 
 
 def _sample(batch: int, time: int) -> TensorDict:
@@ -40,82 +40,47 @@ def _sample(batch: int, time: int) -> TensorDict:
     )
 
 
-def _paths(agent) -> dict:
-    """Which evaluation each piece of the next update will run."""
-    return {
-        "posterior rollout": agent.world_model.rollout.uses_lean_path(),
-        "world-model terms": agent.world_model_loss.uses_lean_path(),
-        "imagined prior": agent.actor_loss.imagination.lean,
-        "actor": agent.actor_loss.lean_actor() is not None,
-        "value loss": agent.value_loss.lean,
-    }
-
-
-#: On CUDA (other kernels, other summation orders) the two paths are held to float32's default tolerance.
-DEVICES = [pytest.param("cpu", id="cpu"), pytest.param("cuda", id="cuda", marks=pytest.mark.cuda)]
-CUDA_TOLERANCE = {"rtol": 1.3e-6, "atol": 1e-5}
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("name", ["dali-s-x", "dali-d", "crssm-d"])
-def test_agent_lean_switches_every_path_and_keeps_the_update(name, device, float64_rms_norm):
-    torch.manual_seed(0)
-    tolerance = TIGHT if device == "cpu" else CUDA_TOLERANCE
-    agent = make_agent(name, make_env("walker-walk"), size="tiny", window=4, imagination_starts=16, device=device)
-    with torch.no_grad():  # non-trivial rewards and values
-        for net in (agent.world_model.nets.reward, agent.critic.module[0].module):
-            for p in net.parameters():
-                p.normal_(0, 0.1)
-    modules = [agent.world_model_loss, agent.actor_loss, agent.value_loss]
-    for module in modules:
-        module.double().eval()  # eval: the running token statistics stay put between the two updates
-    params = [p for group in agent.param_groups.values() for p in group]
-    sample = _sample(3, agent.sample_length(8)).to(device)
-
-    results = {}
-    for lean in (False, True):
-        agent.lean = lean
-        assert agent.lean is lean
-        assert _paths(agent) == dict.fromkeys(_paths(agent), lean)
-        saved = {k: v.clone() for k, v in agent.actor_loss.retnorm.state_dict().items()}
-        for p in params:
-            p.grad = None
-        torch.manual_seed(1)
-        losses = agent.forward_backward(sample)
-        agent.actor_loss.retnorm.load_state_dict(saved)
-        results[lean] = (losses, [p.grad.clone() if p.grad is not None else None for p in params])
-
-    (reference, ref_grads), (lean, lean_grads) = results[False], results[True]
-    assert sorted(reference.keys()) == sorted(lean.keys())
-    for key in reference.keys():
-        assert lean[key].device == agent.device
-        torch.testing.assert_close(lean[key], reference[key], **tolerance, msg=lambda m, key=key: f"{key}: {m}")
-    assert sum(g is not None and bool(g.abs().sum() > 0) for g in ref_grads) > 0.9 * len(params)
-    for p, a, b in zip(params, lean_grads, ref_grads, strict=True):
-        assert (a is None) == (b is None)
-        if a is not None:
-            torch.testing.assert_close(a, b, **tolerance, msg=lambda m, shape=tuple(p.shape): f"grad {shape}: {m}")
-
-
-def test_agent_lean_is_a_config_field_and_a_training_override():
-    from torchrl_dali.training.config import make_config
-
+def test_rollout_backend_is_a_config_field_and_a_training_override():
     env = make_env("walker-walk")
-    assert make_agent("dali-s-x", env, size="tiny", window=4).lean
-    agent = make_agent("dali-s-x", env, size="tiny", window=4, lean=False)
-    assert not agent.lean and not any(_paths(agent).values())
-    assert make_config("dali-s-x", "walker-walk", preset="cpu", overrides=["agent.lean=false"]).agent.lean is False
+    agent = make_agent("dali-d", env, size="tiny", window=4)
+    assert agent.config.rollout_backend == "loop" and agent.world_model.rollout_backend == "loop"
+    scan = make_agent("dali-d", env, size="tiny", window=4, rollout_backend="scan")
+    assert scan.world_model.rollout_backend == "scan"
+    assert scan.world_model.rollout._scan_fn is not None  # TorchRL's compile_rollout("scan") chose its scan
+    assert agent.world_model.rollout._scan_fn is None
+    config = make_config("dali-s-x", "walker-walk", preset="cpu", overrides=["agent.rollout_backend=scan"])
+    assert config.agent.rollout_backend == "scan"
+
+
+def test_a_bad_rollout_backend_is_refused_naming_the_allowed_ones():
+    allowed = r"allowed values are \['loop', 'scan'\]"
+    with pytest.raises(ValueError, match=rf"unknown agent.rollout_backend 'fused'; {allowed}"):
+        make_config("dali-s-x", "walker-walk", preset="test", overrides=["agent.rollout_backend=fused"])
+    with pytest.raises(ValueError, match=rf"unknown rollout_backend 'lean'; {allowed}"):
+        make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4, rollout_backend="lean")
+
+
+def test_an_old_config_with_the_retired_lean_key_loads():
+    config = make_config("dali-s-x", "walker-walk", preset="test")
+    for lean in (True, False):
+        old = config.to_dict()
+        old["agent"] = {**old["agent"], "lean": lean}
+        del old["agent"]["rollout_backend"]
+        loaded = TrainConfig.from_dict(old)
+        assert loaded.differences(config) == {}
+    with pytest.raises(ValueError, match="unknown agent key 'leen'"):
+        TrainConfig.from_dict({**config.to_dict(), "agent": {**config.to_dict()["agent"], "leen": True}})
 
 
 @pytest.mark.slow
 def test_compiled_update_equals_eager_where_it_is_deterministic():
-    """``Agent.compile("update")`` (the whole forward + backward) traces through the lean paths' autograd Functions.
+    """``Agent.compile("update")`` (the whole forward + backward) traces TorchRL's modules and our losses.
 
     Its random draws differ from eager mode, so it is compared where an update is deterministic: L_FD and the
     context group's gradients (dali-s: no L_cross, so nothing random reaches φ); the other losses must be finite.
     The graph is TorchDynamo's and AOTAutograd's (``backend="aot_eager"``), run without inductor's code
     generation: inductor's C++ compile of the whole update took 4-11 minutes on a 2-core CPU, most of the
-    suite's time; ``tests/test_fused_rssm.py`` compiles a lean step with inductor.
+    suite's time; ``tests/test_contextual_rssm.py`` compiles TorchRL's scan rollout with inductor.
     """
     torch.manual_seed(0)
     agent = make_agent(
