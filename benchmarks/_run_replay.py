@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.config import load_config_file
 from torchrl_dali.training.loop import Training
 
@@ -42,7 +43,7 @@ def opened_run(run_dir: Path) -> Iterator[Training]:
     with tempfile.TemporaryDirectory(prefix="run_replay_") as tmp:
         copy = Path(tmp) / run_dir.name
         shutil.copytree(run_dir, copy, ignore=shutil.ignore_patterns("logs", "stdout.log"))
-        run = Training(load_config_file(copy / "config.json"), copy, resume=True)
+        run = Training(load_config_file(copy / "config.json"), copy, resume=True, evaluate=evaluate)
         try:
             yield run
         finally:

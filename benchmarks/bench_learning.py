@@ -83,7 +83,7 @@ random_results = evaluate(
 random_return = float(np.mean([r.mean for r in random_results]))
 print(f"random policy: {random_return:.1f} (per context: {[round(r.mean, 1) for r in random_results]})", flush=True)
 
-run = Training(cfg, run_dir)
+run = Training(cfg, run_dir, evaluate=evaluate)
 start = time.monotonic()
 curve = []
 evaluate_contexts = run.evaluate_training_contexts

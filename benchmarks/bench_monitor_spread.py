@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 from _run_replay import replay_features
 
-from torchrl_dali.evaluation.probe import ridge_probe
-from torchrl_dali.training.context_monitor import _r2, probe_scores
+from torchrl_dali.linear_probe import r2_or_nan, ridge_probe
+from torchrl_dali.training.context_monitor import probe_scores
 
 
 def holdout_scores(features, contexts, names, *, seed, holdout=0.3, keep=4):
@@ -40,7 +40,7 @@ def holdout_scores(features, contexts, names, *, seed, holdout=0.3, keep=4):
     held = held[inverse]
     x, y = features.double(), contexts.double()
     probe = ridge_probe(x[~held].flatten(0, 1), y[~held].flatten(0, 1), l2=1e-3)
-    r2 = _r2(probe(x[held].mean(1)), y[held][:, 0])
+    r2 = r2_or_nan(probe(x[held].mean(1)), y[held][:, 0])
     return {f"r2_{name}_episode": value for name, value in zip(names, r2.tolist(), strict=True)}
 
 

@@ -9,10 +9,10 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_dali.agent import make_agent
+from torchrl_dali.devices import resolve_device
 from torchrl_dali.envs import make_env
 from torchrl_dali.testing import random_sequences
 from torchrl_dali.training.config import make_config
-from torchrl_dali.training.devices import resolve_device
 
 OBS, ACT = 24, 6
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from torchrl_dali import agent as agent_module
-from torchrl_dali.training import loop as loop_module
+from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.loop import Training
 
@@ -31,7 +31,7 @@ def _interrupted(config, run_dir, monkeypatch, *, at_update=None, in_evaluation=
     """A run of ``config`` sent ``signals`` SIGTERMs after its ``at_update``-th update (or when its first evaluation
     starts), with the handlers of ``torchrl-dali train``; returns the run and its summary."""
     calls = {"n": 0}
-    original_update, original_evaluate = agent_module.Agent.update, loop_module.evaluate
+    original_update = agent_module.Agent.update
 
     def update(self, sample, optimizer):
         losses = original_update(self, sample, optimizer)
@@ -41,17 +41,15 @@ def _interrupted(config, run_dir, monkeypatch, *, at_update=None, in_evaluation=
                 _kill_self()
         return losses
 
-    def evaluate(*args, **kwargs):
+    def stopped_evaluate(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 1:
             _kill_self()  # (the handler abandons the evaluation here)
-        return original_evaluate(*args, **kwargs)
+        return evaluate(*args, **kwargs)
 
-    if in_evaluation:
-        monkeypatch.setattr(loop_module, "evaluate", evaluate)
-    else:
+    if not in_evaluation:
         monkeypatch.setattr(agent_module.Agent, "update", update)
-    run = Training(config, run_dir, record_losses=True)
+    run = Training(config, run_dir, record_losses=True, evaluate=stopped_evaluate if in_evaluation else evaluate)
     try:
         summary = run.run(handle_signals=True)
     finally:
@@ -97,7 +95,7 @@ def test_a_signal_checkpoints_mid_episode_and_the_resume_is_the_uninterrupted_ru
     total = "total_steps=160" if num_envs == 2 else "total_steps=120"
     overrides = [*SETTINGS, total, f"num_envs={num_envs}", "eval_every=60" if stop == "evaluation" else "eval_every=0"]
     config = make_config("dali-s-x", TASK, preset="test", overrides=overrides)
-    straight = Training(config, tmp_path / "straight", record_losses=True)
+    straight = Training(config, tmp_path / "straight", record_losses=True, evaluate=evaluate)
     straight.run()
     straight.close()
 
@@ -120,7 +118,7 @@ def test_a_signal_checkpoints_mid_episode_and_the_resume_is_the_uninterrupted_ru
     losses_before = list(run.loss_history)
 
     torch.manual_seed(999)  # (a fresh process: everything comes from the run directory)
-    resumed = Training(config, tmp_path / "stopped", resume=True, record_losses=True)
+    resumed = Training(config, tmp_path / "stopped", resume=True, record_losses=True, evaluate=evaluate)
     text = resumed.start_text()
     assert f"state.pt: env step {steps} (mid-episode, step 20;" in text, text
     assert ("6 of the last batch's 10 updates to do" if stop == "update" else "evaluation to redo") in text, text

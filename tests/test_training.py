@@ -172,7 +172,7 @@ def test_csv_logs_and_periodic_evaluation(tmp_path):
     cfg = make_config(
         "dali-d", TASK, preset="test", overrides=["total_steps=120", "logger=csv", "eval_every=80", "log_every=40"]
     )
-    summary = Training(cfg, tmp_path).run()
+    summary = Training(cfg, tmp_path, evaluate=evaluate).run()
     scalars = tmp_path / "logs" / "scalars"
     returns = (scalars / "train" / "episode_return.csv").read_text().splitlines()
     assert [int(r.split(",")[0]) for r in returns] == [40, 80, 120]
@@ -180,6 +180,28 @@ def test_csv_logs_and_periodic_evaluation(tmp_path):
     assert [step for step, _ in summary["eval_history"]] == [80]
     assert (scalars / "eval" / "return.csv").read_text().startswith("80,")
     assert json.loads((tmp_path / "config.json").read_text())["variant"] == "dali-d"
+
+
+def test_training_evaluates_with_the_evaluator_it_is_handed(tmp_path):
+    from types import SimpleNamespace
+
+    cfg = make_config("dreamer-dr", TASK, preset="test", overrides=["total_steps=80", "eval_every=80"])
+    with pytest.raises(ValueError, match=r"eval_every=80 .*pass evaluate=torchrl_dali\.evaluation\.evaluate"):
+        Training(cfg, tmp_path / "none")  # training imports no evaluation: without an evaluator it refuses
+    assert not (tmp_path / "none").exists()  # before the run directory is made
+    calls = []
+
+    def evaluator(agent, task, contexts, **kwargs):
+        calls.append((task, len(contexts), kwargs["episodes"], kwargs["seed"]))
+        return [SimpleNamespace(mean=7.5) for _ in contexts]
+
+    run = Training(cfg, tmp_path / "handed", evaluate=evaluator)
+    summary = run.run()
+    run.close()
+    assert calls == [(TASK, cfg.eval_contexts, cfg.eval_episodes, cfg.seed + 10_000)]
+    assert summary["eval_history"] == [(80, 7.5)]
+    quiet = make_config("dreamer-dr", TASK, preset="test", overrides=["total_steps=80", "eval_every=0"])
+    assert Training(quiet, tmp_path / "quiet").run()["eval_history"] == []  # eval_every=0 needs none
 
 
 def test_zero_shot_evaluation_is_deterministic_and_per_regime():

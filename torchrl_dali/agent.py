@@ -241,7 +241,7 @@ class Agent:
             >>> agent.to("cpu").device
             device(type='cpu')
         """
-        from torchrl_dali.training.devices import same_device
+        from torchrl_dali.devices import same_device
 
         device = torch.device(device)
         if self._graphed and not same_device(self.device, device):
@@ -436,7 +436,7 @@ def make_agent(
         size: ``"small"`` (the paper's), ``"tiny"`` or a :class:`ModelSize`.
         window: the context history ``K``.
         device: where the agent lives (``None``: the CPU, where it is built; else :meth:`Agent.to` it,
-            checked first by :func:`~torchrl_dali.training.devices.resolve_device`).
+            checked first by :func:`~torchrl_dali.devices.resolve_device`).
         **overrides: :class:`AgentConfig` fields.
 
     Raises:
@@ -457,7 +457,7 @@ def make_agent(
         ValueError: unknown variant 'dali-z'; allowed variants are ...
     """
     if device is not None:
-        from torchrl_dali.training.devices import resolve_device
+        from torchrl_dali.devices import resolve_device
 
         device = resolve_device(device)
     variant = get_variant(variant)

@@ -73,12 +73,12 @@ def code_provenance() -> dict[str, Any]:
     import torch
     import torchrl
 
-    import torchrl_dali
+    from torchrl_dali import __version__  # (the root's constant; its lazy names sit above this leaf)
 
     commit, dirty = git_state(_SOURCE_ROOT) if (_SOURCE_ROOT / "pyproject.toml").exists() else (None, None)
     cuda = torch.cuda.get_device_name() if torch.cuda.is_available() else None
     return {
-        "torchrl_dali": torchrl_dali.__version__,
+        "torchrl_dali": __version__,
         "commit": commit,
         "dirty": dirty,
         "python": platform.python_version(),

@@ -212,7 +212,7 @@ def run_budget(args) -> dict:
             "run_dir": str(run_dir),
         }
     resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
-    run = Training(cfg, run_dir, resume=resume)
+    run = Training(cfg, run_dir, resume=resume, evaluate=evaluate)
     try:
         while True:
             seen = {row["env_steps"] for row in budget["curve"]}

@@ -206,7 +206,7 @@ def main(argv=None) -> int:
     )
     start = time.monotonic()
     try:
-        training = Training(config, run_dir, resume=args.resume)
+        training = Training(config, run_dir, resume=args.resume, evaluate=evaluate)
         print(training.start_text(), flush=True)
         try:
             summary = training.run(handle_signals=True)

@@ -32,7 +32,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_dali.envs.contexts import ContextSet, feature_names, normalize_context
-from torchrl_dali.evaluation.probe import collect_random_episodes, r2_score, ridge_probe
+from torchrl_dali.evaluation.probe import collect_random_episodes
+from torchrl_dali.linear_probe import r2_score, ridge_probe
 from torchrl_dali.objectives.context_diagnostics import (
     FDRows,
     context_spread,

@@ -3,11 +3,11 @@
 Beyond the paper: how much of the hidden context can be read *linearly* from
 an agent's per-step representation (``ĉ_t`` for DALI, the belief ``h_t`` for
 Dreamer-DR, any ``[N, D]`` tensor), on contexts the probe never saw? The
-probe (:func:`~torchrl_dali.evaluation.probe.ridge_probe`, closed-form ridge)
+probe (:func:`~torchrl_dali.linear_probe.ridge_probe`, closed-form ridge)
 maps the features to the ground-truth context normalised over the training
 ranges (:func:`~torchrl_dali.envs.normalize_context`); it is fit on rows of
 training-range (Interpolate) contexts and scored with R²
-(:func:`~torchrl_dali.evaluation.probe.r2_score`) per factor
+(:func:`~torchrl_dali.linear_probe.r2_score`) per factor
 
 - on held-out Interpolate contexts and on Extrapolate (and Mixed) contexts,
 - per window (every row) and averaged per episode (the probe applied to the
@@ -33,7 +33,7 @@ from torch import Tensor
 
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES, feature_names, normalize_context
-from torchrl_dali.evaluation.probe import LinearProbe, r2_score, ridge_probe
+from torchrl_dali.linear_probe import LinearProbe, r2_or_nan, ridge_probe
 
 __all__ = ["ProbeReport", "probe_context", "plot_probe"]
 
@@ -79,12 +79,6 @@ class ProbeReport:
 def _as_tensor(value, name: str, dtype=None) -> Tensor:
     tensor = value if isinstance(value, Tensor) else torch.as_tensor(np.asarray(value))
     return tensor.to(dtype) if dtype is not None else tensor
-
-
-def _r2(prediction: Tensor, target: Tensor) -> Tensor:
-    r2 = r2_score(prediction, target)
-    constant = target.double().var(0, unbiased=False) < 1e-12
-    return torch.where(constant | (len(target) < 2), torch.full_like(r2, float("nan")), r2)
 
 
 def _split_interpolate(contexts: Tensor, interpolate: Tensor, holdout: float, seed: int):
@@ -256,8 +250,8 @@ def probe_context(
             ep_ids, ep_inv = torch.unique(episode[rows], return_inverse=True)
             ep_x, ep_y = _episode_means(ep_inv, len(ep_ids), x[rows]), _episode_means(ep_inv, len(ep_ids), target[rows])
             for level, r2, count in (
-                ("window", _r2(prediction[rows], target[rows]), len(rows)),
-                ("episode", _r2(probe(ep_x), ep_y), len(ep_ids)),
+                ("window", r2_or_nan(prediction[rows], target[rows]), len(rows)),
+                ("episode", r2_or_nan(probe(ep_x), ep_y), len(ep_ids)),
             ):
                 for name, value in zip(names, r2.tolist(), strict=True):
                     score_rows.append(
@@ -277,7 +271,7 @@ def probe_context(
                 in_bin = rows[(step[rows] >= low) & (step[rows] < high)]
                 if len(in_bin) == 0:
                     continue
-                r2 = _r2(prediction[in_bin], target[in_bin])
+                r2 = r2_or_nan(prediction[in_bin], target[in_bin])
                 finite = np.isfinite(r2.numpy())
                 for name, value in [
                     *zip(names, r2.tolist(), strict=True),

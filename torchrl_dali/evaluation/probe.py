@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
@@ -24,6 +23,7 @@ from torch import Tensor, nn
 
 from torchrl_dali.data.windows import context_tokens, sliding_windows
 from torchrl_dali.envs import ContextSet, make_env, normalize_context
+from torchrl_dali.linear_probe import LinearProbe, r2_score, ridge_probe
 from torchrl_dali.objectives.functional import forward_dynamics_loss
 
 __all__ = [
@@ -36,73 +36,6 @@ __all__ = [
     "train_forward_dynamics",
     "identifiability_scores",
 ]
-
-
-@dataclass
-class LinearProbe:
-    """``targets ≈ features @ weight + bias``."""
-
-    weight: Tensor  # [F, P]
-    bias: Tensor  # [P]
-
-    def __call__(self, features: Tensor) -> Tensor:
-        return features.to(self.weight.dtype) @ self.weight + self.bias
-
-
-def ridge_probe(features: Tensor, targets: Tensor, l2: float = 1e-3) -> LinearProbe:
-    """Closed-form ridge regression (float64), the penalty scaled to standardised features.
-
-    Minimises ``mean ||y - x W - b||² + l2 * ||W diag(std_x)||²``: features
-    are centred and scaled before the solve so ``l2`` does not depend on
-    their units; the bias is not penalised.
-
-    Args:
-        features: ``[N, F]``.
-        targets: ``[N, P]``.
-        l2: ridge penalty, ``>= 0``.
-
-    Examples:
-        >>> import torch
-        >>> x = torch.randn(100, 3, generator=torch.Generator().manual_seed(0))
-        >>> y = x @ torch.tensor([[1.0], [2.0], [-1.0]]) + 0.5
-        >>> probe = ridge_probe(x, y, l2=0.0)
-        >>> torch.allclose(probe(x), y.double(), atol=1e-6)
-        True
-    """
-    if features.dim() != 2 or targets.dim() != 2 or features.shape[0] != targets.shape[0]:
-        raise ValueError(
-            f"expected features [N, F] and targets [N, P] with the same N, got {tuple(features.shape)} "
-            f"and {tuple(targets.shape)}"
-        )
-    if l2 < 0:
-        raise ValueError(f"l2 must be >= 0, got {l2!r}")
-    x, y = features.detach().double(), targets.detach().double()
-    x_mean, y_mean = x.mean(0), y.mean(0)
-    x_std = x.std(0, unbiased=False).clamp_min(1e-12)
-    xs = (x - x_mean) / x_std
-    gram = xs.T @ xs / len(xs) + l2 * torch.eye(xs.shape[1], dtype=xs.dtype)
-    w = torch.linalg.lstsq(gram, xs.T @ (y - y_mean) / len(xs)).solution  # [F, P], robust if singular
-    weight = w / x_std[:, None]
-    return LinearProbe(weight=weight, bias=y_mean - x_mean @ weight)
-
-
-def r2_score(prediction: Tensor, target: Tensor) -> Tensor:
-    """Coefficient of determination per output column, ``[P]`` (1 is perfect, 0 is the mean, < 0 worse).
-
-    Examples:
-        >>> import torch
-        >>> r2_score(torch.tensor([[1.0], [2.0], [3.0]]), torch.tensor([[1.0], [2.0], [4.0]]))
-        tensor([0.7857], dtype=torch.float64)
-    """
-    if prediction.shape != target.shape or prediction.dim() != 2:
-        raise ValueError(
-            f"expected prediction and target of the same [N, P] shape, got {tuple(prediction.shape)} "
-            f"and {tuple(target.shape)}"
-        )
-    p, t = prediction.double(), target.double()
-    ss_res = (t - p).pow(2).sum(0)
-    ss_tot = (t - t.mean(0)).pow(2).sum(0).clamp_min(1e-12)
-    return 1.0 - ss_res / ss_tot
 
 
 def collect_random_episodes(

@@ -312,7 +312,7 @@ def load_run(
         ...
         torchrl_dali.evaluation.runs.RunLoadError: ...
     """
-    from torchrl_dali.training.devices import resolve_device
+    from torchrl_dali.devices import resolve_device
     from torchrl_dali.training.loop import build_agent, build_env
 
     device = resolve_device(device)

@@ -162,7 +162,7 @@ class TrainConfig:
         wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
         checkpoint_every (env steps; 0: only at the end), progress (progress bar), device (of the agent and
         the updates: ``cpu``, ``cuda``, ``cuda:<i>``, ``mps``; it must exist on this machine, see
-        :func:`~torchrl_dali.training.devices.resolve_device`; envs and replay stay on the CPU).
+        :func:`~torchrl_dali.devices.resolve_device`; envs and replay stay on the CPU).
 
     Examples:
         Build one with :func:`make_config` (it validates); the dataclass defaults are the paper's:
@@ -288,7 +288,7 @@ class TrainConfig:
 
         Args:
             check_device: also check that ``device`` exists on this machine
-                (:func:`~torchrl_dali.training.devices.resolve_device`; ``False``: only that it is a device
+                (:func:`~torchrl_dali.devices.resolve_device`; ``False``: only that it is a device
                 name, e.g. to read the config of a CUDA run on a CPU machine).
 
         Raises:
@@ -596,7 +596,7 @@ def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def _check_device(device: Any, *, available: bool) -> None:
-    from torchrl_dali.training.devices import resolve_device
+    from torchrl_dali.devices import resolve_device
 
     if not isinstance(device, str):
         raise ValueError(f"device must be a string such as 'cpu' or 'cuda', got {device!r}")

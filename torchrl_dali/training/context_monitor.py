@@ -5,7 +5,7 @@ Every ``probe_every`` env steps (:attr:`~torchrl_dali.training.config.TrainConfi
 sampler, no random draw), recomputes ``ĉ_t`` for every step with the agent's encoder (no grad,
 :meth:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss.context_embeddings`, the
 world model's view: the window ending at each next observation), and fits the closed-form ridge
-probe of :func:`~torchrl_dali.evaluation.probe.ridge_probe` (torch only) from ``ĉ`` to the
+probe of :func:`~torchrl_dali.linear_probe.ridge_probe` (torch only) from ``ĉ`` to the
 normalised ground-truth context, cross-fitted over contexts: the distinct contexts are dealt
 into ``folds`` groups, and each group's episodes are predicted by a probe fit on the episodes
 of the other groups only. The R² of these out-of-fold predictions, pooled over all episodes,
@@ -49,7 +49,7 @@ from tensordict import TensorDictBase
 from torch import Tensor
 
 from torchrl_dali.envs.contexts import feature_names, normalize_context
-from torchrl_dali.evaluation.probe import r2_score, ridge_probe
+from torchrl_dali.linear_probe import r2_or_nan, ridge_probe
 from torchrl_dali.objectives.context_diagnostics import FDRows, context_swap_test, forward_dynamics_rows
 from torchrl_dali.training.env_state import preserve_rng
 from torchrl_dali.training.replay import from_storage
@@ -120,8 +120,8 @@ def probe_scores(
         probe = ridge_probe(x[~held].flatten(0, 1), y[~held].flatten(0, 1), l2=l2)
         step_prediction[held] = probe(x[held].flatten(0, 1)).reshape(y[held].shape)
         episode_prediction[held] = probe(x[held].mean(1))
-    per_step = _r2(step_prediction.flatten(0, 1), y.flatten(0, 1))
-    per_episode = _r2(episode_prediction, y[:, 0])
+    per_step = r2_or_nan(step_prediction.flatten(0, 1), y.flatten(0, 1))
+    per_episode = r2_or_nan(episode_prediction, y[:, 0])
     scores = {}
     for name, step_r2, episode_r2 in zip(names, per_step.tolist(), per_episode.tolist(), strict=True):
         if math.isfinite(step_r2):
@@ -129,12 +129,6 @@ def probe_scores(
         if math.isfinite(episode_r2):
             scores[f"r2_{name}_episode"] = episode_r2
     return scores
-
-
-def _r2(prediction: Tensor, target: Tensor) -> Tensor:
-    constant = target.var(0, unbiased=False) < 1e-12
-    r2 = r2_score(prediction, target)
-    return torch.where(constant | (len(target) < 2), torch.full_like(r2, float("nan")), r2)
 
 
 def recent_episodes(

@@ -16,8 +16,9 @@
   :class:`~torchrl.trainers.algorithms.DreamerV3UpdateRatio` grants
   ``train_ratio / (B * L)`` updates per env step collected since the prefill (the
   fractional remainder carries over);
-- logging, periodic evaluation on training contexts, a progress display, NaN / inf
-  detection, and checkpoints.
+- logging, periodic evaluation on training contexts (by the evaluator ``Training`` is handed:
+  :func:`torchrl_dali.evaluation.evaluate`, as ``torchrl-dali train`` passes; training sits below
+  evaluation and imports none of it), a progress display, NaN / inf detection, and checkpoints.
 
 **Resume semantics.** The periodic checkpoints (``checkpoint_every``) are written at
 the end of a collected batch that ends an episode (``frames_per_batch`` divides the
@@ -68,6 +69,7 @@ import signal
 import sys
 import time
 import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -82,12 +84,11 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.trainers.algorithms import DreamerV3UpdateRatio
 
 from torchrl_dali.agent import Agent, make_agent
+from torchrl_dali.devices import resolve_device
 from torchrl_dali.envs import ContextSet, make_env
-from torchrl_dali.evaluation.zero_shot import evaluate
 from torchrl_dali.training.checkpoint import CheckpointManager
 from torchrl_dali.training.config import TrainConfig
 from torchrl_dali.training.context_monitor import ContextMonitor, progress_text
-from torchrl_dali.training.devices import resolve_device
 from torchrl_dali.training.env_state import (
     DrawStateEnv,
     ResetSnapshot,
@@ -119,6 +120,10 @@ __all__ = [
     "build_training_env",
     "env_seeds",
 ]
+
+#: An evaluator of :class:`Training`: called as :func:`torchrl_dali.evaluation.evaluate`, returning results with a
+#: ``.mean`` return each.
+Evaluator = Callable[..., Sequence[Any]]
 
 #: The losses shown on the progress bar (when present).
 MAIN_LOSSES = ("loss_model_reco", "loss_model_reward", "loss_forward_dynamics", "loss_actor", "loss_value")
@@ -273,12 +278,17 @@ class Training:
             :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`, e.g. ``total_steps`` or a learning
             rate: :mod:`~torchrl_dali.training.resume`).
         record_losses: keep every update's losses in :attr:`loss_history` (tests).
+        evaluate: the evaluator of the periodic evaluation on training contexts (every ``eval_every`` env
+            steps), called as :func:`torchrl_dali.evaluation.evaluate` is (pass that one):
+            ``evaluate(agent, task, contexts, episodes=, modality=, action_repeat=, max_episode_steps=,
+            seed=)``, returning one result per context with a ``.mean`` return. Needed when
+            ``config.eval_every > 0``; ``torchrl-dali train`` and ``study`` pass it.
 
     Raises:
         FileNotFoundError: ``resume`` without a checkpoint in ``run_dir``.
         FileExistsError: a fresh run in a directory that holds a checkpoint.
-        ValueError: a bad config, a config that differs from the saved one, episodes
-            shorter than a replay slice, or (naming the file) an unreadable or foreign
+        ValueError: a bad config, ``eval_every > 0`` without ``evaluate``, a config that differs from the
+            saved one, episodes shorter than a replay slice, or (naming the file) an unreadable or foreign
             ``state.pt`` or replay chunk.
         ImportError: the configured logger's backend is not installed.
         NoSpaceError: the disk is full (also from :meth:`run`, at a checkpoint or log write).
@@ -305,10 +315,23 @@ class Training:
 
     @release_on_error
     def __init__(
-        self, config: TrainConfig, run_dir: str | os.PathLike, *, resume: bool = False, record_losses: bool = False
+        self,
+        config: TrainConfig,
+        run_dir: str | os.PathLike,
+        *,
+        resume: bool = False,
+        record_losses: bool = False,
+        evaluate: Evaluator | None = None,
     ):
         self.config = config.validate()
         cfg = self.config
+        if cfg.eval_every and evaluate is None:
+            raise ValueError(
+                f"eval_every={cfg.eval_every} evaluates the agent on training contexts, which needs an evaluator: "
+                "pass evaluate=torchrl_dali.evaluation.evaluate (deterministic zero-shot episodes), or set eval_every=0"
+            )
+        #: the evaluator of the periodic evaluation (``None``: ``eval_every`` is 0)
+        self.evaluator = evaluate
         self.run_dir = Path(run_dir)
         self._run_lock = RunLock(self.run_dir, purpose="training").acquire()  # before anything is read or written
         self.checkpoints = CheckpointManager(self.run_dir / "checkpoints")
@@ -890,7 +913,7 @@ class Training:
         cfg = self.config
         contexts = ContextSet.from_name(cfg.task, cfg.contexts, seed=cfg.context_seed)[: cfg.eval_contexts]
         with preserve_rng():
-            results = evaluate(
+            results = self.evaluator(
                 self.agent,
                 cfg.task,
                 contexts,
