@@ -171,7 +171,7 @@ def test_cross_targets_all_aligns_every_step_with_the_world_model_pass(env, monk
     reference = _losses(default, sample)
     torch.testing.assert_close(losses["loss_forward_dynamics"], reference["loss_forward_dynamics"])
     assert not torch.allclose(losses["loss_cross_z"], reference["loss_cross_z"])
-    with pytest.raises(ValueError, match=r"unknown cross_targets 'every'; allowed values are \['end', 'all'\]"):
+    with pytest.raises(ValueError, match=r"unknown cross_targets 'every'; allowed values are None or \['end', 'all'\]"):
         make_agent("dali-s-x", env, size="tiny", window=6, cross_targets="every")
 
 

@@ -40,10 +40,18 @@ from torchrl_dali.modules.variants import (
 )
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.behaviour import DALIActorLoss, DALIValueLoss
-from torchrl_dali.objectives.world_model_loss import DALIWorldModelLoss
+from torchrl_dali.objectives.functional import CONTEXT_NORMS
+from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS, DALIWorldModelLoss
 from torchrl_dali.threads import warn_if_oversubscribed
 
-__all__ = ["AgentConfig", "Agent", "make_agent", "make_torchrl_actor_loss", "CROSS_CONTEXT_WEIGHT"]
+__all__ = [
+    "AgentConfig",
+    "Agent",
+    "make_agent",
+    "check_agent_options",
+    "make_torchrl_actor_loss",
+    "CROSS_CONTEXT_WEIGHT",
+]
 
 #: The default weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` (Eq. 2: 1; chosen by the encoder study).
 CROSS_CONTEXT_WEIGHT = 0.1
@@ -416,6 +424,57 @@ def _spec_shape(spec, batch_dims: int) -> tuple[int, ...]:
     return tuple(spec.shape[batch_dims:])
 
 
+def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str = "") -> None:
+    """The one check of an :class:`AgentConfig`'s choices and their fit to ``variant``, run by :func:`make_agent`
+    and by a run's config (``TrainConfig.validate``, with ``prefix="agent."``, so errors name ``agent.<field>``).
+
+    It checks the named choices (``fd_targets``, ``cross_targets``, ``cross_context_norm``, ``task``) and what the
+    variant can act on (:func:`~torchrl_dali.modules.variants.check_shallow_input`,
+    :func:`~torchrl_dali.modules.variants.check_posterior_context_gradient`,
+    :func:`~torchrl_dali.modules.variants.check_freeze_context`,
+    :func:`~torchrl_dali.modules.variants.check_context_settings`). The numeric ranges of a run's ``agent.*``
+    are :data:`~torchrl_dali.training.config_checks.AGENT_BOUNDS`.
+
+    Raises:
+        ValueError: the first bad option, named (with ``prefix``) with what is allowed.
+
+    Examples:
+        >>> check_agent_options("dali-s-x", AgentConfig(cross_targets="all"))
+        >>> check_agent_options("crssm-s", AgentConfig(freeze_context=True), prefix="agent.")
+        Traceback (most recent call last):
+        ...
+        ValueError: agent.freeze_context=True keeps the context encoder, ... (use a DALI variant)
+    """
+    choices = (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS), ("cross_context_norm", CONTEXT_NORMS))
+    for name, allowed in choices:
+        value = getattr(config, name)
+        if value is not None and value not in allowed:
+            raise ValueError(f"unknown {prefix}{name} {value!r}; allowed values are None or {list(allowed)}")
+    if config.task is not None and not isinstance(config.task, str):
+        raise ValueError(f"{prefix}task must be None or a task name, got {config.task!r}")
+    check_shallow_input(variant, config.shallow_input, name=f"{prefix}shallow_input")
+    check_posterior_context_gradient(
+        variant,
+        config.posterior_context_gradient,
+        config.shallow_input,
+        config.lambda_cross,
+        name=f"{prefix}posterior_context_gradient",
+    )
+    check_freeze_context(
+        variant, config.freeze_context, config.posterior_context_gradient, name=f"{prefix}freeze_context"
+    )
+    check_context_settings(
+        variant,
+        config.lambda_cross,
+        config.history,
+        config.fd_targets,
+        config.cross_targets,
+        prefix=prefix,
+        cross_context_norm=config.cross_context_norm,
+        cross_context_weight=config.cross_context_weight,
+    )
+
+
 def make_agent(
     variant: str | Variant,
     env: EnvBase,
@@ -466,20 +525,7 @@ def make_agent(
     if unknown:
         raise ValueError(f"unknown make_agent overrides {unknown}; allowed overrides are {sorted(fields)}")
     config = AgentConfig(**overrides)
-    check_shallow_input(variant, config.shallow_input)
-    check_posterior_context_gradient(
-        variant, config.posterior_context_gradient, config.shallow_input, config.lambda_cross
-    )
-    check_freeze_context(variant, config.freeze_context, config.posterior_context_gradient)
-    check_context_settings(
-        variant,
-        config.lambda_cross,
-        config.history,
-        config.fd_targets,
-        config.cross_targets,
-        cross_context_norm=config.cross_context_norm,
-        cross_context_weight=config.cross_context_weight,
-    )
+    check_agent_options(variant, config)
     size = get_preset(size)
     batch_dims = len(env.batch_size)
     spec = env.observation_spec

@@ -188,11 +188,9 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 
 def check_ranges(config) -> None:
-    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then
-    ``agent.fd_targets``, ``agent.cross_targets``, ``agent.cross_context_norm``, ``agent.shallow_input``,
-    ``agent.posterior_context_gradient``,
-    ``agent.freeze_context`` and the context-loss settings a variant has nothing for
-    (:func:`~torchrl_dali.modules.variants.check_context_settings`).
+    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then the agent's
+    choices and their fit to the variant: :func:`~torchrl_dali.agent.check_agent_options`, the check
+    :func:`~torchrl_dali.agent.make_agent` runs too.
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -204,44 +202,7 @@ def check_ranges(config) -> None:
             continue  # (TrainConfig.validate names the wrong type)
         for name, bound in bounds.items():
             bound.check(prefix + name, getattr(part, name))
-    from torchrl_dali.objectives.functional import CONTEXT_NORMS
-    from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS
+    from torchrl_dali.agent import AgentConfig, check_agent_options  # (here: the agent imports torch)
 
-    choices = (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS), ("cross_context_norm", CONTEXT_NORMS))
-    for name, allowed in choices:
-        value = getattr(config.agent, name, None)
-        if value is not None and value not in allowed:
-            raise ValueError(f"unknown agent.{name} {value!r}; allowed values are None or {list(allowed)}")
-    # torchrl_dali.modules imports torch
-    from torchrl_dali.modules.variants import (
-        check_context_settings,
-        check_freeze_context,
-        check_posterior_context_gradient,
-        check_shallow_input,
-    )
-
-    shallow_input = getattr(config.agent, "shallow_input", "posterior")
-    check_shallow_input(config.variant, shallow_input, name="agent.shallow_input")
-    check_posterior_context_gradient(
-        config.variant,
-        getattr(config.agent, "posterior_context_gradient", False),
-        shallow_input,
-        getattr(config.agent, "lambda_cross", None),
-        name="agent.posterior_context_gradient",
-    )
-    check_freeze_context(
-        config.variant,
-        getattr(config.agent, "freeze_context", False),
-        getattr(config.agent, "posterior_context_gradient", False),
-        name="agent.freeze_context",
-    )
-    check_context_settings(
-        config.variant,
-        *(getattr(config.agent, key, None) for key in ("lambda_cross", "history", "fd_targets", "cross_targets")),
-        cross_context_norm=getattr(config.agent, "cross_context_norm", None),
-        cross_context_weight=getattr(config.agent, "cross_context_weight", None),
-        prefix="agent.",
-    )
-    task = getattr(config.agent, "task", None)
-    if task is not None and not isinstance(task, str):
-        raise ValueError(f"agent.task must be None or a task name, got {task!r}")
+    if isinstance(config.agent, AgentConfig):  # (TrainConfig.validate names another type)
+        check_agent_options(config.variant, config.agent, prefix="agent.")
