@@ -7,7 +7,7 @@ from torchrl.modules import RSSMPriorV3
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3
-from torchrl_dali.modules.presets import PRESETS, get_preset
+from torchrl_dali.modules.presets import MODEL_SIZES, get_preset
 from torchrl_dali.modules.world_model import ContextWorldModel
 
 OBS, ACT, CTX = 24, 6, 8
@@ -67,7 +67,7 @@ def test_paper_values_not_torchrl_defaults(models):
         32,
         32,
     )
-    assert set(PRESETS) == {"small", "tiny"}
+    assert set(MODEL_SIZES) == {"small", "tiny"}
 
 
 def test_dreamer_dr_reads_no_context(models):

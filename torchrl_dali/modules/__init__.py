@@ -8,12 +8,12 @@ from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSM
 from torchrl_dali.modules.cross_modal import CrossModalMaps
 from torchrl_dali.modules.forward_model import ForwardModel, RunningNorm
 from torchrl_dali.modules.policy import ContextPolicy
-from torchrl_dali.modules.presets import PRESETS, ModelSize, get_preset
+from torchrl_dali.modules.presets import MODEL_SIZES, ModelSize, get_preset
 from torchrl_dali.modules.variants import VARIANTS, Variant, get_variant
 from torchrl_dali.modules.world_model import ContextWorldModel
 
 __all__ = [
-    "PRESETS",
+    "MODEL_SIZES",
     "VARIANTS",
     "ContextEncoder",
     "ContextPolicy",

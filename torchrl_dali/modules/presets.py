@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["ModelSize", "PRESETS", "get_preset"]
+__all__ = ["ModelSize", "MODEL_SIZES", "get_preset"]
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class ModelSize:
         return self.state_dim + self.deter
 
 
-PRESETS: dict[str, ModelSize] = {
+MODEL_SIZES: dict[str, ModelSize] = {
     "small": ModelSize(deter=512, hidden=512, layers=2, stoch=32, classes=32, cnn_depth=32),
     "tiny": ModelSize(
         deter=64, hidden=64, layers=2, stoch=8, classes=8, cnn_depth=8, blocks=4, context_hidden=32, forward_hidden=128
@@ -76,11 +76,13 @@ PRESETS: dict[str, ModelSize] = {
 }
 """The named model sizes: ``"small"`` (DreamerV3 *small*, the paper's) and ``"tiny"`` (CPU runs, tests).
 
+Not the run presets (``paper``, ``cpu``, ``test``): those are :data:`torchrl_dali.training.config.PRESETS`.
+
 Examples:
-    >>> from torchrl_dali.modules import PRESETS
-    >>> sorted(PRESETS)
+    >>> from torchrl_dali.modules import MODEL_SIZES
+    >>> sorted(MODEL_SIZES)
     ['small', 'tiny']
-    >>> PRESETS["small"].deter, PRESETS["small"].stoch, PRESETS["small"].classes
+    >>> MODEL_SIZES["small"].deter, MODEL_SIZES["small"].stoch, MODEL_SIZES["small"].classes
     (512, 32, 32)
 """
 
@@ -103,10 +105,10 @@ def get_preset(size: str | ModelSize, **overrides) -> ModelSize:
     """
     if isinstance(size, ModelSize):
         preset = size
-    elif size in PRESETS:
-        preset = PRESETS[size]
+    elif size in MODEL_SIZES:
+        preset = MODEL_SIZES[size]
     else:
-        raise ValueError(f"unknown size preset {size!r}; allowed presets are {sorted(PRESETS)}")
+        raise ValueError(f"unknown size preset {size!r}; allowed presets are {sorted(MODEL_SIZES)}")
     fields = {f.name for f in dataclasses.fields(ModelSize)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
