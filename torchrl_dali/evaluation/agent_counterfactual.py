@@ -81,7 +81,9 @@ def counterfactual_starts(
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import collect_agent_rollouts, counterfactual_starts, load_run
+        >>> from torchrl_dali.evaluation import load_run
+        >>> from torchrl_dali.evaluation.agent_counterfactual import counterfactual_starts
+        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
         >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
@@ -182,7 +184,8 @@ def analyse_counterfactuals(
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import analyse_counterfactuals, collect_agent_rollouts, load_run
+        >>> from torchrl_dali.evaluation import analyse_counterfactuals, load_run
+        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> run = load_run(trained_run())
         >>> rollouts = collect_agent_rollouts(run, ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))

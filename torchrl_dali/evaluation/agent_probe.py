@@ -89,7 +89,8 @@ def probe_agent(
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run, probe_agent
+        >>> from torchrl_dali.evaluation import load_run, probe_agent
+        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
         >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])
@@ -150,7 +151,9 @@ def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title
         >>> import tempfile
         >>> from pathlib import Path
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run, plot_agent_probe, probe_agent
+        >>> from torchrl_dali.evaluation import load_run, probe_agent
+        >>> from torchrl_dali.evaluation.agent_probe import plot_agent_probe
+        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
         >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])

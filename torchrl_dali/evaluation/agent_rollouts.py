@@ -59,7 +59,8 @@ class AgentRollouts:
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run
+        >>> from torchrl_dali.evaluation import load_run
+        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 19.6}])
         >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts)
@@ -163,7 +164,8 @@ def collect_agent_rollouts(
     Examples:
         >>> import torch
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import collect_agent_rollouts, load_run
+        >>> from torchrl_dali.evaluation import load_run
+        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": 4.9}, {"gravity": 14.7}])
         >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, episodes=2, max_episode_steps=20)

@@ -86,7 +86,7 @@ class CounterfactualProtocol:
 
     Examples:
         >>> import torch
-        >>> from torchrl_dali.evaluation import CounterfactualProtocol
+        >>> from torchrl_dali.evaluation.counterfactual import CounterfactualProtocol
         >>> def imagine(start, c):  # [N] starts, [N, d] contexts -> [N, H = 4, 1] "observations"
         ...     return start[:, None, None] + c[:, :1, None] * torch.arange(4.0)[None, :, None]
         >>> protocol = CounterfactualProtocol(imagine, torch.zeros(6), torch.randn(6, 2))

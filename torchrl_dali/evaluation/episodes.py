@@ -86,7 +86,7 @@ class EpisodeJob:
     """One episode to run: the context's index (part of the seed), the context, the episode index.
 
     Examples:
-        >>> from torchrl_dali.evaluation import EpisodeJob
+        >>> from torchrl_dali.evaluation.episodes import EpisodeJob
         >>> EpisodeJob(3, {"gravity": 2.45}, episode=1)
         EpisodeJob(context_index=3, context={'gravity': 2.45}, episode=1)
         >>> EpisodeJob(3, {"gravity": 2.45}, 1) == EpisodeJob(3, {}, 1)  # identified by (context_index, episode)
@@ -204,7 +204,7 @@ def run_batched_episodes(
             contexts under one context index.
 
     Examples:
-        >>> from torchrl_dali.evaluation import EpisodeJob, run_batched_episodes
+        >>> from torchrl_dali.evaluation.episodes import EpisodeJob, run_batched_episodes
         >>> jobs = [EpisodeJob(0, {}, 0), EpisodeJob(1, {"gravity": 2.45}, 0), EpisodeJob(1, {"gravity": 2.45}, 1)]
         >>> returns = dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=2))
         >>> sorted((job.context_index, job.episode) for job in returns)

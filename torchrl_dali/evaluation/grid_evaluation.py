@@ -101,7 +101,7 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
             an empty or unreadable file.
 
     Examples:
-        >>> from torchrl_dali.evaluation import load_contexts
+        >>> from torchrl_dali.evaluation.grid_evaluation import load_contexts
         >>> len(load_contexts("walker-walk", None)), load_contexts("walker-walk", "quick").regime_counts()
         (84, {'interpolate': 2, 'extrapolate': 2, 'mixed': 2})
         >>> load_contexts("walker-walk", [{"gravity": 3.0}])[0]

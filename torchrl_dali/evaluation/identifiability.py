@@ -305,7 +305,8 @@ def plot_probe(
         >>> import tempfile
         >>> from pathlib import Path
         >>> import torch
-        >>> from torchrl_dali.evaluation import plot_probe, probe_context
+        >>> from torchrl_dali.evaluation import probe_context
+        >>> from torchrl_dali.evaluation.identifiability import plot_probe
         >>> g = torch.Generator().manual_seed(0)
         >>> contexts = (torch.rand(20, 2, generator=g) * 2 - 1).repeat_interleave(5, 0)  # 20 episodes of 5 steps
         >>> features = contexts @ torch.randn(2, 4, generator=g) + 0.1 * torch.randn(100, 4, generator=g)

@@ -163,7 +163,8 @@ def report_from_file(path: str | os.PathLike, out_dir: str | os.PathLike | None 
     Examples:
         >>> import tempfile
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs, report_from_file
+        >>> from torchrl_dali.evaluation import evaluate_runs
+        >>> from torchrl_dali.evaluation.reports import report_from_file
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
         >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,

@@ -451,7 +451,8 @@ def write_results(table, path: str | os.PathLike) -> Path:
         >>> import tempfile
         >>> from pathlib import Path
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs, read_results, write_results
+        >>> from torchrl_dali.evaluation import evaluate_runs
+        >>> from torchrl_dali.evaluation.scores import read_results, write_results
         >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
         >>> table = evaluate_runs([], tempfile.mkdtemp(), task="walker-walk", contexts=grid, episodes=1,
         ...                       max_episode_steps=5).table  # the random policy's rows
@@ -487,7 +488,8 @@ def read_results(path: str | os.PathLike, *, validate: bool = True):
         >>> import tempfile
         >>> from pathlib import Path
         >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs, read_results
+        >>> from torchrl_dali.evaluation import evaluate_runs
+        >>> from torchrl_dali.evaluation.scores import read_results
         >>> out = Path(tempfile.mkdtemp())
         >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
         >>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
