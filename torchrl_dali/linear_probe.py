@@ -101,7 +101,7 @@ def r2_or_nan(prediction: Tensor, target: Tensor) -> Tensor:
         >>> import torch
         >>> target = torch.tensor([[1.0, 5.0], [2.0, 5.0], [4.0, 5.0]])  # the second factor is constant
         >>> r2_or_nan(target + 0.1, target)
-        tensor([0.9932,    nan], dtype=torch.float64)
+        tensor([0.9936,    nan], dtype=torch.float64)
     """
     r2 = r2_score(prediction, target)
     constant = target.double().var(0, unbiased=False) < 1e-12
