@@ -32,7 +32,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_dali.envs.contexts import ContextSet, feature_names, normalize_context
-from torchrl_dali.evaluation.probe import collect_random_episodes, r2_score, ridge_probe
+from torchrl_dali.evaluation.probe import collect_random_episodes
+from torchrl_dali.linear_probe import r2_score, ridge_probe
 from torchrl_dali.objectives.context_diagnostics import (
     FDRows,
     context_spread,
@@ -68,7 +69,7 @@ class EncoderDataSpec:
         seed: seed of the actions and the env.
 
     Examples:
-        >>> from torchrl_dali.evaluation import EncoderDataSpec
+        >>> from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec
         >>> spec = EncoderDataSpec("walker-walk", max_steps=20, fit_contexts=4)
         >>> spec.key().startswith("walker-walk_")  # the cache file's name: the task and a hash of the spec
         True
@@ -276,7 +277,8 @@ def analyse_encoder(run, data: Mapping[str, TensorDict] | None = None, *, cache_
 
     Examples:
         >>> import tempfile
-        >>> from torchrl_dali.evaluation import EncoderDataSpec, analyse_encoder, encoder_dataset, load_run
+        >>> from torchrl_dali.evaluation import analyse_encoder, load_run
+        >>> from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, encoder_dataset
         >>> from torchrl_dali.testing import trained_run
         >>> spec = EncoderDataSpec("ball_in_cup-catch", max_steps=40, fit_contexts=4, heldout_episodes=1)
         >>> rows = analyse_encoder(load_run(trained_run()), encoder_dataset(spec, cache_dir=tempfile.mkdtemp()))
