@@ -285,3 +285,75 @@ def test_cross_modal_set_keys_and_missing_key():
     with pytest.raises(KeyError) as err:
         cross(td)
     assert err.value.args[0].startswith("CrossModalLoss: key ('next', 'state') ('state' in set_keys)")
+
+
+# --- the losses the agent runs ---------------------------------------------------
+
+
+def test_transition_loss_masks_the_loss_and_the_statistics():
+    """``transition_loss`` (what DALIWorldModelLoss and the probe call): masked rows count nowhere."""
+    loss = _fd_loss()
+    g = torch.Generator().manual_seed(3)
+    obs, act, nxt = (
+        torch.randn(2, 5, OBS, generator=g),
+        torch.randn(2, 5, ACT, generator=g),
+        torch.randn(2, 5, OBS, generator=g),
+    )
+    context = torch.randn(2, 5, CTX, generator=g, requires_grad=True)
+    mask = torch.ones(2, 5, dtype=torch.bool)
+    mask[1, 3:] = False
+    garbage = nxt.clone()
+    garbage[1, 3:] = 1e6  # a transition across an episode boundary
+    out = loss.transition_loss(obs, act, garbage, context, mask, update_statistics=True)
+    fm = loss.forward_model
+    delta = (nxt - obs)[mask]
+    torch.testing.assert_close(fm.delta_mean, delta.mean(0))  # the first update sets the statistics
+    expected = (fm.standardize_delta(delta) - fm(obs[mask], act[mask], context[mask])).pow(2).sum(-1).mean()
+    torch.testing.assert_close(out["loss_forward_dynamics"], expected)
+    raw = ((fm(obs, act, context) - fm.standardize_delta(nxt - obs)) * fm.delta_std).pow(2).sum(-1)
+    torch.testing.assert_close(out["forward_dynamics_mse_raw"], raw[mask].mean())
+    out["loss_forward_dynamics"].backward()
+    assert context.grad[1, 3:].abs().sum() == 0 and context.grad[mask].abs().sum() > 0
+    loss.eval()  # default: statistics move in training mode only
+    loss.transition_loss(obs, act, nxt, context.detach())
+    assert fm.delta_norm.num_updates.item() == 1
+
+
+def test_pair_loss_keeps_the_latents_graph_only_when_asked():
+    torch.manual_seed(0)
+    loss = CrossModalLoss(CrossModalMaps(context_dim=3, latent_dim=6), lambda_cross=2.0, context_weight=0.5)
+    c = torch.randn(4, 3, requires_grad=True)
+    z = torch.randn(4, 6, requires_grad=True)
+    out = loss.pair_loss(c, z)
+    loss_z, loss_c = cross_modal_loss(c, z, loss.maps)
+    torch.testing.assert_close(out["loss_cross_z"], 2.0 * loss_z)
+    torch.testing.assert_close(out["loss_cross_context"], 2.0 * 0.5 * loss_c)
+    assert list(out.keys()) == ["loss_cross_z", "loss_cross_context"]
+    sum(out.values()).backward()
+    assert z.grad is None and c.grad.abs().sum() > 0  # z detached: θ gets nothing
+    sum(loss.pair_loss(c, z, detach_latent=False).values()).backward()
+    assert z.grad.abs().sum() > 0
+
+
+def test_the_agent_computes_its_context_losses_with_these_modules():
+    """DALIWorldModelLoss's L_FD and L_cross are ForwardDynamicsLoss / CrossModalLoss on the agent's modules,
+    and the agent's checkpoint keys do not change (the losses stay out of the module tree)."""
+    from torchrl_dali.agent import make_agent
+    from torchrl_dali.envs import make_env
+    from torchrl_dali.testing import random_sequences
+
+    torch.manual_seed(0)
+    agent = make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4, cross_context_weight=0.3)
+    wm_loss = agent.world_model_loss
+    fd, cross = wm_loss.context_losses
+    assert isinstance(fd, ForwardDynamicsLoss) and isinstance(cross, CrossModalLoss)
+    assert fd.forward_model is agent.forward_model and fd.context_encoder is agent.context.encoder
+    assert cross.maps is agent.cross_maps and cross.context_weight == 0.3 and cross.lambda_cross == 1.0
+    assert not any(key.startswith(("context_losses", "_context_losses")) for key in wm_loss.state_dict())
+    calls = []
+    for module, name in ((fd, "transition_loss"), (cross, "pair_loss")):
+        original = getattr(module, name)
+        setattr(module, name, lambda *a, _f=original, _n=name, **k: calls.append(_n) or _f(*a, **k))
+    losses, _ = wm_loss(random_sequences(2, agent.sample_length(6), boundary=4))
+    assert calls == ["transition_loss", "pair_loss"]
+    assert {"loss_forward_dynamics", "loss_cross_z", "loss_cross_context"} <= set(losses.keys())

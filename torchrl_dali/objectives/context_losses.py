@@ -11,7 +11,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_dali.data.windows import context_tokens, sliding_windows
-from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, forward_dynamics_loss
+from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, forward_dynamics_loss, masked_mean
 
 __all__ = ["ForwardDynamicsLoss", "CrossModalLoss"]
 
@@ -148,32 +148,60 @@ class ForwardDynamicsLoss(LossModule):
         next_observation = _get(self, tensordict, self.next_observation_key, "next_observation").detach()
 
         tokens = context_tokens(observation, action, is_init)
-        delta = next_observation - observation
-        if self.training and self.update_statistics:
-            if hasattr(self.context_encoder, "update_statistics"):
-                self.context_encoder.update_statistics(tokens)
-            self.forward_model.update_statistics(delta, observation=observation)
+        if self.training and self.update_statistics and hasattr(self.context_encoder, "update_statistics"):
+            self.context_encoder.update_statistics(tokens)
         if hasattr(self.context_encoder, "encode_sequence"):  # the same ĉ, no [*B, T, K, D] windows built
             context = self.context_encoder.encode_sequence(tokens, is_init, self.window)
         else:
             context = self.context_encoder(sliding_windows(tokens, is_init, self.window))
         tensordict.set(keys.context_embedding, context)
 
+        losses = self.transition_loss(observation, action, next_observation, context)
+        with torch.no_grad():
+            losses.set("context_std", context.reshape(-1, context.shape[-1]).std(0, unbiased=False).mean())
+        return losses
+
+    def transition_loss(
+        self,
+        observation: torch.Tensor,
+        action: torch.Tensor,
+        next_observation: torch.Tensor,
+        context: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        *,
+        update_statistics: bool | None = None,
+    ) -> TensorDictBase:
+        """L_FD of given transitions ``(o_t, a_t, ĉ_t) -> o_{t+1}`` (``[..., ·]`` tensors, ``ĉ`` with its graph).
+
+        Every L_FD of the package is computed here: :meth:`forward` (after encoding its windows),
+        :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` (on the world-model
+        steps of a replay sample) and the probe's
+        :func:`~torchrl_dali.evaluation.probe.train_forward_dynamics` (on random windows).
+
+        Args:
+            observation, action, next_observation: the transitions (detached by the caller for pixels).
+            context: ``ĉ_t``, ``[..., context_dim]``.
+            mask: optional ``[...]`` bool, the transitions that count (e.g. ``o_t`` and ``o_{t+1}``
+                in one episode); the forward model's statistics move over them only.
+            update_statistics: move the forward model's input / delta statistics towards these
+                transitions first (default: in training mode, when :attr:`update_statistics`).
+
+        Returns:
+            ``loss_forward_dynamics`` (a scalar) and, detached, ``forward_dynamics_mse_raw`` (the
+            mean squared error in the observation's own units).
+        """
+        if update_statistics is None:
+            update_statistics = self.training and self.update_statistics
+        delta = next_observation - observation
+        if update_statistics:
+            self.forward_model.update_statistics(delta, mask=mask, observation=observation)
         target = self.forward_model.standardize_delta(delta)
         prediction = self.forward_model(observation, action, context)
-        loss = forward_dynamics_loss(prediction, target, feature_reduction=self.feature_reduction)
+        loss = forward_dynamics_loss(prediction, target, mask, feature_reduction=self.feature_reduction)
         with torch.no_grad():
-            raw_error = (prediction - target) * self.forward_model.delta_std
-            mse_raw = raw_error.pow(2).sum(-1).mean()
-            context_std = context.reshape(-1, context.shape[-1]).std(0, unbiased=False).mean()
-        return TensorDict(
-            {
-                "loss_forward_dynamics": loss,
-                "forward_dynamics_mse_raw": mse_raw,
-                "context_std": context_std,
-            },
-            batch_size=[],
-        )
+            raw = ((prediction - target) * self.forward_model.delta_std).pow(2).sum(-1)
+            mse_raw = masked_mean(raw, mask)
+        return TensorDict({"loss_forward_dynamics": loss, "forward_dynamics_mse_raw": mse_raw}, batch_size=[])
 
 
 class CrossModalLoss(LossModule):
@@ -248,8 +276,23 @@ class CrossModalLoss(LossModule):
         """Returns ``loss_cross_z`` (``λ E||z - W_z ĉ||²``) and ``loss_cross_context`` (``λ E||ĉ - W_ĉ z||²``)."""
         context = _get(self, tensordict, self.tensor_keys.context_embedding, "context_embedding")
         latent = _get(self, tensordict, self.tensor_keys.state, "state")
+        return self.pair_loss(context, latent)
+
+    def pair_loss(self, context: torch.Tensor, latent: torch.Tensor, *, detach_latent: bool = True) -> TensorDictBase:
+        """L_cross of given pairs ``ĉ_t`` ``[..., context_dim]`` and ``z_t`` ``[..., latent_dim]``.
+
+        Every L_cross of the package is computed here (:meth:`forward` and
+        :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss`).
+        ``detach_latent=False`` keeps ``z``'s own graph, for a ``z`` that is already a function of
+        ``ĉ`` alone (the world-model loss's ``posterior_context_gradient``).
+        """
         loss_z, loss_c = cross_modal_loss(
-            context, latent, self.maps, feature_reduction=self.feature_reduction, context_norm=self.context_norm
+            context,
+            latent,
+            self.maps,
+            feature_reduction=self.feature_reduction,
+            detach_latent=detach_latent,
+            context_norm=self.context_norm,
         )
         return TensorDict(
             {
