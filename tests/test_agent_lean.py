@@ -44,7 +44,6 @@ def _paths(agent) -> dict:
     """Which evaluation each piece of the next update will run."""
     return {
         "posterior rollout": agent.world_model.rollout.uses_lean_path(),
-        "world-model terms": agent.world_model_loss.uses_lean_path(),
         "imagined prior": agent.actor_loss.imagination.lean,
         "actor": agent.actor_loss.lean_actor() is not None,
         "value loss": agent.value_loss.lean,

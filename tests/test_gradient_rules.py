@@ -310,7 +310,7 @@ def test_the_lean_and_torchrl_paths_give_the_same_context_gradients(env):
     grads = []
     for lean in (True, False):
         agent, losses = _losses(env, "end-unroll", gradient=True, lean=lean)
-        assert agent.world_model_loss.uses_lean_path() is lean
+        assert agent.lean is lean
         _zero(agent)
         (losses["loss_cross_z"] + losses["loss_cross_context"]).backward()
         grads.append([p.grad.clone() for p in agent.param_groups["context"] if p.grad is not None])

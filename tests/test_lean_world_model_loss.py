@@ -89,7 +89,6 @@ def _run(agent, sample, lean: bool):
     """Losses, world-model output and world-model gradients of one DALIWorldModelLoss call (seeded)."""
     loss = agent.world_model_loss
     loss.lean = lean
-    assert loss.uses_lean_path() is lean
     params = list(agent.world_model.parameters())
     torch.manual_seed(1)
     losses, output = loss(sample)
@@ -132,11 +131,6 @@ def test_lean_world_model_terms_equal_torchrl(name, overrides, env):
     agent = _agent(name, env, **overrides)
     sample = synthetic_sample(B, agent.sample_length(L))
     _assert_same(agent, sample)
-    # The agent's switch reaches the world-model loss too.
-    agent.lean = False
-    assert not agent.world_model_loss.lean
-    agent.lean = True
-    assert agent.world_model_loss.uses_lean_path()
 
 
 def test_lean_world_model_terms_equal_torchrl_for_pixels():
@@ -188,17 +182,6 @@ def test_lean_world_model_terms_with_free_bits_clamping_half_of_the_steps(env):
     loss.free_bits = free_nats_between_rows(kl)
     assert (kl < loss.free_bits).sum() >= kl.numel() // 4 and (kl > loss.free_bits).sum() >= kl.numel() // 4
     _assert_same(agent, sample)
-
-
-def test_unsupported_configurations_fall_back_to_torchrl(env):
-    agent = _agent("dreamer-dr", env)
-    loss = agent.world_model_loss
-    assert loss.uses_lean_path()
-    loss.set_keys(prior_logits="other_prior_logits")  # a key this world model does not write
-    assert not loss.uses_lean_path()
-    loss.set_keys(prior_logits="prior_logits")
-    loss.reward_two_hot = False
-    assert not loss.uses_lean_path()
 
 
 def test_lean_terms_match_torchrl_functions():

@@ -18,44 +18,30 @@ batch dimension: :meth:`DALIWorldModelLoss.check_sample`) whose first
    terms (reconstruction, two-hot reward, continue, dynamics / representation
    KL with free bits) on the last ``L`` steps, ``h`` and ``z`` starting at zero
    at the first of them (Algorithms 1-4: ``h_0 = 0``). φ gets no gradient:
-   ``ĉ`` is detached. With :attr:`DALIWorldModelLoss.lean` (the default) the
-   same terms, outputs and gradients come from a lean evaluation: the encoder
-   and the heads as :class:`~torchrl_dali.modules.lean_mlp.MLPHeads` nodes on
-   plain tensors (:meth:`ContextWorldModel.lean_heads`), the loss terms as
-   single autograd nodes (:mod:`torchrl_dali.objectives.lean_model_terms`).
+   ``ĉ`` is detached. The terms are TorchRL's own: this class is a
+   :class:`~torchrl.objectives.DreamerV3ModelLoss` and calls its ``forward``.
 3. **Context learning** (φ = encoder + forward model, and ``W_z``, ``W_ĉ``):
-   ``loss_forward_dynamics`` = L_FD and ``loss_cross_z`` + ``loss_cross_context``
-   = λ_cross · L_cross, the unroll of Algorithms 2 / 4. θ gets no gradient.
+   ``loss_forward_dynamics`` = L_FD (:meth:`ForwardDynamicsLoss.transition_loss
+   <torchrl_dali.objectives.context_losses.ForwardDynamicsLoss.transition_loss>`) and
+   ``loss_cross_z`` + ``loss_cross_context`` = λ_cross · L_cross
+   (:meth:`CrossModalLoss.pair_loss <torchrl_dali.objectives.context_losses.CrossModalLoss.pair_loss>`),
+   the unroll of Algorithms 2 / 4. θ gets no gradient.
 
-The context-learning segment (Algorithms 2 / 4). Its end ``t`` is the
-second-to-last step of the sample (the last one whose transition
-``(o_t, a_t) -> o_{t+1}`` is in the sample): L_FD on ``(o_t, a_t, ĉ_t)`` and
-L_cross between ``ĉ_t`` and the posterior sample ``z_t`` of an RSSM started at
-zero ``K`` steps back (``"state"`` and ``"belief"`` zeroed ``K`` entries
-before, TorchRL's layout) and unrolled with ``h``, ``z`` and ``ĉ`` detached.
-In that unroll every use of ``h_τ``, ``z_τ`` is detached and ``z_t`` enters
-L_cross detached, so no gradient can flow through it at all (``ĉ_τ``'s path
-through the shallow posterior ends in a detached ``z_τ``): it runs under
-``torch.no_grad``, which gives the same values and the same gradients. If the
-world-model sequence starts exactly ``K`` steps before ``t``
-(``history = T - 1 - K``), the world-model pass *is* that unroll (same inputs,
-same zero start): its posterior sample is reused and no extra unroll runs.
-L_FD: by default over every world-model step whose next transition is in the
-sample (``fd_targets="all"``, the sum over the K+1-step segments of
-Algorithms 1 / 3), for the χ variants too (the encoder study chose it over
-Algorithm 2's segment end only, ``"end"``: docs/results/encoder_learning/README.md).
-L_cross: at the segment end
-(``cross_targets="end"``, the default, one reading of Algorithm 2) or at every
-world-model step whose next transition is in the sample (``"all"``, as the
-authors' code does), then against the posterior sample ``z`` of the world-model
-pass itself (one unroll from zero at the first world-model step, ``h``, ``z``
-and ``ĉ`` detached: no extra unroll, and no ``2K - 1`` minimum sample length).
-With ``posterior_context_gradient=True`` (shallow integration with ĉ in the
-posterior only; not the default) L_cross reads §4.3's "ĉ gradients are preserved
-in the world model's encoder" literally: ``z_t`` is that same sample, but as the
-straight-through function of ``ĉ_t`` through ``q_θ(z_t | h_t, o_t, ĉ_t)`` with θ
-frozen (``h_t`` and ``e(o_t)`` detached), so L_cross also trains φ through the
-posterior; its values do not change and θ still gets nothing.
+Which steps get ``ĉ``, with or without gradient, is :class:`~torchrl_dali.objectives.context_steps.ContextSteps`'
+answer (:attr:`DALIWorldModelLoss.steps`): L_FD at every world-model step whose next transition is in
+the sample (``fd_targets="all"``, the default: the encoder study's choice,
+docs/results/encoder_learning/README.md) or at the segment end ``t = T - 2`` (``"end"``); L_cross at
+the segment end (``cross_targets="end"``, the default) against the posterior sample ``z_t`` of an
+RSSM started at zero ``K`` steps back, or at every such step (``"all"``, as the authors' code does)
+against the world-model pass's own ``z``. In the ``K``-step unroll every use of ``h_τ``, ``z_τ`` is
+detached and ``z_t`` enters L_cross detached, so no gradient can flow through it: it runs under
+``torch.no_grad`` (same values, same gradients). If the world-model pass starts exactly ``K`` steps
+before ``t`` (``history = T - 1 - K``) it *is* that unroll, and its posterior sample is reused.
+With ``posterior_context_gradient=True`` (shallow integration with ĉ in the posterior; not the
+default) L_cross reads §4.3's "ĉ gradients are preserved in the world model's encoder" literally:
+``z_t`` is that same sample, but as the straight-through function of ``ĉ_t`` through
+``q_θ(z_t | h_t, o_t, ĉ_t)`` with θ frozen (``h_t`` and ``e(o_t)`` detached), so L_cross also trains
+φ through the posterior; its values do not change and θ still gets nothing.
 
 Padded history: a sample from :func:`~torchrl_dali.training.replay.make_replay_buffer`
 may start before an episode start, its history steps there zeros and ``False`` in
@@ -67,24 +53,21 @@ statistics need the mask, and they skip the padded steps.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.objectives import DreamerV3ModelLoss, categorical_kl_balanced, symexp, symlog
+from torchrl.objectives import DreamerV3ModelLoss
 
-from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
-from torchrl_dali.modules.fused_rssm import unimix_probs
 from torchrl_dali.modules.world_model import ContextWorldModel
-from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, forward_dynamics_loss
-from torchrl_dali.objectives.lean_model_terms import kl_terms, symlog_reconstruction, two_hot_loss
+from torchrl_dali.objectives.context_losses import CrossModalLoss, ForwardDynamicsLoss
+from torchrl_dali.objectives.context_steps import CROSS_TARGETS, FD_TARGETS, ContextSteps, Spans, position
+from torchrl_dali.objectives.functional import CONTEXT_NORMS
 
-__all__ = ["DALIWorldModelLoss"]
-
-FD_TARGETS = ("all", "end")
-CROSS_TARGETS = ("end", "all")
+__all__ = ["DALIWorldModelLoss", "ContextLosses"]
 
 
 def _next(key: NestedKey) -> tuple:
@@ -94,6 +77,28 @@ def _next(key: NestedKey) -> tuple:
 def _parameter_dtype(module: nn.Module) -> torch.dtype:
     """The dtype of the zero initial ``h`` and ``z``: the world model's (float64 models stay float64)."""
     return next(module.parameters()).dtype
+
+
+def _unimix_probs(logits: torch.Tensor, unimix: float) -> torch.Tensor:
+    """The categorical probabilities DreamerV3 samples from: softmax mixed with ``unimix`` of the uniform."""
+    probs = torch.softmax(logits, -1)
+    return (1 - unimix) * probs + unimix / logits.shape[-1] if unimix else probs
+
+
+class ContextLosses(NamedTuple):
+    """The context losses a :class:`DALIWorldModelLoss` computes L_FD and L_cross with (``None``: none)."""
+
+    forward_dynamics: ForwardDynamicsLoss | None
+    cross_modal: CrossModalLoss | None
+
+
+class _Contexts(NamedTuple):
+    """The contexts of one sample, by use (see :class:`Spans`)."""
+
+    world_model: torch.Tensor | None  # detached, the world-model steps
+    gradient: torch.Tensor | None = None  # with gradient, the steps of Spans.gradient
+    unroll: torch.Tensor | None = None  # detached, the steps of the extra unroll
+    inputs: tuple | None = None  # (o_t, a_t, is_init, o_{t+1}) as the encoder reads them
 
 
 class DALIWorldModelLoss(DreamerV3ModelLoss):
@@ -131,7 +136,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         zero_initial_state: zero ``"state"`` and ``"belief"`` of the input
             (``h`` and ``z`` start at zero at the first world-model step).
         variant: the variant's name, for error messages.
-        lean: evaluate the world-model terms on the lean path (see :attr:`lean`).
+        lean: accepted and kept as an attribute, without effect (the lean evaluation is retired:
+            the world-model terms are always TorchRL's).
         **kwargs: :class:`~torchrl.objectives.DreamerV3ModelLoss` keywords.
 
     Examples:
@@ -209,7 +215,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         **kwargs,
     ):
         super().__init__(world_model, **kwargs)
-        self.lean = bool(lean)
+        self.lean = bool(lean)  # no effect: Agent.lean sets it until the lean stack is gone
         integration = getattr(world_model, "integration", "none")
         if (context is None) != (integration == "none"):
             raise ValueError(
@@ -264,16 +270,39 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.zero_initial_state = zero_initial_state
         self.variant = variant
         self.inferred = inferred
+        source = "inferred" if inferred else "none" if context is None else "ground_truth"
+        self.steps = ContextSteps(
+            source,
+            history,
+            window,
+            fd_targets if inferred else None,
+            cross_targets if inferred and lambda_cross else None,
+        )
+        """Which steps get ``ĉ``, with or without gradient."""
+        # The context losses hold this loss's own modules; a tuple keeps them out of the module tree, so the
+        # state_dict keeps one entry per tensor ("forward_model.*", ...) as before.
+        fd_loss = cross_loss = None
+        if inferred:
+            fd_loss = ForwardDynamicsLoss(
+                context.encoder, forward_model, window, feature_reduction=fd_feature_reduction
+            )
+        if inferred and lambda_cross:
+            cross_loss = CrossModalLoss(
+                cross_maps,
+                lambda_cross=lambda_cross,
+                feature_reduction=fd_feature_reduction,
+                context_norm=cross_context_norm,
+                context_weight=cross_context_weight,
+            )
+        self.context_losses = ContextLosses(fd_loss, cross_loss)
+        """The :class:`ForwardDynamicsLoss` (DALI) and :class:`CrossModalLoss` (``lambda_cross > 0``) it calls."""
         if integration != "none":
             self.set_keys(context_embedding=world_model.context_key)
 
     # ------------------------------------------------------------------ helpers
     def min_length(self, sequence_length: int = 1) -> int:
         """The sample length needed for ``sequence_length`` world-model steps."""
-        length = self.history + sequence_length
-        if self.lambda_cross and self.cross_targets == "end":
-            length = max(length, 2 * self.window - 1, self.window + 2)
-        return length
+        return self.steps.min_length(sequence_length)
 
     def _get(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         value = tensordict.get(key, None)
@@ -372,156 +401,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         TorchRL's posterior passes it to its logits.
         """
         logits = self.frozen_posterior_logits(belief, embedding, context)
-        probs = unimix_probs(logits, self.world_model.nets.posterior.unimix).reshape(sample.shape)
+        probs = _unimix_probs(logits, self.world_model.nets.posterior.unimix).reshape(sample.shape)
         return probs + (sample.detach() - probs).detach()
-
-    # ------------------------------------------------------------------ world-model terms
-    lean: bool = True
-    """Whether :meth:`model_loss` runs the lean evaluation (default True; see :meth:`uses_lean_path`).
-
-    It computes TorchRL's :class:`~torchrl.objectives.DreamerV3ModelLoss` terms
-    and world-model output (same keys, values and gradients up to floating-point
-    summation order) with far fewer operators; ``False`` runs TorchRL's forward.
-    """
-
-    _WORLD_MODEL_KEYS = {
-        "prior_logits": "prior_logits",
-        "posterior_logits": "posterior_logits",
-        "reward_logits": "reward_logits",
-        "reward": "reward",
-        "continue_pred": "continue_pred",
-    }
-
-    def uses_lean_path(self) -> bool:
-        """Whether the next :meth:`model_loss` runs the lean evaluation.
-
-        It needs :attr:`lean`, a :class:`ContextWorldModel` whose heads pass
-        :meth:`ContextWorldModel.supports_lean_heads`, the key layout that
-        model writes (one observation / reconstruction pair: ``pixels`` = its
-        ``obs_key``, ``reco_pixels`` = its ``reco_key``) and the two-hot reward
-        with the model's number of bins; TorchRL's forward runs otherwise.
-        """
-        wm, keys = self.world_model, self.tensor_keys
-        if not (self.lean and isinstance(wm, ContextWorldModel) and self.reward_two_hot):
-            return False
-        symlog_flags = self.reco_symlog if isinstance(self.reco_symlog, list) else [self.reco_symlog]
-        return (
-            not isinstance(keys.pixels, list)
-            and not isinstance(keys.reco_pixels, list)
-            and len(symlog_flags) == 1
-            and unravel_key(keys.pixels) == unravel_key(wm.obs_key)
-            and unravel_key(keys.reco_pixels) == unravel_key(wm.reco_key)
-            and all(unravel_key(getattr(keys, name)) == key for name, key in self._WORLD_MODEL_KEYS.items())
-            and unravel_key(keys.true_reward) != "reward"
-            and (wm.integration == "none" or unravel_key(keys.context_embedding) == unravel_key(wm.context_key))
-            and self.num_reward_bins == wm.size.num_bins == wm.nets.reward_decoder.num_bins
-            and wm.supports_lean_heads()
-        )
-
-    def model_loss(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        """TorchRL's :meth:`DreamerV3ModelLoss.forward <torchrl.objectives.DreamerV3ModelLoss.forward>` on a
-        world-model sample (lean when :meth:`uses_lean_path`): ``(losses, world-model output)``."""
-        if not self.uses_lean_path():
-            return super().forward(tensordict)
-        return self._lean_model_loss(tensordict)
-
-    def _lean_model_loss(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
-        keys, wm = self.tensor_keys, self.world_model
-        # TorchRL's forward: fresh containers, the true reward renamed, then the world model's modules.
-        tensordict = tensordict.select(*tensordict.keys(True, True))
-        tensordict.rename_key_(_next(keys.reward), _next(keys.true_reward))
-        context = None
-        if wm.integration != "none":
-            context_key = _next(wm.context_key)
-            context = tensordict.get(context_key).detach()
-            tensordict.set(context_key, context)
-        embedding = wm.lean_embed(tensordict.get(_next(wm.obs_key)))
-        if wm.context_in_posterior:
-            tensordict.set(("next", "obs_embedding"), embedding)
-            embedding = wm.posterior_input(embedding, context)
-        tensordict.set(("next", "encoded_latents"), embedding)
-        tensordict = wm.rollout(tensordict)
-        decoded, reward_logits, continue_pred = wm.lean_heads(
-            tensordict.get(("next", "state")), tensordict.get(("next", "belief")), context
-        )
-        reward_logits = _at_least_float32(reward_logits)
-
-        # Reconstruction (one head) -------------------------------------------
-        batch_dims = tensordict.batch_dims
-        use_symlog = self.reco_symlog[0] if isinstance(self.reco_symlog, list) else self.reco_symlog
-        target = tensordict.get(_next(keys.pixels)).contiguous()
-        if wm.pixels:
-            reconstruction = decoded
-        else:
-            tensordict.set(("next", "reco_symlog_observation"), decoded)
-        if not wm.pixels and use_symlog:
-            reco_loss, reconstruction = symlog_reconstruction(
-                decoded, target, batch_dims, self.reco_loss, self.global_average
-            )
-            if not self.detach_output:
-                reconstruction = symexp(decoded)
-        else:
-            if not wm.pixels:
-                reconstruction = symexp(decoded)
-            reco_loss = self._plain_reconstruction(target, reconstruction.contiguous(), use_symlog, batch_dims)
-        tensordict.set(_next(wm.reco_key), reconstruction)
-
-        # Reward -----------------------------------------------------------------
-        true_reward = tensordict.get(_next(keys.true_reward))
-        decode_bins = wm.nets.reward_decoder.bins if self.detach_output else None
-        reward_loss, reward = two_hot_loss(reward_logits, true_reward, self.reward_bins, decode_bins)
-        if reward is None:
-            reward = wm.nets.reward_decoder.decode(reward_logits)
-        tensordict.set(("next", "reward_logits"), reward_logits)
-        tensordict.set(("next", "reward"), reward.unsqueeze(-1))
-        tensordict.set(("next", "continue_pred"), continue_pred)
-
-        # KL ---------------------------------------------------------------------
-        posterior_logits = tensordict.get(("next", "posterior_logits"))
-        prior_logits = tensordict.get(("next", "prior_logits"))
-        td_out = TensorDict(
-            loss_model_reco=self.lambda_reco * reco_loss.unsqueeze(-1),
-            loss_model_reward=self.lambda_reward * reward_loss.unsqueeze(-1),
-        )
-        if self.kl_mode == "separate":
-            dynamic, representation = kl_terms(posterior_logits, prior_logits, self.free_bits, self.unimix)
-            td_out.set("loss_model_dynamic", self.lambda_kl * self.lambda_dynamic * dynamic.unsqueeze(-1))
-            td_out.set(
-                "loss_model_representation",
-                self.lambda_kl * self.lambda_representation * representation.unsqueeze(-1),
-            )
-        else:
-            kl = categorical_kl_balanced(posterior_logits, prior_logits, alpha=self.kl_alpha, free_bits=self.free_bits)
-            td_out.set("loss_model_kl", self.lambda_kl * kl.unsqueeze(-1))
-
-        # Continue ---------------------------------------------------------------
-        if self.lambda_continue > 0:
-            terminated = tensordict.get(_next(keys.terminated), None)
-            if terminated is None:
-                terminated = tensordict.get(_next(keys.done), None)
-            if terminated is not None:
-                continue_target = (~terminated).float() * self.continue_target_scale
-                continue_loss = torch.nn.functional.binary_cross_entropy_with_logits(
-                    continue_pred.squeeze(-1), continue_target.squeeze(-1)
-                ).unsqueeze(-1)
-                td_out.set("loss_model_continue", self.lambda_continue * continue_loss)
-
-        self._clear_weakrefs(tensordict, td_out)
-        return td_out, tensordict.data if self.detach_output else tensordict
-
-    def _plain_reconstruction(self, target, prediction, use_symlog: bool, batch_dims: int) -> torch.Tensor:
-        """TorchRL's reconstruction term of one head, as its forward computes it."""
-        if use_symlog:
-            target, prediction = symlog(target), symlog(prediction)
-        else:
-            if not target.is_floating_point():
-                target = target.float() / 255.0
-            prediction = prediction.float()
-        error = target - prediction
-        reconstruction = error.pow(2) if self.reco_loss == "l2" else error.abs()
-        if not self.global_average:
-            reconstruction = reconstruction.reshape(*target.shape[:batch_dims], -1).sum(-1)
-        return reconstruction.mean()
 
     # ------------------------------------------------------------------ forward
     def check_sample(self, tensordict: TensorDictBase) -> None:
@@ -539,12 +420,12 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                 f"(make_replay_buffer does) or reshape it to [num_slices, slice_len] (one sequence: unsqueeze(0))"
             )
         # L_cross at every step needs a world-model step whose next transition is in the sample.
-        T, needed = tensordict.shape[-1], self.min_length(2 if self.lambda_cross and self.cross_targets == "all" else 1)
+        T, needed = tensordict.shape[-1], self.steps.shortest()
         if T < needed:
             parts = [f"history={self.history} window steps + 1 world-model step"]
-            if self.lambda_cross and self.cross_targets == "end":
+            if self.steps.cross_targets == "end":
                 parts.append(f"the L_cross segment: max(2K - 1, K + 2) with K={self.window}")
-            elif self.lambda_cross:
+            elif self.steps.cross_targets == "all":
                 parts.append("L_cross at every step: 2 world-model steps")
             raise ValueError(
                 f"{name}: the sample has T={T} steps, it needs at least {needed} ({'; '.join(parts)}): sample "
@@ -552,99 +433,84 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             )
 
     def forward(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, TensorDictBase]:
+        """``(losses, world-model output)``: context, then world model, then context learning."""
         self.check_sample(tensordict)
-        keys = self.tensor_keys
-        T, H, K = tensordict.shape[-1], self.history, self.window
-        cross = bool(self.lambda_cross)
-        cross_end = cross and self.cross_targets == "end"  # the K-step unroll of Algorithms 2 / 4
-        reuse = cross_end and H == T - 1 - K
-        every_step = self.fd_targets == "all" or (cross and self.cross_targets == "all")
-
-        # 1. context of the world-model steps (and of the unroll) --------------------
-        context_wm = context_grad = context_unroll = None
+        spans = self.steps.spans(tensordict.shape[-1])
+        contexts = self._context(tensordict, spans)
+        losses, output = self._world_model(tensordict, contexts)
         if self.inferred:
-            inputs = self._context_inputs(tensordict, update_statistics=self.training)
-            first = min(H, T - 1 - K) if cross_end and not reuse else H  # first step whose ĉ is needed
-            if every_step:
-                # One encoder pass with gradient over the world-model steps; the
-                # world model gets it detached, the context losses use steps H .. T-2.
-                context_steps = self._contexts(inputs, H)
-                context_grad = context_steps[..., :-1, :]
-                if first < H:
-                    with torch.no_grad():
-                        before = self._contexts(inputs, first, H)
-                    context_steps = torch.cat([before, context_steps], -2)
-                context_all = context_steps.detach()
-            else:
-                with torch.no_grad():
-                    context_all = self._contexts(inputs, first)
-                context_grad = self._contexts(inputs, T - 2, T - 1)  # the segment end T-2, [*B, 1, C]
-            context_wm = context_all[..., H - first :, :]
-            if cross_end and not reuse:
-                context_unroll = context_all[..., T - 1 - K - first : T - 1 - first, :]
-        elif self.context is not None:
-            context_wm = self.context.read(tensordict[..., H:], prefix=("next",))
-
-        # 2. world model --------------------------------------------------------
-        sample = tensordict[..., H:] if H else tensordict
-        sample = sample.copy()
-        wm = self.world_model
-        if self.zero_initial_state:
-            size = getattr(wm, "size", None)
-            if size is not None:
-                zeros = {"device": sample.device, "dtype": _parameter_dtype(wm)}
-                sample.set(keys.state, torch.zeros(*sample.shape, size.state_dim, **zeros))
-                sample.set(keys.belief, torch.zeros(*sample.shape, size.deter, **zeros))
-        if context_wm is not None:
-            sample.set(_next(keys.context_embedding), context_wm.detach())
-        losses, output = self.model_loss(sample)
-
-        if not self.inferred:
-            return losses, output
-
-        # 3. context learning ----------------------------------------------------
-        observation, action, _, next_observation = inputs  # detached (pixels: the CNN embedding, computed once)
-        done = self._get(tensordict, _next(keys.done))
-        span = slice(H, T - 1) if self.fd_targets == "all" else slice(T - 2, T - 1)
-        nxt = slice(span.start + 1, span.stop + 1)
-        fd_context = context_grad if self.fd_targets == "all" or not every_step else context_grad[..., -1:, :]
-        fd_obs = next_observation[..., span, :]  # o_t: the next observation of step j
-        fd_action = action[..., nxt, :]  # a_t: taken at o_t (entry j + 1)
-        fd_target_obs = next_observation[..., nxt, :]  # o_{t+1}
-        mask = ~done[..., span, :].reshape(fd_obs.shape[:-1]).bool()  # o_t and o_{t+1} in the same episode
-        delta = fd_target_obs - fd_obs
-        if self.training:
-            self.forward_model.update_statistics(delta, mask=mask, observation=fd_obs)
-        prediction = self.forward_model(fd_obs, fd_action, fd_context)
-        target = self.forward_model.standardize_delta(delta)
-        loss_fd = forward_dynamics_loss(prediction, target, mask, feature_reduction=self.fd_feature_reduction)
-        losses.set("loss_forward_dynamics", self.lambda_fd * loss_fd.reshape(1))
-        with torch.no_grad():
-            raw = ((prediction - target) * self.forward_model.delta_std).pow(2).sum(-1)
-            losses.set("forward_dynamics_mse_raw", (raw * mask).sum().div(mask.sum().clamp_min(1)).reshape(1))
-            losses.set("context_std", context_wm.reshape(-1, context_wm.shape[-1]).std(0).mean().reshape(1))
-
-        if cross:
-            if not cross_end:  # every step H .. T-2: the world-model pass's posterior samples
-                latents, step, cross_context = output, slice(None, -1), context_grad
-            elif reuse:
-                latents, step, cross_context = output, K - 1, context_grad[..., -1, :]
-            else:
-                latents, step = self.unroll_segment(tensordict, context_unroll), -1
-                cross_context = context_grad[..., -1, :]
-            latent = latents.get(("next", keys.state))[..., step, :].detach()
-            if self.posterior_context_gradient:
-                belief = latents.get(("next", keys.belief))[..., step, :]
-                embedding = latents.get(("next", "obs_embedding"))[..., step, :]
-                latent = self.posterior_sample_through_context(belief, embedding, cross_context, latent)
-            loss_z, loss_c = cross_modal_loss(
-                cross_context,
-                latent,
-                self.cross_maps,
-                feature_reduction=self.fd_feature_reduction,
-                detach_latent=not self.posterior_context_gradient,
-                context_norm=self.cross_context_norm,
-            )
-            losses.set("loss_cross_z", self.lambda_cross * loss_z.reshape(1))
-            losses.set("loss_cross_context", self.lambda_cross * self.cross_context_weight * loss_c.reshape(1))
+            self._context_learning(tensordict, spans, contexts, losses, output)
         return losses, output
+
+    def _context(self, tensordict: TensorDictBase, spans: Spans) -> _Contexts:
+        """Phase 1: the context of the world-model steps (detached), of the unroll, and ``ĉ`` with gradient."""
+        if not self.inferred:
+            if self.context is None:
+                return _Contexts(None)
+            return _Contexts(self.context.read(tensordict[..., spans.world_model], prefix=("next",)))
+        inputs = self._context_inputs(tensordict, update_statistics=self.training)
+        gradient = self._contexts(inputs, spans.gradient.start, spans.gradient.stop)
+        if spans.no_gradient is None:  # one pass with gradient gives every ĉ needed
+            detached, encoded = gradient.detach(), spans.gradient
+        else:
+            with torch.no_grad():
+                detached = self._contexts(inputs, spans.no_gradient.start, spans.no_gradient.stop)
+            encoded = spans.no_gradient
+            if encoded.stop == spans.gradient.start:  # the earlier steps, then the pass with gradient
+                detached, encoded = (
+                    torch.cat([detached, gradient.detach()], -2),
+                    slice(encoded.start, spans.gradient.stop),
+                )
+        unroll = None if spans.unroll is None else detached[..., position(spans.unroll, encoded), :]
+        return _Contexts(detached[..., position(spans.world_model, encoded), :], gradient, unroll, inputs)
+
+    def _world_model(self, tensordict: TensorDictBase, contexts: _Contexts) -> tuple[TensorDictBase, TensorDictBase]:
+        """Phase 2: TorchRL's :meth:`DreamerV3ModelLoss.forward` on the world-model steps, ``h``, ``z`` from zero."""
+        keys, wm, H = self.tensor_keys, self.world_model, self.history
+        sample = (tensordict[..., H:] if H else tensordict).copy()
+        size = getattr(wm, "size", None)
+        if self.zero_initial_state and size is not None:
+            zeros = {"device": sample.device, "dtype": _parameter_dtype(wm)}
+            sample.set(keys.state, torch.zeros(*sample.shape, size.state_dim, **zeros))
+            sample.set(keys.belief, torch.zeros(*sample.shape, size.deter, **zeros))
+        if contexts.world_model is not None:
+            sample.set(_next(keys.context_embedding), contexts.world_model.detach())
+        return super().forward(sample)
+
+    def _context_learning(
+        self, tensordict: TensorDictBase, spans: Spans, contexts: _Contexts, losses: TensorDictBase, output
+    ) -> None:
+        """Phase 3: L_FD and λ_cross · L_cross into ``losses`` (φ, ``W_z``, ``W_ĉ`` only)."""
+        # Step j's ĉ is the window ending at o_{j+1}: its transition is (o_{j+1}, a_{j+1}) -> o_{j+2}.
+        _, action, _, next_observation = contexts.inputs  # detached (pixels: the CNN embedding)
+        now, after = spans.fd, slice(spans.fd.start + 1, spans.fd.stop + 1)
+        done = self._get(tensordict, _next(self.tensor_keys.done))[..., now, :]
+        terms = self.context_losses.forward_dynamics.transition_loss(
+            next_observation[..., now, :],
+            action[..., after, :],
+            next_observation[..., after, :],
+            contexts.gradient[..., position(now, spans.gradient), :],
+            ~done.reshape(done.shape[:-1]).bool(),  # o_{j+1} and o_{j+2} in one episode
+            update_statistics=self.training,
+        )
+        losses.set("loss_forward_dynamics", self.lambda_fd * terms["loss_forward_dynamics"].reshape(1))
+        losses.set("forward_dynamics_mse_raw", terms["forward_dynamics_mse_raw"].reshape(1))
+        context = contexts.world_model
+        losses.set("context_std", context.reshape(-1, context.shape[-1]).std(0).mean().reshape(1))
+        if spans.cross is not None:
+            losses.update(self._cross_modal(tensordict, spans, contexts, output).apply(lambda v: v.reshape(1)))
+
+    def _cross_modal(self, tensordict: TensorDictBase, spans: Spans, contexts: _Contexts, output) -> TensorDictBase:
+        """λ_cross · L_cross between ``ĉ_t`` and ``z_t``: from the world-model pass, or from the extra unroll."""
+        if spans.unroll is None:
+            latents, at = output, position(spans.cross, spans.world_model)
+        else:
+            latents, at = self.unroll_segment(tensordict, contexts.unroll), position(spans.cross, spans.unroll)
+        context = contexts.gradient[..., position(spans.cross, spans.gradient), :]
+        latent = latents.get(("next", self.tensor_keys.state))[..., at, :].detach()
+        if self.posterior_context_gradient:
+            belief = latents.get(("next", self.tensor_keys.belief))[..., at, :]
+            embedding = latents.get(("next", "obs_embedding"))[..., at, :]
+            latent = self.posterior_sample_through_context(belief, embedding, context, latent)
+        cross_modal = self.context_losses.cross_modal
+        return cross_modal.pair_loss(context, latent, detach_latent=not self.posterior_context_gradient)
