@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from torchrl_dali.data.windows import context_tokens, sliding_windows
 from torchrl_dali.envs import ContextSet, make_env, normalize_context
-from torchrl_dali.objectives.functional import forward_dynamics_loss
+from torchrl_dali.objectives.context_losses import ForwardDynamicsLoss
 
 __all__ = [
     "LinearProbe",
@@ -186,7 +186,9 @@ def train_forward_dynamics(
 
     Each step draws ``batch_size`` (episode, step) pairs uniformly, encodes
     the window ending there and regresses the standardised delta
-    ``o_{t+1} - o_t`` (the moving statistics of the encoder's tokens and of
+    ``o_{t+1} - o_t`` with :meth:`ForwardDynamicsLoss.transition_loss
+    <torchrl_dali.objectives.context_losses.ForwardDynamicsLoss.transition_loss>`, the L_FD of
+    the world-model loss (the moving statistics of the encoder's tokens and of
     the forward model are updated from each batch's newest tokens and
     transitions). Stops after ``steps`` or ``max_seconds``.
 
@@ -223,8 +225,8 @@ def train_forward_dynamics(
     """
     tokens = context_tokens(episodes["observation"], episodes["action"], episodes["is_init"])
     windows = sliding_windows(tokens, episodes["is_init"], window)  # [E, T, K, D]
-    obs, act = episodes["observation"], episodes["action"]
-    delta = episodes["next", "observation"] - obs
+    obs, act, next_obs = episodes["observation"], episodes["action"], episodes["next", "observation"]
+    loss_fd = ForwardDynamicsLoss(encoder, forward_model, window)
     E, T = obs.shape[:2]
     if lr_decay not in ("constant", "cosine"):
         raise ValueError(f"unknown lr_decay {lr_decay!r}; allowed values are ['constant', 'cosine']")
@@ -253,10 +255,9 @@ def train_forward_dynamics(
         e = torch.randint(E, (batch_size,), generator=generator)
         t = torch.randint(T, (batch_size,), generator=generator)
         encoder.update_statistics(tokens[e, t])
-        forward_model.update_statistics(delta[e, t], observation=obs[e, t])
         context = encoder(windows[e, t])
-        prediction = forward_model(obs[e, t], act[e, t], context)
-        loss = forward_dynamics_loss(prediction, forward_model.standardize_delta(delta[e, t]))
+        loss = loss_fd.transition_loss(obs[e, t], act[e, t], next_obs[e, t], context, update_statistics=True)
+        loss = loss["loss_forward_dynamics"]
         optim.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(params, grad_clip)
