@@ -72,7 +72,8 @@ def test_the_steps_follow_algorithms_1_to_4(name, fd_targets, cross_targets, his
         assert _steps(s.gradient) == (world_model if every_step else losses) >= losses
         encoded = _steps(s.gradient) | _steps(s.no_gradient)
         assert encoded >= world_model | _steps(s.unroll)
-        assert min(encoded) == min(world_model | _steps(s.unroll))  # nothing before the first step needed
+        # Nothing before the first step needed (L_FD's segment end T - 2 is a history step when T = H + 1).
+        assert min(encoded) == min(world_model | _steps(s.unroll) | _steps(s.fd))
         if every_step:  # no step is encoded twice
             assert not _steps(s.gradient) & _steps(s.no_gradient)
 
@@ -83,6 +84,7 @@ def test_the_minimum_length_holds_the_unroll():
     assert ContextSteps.for_variant("dali-s-x", K, cross_targets="all").shortest() == K - 1 + 2
     assert ContextSteps.for_variant("dali-s", K).min_length(3) == K - 1 + 3
     assert ContextSteps.for_variant("crssm-s").min_length(3) == 3
+    assert ContextSteps.for_variant("dali-s", K, history=0, fd_targets="end").shortest() == 2  # a transition
     with pytest.raises(
         ValueError, match=f"a sample of {2 * K - 2} steps is shorter than the shortest one, {2 * K - 1}"
     ):

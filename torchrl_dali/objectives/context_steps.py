@@ -85,9 +85,11 @@ class ContextSteps:
         >>> steps = ContextSteps("inferred", history=3, window=4, fd_targets="all", cross_targets="end")
         >>> steps.min_length(5)
         8
-        >>> s = steps.spans(8)
+        >>> s = steps.spans(10)
         >>> s.world_model, s.fd, s.cross, s.unroll, s.reuse
-        (slice(3, 8, None), slice(3, 7, None), 6, slice(3, 7, None), False)
+        (slice(3, 10, None), slice(3, 9, None), 8, slice(5, 9, None), False)
+        >>> steps.spans(8).reuse  # the world-model pass starts K steps before the segment end
+        True
     """
 
     source: str
@@ -164,8 +166,10 @@ class ContextSteps:
 
     def shortest(self) -> int:
         """The shortest sample the loss reads: one world-model step, two for L_cross at every step
-        (a world-model step whose next transition is in the sample)."""
-        return self.min_length(2 if self.cross_targets == "all" else 1)
+        (a world-model step whose next transition is in the sample), and two steps for L_FD at the
+        segment end ``T - 2`` (with one world-model step, that is the last history step)."""
+        length = self.min_length(2 if self.cross_targets == "all" else 1)
+        return max(length, 2) if self.fd_targets == "end" else length
 
     def spans(self, length: int) -> Spans:
         """The :class:`Spans` of a sample of ``length`` steps (at least :meth:`min_length`)."""
