@@ -346,7 +346,8 @@ def test_the_agent_computes_its_context_losses_with_these_modules():
     agent = make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4, cross_context_weight=0.3)
     wm_loss = agent.world_model_loss
     fd, cross = wm_loss.context_losses
-    assert isinstance(fd, ForwardDynamicsLoss) and isinstance(cross, CrossModalLoss)
+    # By name: --import-mode=importlib may load the module twice (its doctests), two classes of each name.
+    assert (type(fd).__name__, type(cross).__name__) == ("ForwardDynamicsLoss", "CrossModalLoss")
     assert fd.forward_model is agent.forward_model and fd.context_encoder is agent.context.encoder
     assert cross.maps is agent.cross_maps and cross.context_weight == 0.3 and cross.lambda_cross == 1.0
     assert not any(key.startswith(("context_losses", "_context_losses")) for key in wm_loss.state_dict())

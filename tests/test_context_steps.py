@@ -6,6 +6,7 @@ so step j's L_FD transition is (o_{j+1}, a_{j+1}) -> o_{j+2}: the last such step
 """
 
 import itertools
+from dataclasses import astuple
 
 import pytest
 import torch
@@ -120,5 +121,6 @@ def env():
 def test_the_agent_loss_uses_the_variants_steps(name, options, env):
     torch.manual_seed(0)
     agent = make_agent(name, env, size="tiny", window=K, **options)
-    assert agent.world_model_loss.steps == ContextSteps.for_variant(name, K, **options)
+    # Field by field: --import-mode=importlib may load this module twice (its doctests), two ContextSteps classes.
+    assert astuple(agent.world_model_loss.steps) == astuple(ContextSteps.for_variant(name, K, **options))
     assert agent.sample_length(L) == agent.world_model_loss.steps.min_length(L)
