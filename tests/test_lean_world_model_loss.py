@@ -131,6 +131,9 @@ def test_lean_world_model_terms_equal_torchrl(name, overrides, env):
     agent = _agent(name, env, **overrides)
     sample = synthetic_sample(B, agent.sample_length(L))
     _assert_same(agent, sample)
+    # The agent's switch reaches the world-model loss's (now inert) attribute too.
+    agent.lean = False
+    assert not agent.world_model_loss.lean
 
 
 def test_lean_world_model_terms_equal_torchrl_for_pixels():
