@@ -209,8 +209,8 @@ def test_the_world_model_loss_rejects_samples_it_cannot_read(variant, shape, mat
     def no_update(*args, **kwargs):
         raise AssertionError("the loss ran before the sample was checked")
 
-    monkeypatch.setattr(type(loss), "model_loss", no_update)
-    monkeypatch.setattr(type(loss), "_context_inputs", no_update)
+    for phase in ("_context", "_world_model", "_context_learning", "_context_inputs"):
+        monkeypatch.setattr(type(loss), phase, no_update)
     T = agent.sample_length(1)
     with pytest.raises(ValueError, match=match) as error:
         loss(TensorDict({}, shape(T)))

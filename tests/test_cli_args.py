@@ -214,7 +214,7 @@ def test_every_command_names_itself_in_its_usage(capsys):
 
 def test_train_prints_the_last_return_rounded(monkeypatch, tmp_path, capsys):
     class Finished:
-        def __init__(self, config, run_dir, resume=False):
+        def __init__(self, config, run_dir, resume=False, evaluate=None):
             self.agent = None
 
         def start_text(self):

@@ -12,7 +12,7 @@ from torchrl_dali.cli import train
 class NoTraining:
     """Stands in for ``Training``: the command stops at its first checkpoint, nothing runs."""
 
-    def __init__(self, config, run_dir, resume=False):
+    def __init__(self, config, run_dir, resume=False, evaluate=None):
         self.agent = None
 
     def start_text(self):
