@@ -159,10 +159,12 @@ class ContextPolicy(TensorDictModuleBase):
         if context is not None:
             context = context.detach()
             tensordict.set(self.context_key, context)
-        # The recurrence's context input is zeroed at an episode's first step, with the action, as in
-        # TorchRL's rollout (ContextRSSMRolloutV3); the posterior, the heads and the actor read it unmasked.
-        recurrence_context = None if context is None else torch.where(reset, 0, context)
-        belief = wm.update_belief(state, belief, prev_action, recurrence_context)
+        if wm.context_in_recurrence:
+            # zeroed at an episode's first step with the action, as in TorchRL's rollout
+            # (ContextRSSMRolloutV3); the posterior, the heads and the actor read it unmasked.
+            belief = wm.update_belief(state, belief, prev_action, torch.where(reset, 0, context))
+        else:
+            belief = wm.update_belief(state, belief, prev_action)
         uniform = tensordict.get(self.uniform_key, None)
         _, state = wm.nets.posterior(belief, wm.posterior_input(embedding, context), _uniform=uniform)
         state, belief = state.float(), belief.float()
