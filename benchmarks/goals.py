@@ -92,9 +92,9 @@ GOALS: tuple[dict[str, str], ...] = (
     dict(
         script="bench_context_monitor.py",
         kind="timing",
-        goal="the in-training probe of ĉ as a share of the loop's wall time",
-        threshold="≤ 5 %",
-        last="1.77 % (met)",
+        goal="the in-training probe of ĉ and its swap test (issue 26) as shares of the loop's wall time",
+        threshold="≤ 5 %; swap test ≤ 2 %",
+        last="1.48 %; swap test 0.40 % (met)",
         where="benchmarks/README.md",
     ),
     dict(
