@@ -23,5 +23,7 @@ for run in "$runs"/*/; do
   rm -rf "$record/scalars" && cp -r "$run/logs/scalars" "$record/"
   tr -d '\000' < "$run/stdout.log" | tr '\r' '\n' | grep -v "step/s" > "$record/train.log" || true
 done
-cp "$runs/../encoder_study.log" "$out/study_driver.log" 2>/dev/null || true
+# The first driver's output is study_driver.log; the machine restart at 23:40 UTC on 2026-12-23 lost the runs
+# folder, and the driver resumed for the variants not yet trained writes the second.
+cp "$runs/../encoder_study.log" "$out/study_driver_resumed.log" 2>/dev/null || true
 du -sh "$out"
