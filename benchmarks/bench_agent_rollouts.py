@@ -33,7 +33,7 @@ import torch  # noqa: E402
 from reference_episodes import reference_rollouts  # noqa: E402
 
 from torchrl_dali.envs import ContextSet, make_env  # noqa: E402
-from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts  # noqa: E402
+from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts  # noqa: E402
 
 
 def pick_contexts(task: str, count: int) -> ContextSet:
@@ -44,7 +44,7 @@ def pick_contexts(task: str, count: int) -> ContextSet:
 
 def load(args):
     if args.run:
-        from torchrl_dali.evaluation.runs import load_run
+        from torchrl_dali.evaluation.rollouts.runs import load_run
 
         return load_run(args.run)
     from torchrl_dali.agent import make_agent

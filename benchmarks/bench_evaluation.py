@@ -18,15 +18,15 @@ episode; the table gives the median episodes/s, agent steps/s and the speed-up
 over serial, plus the ``ParallelEnv`` start-up time (process spawn, paid once
 per evaluation). Each case also checks that every requested context was run
 exactly ``--episodes`` times, and every episode becomes a row of the results
-table (:func:`torchrl_dali.evaluation.scores.result_row`; ``--out`` writes them
-to a :class:`~torchrl_dali.evaluation.scores.ResultsLog`).
+table (:func:`torchrl_dali.evaluation.statistics.scores.result_row`; ``--out`` writes them
+to a :class:`~torchrl_dali.evaluation.statistics.scores.ResultsLog`).
 
 Policies: ``random`` (uniform actions: env cost only) and ``untrained`` (an
 untrained agent of ``--variant``, ``size="tiny"`` by default: env + network
 cost, the shape of a real evaluation). ``load_policy`` is the place to plug a
 trained checkpoint in once the training side's checkpoint format exists.
 
-``--pool N [N ...]`` instead times :func:`torchrl_dali.evaluation.grid_evaluation.evaluate_runs`
+``--pool N [N ...]`` instead times :func:`torchrl_dali.evaluation.rollouts.grid_evaluation.evaluate_runs`
 (what ``examples/evaluate.py`` runs: one env per context, per-episode seeds, rows appended to a
 resumable log) serially and with a process pool of ``N`` workers, on the same contexts and
 episodes, for the random policy or a trained run (``--run PATH``); the pool's time includes its
@@ -74,7 +74,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import RandomPolicy
 
 from torchrl_dali.envs import DMC_CONTROL_STEPS, ContextSet, make_env
-from torchrl_dali.evaluation.scores import ResultsLog, result_row
+from torchrl_dali.evaluation.statistics.scores import ResultsLog, result_row
 
 
 def pick_contexts(task: str, count: int) -> ContextSet:
@@ -192,7 +192,7 @@ def bench_pool(args) -> None:
     """Serial vs process-pool ``evaluate_runs`` on the same plan; prints episodes/s and the ratio."""
     import tempfile
 
-    from torchrl_dali.evaluation.grid_evaluation import evaluate_runs
+    from torchrl_dali.evaluation.rollouts.grid_evaluation import evaluate_runs
 
     contexts = pick_contexts(args.task, args.contexts)
     runs = [args.run] if args.run else []

@@ -51,7 +51,7 @@ import torch
 
 from torchrl_dali.data.windows import context_tokens
 from torchrl_dali.envs import ContextSet
-from torchrl_dali.evaluation.probe import (
+from torchrl_dali.evaluation.analysis.probe import (
     collect_random_episodes,
     encode_episodes,
     episode_windows,

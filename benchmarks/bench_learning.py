@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from torchrl_dali.envs import ContextSet
-from torchrl_dali.evaluation.zero_shot import evaluate
+from torchrl_dali.evaluation.rollouts.zero_shot import evaluate
 from torchrl_dali.training.config import TASK_STEPS, make_config
 from torchrl_dali.training.loop import Training
 

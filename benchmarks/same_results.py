@@ -22,7 +22,7 @@ import json
 import sys
 from pathlib import Path
 
-from torchrl_dali.evaluation.table_files import read_table_text, table_suffix
+from torchrl_dali.evaluation.statistics.table_files import read_table_text, table_suffix
 
 KEY = ("variant", "seed", "modality", "context_index", "episode")
 

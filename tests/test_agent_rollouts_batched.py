@@ -10,7 +10,7 @@ import torch
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import ContextSet, make_env
 from torchrl_dali.envs.episodes import EpisodeJob, run_batched_trajectories
-from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
 from torchrl_dali.training import make_config
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -11,15 +11,7 @@ rly_metrics = pytest.importorskip("rliable.metrics")
 pytest.importorskip("matplotlib")
 
 from torchrl_dali.envs import ContextSet  # noqa: E402
-from torchrl_dali.evaluation import aggregate  # noqa: E402
-from torchrl_dali.evaluation.aggregate import (  # noqa: E402
-    interquartile_mean,
-    iqm_report,
-    poi_report,
-    probability_of_improvement,
-    score_matrix,
-)
-from torchrl_dali.evaluation.plots import (  # noqa: E402
+from torchrl_dali.evaluation.analysis.plots import (  # noqa: E402
     heatmap_data,
     learning_curve_data,
     plot_heatmaps,
@@ -27,7 +19,15 @@ from torchrl_dali.evaluation.plots import (  # noqa: E402
     plot_learning_curves,
     plot_poi,
 )
-from torchrl_dali.evaluation.scores import normalize_scores, result_row, results_table  # noqa: E402
+from torchrl_dali.evaluation.statistics import aggregate  # noqa: E402
+from torchrl_dali.evaluation.statistics.aggregate import (  # noqa: E402
+    interquartile_mean,
+    iqm_report,
+    poi_report,
+    probability_of_improvement,
+    score_matrix,
+)
+from torchrl_dali.evaluation.statistics.scores import normalize_scores, result_row, results_table  # noqa: E402
 
 TASK = "ball_in_cup-catch"
 GRID = ContextSet.evaluation_grid(TASK)

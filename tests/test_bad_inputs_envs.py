@@ -114,7 +114,7 @@ def test_every_paper_value_is_allowed_and_numbers_of_any_kind_are_accepted():
 def test_a_bad_grid_file_fails_evaluate_before_any_episode(grid, match, tmp_path, monkeypatch, capsys):
     pytest.importorskip("pandas")
     from torchrl_dali.cli import evaluate as cli
-    from torchrl_dali.evaluation.grid_evaluation import load_contexts
+    from torchrl_dali.evaluation.rollouts.grid_evaluation import load_contexts
 
     path = tmp_path / "grid.json"
     path.write_text(json.dumps(grid))
@@ -124,7 +124,7 @@ def test_a_bad_grid_file_fails_evaluate_before_any_episode(grid, match, tmp_path
     def no_episodes(*args, **kwargs):
         raise AssertionError("episodes ran")
 
-    monkeypatch.setattr("torchrl_dali.evaluation.grid_evaluation.evaluate_runs", no_episodes)
+    monkeypatch.setattr("torchrl_dali.evaluation.rollouts.grid_evaluation.evaluate_runs", no_episodes)
     out = tmp_path / "eval"
     assert cli.main(["--out", str(out), "--task", BALL, "--no-report", "--contexts", str(path)]) == 2
     assert re.search(match, capsys.readouterr().err)

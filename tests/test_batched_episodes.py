@@ -122,8 +122,8 @@ def test_bad_arguments_are_refused_before_any_env():
 
 def test_interrupted_grid_evaluation_resumes_without_duplicates(tmp_path, monkeypatch):
     pytest.importorskip("pandas")
-    from torchrl_dali.evaluation.grid_evaluation import evaluate_runs
-    from torchrl_dali.evaluation.scores import ResultsLog
+    from torchrl_dali.evaluation.rollouts.grid_evaluation import evaluate_runs
+    from torchrl_dali.evaluation.statistics.scores import ResultsLog
 
     grid = ContextSet(WALKER, [{}, {"gravity": 0.98}, {"actuator_strength": 2.0}])
     kwargs = dict(task=WALKER, contexts=grid, episodes=3, max_episode_steps=8, envs=4)

@@ -40,8 +40,8 @@ def no_work(monkeypatch):
         raise AssertionError("work started before the arguments were checked")
 
     # (the commands import these when they run: patched where they are defined)
-    monkeypatch.setattr("torchrl_dali.evaluation.grid_evaluation.evaluate_runs", forbidden)
-    monkeypatch.setattr("torchrl_dali.evaluation.agent_rollouts.collect_agent_rollouts", forbidden)
+    monkeypatch.setattr("torchrl_dali.evaluation.rollouts.grid_evaluation.evaluate_runs", forbidden)
+    monkeypatch.setattr("torchrl_dali.evaluation.rollouts.agent_rollouts.collect_agent_rollouts", forbidden)
     monkeypatch.setattr("torchrl_dali.training.loop.Training", forbidden)
 
 
@@ -131,9 +131,9 @@ def test_bad_arguments_stop_before_any_work(command, argv, message, runs, no_wor
 
 def test_planned_start_states_are_those_the_counterfactual_takes(runs):
     from torchrl_dali.envs import ContextSet
-    from torchrl_dali.evaluation.agent_counterfactual import counterfactual_starts
-    from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
-    from torchrl_dali.evaluation.runs import load_run
+    from torchrl_dali.evaluation.analysis.agent_counterfactual import counterfactual_starts
+    from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
+    from torchrl_dali.evaluation.rollouts.runs import load_run
 
     run = load_run(runs["dali-s"])
     rollouts = collect_agent_rollouts(run, ContextSet.from_name(TASK, "default"), max_episode_steps=30)
@@ -154,7 +154,7 @@ def test_planned_start_states_are_those_the_counterfactual_takes(runs):
 def test_the_counterfactual_plans_the_default_context_and_the_papers_start_states(runs):
     """Appendix C's N = 2,500 from the task's default context unless told otherwise; the probe keeps the grid."""
     from torchrl_dali.envs.contexts import default_context
-    from torchrl_dali.evaluation.runs import load_run
+    from torchrl_dali.evaluation.rollouts.runs import load_run
 
     run = load_run(runs["dali-s"])
 
@@ -243,7 +243,7 @@ def test_evaluate_prints_the_random_return_beside_each_run(monkeypatch, runs, tm
         ]
     )
     fake = lambda *a, **k: SimpleNamespace(ran=2, table=table, files={})  # noqa: E731
-    monkeypatch.setattr("torchrl_dali.evaluation.grid_evaluation.evaluate_runs", fake)
+    monkeypatch.setattr("torchrl_dali.evaluation.rollouts.grid_evaluation.evaluate_runs", fake)
     argv = [runs["dali-s"], "--out", str(tmp_path / "out"), "--quick", "--no-report"]
     assert evaluate.main(argv) == 0
     out = capsys.readouterr().out

@@ -8,7 +8,7 @@ pytest.importorskip("pandas")
 sk_metrics = pytest.importorskip("sklearn.metrics")
 pytest.importorskip("matplotlib")
 
-from torchrl_dali.evaluation.counterfactual import (  # noqa: E402
+from torchrl_dali.evaluation.analysis.counterfactual import (  # noqa: E402
     CounterfactualProtocol,
     auc_permutation_test,
     bootstrap_auc,

@@ -60,8 +60,8 @@ def test_training_on_cuda_runs_and_checkpoints(cuda_run):
 
 
 def test_a_cuda_checkpoint_loads_and_evaluates_on_the_cpu_and_on_cuda(cuda_run):
-    from torchrl_dali.evaluation.runs import load_run
-    from torchrl_dali.evaluation.zero_shot import evaluate
+    from torchrl_dali.evaluation.rollouts.runs import load_run
+    from torchrl_dali.evaluation.rollouts.zero_shot import evaluate
 
     on_cpu = load_run(cuda_run)
     on_gpu = load_run(cuda_run, device="cuda")

@@ -102,7 +102,7 @@ def _forge_cuda_locations(path, monkeypatch):
 
 
 def test_a_cuda_checkpoint_loads_on_a_cpu_machine(tmp_path, monkeypatch, no_cuda):
-    from torchrl_dali.evaluation.runs import load_run
+    from torchrl_dali.evaluation.rollouts.runs import load_run
     from torchrl_dali.training.checkpoint import CheckpointManager
     from torchrl_dali.training.loop import Training
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, encoder_scores
-from torchrl_dali.evaluation.probe import train_forward_dynamics
+from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec, encoder_scores
+from torchrl_dali.evaluation.analysis.probe import train_forward_dynamics
 from torchrl_dali.modules.context_encoder import ContextEncoder
 from torchrl_dali.modules.context_source import InferredContext
 from torchrl_dali.modules.forward_model import ForwardModel

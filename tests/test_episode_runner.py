@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchrl_dali.envs import ContextSet, EpisodeEnv, EpisodeJob, make_env, run_batched_trajectories
-from torchrl_dali.evaluation.probe import collect_random_episodes
+from torchrl_dali.evaluation.analysis.probe import collect_random_episodes
 
 sys.path.insert(0, str(Path(__file__).parent))
 from reference_episodes import reference_random_episodes  # noqa: E402  (the former probe loop)

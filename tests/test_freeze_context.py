@@ -7,7 +7,7 @@ import torch
 
 from torchrl_dali.agent import make_agent
 from torchrl_dali.envs import make_env
-from torchrl_dali.evaluation.runs import initial_context_encoder, load_run
+from torchrl_dali.evaluation.rollouts.runs import initial_context_encoder, load_run
 from torchrl_dali.modules.variants import VARIANTS
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.loop import Training

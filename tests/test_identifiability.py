@@ -17,7 +17,7 @@ from tensordict import TensorDict
 
 from torchrl_dali.data.windows import context_tokens
 from torchrl_dali.envs import ContextSet
-from torchrl_dali.evaluation.probe import (
+from torchrl_dali.evaluation.analysis.probe import (
     collect_random_episodes,
     identifiability_scores,
     r2_score,

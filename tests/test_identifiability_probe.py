@@ -7,7 +7,7 @@ import torch
 pd = pytest.importorskip("pandas")
 
 from torchrl_dali.envs import ContextSet, normalize_context  # noqa: E402
-from torchrl_dali.evaluation.identifiability import plot_probe, probe_context  # noqa: E402
+from torchrl_dali.evaluation.analysis.identifiability import plot_probe, probe_context  # noqa: E402
 from torchrl_dali.linear_probe import ridge_probe  # noqa: E402
 
 TASK = "ball_in_cup-catch"

@@ -7,10 +7,10 @@ import pytest
 pytest.importorskip("matplotlib")
 pytest.importorskip("rliable")
 
-from torchrl_dali.evaluation import plots  # noqa: E402
-from torchrl_dali.evaluation.aggregate import iqm_report  # noqa: E402
-from torchrl_dali.evaluation.scores import normalize_scores, result_row, results_table  # noqa: E402
-from torchrl_dali.evaluation.zero_shot import select_contexts  # noqa: E402
+from torchrl_dali.evaluation.analysis import plots  # noqa: E402
+from torchrl_dali.evaluation.rollouts.zero_shot import select_contexts  # noqa: E402
+from torchrl_dali.evaluation.statistics.aggregate import iqm_report  # noqa: E402
+from torchrl_dali.evaluation.statistics.scores import normalize_scores, result_row, results_table  # noqa: E402
 
 TASK = "ball_in_cup-catch"
 
@@ -57,7 +57,7 @@ def probe_report():
     """An AgentProbeReport of ĉ and h on three splits, two factors, three windows: the analyse probe figure's data."""
     import pandas as pd
 
-    from torchrl_dali.evaluation.agent_probe import AgentProbeReport
+    from torchrl_dali.evaluation.analysis.agent_probe import AgentProbeReport
 
     rng = np.random.default_rng(0)
     splits, factors = ("interpolate", "extrapolate", "mixed"), ("gravity", "string_length", "mean")
@@ -78,7 +78,7 @@ def probe_report():
 
 
 def test_probe_legends_cover_no_curve_nor_label(tmp_path, monkeypatch):
-    from torchrl_dali.evaluation import agent_probe
+    from torchrl_dali.evaluation.analysis import agent_probe
 
     figures = capture_figures(monkeypatch)
     agent_probe.plot_agent_probe(probe_report(), tmp_path / "probe.png", title="run, task")

@@ -55,7 +55,7 @@ def test_training_evaluation_and_analysis_record_their_code(tmp_path):
     from torchrl_dali.cli import analyse
     from torchrl_dali.envs import ContextSet
     from torchrl_dali.evaluation import evaluate_runs, load_run
-    from torchrl_dali.evaluation.runs import weights_digest
+    from torchrl_dali.evaluation.rollouts.runs import weights_digest
     from torchrl_dali.training import Training, make_config
 
     task = "ball_in_cup-catch"

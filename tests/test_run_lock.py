@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from torchrl_dali.envs import ContextSet
-from torchrl_dali.evaluation.grid_evaluation import evaluate_runs
+from torchrl_dali.evaluation.rollouts.grid_evaluation import evaluate_runs
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.loop import Training
 from torchrl_dali.training.run_lock import LOCK_FILE, RunLock, RunLockedError, lock_holder

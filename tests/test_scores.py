@@ -9,7 +9,7 @@ import torch
 pd = pytest.importorskip("pandas")
 
 from torchrl_dali.envs import ContextSet  # noqa: E402
-from torchrl_dali.evaluation.scores import (  # noqa: E402
+from torchrl_dali.evaluation.statistics.scores import (  # noqa: E402
     SCORE_COLUMN,
     ResultsLog,
     completed_episodes,

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from torchrl_dali import agent as agent_module
-from torchrl_dali.evaluation.zero_shot import evaluate
+from torchrl_dali.evaluation.rollouts.zero_shot import evaluate
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.loop import Training
 

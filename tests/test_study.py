@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from torchrl_dali.cli import study
-from torchrl_dali.evaluation.study_report import collect_encoder_figures, collect_probe_scores, write_summary
+from torchrl_dali.evaluation.analysis.study_report import collect_encoder_figures, collect_probe_scores, write_summary
 
 TASK = "ball_in_cup-catch"
 

@@ -9,14 +9,14 @@ import pytest
 
 pd = pytest.importorskip("pandas")
 
-from torchrl_dali.evaluation.scores import (  # noqa: E402
+from torchrl_dali.evaluation.statistics.scores import (  # noqa: E402
     ResultsLog,
     completed_episodes,
     read_results,
     result_row,
     write_results,
 )
-from torchrl_dali.evaluation.table_files import open_table, read_table_text, resolve_table, table_suffix  # noqa: E402
+from torchrl_dali.evaluation.statistics.table_files import open_table, read_table_text, resolve_table, table_suffix  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "docs" / "results" / "ball_in_cup_cpu"

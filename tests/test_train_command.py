@@ -61,7 +61,7 @@ def test_the_paper_preset_on_a_cpu_runs_and_says_it_is_slow(no_training, monkeyp
 
 
 def test_the_zero_shot_summary_prints_the_random_return_beside_each(tmp_path, capsys):
-    from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts, summarize
+    from torchrl_dali.evaluation.rollouts.zero_shot import evaluate, select_contexts, summarize
     from torchrl_dali.training.config import load_config_file
 
     run = tmp_path / "run"

@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_dali.data.windows import context_tokens, sliding_windows
-from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts, summarize
+from torchrl_dali.evaluation.rollouts.zero_shot import evaluate, select_contexts, summarize
 from torchrl_dali.modules.variants import VARIANTS
 from torchrl_dali.training.config import TrainConfig, make_config
 from torchrl_dali.training.loop import Training, build_agent, build_env

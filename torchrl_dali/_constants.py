@@ -2,7 +2,7 @@
 
 ``torchrl-dali <command> --help`` and argument errors must answer without importing torch or
 torchrl (seconds on a loaded machine). The modules that own these names re-export them:
-:data:`torchrl_dali.envs.contexts.REGIMES`, :data:`torchrl_dali.evaluation.aggregate.DEFAULT_REPS`, ...
+:data:`torchrl_dali.envs.contexts.REGIMES`, :data:`torchrl_dali.evaluation.statistics.aggregate.DEFAULT_REPS`, ...
 
 >>> from torchrl_dali._constants import TRAIN_PRESETS, REGIMES
 >>> TRAIN_PRESETS, REGIMES

@@ -1,7 +1,7 @@
 """The one place where a run's ``device`` is checked: :func:`resolve_device`.
 
 A run (``TrainConfig.device``, ``--set device=...``), :func:`~torchrl_dali.agent.make_agent` (``device=``)
-and :func:`~torchrl_dali.evaluation.runs.load_run` (``device=``) all resolve their device here, before any
+and :func:`~torchrl_dali.evaluation.rollouts.runs.load_run` (``device=``) all resolve their device here, before any
 work is done, so that ``device=cuda`` on a machine without CUDA fails at once with a message that says so
 (instead of deep inside the first update).
 

@@ -2,8 +2,8 @@
 
 A leaf (torch only), shared by the training-time probe of ĉ
 (:mod:`~torchrl_dali.training.context_monitor`) and the evaluation's probes
-(:mod:`~torchrl_dali.evaluation.probe`, :mod:`~torchrl_dali.evaluation.identifiability`,
-:mod:`~torchrl_dali.evaluation.encoder_instrument`), so that every figure of "how well does ĉ
+(:mod:`~torchrl_dali.evaluation.analysis.probe`, :mod:`~torchrl_dali.evaluation.analysis.identifiability`,
+:mod:`~torchrl_dali.evaluation.analysis.encoder_instrument`), so that every figure of "how well does ĉ
 read the context" comes from the same fit and the same score.
 
 >>> import torch

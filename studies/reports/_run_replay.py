@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_dali.evaluation.zero_shot import evaluate
+from torchrl_dali.evaluation.rollouts.zero_shot import evaluate
 from torchrl_dali.training.config import load_config_file
 from torchrl_dali.training.loop import Training
 

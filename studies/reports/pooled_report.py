@@ -21,7 +21,7 @@ import argparse
 def pooled_table(paths):
     import pandas as pd
 
-    from torchrl_dali.evaluation.table_files import resolve_table
+    from torchrl_dali.evaluation.statistics.table_files import resolve_table
 
     tables = [pd.read_csv(resolve_table(path)) for path in paths]
     table = pd.concat([tables[0]] + [t[t.variant != "random"] for t in tables[1:]], ignore_index=True)
@@ -43,7 +43,7 @@ def main() -> None:
     args = parser.parse_args()
     import pandas as pd
 
-    from torchrl_dali.evaluation.aggregate import iqm_report, poi_report
+    from torchrl_dali.evaluation.statistics.aggregate import iqm_report, poi_report
 
     table, runs = pooled_table(args.results)
     pd.set_option("display.width", 200)

@@ -3,7 +3,7 @@
     python studies/reports/seed_iqm.py docs/results/ball_in_cup_cpu/results.csv.gz [--seeds 0 1 2]
 
 ``torchrl-dali evaluate`` reports IQMs over all seeds of a variant; this prints them per seed,
-each computed by :func:`~torchrl_dali.evaluation.aggregate.iqm_report` over that seed's rows and
+each computed by :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report` over that seed's rows and
 the random policy's (its normalisation), one table per seed. The pages under docs/results/ quote it.
 The table may be gzip-compressed (``read_results`` finds ``results.csv.gz`` for ``results.csv``).
 """
@@ -14,8 +14,8 @@ import argparse
 
 import pandas as pd
 
-from torchrl_dali.evaluation.aggregate import iqm_report
-from torchrl_dali.evaluation.scores import RANDOM_VARIANT, read_results
+from torchrl_dali.evaluation.statistics.aggregate import iqm_report
+from torchrl_dali.evaluation.statistics.scores import RANDOM_VARIANT, read_results
 
 
 def main() -> None:

@@ -178,7 +178,8 @@ def check_run(run, args) -> None:
 def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
     """Start states per episode the counterfactual will take, its first start step and the episode length.
 
-    The rule of :func:`~torchrl_dali.evaluation.agent_counterfactual.counterfactual_starts`, known before any episode.
+    The rule of :func:`~torchrl_dali.evaluation.analysis.agent_counterfactual.counterfactual_starts`, known before
+    any episode.
     """
     from torchrl_dali.envs.factory import DMC_CONTROL_STEPS
 
@@ -203,8 +204,8 @@ def plan(run, args) -> tuple[ContextSet, int, int | None]:
     Raises:
         ValueError: counterfactual start states too few for the cross-validation folds.
     """
-    from torchrl_dali.evaluation.grid_evaluation import load_contexts
-    from torchrl_dali.evaluation.zero_shot import select_contexts
+    from torchrl_dali.evaluation.rollouts.grid_evaluation import load_contexts
+    from torchrl_dali.evaluation.rollouts.zero_shot import select_contexts
 
     counterfactual = args.analysis == "counterfactual"
     if args.contexts is not None:
@@ -274,11 +275,11 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     from torchrl_dali.envs.contexts import ContextSet
-    from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
-    from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
-    from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
-    from torchrl_dali.evaluation.grid_evaluation import context_indices_of
-    from torchrl_dali.evaluation.runs import RunLoadError, initial_context_encoder, load_run, weights_digest
+    from torchrl_dali.evaluation.analysis.agent_counterfactual import analyse_counterfactuals
+    from torchrl_dali.evaluation.analysis.agent_probe import plot_agent_probe, probe_agent
+    from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
+    from torchrl_dali.evaluation.rollouts.grid_evaluation import context_indices_of
+    from torchrl_dali.evaluation.rollouts.runs import RunLoadError, initial_context_encoder, load_run, weights_digest
 
     set_threads(args.threads)
     out = Path(args.out)

@@ -1,7 +1,7 @@
 """``torchrl-dali analyse encoder``: has the run's context encoder learnt the context?
 
 Scores the run's context group, trained and at its initial weights, on the instrument's fixed
-random-action dataset (:mod:`torchrl_dali.evaluation.encoder_instrument`) and writes
+random-action dataset (:mod:`torchrl_dali.evaluation.analysis.encoder_instrument`) and writes
 OUT/encoder.csv (``weights, split, metric, factor, value``) and OUT/encoder.json (the headline
 figures), then prints them.
 """
@@ -69,8 +69,8 @@ initial: the same run's encoder and forward model at their initial weights, same
 
 
 def main(args) -> int:
-    from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, analyse_encoder, encoder_dataset
-    from torchrl_dali.evaluation.runs import RunLoadError, load_run, weights_digest
+    from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec, analyse_encoder, encoder_dataset
+    from torchrl_dali.evaluation.rollouts.runs import RunLoadError, load_run, weights_digest
     from torchrl_dali.provenance import append_provenance
     from torchrl_dali.threads import set_threads
 

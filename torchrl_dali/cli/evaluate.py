@@ -103,10 +103,10 @@ def main(argv=None) -> int:
     except ImportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
-    from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
-    from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
-    from torchrl_dali.evaluation.scores import RANDOM_VARIANT
+    from torchrl_dali.evaluation.analysis.reports import check_planned_report, report_from_file, write_reports
+    from torchrl_dali.evaluation.rollouts.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
+    from torchrl_dali.evaluation.rollouts.runs import RunLoadError, load_run, training_logs
+    from torchrl_dali.evaluation.statistics.scores import RANDOM_VARIANT
     from torchrl_dali.training.run_lock import EXIT_LOCKED, RunLockedError
 
     out = Path(args.out)

@@ -185,7 +185,7 @@ def _write_json(path: Path, data) -> None:
 def run_budget(args) -> dict:
     """Trains the budget run chunk by chunk (resumable) and writes OUT/budget.json after each evaluation."""
     from torchrl_dali.envs import ContextSet
-    from torchrl_dali.evaluation.zero_shot import evaluate
+    from torchrl_dali.evaluation.rollouts.zero_shot import evaluate
     from torchrl_dali.training.loop import Training
 
     cfg = budget_config(args)
@@ -423,8 +423,12 @@ def _call(main, argv: list[str], what: str) -> None:
 
 def run_report(args, runs) -> list[Path]:
     from torchrl_dali.cli import analyse
-    from torchrl_dali.evaluation.scores import read_results
-    from torchrl_dali.evaluation.study_report import collect_encoder_figures, collect_probe_scores, write_summary
+    from torchrl_dali.evaluation.analysis.study_report import (
+        collect_encoder_figures,
+        collect_probe_scores,
+        write_summary,
+    )
+    from torchrl_dali.evaluation.statistics.scores import read_results
 
     for variant, _, run_dir in runs:
         if not probed(args, run_dir):
@@ -501,7 +505,7 @@ def plan(args) -> list[str]:
 
 
 def _count_lines(path: Path) -> int:
-    from torchrl_dali.evaluation.table_files import open_table, resolve_table
+    from torchrl_dali.evaluation.statistics.table_files import open_table, resolve_table
 
     if not resolve_table(path).is_file():
         return 0

@@ -175,7 +175,7 @@ def main(argv=None) -> int:
     if bad:
         print(f"error: {bad}", file=sys.stderr)
         return 2
-    from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
+    from torchrl_dali.evaluation.rollouts.zero_shot import evaluate, format_summary, select_contexts, summarize
     from torchrl_dali.threads import set_threads
     from torchrl_dali.training.faults import NoSpaceError, no_space_guard
     from torchrl_dali.training.loop import NonFiniteLossError, Training

@@ -176,7 +176,7 @@ class ForwardDynamicsLoss(LossModule):
         Every L_FD of the package is computed here: :meth:`forward` (after encoding its windows),
         :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` (on the world-model
         steps of a replay sample) and the probe's
-        :func:`~torchrl_dali.evaluation.probe.train_forward_dynamics` (on random windows).
+        :func:`~torchrl_dali.evaluation.analysis.probe.train_forward_dynamics` (on random windows).
 
         Args:
             observation, action, next_observation: the transitions (detached by the caller for pixels).

@@ -3,7 +3,7 @@
 :class:`~torchrl_dali.training.loop.Training` holds the lock of its run directory from before it
 writes anything until :meth:`~torchrl_dali.training.loop.Training.close`, ``torchrl-dali train``
 for the whole command (training, zero-shot evaluation, ``summary.json``), and
-:func:`~torchrl_dali.evaluation.grid_evaluation.evaluate_runs` on its output folder while it
+:func:`~torchrl_dali.evaluation.rollouts.grid_evaluation.evaluate_runs` on its output folder while it
 appends to ``results.jsonl``. A second process gets :class:`RunLockedError` naming the holder
 (PID, host, start time); ``torchrl-dali sweep`` reports such a run as running instead of
 launching it again.

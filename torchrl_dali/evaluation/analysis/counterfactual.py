@@ -86,7 +86,7 @@ class CounterfactualProtocol:
 
     Examples:
         >>> import torch
-        >>> from torchrl_dali.evaluation.counterfactual import CounterfactualProtocol
+        >>> from torchrl_dali.evaluation.analysis.counterfactual import CounterfactualProtocol
         >>> def imagine(start, c):  # [N] starts, [N, d] contexts -> [N, H = 4, 1] "observations"
         ...     return start[:, None, None] + c[:, :1, None] * torch.arange(4.0)[None, :, None]
         >>> protocol = CounterfactualProtocol(imagine, torch.zeros(6), torch.randn(6, 2))
@@ -189,7 +189,8 @@ def make_classifier(
 ):
     """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting (mean probability).
 
-    AdaBoost is :class:`~torchrl_dali.evaluation._adaboost.ChanceAdaBoostClassifier`: the class prior, not an error,
+    AdaBoost is :class:`~torchrl_dali.evaluation.analysis._adaboost.ChanceAdaBoostClassifier`: the class prior,
+    not an error,
     where no weak learner beats chance.
 
     Examples:
@@ -208,7 +209,7 @@ def make_classifier(
         members.append(("mlp", nn_mod.MLPClassifier(tuple(mlp_hidden), max_iter=mlp_iterations, random_state=seed)))
     if adaboost:
         # (scores chance where scikit-learn's raises "worse than random": a dimension that changes nothing)
-        from torchrl_dali.evaluation._adaboost import ChanceAdaBoostClassifier
+        from torchrl_dali.evaluation.analysis._adaboost import ChanceAdaBoostClassifier
 
         members.append(("adaboost", ChanceAdaBoostClassifier(n_estimators=adaboost_estimators, random_state=seed)))
     if not members:
@@ -469,7 +470,7 @@ def plot_auc(
     title: str | None = None,
 ) -> Path:
     """AUC ± CI per dimension (the paper's Figure 6), the chance level 0.5 dashed, sorted by dimension."""
-    from torchrl_dali.evaluation.plots import new_figure, save_figure
+    from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     t = report.table
     multiple = t["multiple"].iloc[0] if multiple is None else multiple
@@ -510,7 +511,7 @@ def plot_trajectories(
         variables: indices into ``D`` to show (e.g. the ball's z position and velocity).
         names: their labels.
     """
-    from torchrl_dali.evaluation.plots import new_figure, save_figure
+    from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     original, counterfactual = np.asarray(original, dtype=float), np.asarray(counterfactual, dtype=float)
     if original.shape != counterfactual.shape or original.ndim != 2:
@@ -554,7 +555,7 @@ def plot_frame_strip(
         path: the ``.png`` to write.
         every: the step between shown frames (paper: 5).
     """
-    from torchrl_dali.evaluation.plots import new_figure, save_figure
+    from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     a, b = _as_images(original), _as_images(counterfactual)
     if a.shape != b.shape:

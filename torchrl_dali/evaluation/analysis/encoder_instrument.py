@@ -1,6 +1,6 @@
 """Has the context encoder learnt the context? Trained weights against initial ones, on data no policy chose.
 
-The own-episode probe (:mod:`~torchrl_dali.evaluation.agent_probe`) cannot see learning: a random
+The own-episode probe (:mod:`~torchrl_dali.evaluation.analysis.agent_probe`) cannot see learning: a random
 encoder of a 32-step window of policy episodes already predicts gravity with R² 0.6-0.97. This
 instrument measures a run's context group on a fixed, seeded, **policy-independent** dataset per task
 (:func:`encoder_dataset`: uniform-random actions; training-range contexts to fit the probe on,
@@ -32,14 +32,9 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_dali.envs.contexts import ContextSet, feature_names, normalize_context
-from torchrl_dali.evaluation.probe import collect_random_episodes
+from torchrl_dali.evaluation.analysis.probe import collect_random_episodes
 from torchrl_dali.linear_probe import r2_score, ridge_probe
-from torchrl_dali.objectives.context_diagnostics import (
-    FDRows,
-    context_spread,
-    context_swap_test,
-    forward_dynamics_rows,
-)
+from torchrl_dali.objectives.context_diagnostics import FDRows, context_spread, context_swap_test, forward_dynamics_rows
 
 __all__ = [
     "EncoderDataSpec",
@@ -69,7 +64,7 @@ class EncoderDataSpec:
         seed: seed of the actions and the env.
 
     Examples:
-        >>> from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec
+        >>> from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec
         >>> spec = EncoderDataSpec("walker-walk", max_steps=20, fit_contexts=4)
         >>> spec.key().startswith("walker-walk_")  # the cache file's name: the task and a hash of the spec
         True
@@ -128,7 +123,7 @@ def _split_contexts(spec: EncoderDataSpec) -> dict[str, ContextSet]:
 def encoder_dataset(spec: EncoderDataSpec | None = None, *, cache_dir=None) -> dict[str, TensorDict]:
     """The instrument's fixed dataset: ``{"fit", "interpolate", "extrapolate"}`` -> ``[E, T]`` episodes.
 
-    Uniform-random actions (:func:`~torchrl_dali.evaluation.probe.collect_random_episodes`), featurized
+    Uniform-random actions (:func:`~torchrl_dali.evaluation.analysis.probe.collect_random_episodes`), featurized
     observations. Built once per :class:`EncoderDataSpec` and cached under ``cache_dir`` (default:
     ``$TORCHRL_DALI_CACHE`` or ``~/.cache/torchrl_dali``, then ``encoder_data/``), written atomically.
 
@@ -244,7 +239,7 @@ def initial_context_group(run):
     Raises:
         ValueError: the run's variant infers no context.
     """
-    from torchrl_dali.evaluation.runs import initial_agent
+    from torchrl_dali.evaluation.rollouts.runs import initial_agent
 
     agent = run.agent
     if agent.forward_model is None or not hasattr(agent.context, "encoder"):
@@ -264,7 +259,7 @@ def analyse_encoder(run, data: Mapping[str, TensorDict] | None = None, *, cache_
     """:func:`encoder_scores` of a loaded run's trained context group and of its initial one.
 
     Args:
-        run: a :class:`~torchrl_dali.evaluation.runs.LoadedRun` of a DALI variant, featurized.
+        run: a :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` of a DALI variant, featurized.
         data: the episodes (default: :func:`encoder_dataset` of ``spec``).
         cache_dir: where the dataset is cached.
         spec: the dataset (default: :meth:`EncoderDataSpec.of_run`).
@@ -278,7 +273,7 @@ def analyse_encoder(run, data: Mapping[str, TensorDict] | None = None, *, cache_
     Examples:
         >>> import tempfile
         >>> from torchrl_dali.evaluation import analyse_encoder, load_run
-        >>> from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, encoder_dataset
+        >>> from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec, encoder_dataset
         >>> from torchrl_dali.testing import trained_run
         >>> spec = EncoderDataSpec("ball_in_cup-catch", max_steps=40, fit_contexts=4, heldout_episodes=1)
         >>> rows = analyse_encoder(load_run(trained_run()), encoder_dataset(spec, cache_dir=tempfile.mkdtemp()))

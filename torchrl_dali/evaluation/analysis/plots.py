@@ -131,7 +131,7 @@ def plot_iqm(
     """The paper's Figure 2 layout: one panel per regime, one row per variant, the CI as a bar, the estimate as a tick.
 
     Args:
-        report: :func:`~torchrl_dali.evaluation.aggregate.iqm_report`'s DataFrame.
+        report: :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report`'s DataFrame.
         path: the ``.png`` to write.
         metric: which metric of the report.
         task, modality: the group to plot (needed when the report has several).
@@ -148,7 +148,7 @@ def plot_iqm(
         ...                       "regime": "interpolate", "seed": [0, 0, 1, 1] * 2, "context_index": [0, 1] * 4,
         ...                       "episode": 0, "normalized_score": [0.9, 0.8, 0.7, 0.9, 0.1, 0.2, 0.3, 0.2]})
         >>> from torchrl_dali.evaluation import iqm_report
-        >>> from torchrl_dali.evaluation.plots import plot_iqm
+        >>> from torchrl_dali.evaluation.analysis.plots import plot_iqm
         >>> path = plot_iqm(iqm_report(table, reps=100), Path(tempfile.mkdtemp()) / "iqm.png")
         >>> path.name, path.read_bytes()[1:4] == b"PNG"
         ('iqm.png', True)
@@ -188,7 +188,7 @@ def plot_poi(
     """Probability of improvement per pair: one panel per regime, one row ``"X vs Y"`` per pair, 0.5 dashed.
 
     Args:
-        poi: :func:`~torchrl_dali.evaluation.aggregate.poi_report`'s DataFrame.
+        poi: :func:`~torchrl_dali.evaluation.statistics.aggregate.poi_report`'s DataFrame.
         path: the ``.png`` to write.
 
     Examples:
@@ -199,7 +199,7 @@ def plot_poi(
         ...                       "regime": "interpolate", "seed": [0, 0, 1, 1] * 2, "context_index": [0, 1] * 4,
         ...                       "episode": 0, "normalized_score": [0.9, 0.8, 0.7, 0.9, 0.1, 0.2, 0.3, 0.2]})
         >>> from torchrl_dali.evaluation import poi_report
-        >>> from torchrl_dali.evaluation.plots import plot_poi
+        >>> from torchrl_dali.evaluation.analysis.plots import plot_poi
         >>> path = plot_poi(poi_report(table, variant="a", reps=100), Path(tempfile.mkdtemp()) / "poi.png")
         >>> path.name, path.read_bytes()[1:4] == b"PNG"
         ('poi.png', True)
@@ -329,7 +329,7 @@ def plot_heatmaps(
         >>> import tempfile
         >>> from pathlib import Path
         >>> import pandas as pd
-        >>> from torchrl_dali.evaluation.plots import plot_heatmaps
+        >>> from torchrl_dali.evaluation.analysis.plots import plot_heatmaps
         >>> table = pd.DataFrame({"variant": "a", "task": "ball_in_cup-catch", "modality": "featurized", "seed": 0,
         ...                       "gravity": [4.9, 14.7, 0.98], "string_length": [0.45, 0.15, 0.6],
         ...                       "return": [100.0, 300.0, 20.0]})  # three cells of the 8 x 7 two-factor grid
@@ -482,7 +482,7 @@ def plot_learning_curves(
         >>> import tempfile
         >>> from pathlib import Path
         >>> import pandas as pd
-        >>> from torchrl_dali.evaluation.plots import plot_learning_curves
+        >>> from torchrl_dali.evaluation.analysis.plots import plot_learning_curves
         >>> log = pd.DataFrame({"seed": [0, 0, 1, 1], "step": [0, 10, 0, 10], "return": [0.0, 10.0, 2.0, 30.0]})
         >>> path = plot_learning_curves({"dali-s-x": log}, Path(tempfile.mkdtemp()) / "curves.png")
         >>> path.name, path.read_bytes()[1:4] == b"PNG"

@@ -2,8 +2,8 @@
 
 :func:`write_reports` writes, under ``out_dir``,
 
-- ``iqm.csv``: :func:`~torchrl_dali.evaluation.aggregate.iqm_report` per task, modality, regime and variant;
-- ``poi.csv``: :func:`~torchrl_dali.evaluation.aggregate.poi_report` (``poi_variant`` against
+- ``iqm.csv``: :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report` per task, modality, regime and variant;
+- ``poi.csv``: :func:`~torchrl_dali.evaluation.statistics.aggregate.poi_report` (``poi_variant`` against
   each other variant, or every pair) when there are at least two variants;
 - ``figures/iqm_<task>_<modality>.png`` (Figure 2's layout), ``figures/poi_<task>_<modality>.png``,
   ``figures/heatmap_<task>_<modality>_<value>.png`` (returns and normalised scores over the
@@ -23,8 +23,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from torchrl_dali.envs.contexts import REGIMES, task_features
-from torchrl_dali.evaluation.aggregate import DEFAULT_REPS, check_report_request, iqm_report, poi_report
-from torchrl_dali.evaluation.scores import (
+from torchrl_dali.evaluation.statistics.aggregate import DEFAULT_REPS, check_report_request, iqm_report, poi_report
+from torchrl_dali.evaluation.statistics.scores import (
     DEFAULT_REFERENCE,
     RANDOM_VARIANT,
     SCORE_COLUMN,
@@ -90,9 +90,9 @@ def write_reports(
         reps: bootstrap resamples (default 2000).
         seed: bootstrap seed.
         learning_curves: label -> CSV logs (one per seed) for the learning-curve figure.
-        incomplete: see :func:`~torchrl_dali.evaluation.aggregate.score_matrix`.
+        incomplete: see :func:`~torchrl_dali.evaluation.statistics.aggregate.score_matrix`.
         reference: the normalisation's reference return(s), for a table not normalised yet
-            (see :func:`~torchrl_dali.evaluation.scores.normalize_scores`).
+            (see :func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
 
     Raises:
         KeyError, ValueError: a variant / regime the table lacks (before any bootstrap).
@@ -109,7 +109,7 @@ def write_reports(
         >>> all(path.is_file() for path in files.values()), sorted(files)[0]
         (True, 'iqm')
     """
-    from torchrl_dali.evaluation.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
+    from torchrl_dali.evaluation.analysis.plots import plot_heatmaps, plot_iqm, plot_learning_curves, plot_poi
 
     if SCORE_COLUMN not in table.columns:
         table = normalize_scores(table, reference=reference)
@@ -164,7 +164,7 @@ def report_from_file(path: str | os.PathLike, out_dir: str | os.PathLike | None 
         >>> import tempfile
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.evaluation.reports import report_from_file
+        >>> from torchrl_dali.evaluation.analysis.reports import report_from_file
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
         >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,

@@ -1,18 +1,18 @@
 """Zero-shot evaluation of trained runs over a context grid: resumable, optionally over a process pool.
 
-:func:`evaluate_runs` takes trained runs (paths or :class:`~torchrl_dali.evaluation.runs.LoadedRun`),
+:func:`evaluate_runs` takes trained runs (paths or :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun`),
 validates everything first (every checkpoint loads and fits the asked task / modality,
 the contexts are physical, the output folder holds no evaluation of another plan), then
 runs each run, and the uniform-random policy that the normalisation needs, for
 ``episodes`` episodes under every context, and writes
 
 - ``<out>/results.jsonl``: one row per episode, appended and flushed as episodes finish
-  (:class:`~torchrl_dali.evaluation.scores.ResultsLog`); rerunning with the same ``out``
+  (:class:`~torchrl_dali.evaluation.statistics.scores.ResultsLog`); rerunning with the same ``out``
   skips the episodes already there and continues;
 - ``<out>/plan.json``: the task, contexts, episode length and seed (a rerun with another
   plan is refused rather than mixed in);
 - ``<out>/runs.json``: each run's label, seed and modality with its path and the digest of
-  its weights (:func:`~torchrl_dali.evaluation.runs.weights_digest`); a rerun that gives
+  its weights (:func:`~torchrl_dali.evaluation.rollouts.runs.weights_digest`); a rerun that gives
   another agent under a recorded label and seed (a retrained run, a wrong path) is refused
   rather than mixed in, and a copy of the same checkpoint resumes;
 - ``<out>/provenance.jsonl``: one line per call, with the code and machine it ran on
@@ -64,8 +64,8 @@ from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
 from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
-from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run, weights_digest
-from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
+from torchrl_dali.evaluation.rollouts.runs import LoadedRun, RunLoadError, load_run, weights_digest
+from torchrl_dali.evaluation.statistics.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
 from torchrl_dali.provenance import append_provenance
 from torchrl_dali.training.run_lock import RunLock
 
@@ -86,7 +86,7 @@ _KEY = ("variant", "seed", "modality", "context_index", "episode")
 
 def quick_contexts(task: str, per_regime: int = 2) -> ContextSet:
     """``per_regime`` contexts of each regime (Interpolate, Extrapolate, Mixed) of the evaluation grid."""
-    from torchrl_dali.evaluation.zero_shot import select_contexts
+    from torchrl_dali.evaluation.rollouts.zero_shot import select_contexts
 
     return select_contexts(task, per_regime, REGIMES)
 
@@ -101,7 +101,7 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
             an empty or unreadable file.
 
     Examples:
-        >>> from torchrl_dali.evaluation.grid_evaluation import load_contexts
+        >>> from torchrl_dali.evaluation.rollouts.grid_evaluation import load_contexts
         >>> len(load_contexts("walker-walk", None)), load_contexts("walker-walk", "quick").regime_counts()
         (84, {'interpolate': 2, 'extrapolate': 2, 'mixed': 2})
         >>> load_contexts("walker-walk", [{"gravity": 3.0}])[0]
@@ -448,7 +448,7 @@ def evaluate_runs(
         >>> evaluate_runs([trained_run()], out, contexts=contexts, episodes=2, max_episode_steps=10).ran  # resumed
         0
     """
-    from torchrl_dali.evaluation.scores import normalize_scores, write_results
+    from torchrl_dali.evaluation.statistics.scores import normalize_scores, write_results
 
     require("pandas")  # the results table, needed at the end: fail before the episodes
     if not isinstance(episodes, int) or episodes < 1:

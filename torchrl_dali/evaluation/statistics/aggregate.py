@@ -37,7 +37,7 @@ import numpy as np
 from torchrl_dali._constants import DEFAULT_REPS
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES
-from torchrl_dali.evaluation.scores import RANDOM_VARIANT, SCORE_COLUMN, results_table
+from torchrl_dali.evaluation.statistics.scores import RANDOM_VARIANT, SCORE_COLUMN, results_table
 
 __all__ = [
     "DEFAULT_REPS",
@@ -138,7 +138,7 @@ def check_report_request(
     """Raises before any work if the table cannot give the report asked for.
 
     Raises:
-        KeyError: the score column is missing (run :func:`~torchrl_dali.evaluation.scores.normalize_scores`).
+        KeyError: the score column is missing (run :func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
         ValueError: an unknown regime, or a variant / task / modality / regime
             with no rows, naming it and what the table has.
     """
@@ -315,7 +315,7 @@ def iqm_report(
     """Aggregate scores with stratified-bootstrap CIs per (task, modality, regime, variant).
 
     Args:
-        table: the normalised results table (:func:`~torchrl_dali.evaluation.scores.normalize_scores`).
+        table: the normalised results table (:func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
         variants: the variants to report (default: every variant but ``"random"``).
         regimes: the regimes to report (default: those of the agent rows); an asked
             regime missing for some variant is an error.

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES
-from torchrl_dali.evaluation.table_files import read_table_text, resolve_table
+from torchrl_dali.evaluation.statistics.table_files import read_table_text, resolve_table
 
 __all__ = [
     "collect_encoder_figures",

@@ -14,7 +14,7 @@ policy's own ``ĉ_t``.
 
 >>> import tempfile
 >>> from torchrl_dali.envs import ContextSet
->>> from torchrl_dali.evaluation.runs import load_run
+>>> from torchrl_dali.evaluation.rollouts.runs import load_run
 >>> from torchrl_dali.training import Training, make_config
 >>> run_dir = tempfile.mkdtemp()
 >>> cfg = make_config("dali-s", "ball_in_cup-catch", preset="test", overrides=["total_steps=80"])
@@ -60,7 +60,7 @@ class AgentRollouts:
     Examples:
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import load_run
-        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 19.6}])
         >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts)
@@ -147,7 +147,7 @@ def collect_agent_rollouts(
     and numerics as the zero-shot evaluation's episodes, ``num_envs`` of them stepped at once.
 
     Args:
-        run: a :class:`~torchrl_dali.evaluation.runs.LoadedRun`.
+        run: a :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun`.
         contexts: the contexts (each run ``episodes`` times).
         episodes: episodes per context.
         max_episode_steps: ``"run"`` (the run's training setting), ``None`` (full episodes) or a number.
@@ -165,7 +165,7 @@ def collect_agent_rollouts(
         >>> import torch
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import load_run
-        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": 4.9}, {"gravity": 14.7}])
         >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, episodes=2, max_episode_steps=20)

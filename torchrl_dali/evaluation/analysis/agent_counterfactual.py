@@ -1,15 +1,15 @@
 """The counterfactual analysis (paper §5.3, Appendix E) of a trained checkpoint.
 
 :func:`counterfactual_starts` picks real start states from evaluation episodes
-(:class:`~torchrl_dali.evaluation.agent_rollouts.AgentRollouts`): every ``stride`` steps
+(:class:`~torchrl_dali.evaluation.rollouts.agent_rollouts.AgentRollouts`): every ``stride`` steps
 from ``first_step`` on (default ``K - 1``: the context window is full), the recurrent state
 ``h_t``, the observation ``o_t`` and the ``ĉ_t`` the policy inferred there.
 :func:`analyse_counterfactuals` imagines ``H`` steps from them under ``ĉ`` and under
 ``ĉ + Δ e_j`` (``Δ = multiple · σ(ĉ_j)`` over the start states; or ``±Δ`` with a random
 sign per step, the authors' code) with the trained world model
-(:func:`~torchrl_dali.evaluation.counterfactual.world_model_imagination`: zero actions,
+(:func:`~torchrl_dali.evaluation.analysis.counterfactual.world_model_imagination`: zero actions,
 the trained actor's, or the episode's recorded ones), decodes them, runs the classifier protocol
-(:func:`~torchrl_dali.evaluation.counterfactual.rank_dimensions`) and draws the figures:
+(:func:`~torchrl_dali.evaluation.analysis.counterfactual.rank_dimensions`) and draws the figures:
 AUC per dimension, decoded state variables of the top dimension (original vs
 counterfactual; :data:`STATE_VARIABLES`) and, for pixel models, a frame strip.
 """
@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from torchrl_dali._constants import ACTIONS
-from torchrl_dali.evaluation.counterfactual import (
+from torchrl_dali.evaluation.analysis.counterfactual import (
     DECODER_CONTEXTS,
     SIGNS,
     CounterfactualProtocol,
@@ -82,8 +82,8 @@ def counterfactual_starts(
     Examples:
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import load_run
-        >>> from torchrl_dali.evaluation.agent_counterfactual import counterfactual_starts
-        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.evaluation.analysis.agent_counterfactual import counterfactual_starts
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
         >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
@@ -163,7 +163,7 @@ def analyse_counterfactuals(
     """Counterfactual imagination and classification for every dimension of ``ĉ`` (see the module docstring).
 
     Args:
-        run: the :class:`~torchrl_dali.evaluation.runs.LoadedRun` whose world model imagines.
+        run: the :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` whose world model imagines.
         rollouts: its evaluation rollouts (with observations).
         out_dir: where ``counterfactual.csv``, ``counterfactual_tests.csv`` and the figures go (``None``: nothing).
         horizon: imagined steps ``H`` (paper: 64).
@@ -173,7 +173,7 @@ def analyse_counterfactuals(
         sign: ``"constant"`` (``+Δ``, the paper) or ``"random"`` (``±Δ`` per imagined step, the authors' code).
         decoder_context: what a deep model's decoder reads, ``"shifted"`` (the paper) or ``"original"``
             (each start state's own ``ĉ``: the shift acts through the imagined dynamics only; see
-            :func:`~torchrl_dali.evaluation.counterfactual.world_model_imagination`).
+            :func:`~torchrl_dali.evaluation.analysis.counterfactual.world_model_imagination`).
         first_step, stride: start states (:func:`counterfactual_starts`).
         folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
         variables: ``{name: observation index}`` to plot (default :data:`STATE_VARIABLES` of the task).
@@ -185,7 +185,7 @@ def analyse_counterfactuals(
     Examples:
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import analyse_counterfactuals, load_run
-        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> run = load_run(trained_run())
         >>> rollouts = collect_agent_rollouts(run, ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))

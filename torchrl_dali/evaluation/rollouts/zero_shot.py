@@ -10,7 +10,7 @@ Acting is deterministic (the actor's mode); the world model's latent is still sa
 a generator per episode seeded by ``episode_seed(seed, context position, episode)``, so a
 return depends on neither the batch nor the caller's random stream, which stays untouched.
 
->>> from torchrl_dali.evaluation.zero_shot import evaluate, select_contexts, summarize
+>>> from torchrl_dali.evaluation.rollouts.zero_shot import evaluate, select_contexts, summarize
 >>> contexts = select_contexts("walker-walk", per_regime=1)
 >>> contexts.regimes
 ('interpolate', 'extrapolate')
@@ -167,9 +167,7 @@ def summarize(results: Sequence[ContextResult]) -> dict[str, dict[str, float]]:
 
 
 def format_summary(
-    results: Sequence[ContextResult],
-    title: str = "zero-shot returns",
-    baseline: Sequence[ContextResult] | None = None,
+    results: Sequence[ContextResult], title: str = "zero-shot returns", baseline: Sequence[ContextResult] | None = None
 ) -> str:
     """A small text table: one line per context, then one per regime.
 

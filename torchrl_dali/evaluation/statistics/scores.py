@@ -41,7 +41,7 @@ from typing import Any
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES, TASKS, feature_names, regime, validate_context
 from torchrl_dali.envs.factory import MODALITIES
-from torchrl_dali.evaluation.table_files import read_table_text, resolve_table, table_suffix
+from torchrl_dali.evaluation.statistics.table_files import read_table_text, resolve_table, table_suffix
 
 __all__ = [
     "REQUIRED_COLUMNS",
@@ -452,7 +452,7 @@ def write_results(table, path: str | os.PathLike) -> Path:
         >>> from pathlib import Path
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.evaluation.scores import read_results, write_results
+        >>> from torchrl_dali.evaluation.statistics.scores import read_results, write_results
         >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
         >>> table = evaluate_runs([], tempfile.mkdtemp(), task="walker-walk", contexts=grid, episodes=1,
         ...                       max_episode_steps=5).table  # the random policy's rows
@@ -482,14 +482,14 @@ def read_results(path: str | os.PathLike, *, validate: bool = True):
     """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``).
 
     Each may be gzip-compressed (``results.csv.gz``), and either name finds it
-    (:func:`~torchrl_dali.evaluation.table_files.resolve_table`): the committed results are compressed.
+    (:func:`~torchrl_dali.evaluation.statistics.table_files.resolve_table`): the committed results are compressed.
 
     Examples:
         >>> import tempfile
         >>> from pathlib import Path
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.evaluation.scores import read_results
+        >>> from torchrl_dali.evaluation.statistics.scores import read_results
         >>> out = Path(tempfile.mkdtemp())
         >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
         >>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)

@@ -1,8 +1,8 @@
 """Context identifiability of a trained agent: ridge probes from ``ĉ_t`` and from ``h_t`` to the ground truth.
 
-:func:`probe_agent` takes :class:`~torchrl_dali.evaluation.agent_rollouts.AgentRollouts` (the
+:func:`probe_agent` takes :class:`~torchrl_dali.evaluation.rollouts.agent_rollouts.AgentRollouts` (the
 acting policy's per-step ``ĉ_t`` and ``h_t`` along evaluation episodes) and fits
-:func:`~torchrl_dali.evaluation.identifiability.probe_context` on training-range
+:func:`~torchrl_dali.evaluation.analysis.identifiability.probe_context` on training-range
 (Interpolate) contexts, once per feature: ``c_hat`` (re-encoded for each window ``K'`` asked,
 the trained ``K`` included: R² against K) and ``belief`` (``h_t``, every variant, e.g.
 Dreamer-DR). Both use the same held-out split of the Interpolate contexts (same ``seed``), so
@@ -13,7 +13,7 @@ what random features of the window already carry.
 
 Results: :attr:`AgentProbeReport.scores` (``feature, window, split, level, factor, r2,
 num_samples``), :attr:`AgentProbeReport.by_step` (R² per step bin) and one
-:class:`~torchrl_dali.evaluation.identifiability.ProbeReport` per feature;
+:class:`~torchrl_dali.evaluation.analysis.identifiability.ProbeReport` per feature;
 :func:`plot_agent_probe` draws ``ĉ`` vs ``h`` per split and factor, R² vs step and vs K.
 """
 
@@ -29,7 +29,7 @@ import numpy as np
 
 from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES
-from torchrl_dali.evaluation.identifiability import ProbeReport, probe_context
+from torchrl_dali.evaluation.analysis.identifiability import ProbeReport, probe_context
 
 __all__ = ["AgentProbeReport", "default_windows", "probe_agent", "plot_agent_probe"]
 
@@ -73,14 +73,14 @@ def probe_agent(
     """Ridge probes ``ĉ_t`` -> context (per window) and ``h_t`` -> context, fit on Interpolate contexts.
 
     Args:
-        rollouts: :func:`~torchrl_dali.evaluation.agent_rollouts.collect_agent_rollouts`'s output.
+        rollouts: :func:`~torchrl_dali.evaluation.rollouts.agent_rollouts.collect_agent_rollouts`'s output.
         windows: the ``K'`` to re-encode ``ĉ`` with (default :func:`default_windows`); ignored without ``ĉ``.
         holdout, seed, l2, step_bins: as for :func:`probe_context` (the same split for both features).
         fit_episodes: per episode, whether the probes are fit on it (training-range episodes only,
             e.g. those of the run's training contexts; every other episode is evaluated). Default:
             ``holdout`` of the distinct Interpolate contexts are held out, the rest fit on.
         initial_encoder: also probe ``c_hat_initial``: ĉ re-encoded from the same windows by this
-            encoder (e.g. :func:`~torchrl_dali.evaluation.runs.initial_context_encoder`, the run's
+            encoder (e.g. :func:`~torchrl_dali.evaluation.rollouts.runs.initial_context_encoder`, the run's
             encoder before training), same windows and split as ``c_hat``.
 
     Raises:
@@ -90,7 +90,7 @@ def probe_agent(
     Examples:
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import load_run, probe_agent
-        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
         >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])
@@ -152,8 +152,8 @@ def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title
         >>> from pathlib import Path
         >>> from torchrl_dali.envs import ContextSet
         >>> from torchrl_dali.evaluation import load_run, probe_agent
-        >>> from torchrl_dali.evaluation.agent_probe import plot_agent_probe
-        >>> from torchrl_dali.evaluation.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.evaluation.analysis.agent_probe import plot_agent_probe
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
         >>> from torchrl_dali.testing import trained_run
         >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
         >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])
@@ -163,7 +163,7 @@ def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title
         >>> path.name, path.read_bytes()[1:4] == b"PNG"
         ('probe.png', True)
     """
-    from torchrl_dali.evaluation.plots import new_figure, save_figure
+    from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     s, b = report.scores, report.by_step
     trained = {"c_hat": report.window or 0, "belief": 0}

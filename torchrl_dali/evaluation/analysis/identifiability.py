@@ -306,7 +306,7 @@ def plot_probe(
         >>> from pathlib import Path
         >>> import torch
         >>> from torchrl_dali.evaluation import probe_context
-        >>> from torchrl_dali.evaluation.identifiability import plot_probe
+        >>> from torchrl_dali.evaluation.analysis.identifiability import plot_probe
         >>> g = torch.Generator().manual_seed(0)
         >>> contexts = (torch.rand(20, 2, generator=g) * 2 - 1).repeat_interleave(5, 0)  # 20 episodes of 5 steps
         >>> features = contexts @ torch.randn(2, 4, generator=g) + 0.1 * torch.randn(100, 4, generator=g)
@@ -316,7 +316,7 @@ def plot_probe(
         >>> path.name, path.read_bytes()[1:4] == b"PNG"
         ('probe.png', True)
     """
-    from torchrl_dali.evaluation.plots import new_figure, save_figure
+    from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     scores, by_step = report.scores, report.by_step
     windows = sorted(scores["window"].unique())

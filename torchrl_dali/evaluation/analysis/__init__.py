@@ -1,0 +1,1 @@
+"""Probes, the encoder instrument, counterfactuals, reports and figures."""

@@ -1,0 +1,1 @@
+"""Running policies over contexts: zero-shot returns, context-grid evaluations, loaded runs and rollouts."""
