@@ -1,17 +1,8 @@
 """The counterfactual analysis (paper §5.3, Appendix E) of a trained checkpoint.
 
-:func:`counterfactual_starts` picks real start states from evaluation episodes
-(:class:`~torchrl_dali.evaluation.rollouts.agent_rollouts.AgentRollouts`): every ``stride`` steps
-from ``first_step`` on (default ``K - 1``: the context window is full), the recurrent state
-``h_t``, the observation ``o_t`` and the ``ĉ_t`` the policy inferred there.
-:func:`analyse_counterfactuals` imagines ``H`` steps from them under ``ĉ`` and under
-``ĉ + Δ e_j`` (``Δ = multiple · σ(ĉ_j)`` over the start states; or ``±Δ`` with a random
-sign per step, the authors' code) with the trained world model
-(:func:`~torchrl_dali.evaluation.analysis.counterfactual.world_model_imagination`: zero actions,
-the trained actor's, or the episode's recorded ones), decodes them, runs the classifier protocol
-(:func:`~torchrl_dali.evaluation.analysis.counterfactual.rank_dimensions`) and draws the figures:
-AUC per dimension, decoded state variables of the top dimension (original vs
-counterfactual; :data:`STATE_VARIABLES`) and, for pixel models, a frame strip.
+:func:`counterfactual_starts` picks real start states (``h_t``, ``o_t`` and the policy's ``ĉ_t``) from
+evaluation episodes; :func:`analyse_counterfactuals` imagines from them with the trained world model, runs the
+classifier protocol of :mod:`~torchrl_dali.evaluation.analysis.counterfactual` and draws its figures.
 """
 
 from __future__ import annotations
@@ -25,8 +16,6 @@ from torch import Tensor
 
 from torchrl_dali._constants import ACTIONS
 from torchrl_dali.evaluation.analysis.counterfactual import (
-    DECODER_CONTEXTS,
-    SIGNS,
     CounterfactualProtocol,
     CounterfactualReport,
     counterfactual_signs,
@@ -40,7 +29,6 @@ from torchrl_dali.evaluation.analysis.counterfactual import (
 )
 
 __all__ = [
-    "ACTIONS",
     "STATE_VARIABLES",
     "CounterfactualAnalysis",
     "CounterfactualStarts",
@@ -71,13 +59,8 @@ def counterfactual_starts(
 ):
     """Start states every ``stride`` steps from ``first_step`` (default: the window's ``K - 1``) of every episode.
 
-    Each start state carries its own ``ĉ_t`` as ``start["context"]`` (what a deep decoder reads with
-    ``decoder_context="original"``). ``recorded_actions = n > 0``: each also carries the episode's
-    next ``n`` actions, ``start["action"]`` ``[N, n, a]``, so only steps with ``n`` actions after them
-    are taken.
-
-    Raises:
-        ValueError: no context embedding (Dreamer-DR), no observations (or actions) kept, or no step selected.
+    Each start state carries its ``ĉ_t`` as ``start["context"]`` and, with ``recorded_actions = n > 0``, the
+    episode's next ``n`` actions as ``start["action"]`` ``[N, n, a]`` (only steps with ``n`` actions after them).
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
@@ -133,7 +116,7 @@ class CounterfactualAnalysis:
 
 
 def _downsample(frames: Tensor) -> Tensor:
-    """Pixel trajectories ``[N, H, C, h, w]`` -> 16 x 16 frames (the classifier's input size stays small)."""
+    """Pixel trajectories ``[N, H, C, h, w]`` -> 16 x 16 frames (a small classifier input)."""
     n, h = frames.shape[:2]
     flat = frames.reshape(n * h, *frames.shape[2:]).float()
     small = torch.nn.functional.adaptive_avg_pool2d(flat, 16)
@@ -160,7 +143,7 @@ def analyse_counterfactuals(
     classifier=None,
     variables: dict[str, int] | None = None,
 ) -> CounterfactualAnalysis:
-    """Counterfactual imagination and classification for every dimension of ``ĉ`` (see the module docstring).
+    """Counterfactual imagination and classification for every dimension of ``ĉ``, with its tables and figures.
 
     Args:
         run: the :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` whose world model imagines.
@@ -168,19 +151,11 @@ def analyse_counterfactuals(
         out_dir: where ``counterfactual.csv``, ``counterfactual_tests.csv`` and the figures go (``None``: nothing).
         horizon: imagined steps ``H`` (paper: 64).
         actions: ``"zero"`` (the paper's Ball-in-Cup figures), ``"policy"`` (the actor's, Walker) or
-            ``"recorded"`` (the episode's own; :data:`ACTIONS`).
-        multiples: ``Δ / σ(ĉ_j)`` values.
-        sign: ``"constant"`` (``+Δ``, the paper) or ``"random"`` (``±Δ`` per imagined step, the authors' code).
-        decoder_context: what a deep model's decoder reads, ``"shifted"`` (the paper) or ``"original"``
-            (each start state's own ``ĉ``: the shift acts through the imagined dynamics only; see
-            :func:`~torchrl_dali.evaluation.analysis.counterfactual.world_model_imagination`).
+            ``"recorded"`` (the episode's own).
+        multiples, sign, folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
+        decoder_context: see :func:`~torchrl_dali.evaluation.analysis.counterfactual.world_model_imagination`.
         first_step, stride: start states (:func:`counterfactual_starts`).
-        folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
         variables: ``{name: observation index}`` to plot (default :data:`STATE_VARIABLES` of the task).
-
-    Raises:
-        ValueError: bad ``actions``, ``sign`` or ``decoder_context``, no context, fewer than ``2 * folds``
-            start states.
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
@@ -198,10 +173,6 @@ def analyse_counterfactuals(
     """
     if actions not in ACTIONS:
         raise ValueError(f"actions must be one of {list(ACTIONS)}, got {actions!r}")
-    if sign not in SIGNS:
-        raise ValueError(f"sign must be one of {list(SIGNS)}, got {sign!r}")
-    if decoder_context not in DECODER_CONTEXTS:
-        raise ValueError(f"decoder_context must be one of {list(DECODER_CONTEXTS)}, got {decoder_context!r}")
     agent = run.agent
     wm = agent.world_model
     recorded = horizon - 1 if actions == "recorded" else 0
@@ -213,28 +184,14 @@ def analyse_counterfactuals(
             f"{len(starts.context)} start states are too few for {folds}-fold cross-validation: collect more "
             f"episodes or lower stride"
         )
+    actor, replay = (agent.actor if actions == "policy" else None), actions == "recorded"
     imagine = world_model_imagination(
-        wm,
-        horizon=horizon,
-        actor=agent.actor if actions == "policy" else None,
-        recorded_actions=actions == "recorded",
-        seed=seed,
-        decoder_context=decoder_context,
+        wm, horizon=horizon, actor=actor, recorded_actions=replay, seed=seed, decoder_context=decoder_context
     )
     protocol = CounterfactualProtocol(imagine, starts.start, starts.context)
+    kwargs = dict(folds=folds, bootstrap=bootstrap, permutations=permutations, top=top, seed=seed, sign=sign)
     featurize = _downsample if wm.pixels else None
-    report = rank_dimensions(
-        protocol,
-        multiples=tuple(multiples),
-        folds=folds,
-        bootstrap=bootstrap,
-        permutations=permutations,
-        top=top,
-        seed=seed,
-        classifier=classifier,
-        featurize=featurize,
-        sign=sign,
-    )
+    report = rank_dimensions(protocol, multiples=tuple(multiples), classifier=classifier, featurize=featurize, **kwargs)
     files: dict[str, Path] = {}
     if out_dir is not None:
         out = Path(out_dir)
@@ -243,10 +200,8 @@ def analyse_counterfactuals(
         report.table.to_csv(out / "counterfactual.csv", index=False)
         report.tests.to_csv(out / "counterfactual_tests.csv", index=False)
         files["table"], files["tests"] = out / "counterfactual.csv", out / "counterfactual_tests.csv"
-        for multiple in multiples:
-            files[f"auc_{multiple:g}"] = plot_auc(
-                report, figures / f"counterfactual_auc_{multiple:g}.png", multiple=multiple
-            )
+        for m in multiples:
+            files[f"auc_{m:g}"] = plot_auc(report, figures / f"counterfactual_auc_{m:g}.png", multiple=m)
         best = report.ranking()[0]
         delta = float(perturbation_scales(starts.context, multiples[0])[best])
         signs = counterfactual_signs(horizon, best, seed) if sign == "random" else None  # (rank_dimensions' signs)

@@ -1,34 +1,15 @@
 """Counterfactual analysis of the context embedding (paper §5.3 and Appendix E).
 
-Which dimensions of ``ĉ`` change what the world model imagines? For each
-dimension ``j``:
-
-1. ``Δ_j = multiple * σ(ĉ_j)`` (standard deviation over the dataset of start states);
-2. imagine ``H`` steps from every start state under ``ĉ`` and under
-   ``ĉ + Δ_j e_j`` (same start states, same random numbers, same actions:
-   zeros, the policy's or the recorded episode's), decode them: ``N`` original
-   and ``N`` counterfactual trajectories. The paper shifts by ``+Δ_j``
-   (``sign="constant"``); the authors' code adds ``±Δ_j`` with a random sign
-   per imagined step (``sign="random"``, :func:`counterfactual_signs`);
-3. train an ensemble classifier (SVM, MLP, AdaBoost on standardised inputs;
-   soft voting: the average of their probabilities) to tell counterfactual
-   (label 1) from original (label 0) trajectories; the out-of-fold
-   probabilities of a stratified 5-fold cross-validation give the AUC. The
-   folds keep each start state's two trajectories together (the paper does
-   not say; split apart, an inert dimension scores an AUC far *below* 0.5,
-   see :func:`cross_validated_probabilities`);
-4. a bootstrap of the pooled predictions (500 resamples of start states, each
-   with its two trajectories) gives the AUC's confidence interval; dimensions are ranked by AUC, and paired
-   permutation tests (1000 iterations) between the top-ranked dimensions ask
-   whether their AUC gap is larger than chance.
-
-The analysis only needs a :class:`CounterfactualProtocol`: an imagination
-function ``imagine(start, context) -> [N, H, *obs]``, the start states it
-accepts and their inferred ``ĉ``. :func:`world_model_imagination` builds that
-function from a :class:`~torchrl_dali.modules.world_model.ContextWorldModel`.
-
-Every repetition count (folds, bootstrap resamples, permutations, classifier
-sizes) is an argument; the defaults are the paper's.
+Which dimensions of ``ĉ`` change what the world model imagines? For each dimension ``j``, imagine ``H`` steps
+from every start state under ``ĉ`` and under ``ĉ + Δ_j e_j`` (``Δ_j = multiple * σ(ĉ_j)``; the same start
+states, random numbers and actions; ``sign="random"``: ``±Δ_j`` per step, the authors' code), then train the
+paper's ensemble classifier (SVM, MLP, AdaBoost, soft voting) to tell counterfactual from original. A
+stratified 5-fold cross-validation gives the AUC (each start state's two trajectories share a fold: split
+apart, an inert dimension scores far *below* 0.5), a bootstrap of start states its CI, and paired permutation
+tests between the top-ranked dimensions whether their AUC gap beats chance. The analysis needs only a
+:class:`CounterfactualProtocol`; :func:`world_model_imagination` builds its ``imagine`` from a
+:class:`~torchrl_dali.modules.world_model.ContextWorldModel`. Every repetition count is an argument; the
+defaults are the paper's.
 """
 
 from __future__ import annotations
@@ -50,8 +31,6 @@ from torchrl_dali._optional import require
 __all__ = [
     "CounterfactualProtocol",
     "CounterfactualReport",
-    "DECODER_CONTEXTS",
-    "SIGNS",
     "perturbation_scales",
     "counterfactual_signs",
     "imagine_pair",
@@ -75,12 +54,9 @@ class CounterfactualProtocol:
     """What the analysis needs from a model.
 
     Attributes:
-        imagine: ``imagine(start, context) -> [N, H, *obs]``: decoded imagined
-            observations from the ``N`` start states under the context
-            embeddings ``context``: ``[N, d]`` for the whole trajectory, or
-            ``[N, H, d]`` per imagined step (only needed for ``sign="random"``).
-            It must use the same random numbers (and actions) on every call, so
-            that original and counterfactual differ only through the context.
+        imagine: ``imagine(start, context) -> [N, H, *obs]``, the decoded imagination from the ``N`` start states
+            under ``context`` (``[N, d]``, or ``[N, H, d]`` per step for ``sign="random"``), with the same random
+            numbers and actions on every call.
         start: the start states, in whatever form ``imagine`` accepts.
         context: ``[N, d]`` the inferred ``ĉ`` of the start states.
 
@@ -125,9 +101,8 @@ def perturbation_scales(context: Tensor, multiple: float = 1.0) -> Tensor:
 
 
 def counterfactual_signs(horizon: int, dim: int, seed: int = 0) -> Tensor:
-    """The random signs ``[H]`` (``±1``, one per imagined step, shared by all start states) of dimension ``dim``.
-
-    Seeded by ``(seed, dim)``: the same signs on every call, different ones per dimension.
+    """The random signs ``[H]`` (``±1`` per imagined step, shared by all start states) of ``dim``, seeded by
+    ``(seed, dim)``.
 
     Examples:
         >>> a = counterfactual_signs(6, dim=0)
@@ -136,23 +111,15 @@ def counterfactual_signs(horizon: int, dim: int, seed: int = 0) -> Tensor:
     """
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
-    rng = np.random.default_rng([seed, dim])
-    return torch.from_numpy(rng.choice([-1.0, 1.0], size=horizon))
+    return torch.from_numpy(np.random.default_rng([seed, dim]).choice([-1.0, 1.0], size=horizon))
 
 
 @torch.no_grad()
 def imagine_pair(
-    protocol: CounterfactualProtocol,
-    dim: int,
-    delta: float,
-    original: Tensor | None = None,
-    signs: Tensor | None = None,
+    protocol: CounterfactualProtocol, dim: int, delta: float, original: Tensor | None = None, signs=None
 ) -> tuple[Tensor, Tensor]:
-    """The original trajectories and those with ``ĉ_dim`` shifted by ``delta``, both ``[N, H, *obs]``.
-
-    ``signs`` ``[H]`` (e.g. :func:`counterfactual_signs`): the shift at step ``τ`` is ``signs[τ] * delta``,
-    so ``imagine`` gets a per-step context ``[N, H, d]``; ``None``: ``+delta`` at every step, context ``[N, d]``.
-    """
+    """The original trajectories and those with ``ĉ_dim`` shifted by ``delta`` (``signs[τ] * delta`` at step
+    ``τ`` with ``signs`` ``[H]``), both ``[N, H, *obs]``."""
     if not 0 <= dim < protocol.num_dims:
         raise ValueError(f"dim must be in [0, {protocol.num_dims}), got {dim}")
     context = protocol.context
@@ -167,8 +134,7 @@ def imagine_pair(
             raise ValueError(f"signs must be [H], got shape {tuple(signs.shape)}")
         shifted = context[:, None, :].repeat(1, len(signs), 1)
         shifted[:, :, dim] += delta * signs
-    counterfactual = protocol.imagine(protocol.start, shifted)
-    original, counterfactual = torch.as_tensor(original), torch.as_tensor(counterfactual)
+    original, counterfactual = torch.as_tensor(original), torch.as_tensor(protocol.imagine(protocol.start, shifted))
     if original.shape != counterfactual.shape or original.dim() < 3 or len(original) != len(context):
         raise ValueError(
             f"imagine must return [N={len(context)}, H, *obs] for both contexts, got {tuple(original.shape)} and "
@@ -187,11 +153,9 @@ def make_classifier(
     mlp_iterations: int = 300,
     adaboost_estimators: int = 50,
 ):
-    """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting (mean probability).
+    """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting.
 
-    AdaBoost is :class:`~torchrl_dali.evaluation.analysis._adaboost.ChanceAdaBoostClassifier`: the class prior,
-    not an error,
-    where no weak learner beats chance.
+    AdaBoost scores the class prior, not an error, where no weak learner beats chance.
 
     Examples:
         >>> clf = make_classifier(0, svm=False, adaboost=False)
@@ -202,13 +166,11 @@ def make_classifier(
     svm_mod, nn_mod = require("sklearn.svm"), require("sklearn.neural_network")
     pipeline, preprocessing = require("sklearn.pipeline"), require("sklearn.preprocessing")
     members = []
-    if svm:
-        # Platt-scaled SVM probabilities (what SVC(probability=True), deprecated in scikit-learn 1.9, computes)
+    if svm:  # Platt-scaled probabilities (what SVC(probability=True), deprecated in scikit-learn 1.9, computes)
         members.append(("svm", calibration.CalibratedClassifierCV(svm_mod.SVC(random_state=seed), ensemble=False)))
     if mlp:
         members.append(("mlp", nn_mod.MLPClassifier(tuple(mlp_hidden), max_iter=mlp_iterations, random_state=seed)))
     if adaboost:
-        # (scores chance where scikit-learn's raises "worse than random": a dimension that changes nothing)
         from torchrl_dali.evaluation.analysis._adaboost import ChanceAdaBoostClassifier
 
         members.append(("adaboost", ChanceAdaBoostClassifier(n_estimators=adaboost_estimators, random_state=seed)))
@@ -220,21 +182,14 @@ def make_classifier(
 def cross_validated_probabilities(x, y, *, folds: int = 5, seed: int = 0, classifier=None, groups=None) -> np.ndarray:
     """Out-of-fold ``P(label = 1)`` of every sample from stratified ``folds``-fold cross-validation.
 
-    ``groups`` (e.g. the start-state index of each trajectory) keeps each
-    group in one fold (``StratifiedGroupKFold``). The counterfactual analysis
-    needs it: an original and its counterfactual share their start state (and
-    are identical when the dimension does nothing); split across folds, the
-    classifier would memorise the training twin's label and score the test
-    twin *wrong*, pushing the AUC of an inert dimension well below 0.5.
+    ``groups`` (e.g. each trajectory's start state) keeps each group in one fold: split across folds, the
+    classifier memorises the training twin's label and scores the test twin *wrong*.
     """
-    model_selection = require("sklearn.model_selection")
-    exceptions = require("sklearn.exceptions")
+    model_selection, exceptions = require("sklearn.model_selection"), require("sklearn.exceptions")
     x, y = np.asarray(x, dtype=np.float64), np.asarray(y)
     classifier = make_classifier(seed) if classifier is None else classifier
-    if groups is None:
-        cv = model_selection.StratifiedKFold(n_splits=folds, shuffle=True, random_state=seed)
-    else:
-        cv = model_selection.StratifiedGroupKFold(n_splits=folds, shuffle=True, random_state=seed)
+    kfold = model_selection.StratifiedKFold if groups is None else model_selection.StratifiedGroupKFold
+    cv = kfold(n_splits=folds, shuffle=True, random_state=seed)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", exceptions.ConvergenceWarning)
         proba = model_selection.cross_val_predict(classifier, x, y, cv=cv, method="predict_proba", groups=groups)
@@ -264,13 +219,9 @@ def roc_auc(y, scores) -> np.ndarray | float:
 def bootstrap_auc(
     y, scores, *, resamples: int = 500, confidence: float = 0.95, seed: int = 0, groups=None
 ) -> tuple[float, float]:
-    """Percentile CI of the AUC from a bootstrap that keeps both classes' sizes.
-
-    Without ``groups`` the samples of each label are resampled separately;
-    with ``groups`` (every group holding the same labels, e.g. one original
-    and its counterfactual) whole groups are resampled, as the two
-    trajectories of one start state are not independent.
-    """
+    """Percentile CI of the AUC from a bootstrap that keeps both classes' sizes: each label's samples resampled
+    apart, or with ``groups`` (each holding the same labels, e.g. an original and its counterfactual) whole
+    groups."""
     if resamples < 1:
         raise ValueError(f"resamples must be >= 1, got {resamples}")
     y = np.asarray(y).astype(bool)
@@ -300,13 +251,10 @@ def bootstrap_auc(
 
 
 def auc_permutation_test(y, scores_a, scores_b, *, iterations: int = 1000, seed: int = 0) -> tuple[float, float]:
-    """Paired permutation test of ``AUC_a - AUC_b`` on the same samples (two-sided).
+    """Paired two-sided permutation test of ``AUC_a - AUC_b`` on the same samples.
 
-    Both classifiers scored the same ``M`` samples (the same start states;
-    label 1 for counterfactuals). Scores are first turned into within-classifier
-    ranks (the AUC only depends on ranks), then under the null hypothesis
-    ("the two dimensions are equally detectable") each sample's pair of ranks
-    is exchangeable: each permutation swaps them with probability 1/2.
+    Each classifier's scores become ranks; under the null each sample's pair of ranks is exchangeable, so a
+    permutation swaps them with probability 1/2.
 
     Returns:
         ``(observed AUC gap, p-value)``, the p-value ``(1 + #{|null gap| >= |gap|}) / (1 + iterations)``.
@@ -329,8 +277,7 @@ class CounterfactualReport:
     """What :func:`rank_dimensions` measured.
 
     Attributes:
-        table: DataFrame ``multiple, sign, dim, delta, auc, ci_low, ci_high, rank`` (rank 1: highest AUC per
-            multiple).
+        table: DataFrame ``multiple, sign, dim, delta, auc, ci_low, ci_high, rank`` (rank 1: highest AUC).
         tests: DataFrame ``multiple, dim_a, dim_b, auc_gap, p_value`` between the top-ranked dimensions.
         probabilities: ``(multiple, dim)`` -> out-of-fold probabilities ``[2N]`` (first N: originals).
         labels: ``[2N]`` the labels (0 original, 1 counterfactual).
@@ -342,7 +289,7 @@ class CounterfactualReport:
     labels: np.ndarray | None = None
 
     def ranking(self, multiple: float | None = None) -> list[int]:
-        """The dimensions by decreasing AUC (for ``multiple``, default: the only / first one)."""
+        """The dimensions by decreasing AUC (for ``multiple``, default: the first one)."""
         t = self.table
         multiple = t["multiple"].iloc[0] if multiple is None else multiple
         return t[t["multiple"] == multiple].sort_values("rank")["dim"].astype(int).tolist()
@@ -378,16 +325,10 @@ def rank_dimensions(
         permutations: iterations of each permutation test (paper: 1000).
         top: permutation tests between every pair of the ``top`` best dimensions.
         confidence: CI coverage.
-        seed: seeds the folds, classifiers, bootstrap and permutations.
-        classifier: a factory returning a fresh scikit-learn classifier with
-            ``predict_proba`` (default: :func:`make_classifier` ``(seed)``).
-        featurize: maps trajectories ``[N, H, *obs]`` to classifier inputs
-            (default: flatten; for pixels, e.g. downsample first).
-        sign: ``"constant"`` (``+Δ_j``, the paper) or ``"random"`` (``±Δ_j`` per step, the authors' code;
-            :data:`SIGNS`, :func:`counterfactual_signs` with ``seed``).
-
-    Returns:
-        A :class:`CounterfactualReport`.
+        seed: seeds the folds, classifiers, bootstrap, permutations and random signs.
+        classifier: a factory of fresh scikit-learn classifiers (default: :func:`make_classifier` ``(seed)``).
+        featurize: trajectories ``[N, H, *obs]`` -> classifier inputs (default: flatten).
+        sign: ``"constant"`` (``+Δ_j``, the paper) or ``"random"`` (``±Δ_j`` per step, the authors' code).
 
     Examples:
         >>> def imagine(start, c):  # dimension 0 sets the slope of a line, dimension 1 does nothing
@@ -446,19 +387,11 @@ def rank_dimensions(
         best = order[: max(2, top)]
         for i, a in enumerate(best):
             for b in best[i + 1 :]:
-                gap, p_value = auc_permutation_test(
-                    labels,
-                    probabilities[(multiple, a)],
-                    probabilities[(multiple, b)],
-                    iterations=permutations,
-                    seed=seed,
-                )
+                pa, pb = probabilities[(multiple, a)], probabilities[(multiple, b)]
+                gap, p_value = auc_permutation_test(labels, pa, pb, iterations=permutations, seed=seed)
                 tests.append(dict(multiple=multiple, dim_a=a, dim_b=b, auc_gap=gap, p_value=p_value))
     columns = ["multiple", "dim_a", "dim_b", "auc_gap", "p_value"]
     return CounterfactualReport(pd.DataFrame(rows), pd.DataFrame(tests, columns=columns), probabilities, labels)
-
-
-# Plots -------------------------------------------------------------------------------------------------------------
 
 
 def plot_auc(
@@ -503,14 +436,8 @@ def plot_trajectories(
     names: Sequence[str] | None = None,
     title: str | None = None,
 ) -> Path:
-    """Decoded state variables over the horizon, original vs counterfactual (one panel per variable).
-
-    Args:
-        original, counterfactual: ``[H, D]`` one imagined trajectory each.
-        path: the ``.png`` to write.
-        variables: indices into ``D`` to show (e.g. the ball's z position and velocity).
-        names: their labels.
-    """
+    """Decoded state variables (indices ``variables`` of ``[H, D]`` trajectories) over the horizon, original vs
+    counterfactual, one panel each."""
     from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     original, counterfactual = np.asarray(original, dtype=float), np.asarray(counterfactual, dtype=float)
@@ -548,13 +475,8 @@ def _as_images(frames) -> np.ndarray:
 def plot_frame_strip(
     original, counterfactual, path: str | os.PathLike, *, every: int = 5, title: str | None = None
 ) -> Path:
-    """Rows original, counterfactual and ``|difference|`` of imagined frames every ``every`` steps.
-
-    Args:
-        original, counterfactual: ``[H, C, h, w]`` (or ``[H, h, w, C]``) decoded frames in ``[0, 1]`` (or 0-255).
-        path: the ``.png`` to write.
-        every: the step between shown frames (paper: 5).
-    """
+    """Rows original, counterfactual and ``|difference|`` of imagined frames (``[H, C, h, w]`` or
+    ``[H, h, w, C]``, in ``[0, 1]`` or 0-255) every ``every`` steps (paper: 5)."""
     from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
     a, b = _as_images(original), _as_images(counterfactual)
@@ -581,9 +503,6 @@ def plot_frame_strip(
     return save_figure(fig, path)
 
 
-# World-model adapter -------------------------------------------------------------------------------------------
-
-
 def _one_hot_mode(logits: Tensor) -> Tensor:
     mode = torch.nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).to(logits.dtype)
     return mode.reshape(*logits.shape[:-2], -1)
@@ -601,42 +520,20 @@ def world_model_imagination(
 ) -> ImagineFn:
     """The imagination function of a :class:`~torchrl_dali.modules.world_model.ContextWorldModel`.
 
-    ``imagine(start, context)`` takes start states ``start`` (a TensorDict or
-    mapping with ``"belief"`` ``h_t`` ``[N, deter]`` and the real observation
-    ``o_t`` under the model's ``obs_key``, ``[N, *obs]``) and ``ĉ`` ``[N, d]``,
-    and returns the decoded observations ``ô_t ... ô_{t+H-1}`` ``[N, H, *obs]``:
+    ``imagine(start, context)`` takes start states (a mapping with ``"belief"`` ``h_t`` ``[N, deter]`` and the
+    real observation ``o_t`` under the model's ``obs_key``) and ``ĉ`` (``[N, d]``, or ``[N, H, d]`` per step)
+    and returns the decoded ``ô_t ... ô_{t+H-1}`` ``[N, H, *obs]``:
 
-    - ``z_t ~ q(z | h_t, e(o_t)[, ĉ_t])``: the start observation is encoded under
-      the given context (for shallow integration this is where ``ĉ`` acts);
-    - ``h_{τ+1}, z_{τ+1} ~ p(· | h_τ, z_τ, a_τ[, ĉ_{τ+1}])`` for ``H - 1`` steps, with
-      zero actions (``actor=None``, the paper's Ball-in-Cup setting), the
-      actor's deterministic actions (Walker) or, with ``recorded_actions``, the
-      episode's own ``a_t ... a_{t+H-2}`` (``start["action"]`` ``[N, >= H - 1, a]``;
-      what the authors' code imagines);
-    - ``ô_τ = decoder(z_τ, h_τ[, ĉ_τ])`` (symexp for featurized observations;
-      pixel decoders give images around ``[0, 1]``). The decoder of a deep model reads
-      ``ĉ`` itself: with ``decoder_context="original"`` it reads the start state's own
-      ``start["context"]`` ``[N, d]`` at every step instead, so that a shifted context acts
-      through the imagined dynamics (and the actor) only, not by decoding the same
-      latent state differently. Shallow and context-free decoders read no ``ĉ``.
+    - ``z_t ~ q(z | h_t, e(o_t)[, ĉ_t])`` (shallow integration: where ``ĉ`` acts);
+    - ``H - 1`` prior steps with zero actions (the paper's Ball-in-Cup setting), the ``actor``'s deterministic
+      actions (Walker) or, with ``recorded_actions``, the episode's own (``start["action"]`` ``[N, >= H - 1, a]``,
+      the authors' code);
+    - ``ô_τ = decoder(z_τ, h_τ[, ĉ_τ])`` (symexp for featurized observations). A deep decoder reads ``ĉ``:
+      ``decoder_context="original"`` gives it the start state's own ``start["context"]`` at every step, so a
+      shift acts through the imagined dynamics only.
 
-    ``ĉ`` is ``[N, d]`` for every step, or ``[N, H, d]``: ``ĉ_τ`` per step.
-
-    Latents are sampled with the same random numbers on every call (``seed``;
-    ``None``: the global generator, not reproducible), so original and
-    counterfactual differ only where the context changes the logits;
-    ``latent="mode"`` takes the most likely class instead.
-
-    Args:
-        world_model: the (trained) world model; used in eval mode, without gradients.
-        horizon: ``H`` (paper: 64 for the figures).
-        actor: ``None`` (zero actions) or the actor (a TensorDictModule reading
-            ``"state"``, ``"belief"`` and, deep, ``"context_embedding"``).
-        recorded_actions: take the actions from ``start["action"]`` (not with ``actor``).
-        latent: ``"sample"`` or ``"mode"``.
-        seed: the seed of the latent samples.
-        decoder_context: ``"shifted"`` (the context passed to ``imagine``, the paper's protocol) or
-            ``"original"`` (``start["context"]``; :data:`DECODER_CONTEXTS`).
+    Latents are sampled with the same random numbers on every call (``seed``; ``None``: the global generator),
+    or ``latent="mode"`` takes the most likely class. The model runs in eval mode, without gradients.
 
     Examples:
         >>> from torchrl_dali.modules.world_model import ContextWorldModel
@@ -661,7 +558,6 @@ def world_model_imagination(
     from torchrl.objectives import symexp
 
     wm = world_model
-    uses_context = wm.integration != "none"
 
     def decode(state, belief, context):
         out = wm.nets.decoder(*wm.head_inputs(state, belief, context))
@@ -681,15 +577,13 @@ def world_model_imagination(
     @torch.no_grad()
     def imagine(start, context: Tensor) -> Tensor:
         belief = start["belief"]
-        observation = start[wm.obs_key]
         recorded = _recorded_actions(start, horizon, wm.action_dim).to(belief) if recorded_actions else None
-        if uses_context:
+        steps = [None] * horizon
+        if wm.integration != "none":
             context = context.to(belief.device, torch.float32)
             if context.dim() == 3 and context.shape[1] != horizon:
                 raise ValueError(f"a per-step context must be [N, H={horizon}, d], got {tuple(context.shape)}")
             steps = [context[:, tau] for tau in range(horizon)] if context.dim() == 3 else [context] * horizon
-        else:
-            steps = [None] * horizon
         decoded = steps
         if decoder_context == "original" and wm.deep:
             try:
@@ -698,14 +592,14 @@ def world_model_imagination(
                 message = 'decoder_context="original" needs "context" [N, d] in the start states (their own ĉ)'
                 raise KeyError(message) from None
             decoded = [own.to(belief.device, torch.float32)] * horizon
-        devices = [belief.device] if belief.device.type == "cuda" else []
         training = wm.training
         wm.eval()
         try:
+            devices = [belief.device] if belief.device.type == "cuda" else []
             with torch.random.fork_rng(devices=devices, enabled=seed is not None):
                 if seed is not None:
                     torch.manual_seed(seed)
-                logits, state = wm.nets.posterior(belief, wm.posterior_input(wm.embed(observation), steps[0]))
+                logits, state = wm.nets.posterior(belief, wm.posterior_input(wm.embed(start[wm.obs_key]), steps[0]))
                 state = _one_hot_mode(logits) if latent == "mode" else state
                 frames = [decode(state, belief, decoded[0])]
                 for tau in range(horizon - 1):
@@ -721,7 +615,6 @@ def world_model_imagination(
 
 
 def _recorded_actions(start, horizon: int, action_dim: int) -> Tensor:
-    """``start["action"]`` ``[N, >= H - 1, action_dim]``, checked."""
     try:
         actions = start["action"]
     except KeyError:

@@ -1,39 +1,16 @@
 """Zero-shot evaluation of trained runs over a context grid: resumable, optionally over a process pool.
 
-:func:`evaluate_runs` takes trained runs (paths or :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun`),
-validates everything first (every checkpoint loads and fits the asked task / modality,
-the contexts are physical, the output folder holds no evaluation of another plan), then
-runs each run, and the uniform-random policy that the normalisation needs, for
-``episodes`` episodes under every context, and writes
-
-- ``<out>/results.jsonl``: one row per episode, appended and flushed as episodes finish
-  (:class:`~torchrl_dali.evaluation.statistics.scores.ResultsLog`); rerunning with the same ``out``
-  skips the episodes already there and continues;
-- ``<out>/plan.json``: the task, contexts, episode length and seed (a rerun with another
-  plan is refused rather than mixed in);
-- ``<out>/runs.json``: each run's label, seed and modality with its path and the digest of
-  its weights (:func:`~torchrl_dali.evaluation.rollouts.runs.weights_digest`); a rerun that gives
-  another agent under a recorded label and seed (a retrained run, a wrong path) is refused
-  rather than mixed in, and a copy of the same checkpoint resumes;
-- ``<out>/provenance.jsonl``: one line per call, with the code and machine it ran on
-  (:mod:`torchrl_dali.provenance`);
-- ``<out>/results.csv`` and ``results.json`` at the end: the table with
-  ``random_return``, ``reference_return`` and ``normalized_score``.
-
-**Episodes.** Every run's missing (context, episode) pairs go through
-:func:`~torchrl_dali.envs.episodes.run_batched_episodes`: ``envs`` envs stepped at once,
-one batched policy call per step, each finished episode's row appended at once.
-
-**Seeding.** Episode ``e`` under context ``i`` runs from env seed and latent-sampling seed
-``episode_seed(seed, i, e)``, whatever process or env slot runs it, in whatever order and
-batch: all variants (and the random policy) see the same initial states, an interrupted and
-resumed evaluation gives the rows an uninterrupted one gives, and ``envs`` and a pool change
-no row.
-
-**Parallelism.** ``workers > 1`` runs jobs (one run, up to ``chunk`` episodes) in a ``spawn``
-process pool; each worker loads the runs itself, builds its own envs, uses one torch thread,
-and sends the returns back to the main process, the only writer. It only pays off with free
-cores (``benchmarks/bench_evaluation.py``, docs/evaluation.md).
+:func:`evaluate_runs` validates everything first (every checkpoint loads and fits the task / modality, the
+contexts are physical, the output folder holds no other plan and no other agent under a run's label), then
+runs each run and the uniform-random policy (the normalisation's zero) for ``episodes`` episodes under every
+context, through :func:`~torchrl_dali.envs.episodes.run_batched_episodes` (``envs`` envs stepped at once), and
+writes under ``out``: ``results.jsonl`` (one row per episode, flushed as it finishes; a rerun skips the rows
+there), ``plan.json`` (a rerun with another plan is refused), ``runs.json`` (each run's path and
+:func:`~torchrl_dali.evaluation.rollouts.runs.weights_digest`), ``provenance.jsonl`` and, at the end,
+``results.csv`` / ``results.json`` with the normalised score. Episode ``e`` under context ``i`` runs from seed
+``episode_seed(seed, i, e)`` whatever process, slot or batch runs it, so variants see the same initial states
+and neither an interruption, ``envs`` nor a pool (``workers > 1``: ``spawn`` processes, one torch thread each,
+the main process the only writer) changes a row.
 
 >>> import tempfile
 >>> from torchrl_dali.envs import ContextSet
@@ -49,6 +26,7 @@ cores (``benchmarks/bench_evaluation.py``, docs/evaluation.md).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -63,42 +41,22 @@ import torch
 from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
-from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
+from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, run_batched_episodes
 from torchrl_dali.evaluation.rollouts.runs import LoadedRun, RunLoadError, load_run, weights_digest
 from torchrl_dali.evaluation.statistics.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
 from torchrl_dali.provenance import append_provenance
 from torchrl_dali.training.run_lock import RunLock
 
-__all__ = [
-    "EvaluationPlan",
-    "EvaluationResult",
-    "load_contexts",
-    "context_indices_of",
-    "quick_contexts",
-    "episode_seed",
-    "run_episodes",
-    "evaluate_runs",
-]
+__all__ = ["EvaluationPlan", "EvaluationResult", "load_contexts", "context_indices_of", "evaluate_runs"]
 
 LOG_FILE, PLAN_FILE, RUNS_FILE = "results.jsonl", "plan.json", "runs.json"
 _KEY = ("variant", "seed", "modality", "context_index", "episode")
 
 
-def quick_contexts(task: str, per_regime: int = 2) -> ContextSet:
-    """``per_regime`` contexts of each regime (Interpolate, Extrapolate, Mixed) of the evaluation grid."""
-    from torchrl_dali.evaluation.rollouts.zero_shot import select_contexts
-
-    return select_contexts(task, per_regime, REGIMES)
-
-
 def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Mapping[str, float]] | None) -> ContextSet:
-    """The contexts to evaluate: a :class:`ContextSet`, a list of (partial) contexts, a set name
-    (``"evaluation"``, the 84-context grid, by default; ``"quick"``: 2 per regime) or a ``.json``
-    (a list of ``{feature: value}``) / ``.csv`` (one column per feature) file.
-
-    Raises:
-        ValueError: an unknown name or feature, a non-physical value (naming the file and the value),
-            an empty or unreadable file.
+    """The contexts to evaluate: a :class:`ContextSet`, a list of (partial) contexts, a set name (``"evaluation"``,
+    the 84-context grid, by default; ``"quick"``: 2 per regime) or a ``.json`` (a list of ``{feature: value}``) /
+    ``.csv`` (one column per feature) file; bad ones raise a ``ValueError`` naming the file and the value.
 
     Examples:
         >>> from torchrl_dali.evaluation.rollouts.grid_evaluation import load_contexts
@@ -114,7 +72,9 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
             raise ValueError(f"the contexts are for task {spec.task!r}, the evaluation for {task!r}")
         return spec
     if isinstance(spec, str) and spec == "quick":
-        return quick_contexts(task)
+        from torchrl_dali.evaluation.rollouts.zero_shot import select_contexts
+
+        return select_contexts(task, 2, REGIMES)
     if isinstance(spec, str) and spec in CONTEXT_SET_NAMES:
         return ContextSet.from_name(task, spec)
     if isinstance(spec, (str, os.PathLike)):
@@ -157,19 +117,8 @@ class EvaluationPlan:
     RESUMABLE = ("episodes",)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "task": self.task,
-            "contexts": [dict(c) for c in self.contexts],
-            "context_indices": list(self.context_indices),
-            "episodes": self.episodes,
-            "max_episode_steps": self.max_episode_steps,
-            "action_repeat": self.action_repeat,
-            "seed": self.seed,
-        }
-
-    @property
-    def regimes(self) -> list[str]:
-        return list(ContextSet(self.task, self.contexts).regimes)
+        plan = dataclasses.asdict(self)
+        return {**plan, "contexts": [dict(c) for c in self.contexts], "context_indices": list(self.context_indices)}
 
     def check_resume(self, path: Path) -> None:
         """Raises if ``path`` (a saved plan) describes another evaluation."""
@@ -199,18 +148,7 @@ class EvaluationResult:
         log: the :class:`ResultsLog`.
         plan: the :class:`EvaluationPlan`.
         ran: episodes run by this call (0: everything was already there).
-        files: ``{"jsonl", "csv", "json", "plan"}`` paths.
-
-    Examples:
-        >>> import tempfile
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.testing import trained_run
-        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
-        >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,
-        ...                        max_episode_steps=10)
-        >>> result.ran, sorted(result.files), sorted(result.table["variant"].unique())  # the agent, the random policy
-        (4, ['csv', 'json', 'jsonl', 'plan'], ['dali-s', 'random'])
+        files: ``{"jsonl", "csv", "json", "plan"}`` paths (see :func:`evaluate_runs`' example).
     """
 
     table: Any
@@ -220,55 +158,8 @@ class EvaluationResult:
     files: dict[str, Path]
 
 
-def run_episodes(
-    policy,
-    *,
-    task: str,
-    modality: str,
-    context: Mapping[str, float],
-    context_index: int,
-    episodes: Sequence[int],
-    action_repeat: int = 2,
-    max_episode_steps: int | None = None,
-    seed: int = 0,
-    primer=None,
-    num_envs: int = DEFAULT_NUM_ENVS,
-):
-    """Yields ``(episode, return)`` for each episode index of one context, each seeded by :func:`episode_seed`.
-
-    A one-context call of :func:`~torchrl_dali.envs.episodes.run_batched_episodes` (the episodes
-    come out as they finish).
-
-    Args:
-        policy: a TorchRL policy (pass the recurrent policy's ``primer``), or ``"random"``.
-        task, modality, context, action_repeat, max_episode_steps: the env (``make_env``).
-        context_index: the context's index (part of the episode seed).
-        episodes: the episode indices to run.
-        seed: the evaluation's seed.
-        num_envs: episodes stepped together.
-    """
-    jobs = [EpisodeJob(context_index, dict(context), e) for e in episodes]
-    for job, value in run_batched_episodes(
-        policy,
-        jobs,
-        task=task,
-        modality=modality,
-        action_repeat=action_repeat,
-        max_episode_steps=max_episode_steps,
-        seed=seed,
-        primer=primer,
-        num_envs=num_envs,
-    ):
-        yield job.episode, value
-
-
-# ---------------------------------------------------------------------------------------------- jobs
-
-
 @dataclass(frozen=True)
 class _Source:
-    """What a job evaluates: a run (path + label + expected task / modality) or the random policy."""
-
     label: str
     seed: int
     modality: str
@@ -359,10 +250,7 @@ def _keys(loaded: Sequence[LoadedRun]) -> list[str]:
 
 
 def _run_identities(path: Path, loaded: Sequence[LoadedRun], paths: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """``runs.json``'s entries with the given runs added; raises if one of them is another agent than recorded.
-
-    An evaluation written before ``runs.json`` existed has no entries: its runs are recorded, not checked.
-    """
+    """``runs.json``'s entries with the given runs added; raises if one of them is another agent than recorded."""
     saved: dict[str, dict[str, Any]] = {}
     if path.exists():
         try:
@@ -408,7 +296,7 @@ def evaluate_runs(
     reference=1000.0,
     progress: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
-    """Evaluates runs (and the random policy) on a context grid, resumably (see the module docstring).
+    """Evaluates runs (and the random policy) on a context grid, resumably.
 
     Args:
         runs: run directories / checkpoints, ``(label, path)`` pairs, or loaded runs.

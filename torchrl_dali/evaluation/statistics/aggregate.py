@@ -1,35 +1,19 @@
 """rliable aggregates of a results table: IQM with stratified-bootstrap CIs, probability of improvement.
 
-The score matrix (rliable's ``(num_runs, num_tasks)``) of one variant in one
-(task, modality, regime) group is
-
-- **runs = training seeds** (rows): independent repetitions of the whole
-  experiment, the randomness the confidence interval is about;
-- **tasks = evaluation contexts** of the regime (columns, one per
-  ``context_index``, or per the ``context_columns`` given): fixed conditions
-  that every run faces, like the games of the Atari suite in rliable's paper;
-- **cell** = the mean normalised score over that seed's episodes under that
-  context (episodes of one policy under one context are repeated measurements
-  of one run, not independent runs).
-
-rliable's stratified bootstrap resamples the seeds with replacement *within
-each context* (every context keeps its weight in every resample), and the IQM
-is taken over all ``seeds x contexts`` cells, as the paper does ("stratified
-bootstrap 95% confidence intervals over seeds and aggregated contexts").
-Probability of improvement ``P(X > Y)`` is, per context, the Mann-Whitney
-probability that a random seed of X beats a random seed of Y (ties count
-half), averaged over the contexts; its CI resamples X's and Y's seeds
-independently within each context (rliable's ``StratifiedIndependentBootstrap``).
-
-Every bootstrap uses ``reps`` resamples (default 2000; the reference code's
-100 gives CI bounds that move by several hundredths between runs) and is
-reproducible: rliable draws from NumPy's global generator, which is seeded for
-the call and restored afterwards.
+The score matrix (rliable's ``(num_runs, num_tasks)``) of one variant in one (task, modality, regime) group has
+the training seeds as runs (the randomness a CI is about), the regime's evaluation contexts as tasks (fixed
+conditions every run faces, like rliable's Atari games) and the mean normalised score over a seed's episodes
+under a context as cell. The stratified bootstrap resamples seeds within each context, and the IQM is taken
+over all cells, as the paper does. ``P(X > Y)`` is per context the Mann-Whitney probability that a seed of X
+beats a seed of Y (ties half), averaged over contexts, its CI resampling X's and Y's seeds independently. Every
+bootstrap uses ``reps`` resamples (default 2000; the reference code's 100 moves CI bounds by hundredths) and is
+reproducible: NumPy's global generator, which rliable draws from, is seeded for the call and restored.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
@@ -64,12 +48,8 @@ def interquartile_mean(scores) -> float:
 
 
 def probability_of_improvement(scores_x, scores_y) -> float:
-    """``P(X > Y)`` averaged over the tasks (columns); ties count half. Same value as
-    ``rliable.metrics.probability_of_improvement``, vectorised (about 100x faster inside a bootstrap).
-
-    Args:
-        scores_x: ``[runs_x, tasks]``.
-        scores_y: ``[runs_y, tasks]``, the same tasks in the same order.
+    """``P(X > Y)`` of ``[runs, tasks]`` matrices, averaged over the tasks (columns), ties half: rliable's value,
+    vectorised (about 100x faster inside a bootstrap).
 
     Examples:
         >>> probability_of_improvement([[1.0, 2.0]], [[0.0, 2.0]])  # task 0: X wins, task 1: a tie
@@ -83,30 +63,17 @@ def probability_of_improvement(scores_x, scores_y) -> float:
     return float(np.mean(wins + 0.5 * ties))
 
 
-def _aggregate_mean(scores):
-    return float(np.mean(np.mean(scores, axis=0)))
-
-
-def _aggregate_median(scores):
-    return float(np.median(np.mean(scores, axis=0)))
-
-
-def _optimality_gap(scores, gamma: float = 1.0):
-    return float(gamma - np.mean(np.minimum(scores, gamma)))
-
-
 #: Aggregate metrics of :func:`iqm_report` (rliable's definitions).
 METRICS: dict[str, Callable[[np.ndarray], float]] = {
     "iqm": interquartile_mean,
-    "mean": _aggregate_mean,
-    "median": _aggregate_median,
-    "optimality_gap": _optimality_gap,
+    "mean": lambda scores: float(np.mean(np.mean(scores, axis=0))),
+    "median": lambda scores: float(np.median(np.mean(scores, axis=0))),
+    "optimality_gap": lambda scores: float(1.0 - np.mean(np.minimum(scores, 1.0))),
 }
 
 
 @contextlib.contextmanager
 def _seeded_global_numpy(seed: int):
-    """rliable's bootstraps draw from ``np.random``: seed it for the call, restore it afterwards."""
     state = np.random.get_state()
     np.random.seed(seed)
     try:
@@ -118,12 +85,16 @@ def _seeded_global_numpy(seed: int):
 def _as_list(value, name: str) -> list | None:
     if value is None:
         return None
-    if isinstance(value, str):
-        return [value]
-    value = list(value)
+    value = [value] if isinstance(value, str) else list(value)
     if not value:
         raise ValueError(f"{name} must not be empty")
     return value
+
+
+def _agent_rows(table):
+    """The rows that set the default tasks, modalities and regimes: the agents' (random rows pool modalities)."""
+    agents = table[table["variant"] != RANDOM_VARIANT]
+    return agents if len(agents) else table
 
 
 def check_report_request(
@@ -135,13 +106,8 @@ def check_report_request(
     modalities: Iterable[str] | None = None,
     score: str = SCORE_COLUMN,
 ) -> None:
-    """Raises before any work if the table cannot give the report asked for.
-
-    Raises:
-        KeyError: the score column is missing (run :func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
-        ValueError: an unknown regime, or a variant / task / modality / regime
-            with no rows, naming it and what the table has.
-    """
+    """Raises before any work if the table cannot give the report asked for: a ``KeyError`` for a missing score
+    column, a ``ValueError`` for an unknown regime or a variant / task / modality / regime without rows."""
     regimes = list(regimes)
     unknown = [r for r in regimes if r not in REGIMES]
     if unknown:
@@ -150,10 +116,8 @@ def check_report_request(
         hint = " (run normalize_scores(table) first)" if score == SCORE_COLUMN else ""
         raise KeyError(f"the results table has no {score!r} column{hint}; columns are {list(table.columns)}")
     for column, asked in (("variant", variants), ("task", tasks), ("modality", modalities), ("regime", regimes)):
-        if asked is None:
-            continue
         present = set(table[column].unique())
-        missing = [a for a in asked if a not in present]
+        missing = [a for a in asked or () if a not in present]
         if missing:
             raise ValueError(
                 f"the report asks for {column} {missing}, but the results table has only {sorted(present)}"
@@ -162,15 +126,12 @@ def check_report_request(
     tasks = sorted(agents["task"].unique()) if tasks is None else list(tasks)
     modalities = sorted(agents["modality"].unique()) if modalities is None else list(modalities)
     present = set(table.groupby(["variant", "task", "modality", "regime"]).groups)
-    for task in tasks:
-        for modality in modalities:
-            for variant in variants:
-                for regime_ in regimes:
-                    if (variant, task, modality, regime_) not in present:
-                        raise ValueError(
-                            f"the results table has no rows of variant {variant!r} for task {task!r}, modality "
-                            f"{modality!r}, regime {regime_!r}, which the report asks for"
-                        )
+    for task, modality, variant, regime_ in itertools.product(tasks, modalities, variants, regimes):
+        if (variant, task, modality, regime_) not in present:
+            raise ValueError(
+                f"the results table has no rows of variant {variant!r} for task {task!r}, modality {modality!r}, "
+                f"regime {regime_!r}, which the report asks for"
+            )
 
 
 def score_matrix(
@@ -190,10 +151,9 @@ def score_matrix(
         table: the normalised results table.
         variant, task, modality, regime: the group.
         score: the column to aggregate (``"normalized_score"``, or ``"return"``).
-        context_columns: the columns naming an rliable task (add e.g.
-            ``"train_set"`` when the table pools agents trained on several sets).
-        incomplete: ``"error"`` if some seed lacks a context, ``"drop"`` to keep
-            only the contexts every seed has.
+        context_columns: the columns naming an rliable task (add e.g. ``"train_set"`` when the table pools
+            agents trained on several sets).
+        incomplete: ``"error"`` if some seed lacks a context, ``"drop"`` to keep the contexts every seed has.
 
     Returns:
         ``(matrix [seeds, contexts], seeds, contexts)`` (both sorted).
@@ -214,12 +174,8 @@ def score_matrix(
     lacking = [c for c in [score, *context_columns] if c not in table.columns]
     if lacking:
         raise KeyError(f"the results table has no columns {lacking}")
-    rows = table[
-        (table["variant"] == variant)
-        & (table["task"] == task)
-        & (table["modality"] == modality)
-        & (table["regime"] == regime)
-    ]
+    group = (table["variant"] == variant) & (table["task"] == task) & (table["modality"] == modality)
+    rows = table[group & (table["regime"] == regime)]
     if rows.empty:
         raise ValueError(f"no rows of variant {variant!r}, task {task!r}, modality {modality!r}, regime {regime!r}")
     key = ["seed", *context_columns]
@@ -231,18 +187,16 @@ def score_matrix(
                 f"variant {variant!r} has the same episode twice under one context column set {context_columns} "
                 f"(e.g. {example}): add the column that tells them apart (e.g. 'train_set') to context_columns"
             )
-    cells = rows.groupby(key)[score].mean()
-    wide = cells.unstack(context_columns if len(context_columns) > 1 else context_columns[0])
+    wide = rows.groupby(key)[score].mean().unstack(context_columns if len(context_columns) > 1 else context_columns[0])
     if wide.isna().any().any():
         if incomplete == "error":
             holes = np.argwhere(wide.isna().to_numpy())
             seed, context = wide.index[holes[0][0]], wide.columns[holes[0][1]]
             context = tuple(_plain(c) for c in (context if isinstance(context, tuple) else (context,)))
-            seed = _plain(seed)
             raise ValueError(
-                f"variant {variant!r} ({task}, {modality}, {regime}) has no episode of seed {seed} under context "
-                f"{dict(zip(context_columns, context, strict=True))} ({len(holes)} missing cells): finish the "
-                f"evaluation or pass incomplete='drop'"
+                f"variant {variant!r} ({task}, {modality}, {regime}) has no episode of seed {_plain(seed)} under "
+                f"context {dict(zip(context_columns, context, strict=True))} ({len(holes)} missing cells): finish "
+                f"the evaluation or pass incomplete='drop'"
             )
         wide = wide.dropna(axis=1)
         if wide.shape[1] == 0:
@@ -255,16 +209,6 @@ def _plain(value):
     return value.item() if hasattr(value, "item") else value
 
 
-def _agent_rows(table):
-    """The rows that set the default tasks, modalities and regimes: the agents', not the random policy's.
-
-    Random rows pool across modalities (the random policy ignores the
-    observation), so featurized random rows serve a pixels-only table.
-    """
-    agents = table[table["variant"] != RANDOM_VARIANT]
-    return agents if len(agents) else table
-
-
 def _groups(table, tasks, modalities, regimes):
     agents = _agent_rows(table)
     tasks = sorted(agents["task"].unique()) if tasks is None else tasks
@@ -274,27 +218,26 @@ def _groups(table, tasks, modalities, regimes):
     return [(t, m, r) for t in tasks for m in modalities for r in regimes], regimes
 
 
-def _prepare(table):
-    pd = require("pandas")
-    return table if isinstance(table, pd.DataFrame) else results_table(table)
-
-
-def _score_matrices(table, groups, variants, score, context_columns, incomplete) -> dict:
-    """``score_matrix`` of every (task, modality, regime) group and variant, keyed ``(t, m, r, v)``."""
-    return {
-        (t, m, r, v): score_matrix(
-            table,
-            variant=v,
-            task=t,
-            modality=m,
-            regime=r,
-            score=score,
-            context_columns=context_columns,
-            incomplete=incomplete,
-        )
+def _matrices(table, variants, regimes, tasks, modalities, score, reps, **matrix_kwargs):
+    """The checked groups and the ``score_matrix`` of every group and variant, keyed ``(t, m, r, v)``: every
+    matrix is built (and checked) before the first bootstrap."""
+    if reps < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
+    regimes = _as_list(regimes, "regimes")
+    tasks, modalities = _as_list(tasks, "tasks"), _as_list(modalities, "modalities")
+    groups, regimes = _groups(table, tasks, modalities, regimes)
+    check_report_request(table, variants=variants, regimes=regimes, tasks=tasks, modalities=modalities, score=score)
+    built = {
+        (t, m, r, v): score_matrix(table, variant=v, task=t, modality=m, regime=r, score=score, **matrix_kwargs)
         for (t, m, r) in groups
         for v in variants
     }
+    return groups, built
+
+
+def _prepare(table):
+    pd = require("pandas")
+    return table if isinstance(table, pd.DataFrame) else results_table(table)
 
 
 def iqm_report(
@@ -317,8 +260,7 @@ def iqm_report(
     Args:
         table: the normalised results table (:func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
         variants: the variants to report (default: every variant but ``"random"``).
-        regimes: the regimes to report (default: those of the agent rows); an asked
-            regime missing for some variant is an error.
+        regimes: the regimes to report (default: those of the agent rows); one missing for a variant is an error.
         tasks, modalities: default all of the table's agent rows (random rows pool across modalities).
         metrics: names from :data:`METRICS` (``"iqm"``, ``"mean"``, ``"median"``, ``"optimality_gap"``).
         score: the column aggregated.
@@ -328,8 +270,8 @@ def iqm_report(
         context_columns, incomplete: see :func:`score_matrix`.
 
     Returns:
-        A DataFrame with ``task, modality, regime, variant, metric, value, ci_low,
-        ci_high, num_runs, num_contexts, reps``.
+        A DataFrame with ``task, modality, regime, variant, metric, value, ci_low, ci_high, num_runs,
+        num_contexts, reps``.
 
     Raises:
         KeyError, ValueError: see :func:`check_report_request` (checked before any bootstrap).
@@ -343,31 +285,24 @@ def iqm_report(
         >>> float(r["value"].iloc[0]), bool(r["ci_low"].iloc[0] <= 0.55 <= r["ci_high"].iloc[0])
         (0.55, True)
     """
-    rly = require("rliable.library")
-    pd = require("pandas")
+    rly, pd = require("rliable.library"), require("pandas")
     table = _prepare(table)
     metrics = _as_list(metrics, "metrics")
     unknown = [m for m in metrics if m not in METRICS]
     if unknown:
         raise ValueError(f"unknown metrics {unknown}; allowed metrics are {list(METRICS)}")
-    if reps < 1:
-        raise ValueError(f"reps must be >= 1, got {reps}")
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     variants = _as_list(variants, "variants") or sorted(set(table["variant"]) - {RANDOM_VARIANT})
-    regimes = _as_list(regimes, "regimes")
-    tasks, modalities = _as_list(tasks, "tasks"), _as_list(modalities, "modalities")
-    groups, regimes = _groups(table, tasks, modalities, regimes)
-    check_report_request(table, variants=variants, regimes=regimes, tasks=tasks, modalities=modalities, score=score)
-    # every matrix is built (and checked) before the first bootstrap
-    built = _score_matrices(table, groups, variants, score, context_columns, incomplete)
-    matrices = {key: matrix for key, (matrix, _, _) in built.items()}
+    _, built = _matrices(
+        table, variants, regimes, tasks, modalities, score, reps, context_columns=context_columns, incomplete=incomplete
+    )
 
     def func(scores):
         return np.array([METRICS[name](scores) for name in metrics])
 
     rows = []
-    for index, (key, matrix) in enumerate(matrices.items()):
+    for index, (key, (matrix, _, _)) in enumerate(built.items()):
         with _seeded_global_numpy(seed + index):
             point, interval = rly.get_interval_estimates(
                 {"x": matrix}, func, reps=reps, confidence_interval_size=confidence
@@ -406,17 +341,16 @@ def poi_report(
 ):
     """Probability of improvement ``P(X > Y)`` with stratified-bootstrap CIs.
 
-    Give either ``pairs`` (``[(X, Y), ...]``) or ``variant`` X and its
-    ``baselines`` Ys (default: every other non-random variant), as the paper's
-    Figure 2 does (e.g. DALI-S-χ against each baseline).
+    Give either ``pairs`` (``[(X, Y), ...]``) or ``variant`` X and its ``baselines`` Ys (default: every other
+    non-random variant), as the paper's Figure 2 does; the other arguments are :func:`iqm_report`'s.
 
     Returns:
-        A DataFrame with ``task, modality, regime, variant_x, variant_y, poi,
-        ci_low, ci_high, num_runs_x, num_runs_y, num_contexts, reps``.
+        A DataFrame with ``task, modality, regime, variant_x, variant_y, poi, ci_low, ci_high, num_runs_x,
+        num_runs_y, num_contexts, reps``.
 
     Raises:
-        ValueError: no pairs, a variant / regime the table lacks, or X and Y
-            evaluated on different contexts (checked before any bootstrap).
+        ValueError: no pairs, a variant / regime the table lacks, or X and Y evaluated on different contexts
+            (checked before any bootstrap).
 
     Examples:
         >>> import pandas as pd
@@ -426,11 +360,8 @@ def poi_report(
         >>> poi_report(t, variant="a", reps=100)[["variant_x", "variant_y", "poi"]].values.tolist()
         [['a', 'b', 1.0]]
     """
-    rly = require("rliable.library")
-    pd = require("pandas")
+    rly, pd = require("rliable.library"), require("pandas")
     table = _prepare(table)
-    if reps < 1:
-        raise ValueError(f"reps must be >= 1, got {reps}")
     if pairs is not None and variant is not None:
         raise ValueError("give either pairs=[(x, y), ...] or variant=x (with baselines=...), not both")
     if pairs is None:
@@ -442,12 +373,10 @@ def poi_report(
     pairs = [tuple(p) for p in pairs]
     if not pairs or any(len(p) != 2 for p in pairs):
         raise ValueError(f"pairs must be a non-empty list of (x, y) variant names, got {pairs}")
-    regimes = _as_list(regimes, "regimes")
-    tasks, modalities = _as_list(tasks, "tasks"), _as_list(modalities, "modalities")
-    groups, regimes = _groups(table, tasks, modalities, regimes)
     variants = list(dict.fromkeys(v for p in pairs for v in p))
-    check_report_request(table, variants=variants, regimes=regimes, tasks=tasks, modalities=modalities, score=score)
-    built = _score_matrices(table, groups, variants, score, context_columns, incomplete)
+    groups, built = _matrices(
+        table, variants, regimes, tasks, modalities, score, reps, context_columns=context_columns, incomplete=incomplete
+    )
     jobs = []
     for t, m, r in groups:
         for x, y in pairs:
@@ -457,8 +386,7 @@ def poi_report(
                     common = [c for c in cx if c in set(cy)]
                     if not common:
                         raise ValueError(f"{x!r} and {y!r} share no context in ({t}, {m}, {r})")
-                    mx = mx[:, [cx.index(c) for c in common]]
-                    my = my[:, [cy.index(c) for c in common]]
+                    mx, my = mx[:, [cx.index(c) for c in common]], my[:, [cy.index(c) for c in common]]
                 else:
                     only = sorted(set(cx) ^ set(cy), key=str)
                     raise ValueError(
@@ -472,14 +400,13 @@ def poi_report(
             point, interval = rly.get_interval_estimates(
                 {"x": [mx, my]}, probability_of_improvement, reps=reps, confidence_interval_size=confidence
             )
-        interval = np.asarray(interval["x"]).reshape(2)
-        names = ("task", "modality", "regime", "variant_x", "variant_y")
+        low, high = np.asarray(interval["x"]).reshape(2)
         rows.append(
             dict(
-                zip(names, key, strict=True),
+                zip(("task", "modality", "regime", "variant_x", "variant_y"), key, strict=True),
                 poi=float(point["x"]),
-                ci_low=float(interval[0]),
-                ci_high=float(interval[1]),
+                ci_low=float(low),
+                ci_high=float(high),
                 num_runs_x=mx.shape[0],
                 num_runs_y=my.shape[0],
                 num_contexts=mx.shape[1],

@@ -1,32 +1,14 @@
 """The tidy results table of a zero-shot evaluation, its normalisation and its files.
 
-One row per evaluated episode::
-
-    variant, seed, task, modality, <one column per context feature>, regime,
-    context_index, episode, return[, random_return, reference_return, normalized_score]
-
-``variant`` is the agent's name (``"dreamer-dr"``, ``"dali-s-x"``, ...) or
-``"random"`` for the uniform-random policy whose returns the normalisation
-needs; ``seed`` is the agent's training seed; the context columns hold the
-raw physical values; ``regime`` is :func:`torchrl_dali.envs.regime` of the
-context; ``context_index`` its index in the evaluated :class:`ContextSet`;
-``episode`` the episode's index under that context. Raw returns are always
-kept; :func:`normalize_scores` adds
-
-    ``normalized_score = (return - random) / (reference - random)``
-
-where ``random`` is the mean random-policy return *measured under the same
-context* (the rows of variant ``"random"``: seeds and episodes pooled; the
-random policy ignores the observation, so its rows of any modality pool too)
-and ``reference`` is 1000 (the DeepMind Control maximum) unless per-context
-expert returns are supplied.
-
-:class:`ResultsLog` writes rows as they come (JSON Lines, one flushed line per
-episode), so an interrupted evaluation resumes where it stopped:
-:meth:`ResultsLog.completed` tells which ``(variant, seed, context_index,
-episode)`` rows exist. The table itself is a :class:`pandas.DataFrame`
-(the ``eval`` extra); :func:`result_row` and :class:`ResultsLog` are plain
-Python.
+One row per evaluated episode: ``variant, seed, task, modality, <one column per context feature>, regime,
+context_index, episode, return[, random_return, reference_return, normalized_score]``. ``variant`` is the agent's
+name or ``"random"`` (the uniform-random policy the normalisation needs); the context columns hold the raw
+physical values. :func:`normalize_scores` adds ``normalized_score = (return - random) / (reference - random)``,
+``random`` being the mean random-policy return *under the same context* (its seeds, episodes and modalities
+pooled) and ``reference`` 1000 (the DeepMind Control maximum) unless per-context expert returns are given.
+:class:`ResultsLog` writes rows as they come (one flushed JSON line per episode), so an interrupted evaluation
+resumes where it stopped. The table is a :class:`pandas.DataFrame` (the ``eval`` extra); rows and the log are
+plain Python.
 """
 
 from __future__ import annotations
@@ -73,13 +55,9 @@ RESUME_KEY = ("variant", "seed", "context_index", "episode")
 #: The reference return of DeepMind Control tasks (their maximum).
 DEFAULT_REFERENCE = 1000.0
 
-_INT_COLUMNS = ("seed", "context_index", "episode")
 _IDENTITY = ("variant", "seed", "task", "modality", "context_index", "episode")
 _ALL_FEATURES = tuple(dict.fromkeys(f.name for features in TASKS.values() for f in features))
-
-
-def _pd():
-    return require("pandas")
+_GRID_INDEX: dict[str, dict[tuple, int]] = {}
 
 
 def result_row(
@@ -96,28 +74,22 @@ def result_row(
 ) -> dict[str, Any]:
     """One validated row of the results table (plain Python, no pandas needed).
 
-    The context is completed with the task's defaults and checked for physical
-    values (:func:`torchrl_dali.envs.validate_context`); the regime is derived
-    from it. Pass the evaluated set's exact values, not float32 read-backs from
-    the env's ``("context", ·)`` entries: random and reference returns are
-    matched by context values rounded to 9 digits, and a float32 ``0.3`` is
-    another context than ``0.3`` (``regime`` tolerates it: 1e-6 relative);
-    :func:`episode_rows` snaps grid contexts for you.
+    The context is completed with the task's defaults and checked for physical values; the regime is derived
+    from it. Pass the evaluated set's exact values, not float32 read-backs from the env: random and reference
+    returns are matched by context values rounded to 9 digits (:func:`episode_rows` snaps grid contexts).
 
     Args:
         variant: the agent's name, or ``"random"``.
-        seed: the agent's training seed (for ``"random"``: any run id).
-        task: e.g. ``"ball_in_cup-catch"``.
-        modality: ``"featurized"`` or ``"pixels"``.
+        seed: the agent's training seed.
+        task, modality: e.g. ``"ball_in_cup-catch"``, ``"featurized"``.
         context: the (possibly partial) physical context of the episode.
-        context_index: index of the context in the evaluated set.
-        episode: index of the episode under this context.
+        context_index, episode: the context's index in the evaluated set, the episode's under the context.
         episode_return: the undiscounted return.
-        **extra: more columns to keep (e.g. ``train_set="double"``, ``steps=1000``).
+        **extra: more columns to keep (e.g. ``train_set="double"``).
 
     Raises:
-        ValueError: unknown task, modality or context feature, a non-physical
-            context value, a negative index or a non-finite return.
+        ValueError: unknown task, modality or context feature, a non-physical context value, a negative index
+            or a non-finite return.
 
     Examples:
         >>> row = result_row(variant="dali-s", seed=0, task="walker-walk", modality="featurized",
@@ -139,22 +111,15 @@ def result_row(
     clash = sorted(set(extra) & (set(REQUIRED_COLUMNS) | set(_ALL_FEATURES)))
     if clash:
         raise ValueError(f"extra columns {clash} clash with the table's own columns")
-    row: dict[str, Any] = {"variant": variant, "seed": int(seed), "task": task, "modality": modality}
-    row.update(context)
+    row: dict[str, Any] = {"variant": variant, "seed": int(seed), "task": task, "modality": modality, **context}
     row.update(regime=regime(task, context), context_index=int(context_index), episode=int(episode))
     row["return"] = episode_return
-    row.update(extra)
-    return row
+    return {**row, **extra}
 
 
 def grid_index(task: str, context: Mapping[str, float]) -> int:
-    """The index of ``context`` in the task's evaluation grid (:meth:`ContextSet.evaluation_grid`).
-
-    Values are compared at 4 decimals (the grid's precision), so float32
-    read-backs from an env (``4.900000095``) match.
-
-    Raises:
-        ValueError: the context is not on the grid.
+    """The index of ``context`` in the task's evaluation grid, values compared at 4 decimals (float32 read-backs
+    match); a ``ValueError`` off the grid.
 
     Examples:
         >>> grid_index("walker-walk", {"gravity": 4.900000095, "actuator_strength": 0.5})
@@ -170,9 +135,6 @@ def grid_index(task: str, context: Mapping[str, float]) -> int:
     if key not in table:
         raise ValueError(f"context {dict(context)} is not on the evaluation grid of {task!r}: pass context indices")
     return table[key]
-
-
-_GRID_INDEX: dict[str, dict[tuple, int]] = {}
 
 
 def _grid_key(context: Mapping[str, float]) -> tuple:
@@ -194,14 +156,11 @@ def episode_rows(
     """Rows for the returns of several episodes under each of several contexts (any evaluation loop's output).
 
     Args:
-        variant, seed, task, modality: as for :func:`result_row`.
-        contexts: the evaluated contexts.
-        returns: ``returns[k]`` the episode returns under ``contexts[k]``.
-        context_indices: ``"grid"`` (default: each context's index in the task's
-            evaluation grid, see :func:`grid_index`, and the grid's exact values
-            replace the given ones), ``"position"`` (``k``), or one index per context.
+        variant, seed, task, modality, **extra: as for :func:`result_row`.
+        contexts: the evaluated contexts; ``returns[k]`` the episode returns under ``contexts[k]``.
+        context_indices: ``"grid"`` (each context's :func:`grid_index`, and the grid's exact values replace the
+            given ones), ``"position"`` (``k``), or one index per context.
         first_episode: the episode index of ``returns[k][0]`` (to continue a resumed evaluation).
-        **extra: more columns for every row.
 
     Examples:
         >>> rows = episode_rows(variant="dali-s", seed=0, task="walker-walk", modality="featurized",
@@ -226,23 +185,12 @@ def episode_rows(
         indices = list(context_indices)
         if len(indices) != len(contexts):
             raise ValueError(f"got {len(indices)} context indices for {len(contexts)} contexts")
-    rows = []
-    for context, index, values in zip(contexts, indices, returns, strict=True):
-        for e, value in enumerate(values):
-            rows.append(
-                result_row(
-                    variant=variant,
-                    seed=seed,
-                    task=task,
-                    modality=modality,
-                    context=context,
-                    context_index=index,
-                    episode=first_episode + e,
-                    episode_return=value,
-                    **extra,
-                )
-            )
-    return rows
+    common = dict(variant=variant, seed=seed, task=task, modality=modality, **extra)
+    return [
+        result_row(context=context, context_index=index, episode=first_episode + e, episode_return=value, **common)
+        for context, index, values in zip(contexts, indices, returns, strict=True)
+        for e, value in enumerate(values)
+    ]
 
 
 def context_columns(table) -> tuple[str, ...]:
@@ -254,14 +202,9 @@ def context_columns(table) -> tuple[str, ...]:
 def results_table(rows, *, check_regimes: bool = True):
     """Validates rows (a DataFrame, or a list of dicts) and returns a canonical DataFrame.
 
-    Checks that the required columns and every task's feature columns exist,
-    that tasks, modalities and regime labels are known, that indices are
-    integers, returns finite, no episode appears twice, and (``check_regimes``)
-    that each row's regime is the one its context has.
-
-    Raises:
-        KeyError: a missing column.
-        ValueError: any other bad value, naming it.
+    Checks the required and every task's feature columns (``KeyError``), known tasks, modalities and regimes,
+    integer indices, finite returns, no episode twice and (``check_regimes``) each row's regime against its
+    context (``ValueError``).
 
     Examples:
         >>> rows = [result_row(variant="random", seed=0, task="ball_in_cup-catch", modality="featurized",
@@ -271,27 +214,25 @@ def results_table(rows, *, check_regimes: bool = True):
         >>> list(table.columns)[:6], len(table)
         (['variant', 'seed', 'task', 'modality', 'gravity', 'string_length'], 2)
     """
-    pd = _pd()
+    pd = require("pandas")
     table = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
     if table.empty:
         raise ValueError("the results table is empty")
     missing = [c for c in REQUIRED_COLUMNS if c not in table.columns]
     if missing:
         raise KeyError(f"the results table lacks the columns {missing}; required columns are {list(REQUIRED_COLUMNS)}")
-    bad_tasks = sorted(set(table["task"]) - set(TASKS))
-    if bad_tasks:
-        raise ValueError(f"unknown tasks {bad_tasks} in the results table; allowed tasks are {sorted(TASKS)}")
+    bad = sorted(set(table["task"]) - set(TASKS))
+    if bad:
+        raise ValueError(f"unknown tasks {bad} in the results table; allowed tasks are {sorted(TASKS)}")
     for task in table["task"].unique():
         lacking = [n for n in feature_names(task) if n not in table.columns]
         if lacking:
             raise KeyError(f"the results table has rows of task {task!r} but no context columns {lacking}")
-    bad = sorted(set(table["modality"]) - set(MODALITIES))
-    if bad:
-        raise ValueError(f"unknown modalities {bad} in the results table; allowed modalities are {list(MODALITIES)}")
-    bad = sorted(set(table["regime"]) - set(REGIMES))
-    if bad:
-        raise ValueError(f"unknown regimes {bad} in the results table; allowed regimes are {list(REGIMES)}")
-    for column in _INT_COLUMNS:
+    for column, plural, allowed in (("modality", "modalities", MODALITIES), ("regime", "regimes", REGIMES)):
+        bad = sorted(set(table[column]) - set(allowed))
+        if bad:
+            raise ValueError(f"unknown {plural} {bad} in the results table; allowed {plural} are {list(allowed)}")
+    for column in ("seed", "context_index", "episode"):
         values = pd.to_numeric(table[column], errors="coerce")
         if values.isna().any() or (values != values.round()).any():
             raise ValueError(f"column {column!r} must hold integers, got {table[column][values.isna()].tolist()[:3]}")
@@ -308,13 +249,13 @@ def results_table(rows, *, check_regimes: bool = True):
         for task, group in table.groupby("task", sort=False):
             names = list(feature_names(task))
             for values, labels in group.groupby(names, sort=False)["regime"]:
-                values = values if isinstance(values, tuple) else (values,)
-                expected = regime(task, dict(zip(names, map(float, values), strict=True)))
+                context = dict(zip(names, values if isinstance(values, tuple) else (values,), strict=True))
+                expected = regime(task, {k: float(v) for k, v in context.items()})
                 wrong = sorted(set(labels) - {expected})
                 if wrong:
                     raise ValueError(
-                        f"rows of task {task!r} with context {dict(zip(names, values, strict=True))} are labelled "
-                        f"{wrong}, but that context is {expected!r}"
+                        f"rows of task {task!r} with context {context} are labelled {wrong}, but that context is "
+                        f"{expected!r}"
                     )
     first = [c for c in ("variant", "seed", "task", "modality") if c in table.columns]
     order = first + list(context_columns(table)) + ["regime", "context_index", "episode", "return"]
@@ -333,11 +274,7 @@ def _context_keys(table, round_to: int = 9):
 
 
 def random_returns(table, *, random_variant: str = RANDOM_VARIANT):
-    """Mean random-policy return per context: ``task``, the feature columns, ``random_return``, ``random_episodes``.
-
-    Raises:
-        ValueError: the table has no rows of ``random_variant``.
-    """
+    """Mean random-policy return per context: ``task``, the feature columns, ``random_return``, ``random_episodes``."""
     table = results_table(table, check_regimes=False)
     rand = table[table["variant"] == random_variant]
     if rand.empty:
@@ -351,16 +288,24 @@ def random_returns(table, *, random_variant: str = RANDOM_VARIANT):
     return first.join(out).reset_index(drop=True)
 
 
-def _reference_lookup(reference, table):
-    """Per-row reference returns from a number or a per-context table."""
-    pd = _pd()
+def _per_context(values, column: str, table, missing: str) -> list[float]:
+    """``values[column]`` (a per-context table) matched to every row of ``table`` by context."""
+    mapping = dict(zip(_context_keys(values.reset_index(drop=True)), values[column].astype(float), strict=True))
+    keys = _context_keys(table)
+    lacking = sorted({k for k in keys if k not in mapping}, key=str)
+    if lacking:
+        raise ValueError(missing.format(n=len(lacking), examples=lacking[:3]))
+    return [mapping[k] for k in keys]
+
+
+def _reference_returns(reference, table) -> list[float]:
+    pd = require("pandas")
     if isinstance(reference, (int, float)):
         if not math.isfinite(reference):
             raise ValueError(f"the reference return must be finite, got {reference!r}")
-        return pd.Series(float(reference), index=table.index)
+        return [float(reference)] * len(table)
     ref = reference if isinstance(reference, pd.DataFrame) else pd.DataFrame(list(reference))
-    needed = ["task", "reference_return"]
-    lacking = [c for c in needed if c not in ref.columns]
+    lacking = [c for c in ["task", "reference_return"] if c not in ref.columns]
     if lacking:
         raise KeyError(
             f"the reference table lacks the columns {lacking}; it needs 'task', the context columns and "
@@ -370,16 +315,12 @@ def _reference_lookup(reference, table):
         lacking = [n for n in feature_names(task) if n not in ref.columns]
         if lacking:
             raise KeyError(f"the reference table has rows of task {task!r} but no context columns {lacking}")
-    ref = ref.assign(_key=_context_keys(ref.reset_index(drop=True)))
-    if ref["_key"].duplicated().any():
-        duplicate = ref.loc[ref["_key"].duplicated(), "_key"].iloc[0]
-        raise ValueError(f"the reference table gives several returns for {duplicate}")
-    mapping = dict(zip(ref["_key"], ref["reference_return"].astype(float), strict=True))
-    keys = _context_keys(table)
-    missing = sorted({k for k in keys if k not in mapping}, key=str)
-    if missing:
-        raise ValueError(f"no reference return for {len(missing)} evaluated contexts, e.g. {missing[:3]}")
-    return pd.Series([mapping[k] for k in keys], index=table.index)
+    keys = pd.Series(_context_keys(ref.reset_index(drop=True)))
+    if keys.duplicated().any():
+        raise ValueError(f"the reference table gives several returns for {keys[keys.duplicated()].iloc[0]}")
+    return _per_context(
+        ref, "reference_return", table, "no reference return for {n} evaluated contexts, e.g. {examples}"
+    )
 
 
 def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_variant: str = RANDOM_VARIANT):
@@ -387,17 +328,15 @@ def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_
 
     Args:
         table: the results table (rows of the agents and of ``random_variant``).
-        reference: ``1000.0`` (default), another number, or per-context
-            expert returns: a DataFrame / list of dicts with ``task``, the
-            context columns and ``reference_return``.
-        random: the per-context random returns (:func:`random_returns` of
-            another table); ``None``: measured from this table's random rows.
+        reference: ``1000.0`` (default), another number, or per-context expert returns: a DataFrame / list of
+            dicts with ``task``, the context columns and ``reference_return``.
+        random: the per-context random returns (:func:`random_returns` of another table); ``None``: measured
+            from this table's random rows.
         random_variant: the variant name of the random-policy rows.
 
     Raises:
-        ValueError: no random rows, a context without random (or reference)
-            return, or a context whose reference equals its random return;
-            all checked before anything is computed.
+        ValueError: no random rows, a context without random (or reference) return, or a context whose
+            reference equals its random return; all checked before anything is computed.
 
     Examples:
         >>> rows = [result_row(variant=v, seed=0, task="walker-walk", modality="featurized", context={},
@@ -408,17 +347,14 @@ def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_
     """
     table = results_table(table)
     rand = random_returns(table, random_variant=random_variant) if random is None else random
-    rand = rand.assign(_key=_context_keys(rand.reset_index(drop=True)))
-    random_map = dict(zip(rand["_key"], rand["random_return"].astype(float), strict=True))
-    keys = _context_keys(table)
-    missing = sorted({k for k in keys if k not in random_map}, key=str)
-    if missing:
-        raise ValueError(
-            f"no random-policy return for {len(missing)} evaluated contexts (task, context values), e.g. "
-            f"{missing[:3]}: evaluate variant {random_variant!r} on them"
-        )
-    table["random_return"] = [random_map[k] for k in keys]
-    table["reference_return"] = _reference_lookup(reference, table)
+    table["random_return"] = _per_context(
+        rand,
+        "random_return",
+        table,
+        "no random-policy return for {n} evaluated contexts (task, context values), e.g. {examples}: evaluate "
+        f"variant {random_variant!r} on them",
+    )
+    table["reference_return"] = _reference_returns(reference, table)
     span = table["reference_return"] - table["random_return"]
     degenerate = span.abs() < 1e-9
     if degenerate.any():
@@ -431,37 +367,27 @@ def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_
     return table
 
 
-# Files ---------------------------------------------------------------------------------------------------------
-
-
 def _json_value(value):
     if hasattr(value, "item"):  # numpy scalars
         value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+    return None if isinstance(value, float) and not math.isfinite(value) else value
 
 
 def write_results(table, path: str | os.PathLike) -> Path:
-    """Writes a results table as ``.csv``, ``.json`` (a list of records) or ``.jsonl`` (one record per line).
-
-    Floats are written exactly (CSV: shortest round-trip representation; JSON: Python's ``repr``).
+    """Writes a results table as ``.csv``, ``.json`` (a list of records) or ``.jsonl`` (one record per line),
+    floats exactly (shortest round-trip representation).
 
     Examples:
         >>> import tempfile
         >>> from pathlib import Path
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.evaluation.statistics.scores import read_results, write_results
-        >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
-        >>> table = evaluate_runs([], tempfile.mkdtemp(), task="walker-walk", contexts=grid, episodes=1,
-        ...                       max_episode_steps=5).table  # the random policy's rows
-        >>> path = write_results(table, Path(tempfile.mkdtemp()) / "results.csv")
-        >>> read_results(path)["return"].tolist() == table["return"].tolist()  # exact round trip
+        >>> rows = [result_row(variant="random", seed=0, task="walker-walk", modality="featurized", context={},
+        ...                    context_index=0, episode=0, episode_return=0.1 + 0.2)]
+        >>> path = write_results(results_table(rows), Path(tempfile.mkdtemp()) / "results.csv")
+        >>> read_results(path)["return"].tolist() == [0.1 + 0.2]  # exact round trip
         True
     """
     path = Path(path)
-    pd = _pd()
+    pd = require("pandas")
     table = table if isinstance(table, pd.DataFrame) else pd.DataFrame(list(table))
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".csv":
@@ -479,27 +405,11 @@ def write_results(table, path: str | os.PathLike) -> Path:
 
 
 def read_results(path: str | os.PathLike, *, validate: bool = True):
-    """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``).
-
-    Each may be gzip-compressed (``results.csv.gz``), and either name finds it
-    (:func:`~torchrl_dali.evaluation.statistics.table_files.resolve_table`): the committed results are compressed.
-
-    Examples:
-        >>> import tempfile
-        >>> from pathlib import Path
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.evaluation.statistics.scores import read_results
-        >>> out = Path(tempfile.mkdtemp())
-        >>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
-        >>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
-        >>> table = read_results(out / "results.jsonl")  # what evaluate_runs logs as it goes
-        >>> len(table), sorted(table["regime"])
-        (2, ['extrapolate', 'interpolate'])
-    """
+    """Reads a table written by :func:`write_results` or :class:`ResultsLog` (``.csv``, ``.json``, ``.jsonl``),
+    each perhaps gzip-compressed (either name finds it, see :mod:`~torchrl_dali.evaluation.statistics.table_files`)."""
     asked = Path(path)
     path = resolve_table(asked)
-    pd = _pd()
+    pd = require("pandas")
     if not path.is_file():
         raise FileNotFoundError(f"no results file {str(asked)!r} (nor the same with or without .gz)")
     suffix = table_suffix(path)
@@ -517,11 +427,10 @@ def read_results(path: str | os.PathLike, *, validate: bool = True):
 
 
 def _read_jsonl(path: Path) -> list[dict]:
-    rows = []
     text = read_table_text(path)
     lines = text.split("\n")
-    complete = lines if text.endswith("\n") else lines[:-1]  # a torn last line is an interrupted write
-    for number, line in enumerate(complete, 1):
+    rows = []
+    for number, line in enumerate(lines if text.endswith("\n") else lines[:-1], 1):  # a torn last line: dropped
         if not line.strip():
             continue
         try:
@@ -534,18 +443,10 @@ def _read_jsonl(path: Path) -> list[dict]:
 class ResultsLog:
     """An append-only JSON Lines file of result rows, for evaluations that resume.
 
-    Every :meth:`append` writes complete lines and flushes them (``fsync=True``
-    also forces them to disk). Opening a log whose last line was torn by an
-    interrupted write drops that partial line, so new rows start on a line of
-    their own. Rows are validated (:func:`result_row`'s checks, for rows built
-    by hand) and an episode already in the log is refused. A missing ``path``
-    beside a ``path.gz`` (finished results, committed compressed) starts as its
-    decompressed copy, so an evaluation resumes from it; compress the plain
-    file again (``gzip -n -f results.jsonl``) when it is done.
-
-    Args:
-        path: the ``.jsonl`` file (created with its folders if missing).
-        fsync: ``os.fsync`` after each append.
+    Every :meth:`append` validates its rows (:func:`result_row`'s checks), refuses an episode already in the
+    log, writes complete lines and flushes them (``fsync=True``: to disk). Opening a log drops a last line torn
+    by an interrupted write. A missing ``path`` beside a ``path.gz`` (committed compressed) starts as its
+    decompressed copy, so an evaluation resumes from it.
 
     Examples:
         >>> import tempfile, os
@@ -567,18 +468,15 @@ class ResultsLog:
         if packed != self.path and packed.is_file():  # committed compressed: appends go to plain text
             self.path.write_text(read_table_text(packed))
         if self.path.exists():
-            self._drop_torn_line()
+            with self.path.open("rb+") as f:  # drop a torn last line
+                data = f.read()
+                if data and not data.endswith(b"\n"):
+                    f.truncate(data.rfind(b"\n") + 1)
             self._rows = _read_jsonl(self.path)
         else:
             self.path.touch()
             self._rows = []
         self._identities = {self._identity(r) for r in self._rows}
-
-    def _drop_torn_line(self) -> None:
-        with self.path.open("rb+") as f:
-            data = f.read()
-            if data and not data.endswith(b"\n"):
-                f.truncate(data.rfind(b"\n") + 1)
 
     @staticmethod
     def _identity(row: Mapping[str, Any]) -> tuple:
@@ -593,17 +491,8 @@ class ResultsLog:
         context = {n: row[n] for n in feature_names(task) if n in row}
         extra = {k: v for k, v in row.items() if k not in REQUIRED_COLUMNS and k not in _ALL_FEATURES}
         extra.pop(SCORE_COLUMN, None)
-        checked = result_row(
-            variant=row["variant"],
-            seed=row["seed"],
-            task=task,
-            modality=row["modality"],
-            context=context,
-            context_index=row["context_index"],
-            episode=row["episode"],
-            episode_return=row["return"],
-            **extra,
-        )
+        identity = {k: row[k] for k in _IDENTITY}
+        checked = result_row(context=context, episode_return=row["return"], **identity, **extra)
         if checked["regime"] != row["regime"]:
             raise ValueError(f"row labelled {row['regime']!r} but its context {context} is {checked['regime']!r}")
         return checked
@@ -639,22 +528,9 @@ class ResultsLog:
         """The log as a validated results table (DataFrame)."""
         return results_table(self._rows)
 
-    def completed(
-        self,
-        *,
-        task: str | None = None,
-        modality: str | None = None,
-        variant: str | None = None,
-        seed: int | None = None,
-        key: Sequence[str] = RESUME_KEY,
-    ) -> set[tuple]:
-        """The ``key`` tuples (default ``(variant, seed, context_index, episode)``) already in the log.
-
-        Raises:
-            ValueError: the log holds several tasks or modalities and ``key``
-                does not tell them apart (pass ``task=`` / ``modality=``).
-        """
-        return completed_episodes(self._rows, task=task, modality=modality, variant=variant, seed=seed, key=key)
+    def completed(self, **filters) -> set[tuple]:
+        """:func:`completed_episodes` of the log (``task``, ``modality``, ``variant``, ``seed``, ``key``)."""
+        return completed_episodes(self._rows, **filters)
 
 
 def completed_episodes(
@@ -666,15 +542,9 @@ def completed_episodes(
     seed: int | None = None,
     key: Sequence[str] = RESUME_KEY,
 ) -> set[tuple]:
-    """The ``key`` tuples present in a results log / file / table / list of rows, optionally filtered.
-
-    ``source`` may be a path (``.jsonl``, ``.json``, ``.csv``, each perhaps ``.gz``;
-    a missing file has no rows), a :class:`ResultsLog`, a DataFrame or a list of row dicts.
-
-    Raises:
-        ValueError: rows of several tasks or modalities that ``key`` does not
-            tell apart (pass ``task=`` / ``modality=`` or add them to ``key``).
-    """
+    """The ``key`` tuples present in a results log / file (a missing file has none) / table / list of rows,
+    optionally filtered; a ``ValueError`` for rows of several tasks or modalities that ``key`` does not tell
+    apart."""
     if isinstance(source, ResultsLog):
         rows = source.rows()
     elif isinstance(source, (str, os.PathLike)):

@@ -1,12 +1,8 @@
 """Result tables that may be committed gzip-compressed: ``results.jsonl`` or ``results.jsonl.gz``.
 
-Evaluations write plain text while they run (an append-only ``results.jsonl``, then
-``results.csv``): appending to a gzip stream is fragile, and a torn plain line is easy to
-drop. Finished tables are committed compressed (``gzip -n -f results.jsonl`` replaces the
-file by ``results.jsonl.gz``), which keeps a clone light. Every reader goes through
-:func:`resolve_table`: a path names a table whether or not it ends in ``.gz``, and a plain
-file, when both exist, is the newer (an evaluation resumed after the compressed one was
-committed), so it wins.
+Evaluations write plain text while they run (appending to a gzip stream is fragile); finished tables are
+committed compressed (``gzip -n -f results.jsonl``). Every reader goes through :func:`resolve_table`: a path
+names a table with or without ``.gz``, and a plain file, when both exist, is the newer (a resumed evaluation).
 """
 
 from __future__ import annotations
@@ -20,9 +16,8 @@ GZ = ".gz"
 
 
 def resolve_table(path: str | os.PathLike) -> Path:
-    """The file that holds the table ``path`` names: ``path`` itself, else ``path.gz`` (or plain for a ``.gz``).
-
-    A missing table resolves to ``path`` unchanged, so the caller's error names what was asked for.
+    """The file that holds the table ``path`` names: ``path`` itself, else ``path.gz`` (or plain for a ``.gz``);
+    a missing table resolves to ``path``, so the caller's error names what was asked for.
 
     Examples:
         >>> import tempfile, gzip
@@ -38,39 +33,20 @@ def resolve_table(path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     plain = path.with_suffix("") if path.suffix == GZ else path
-    packed = plain.with_name(plain.name + GZ)
-    for candidate in (plain, packed):
+    for candidate in (plain, plain.with_name(plain.name + GZ)):
         if candidate.is_file():
             return candidate
     return path
 
 
 def table_suffix(path: str | os.PathLike) -> str:
-    """The table's own suffix, ``.gz`` left aside: ``".jsonl"`` for ``results.jsonl.gz``.
-
-    Examples:
-        >>> table_suffix("docs/results/ball_in_cup_cpu/results.csv.gz"), table_suffix("probe.csv")
-        ('.csv', '.csv')
-    """
+    """The table's own suffix, ``.gz`` left aside: ``".jsonl"`` for ``results.jsonl.gz``."""
     path = Path(path)
     return path.with_suffix("").suffix if path.suffix == GZ else path.suffix
 
 
 def open_table(path: str | os.PathLike) -> io.TextIOBase:
-    """Opens the table ``path`` names (:func:`resolve_table`) for reading text, decompressing a ``.gz``.
-
-    Raises:
-        FileNotFoundError: neither ``path`` nor its other form exists.
-
-    Examples:
-        >>> import tempfile
-        >>> folder = Path(tempfile.mkdtemp())
-        >>> (folder / "results.csv.gz").write_bytes(gzip.compress(b"return\\n1.0\\n"))
-        31
-        >>> with open_table(folder / "results.csv") as f:
-        ...     f.read().splitlines()
-        ['return', '1.0']
-    """
+    """Opens the table ``path`` names for reading text, decompressing a ``.gz`` (``FileNotFoundError`` if none)."""
     found = resolve_table(path)
     if not found.is_file():
         raise FileNotFoundError(f"no table {str(path)!r}, with or without {GZ!r}")
@@ -78,15 +54,6 @@ def open_table(path: str | os.PathLike) -> io.TextIOBase:
 
 
 def read_table_text(path: str | os.PathLike) -> str:
-    """The whole text of the table ``path`` names, decompressed.
-
-    Examples:
-        >>> import tempfile
-        >>> path = Path(tempfile.mkdtemp()) / "results.jsonl.gz"
-        >>> path.write_bytes(gzip.compress(b'{"return": 3.0}\\n'))
-        36
-        >>> read_table_text(path.with_suffix(""))
-        '{"return": 3.0}\\n'
-    """
+    """The whole text of the table ``path`` names, decompressed."""
     with open_table(path) as f:
         return f.read()
