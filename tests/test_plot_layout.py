@@ -57,7 +57,7 @@ def probe_report():
     """An AgentProbeReport of ĉ and h on three splits, two factors, three windows: the analyse probe figure's data."""
     import pandas as pd
 
-    from torchrl_dali.evaluation.analysis.agent_probe import AgentProbeReport
+    from torchrl_dali.evaluation.analysis.identifiability import AgentProbeReport
 
     rng = np.random.default_rng(0)
     splits, factors = ("interpolate", "extrapolate", "mixed"), ("gravity", "string_length", "mean")
@@ -78,7 +78,7 @@ def probe_report():
 
 
 def test_probe_legends_cover_no_curve_nor_label(tmp_path, monkeypatch):
-    from torchrl_dali.evaluation.analysis import agent_probe
+    from torchrl_dali.evaluation.analysis import identifiability as agent_probe
 
     figures = capture_figures(monkeypatch)
     agent_probe.plot_agent_probe(probe_report(), tmp_path / "probe.png", title="run, task")

@@ -276,7 +276,7 @@ def main(argv=None) -> int:
         return 2
     from torchrl_dali.envs.contexts import ContextSet
     from torchrl_dali.evaluation.analysis.agent_counterfactual import analyse_counterfactuals
-    from torchrl_dali.evaluation.analysis.agent_probe import plot_agent_probe, probe_agent
+    from torchrl_dali.evaluation.analysis.identifiability import plot_agent_probe, probe_agent
     from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
     from torchrl_dali.evaluation.rollouts.grid_evaluation import context_indices_of
     from torchrl_dali.evaluation.rollouts.runs import RunLoadError, initial_context_encoder, load_run, weights_digest

@@ -18,9 +18,8 @@ they import it lazily, so this package imports without it.
 """
 
 from torchrl_dali.evaluation.analysis.agent_counterfactual import analyse_counterfactuals
-from torchrl_dali.evaluation.analysis.agent_probe import probe_agent
 from torchrl_dali.evaluation.analysis.encoder_instrument import analyse_encoder
-from torchrl_dali.evaluation.analysis.identifiability import probe_context
+from torchrl_dali.evaluation.analysis.identifiability import probe_agent, probe_context
 from torchrl_dali.evaluation.analysis.reports import write_reports
 from torchrl_dali.evaluation.rollouts.grid_evaluation import evaluate_runs
 from torchrl_dali.evaluation.rollouts.runs import RunLoadError, load_run

@@ -1,12 +1,8 @@
-"""AdaBoost that scores chance instead of raising when no weak learner beats chance (imported lazily: needs sklearn).
+"""AdaBoost that scores chance instead of raising when no weak learner beats chance (imported lazily: sklearn).
 
-scikit-learn's ``AdaBoostClassifier.fit`` raises ``ValueError("BaseClassifier in
-AdaBoostClassifier ensemble is worse than random ...")`` when its first stump has a weighted
-error of at least ``1 - 1 / n_classes``. The counterfactual analysis meets that whenever a
-dimension of ``ĉ`` does not change the imagination (a weak or untrained agent, a shallow
-variant under zero actions): each original and its counterfactual are identical twins with
-opposite labels in the same fold, so every split leaves its leaves balanced. There is then
-nothing to learn, and the honest answer is the class prior for every sample (AUC 0.5).
+``AdaBoostClassifier.fit`` raises "BaseClassifier ... is worse than random" when its first stump's weighted error
+is at least ``1 - 1 / n_classes``, as whenever a dimension of ``ĉ`` does not change the imagination: each
+original and its counterfactual are identical twins with opposite labels. The honest answer is the class prior.
 
 >>> import numpy as np
 >>> x, y = np.zeros((8, 2)), np.array([0, 1] * 4)

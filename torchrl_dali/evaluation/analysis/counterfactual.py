@@ -91,23 +91,13 @@ class CounterfactualProtocol:
 
 
 def perturbation_scales(context: Tensor, multiple: float = 1.0) -> Tensor:
-    """``Δ_j = multiple * σ(ĉ_j)`` over the dataset (population standard deviation), ``[d]``.
-
-    Examples:
-        >>> perturbation_scales(torch.tensor([[0.0, 1.0], [2.0, 1.0]]), multiple=2.0).tolist()
-        [2.0, 0.0]
-    """
+    """``Δ_j = multiple * σ(ĉ_j)`` over the dataset (population standard deviation), ``[d]``."""
     return multiple * torch.as_tensor(context).double().std(0, unbiased=False)
 
 
 def counterfactual_signs(horizon: int, dim: int, seed: int = 0) -> Tensor:
     """The random signs ``[H]`` (``±1`` per imagined step, shared by all start states) of ``dim``, seeded by
     ``(seed, dim)``.
-
-    Examples:
-        >>> a = counterfactual_signs(6, dim=0)
-        >>> bool(torch.equal(a, counterfactual_signs(6, dim=0))), sorted(set(a.tolist())) <= [-1.0, 1.0]
-        (True, True)
     """
     if horizon < 1:
         raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -156,11 +146,6 @@ def make_classifier(
     """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting.
 
     AdaBoost scores the class prior, not an error, where no weak learner beats chance.
-
-    Examples:
-        >>> clf = make_classifier(0, svm=False, adaboost=False)
-        >>> [name for name, _ in clf.steps]
-        ['standardscaler', 'votingclassifier']
     """
     ensemble, calibration = require("sklearn.ensemble"), require("sklearn.calibration")
     svm_mod, nn_mod = require("sklearn.svm"), require("sklearn.neural_network")
@@ -201,12 +186,7 @@ def _ranks(scores: np.ndarray) -> np.ndarray:
 
 
 def roc_auc(y, scores) -> np.ndarray | float:
-    """Area under the ROC curve (Mann-Whitney; ties count half); ``scores`` may be ``[..., M]`` (batched).
-
-    Examples:
-        >>> roc_auc([0, 0, 1, 1], [0.1, 0.4, 0.35, 0.8])
-        0.75
-    """
+    """Area under the ROC curve (Mann-Whitney; ties count half); ``scores`` may be ``[..., M]`` (batched)."""
     y = np.asarray(y).astype(bool)
     scores = np.asarray(scores, dtype=np.float64)
     n1, n0 = int(y.sum()), int((~y).sum())

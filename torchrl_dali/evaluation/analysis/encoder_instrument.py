@@ -1,22 +1,13 @@
 """Has the context encoder learnt the context? Trained weights against initial ones, on data no policy chose.
 
-The own-episode probe (:mod:`~torchrl_dali.evaluation.analysis.agent_probe`) cannot see learning: a random
-encoder of a 32-step window of policy episodes already predicts gravity with R² 0.6-0.97. This
-instrument measures a run's context group on a fixed, seeded, **policy-independent** dataset per task
-(:func:`encoder_dataset`: uniform-random actions; training-range contexts to fit the probe on,
-the evaluation grid's Interpolate and Extrapolate contexts to score it on), twice: with the trained
-weights and with the run's encoder and forward model at their **initial** weights (same token and
-delta statistics, so only what training φ learnt is undone: :func:`initial_context_group`). It reports
-
-- **probe**: per-episode ridge R² per factor (fit on the ``fit`` episodes' windows, scored on each
-  held-out episode's mean ``ĉ``), and per window;
-- **swap**: the run's own forward model on held-out episodes fed their own mean ``ĉ``, another
-  context's, and zero (:func:`~torchrl_dali.objectives.context_diagnostics.context_swap_test`); a swap
-  ratio of 1.0 means the forward model ignores the context;
-- **spread**: ``ĉ``'s std within episodes against between them
-  (:func:`~torchrl_dali.objectives.context_diagnostics.context_spread`).
-
-``torchrl-dali analyse encoder RUN --out DIR`` runs it on a run directory.
+A random encoder of a 32-step window of *policy* episodes already predicts gravity with R² 0.6-0.97, so this
+instrument measures a run's context group on a fixed, seeded, policy-independent dataset per task
+(:func:`encoder_dataset`: uniform-random actions; training-range contexts to fit the probe on, the evaluation
+grid's Interpolate and Extrapolate contexts to score it on), with the trained weights and with the initial ones
+(:func:`~torchrl_dali.evaluation.rollouts.runs.initial_context_group`). It reports the per-episode and
+per-window ridge R² per factor, the swap test of the run's own forward model
+(:func:`~torchrl_dali.objectives.context_diagnostics.context_swap_test`: 1.0 means it ignores the context) and
+ĉ's spread within against between episodes. ``torchrl-dali analyse encoder RUN --out DIR`` runs it.
 """
 
 from __future__ import annotations
@@ -33,6 +24,7 @@ from tensordict import TensorDict
 
 from torchrl_dali.envs.contexts import ContextSet, feature_names, normalize_context
 from torchrl_dali.evaluation.analysis.probe import collect_random_episodes
+from torchrl_dali.evaluation.rollouts.runs import initial_context_group
 from torchrl_dali.linear_probe import r2_score, ridge_probe
 from torchrl_dali.objectives.context_diagnostics import FDRows, context_spread, context_swap_test, forward_dynamics_rows
 
@@ -40,7 +32,6 @@ __all__ = [
     "EncoderDataSpec",
     "encoder_dataset",
     "encoder_scores",
-    "initial_context_group",
     "analyse_encoder",
     "HELD_OUT",
 ]
@@ -55,11 +46,10 @@ class EncoderDataSpec:
     """What :func:`encoder_dataset` collects (the cache key).
 
     Attributes:
-        task: the task.
-        action_repeat: the runs' control rate.
+        task, action_repeat: the task and the runs' control rate.
         max_steps: steps per episode (the runs' episode length).
-        fit_contexts: training-range contexts the probe is fit on (the first of the ``double`` set,
-            context seed 0: the study runs' own training contexts), one episode each.
+        fit_contexts: training-range contexts the probe is fit on (the first of the ``double`` set, context
+            seed 0: the study runs' own training contexts), one episode each.
         heldout_episodes: episodes per held-out grid context (Interpolate and Extrapolate).
         seed: seed of the actions and the env.
 
@@ -121,17 +111,9 @@ def _split_contexts(spec: EncoderDataSpec) -> dict[str, ContextSet]:
 
 
 def encoder_dataset(spec: EncoderDataSpec | None = None, *, cache_dir=None) -> dict[str, TensorDict]:
-    """The instrument's fixed dataset: ``{"fit", "interpolate", "extrapolate"}`` -> ``[E, T]`` episodes.
-
-    Uniform-random actions (:func:`~torchrl_dali.evaluation.analysis.probe.collect_random_episodes`), featurized
-    observations. Built once per :class:`EncoderDataSpec` and cached under ``cache_dir`` (default:
-    ``$TORCHRL_DALI_CACHE`` or ``~/.cache/torchrl_dali``, then ``encoder_data/``), written atomically.
-
-    Examples:
-        >>> spec = EncoderDataSpec("ball_in_cup-catch", max_steps=20, fit_contexts=4, heldout_episodes=1)
-        >>> data = encoder_dataset(spec)  # doctest: +SKIP
-        >>> data["fit"].shape, data["interpolate"].shape  # doctest: +SKIP
-        (torch.Size([4, 20]), torch.Size([13, 20]))
+    """The instrument's fixed dataset: ``{"fit", "interpolate", "extrapolate"}`` -> ``[E, T]`` random-action
+    episodes, built once per :class:`EncoderDataSpec` and cached (atomically) under ``cache_dir`` (default:
+    ``$TORCHRL_DALI_CACHE`` or ``~/.cache/torchrl_dali``, then ``encoder_data/``).
     """
     spec = spec or EncoderDataSpec()
     path = _cache_dir(cache_dir) / f"{spec.key()}.pt"
@@ -181,20 +163,11 @@ def encoder_scores(
 ) -> list[dict]:
     """The probe, swap and spread scores of one context group on :func:`encoder_dataset`'s episodes.
 
-    Args:
-        context_source: an :class:`~torchrl_dali.modules.context_source.InferredContext` (encoder + K).
-        forward_model: its :class:`~torchrl_dali.modules.forward_model.ForwardModel`.
-        data: ``{"fit", "interpolate", "extrapolate"}`` episodes.
-        task: for the factor names and their normalisation (``None``: the ``context_value``
-            of the episodes as they are, factors named by ``names``).
-        names: the factor names when ``task`` is ``None``.
-        l2: ridge penalty.
-
-    Returns:
-        Rows ``{"split", "metric", "factor", "value"}``: metric ``r2_episode`` / ``r2_window`` per
-        factor (and ``"mean"``), ``swap_ratio``, ``zero_ratio``, ``fd_own_step``, ``fd_own_mean``,
-        ``fd_other``, ``fd_zero``, ``spread_within``, ``spread_between``, ``spread_between_within``
-        (factor ``""``).
+    ``context_source`` is an :class:`~torchrl_dali.modules.context_source.InferredContext`, ``task`` names and
+    normalises the factors (``None``: the episodes' ``context_value`` as it is, factors named by ``names``).
+    Returns rows ``{"split", "metric", "factor", "value"}``: ``r2_episode`` / ``r2_window`` per factor (and
+    ``"mean"``), then (factor ``""``) ``swap_ratio``, ``zero_ratio``, ``fd_own_step``, ``fd_own_mean``,
+    ``fd_other``, ``fd_zero``, ``spread_within``, ``spread_between``, ``spread_between_within``.
     """
     if task is not None:
         names = feature_names(task)
@@ -227,48 +200,16 @@ def encoder_scores(
     return out
 
 
-def initial_context_group(run):
-    """``(context source, forward model)`` of ``run`` at the weights a new run of its config starts from.
-
-    The parameters are built as :class:`~torchrl_dali.training.Training` builds them (same seeding); the
-    buffers, the moving statistics of the encoder's tokens and of the forward model's inputs and
-    targets, which no gradient trains, are the run's. So only what training φ learnt is undone, and
-    for a run with ``agent.freeze_context`` the result equals the run's own group. The caller's
-    torch, NumPy and ``random`` states are left as they were.
-
-    Raises:
-        ValueError: the run's variant infers no context.
-    """
-    from torchrl_dali.evaluation.rollouts.runs import initial_agent
-
-    agent = run.agent
-    if agent.forward_model is None or not hasattr(agent.context, "encoder"):
-        raise ValueError(f"variant {run.variant!r} infers no context: it has no context encoder")
-    initial = initial_agent(run)
-    with torch.no_grad():
-        for own_module, trained_module in (
-            (initial.context, agent.context),
-            (initial.forward_model, agent.forward_model),
-        ):
-            for own, trained in zip(own_module.buffers(), trained_module.buffers(), strict=True):
-                own.copy_(trained)
-    return initial.context.eval(), initial.forward_model.eval()
-
-
 def analyse_encoder(run, data: Mapping[str, TensorDict] | None = None, *, cache_dir=None, spec=None) -> list[dict]:
     """:func:`encoder_scores` of a loaded run's trained context group and of its initial one.
 
     Args:
-        run: a :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` of a DALI variant, featurized.
-        data: the episodes (default: :func:`encoder_dataset` of ``spec``).
-        cache_dir: where the dataset is cached.
+        run: a :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` of a featurized DALI variant.
+        data: the episodes (default: :func:`encoder_dataset` of ``spec``, cached under ``cache_dir``).
         spec: the dataset (default: :meth:`EncoderDataSpec.of_run`).
 
     Returns:
         :func:`encoder_scores`' rows with a ``weights`` column, ``"trained"`` or ``"initial"``.
-
-    Raises:
-        ValueError: a variant without a context encoder, or a pixel run.
 
     Examples:
         >>> import tempfile

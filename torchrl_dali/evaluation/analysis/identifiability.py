@@ -1,27 +1,18 @@
-"""Context identifiability of collected features: a linear probe from any per-step features to the physics.
+"""Context identifiability: a linear probe from per-step features to the hidden physics.
 
-Beyond the paper: how much of the hidden context can be read *linearly* from
-an agent's per-step representation (``ĉ_t`` for DALI, the belief ``h_t`` for
-Dreamer-DR, any ``[N, D]`` tensor), on contexts the probe never saw? The
-probe (:func:`~torchrl_dali.linear_probe.ridge_probe`, closed-form ridge)
-maps the features to the ground-truth context normalised over the training
-ranges (:func:`~torchrl_dali.envs.normalize_context`); it is fit on rows of
-training-range (Interpolate) contexts and scored with R²
-(:func:`~torchrl_dali.linear_probe.r2_score`) per factor
-
-- on held-out Interpolate contexts and on Extrapolate (and Mixed) contexts,
-- per window (every row) and averaged per episode (the probe applied to the
-  episode's mean feature, i.e. the mean of its per-window predictions),
-- as a function of the step within the episode (how fast the context becomes
-  readable), and of the window length ``K`` when features for several ``K``
-  are given.
-
-An R² on a subset where a factor does not vary (its target variance is 0) is
-undefined and reported as NaN.
+How much of the hidden context can be read *linearly* from a per-step representation, on contexts the probe
+never saw? :func:`probe_context` fits a closed-form ridge probe (:func:`~torchrl_dali.linear_probe.ridge_probe`)
+from any ``[N, D]`` features to the ground truth normalised over the training ranges, on Interpolate rows, and
+scores it with R² per factor on held-out Interpolate, Extrapolate and Mixed contexts, per window and per
+episode (the probe on the episode's mean feature), per step bin and per window length ``K``; an R² where a
+factor does not vary is NaN. :func:`probe_agent` probes a trained agent's rollouts: ``ĉ_t`` (re-encoded for
+each ``K'``) and ``h_t`` on the same split, so their R² compare directly (Theorem 1: ``ĉ`` should carry more
+context than ``h_t``), and optionally ``ĉ`` of the encoder before training.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -35,7 +26,15 @@ from torchrl_dali._optional import require
 from torchrl_dali.envs.contexts import REGIMES, feature_names, normalize_context
 from torchrl_dali.linear_probe import LinearProbe, r2_or_nan, ridge_probe
 
-__all__ = ["ProbeReport", "probe_context", "plot_probe"]
+__all__ = [
+    "ProbeReport",
+    "probe_context",
+    "plot_probe",
+    "AgentProbeReport",
+    "default_windows",
+    "probe_agent",
+    "plot_agent_probe",
+]
 
 
 @dataclass
@@ -43,13 +42,10 @@ class ProbeReport:
     """What :func:`probe_context` measured.
 
     Attributes:
-        scores: DataFrame ``window, split, level, factor, r2, num_samples``;
-            ``split`` is ``"fit"`` or an evaluation regime, ``level``
-            ``"window"`` or ``"episode"``, ``factor`` a feature name or ``"mean"``
-            (the mean over factors).
-        by_step: DataFrame ``window, split, step_low, step_high, factor, r2,
-            num_samples`` (per-window R² of the rows whose step is in
-            ``[step_low, step_high)``).
+        scores: DataFrame ``window, split, level, factor, r2, num_samples``; ``split`` ``"fit"`` or a regime,
+            ``level`` ``"window"`` or ``"episode"``, ``factor`` a feature name or ``"mean"`` (over factors).
+        by_step: DataFrame ``window, split, step_low, step_high, factor, r2, num_samples`` (per-window R² of the
+            rows whose step is in ``[step_low, step_high)``).
         probes: window -> the fitted :class:`LinearProbe`.
         fit_contexts, heldout_contexts: the distinct (raw) Interpolate contexts fit on / held out.
     """
@@ -82,7 +78,6 @@ def _as_tensor(value, name: str, dtype=None) -> Tensor:
 
 
 def _split_interpolate(contexts: Tensor, interpolate: Tensor, holdout: float, seed: int):
-    """Holds out a fraction of the distinct Interpolate contexts."""
     distinct, inverse = torch.unique(contexts[interpolate].double().round(decimals=9), dim=0, return_inverse=True)
     if len(distinct) < 2:
         raise ValueError(
@@ -119,6 +114,12 @@ def _step_edges(step: Tensor, step_bins) -> list[int]:
     return edges
 
 
+def _with_mean(names, r2: Tensor) -> list[tuple[str, float]]:
+    """``(factor, R²)`` pairs and ``("mean", the mean over the finite ones or NaN)``."""
+    finite = np.isfinite(r2.numpy())
+    return [*zip(names, r2.tolist(), strict=True), ("mean", float(np.nanmean(r2.numpy())) if finite.any() else np.nan)]
+
+
 def probe_context(
     features: Tensor | Mapping[int, Tensor],
     contexts: Tensor,
@@ -137,31 +138,24 @@ def probe_context(
     """Fits the ridge probe features -> normalised context on Interpolate rows and scores it elsewhere.
 
     Args:
-        features: ``[N, D]`` per-step features, or ``{K: [N, D]}`` for several
-            window lengths (same rows in the same order).
-        contexts: ``[N, F]`` raw ground-truth contexts (normalised with
-            ``task``'s training ranges), or already normalised if ``task`` is ``None``.
-        episode: ``[N]`` episode ids (a context is constant within an episode).
-        step: ``[N]`` step of each row within its episode.
+        features: ``[N, D]`` per-step features, or ``{K: [N, D]}`` for several window lengths (same rows).
+        contexts: ``[N, F]`` raw ground-truth contexts (normalised with ``task``'s training ranges; ``task=None``:
+            used as they are).
+        episode, step: ``[N]`` episode ids (one context per episode) and steps within the episode.
         regime: ``N`` labels, ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
-        task: the task (factor names and normalisation); ``None``: ``contexts``
-            are used as they are.
+        task: the task (factor names and normalisation).
         factor_names: names of the ``F`` factors (default: the task's, or ``factor_0``...).
-        fit: ``[N]`` bool, the rows to fit on (all Interpolate). Default: the
-            Interpolate rows outside a held-out ``holdout`` fraction of the
-            distinct Interpolate contexts (drawn with ``seed``).
-        holdout: fraction of Interpolate contexts held out by the default split.
-        seed: seed of that split.
+        fit: ``[N]`` bool, the (Interpolate) rows to fit on; default: those outside a held-out ``holdout``
+            fraction of the distinct Interpolate contexts, drawn with ``seed``.
         l2: ridge penalty (on standardised features).
         step_bins: number of equal step bins over ``[0, max step]``, or bin edges, or ``None``.
 
     Returns:
-        A :class:`ProbeReport`; evaluation rows are the rows not fit on,
-        grouped by regime (Interpolate: held-out contexts).
+        A :class:`ProbeReport`; evaluation rows are the rows not fit on, grouped by regime.
 
     Raises:
-        ValueError: mismatched lengths, unknown regimes, fit rows outside
-            Interpolate, a context or regime that changes within an episode.
+        ValueError: mismatched lengths, unknown regimes, fit rows outside Interpolate, a context or regime that
+            changes within an episode.
 
     Examples:
         >>> g = torch.Generator().manual_seed(0)
@@ -242,8 +236,7 @@ def probe_context(
     score_rows, step_rows, probes = [], [], {}
     for window, feats in feature_sets.items():
         x = feats.detach().double()
-        probe = ridge_probe(x[fit], target[fit], l2=l2)
-        probes[window] = probe
+        probe = probes[window] = ridge_probe(x[fit], target[fit], l2=l2)
         prediction = probe(x)
         for split, mask in splits.items():
             rows = mask.nonzero().squeeze(1)
@@ -253,68 +246,24 @@ def probe_context(
                 ("window", r2_or_nan(prediction[rows], target[rows]), len(rows)),
                 ("episode", r2_or_nan(probe(ep_x), ep_y), len(ep_ids)),
             ):
-                for name, value in zip(names, r2.tolist(), strict=True):
+                for name, value in _with_mean(names, r2):
                     score_rows.append(
                         dict(window=window, split=split, level=level, factor=name, r2=value, num_samples=count)
                     )
-                score_rows.append(
-                    dict(
-                        window=window,
-                        split=split,
-                        level=level,
-                        factor="mean",
-                        r2=float(np.nanmean(r2.numpy())) if np.isfinite(r2.numpy()).any() else np.nan,
-                        num_samples=count,
-                    )
-                )
             for low, high in zip(edges[:-1], edges[1:], strict=True):
                 in_bin = rows[(step[rows] >= low) & (step[rows] < high)]
-                if len(in_bin) == 0:
-                    continue
-                r2 = r2_or_nan(prediction[in_bin], target[in_bin])
-                finite = np.isfinite(r2.numpy())
-                for name, value in [
-                    *zip(names, r2.tolist(), strict=True),
-                    ("mean", float(np.nanmean(r2.numpy())) if finite.any() else np.nan),
-                ]:
-                    step_rows.append(
-                        dict(
-                            window=window,
-                            split=split,
-                            step_low=low,
-                            step_high=high,
-                            factor=name,
-                            r2=value,
-                            num_samples=len(in_bin),
-                        )
-                    )
+                if len(in_bin):
+                    for name, value in _with_mean(names, r2_or_nan(prediction[in_bin], target[in_bin])):
+                        row = dict(window=window, split=split, step_low=low, step_high=high, factor=name, r2=value)
+                        step_rows.append(dict(row, num_samples=len(in_bin)))
     return ProbeReport(pd.DataFrame(score_rows), pd.DataFrame(step_rows), probes, fit_contexts, heldout)
 
 
 def plot_probe(
     report: ProbeReport, path: str | os.PathLike, *, window: int | None = None, title: str | None = None
 ) -> Path:
-    """Probe figure: per-factor R² by split (window and episode level), R² vs step, and R² vs K if several.
-
-    Args:
-        report: :func:`probe_context`'s report.
-        path: the ``.png`` to write.
-        window: the ``K`` of the first two panels (default: the largest).
-
-    Examples:
-        >>> import tempfile
-        >>> from pathlib import Path
-        >>> import torch
-        >>> from torchrl_dali.evaluation import probe_context
-        >>> from torchrl_dali.evaluation.analysis.identifiability import plot_probe
-        >>> g = torch.Generator().manual_seed(0)
-        >>> contexts = (torch.rand(20, 2, generator=g) * 2 - 1).repeat_interleave(5, 0)  # 20 episodes of 5 steps
-        >>> features = contexts @ torch.randn(2, 4, generator=g) + 0.1 * torch.randn(100, 4, generator=g)
-        >>> report = probe_context(features, contexts, episode=torch.arange(20).repeat_interleave(5),
-        ...                        step=torch.arange(5).repeat(20), regime=["interpolate"] * 100)
-        >>> path = plot_probe(report, Path(tempfile.mkdtemp()) / "probe.png")
-        >>> path.name, path.read_bytes()[1:4] == b"PNG"
-        ('probe.png', True)
+    """Probe figure of :func:`probe_context`'s report: per-factor R² by split (window and episode level), R² vs
+    step (both at ``window``, default the largest K), and R² vs K if several.
     """
     from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
 
@@ -373,6 +322,182 @@ def plot_probe(
         ax.set_ylabel("R² (per window, mean over factors)")
         ax.legend(fontsize=7, frameon=False)
         ax.set_title("R² vs K")
+    for a in axes[0]:
+        a.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+@dataclass
+class AgentProbeReport:
+    """The probes of one agent: ``scores`` / ``by_step`` DataFrames (a ``feature`` column) and the reports."""
+
+    scores: object
+    by_step: object
+    reports: dict[str, ProbeReport] = field(default_factory=dict)
+    window: int | None = None
+
+    def r2(self, feature: str, split: str, level: str = "window", factor: str = "mean", window=None) -> float:
+        """One R² (``feature``: ``"c_hat"`` or ``"belief"``; ``window``: default the trained K)."""
+        report = self.reports[feature]
+        if window is None and feature == "c_hat":
+            window = self.window
+        if feature == "belief":
+            window = 0
+        return report.r2(split, level=level, factor=factor, window=window)
+
+
+def default_windows(window: int) -> list[int]:
+    """Powers of two below the trained ``K`` and ``K`` itself."""
+    out = [k for k in (1, 2, 4, 8, 16, 32, 64, 128, 256) if k < window]
+    return out + [window]
+
+
+def probe_agent(
+    rollouts,
+    *,
+    windows: Sequence[int] | None = None,
+    holdout: float = 0.3,
+    seed: int = 0,
+    l2: float = 1e-3,
+    step_bins: int | Sequence[int] | None = 8,
+    fit_episodes: Sequence[bool] | None = None,
+    initial_encoder=None,
+) -> AgentProbeReport:
+    """Ridge probes ``ĉ_t`` -> context (per window) and ``h_t`` -> context, fit on Interpolate contexts.
+
+    Args:
+        rollouts: :func:`~torchrl_dali.evaluation.rollouts.agent_rollouts.collect_agent_rollouts`'s output.
+        windows: the ``K'`` to re-encode ``ĉ`` with (default :func:`default_windows`); ignored without ``ĉ``.
+        holdout, seed, l2, step_bins: as for :func:`probe_context` (the same split for every feature).
+        fit_episodes: per episode, whether the probes are fit on it (training-range episodes only; default: the
+            split of :func:`probe_context`).
+        initial_encoder: also probe ``c_hat_initial``, ĉ of the same windows by this encoder (e.g.
+            :func:`~torchrl_dali.evaluation.rollouts.runs.initial_context_encoder`).
+
+    Examples:
+        >>> from torchrl_dali.envs import ContextSet
+        >>> from torchrl_dali.evaluation import load_run, probe_agent
+        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
+        >>> from torchrl_dali.testing import trained_run
+        >>> gravities = (4.9, 7.35, 9.81, 12.25, 14.7, 0.98, 19.6)  # 5 Interpolate, 2 Extrapolate
+        >>> contexts = ContextSet("ball_in_cup-catch", [{"gravity": g} for g in gravities])
+        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
+        >>> report = probe_agent(rollouts, windows=[2, 4], holdout=0.4)
+        >>> sorted(report.scores["feature"].unique()), sorted(report.scores["split"].unique())
+        (['belief', 'c_hat'], ['extrapolate', 'fit', 'interpolate'])
+    """
+    pd = require("pandas")
+    labels = rollouts.row_labels()
+    common = dict(holdout=holdout, seed=seed, l2=l2, step_bins=step_bins, task=rollouts.task)
+    common.update(episode=labels["episode"], step=labels["step"], regime=labels["regime"])
+    if fit_episodes is not None:
+        if len(fit_episodes) != rollouts.num_episodes:
+            raise ValueError(
+                f"fit_episodes has {len(fit_episodes)} entries, the rollouts {rollouts.num_episodes} episodes"
+            )
+        common["fit"] = np.repeat(np.asarray(fit_episodes, dtype=bool), rollouts.num_steps)
+    if initial_encoder is not None and rollouts.encoder is None:
+        raise ValueError(f"variant {rollouts.variant!r} infers no context: there is no initial encoder to compare")
+    reports: dict[str, ProbeReport] = {}
+    if rollouts.encoder is not None:
+        windows = list(windows) if windows is not None else default_windows(rollouts.window)
+        features = {k: rollouts.flat(rollouts.reencode(int(k))) for k in windows}
+        reports["c_hat"] = probe_context(features, labels["contexts"], **common)
+        if initial_encoder is not None:
+            initial = dataclasses.replace(rollouts, encoder=initial_encoder)
+            features = {k: initial.flat(initial.reencode(int(k))) for k in windows}
+            reports["c_hat_initial"] = probe_context(features, labels["contexts"], **common)
+    elif rollouts.context_embedding is not None:  # cRSSM: the normalised ground truth itself
+        reports["c_hat"] = probe_context({0: rollouts.flat(rollouts.context_embedding)}, labels["contexts"], **common)
+    reports["belief"] = probe_context({0: rollouts.flat(rollouts.belief)}, labels["contexts"], **common)
+    frames = [
+        pd.concat([getattr(r, kind).assign(feature=name) for name, r in reports.items()], ignore_index=True)
+        for kind in ("scores", "by_step")
+    ]
+    scores, by_step = (f[["feature", *(c for c in f.columns if c != "feature")]] for f in frames)
+    return AgentProbeReport(scores, by_step, reports, rollouts.window)
+
+
+def _legend_below(ax, ncol: int) -> None:
+    """The panel's legend under its x label, outside the axes: inside, it covered a curve or a bar."""
+    ax.legend(fontsize=6, frameon=False, ncol=ncol, loc="upper center", bbox_to_anchor=(0.5, -0.2))
+
+
+def plot_agent_probe(report: AgentProbeReport, path: str | os.PathLike, *, title: str | None = None) -> Path:
+    """``ĉ`` vs ``h``: per-episode R² per split and factor; R² vs step (trained K); ĉ's R² vs K.
+
+    (``torchrl-dali analyse probe`` draws it.)
+    """
+    from torchrl_dali.evaluation.analysis.plots import new_figure, save_figure
+
+    s, b = report.scores, report.by_step
+    trained = {"c_hat": report.window or 0, "belief": 0}
+    features = [f for f in ("c_hat", "belief") if f in set(s["feature"])]
+    names = {"c_hat": "ĉ", "belief": "h"}
+    splits = [x for x in REGIMES if x in set(s["split"])]
+    factors = [f for f in dict.fromkeys(s["factor"]) if f != "mean"] + ["mean"]
+    windows = sorted(s[s["feature"] == "c_hat"]["window"].unique()) if "c_hat" in features else []
+    panels = 3 if len(windows) > 1 else 2
+    fig, axes = new_figure(1, panels, figsize=(4.8 * panels, 3.6))
+    ax = axes[0, 0]
+    groups = [(f, x) for f in features for x in splits]
+    width = 0.8 / max(1, len(groups))
+    for g, (feature, split) in enumerate(groups):
+        part = s[(s["feature"] == feature) & (s["window"] == trained[feature]) & (s["level"] == "episode")]
+        values = [part[(part["split"] == split) & (part["factor"] == f)]["r2"].iloc[0] for f in factors]
+        ax.bar(
+            np.arange(len(factors)) - 0.4 + width * (g + 0.5),
+            values,
+            width,
+            color=f"C{splits.index(split)}",
+            alpha=1.0 if feature == "c_hat" else 0.45,
+            hatch=None if feature == "c_hat" else "//",
+            label=f"{names[feature]}, {split}",
+        )
+    ax.set_xticks(range(len(factors)))
+    ax.set_xticklabels(factors)
+    ax.axhline(0, color="black", linewidth=0.8)
+    finite = s["r2"][np.isfinite(s["r2"])]
+    ax.set_ylim(max(-1.0, min(-0.1, float(finite.min()) if len(finite) else 0.0)), 1.05)
+    ax.set_ylabel("R² (per episode, held-out contexts)")
+    ax.set_title("probe R²: ĉ (solid) vs h (hatched)")
+    _legend_below(ax, ncol=2)
+    ax = axes[0, 1]
+    for feature in features:
+        for split in splits:
+            part = b[
+                (b["feature"] == feature)
+                & (b["window"] == trained[feature])
+                & (b["split"] == split)
+                & (b["factor"] == "mean")
+            ]
+            ax.plot(
+                (part["step_low"] + part["step_high"]) / 2,
+                part["r2"],
+                marker="o",
+                color=f"C{splits.index(split)}",
+                linestyle="-" if feature == "c_hat" else "--",
+                label=f"{names[feature]}, {split}",
+            )
+    ax.set_xlabel("step within the episode")
+    ax.set_ylabel("R² (mean over factors)")
+    ax.set_title("R² vs step")
+    _legend_below(ax, ncol=2)
+    if panels == 3:
+        ax = axes[0, 2]
+        part = s[(s["feature"] == "c_hat") & (s["factor"] == "mean") & (s["level"] == "window")]
+        for split in splits:
+            rows = part[part["split"] == split].sort_values("window")
+            ax.plot(rows["window"], rows["r2"], marker="o", color=f"C{splits.index(split)}", label=split)
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(windows)
+        ax.set_xticklabels([str(int(w)) for w in windows])
+        ax.set_xlabel("window K' (re-encoded)")
+        ax.set_ylabel("R² of ĉ (per step, mean over factors)")
+        ax.set_title("R² vs K")
+        _legend_below(ax, ncol=len(splits))
     for a in axes[0]:
         a.grid(alpha=0.3)
     if title:

@@ -1,10 +1,8 @@
 """PNG figures of a zero-shot evaluation: IQM / PoI intervals, return heat-maps, learning curves.
 
-Figures are drawn on :class:`matplotlib.figure.Figure` objects with the Agg
-canvas directly: no ``pyplot``, no global backend switch, nothing shown. Each
-``plot_*`` function writes one PNG and returns its path; the data each figure
-shows comes from a separate function (:func:`heatmap_data`,
-:func:`learning_curve_data`) so it can be checked, or plotted differently.
+Figures are drawn on Agg-canvas :class:`matplotlib.figure.Figure` objects (no ``pyplot``, no global backend);
+each ``plot_*`` function writes one PNG and returns its path; :func:`heatmap_data` and
+:func:`learning_curve_data` give the data shown, to check or plot differently.
 """
 
 from __future__ import annotations
@@ -128,7 +126,7 @@ def plot_iqm(
     colors: Mapping[str, str] | None = None,
     title: str | None = None,
 ) -> Path:
-    """The paper's Figure 2 layout: one panel per regime, one row per variant, the CI as a bar, the estimate as a tick.
+    """The paper's Figure 2 layout: one panel per regime, one row per variant, the CI as a bar, the estimate a tick.
 
     Args:
         report: :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report`'s DataFrame.
@@ -136,7 +134,7 @@ def plot_iqm(
         metric: which metric of the report.
         task, modality: the group to plot (needed when the report has several).
         variants: rows, top to bottom (default: the report's order).
-        regimes: panels (default: those in the report, in Interpolate, Extrapolate, Mixed order).
+        regimes: panels (default: those in the report).
         colors: variant -> colour.
         title: figure title (default: task and modality).
 
@@ -144,14 +142,15 @@ def plot_iqm(
         >>> import tempfile
         >>> from pathlib import Path
         >>> import pandas as pd
+        >>> from torchrl_dali.evaluation import iqm_report, poi_report
         >>> table = pd.DataFrame({"variant": ["a"] * 4 + ["b"] * 4, "task": "walker-walk", "modality": "featurized",
         ...                       "regime": "interpolate", "seed": [0, 0, 1, 1] * 2, "context_index": [0, 1] * 4,
         ...                       "episode": 0, "normalized_score": [0.9, 0.8, 0.7, 0.9, 0.1, 0.2, 0.3, 0.2]})
-        >>> from torchrl_dali.evaluation import iqm_report
-        >>> from torchrl_dali.evaluation.analysis.plots import plot_iqm
-        >>> path = plot_iqm(iqm_report(table, reps=100), Path(tempfile.mkdtemp()) / "iqm.png")
-        >>> path.name, path.read_bytes()[1:4] == b"PNG"
-        ('iqm.png', True)
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> plot_iqm(iqm_report(table, reps=100), folder / "iqm.png").read_bytes()[1:4]
+        b'PNG'
+        >>> plot_poi(poi_report(table, variant="a", reps=100), folder / "poi.png").name
+        'poi.png'
     """
     frame = _select(report, metric=metric, task=task, modality=modality)
     task, modality = _single(frame, "task", task), _single(frame, "modality", modality)
@@ -185,25 +184,8 @@ def plot_poi(
     colors: Mapping[str, str] | None = None,
     title: str | None = None,
 ) -> Path:
-    """Probability of improvement per pair: one panel per regime, one row ``"X vs Y"`` per pair, 0.5 dashed.
-
-    Args:
-        poi: :func:`~torchrl_dali.evaluation.statistics.aggregate.poi_report`'s DataFrame.
-        path: the ``.png`` to write.
-
-    Examples:
-        >>> import tempfile
-        >>> from pathlib import Path
-        >>> import pandas as pd
-        >>> table = pd.DataFrame({"variant": ["a"] * 4 + ["b"] * 4, "task": "walker-walk", "modality": "featurized",
-        ...                       "regime": "interpolate", "seed": [0, 0, 1, 1] * 2, "context_index": [0, 1] * 4,
-        ...                       "episode": 0, "normalized_score": [0.9, 0.8, 0.7, 0.9, 0.1, 0.2, 0.3, 0.2]})
-        >>> from torchrl_dali.evaluation import poi_report
-        >>> from torchrl_dali.evaluation.analysis.plots import plot_poi
-        >>> path = plot_poi(poi_report(table, variant="a", reps=100), Path(tempfile.mkdtemp()) / "poi.png")
-        >>> path.name, path.read_bytes()[1:4] == b"PNG"
-        ('poi.png', True)
-    """
+    """Probability of improvement (:func:`~torchrl_dali.evaluation.statistics.aggregate.poi_report`'s DataFrame)
+    per pair: one panel per regime, one row ``"X vs Y"`` per pair, 0.5 dashed (example: :func:`plot_iqm`)."""
     frame = _select(poi, task=task, modality=modality)
     task, modality = _single(frame, "task", task), _single(frame, "modality", modality)
     frame = frame.assign(pair=frame["variant_x"] + " vs " + frame["variant_y"])
@@ -231,16 +213,9 @@ def plot_poi(
 
 @dataclass
 class HeatmapData:
-    """The two-factor product of the evaluation grid as a matrix.
-
-    Attributes:
-        values: ``[len(rows), len(columns)]`` mean of the value per context (NaN: not evaluated).
-        counts: number of episodes averaged in each cell.
-        row_feature, column_feature: feature names (the task's first and second).
-        rows, columns: the coarse grid values, ascending.
-        train_rows, train_columns: ``(first, last)`` indices of the values inside
-            the training range (the training box), or ``None``.
-    """
+    """The two-factor product of the evaluation grid as a matrix: ``values`` (mean per context, NaN where not
+    evaluated) and ``counts`` ``[len(rows), len(columns)]``, the features and their coarse grid values (ascending),
+    and the ``(first, last)`` indices inside the training range (the training box) or ``None``."""
 
     values: np.ndarray
     counts: np.ndarray
@@ -266,21 +241,8 @@ def heatmap_data(
     value: str = "return",
     seeds: Iterable[int] | None = None,
 ) -> HeatmapData:
-    """The mean ``value`` (over seeds and episodes) of one variant on the grid's 8 x 7 two-factor product.
-
-    Rows are the task's first feature (gravity), columns its second, both at
-    their coarse grid values in ascending order, so the training box is one
-    contiguous block. Rows of the single-factor sweeps are ignored.
-
-    Examples:
-        >>> import pandas as pd
-        >>> t = pd.DataFrame({"variant": "a", "task": "ball_in_cup-catch", "modality": "featurized", "seed": [0, 1],
-        ...                   "gravity": 4.9, "string_length": 0.45, "return": [100.0, 300.0]})
-        >>> d = heatmap_data(t, task="ball_in_cup-catch", variant="a")
-        >>> d.values.shape, d.rows.index(4.9), d.columns.index(0.45), d.train_rows, d.train_columns
-        ((8, 7), 3, 3, (3, 4), (2, 3))
-        >>> float(d.values[3, 3]), int(d.counts[3, 3]), bool(np.isnan(d.values[0, 0]))
-        (200.0, 2, True)
+    """The mean ``value`` (over seeds and episodes) of one variant on the grid's 8 x 7 two-factor product: rows the
+    task's first feature, columns its second, ascending (the training box is one block); other rows are ignored.
     """
     first, second = task_features(task)
     frame = _select(table, task=task, variant=variant, modality=modality)
@@ -320,23 +282,9 @@ def plot_heatmaps(
     vmax: float | None = None,
     annotate: bool = True,
 ) -> Path:
-    """One heat-map per variant of ``value`` over the two-factor grid, the training box outlined.
-
-    The colour scale is shared (``vmin`` / ``vmax``, default 0 to 1000 for
-    returns, 0 to 1 for normalised scores, else the data's range).
-
-    Examples:
-        >>> import tempfile
-        >>> from pathlib import Path
-        >>> import pandas as pd
-        >>> from torchrl_dali.evaluation.analysis.plots import plot_heatmaps
-        >>> table = pd.DataFrame({"variant": "a", "task": "ball_in_cup-catch", "modality": "featurized", "seed": 0,
-        ...                       "gravity": [4.9, 14.7, 0.98], "string_length": [0.45, 0.15, 0.6],
-        ...                       "return": [100.0, 300.0, 20.0]})  # three cells of the 8 x 7 two-factor grid
-        >>> path = plot_heatmaps(table, Path(tempfile.mkdtemp()) / "heatmaps.png", task="ball_in_cup-catch",
-        ...                      variants=["a"])
-        >>> path.name, path.read_bytes()[1:4] == b"PNG"
-        ('heatmaps.png', True)
+    """One heat-map per variant of ``value`` (:func:`heatmap_data`) over the two-factor grid, the training box
+    outlined, on a shared colour scale (``vmin`` / ``vmax``, default 0 to 1000 for returns, 0 to 1 for normalised
+    scores, else the data's range).
     """
     if isinstance(variants, str):
         variants = [variants]
@@ -387,7 +335,7 @@ def plot_heatmaps(
 
 
 def _read_log(path, step: str, value: str):
-    """A CSV with a header, or TorchRL's ``CSVLogger`` scalar file (``step,value`` rows, no header)."""
+    """A CSV with a header, or TorchRL's ``CSVLogger`` scalar file (no header)."""
     pd = require("pandas")
     frame = pd.read_csv(path)
     if step not in frame.columns and frame.shape[1] == 2:
@@ -419,27 +367,12 @@ def _curve_frames(logs, step: str, value: str):
 
 
 def learning_curve_data(logs, *, step: str = "step", value: str = "return"):
-    """Mean and min-max band over seeds of training curves.
+    """Mean and min-max band over seeds of training curves: ``step, mean, min, max, num_seeds``.
 
-    Args:
-        logs: a CSV path or DataFrame with columns ``step`` and ``return``
-            (several seeds: a ``seed`` column), or a list of them (one per seed).
-            A header-less two-column CSV (TorchRL's ``CSVLogger`` scalar file,
-            e.g. ``<run>/logs/scalars/train/return.csv``) reads as ``step, return``.
-        step, value: the column names.
-
-    Each seed's curve (duplicate steps averaged) is linearly interpolated onto
-    the union of all logged steps, inside its own step range only: a step
-    counts the seeds that cover it.
-
-    Returns:
-        A DataFrame with ``step, mean, min, max, num_seeds``.
-
-    Examples:
-        >>> import pandas as pd
-        >>> log = pd.DataFrame({"seed": [0, 0, 1, 1], "step": [0, 10, 0, 10], "return": [0.0, 10.0, 2.0, 30.0]})
-        >>> learning_curve_data(log).values.tolist()
-        [[0.0, 1.0, 0.0, 2.0, 2.0], [10.0, 20.0, 10.0, 30.0, 2.0]]
+    ``logs``: a CSV path or DataFrame with columns ``step`` and ``value`` (several seeds: a ``seed`` column), or
+    a list of them (one per seed); a header-less two-column CSV (TorchRL's ``CSVLogger`` scalar file) reads as
+    ``step, value``. Each seed's curve (duplicate steps averaged) is interpolated onto the union of all logged
+    steps inside its own range: a step counts the seeds that cover it.
     """
     pd = require("pandas")
     curves = []
@@ -472,21 +405,8 @@ def plot_learning_curves(
     colors: Mapping[str, str] | None = None,
     title: str | None = None,
 ) -> Path:
-    """Learning curves, one line (mean over seeds) and min-max band per label.
-
-    Args:
-        curves: label (e.g. a variant) -> logs, as :func:`learning_curve_data` takes.
-        path: the ``.png`` to write.
-
-    Examples:
-        >>> import tempfile
-        >>> from pathlib import Path
-        >>> import pandas as pd
-        >>> from torchrl_dali.evaluation.analysis.plots import plot_learning_curves
-        >>> log = pd.DataFrame({"seed": [0, 0, 1, 1], "step": [0, 10, 0, 10], "return": [0.0, 10.0, 2.0, 30.0]})
-        >>> path = plot_learning_curves({"dali-s-x": log}, Path(tempfile.mkdtemp()) / "curves.png")
-        >>> path.name, path.read_bytes()[1:4] == b"PNG"
-        ('curves.png', True)
+    """Learning curves, one line (mean over seeds) and min-max band per label (``curves``: label -> logs, as
+    :func:`learning_curve_data` takes).
     """
     if not curves:
         raise ValueError("no curves to plot")

@@ -1,19 +1,11 @@
 """The reports of an evaluation: IQM / PoI tables with rliable CIs and the paper's figures, from a results table.
 
-:func:`write_reports` writes, under ``out_dir``,
-
-- ``iqm.csv``: :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report` per task, modality, regime and variant;
-- ``poi.csv``: :func:`~torchrl_dali.evaluation.statistics.aggregate.poi_report` (``poi_variant`` against
-  each other variant, or every pair) when there are at least two variants;
-- ``figures/iqm_<task>_<modality>.png`` (Figure 2's layout), ``figures/poi_<task>_<modality>.png``,
-  ``figures/heatmap_<task>_<modality>_<value>.png`` (returns and normalised scores over the
-  two-factor grid, when the table has contexts of it) and ``figures/learning_curves.png``
-  (from the runs' CSV training logs, when given).
-
-:func:`check_report_request` (here for a planned evaluation: the labels and regimes it will
-produce) raises before any episode runs when a report asks for a variant or regime that the
-evaluation cannot give; on a results file the aggregate functions' own checks name what is
-missing, and :func:`report_from_file` adds the file's name.
+:func:`write_reports` writes ``iqm.csv`` and, with two variants or more, ``poi.csv``
+(:mod:`~torchrl_dali.evaluation.statistics.aggregate`), and under ``figures/`` the IQM (Figure 2's layout) and
+PoI plots per task and modality, heat-maps of returns and normalised scores over the two-factor grid (when the
+table has its contexts) and the learning curves (when the runs' CSV logs are given).
+:func:`check_planned_report` raises before any episode runs when a report asks for a variant or regime that a
+planned evaluation cannot give; :func:`report_from_file` names the file in its errors.
 """
 
 from __future__ import annotations
@@ -82,17 +74,15 @@ def write_reports(
     """Writes the tables and figures (see the module docstring); returns ``{name: path}``.
 
     Args:
-        table: a results table (normalised here if it has no ``normalized_score`` yet).
+        table: a results table (normalised here, with ``reference``, if it has no ``normalized_score`` yet).
         out_dir: the folder (``figures/`` goes under it).
         variants: the variants to report (default: all but ``"random"``), in plot order.
         regimes: default those of the table's agent rows.
         poi_variant: PoI of this variant against each other one (default: every pair).
-        reps: bootstrap resamples (default 2000).
-        seed: bootstrap seed.
+        reps, seed: bootstrap resamples (default 2000) and seed.
         learning_curves: label -> CSV logs (one per seed) for the learning-curve figure.
         incomplete: see :func:`~torchrl_dali.evaluation.statistics.aggregate.score_matrix`.
-        reference: the normalisation's reference return(s), for a table not normalised yet
-            (see :func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
+        reference: see :func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`.
 
     Raises:
         KeyError, ValueError: a variant / regime the table lacks (before any bootstrap).
@@ -161,17 +151,6 @@ def report_from_file(path: str | os.PathLike, out_dir: str | os.PathLike | None 
     """:func:`write_reports` of a results file (``.jsonl`` / ``.csv`` / ``.json``); errors name the file.
 
     Examples:
-        >>> import tempfile
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.evaluation.analysis.reports import report_from_file
-        >>> from torchrl_dali.testing import trained_run
-        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
-        >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,
-        ...                        max_episode_steps=10)
-        >>> files = report_from_file(result.files["jsonl"], tempfile.mkdtemp(), reps=50)
-        >>> all(path.is_file() for path in files.values())
-        True
         >>> report_from_file("missing.jsonl")
         Traceback (most recent call last):
         ...

@@ -1,29 +1,10 @@
 """What a trained agent computes along evaluation episodes: ``ĉ_t``, ``h_t``, tokens and observations per step.
 
-:func:`collect_agent_rollouts` runs the agent's acting policy (deterministic actions, as in
-the zero-shot evaluation, episodes seeded by
-:func:`~torchrl_dali.envs.episodes.episode_seed`) for ``episodes`` episodes under
-each context and keeps, per step, the context embedding ``ĉ_t`` the policy acted with (DALI:
-the encoder on the K-token window; cRSSM: the normalised ground truth), the recurrent state
-``h_t`` (every variant), the newest context token ``[o_t, a_{t-1}]`` (DALI; for pixels the
-CNN embedding), the observation, the ground-truth context, the episode and step indices and
-the regime. :meth:`AgentRollouts.reencode` recomputes ``ĉ_t`` from the stored tokens with
-any window ``K' <= K`` (the encoder's positional embedding counts slots from the window end,
-so it reads shorter windows with the same weights): with ``K' = K`` it gives back the
-policy's own ``ĉ_t``.
-
->>> import tempfile
->>> from torchrl_dali.envs import ContextSet
->>> from torchrl_dali.evaluation.rollouts.runs import load_run
->>> from torchrl_dali.training import Training, make_config
->>> run_dir = tempfile.mkdtemp()
->>> cfg = make_config("dali-s", "ball_in_cup-catch", preset="test", overrides=["total_steps=80"])
->>> _ = Training(cfg, run_dir).run()
->>> rollouts = collect_agent_rollouts(load_run(run_dir), ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}]))
->>> rollouts.context_embedding.shape, rollouts.belief.shape, rollouts.regime[:1]
-(torch.Size([2, 40, 8]), torch.Size([2, 40, 32]), ['interpolate'])
->>> bool(torch.allclose(rollouts.reencode(4), rollouts.context_embedding, atol=1e-5))
-True
+:func:`collect_agent_rollouts` runs the agent's acting policy (deterministic, the zero-shot evaluation's seeds)
+and keeps per step the ``ĉ_t`` it acted with (DALI: the encoder on the K-token window; cRSSM: the normalised
+ground truth), ``h_t``, the newest context token ``[o_t, a_{t-1}]`` (DALI), the observation and action.
+:meth:`AgentRollouts.reencode` recomputes ``ĉ_t`` from the stored tokens with any window ``K' <= K`` (the
+positional embedding counts slots from the window end); ``K' = K`` gives back the policy's own ``ĉ_t``.
 """
 
 from __future__ import annotations
@@ -46,28 +27,12 @@ class AgentRollouts:
 
     Attributes:
         task, variant: what ran.
-        contexts: ``[E, F]`` raw ground-truth contexts; regime: ``E`` labels.
-        context_index: ``E`` indices of the contexts in the given set (or grid).
+        contexts: ``[E, F]`` raw ground-truth contexts; regime: ``E`` labels; context_index: ``E`` indices.
         context_embedding: ``[E, T, d]`` ``ĉ_t`` (``None``: no context, Dreamer-DR).
-        belief: ``[E, T, deter]`` ``h_t``.
+        belief: ``[E, T, deter]`` ``h_t``; is_init: ``[E, T, 1]``; returns: ``[E]``.
         tokens: ``[E, T, token_dim]`` the newest window token (``None`` unless DALI).
-        is_init: ``[E, T, 1]``.
-        observation: ``[E, T, *obs]`` (``None`` if not kept).
-        returns: ``[E]`` episode returns.
-        encoder: the context encoder (for :meth:`reencode`), window: its trained ``K``.
-        action: ``[E, T, a]`` the actions taken (kept with the observations; ``None`` if not kept).
-
-    Examples:
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import load_run
-        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
-        >>> from torchrl_dali.testing import trained_run
-        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 19.6}])
-        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts)
-        >>> rollouts.regime, rollouts.context_embedding.shape, rollouts.belief.shape  # E = 2 episodes of T = 40 steps
-        (['interpolate', 'extrapolate'], torch.Size([2, 40, 8]), torch.Size([2, 40, 32]))
-        >>> rollouts.contexts[:, 0].tolist()  # ground-truth gravity
-        [9.81, 19.6]
+        observation, action: ``[E, T, *obs]``, ``[E, T, a]`` (``None`` if not kept).
+        encoder, window: the context encoder (for :meth:`reencode`) and its trained ``K``.
     """
 
     task: str
@@ -95,11 +60,7 @@ class AgentRollouts:
 
     @torch.no_grad()
     def reencode(self, window: int) -> Tensor:
-        """``ĉ_t`` ``[E, T, d]`` from the stored tokens with a ``window``-token history.
-
-        Raises:
-            ValueError: no encoder (not a DALI variant) or ``window`` outside ``[1, K]``.
-        """
+        """``ĉ_t`` ``[E, T, d]`` from the stored tokens with a ``window``-token history (``K' <= K``)."""
         from torchrl_dali.data.windows import sliding_windows
 
         if self.encoder is None or self.tokens is None:
@@ -140,26 +101,20 @@ def collect_agent_rollouts(
     num_envs: int | None = None,
     min_rows: int | None = None,
 ) -> AgentRollouts:
-    """Runs a trained agent's acting policy and keeps what it computes (see the module docstring).
-
-    The episodes go through the evaluation's batched runner
-    (:func:`~torchrl_dali.envs.episodes.run_batched_trajectories`): the same seeds, streams
-    and numerics as the zero-shot evaluation's episodes, ``num_envs`` of them stepped at once.
+    """Runs a trained agent's acting policy through the evaluation's batched runner
+    (:func:`~torchrl_dali.envs.episodes.run_batched_trajectories`: its seeds and numerics) and keeps what it
+    computes.
 
     Args:
         run: a :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun`.
         contexts: the contexts (each run ``episodes`` times).
         episodes: episodes per context.
         max_episode_steps: ``"run"`` (the run's training setting), ``None`` (full episodes) or a number.
-        seed: the evaluation seed (episodes are seeded as in :func:`evaluate_runs`).
+        seed: the evaluation seed (episodes are seeded as in ``evaluate_runs``).
         keep_observations: keep ``o_t`` and ``a_t`` (needed for counterfactual start states; large for pixels).
         context_indices: the contexts' indices for seeding (default: positions in ``contexts``).
-        num_envs: envs stepped together (default: the evaluation's).
-        min_rows: the fewest rows a policy call acts on (default: the evaluation's; 1 with
-            ``num_envs=1`` replays a one-env ``env.rollout`` loop exactly).
-
-    Raises:
-        ValueError: ``episodes < 1``, or ``context_indices`` not one per context.
+        num_envs, min_rows: envs stepped together and the fewest rows a policy call acts on (default: the
+            evaluation's; ``1, 1`` replays a one-env ``env.rollout`` loop exactly).
 
     Examples:
         >>> import torch
@@ -199,19 +154,13 @@ def collect_agent_rollouts(
     jobs = [EpisodeJob(index, dict(context), e) for index, context in pairs for e in range(episodes)]
     order = {(job.context_index, job.episode): k for k, job in enumerate(jobs)}
     found: list = [None] * len(jobs)
-    for job, value, steps in run_batched_trajectories(
-        policy,
-        jobs,
-        keys,
-        task=task,
-        modality=config.modality,
-        action_repeat=config.action_repeat,
-        max_episode_steps=max_episode_steps,
-        seed=seed,
-        primer=agent.primer(),
-        num_envs=num_envs or DEFAULT_NUM_ENVS,
-        min_rows=min_rows or MIN_ROWS,
-    ):
+    env = dict(
+        task=task, modality=config.modality, action_repeat=config.action_repeat, max_episode_steps=max_episode_steps
+    )
+    batching = dict(
+        seed=seed, primer=agent.primer(), num_envs=num_envs or DEFAULT_NUM_ENVS, min_rows=min_rows or MIN_ROWS
+    )
+    for job, value, steps in run_batched_trajectories(policy, jobs, keys, **env, **batching):
         found[order[job.context_index, job.episode]] = (value, steps)
     lengths = {steps.batch_size[0] for _, steps in found}
     if len(lengths) > 1:

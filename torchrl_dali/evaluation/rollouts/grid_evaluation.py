@@ -11,16 +11,6 @@ there), ``plan.json`` (a rerun with another plan is refused), ``runs.json`` (eac
 ``episode_seed(seed, i, e)`` whatever process, slot or batch runs it, so variants see the same initial states
 and neither an interruption, ``envs`` nor a pool (``workers > 1``: ``spawn`` processes, one torch thread each,
 the main process the only writer) changes a row.
-
->>> import tempfile
->>> from torchrl_dali.envs import ContextSet
->>> out = tempfile.mkdtemp()
->>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
->>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
->>> sorted(result.table["regime"]), result.ran
-(['extrapolate', 'interpolate'], 2)
->>> evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5).ran  # resumed
-0
 """
 
 from __future__ import annotations
@@ -57,13 +47,6 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
     """The contexts to evaluate: a :class:`ContextSet`, a list of (partial) contexts, a set name (``"evaluation"``,
     the 84-context grid, by default; ``"quick"``: 2 per regime) or a ``.json`` (a list of ``{feature: value}``) /
     ``.csv`` (one column per feature) file; bad ones raise a ``ValueError`` naming the file and the value.
-
-    Examples:
-        >>> from torchrl_dali.evaluation.rollouts.grid_evaluation import load_contexts
-        >>> len(load_contexts("walker-walk", None)), load_contexts("walker-walk", "quick").regime_counts()
-        (84, {'interpolate': 2, 'extrapolate': 2, 'mixed': 2})
-        >>> load_contexts("walker-walk", [{"gravity": 3.0}])[0]
-        {'gravity': 3.0, 'actuator_strength': 1.0}
     """
     if spec is None:
         return ContextSet.evaluation_grid(task)

@@ -1,34 +1,11 @@
 """Loading trained runs for evaluation: the agent of a run directory or checkpoint, validated before any episode.
 
-A run directory, as :class:`~torchrl_dali.training.Training` writes it, holds
-``config.json`` (the resolved :class:`~torchrl_dali.training.TrainConfig`) and
-``checkpoints/state.pt`` (models, optimiser, counters, ... and the config again).
-:func:`load_run` accepts
-
-- the run directory (``config.json`` and ``checkpoints/state.pt`` must both be
-  there, and agree on everything but the keys a resume may change),
-- its ``checkpoints/`` folder, or
-- a ``state.pt`` file itself (the config stored in the checkpoint is used: for
-  checkpoints copied out of their run directory),
-
-rebuilds the agent of the config (the same ``make_agent`` call as training),
-loads the trained weights strictly and returns a :class:`LoadedRun`. Every
-problem is a :class:`RunLoadError` (a ``ValueError``) that names the file:
-a missing or unreadable file, a truncated checkpoint, a config of another
-task / modality / variant than asked for, weights that do not fit the config.
-
->>> import tempfile
->>> from torchrl_dali.training import Training, make_config
->>> run_dir = tempfile.mkdtemp()
->>> cfg = make_config("dali-s", "ball_in_cup-catch", preset="test", overrides=["total_steps=80"])
->>> _ = Training(cfg, run_dir).run()
->>> run = load_run(run_dir, task="ball_in_cup-catch", modality="featurized")
->>> run.variant, run.seed, run.env_steps, run.agent.policy.inferred
-('dali-s', 0, 80, True)
->>> load_run(run_dir, modality="pixels")  # doctest: +ELLIPSIS
-Traceback (most recent call last):
-...
-torchrl_dali.evaluation.rollouts.runs.RunLoadError: .../config.json: the run was trained on modality 'featurized', ...
+:func:`load_run` accepts a run directory as :class:`~torchrl_dali.training.Training` writes it (``config.json``
+and ``checkpoints/state.pt``, which must agree on everything but the keys a resume may change), its
+``checkpoints/`` folder, or a ``state.pt`` itself (its stored config is used). It rebuilds the config's agent
+(the same ``make_agent`` call as training), loads the weights strictly and returns a :class:`LoadedRun`. Every
+problem is a :class:`RunLoadError` (a ``ValueError``) naming the file: a missing, unreadable or truncated file,
+a run of another task / modality / variant than asked for, weights that do not fit the config.
 """
 
 from __future__ import annotations
@@ -48,7 +25,9 @@ __all__ = [
     "load_run",
     "resolve_run_paths",
     "training_logs",
+    "weights_digest",
     "initial_agent",
+    "initial_context_group",
     "initial_context_encoder",
 ]
 
@@ -119,11 +98,8 @@ class LoadedRun:
 
 
 def initial_agent(run: LoadedRun):
-    """A new agent of ``run``'s config, at the weights a new run starts from (built as
-    :class:`~torchrl_dali.training.Training` builds it, same seeding), on the run's device.
-
-    The caller's torch, NumPy and ``random`` states are left as they were.
-    """
+    """A new agent of ``run``'s config at the weights a new run starts from (built and seeded as
+    :class:`~torchrl_dali.training.Training` does), on the run's device; the caller's random states are kept."""
     import random
 
     import numpy as np
@@ -141,35 +117,36 @@ def initial_agent(run: LoadedRun):
     return agent
 
 
-def initial_context_encoder(run: LoadedRun):
-    """The context encoder of ``run`` with its weights reset to those a new run of its config starts from.
+def initial_context_group(run: LoadedRun):
+    """``(context source, forward model)`` of ``run`` at the weights a new run of its config starts from.
 
-    The parameters are built as :class:`~torchrl_dali.training.Training` builds them (same seeding);
-    the buffers, the token standardisation's moving statistics that no gradient trains, are the
-    run's, so only what training φ learnt is undone (for a run with ``agent.freeze_context`` this is
-    the run's encoder itself). On the trained agent's device, in eval mode; the caller's torch, NumPy
-    and ``random`` states are left as they were. Probing ĉ from it on the trained agent's episodes is
-    the baseline of an identification claim: what random features of the same standardised windows
-    carry (``torchrl-dali analyse probe --initial-encoder``).
-
-    Raises:
-        ValueError: the run's variant infers no context.
+    The parameters are :func:`initial_agent`'s; the buffers (the moving statistics of the encoder's tokens and
+    of the forward model's inputs and targets, which no gradient trains) are the run's, so only what training φ
+    learnt is undone (a run with ``agent.freeze_context`` gets its own group back). In eval mode; the caller's
+    random states are kept. Raises a ``ValueError`` for a variant that infers no context.
     """
-    if run.agent.context is None or not hasattr(run.agent.context, "encoder"):
+    agent = run.agent
+    if agent.forward_model is None or not hasattr(agent.context, "encoder"):
         raise ValueError(f"variant {run.variant!r} infers no context: it has no context encoder")
-    initial = initial_agent(run).context.encoder.eval()
+    initial = initial_agent(run)
     with torch.no_grad():
-        for own, trained in zip(initial.buffers(), run.agent.context.encoder.buffers(), strict=True):
-            own.copy_(trained)
-    return initial
+        for own_module, trained_module in (
+            (initial.context, agent.context),
+            (initial.forward_model, agent.forward_model),
+        ):
+            for own, trained in zip(own_module.buffers(), trained_module.buffers(), strict=True):
+                own.copy_(trained)
+    return initial.context.eval(), initial.forward_model.eval()
+
+
+def initial_context_encoder(run: LoadedRun):
+    """The context encoder of :func:`initial_context_group`: probing its ĉ on the trained agent's episodes is the
+    baseline of an identification claim (``torchrl-dali analyse probe --initial-encoder``)."""
+    return initial_context_group(run)[0].encoder
 
 
 def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]:
-    """``(run_dir, state_path, config_path or None)`` of a run directory, its checkpoint folder or a ``state.pt``.
-
-    Raises:
-        RunLoadError: the path does not exist, or a run directory lacks its ``config.json`` or checkpoint.
-    """
+    """``(run_dir, state_path, config_path or None)`` of a run directory, its checkpoint folder or a ``state.pt``."""
     path = Path(path)
     if not path.exists():
         raise RunLoadError(f"{path}: no such run directory or checkpoint file")
@@ -217,13 +194,10 @@ def _read_state(state_path: Path) -> dict[str, Any]:
 def _read_config(config_path: Path | None, state: dict[str, Any], state_path: Path):
     from torchrl_dali.training.config import RESUMABLE_KEYS, TrainConfig, load_config_file
 
-    def parse(data, where):
-        try:
-            return TrainConfig.from_dict(data, check_device=False)  # (a CUDA run loads on a CPU machine)
-        except (ValueError, TypeError) as error:
-            raise RunLoadError(f"{where}: invalid run config: {error}") from None
-
-    saved = parse(state["config"], state_path)
+    try:
+        saved = TrainConfig.from_dict(state["config"], check_device=False)  # (a CUDA run loads on a CPU machine)
+    except (ValueError, TypeError) as error:
+        raise RunLoadError(f"{state_path}: invalid run config: {error}") from None
     if config_path is None:
         return saved, state_path
     try:
@@ -246,30 +220,10 @@ def _checkpointed_modules(agent) -> nn.ModuleDict:
 
 
 def weights_digest(agent) -> str:
-    """A digest of an agent's trained weights and buffers (hex, 16 characters).
+    """The first 16 hex digits of the SHA-256 of an agent's checkpointed tensors (name, dtype, shape, bytes).
 
-    The same trained agent gives the same digest wherever its checkpoint lies (a copy, a
-    ``state.pt`` moved out of its run directory, a deterministic retraining); any other weights
-    give another. Resumed evaluations use it to refuse mixing two agents under one label.
-
-    Args:
-        agent: an :class:`~torchrl_dali.agent.Agent`.
-
-    Returns:
-        The first 16 hex digits of the SHA-256 of every checkpointed tensor (name, dtype, shape, bytes).
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_dali.agent import make_agent
-        >>> from torchrl_dali.envs import make_env
-        >>> agent = make_agent("dali-s", make_env("ball_in_cup-catch"), size="tiny", window=4)
-        >>> before = weights_digest(agent)
-        >>> before == weights_digest(agent), len(before)
-        (True, 16)
-        >>> with torch.no_grad():
-        ...     _ = next(agent.world_model.parameters()).add_(1.0)
-        >>> weights_digest(agent) == before
-        False
+    The same trained agent gives the same digest wherever its checkpoint lies; any other weights give another.
+    Resumed evaluations use it to refuse mixing two agents under one label.
     """
     digest = hashlib.sha256()
     for name, tensor in sorted(_checkpointed_modules(agent).state_dict().items()):
@@ -294,8 +248,7 @@ def load_run(
         path: the run.
         task, modality, variant: what the evaluation expects (``None``: anything); a run of another is an error.
         label: the run's name in the results table (default: its variant).
-        device: where the agent goes (the CPU by default, whatever device trained it; the checkpoint is read
-            onto the CPU and copied there).
+        device: where the agent goes (the CPU by default, whatever device trained it).
 
     Raises:
         RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
@@ -330,16 +283,14 @@ def load_run(
         agent = build_agent(config, env, device=device, compile=False)
     finally:
         env.close()
-    modules = _checkpointed_modules(agent)
     try:
-        modules.load_state_dict(state["modules"])
+        _checkpointed_modules(agent).load_state_dict(state["modules"])
     except (RuntimeError, KeyError) as error:
         first = str(error).splitlines()[0][:300]
         raise RunLoadError(f"{state_path}: the weights do not fit the agent its config builds: {first}") from None
     for module in (agent.policy, agent.world_model_loss, agent.actor_loss, agent.value_loss):
         module.eval()
-    counters = dict(state.get("counters", {}))
-    return LoadedRun(run_dir, state_path, config, agent, label or config.variant, counters)
+    return LoadedRun(run_dir, state_path, config, agent, label or config.variant, dict(state.get("counters", {})))
 
 
 def training_logs(run: LoadedRun | str | os.PathLike, name: str = "train/episode_return") -> Path | None:

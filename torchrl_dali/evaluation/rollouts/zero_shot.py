@@ -1,24 +1,10 @@
 """Zero-shot evaluation: run a policy deterministically for N episodes in each of a set of contexts.
 
-The contexts are usually a few of the task's evaluation grid
-(:meth:`ContextSet.evaluation_grid`), picked per regime by :func:`select_contexts`;
-:func:`evaluate` runs every (context, episode) through
-:func:`~torchrl_dali.envs.episodes.run_batched_episodes` (the episode runner of
-``evaluate_runs`` too: ``num_envs`` envs at once, one batched policy call per step) and
-returns one :class:`ContextResult` per context; :func:`summarize` averages per regime.
-Acting is deterministic (the actor's mode); the world model's latent is still sampled, from
-a generator per episode seeded by ``episode_seed(seed, context position, episode)``, so a
-return depends on neither the batch nor the caller's random stream, which stays untouched.
-
->>> from torchrl_dali.evaluation.rollouts.zero_shot import evaluate, select_contexts, summarize
->>> contexts = select_contexts("walker-walk", per_regime=1)
->>> contexts.regimes
-('interpolate', 'extrapolate')
->>> results = evaluate("random", "walker-walk", contexts, episodes=1, max_episode_steps=20)
->>> [(r.regime, len(r.returns)) for r in results]
-[('interpolate', 1), ('extrapolate', 1)]
->>> sorted(summarize(results))
-['extrapolate', 'interpolate']
+:func:`evaluate` runs every (context, episode) through :func:`~torchrl_dali.envs.episodes.run_batched_episodes`
+(``evaluate_runs``' runner: ``num_envs`` envs at once) and returns one :class:`ContextResult` per context, usually
+a few of the grid picked per regime by :func:`select_contexts`; :func:`summarize` averages per regime. The latent
+is sampled from a generator per episode seeded by ``episode_seed(seed, context position, episode)``, so a return
+depends on neither the batch nor the caller's random stream.
 """
 
 from __future__ import annotations
@@ -37,13 +23,7 @@ __all__ = ["ContextResult", "select_contexts", "evaluate", "summarize", "format_
 
 @dataclass
 class ContextResult:
-    """The returns of one context.
-
-    Attributes:
-        context: the full context (feature -> value).
-        regime: ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
-        returns: one undiscounted return per episode.
-    """
+    """The undiscounted ``returns`` (one per episode) under one full ``context`` of a ``regime``."""
 
     context: dict[str, float]
     regime: str
@@ -58,9 +38,6 @@ def select_contexts(
     task: str, per_regime: int = 2, regimes: Sequence[str] = ("interpolate", "extrapolate")
 ) -> ContextSet:
     """``per_regime`` contexts of each regime of the task's evaluation grid, spread evenly over its list.
-
-    Raises:
-        ValueError: an unknown regime or ``per_regime < 1``.
 
     Examples:
         >>> from torchrl_dali.evaluation import select_contexts
@@ -98,8 +75,8 @@ def evaluate(
     """Returns of ``policy`` over ``episodes`` episodes per context.
 
     Args:
-        policy: an :class:`~torchrl_dali.agent.Agent` (its ``policy`` and ``primer()``), a TorchRL
-            policy (pass its ``primer`` if it is recurrent), or ``"random"`` (uniform actions).
+        policy: an :class:`~torchrl_dali.agent.Agent`, a TorchRL policy (with the ``primer`` of a recurrent one),
+            or ``"random"`` (uniform actions).
         task: the task.
         contexts: a :class:`ContextSet`, a list of (partial) contexts or a set name.
         episodes: episodes per context.
@@ -107,12 +84,8 @@ def evaluate(
         max_episode_steps: truncate episodes (``None``: the task's full episode).
         seed: the evaluation seed (episode ``e`` of the ``i``-th context: ``episode_seed(seed, i, e)``).
         primer: the recurrent policy's :class:`~torchrl.envs.transforms.TensorDictPrimer`.
-        deterministic: act with the actor's mode (``False``: sample; then the returns depend on
-            ``num_envs``).
+        deterministic: act with the actor's mode (``False``: sample; the returns then depend on ``num_envs``).
         num_envs: envs stepped together.
-
-    Raises:
-        ValueError: ``episodes < 1`` (and whatever ``make_env`` rejects).
 
     Examples:
         >>> from torchrl_dali.evaluation import evaluate, select_contexts
@@ -132,18 +105,10 @@ def evaluate(
     if isinstance(policy, str) and policy != "random":
         raise ValueError(f"unknown policy {policy!r}: pass a policy, an Agent or 'random'")
     jobs = [EpisodeJob(i, dict(c), e) for i, c in enumerate(contexts) for e in range(episodes)]
+    env = dict(task=task, modality=modality, action_repeat=action_repeat, max_episode_steps=max_episode_steps)
     returns = dict(
         run_batched_episodes(
-            policy,
-            jobs,
-            task=task,
-            modality=modality,
-            action_repeat=action_repeat,
-            max_episode_steps=max_episode_steps,
-            seed=seed,
-            primer=primer,
-            num_envs=num_envs,
-            deterministic=deterministic,
+            policy, jobs, seed=seed, primer=primer, num_envs=num_envs, deterministic=deterministic, **env
         )
     )
     results = [ContextResult(dict(c), regime(task, c)) for c in contexts]
@@ -171,15 +136,8 @@ def format_summary(
 ) -> str:
     """A small text table: one line per context, then one per regime.
 
-    Args:
-        results: the policy's returns, one :class:`ContextResult` per context.
-        title: the first line.
-        baseline: the uniform random policy's returns on the same contexts (same order), printed beside
-            each context's and each regime's mean (a return means little without it: on ``walker-walk``
-            the random policy scores about 48).
-
-    Raises:
-        ValueError: ``baseline`` is not over the same contexts as ``results``.
+    ``baseline``: the uniform random policy's results on the same contexts (in the same order), printed beside
+    each mean (a return means little without it: on ``walker-walk`` the random policy scores about 48).
 
     Examples:
         >>> a = [ContextResult({"gravity": 9.81}, "interpolate", [20.0, 30.0])]

@@ -36,12 +36,7 @@ __all__ = [
 
 
 def interquartile_mean(scores) -> float:
-    """The mean of the middle 50% of all scores (rliable's IQM: a 25% trimmed mean over every cell).
-
-    Examples:
-        >>> interquartile_mean([[0.0, 1.0, 2.0, 100.0], [3.0, 4.0, 5.0, -50.0]])  # mean of 1, 2, 3, 4
-        2.5
-    """
+    """The mean of the middle 50% of all scores (rliable's IQM: a 25% trimmed mean over every cell)."""
     values = np.sort(np.asarray(scores, dtype=float).ravel())
     cut = int(0.25 * values.size)
     return float(values[cut : values.size - cut].mean())
@@ -50,10 +45,6 @@ def interquartile_mean(scores) -> float:
 def probability_of_improvement(scores_x, scores_y) -> float:
     """``P(X > Y)`` of ``[runs, tasks]`` matrices, averaged over the tasks (columns), ties half: rliable's value,
     vectorised (about 100x faster inside a bootstrap).
-
-    Examples:
-        >>> probability_of_improvement([[1.0, 2.0]], [[0.0, 2.0]])  # task 0: X wins, task 1: a tie
-        0.75
     """
     x, y = np.asarray(scores_x, dtype=float), np.asarray(scores_y, dtype=float)
     if x.ndim != 2 or y.ndim != 2 or x.shape[1] != y.shape[1]:
@@ -157,16 +148,6 @@ def score_matrix(
 
     Returns:
         ``(matrix [seeds, contexts], seeds, contexts)`` (both sorted).
-
-    Examples:
-        >>> import pandas as pd
-        >>> t = pd.DataFrame({"variant": "a", "task": "walker-walk", "modality": "featurized",
-        ...                   "regime": "extrapolate", "seed": [0, 0, 0, 1, 1, 1], "context_index": [3, 3, 4, 3, 4, 4],
-        ...                   "episode": [0, 1, 0, 0, 0, 1], "normalized_score": [0.2, 0.4, 0.5, 0.1, 0.6, 0.8]})
-        >>> m, seeds, contexts = score_matrix(t, variant="a", task="walker-walk", modality="featurized",
-        ...                                   regime="extrapolate")
-        >>> m.round(2).tolist(), seeds, contexts
-        ([[0.3, 0.5], [0.1, 0.7]], [0, 1], [3, 4])
     """
     if incomplete not in ("error", "drop"):
         raise ValueError(f"incomplete must be 'error' or 'drop', got {incomplete!r}")

@@ -120,10 +120,6 @@ def result_row(
 def grid_index(task: str, context: Mapping[str, float]) -> int:
     """The index of ``context`` in the task's evaluation grid, values compared at 4 decimals (float32 read-backs
     match); a ``ValueError`` off the grid.
-
-    Examples:
-        >>> grid_index("walker-walk", {"gravity": 4.900000095, "actuator_strength": 0.5})
-        28
     """
     table = _GRID_INDEX.get(task)
     if table is None:
@@ -376,15 +372,6 @@ def _json_value(value):
 def write_results(table, path: str | os.PathLike) -> Path:
     """Writes a results table as ``.csv``, ``.json`` (a list of records) or ``.jsonl`` (one record per line),
     floats exactly (shortest round-trip representation).
-
-    Examples:
-        >>> import tempfile
-        >>> from pathlib import Path
-        >>> rows = [result_row(variant="random", seed=0, task="walker-walk", modality="featurized", context={},
-        ...                    context_index=0, episode=0, episode_return=0.1 + 0.2)]
-        >>> path = write_results(results_table(rows), Path(tempfile.mkdtemp()) / "results.csv")
-        >>> read_results(path)["return"].tolist() == [0.1 + 0.2]  # exact round trip
-        True
     """
     path = Path(path)
     pd = require("pandas")

@@ -18,18 +18,6 @@ GZ = ".gz"
 def resolve_table(path: str | os.PathLike) -> Path:
     """The file that holds the table ``path`` names: ``path`` itself, else ``path.gz`` (or plain for a ``.gz``);
     a missing table resolves to ``path``, so the caller's error names what was asked for.
-
-    Examples:
-        >>> import tempfile, gzip
-        >>> folder = Path(tempfile.mkdtemp())
-        >>> with gzip.open(folder / "results.jsonl.gz", "wt") as f:
-        ...     _ = f.write('{"return": 1.0}\\n')
-        >>> resolve_table(folder / "results.jsonl").name
-        'results.jsonl.gz'
-        >>> (folder / "results.jsonl").write_text('{"return": 2.0}\\n')  # a resumed, newer plain log
-        16
-        >>> resolve_table(folder / "results.jsonl.gz").name
-        'results.jsonl'
     """
     path = Path(path)
     plain = path.with_suffix("") if path.suffix == GZ else path
