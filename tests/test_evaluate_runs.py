@@ -16,8 +16,8 @@ import numpy as np  # noqa: E402
 
 from torchrl_dali.envs import ContextSet  # noqa: E402
 from torchrl_dali.evaluation.analysis.agent_counterfactual import analyse_counterfactuals, counterfactual_starts  # noqa: E402
-from torchrl_dali.evaluation.analysis.identifiability import probe_agent  # noqa: E402
 from torchrl_dali.evaluation.analysis.counterfactual import perturbation_scales, world_model_imagination  # noqa: E402
+from torchrl_dali.evaluation.analysis.identifiability import probe_agent  # noqa: E402
 from torchrl_dali.evaluation.analysis.reports import check_planned_report, report_from_file  # noqa: E402
 from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts  # noqa: E402
 from torchrl_dali.evaluation.rollouts.grid_evaluation import evaluate_runs, load_contexts  # noqa: E402

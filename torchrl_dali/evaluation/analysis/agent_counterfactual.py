@@ -1,9 +1,5 @@
-"""The counterfactual analysis (paper §5.3, Appendix E) of a trained checkpoint.
-
-:func:`counterfactual_starts` picks real start states (``h_t``, ``o_t`` and the policy's ``ĉ_t``) from
-evaluation episodes; :func:`analyse_counterfactuals` imagines from them with the trained world model, runs the
-classifier protocol of :mod:`~torchrl_dali.evaluation.analysis.counterfactual` and draws its figures.
-"""
+"""The counterfactual analysis (paper §5.3, Appendix E) of a trained checkpoint: start states from its
+evaluation episodes, imagination by its world model, the classifier protocol and the figures."""
 
 from __future__ import annotations
 
@@ -61,18 +57,6 @@ def counterfactual_starts(
 
     Each start state carries its ``ĉ_t`` as ``start["context"]`` and, with ``recorded_actions = n > 0``, the
     episode's next ``n`` actions as ``start["action"]`` ``[N, n, a]`` (only steps with ``n`` actions after them).
-
-    Examples:
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import load_run
-        >>> from torchrl_dali.evaluation.analysis.agent_counterfactual import counterfactual_starts
-        >>> from torchrl_dali.evaluation.rollouts.agent_rollouts import collect_agent_rollouts
-        >>> from torchrl_dali.testing import trained_run
-        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
-        >>> rollouts = collect_agent_rollouts(load_run(trained_run()), contexts, max_episode_steps=20)
-        >>> starts = counterfactual_starts(rollouts, "observation", stride=5)  # steps 3, 8, 13, 18 of each episode
-        >>> starts.step.tolist(), starts.context.shape
-        ([3, 8, 13, 18, 3, 8, 13, 18], torch.Size([8, 8]))
     """
     if rollouts.context_embedding is None:
         raise ValueError(f"variant {rollouts.variant!r} has no context embedding to perturb")
@@ -146,13 +130,11 @@ def analyse_counterfactuals(
     """Counterfactual imagination and classification for every dimension of ``ĉ``, with its tables and figures.
 
     Args:
-        run: the :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` whose world model imagines.
-        rollouts: its evaluation rollouts (with observations).
+        run, rollouts: the :class:`~torchrl_dali.evaluation.rollouts.runs.LoadedRun` and its evaluation rollouts.
         out_dir: where ``counterfactual.csv``, ``counterfactual_tests.csv`` and the figures go (``None``: nothing).
         horizon: imagined steps ``H`` (paper: 64).
-        actions: ``"zero"`` (the paper's Ball-in-Cup figures), ``"policy"`` (the actor's, Walker) or
-            ``"recorded"`` (the episode's own).
-        multiples, sign, folds, bootstrap, permutations, top, seed, classifier: :func:`rank_dimensions`'s.
+        actions: ``"zero"`` (the paper's Ball-in-Cup), ``"policy"`` (the actor's, Walker) or ``"recorded"``.
+        multiples, sign, folds, bootstrap, permutations, top, seed, classifier: ``rank_dimensions``'s.
         decoder_context: see :func:`~torchrl_dali.evaluation.analysis.counterfactual.world_model_imagination`.
         first_step, stride: start states (:func:`counterfactual_starts`).
         variables: ``{name: observation index}`` to plot (default :data:`STATE_VARIABLES` of the task).

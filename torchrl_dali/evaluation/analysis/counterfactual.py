@@ -1,15 +1,9 @@
 """Counterfactual analysis of the context embedding (paper §5.3 and Appendix E).
 
-Which dimensions of ``ĉ`` change what the world model imagines? For each dimension ``j``, imagine ``H`` steps
-from every start state under ``ĉ`` and under ``ĉ + Δ_j e_j`` (``Δ_j = multiple * σ(ĉ_j)``; the same start
-states, random numbers and actions; ``sign="random"``: ``±Δ_j`` per step, the authors' code), then train the
-paper's ensemble classifier (SVM, MLP, AdaBoost, soft voting) to tell counterfactual from original. A
-stratified 5-fold cross-validation gives the AUC (each start state's two trajectories share a fold: split
-apart, an inert dimension scores far *below* 0.5), a bootstrap of start states its CI, and paired permutation
-tests between the top-ranked dimensions whether their AUC gap beats chance. The analysis needs only a
-:class:`CounterfactualProtocol`; :func:`world_model_imagination` builds its ``imagine`` from a
-:class:`~torchrl_dali.modules.world_model.ContextWorldModel`. Every repetition count is an argument; the
-defaults are the paper's.
+For each dimension ``j`` of ``ĉ``, imagine from the same start states under ``ĉ`` and ``ĉ + Δ_j e_j`` and train
+the paper's ensemble classifier to tell them apart: the cross-validated AUC ranks the dimensions, a bootstrap
+gives its CI and permutation tests the gaps (docs/evaluation.md). Every count is an argument; the defaults are
+the paper's.
 """
 
 from __future__ import annotations
@@ -51,28 +45,9 @@ ImagineFn = Callable[[Any, Tensor], Tensor]
 
 @dataclass
 class CounterfactualProtocol:
-    """What the analysis needs from a model.
-
-    Attributes:
-        imagine: ``imagine(start, context) -> [N, H, *obs]``, the decoded imagination from the ``N`` start states
-            under ``context`` (``[N, d]``, or ``[N, H, d]`` per step for ``sign="random"``), with the same random
-            numbers and actions on every call.
-        start: the start states, in whatever form ``imagine`` accepts.
-        context: ``[N, d]`` the inferred ``ĉ`` of the start states.
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_dali.evaluation.analysis.counterfactual import CounterfactualProtocol
-        >>> def imagine(start, c):  # [N] starts, [N, d] contexts -> [N, H = 4, 1] "observations"
-        ...     return start[:, None, None] + c[:, :1, None] * torch.arange(4.0)[None, :, None]
-        >>> protocol = CounterfactualProtocol(imagine, torch.zeros(6), torch.randn(6, 2))
-        >>> protocol.num_dims, protocol.imagine(protocol.start, protocol.context).shape
-        (2, torch.Size([6, 4, 1]))
-        >>> CounterfactualProtocol(imagine, torch.zeros(1), torch.randn(1, 2))
-        Traceback (most recent call last):
-        ...
-        ValueError: context must be [N >= 2, d], got shape (1, 2)
-    """
+    """What the analysis needs from a model: ``imagine(start, context) -> [N, H, *obs]``, the decoded imagination
+    from the ``N`` start states under ``context`` (``[N, d]``, or ``[N, H, d]`` per step), with the same random
+    numbers and actions on every call; the ``start`` states; their inferred ``ĉ``, ``context`` ``[N, d]``."""
 
     imagine: ImagineFn
     start: Any
@@ -231,13 +206,8 @@ def bootstrap_auc(
 
 
 def auc_permutation_test(y, scores_a, scores_b, *, iterations: int = 1000, seed: int = 0) -> tuple[float, float]:
-    """Paired two-sided permutation test of ``AUC_a - AUC_b`` on the same samples.
-
-    Each classifier's scores become ranks; under the null each sample's pair of ranks is exchangeable, so a
-    permutation swaps them with probability 1/2.
-
-    Returns:
-        ``(observed AUC gap, p-value)``, the p-value ``(1 + #{|null gap| >= |gap|}) / (1 + iterations)``.
+    """Paired two-sided permutation test of ``AUC_a - AUC_b`` on the same samples: each permutation swaps a
+    sample's two ranks with probability 1/2; returns the gap and ``(1 + #{|null gap| >= |gap|}) / (1 + iterations)``.
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -254,14 +224,9 @@ def auc_permutation_test(y, scores_a, scores_b, *, iterations: int = 1000, seed:
 
 @dataclass
 class CounterfactualReport:
-    """What :func:`rank_dimensions` measured.
-
-    Attributes:
-        table: DataFrame ``multiple, sign, dim, delta, auc, ci_low, ci_high, rank`` (rank 1: highest AUC).
-        tests: DataFrame ``multiple, dim_a, dim_b, auc_gap, p_value`` between the top-ranked dimensions.
-        probabilities: ``(multiple, dim)`` -> out-of-fold probabilities ``[2N]`` (first N: originals).
-        labels: ``[2N]`` the labels (0 original, 1 counterfactual).
-    """
+    """What :func:`rank_dimensions` measured: ``table`` (``multiple, sign, dim, delta, auc, ci_low, ci_high,
+    rank``, rank 1 the highest AUC), ``tests`` (``multiple, dim_a, dim_b, auc_gap, p_value``), the out-of-fold
+    ``probabilities`` ``[2N]`` per ``(multiple, dim)`` and their ``labels`` (first N: originals, 0)."""
 
     table: object
     tests: object
@@ -300,12 +265,9 @@ def rank_dimensions(
         protocol: the imagination function, start states and their ``ĉ``.
         dims: the dimensions to test (default: all).
         multiples: ``Δ_j = multiple * σ(ĉ_j)``; the analysis runs once per multiple.
-        folds: stratified cross-validation folds (paper: 5).
-        bootstrap: bootstrap resamples of the AUC CI (paper: 500).
-        permutations: iterations of each permutation test (paper: 1000).
-        top: permutation tests between every pair of the ``top`` best dimensions.
-        confidence: CI coverage.
-        seed: seeds the folds, classifiers, bootstrap, permutations and random signs.
+        folds, bootstrap, permutations: cross-validation folds, AUC CI resamples, permutation-test iterations
+            (paper: 5, 500, 1000); permutation tests between every pair of the ``top`` best dimensions.
+        confidence, seed: CI coverage; the seed of folds, classifiers, bootstrap, permutations and signs.
         classifier: a factory of fresh scikit-learn classifiers (default: :func:`make_classifier` ``(seed)``).
         featurize: trajectories ``[N, H, *obs]`` -> classifier inputs (default: flatten).
         sign: ``"constant"`` (``+Δ_j``, the paper) or ``"random"`` (``±Δ_j`` per step, the authors' code).

@@ -1,13 +1,8 @@
 """Has the context encoder learnt the context? Trained weights against initial ones, on data no policy chose.
 
-A random encoder of a 32-step window of *policy* episodes already predicts gravity with R² 0.6-0.97, so this
-instrument measures a run's context group on a fixed, seeded, policy-independent dataset per task
-(:func:`encoder_dataset`: uniform-random actions; training-range contexts to fit the probe on, the evaluation
-grid's Interpolate and Extrapolate contexts to score it on), with the trained weights and with the initial ones
-(:func:`~torchrl_dali.evaluation.rollouts.runs.initial_context_group`). It reports the per-episode and
-per-window ridge R² per factor, the swap test of the run's own forward model
-(:func:`~torchrl_dali.objectives.context_diagnostics.context_swap_test`: 1.0 means it ignores the context) and
-ĉ's spread within against between episodes. ``torchrl-dali analyse encoder RUN --out DIR`` runs it.
+A random encoder of policy episodes already predicts gravity well, so the instrument scores a run's context
+group on fixed random-action episodes (:func:`encoder_dataset`) with its trained and its initial weights: ridge
+R² per factor, the forward model's context swap test and ĉ's spread (``torchrl-dali analyse encoder``).
 """
 
 from __future__ import annotations
@@ -52,16 +47,6 @@ class EncoderDataSpec:
             seed 0: the study runs' own training contexts), one episode each.
         heldout_episodes: episodes per held-out grid context (Interpolate and Extrapolate).
         seed: seed of the actions and the env.
-
-    Examples:
-        >>> from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec
-        >>> spec = EncoderDataSpec("walker-walk", max_steps=20, fit_contexts=4)
-        >>> spec.key().startswith("walker-walk_")  # the cache file's name: the task and a hash of the spec
-        True
-        >>> EncoderDataSpec(fit_contexts=2)
-        Traceback (most recent call last):
-        ...
-        ValueError: fit_contexts must be at least 4 (a probe fit on fewer extrapolates wildly), got 2
     """
 
     task: str = "ball_in_cup-catch"

@@ -1,13 +1,7 @@
-"""Context identifiability: a linear probe from per-step features to the hidden physics.
+"""Context identifiability: a linear probe from per-step features to the hidden physics, on held-out contexts.
 
-How much of the hidden context can be read *linearly* from a per-step representation, on contexts the probe
-never saw? :func:`probe_context` fits a closed-form ridge probe (:func:`~torchrl_dali.linear_probe.ridge_probe`)
-from any ``[N, D]`` features to the ground truth normalised over the training ranges, on Interpolate rows, and
-scores it with R² per factor on held-out Interpolate, Extrapolate and Mixed contexts, per window and per
-episode (the probe on the episode's mean feature), per step bin and per window length ``K``; an R² where a
-factor does not vary is NaN. :func:`probe_agent` probes a trained agent's rollouts: ``ĉ_t`` (re-encoded for
-each ``K'``) and ``h_t`` on the same split, so their R² compare directly (Theorem 1: ``ĉ`` should carry more
-context than ``h_t``), and optionally ``ĉ`` of the encoder before training.
+:func:`probe_context` probes any ``[N, D]`` features; :func:`probe_agent` a trained agent's ``ĉ_t`` (per window
+``K'``) and ``h_t`` on the same split, so their R² compare directly (Theorem 1: ``ĉ`` should carry more context).
 """
 
 from __future__ import annotations
@@ -151,11 +145,7 @@ def probe_context(
         step_bins: number of equal step bins over ``[0, max step]``, or bin edges, or ``None``.
 
     Returns:
-        A :class:`ProbeReport`; evaluation rows are the rows not fit on, grouped by regime.
-
-    Raises:
-        ValueError: mismatched lengths, unknown regimes, fit rows outside Interpolate, a context or regime that
-            changes within an episode.
+        A :class:`ProbeReport` of the rows not fit on, by regime (an R² where a factor does not vary is NaN).
 
     Examples:
         >>> g = torch.Generator().manual_seed(0)

@@ -1,8 +1,5 @@
-"""Context identifiability on random-policy data: does the 8-d ``ĉ`` linearly encode the hidden physics?
+"""Context identifiability on random-policy data: L_FD training of an encoder and a ridge probe of its ``ĉ``.
 
-Collect random-policy episodes under known contexts (:func:`collect_random_episodes`), train the encoder and
-forward model with L_FD alone (:func:`train_forward_dynamics`), then fit a ridge probe from ``ĉ`` to the
-normalised ground truth on training contexts and score it on held-out ones (:func:`identifiability_scores`).
 Probe ``ĉ`` itself, not the encoder's hidden features: the 256-d pooled features of an *untrained* encoder
 already predict the context well, so only the 8-d output shows what L_FD taught.
 """
@@ -127,17 +124,13 @@ def train_forward_dynamics(
     fixed a plateau (``benchmarks/bench_identifiability.py``).
 
     Args:
-        encoder, forward_model: the context encoder and its forward model.
-        episodes: ``[E, T]`` episodes of :func:`collect_random_episodes`.
-        window: the window length ``K``.
-        steps, batch_size: most gradient steps, windows per step.
+        encoder, forward_model, episodes: the modules and ``[E, T]`` episodes of :func:`collect_random_episodes`.
+        window, steps, batch_size: ``K``, most gradient steps, windows per step.
         lr, encoder_lr: Adam learning rates of the forward model and of the encoder (default ``lr``); ignored
             with ``optimizer`` (one over both modules, to continue an earlier call's training).
         lr_decay: ``"constant"``, or ``"cosine"``: every group's rate follows a half cosine to 0, the progress
             the larger of ``step / steps`` and ``elapsed / max_seconds``.
-        grad_clip: gradient-norm clip.
-        seed: seed of the batch draws.
-        max_seconds: wall-clock budget.
+        grad_clip, seed, max_seconds: gradient-norm clip, seed of the batch draws, wall-clock budget.
         callback: called as ``callback(step, loss)`` after every step.
     """
     tokens = context_tokens(episodes["observation"], episodes["action"], episodes["is_init"])

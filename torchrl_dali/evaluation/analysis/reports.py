@@ -1,12 +1,4 @@
-"""The reports of an evaluation: IQM / PoI tables with rliable CIs and the paper's figures, from a results table.
-
-:func:`write_reports` writes ``iqm.csv`` and, with two variants or more, ``poi.csv``
-(:mod:`~torchrl_dali.evaluation.statistics.aggregate`), and under ``figures/`` the IQM (Figure 2's layout) and
-PoI plots per task and modality, heat-maps of returns and normalised scores over the two-factor grid (when the
-table has its contexts) and the learning curves (when the runs' CSV logs are given).
-:func:`check_planned_report` raises before any episode runs when a report asks for a variant or regime that a
-planned evaluation cannot give; :func:`report_from_file` names the file in its errors.
-"""
+"""The reports of an evaluation: IQM / PoI tables with rliable CIs and the paper's figures, from a results table."""
 
 from __future__ import annotations
 

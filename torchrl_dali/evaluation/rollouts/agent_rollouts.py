@@ -1,10 +1,7 @@
 """What a trained agent computes along evaluation episodes: ``ĉ_t``, ``h_t``, tokens and observations per step.
 
-:func:`collect_agent_rollouts` runs the agent's acting policy (deterministic, the zero-shot evaluation's seeds)
-and keeps per step the ``ĉ_t`` it acted with (DALI: the encoder on the K-token window; cRSSM: the normalised
-ground truth), ``h_t``, the newest context token ``[o_t, a_{t-1}]`` (DALI), the observation and action.
-:meth:`AgentRollouts.reencode` recomputes ``ĉ_t`` from the stored tokens with any window ``K' <= K`` (the
-positional embedding counts slots from the window end); ``K' = K`` gives back the policy's own ``ĉ_t``.
+:meth:`AgentRollouts.reencode` recomputes ``ĉ_t`` from the stored tokens with any window ``K' <= K``; ``K' = K``
+gives back the policy's own ``ĉ_t``.
 """
 
 from __future__ import annotations

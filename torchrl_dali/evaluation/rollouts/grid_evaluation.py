@@ -1,20 +1,13 @@
 """Zero-shot evaluation of trained runs over a context grid: resumable, optionally over a process pool.
 
-:func:`evaluate_runs` validates everything first (every checkpoint loads and fits the task / modality, the
-contexts are physical, the output folder holds no other plan and no other agent under a run's label), then
-runs each run and the uniform-random policy (the normalisation's zero) for ``episodes`` episodes under every
-context, through :func:`~torchrl_dali.envs.episodes.run_batched_episodes` (``envs`` envs stepped at once), and
-writes under ``out``: ``results.jsonl`` (one row per episode, flushed as it finishes; a rerun skips the rows
-there), ``plan.json`` (a rerun with another plan is refused), ``runs.json`` (each run's path and
-:func:`~torchrl_dali.evaluation.rollouts.runs.weights_digest`), ``provenance.jsonl`` and, at the end,
-``results.csv`` / ``results.json`` with the normalised score. Episode ``e`` under context ``i`` runs from seed
-``episode_seed(seed, i, e)`` whatever process, slot or batch runs it, so variants see the same initial states
-and neither an interruption, ``envs`` nor a pool (``workers > 1``: ``spawn`` processes, one torch thread each,
-the main process the only writer) changes a row.
+Everything is validated before any episode; rows are appended as episodes finish, and episode ``e`` under
+context ``i`` runs from seed ``episode_seed(seed, i, e)``, so neither an interruption, ``envs`` nor a pool
+changes a row (docs/evaluation.md, "Evaluating trained runs").
 """
 
 from __future__ import annotations
 
+import collections
 import csv
 import dataclasses
 import json
@@ -171,16 +164,10 @@ def _policy_of(source: _Source, runs: Mapping[str, LoadedRun]):
 def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun], num_envs: int):
     policy, primer = _policy_of(job.source, runs)
     episodes = [EpisodeJob(index, dict(items), episode) for index, items, episode in job.episodes]
+    env = dict(task=plan.task, modality=job.source.modality, action_repeat=plan.action_repeat, seed=plan.seed)
+    steps = plan.max_episode_steps
     for episode, value in run_batched_episodes(
-        policy,
-        episodes,
-        task=plan.task,
-        modality=job.source.modality,
-        action_repeat=plan.action_repeat,
-        max_episode_steps=plan.max_episode_steps,
-        seed=plan.seed,
-        primer=primer,
-        num_envs=num_envs,
+        policy, episodes, max_episode_steps=steps, primer=primer, num_envs=num_envs, **env
     ):
         yield (episode.context_index, tuple(episode.context.items()), episode.episode), value
 
@@ -195,17 +182,9 @@ def _run_job_in_worker(args) -> tuple[_Job, list[tuple[tuple, float]]]:
 
 
 def _rows(source: _Source, plan: EvaluationPlan, returns) -> list[dict]:
+    common = dict(variant=source.label, seed=source.seed, task=plan.task, modality=source.modality)
     return [
-        result_row(
-            variant=source.label,
-            seed=source.seed,
-            task=plan.task,
-            modality=source.modality,
-            context=dict(items),
-            context_index=index,
-            episode=episode,
-            episode_return=value,
-        )
+        result_row(context=dict(items), context_index=index, episode=episode, episode_return=value, **common)
         for (index, items, episode), value in returns
     ]
 
@@ -218,13 +197,13 @@ def context_indices_of(task: str, contexts: ContextSet) -> tuple[int, ...]:
         return tuple(range(len(contexts)))
 
 
-def _common(runs: Sequence[LoadedRun], name: str, given, describe: str):
+def _common(runs: Sequence[LoadedRun], name: str, given):
     values = {getattr(r.config, name) for r in runs}
     if given is not None:
         return given
     if len(values) > 1:
         by_run = {str(r.path): getattr(r.config, name) for r in runs}
-        raise ValueError(f"the runs differ in {name} {by_run}: pass {describe} to evaluate them alike")
+        raise ValueError(f"the runs differ in {name} {by_run}: pass {name} to evaluate them alike")
     return values.pop() if values else None
 
 
@@ -284,28 +263,21 @@ def evaluate_runs(
     Args:
         runs: run directories / checkpoints, ``(label, path)`` pairs, or loaded runs.
         out_dir: the output folder (an existing evaluation there is resumed).
-        task: the task (default: the runs'; required without runs).
-        modality: only accept runs of this modality (``None``: any).
+        task, modality: the task (default: the runs'; required without runs); only runs of ``modality``.
         contexts: see :func:`load_contexts` (default: the task's 84-context evaluation grid).
         episodes: episodes per context (reference protocol: 50).
-        max_episode_steps: ``"run"`` (the runs' common training setting; the task's full
-            episode for paper runs), ``None`` (full episodes) or a number of agent steps.
-        action_repeat: default the runs' (2).
-        seed: the evaluation seed (episode seeds derive from it).
+        max_episode_steps: ``"run"`` (the runs' common training setting), ``None`` (full episodes) or a number.
+        action_repeat, seed: default the runs' (2); the evaluation seed.
         random_policy: also evaluate the uniform-random policy (needed to normalise).
-        workers: processes (1: in this process).
-        chunk: episodes per pool job (default ``4 * envs``).
-        envs: envs each process steps together, one batched policy call per step.
+        workers, chunk, envs: processes (1: this one), episodes per pool job (default ``4 * envs``), envs each
+            process steps together.
         reference: the normalisation's reference return(s) (see ``normalize_scores``).
         progress: called with a line of text after each context of each run.
 
     Raises:
-        RunLoadError: a run that cannot be loaded or that is of another task / modality.
-        ValueError: bad contexts, bad counts, two runs with the same label and seed, or an
-            output folder holding another plan or another agent under a run's label and seed;
-            all before any episode runs.
-        RunLockedError: another process is evaluating into ``out_dir``
-            (:mod:`~torchrl_dali.training.run_lock`).
+        RunLoadError, ValueError: a bad run, context or count, two runs with the same label and seed, or an
+            output folder of another plan or another agent under a run's label; all before any episode.
+        RunLockedError: another process is evaluating into ``out_dir``.
 
     Examples:
         >>> import tempfile
@@ -322,14 +294,11 @@ def evaluate_runs(
     from torchrl_dali.evaluation.statistics.scores import normalize_scores, write_results
 
     require("pandas")  # the results table, needed at the end: fail before the episodes
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
-        raise ValueError(f"chunk must be None or a positive integer, got {chunk!r}")
-    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
-        raise ValueError(f"envs must be a positive integer, got {envs!r}")
+    for name, value in (("episodes", episodes), ("workers", workers), ("chunk", chunk), ("envs", envs)):
+        if (name != "chunk" or value is not None) and (
+            isinstance(value, bool) or not isinstance(value, int) or value < 1
+        ):
+            raise ValueError(f"{name} must be {'None or ' * (name == 'chunk')}a positive integer, got {value!r}")
     loaded, paths = [], []
     for item in runs:
         label = None
@@ -364,20 +333,14 @@ def evaluate_runs(
             raise ValueError(f"{path}: the label {RANDOM_VARIANT!r} is reserved for the random policy")
         seen[key] = path
     if max_episode_steps == "run":
-        max_episode_steps = _common(loaded, "max_episode_steps", None, "max_episode_steps")
+        max_episode_steps = _common(loaded, "max_episode_steps", None)
     elif max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
         raise ValueError(f"max_episode_steps must be 'run', None or a positive integer, got {max_episode_steps!r}")
-    action_repeat = _common(loaded, "action_repeat", action_repeat, "action_repeat") or 2
+    action_repeat = _common(loaded, "action_repeat", action_repeat) or 2
     context_set = load_contexts(task, contexts)
-    plan = EvaluationPlan(
-        task=task,
-        contexts=tuple(dict(c) for c in context_set),
-        context_indices=context_indices_of(task, context_set),
-        episodes=episodes,
-        max_episode_steps=max_episode_steps,
-        action_repeat=int(action_repeat),
-        seed=int(seed),
-    )
+    contexts = tuple(dict(c) for c in context_set)
+    indices = context_indices_of(task, context_set)
+    plan = EvaluationPlan(task, contexts, indices, episodes, max_episode_steps, int(action_repeat), int(seed))
     out = Path(out_dir)
     plan_path = out / PLAN_FILE
     if plan_path.exists():
@@ -413,9 +376,7 @@ def evaluate_runs(
     if workers == 1:
         local = {p: r for r, p in zip(loaded, paths, strict=True)}
         for job in jobs:
-            left = {}
-            for index, _, _ in job.episodes:
-                left[index] = left.get(index, 0) + 1
+            left = collections.Counter(index for index, _, _ in job.episodes)
             for episode, value in _job_returns(job, plan, local, envs):
                 log.append(_rows(job.source, plan, [(episode, value)]))
                 ran += 1

@@ -1,11 +1,7 @@
 """Loading trained runs for evaluation: the agent of a run directory or checkpoint, validated before any episode.
 
-:func:`load_run` accepts a run directory as :class:`~torchrl_dali.training.Training` writes it (``config.json``
-and ``checkpoints/state.pt``, which must agree on everything but the keys a resume may change), its
-``checkpoints/`` folder, or a ``state.pt`` itself (its stored config is used). It rebuilds the config's agent
-(the same ``make_agent`` call as training), loads the weights strictly and returns a :class:`LoadedRun`. Every
-problem is a :class:`RunLoadError` (a ``ValueError``) naming the file: a missing, unreadable or truncated file,
-a run of another task / modality / variant than asked for, weights that do not fit the config.
+A run directory (``config.json`` + ``checkpoints/state.pt``), its ``checkpoints/`` folder or a ``state.pt``
+itself (its stored config is used); every problem is a :class:`RunLoadError` naming the file.
 """
 
 from __future__ import annotations
@@ -51,15 +47,8 @@ class RunLoadError(ValueError):
 
 @dataclass
 class LoadedRun:
-    """A trained agent and where it came from.
-
-    Attributes:
-        path: the run directory (or the folder holding the checkpoint file).
-        state_path: the ``state.pt`` loaded.
-        config: the run's :class:`~torchrl_dali.training.TrainConfig`.
-        agent: the :class:`~torchrl_dali.agent.Agent` with the trained weights.
-        label: the name the results table uses (default: the variant).
-        counters: the checkpoint's progress counters (``env_steps``, ``updates``, ...).
+    """A trained agent (``agent``, its ``config``) and where it came from (``path``, the run directory; the
+    ``state_path`` loaded), its ``label`` in the results table and the checkpoint's progress ``counters``.
 
     Examples:
         >>> from torchrl_dali.evaluation import load_run
@@ -244,15 +233,8 @@ def load_run(
 ) -> LoadedRun:
     """The trained agent of a run directory, checkpoint folder or ``state.pt`` (see the module docstring).
 
-    Args:
-        path: the run.
-        task, modality, variant: what the evaluation expects (``None``: anything); a run of another is an error.
-        label: the run's name in the results table (default: its variant).
-        device: where the agent goes (the CPU by default, whatever device trained it).
-
-    Raises:
-        RunLoadError: a missing / unreadable / truncated file, a mismatch with ``task`` / ``modality`` /
-            ``variant``, or weights that do not fit the agent the config builds; the message names the file.
+    ``task``, ``modality``, ``variant``: what the evaluation expects (``None``: anything); ``label``: the run's
+    name in the results table (default: its variant); ``device``: where the agent goes (default the CPU).
 
     Examples:
         >>> from torchrl_dali.evaluation import load_run

@@ -1,10 +1,7 @@
-"""Zero-shot evaluation: run a policy deterministically for N episodes in each of a set of contexts.
+"""Zero-shot evaluation: a policy's deterministic returns for N episodes in each of a few contexts.
 
-:func:`evaluate` runs every (context, episode) through :func:`~torchrl_dali.envs.episodes.run_batched_episodes`
-(``evaluate_runs``' runner: ``num_envs`` envs at once) and returns one :class:`ContextResult` per context, usually
-a few of the grid picked per regime by :func:`select_contexts`; :func:`summarize` averages per regime. The latent
-is sampled from a generator per episode seeded by ``episode_seed(seed, context position, episode)``, so a return
-depends on neither the batch nor the caller's random stream.
+Episodes run through ``evaluate_runs``' batched runner, each seeded by ``episode_seed(seed, context, episode)``,
+so a return depends on neither the batch nor the caller's random stream.
 """
 
 from __future__ import annotations
@@ -77,13 +74,10 @@ def evaluate(
     Args:
         policy: an :class:`~torchrl_dali.agent.Agent`, a TorchRL policy (with the ``primer`` of a recurrent one),
             or ``"random"`` (uniform actions).
-        task: the task.
-        contexts: a :class:`ContextSet`, a list of (partial) contexts or a set name.
+        task, contexts: the task and a :class:`ContextSet`, a list of (partial) contexts or a set name.
         episodes: episodes per context.
-        modality, action_repeat: as for :func:`~torchrl_dali.envs.make_env` (as in training).
-        max_episode_steps: truncate episodes (``None``: the task's full episode).
+        modality, action_repeat, max_episode_steps: the env, as in training (``None``: the full episode).
         seed: the evaluation seed (episode ``e`` of the ``i``-th context: ``episode_seed(seed, i, e)``).
-        primer: the recurrent policy's :class:`~torchrl.envs.transforms.TensorDictPrimer`.
         deterministic: act with the actor's mode (``False``: sample; the returns then depend on ``num_envs``).
         num_envs: envs stepped together.
 

@@ -1,13 +1,8 @@
 """rliable aggregates of a results table: IQM with stratified-bootstrap CIs, probability of improvement.
 
-The score matrix (rliable's ``(num_runs, num_tasks)``) of one variant in one (task, modality, regime) group has
-the training seeds as runs (the randomness a CI is about), the regime's evaluation contexts as tasks (fixed
-conditions every run faces, like rliable's Atari games) and the mean normalised score over a seed's episodes
-under a context as cell. The stratified bootstrap resamples seeds within each context, and the IQM is taken
-over all cells, as the paper does. ``P(X > Y)`` is per context the Mann-Whitney probability that a seed of X
-beats a seed of Y (ties half), averaged over contexts, its CI resampling X's and Y's seeds independently. Every
-bootstrap uses ``reps`` resamples (default 2000; the reference code's 100 moves CI bounds by hundredths) and is
-reproducible: NumPy's global generator, which rliable draws from, is seeded for the call and restored.
+A group's score matrix has the training seeds as runs and the regime's contexts as tasks, each cell the mean
+score over a seed's episodes there; bootstraps resample seeds within contexts, ``reps`` times (default 2000),
+reproducibly (NumPy's global generator, which rliable draws from, is seeded for the call and restored).
 """
 
 from __future__ import annotations
@@ -136,18 +131,11 @@ def score_matrix(
     context_columns: Sequence[str] = ("context_index",),
     incomplete: str = "error",
 ) -> tuple[np.ndarray, list, list]:
-    """rliable's ``(num_runs, num_tasks)`` matrix of one group: seeds x contexts, cells the mean over episodes.
+    """rliable's ``(num_runs, num_tasks)`` matrix of one group, ``(matrix [seeds, contexts], seeds, contexts)``
+    (sorted), each cell the mean ``score`` over the seed's episodes under the context.
 
-    Args:
-        table: the normalised results table.
-        variant, task, modality, regime: the group.
-        score: the column to aggregate (``"normalized_score"``, or ``"return"``).
-        context_columns: the columns naming an rliable task (add e.g. ``"train_set"`` when the table pools
-            agents trained on several sets).
-        incomplete: ``"error"`` if some seed lacks a context, ``"drop"`` to keep the contexts every seed has.
-
-    Returns:
-        ``(matrix [seeds, contexts], seeds, contexts)`` (both sorted).
+    ``context_columns`` name an rliable task (add e.g. ``"train_set"`` when the table pools agents trained on
+    several sets); ``incomplete``: ``"error"`` if some seed lacks a context, ``"drop"`` to keep those every seed has.
     """
     if incomplete not in ("error", "drop"):
         raise ValueError(f"incomplete must be 'error' or 'drop', got {incomplete!r}")
@@ -240,22 +228,15 @@ def iqm_report(
 
     Args:
         table: the normalised results table (:func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`).
-        variants: the variants to report (default: every variant but ``"random"``).
-        regimes: the regimes to report (default: those of the agent rows); one missing for a variant is an error.
-        tasks, modalities: default all of the table's agent rows (random rows pool across modalities).
+        variants, regimes, tasks, modalities: what to report (default: every variant but ``"random"``, and what the
+            agent rows have); an asked group without rows is an error, before any bootstrap.
         metrics: names from :data:`METRICS` (``"iqm"``, ``"mean"``, ``"median"``, ``"optimality_gap"``).
         score: the column aggregated.
-        reps: bootstrap resamples (default 2000).
-        confidence: CI coverage.
-        seed: seed of the bootstrap.
+        reps, confidence, seed: bootstrap resamples (default 2000), CI coverage, seed.
         context_columns, incomplete: see :func:`score_matrix`.
 
     Returns:
-        A DataFrame with ``task, modality, regime, variant, metric, value, ci_low, ci_high, num_runs,
-        num_contexts, reps``.
-
-    Raises:
-        KeyError, ValueError: see :func:`check_report_request` (checked before any bootstrap).
+        A DataFrame ``task, modality, regime, variant, metric, value, ci_low, ci_high, num_runs, num_contexts, reps``.
 
     Examples:
         >>> import pandas as pd
@@ -326,12 +307,8 @@ def poi_report(
     non-random variant), as the paper's Figure 2 does; the other arguments are :func:`iqm_report`'s.
 
     Returns:
-        A DataFrame with ``task, modality, regime, variant_x, variant_y, poi, ci_low, ci_high, num_runs_x,
-        num_runs_y, num_contexts, reps``.
-
-    Raises:
-        ValueError: no pairs, a variant / regime the table lacks, or X and Y evaluated on different contexts
-            (checked before any bootstrap).
+        A DataFrame ``task, modality, regime, variant_x, variant_y, poi, ci_low, ci_high, num_runs_x, num_runs_y,
+        num_contexts, reps``; X and Y must share their contexts.
 
     Examples:
         >>> import pandas as pd

@@ -1,14 +1,8 @@
-"""The tidy results table of a zero-shot evaluation, its normalisation and its files.
+"""The tidy results table of a zero-shot evaluation (one row per episode), its normalisation and its files.
 
-One row per evaluated episode: ``variant, seed, task, modality, <one column per context feature>, regime,
-context_index, episode, return[, random_return, reference_return, normalized_score]``. ``variant`` is the agent's
-name or ``"random"`` (the uniform-random policy the normalisation needs); the context columns hold the raw
-physical values. :func:`normalize_scores` adds ``normalized_score = (return - random) / (reference - random)``,
-``random`` being the mean random-policy return *under the same context* (its seeds, episodes and modalities
-pooled) and ``reference`` 1000 (the DeepMind Control maximum) unless per-context expert returns are given.
-:class:`ResultsLog` writes rows as they come (one flushed JSON line per episode), so an interrupted evaluation
-resumes where it stopped. The table is a :class:`pandas.DataFrame` (the ``eval`` extra); rows and the log are
-plain Python.
+``normalized_score = (return - random) / (reference - random)``, ``random`` the mean random-policy return under
+the same context, ``reference`` 1000 or per-context expert returns. :class:`ResultsLog` writes rows as they come,
+so an interrupted evaluation resumes. The table is a :class:`pandas.DataFrame` (the ``eval`` extra).
 """
 
 from __future__ import annotations
@@ -78,18 +72,9 @@ def result_row(
     from it. Pass the evaluated set's exact values, not float32 read-backs from the env: random and reference
     returns are matched by context values rounded to 9 digits (:func:`episode_rows` snaps grid contexts).
 
-    Args:
-        variant: the agent's name, or ``"random"``.
-        seed: the agent's training seed.
-        task, modality: e.g. ``"ball_in_cup-catch"``, ``"featurized"``.
-        context: the (possibly partial) physical context of the episode.
-        context_index, episode: the context's index in the evaluated set, the episode's under the context.
-        episode_return: the undiscounted return.
-        **extra: more columns to keep (e.g. ``train_set="double"``).
-
-    Raises:
-        ValueError: unknown task, modality or context feature, a non-physical context value, a negative index
-            or a non-finite return.
+    ``variant`` is the agent's name or ``"random"``, ``seed`` its training seed, ``context`` the (possibly
+    partial) physical context, ``context_index`` its index in the evaluated set; ``**extra`` are more columns
+    (e.g. ``train_set="double"``). Bad values raise a ``ValueError`` naming them.
 
     Examples:
         >>> row = result_row(variant="dali-s", seed=0, task="walker-walk", modality="featurized",
@@ -151,18 +136,9 @@ def episode_rows(
 ) -> list[dict[str, Any]]:
     """Rows for the returns of several episodes under each of several contexts (any evaluation loop's output).
 
-    Args:
-        variant, seed, task, modality, **extra: as for :func:`result_row`.
-        contexts: the evaluated contexts; ``returns[k]`` the episode returns under ``contexts[k]``.
-        context_indices: ``"grid"`` (each context's :func:`grid_index`, and the grid's exact values replace the
-            given ones), ``"position"`` (``k``), or one index per context.
-        first_episode: the episode index of ``returns[k][0]`` (to continue a resumed evaluation).
-
-    Examples:
-        >>> rows = episode_rows(variant="dali-s", seed=0, task="walker-walk", modality="featurized",
-        ...                     contexts=[{"gravity": 0.98}, {}], returns=[[10.0, 12.0], [900.0]])  # {}: default
-        >>> [(r["context_index"], r["episode"], r["regime"], r["return"]) for r in rows]
-        [(0, 0, 'extrapolate', 10.0), (0, 1, 'extrapolate', 12.0), (7, 0, 'interpolate', 900.0)]
+    ``returns[k]`` are the returns under ``contexts[k]``, the first of episode ``first_episode``;
+    ``context_indices``: ``"grid"`` (:func:`grid_index`, the grid's exact values replacing the given ones),
+    ``"position"`` (``k``) or one index per context; the other arguments are :func:`result_row`'s.
     """
     contexts, returns = list(contexts), list(returns)
     if len(contexts) != len(returns):
@@ -201,14 +177,6 @@ def results_table(rows, *, check_regimes: bool = True):
     Checks the required and every task's feature columns (``KeyError``), known tasks, modalities and regimes,
     integer indices, finite returns, no episode twice and (``check_regimes``) each row's regime against its
     context (``ValueError``).
-
-    Examples:
-        >>> rows = [result_row(variant="random", seed=0, task="ball_in_cup-catch", modality="featurized",
-        ...                    context={}, context_index=0, episode=e, episode_return=r)
-        ...         for e, r in enumerate([888.0, 0.0])]
-        >>> table = results_table(rows)
-        >>> list(table.columns)[:6], len(table)
-        (['variant', 'seed', 'task', 'modality', 'gravity', 'string_length'], 2)
     """
     pd = require("pandas")
     table = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
@@ -326,13 +294,8 @@ def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_
         table: the results table (rows of the agents and of ``random_variant``).
         reference: ``1000.0`` (default), another number, or per-context expert returns: a DataFrame / list of
             dicts with ``task``, the context columns and ``reference_return``.
-        random: the per-context random returns (:func:`random_returns` of another table); ``None``: measured
-            from this table's random rows.
+        random: the per-context random returns (:func:`random_returns` of another table; default: this one's).
         random_variant: the variant name of the random-policy rows.
-
-    Raises:
-        ValueError: no random rows, a context without random (or reference) return, or a context whose
-            reference equals its random return; all checked before anything is computed.
 
     Examples:
         >>> rows = [result_row(variant=v, seed=0, task="walker-walk", modality="featurized", context={},

@@ -1,8 +1,7 @@
 """Result tables that may be committed gzip-compressed: ``results.jsonl`` or ``results.jsonl.gz``.
 
-Evaluations write plain text while they run (appending to a gzip stream is fragile); finished tables are
-committed compressed (``gzip -n -f results.jsonl``). Every reader goes through :func:`resolve_table`: a path
-names a table with or without ``.gz``, and a plain file, when both exist, is the newer (a resumed evaluation).
+Every reader goes through :func:`resolve_table`: a path names a table with or without ``.gz``; a plain file, when
+both exist, is the newer (a resumed evaluation) and wins.
 """
 
 from __future__ import annotations
