@@ -114,8 +114,6 @@ def make_classifier(
     svm: bool = True,
     mlp: bool = True,
     adaboost: bool = True,
-    mlp_hidden: Sequence[int] = (64,),
-    mlp_iterations: int = 300,
     adaboost_estimators: int = 50,
 ):
     """The paper's ensemble: standardise, then SVM (RBF, Platt-scaled) + MLP + AdaBoost, soft voting.
@@ -129,7 +127,7 @@ def make_classifier(
     if svm:  # Platt-scaled probabilities (what SVC(probability=True), deprecated in scikit-learn 1.9, computes)
         members.append(("svm", calibration.CalibratedClassifierCV(svm_mod.SVC(random_state=seed), ensemble=False)))
     if mlp:
-        members.append(("mlp", nn_mod.MLPClassifier(tuple(mlp_hidden), max_iter=mlp_iterations, random_state=seed)))
+        members.append(("mlp", nn_mod.MLPClassifier((64,), max_iter=300, random_state=seed)))
     if adaboost:
         from torchrl_dali.evaluation.analysis._adaboost import ChanceAdaBoostClassifier
 

@@ -40,13 +40,9 @@ _VERSION = 1  # of the dataset's recipe: a change of it invalidates the cache
 class EncoderDataSpec:
     """What :func:`encoder_dataset` collects (the cache key).
 
-    Attributes:
-        task, action_repeat: the task and the runs' control rate.
-        max_steps: steps per episode (the runs' episode length).
-        fit_contexts: training-range contexts the probe is fit on (the first of the ``double`` set, context
-            seed 0: the study runs' own training contexts), one episode each.
-        heldout_episodes: episodes per held-out grid context (Interpolate and Extrapolate).
-        seed: seed of the actions and the env.
+    The task, the runs' ``action_repeat`` and episode length (``max_steps``), ``fit_contexts`` training-range
+    contexts to fit the probe on (the first of the ``double`` set, context seed 0: the study runs' own), one
+    episode each, ``heldout_episodes`` per held-out grid context, and the ``seed`` of the actions and the env.
     """
 
     task: str = "ball_in_cup-catch"

@@ -122,7 +122,6 @@ def probe_context(
     step: Tensor,
     regime: Sequence[str],
     task: str | None = None,
-    factor_names: Sequence[str] | None = None,
     fit: Tensor | None = None,
     holdout: float = 0.3,
     seed: int = 0,
@@ -138,7 +137,6 @@ def probe_context(
         episode, step: ``[N]`` episode ids (one context per episode) and steps within the episode.
         regime: ``N`` labels, ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
         task: the task (factor names and normalisation).
-        factor_names: names of the ``F`` factors (default: the task's, or ``factor_0``...).
         fit: ``[N]`` bool, the (Interpolate) rows to fit on; default: those outside a held-out ``holdout``
             fraction of the distinct Interpolate contexts, drawn with ``seed``.
         l2: ridge penalty (on standardised features).
@@ -187,10 +185,6 @@ def probe_context(
     else:
         names = [f"factor_{i}" for i in range(num_factors)]
         target = contexts
-    if factor_names is not None:
-        if len(factor_names) != num_factors:
-            raise ValueError(f"factor_names has {len(factor_names)} names for {num_factors} factors")
-        names = list(factor_names)
 
     # one context and one regime per episode
     episodes, inverse = torch.unique(episode, return_inverse=True)

@@ -36,14 +36,14 @@ REGIME_TITLES = {"interpolate": "Interpolate", "extrapolate": "Extrapolate", "mi
 _COLORS = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#D55E00", "#56B4E9", "#F0E442", "#000000")
 
 
-def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None, squeeze: bool = False):
-    """A figure with an Agg canvas and a grid of axes (``[nrows, ncols]`` array unless ``squeeze``)."""
+def new_figure(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float] | None = None):
+    """A figure with an Agg canvas and a ``[nrows, ncols]`` array of axes."""
     figure_mod = require("matplotlib.figure")
     agg = require("matplotlib.backends.backend_agg")
     figsize = figsize or (4.0 * ncols, 3.0 * nrows)
     fig = figure_mod.Figure(figsize=figsize, dpi=100, layout="constrained")  # room for suptitles
     agg.FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=squeeze)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
     return fig, axes
 
 
@@ -128,15 +128,9 @@ def plot_iqm(
 ) -> Path:
     """The paper's Figure 2 layout: one panel per regime, one row per variant, the CI as a bar, the estimate a tick.
 
-    Args:
-        report: :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report`'s DataFrame.
-        path: the ``.png`` to write.
-        metric: which metric of the report.
-        task, modality: the group to plot (needed when the report has several).
-        variants: rows, top to bottom (default: the report's order).
-        regimes: panels (default: those in the report).
-        colors: variant -> colour.
-        title: figure title (default: task and modality).
+    ``report`` is :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report`'s DataFrame; ``task`` and
+    ``modality`` pick its group, ``variants`` (rows, top to bottom), ``regimes`` (panels) and ``colors`` (variant
+    -> colour) default to the report's.
 
     Examples:
         >>> import tempfile

@@ -68,13 +68,10 @@ def write_reports(
     Args:
         table: a results table (normalised here, with ``reference``, if it has no ``normalized_score`` yet).
         out_dir: the folder (``figures/`` goes under it).
-        variants: the variants to report (default: all but ``"random"``), in plot order.
-        regimes: default those of the table's agent rows.
+        variants, regimes: what to report (default: all but ``"random"``, in plot order; the agent rows' regimes).
         poi_variant: PoI of this variant against each other one (default: every pair).
-        reps, seed: bootstrap resamples (default 2000) and seed.
+        reps, seed, incomplete: as for :func:`~torchrl_dali.evaluation.statistics.aggregate.iqm_report`.
         learning_curves: label -> CSV logs (one per seed) for the learning-curve figure.
-        incomplete: see :func:`~torchrl_dali.evaluation.statistics.aggregate.score_matrix`.
-        reference: see :func:`~torchrl_dali.evaluation.statistics.scores.normalize_scores`.
 
     Raises:
         KeyError, ValueError: a variant / regime the table lacks (before any bootstrap).

@@ -237,13 +237,13 @@ def _context_keys(table, round_to: int = 9):
     return keys
 
 
-def random_returns(table, *, random_variant: str = RANDOM_VARIANT):
+def random_returns(table):
     """Mean random-policy return per context: ``task``, the feature columns, ``random_return``, ``random_episodes``."""
     table = results_table(table, check_regimes=False)
-    rand = table[table["variant"] == random_variant]
+    rand = table[table["variant"] == RANDOM_VARIANT]
     if rand.empty:
         raise ValueError(
-            f"the results table has no rows of variant {random_variant!r}: evaluate the random policy on the "
+            f"the results table has no rows of variant {RANDOM_VARIANT!r}: evaluate the random policy on the "
             f"same contexts (its returns are the zero of the normalised score)"
         )
     rand = rand.assign(_key=_context_keys(rand))
@@ -287,15 +287,14 @@ def _reference_returns(reference, table) -> list[float]:
     )
 
 
-def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_variant: str = RANDOM_VARIANT):
+def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None):
     """Adds ``random_return``, ``reference_return`` and ``normalized_score`` to every row.
 
     Args:
-        table: the results table (rows of the agents and of ``random_variant``).
+        table: the results table (rows of the agents and of the random policy, ``"random"``).
         reference: ``1000.0`` (default), another number, or per-context expert returns: a DataFrame / list of
             dicts with ``task``, the context columns and ``reference_return``.
         random: the per-context random returns (:func:`random_returns` of another table; default: this one's).
-        random_variant: the variant name of the random-policy rows.
 
     Examples:
         >>> rows = [result_row(variant=v, seed=0, task="walker-walk", modality="featurized", context={},
@@ -305,13 +304,13 @@ def normalize_scores(table, *, reference=DEFAULT_REFERENCE, random=None, random_
         [0.0, 0.5]
     """
     table = results_table(table)
-    rand = random_returns(table, random_variant=random_variant) if random is None else random
+    rand = random_returns(table) if random is None else random
     table["random_return"] = _per_context(
         rand,
         "random_return",
         table,
         "no random-policy return for {n} evaluated contexts (task, context values), e.g. {examples}: evaluate "
-        f"variant {random_variant!r} on them",
+        f"variant {RANDOM_VARIANT!r} on them",
     )
     table["reference_return"] = _reference_returns(reference, table)
     span = table["reference_return"] - table["random_return"]
