@@ -1,54 +1,15 @@
 """Zero-shot evaluation of trained runs over a context grid: resumable, optionally over a process pool.
 
-:func:`evaluate_runs` takes trained runs (paths or :class:`~torchrl_dali.evaluation.runs.LoadedRun`),
-validates everything first (every checkpoint loads and fits the asked task / modality,
-the contexts are physical, the output folder holds no evaluation of another plan), then
-runs each run, and the uniform-random policy that the normalisation needs, for
-``episodes`` episodes under every context, and writes
-
-- ``<out>/results.jsonl``: one row per episode, appended and flushed as episodes finish
-  (:class:`~torchrl_dali.evaluation.scores.ResultsLog`); rerunning with the same ``out``
-  skips the episodes already there and continues;
-- ``<out>/plan.json``: the task, contexts, episode length and seed (a rerun with another
-  plan is refused rather than mixed in);
-- ``<out>/runs.json``: each run's label, seed and modality with its path and the digest of
-  its weights (:func:`~torchrl_dali.evaluation.runs.weights_digest`); a rerun that gives
-  another agent under a recorded label and seed (a retrained run, a wrong path) is refused
-  rather than mixed in, and a copy of the same checkpoint resumes;
-- ``<out>/provenance.jsonl``: one line per call, with the code and machine it ran on
-  (:mod:`torchrl_dali.provenance`);
-- ``<out>/results.csv`` and ``results.json`` at the end: the table with
-  ``random_return``, ``reference_return`` and ``normalized_score``.
-
-**Episodes.** Every run's missing (context, episode) pairs go through
-:func:`~torchrl_dali.envs.episodes.run_batched_episodes`: ``envs`` envs stepped at once,
-one batched policy call per step, each finished episode's row appended at once.
-
-**Seeding.** Episode ``e`` under context ``i`` runs from env seed and latent-sampling seed
-``episode_seed(seed, i, e)``, whatever process or env slot runs it, in whatever order and
-batch: all variants (and the random policy) see the same initial states, an interrupted and
-resumed evaluation gives the rows an uninterrupted one gives, and ``envs`` and a pool change
-no row.
-
-**Parallelism.** ``workers > 1`` runs jobs (one run, up to ``chunk`` episodes) in a ``spawn``
-process pool; each worker loads the runs itself, builds its own envs, uses one torch thread,
-and sends the returns back to the main process, the only writer. It only pays off with free
-cores (``benchmarks/bench_evaluation.py``, docs/evaluation.md).
-
->>> import tempfile
->>> from torchrl_dali.envs import ContextSet
->>> out = tempfile.mkdtemp()
->>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
->>> result = evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5)
->>> sorted(result.table["regime"]), result.ran
-(['extrapolate', 'interpolate'], 2)
->>> evaluate_runs([], out, task="walker-walk", contexts=grid, episodes=1, max_episode_steps=5).ran  # resumed
-0
+Everything is validated before any episode; rows are appended as episodes finish, and episode ``e`` under
+context ``i`` runs from seed ``episode_seed(seed, i, e)``, so neither an interruption, ``envs`` nor a pool
+changes a row (docs/evaluation.md, "Evaluating trained runs").
 """
 
 from __future__ import annotations
 
+import collections
 import csv
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -63,49 +24,22 @@ import torch
 from torchrl_dali._optional import require
 from torchrl_dali.envs import ContextSet
 from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, REGIMES
-from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, episode_seed, run_batched_episodes
-from torchrl_dali.evaluation.runs import LoadedRun, RunLoadError, load_run, weights_digest
-from torchrl_dali.evaluation.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
+from torchrl_dali.envs.episodes import DEFAULT_NUM_ENVS, EpisodeJob, run_batched_episodes
+from torchrl_dali.evaluation.rollouts.runs import LoadedRun, RunLoadError, load_run, weights_digest
+from torchrl_dali.evaluation.statistics.scores import RANDOM_VARIANT, ResultsLog, grid_index, result_row
 from torchrl_dali.provenance import append_provenance
 from torchrl_dali.training.run_lock import RunLock
 
-__all__ = [
-    "EvaluationPlan",
-    "EvaluationResult",
-    "load_contexts",
-    "context_indices_of",
-    "quick_contexts",
-    "episode_seed",
-    "run_episodes",
-    "evaluate_runs",
-]
+__all__ = ["EvaluationPlan", "EvaluationResult", "load_contexts", "context_indices_of", "evaluate_runs"]
 
 LOG_FILE, PLAN_FILE, RUNS_FILE = "results.jsonl", "plan.json", "runs.json"
 _KEY = ("variant", "seed", "modality", "context_index", "episode")
 
 
-def quick_contexts(task: str, per_regime: int = 2) -> ContextSet:
-    """``per_regime`` contexts of each regime (Interpolate, Extrapolate, Mixed) of the evaluation grid."""
-    from torchrl_dali.evaluation.zero_shot import select_contexts
-
-    return select_contexts(task, per_regime, REGIMES)
-
-
 def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Mapping[str, float]] | None) -> ContextSet:
-    """The contexts to evaluate: a :class:`ContextSet`, a list of (partial) contexts, a set name
-    (``"evaluation"``, the 84-context grid, by default; ``"quick"``: 2 per regime) or a ``.json``
-    (a list of ``{feature: value}``) / ``.csv`` (one column per feature) file.
-
-    Raises:
-        ValueError: an unknown name or feature, a non-physical value (naming the file and the value),
-            an empty or unreadable file.
-
-    Examples:
-        >>> from torchrl_dali.evaluation.grid_evaluation import load_contexts
-        >>> len(load_contexts("walker-walk", None)), load_contexts("walker-walk", "quick").regime_counts()
-        (84, {'interpolate': 2, 'extrapolate': 2, 'mixed': 2})
-        >>> load_contexts("walker-walk", [{"gravity": 3.0}])[0]
-        {'gravity': 3.0, 'actuator_strength': 1.0}
+    """The contexts to evaluate: a :class:`ContextSet`, a list of (partial) contexts, a set name (``"evaluation"``,
+    the 84-context grid, by default; ``"quick"``: 2 per regime) or a ``.json`` (a list of ``{feature: value}``) /
+    ``.csv`` (one column per feature) file; bad ones raise a ``ValueError`` naming the file and the value.
     """
     if spec is None:
         return ContextSet.evaluation_grid(task)
@@ -114,7 +48,9 @@ def load_contexts(task: str, spec: str | os.PathLike | ContextSet | Iterable[Map
             raise ValueError(f"the contexts are for task {spec.task!r}, the evaluation for {task!r}")
         return spec
     if isinstance(spec, str) and spec == "quick":
-        return quick_contexts(task)
+        from torchrl_dali.evaluation.rollouts.zero_shot import select_contexts
+
+        return select_contexts(task, 2, REGIMES)
     if isinstance(spec, str) and spec in CONTEXT_SET_NAMES:
         return ContextSet.from_name(task, spec)
     if isinstance(spec, (str, os.PathLike)):
@@ -157,19 +93,8 @@ class EvaluationPlan:
     RESUMABLE = ("episodes",)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "task": self.task,
-            "contexts": [dict(c) for c in self.contexts],
-            "context_indices": list(self.context_indices),
-            "episodes": self.episodes,
-            "max_episode_steps": self.max_episode_steps,
-            "action_repeat": self.action_repeat,
-            "seed": self.seed,
-        }
-
-    @property
-    def regimes(self) -> list[str]:
-        return list(ContextSet(self.task, self.contexts).regimes)
+        plan = dataclasses.asdict(self)
+        return {**plan, "contexts": [dict(c) for c in self.contexts], "context_indices": list(self.context_indices)}
 
     def check_resume(self, path: Path) -> None:
         """Raises if ``path`` (a saved plan) describes another evaluation."""
@@ -199,18 +124,7 @@ class EvaluationResult:
         log: the :class:`ResultsLog`.
         plan: the :class:`EvaluationPlan`.
         ran: episodes run by this call (0: everything was already there).
-        files: ``{"jsonl", "csv", "json", "plan"}`` paths.
-
-    Examples:
-        >>> import tempfile
-        >>> from torchrl_dali.envs import ContextSet
-        >>> from torchrl_dali.evaluation import evaluate_runs
-        >>> from torchrl_dali.testing import trained_run
-        >>> contexts = ContextSet("ball_in_cup-catch", [{}, {"gravity": 2.45}])
-        >>> result = evaluate_runs([trained_run()], tempfile.mkdtemp(), contexts=contexts, episodes=1,
-        ...                        max_episode_steps=10)
-        >>> result.ran, sorted(result.files), sorted(result.table["variant"].unique())  # the agent, the random policy
-        (4, ['csv', 'json', 'jsonl', 'plan'], ['dali-s', 'random'])
+        files: ``{"jsonl", "csv", "json", "plan"}`` paths (see :func:`evaluate_runs`' example).
     """
 
     table: Any
@@ -220,55 +134,8 @@ class EvaluationResult:
     files: dict[str, Path]
 
 
-def run_episodes(
-    policy,
-    *,
-    task: str,
-    modality: str,
-    context: Mapping[str, float],
-    context_index: int,
-    episodes: Sequence[int],
-    action_repeat: int = 2,
-    max_episode_steps: int | None = None,
-    seed: int = 0,
-    primer=None,
-    num_envs: int = DEFAULT_NUM_ENVS,
-):
-    """Yields ``(episode, return)`` for each episode index of one context, each seeded by :func:`episode_seed`.
-
-    A one-context call of :func:`~torchrl_dali.envs.episodes.run_batched_episodes` (the episodes
-    come out as they finish).
-
-    Args:
-        policy: a TorchRL policy (pass the recurrent policy's ``primer``), or ``"random"``.
-        task, modality, context, action_repeat, max_episode_steps: the env (``make_env``).
-        context_index: the context's index (part of the episode seed).
-        episodes: the episode indices to run.
-        seed: the evaluation's seed.
-        num_envs: episodes stepped together.
-    """
-    jobs = [EpisodeJob(context_index, dict(context), e) for e in episodes]
-    for job, value in run_batched_episodes(
-        policy,
-        jobs,
-        task=task,
-        modality=modality,
-        action_repeat=action_repeat,
-        max_episode_steps=max_episode_steps,
-        seed=seed,
-        primer=primer,
-        num_envs=num_envs,
-    ):
-        yield job.episode, value
-
-
-# ---------------------------------------------------------------------------------------------- jobs
-
-
 @dataclass(frozen=True)
 class _Source:
-    """What a job evaluates: a run (path + label + expected task / modality) or the random policy."""
-
     label: str
     seed: int
     modality: str
@@ -297,16 +164,10 @@ def _policy_of(source: _Source, runs: Mapping[str, LoadedRun]):
 def _job_returns(job: _Job, plan: EvaluationPlan, runs: Mapping[str, LoadedRun], num_envs: int):
     policy, primer = _policy_of(job.source, runs)
     episodes = [EpisodeJob(index, dict(items), episode) for index, items, episode in job.episodes]
+    env = dict(task=plan.task, modality=job.source.modality, action_repeat=plan.action_repeat, seed=plan.seed)
+    steps = plan.max_episode_steps
     for episode, value in run_batched_episodes(
-        policy,
-        episodes,
-        task=plan.task,
-        modality=job.source.modality,
-        action_repeat=plan.action_repeat,
-        max_episode_steps=plan.max_episode_steps,
-        seed=plan.seed,
-        primer=primer,
-        num_envs=num_envs,
+        policy, episodes, max_episode_steps=steps, primer=primer, num_envs=num_envs, **env
     ):
         yield (episode.context_index, tuple(episode.context.items()), episode.episode), value
 
@@ -321,17 +182,9 @@ def _run_job_in_worker(args) -> tuple[_Job, list[tuple[tuple, float]]]:
 
 
 def _rows(source: _Source, plan: EvaluationPlan, returns) -> list[dict]:
+    common = dict(variant=source.label, seed=source.seed, task=plan.task, modality=source.modality)
     return [
-        result_row(
-            variant=source.label,
-            seed=source.seed,
-            task=plan.task,
-            modality=source.modality,
-            context=dict(items),
-            context_index=index,
-            episode=episode,
-            episode_return=value,
-        )
+        result_row(context=dict(items), context_index=index, episode=episode, episode_return=value, **common)
         for (index, items, episode), value in returns
     ]
 
@@ -344,13 +197,13 @@ def context_indices_of(task: str, contexts: ContextSet) -> tuple[int, ...]:
         return tuple(range(len(contexts)))
 
 
-def _common(runs: Sequence[LoadedRun], name: str, given, describe: str):
+def _common(runs: Sequence[LoadedRun], name: str, given):
     values = {getattr(r.config, name) for r in runs}
     if given is not None:
         return given
     if len(values) > 1:
         by_run = {str(r.path): getattr(r.config, name) for r in runs}
-        raise ValueError(f"the runs differ in {name} {by_run}: pass {describe} to evaluate them alike")
+        raise ValueError(f"the runs differ in {name} {by_run}: pass {name} to evaluate them alike")
     return values.pop() if values else None
 
 
@@ -359,10 +212,7 @@ def _keys(loaded: Sequence[LoadedRun]) -> list[str]:
 
 
 def _run_identities(path: Path, loaded: Sequence[LoadedRun], paths: Sequence[str]) -> dict[str, dict[str, Any]]:
-    """``runs.json``'s entries with the given runs added; raises if one of them is another agent than recorded.
-
-    An evaluation written before ``runs.json`` existed has no entries: its runs are recorded, not checked.
-    """
+    """``runs.json``'s entries with the given runs added; raises if one of them is another agent than recorded."""
     saved: dict[str, dict[str, Any]] = {}
     if path.exists():
         try:
@@ -408,33 +258,26 @@ def evaluate_runs(
     reference=1000.0,
     progress: Callable[[str], None] | None = None,
 ) -> EvaluationResult:
-    """Evaluates runs (and the random policy) on a context grid, resumably (see the module docstring).
+    """Evaluates runs (and the random policy) on a context grid, resumably.
 
     Args:
         runs: run directories / checkpoints, ``(label, path)`` pairs, or loaded runs.
         out_dir: the output folder (an existing evaluation there is resumed).
-        task: the task (default: the runs'; required without runs).
-        modality: only accept runs of this modality (``None``: any).
+        task, modality: the task (default: the runs'; required without runs); only runs of ``modality``.
         contexts: see :func:`load_contexts` (default: the task's 84-context evaluation grid).
         episodes: episodes per context (reference protocol: 50).
-        max_episode_steps: ``"run"`` (the runs' common training setting; the task's full
-            episode for paper runs), ``None`` (full episodes) or a number of agent steps.
-        action_repeat: default the runs' (2).
-        seed: the evaluation seed (episode seeds derive from it).
+        max_episode_steps: ``"run"`` (the runs' common training setting), ``None`` (full episodes) or a number.
+        action_repeat, seed: default the runs' (2); the evaluation seed.
         random_policy: also evaluate the uniform-random policy (needed to normalise).
-        workers: processes (1: in this process).
-        chunk: episodes per pool job (default ``4 * envs``).
-        envs: envs each process steps together, one batched policy call per step.
+        workers, chunk, envs: processes (1: this one), episodes per pool job (default ``4 * envs``), envs each
+            process steps together.
         reference: the normalisation's reference return(s) (see ``normalize_scores``).
         progress: called with a line of text after each context of each run.
 
     Raises:
-        RunLoadError: a run that cannot be loaded or that is of another task / modality.
-        ValueError: bad contexts, bad counts, two runs with the same label and seed, or an
-            output folder holding another plan or another agent under a run's label and seed;
-            all before any episode runs.
-        RunLockedError: another process is evaluating into ``out_dir``
-            (:mod:`~torchrl_dali.training.run_lock`).
+        RunLoadError, ValueError: a bad run, context or count, two runs with the same label and seed, or an
+            output folder of another plan or another agent under a run's label; all before any episode.
+        RunLockedError: another process is evaluating into ``out_dir``.
 
     Examples:
         >>> import tempfile
@@ -448,17 +291,14 @@ def evaluate_runs(
         >>> evaluate_runs([trained_run()], out, contexts=contexts, episodes=2, max_episode_steps=10).ran  # resumed
         0
     """
-    from torchrl_dali.evaluation.scores import normalize_scores, write_results
+    from torchrl_dali.evaluation.statistics.scores import normalize_scores, write_results
 
     require("pandas")  # the results table, needed at the end: fail before the episodes
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be a positive integer, got {workers!r}")
-    if chunk is not None and (not isinstance(chunk, int) or chunk < 1):
-        raise ValueError(f"chunk must be None or a positive integer, got {chunk!r}")
-    if isinstance(envs, bool) or not isinstance(envs, int) or envs < 1:
-        raise ValueError(f"envs must be a positive integer, got {envs!r}")
+    for name, value in (("episodes", episodes), ("workers", workers), ("chunk", chunk), ("envs", envs)):
+        if (name != "chunk" or value is not None) and (
+            isinstance(value, bool) or not isinstance(value, int) or value < 1
+        ):
+            raise ValueError(f"{name} must be {'None or ' * (name == 'chunk')}a positive integer, got {value!r}")
     loaded, paths = [], []
     for item in runs:
         label = None
@@ -493,20 +333,14 @@ def evaluate_runs(
             raise ValueError(f"{path}: the label {RANDOM_VARIANT!r} is reserved for the random policy")
         seen[key] = path
     if max_episode_steps == "run":
-        max_episode_steps = _common(loaded, "max_episode_steps", None, "max_episode_steps")
+        max_episode_steps = _common(loaded, "max_episode_steps", None)
     elif max_episode_steps is not None and (not isinstance(max_episode_steps, int) or max_episode_steps < 1):
         raise ValueError(f"max_episode_steps must be 'run', None or a positive integer, got {max_episode_steps!r}")
-    action_repeat = _common(loaded, "action_repeat", action_repeat, "action_repeat") or 2
+    action_repeat = _common(loaded, "action_repeat", action_repeat) or 2
     context_set = load_contexts(task, contexts)
-    plan = EvaluationPlan(
-        task=task,
-        contexts=tuple(dict(c) for c in context_set),
-        context_indices=context_indices_of(task, context_set),
-        episodes=episodes,
-        max_episode_steps=max_episode_steps,
-        action_repeat=int(action_repeat),
-        seed=int(seed),
-    )
+    contexts = tuple(dict(c) for c in context_set)
+    indices = context_indices_of(task, context_set)
+    plan = EvaluationPlan(task, contexts, indices, episodes, max_episode_steps, int(action_repeat), int(seed))
     out = Path(out_dir)
     plan_path = out / PLAN_FILE
     if plan_path.exists():
@@ -542,9 +376,7 @@ def evaluate_runs(
     if workers == 1:
         local = {p: r for r, p in zip(loaded, paths, strict=True)}
         for job in jobs:
-            left = {}
-            for index, _, _ in job.episodes:
-                left[index] = left.get(index, 0) + 1
+            left = collections.Counter(index for index, _, _ in job.episodes)
             for episode, value in _job_returns(job, plan, local, envs):
                 log.append(_rows(job.source, plan, [(episode, value)]))
                 ran += 1
