@@ -1,8 +1,8 @@
 """Contextual DeepMind Control environments (CARL semantics, applied in place).
 
 A context (gravity, string length, actuator strength) is drawn at every reset and written into the live MuJoCo
-model; the ground truth travels with the data under ``("context", <name>)`` (docs/envs.md). The episode runner
-(:func:`run_batched_episodes`) runs whole episodes of these envs, many at once, for evaluations and analyses.
+model; the ground truth travels under ``("context", <name>)`` (docs/envs.md). :func:`run_batched_episodes` runs
+whole episodes, many at once, for evaluations and analyses.
 
 Examples:
     >>> from torchrl_dali.envs import make_env

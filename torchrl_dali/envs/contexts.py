@@ -1,25 +1,18 @@
-"""Physical contexts of the contextual DeepMind Control tasks.
-
-A *context* is a mapping from feature name to value, e.g.
-``{"gravity": 9.81, "string_length": 0.3}``, complete for its task. This
-module holds what the paper (Table 4) and the reference protocol say about
-each feature, the training sets (``single_0``, ``single_1``, ``double``), the
-84-context evaluation grid and the Interpolate / Extrapolate / Mixed labels.
-It is pure Python and NumPy: nothing here touches MuJoCo.
-"""
+"""Physical contexts (``{"gravity": 9.81, "string_length": 0.3}``): the paper's features (Table 4), the
+training sets, the 84-context evaluation grid and the regime labels. Nothing here touches MuJoCo."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+import numbers
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from torchrl_dali import _constants
-from torchrl_dali.envs._checks import check_int
 
 __all__ = [
     "ContextFeature",
@@ -42,11 +35,11 @@ Examples:
     >>> from torchrl_dali.envs import REGIMES, regime
     >>> REGIMES
     ('interpolate', 'extrapolate', 'mixed')
-    >>> regime("walker-walk", {"gravity": 19.6}) in REGIMES
-    True
 """
 _TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
-CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
+#: dm_control seeds a ``numpy.random.RandomState``, which takes ``[0, 2**32 - 1]``.
+MAX_SEED = 2**32 - 1
+CONTEXT_SET_NAMES = _constants.CONTEXT_SET_NAMES
 """The names :meth:`ContextSet.from_name` (and ``make_env(contexts=...)``) accepts.
 
 ``"default"`` is the unmodified task, ``"single_0"`` / ``"single_1"`` vary one feature, ``"double"`` both
@@ -61,6 +54,24 @@ Examples:
 """
 
 
+def check_int(name: str, value, *, minimum: int, maximum: int | None = None) -> int:
+    """``value`` as an ``int`` (not a bool or float), or a ``ValueError`` naming ``name``, the value and the range."""
+    allowed = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if not ok or value < minimum or (maximum is not None and value > maximum):
+        raise ValueError(f"{name} must be an integer {allowed}, got {value!r}")
+    return int(value)
+
+
+def check_positive(name: str, value, *, optional: bool = False):
+    """``value`` if it is a positive ``int`` (or ``None`` with ``optional``), else a ``ValueError`` naming it."""
+    if optional and value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be {'None or ' if optional else ''}a positive integer, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class ContextFeature:
     """One physical context feature and its ranges.
@@ -69,17 +80,12 @@ class ContextFeature:
         name: key of the feature, e.g. ``"gravity"``.
         default: the value of the unmodified dm_control task.
         train: closed training / interpolation range ``(low, high)``.
-        extrapolate: closed outer bounds of the extrapolation range; the range
-            itself is ``[extrapolate[0], train[0]) ∪ (train[1], extrapolate[1]]``.
-        lower_bound: smallest allowed value.
-        lower_bound_inclusive: whether ``lower_bound`` itself is allowed
-            (actuator strength 0 switches motors off; gravity 0 is not a
-            physical setting of these tasks).
-        grid_interpolate: evaluation values inside ``train`` (reference protocol).
-        grid_extrapolate: evaluation values outside ``train``.
-        grid_coarse: the values used in the two-factor product of the grid.
-        upper_bound: largest allowed value (inclusive): what the task's
-            simulation runs (see :data:`TASKS` and docs/envs.md).
+        extrapolate: outer bounds of ``[extrapolate[0], train[0]) ∪ (train[1], extrapolate[1]]``.
+        lower_bound, lower_bound_inclusive: the smallest allowed value, and whether it is allowed itself
+            (actuator strength 0 switches motors off; gravity 0 is not a physical setting of these tasks).
+        grid_interpolate, grid_extrapolate: evaluation values inside / outside ``train`` (reference protocol).
+        grid_coarse: the values of the grid's two-factor product.
+        upper_bound: largest allowed value (inclusive): what the task's simulation runs (docs/envs.md).
         bounds_reason: why the allowed range ends where it does (quoted in errors).
 
     Examples:
@@ -122,10 +128,7 @@ class ContextFeature:
         return f"{'[' if self.lower_bound_inclusive else '('}{self.lower_bound}, {self.upper_bound}]"
 
     def check(self, value: float) -> float:
-        """Returns ``value`` as a float, or raises if it is not an allowed, finite number.
-
-        Booleans and strings are not numbers here (``True`` is not gravity 1.0).
-        """
+        """``value`` as a float, or a ``ValueError`` if it is not an allowed, finite number (nor a bool or string)."""
         if isinstance(value, (bool, np.bool_, str, bytes)) or (
             isinstance(value, torch.Tensor) and value.dtype == torch.bool
         ):
@@ -201,8 +204,7 @@ TASKS: dict[str, tuple[ContextFeature, ...]] = {
 """The contextual tasks, ``"<domain>-<task>"``, and their features in order.
 
 Every feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
-(``benchmarks/probe_context_limits.py`` measures it); values outside are rejected by
-:func:`validate_context`, which every context set, list and grid file goes through.
+(``benchmarks/probe_context_limits.py``); :func:`validate_context` rejects values outside.
 
 Examples:
     >>> from torchrl_dali.envs import TASKS
@@ -280,12 +282,8 @@ def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float
 
 
 def regime(task: str, context: Mapping[str, float]) -> str:
-    """Labels a context ``"interpolate"``, ``"extrapolate"`` or ``"mixed"``.
-
-    Interpolate: every feature lies in its training range. Mixed: two features
-    differ from their defaults and exactly one of them lies outside its
-    training range. Extrapolate: everything else (a single-factor sweep out of
-    range, or both factors out of range).
+    """Labels a context ``"interpolate"`` (every feature in its training range), ``"mixed"`` (two features off
+    their defaults, exactly one out of range) or ``"extrapolate"`` (everything else).
 
     Examples:
         >>> from torchrl_dali.envs import regime
@@ -306,9 +304,7 @@ def regime(task: str, context: Mapping[str, float]) -> str:
 
 
 def normalize_context(task: str, values: torch.Tensor) -> torch.Tensor:
-    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over the training ranges.
-
-    Values outside the range map outside ``[-1, 1]``.
+    """Maps raw context values (``[..., n_features]``) to ``[-1, 1]`` over the training ranges (linearly).
 
     Raises:
         ValueError: the last dimension is not the task's number of features.
@@ -349,13 +345,8 @@ def _as_context_list(contexts) -> list:
 class ContextSet(Sequence):
     """An ordered, validated list of complete contexts for one task.
 
-    Build one from a name (:meth:`from_name`), from the reference evaluation
-    grid (:meth:`evaluation_grid`) or from your own list of (possibly
-    partial) mappings; missing features take their default value.
-
-    Args:
-        task: the task, e.g. ``"ball_in_cup-catch"``.
-        contexts: mappings from feature name to value.
+    Build one from a name (:meth:`from_name`), the evaluation grid (:meth:`evaluation_grid`) or a list of
+    (possibly partial) mappings; missing features take their default value.
 
     Examples:
         >>> from torchrl_dali.envs import ContextSet
@@ -364,8 +355,6 @@ class ContextSet(Sequence):
         {'gravity': 3.0, 'actuator_strength': 1.0}
         >>> cs.regimes
         ('extrapolate', 'interpolate')
-        >>> len(ContextSet.from_name("ball_in_cup-catch", "double", seed=0))
-        100
         >>> ContextSet.evaluation_grid("ball_in_cup-catch").regime_counts()
         {'interpolate': 13, 'extrapolate': 49, 'mixed': 22}
     """
@@ -381,13 +370,10 @@ class ContextSet(Sequence):
     def from_name(cls, task: str, name: str, *, num_contexts: int = 100, seed: int = 0) -> ContextSet:
         """One of the paper's settings.
 
-        ``"default"``: the unmodified task. ``"single_0"`` / ``"single_1"``:
-        ``num_contexts`` values of the first / second feature drawn uniformly
-        from its training range, the other feature at its default.
-        ``"double"``: ``num_contexts`` pairs drawn uniformly from the product
-        of the training ranges. ``"evaluation"``: :meth:`evaluation_grid`.
-        Draws use ``numpy.random.default_rng([seed, <index of name>])``: a set
-        is reproducible, and the three sampled sets are independent.
+        ``"default"``: the unmodified task. ``"single_0"`` / ``"single_1"``: ``num_contexts`` values of the
+        first / second feature, uniform in its training range, the other at default. ``"double"``: pairs
+        uniform in the product of the ranges. ``"evaluation"``: :meth:`evaluation_grid`. Draws use
+        ``numpy.random.default_rng([seed, <index of name>])``: reproducible, the sampled sets independent.
         """
         features = task_features(task)
         num_contexts = check_int("num_contexts", num_contexts, minimum=1)
@@ -399,19 +385,14 @@ class ContextSet(Sequence):
         varied = {"single_0": features[:1], "single_1": features[1:2], "double": features}
         if name not in varied:
             raise ValueError(f"unknown context set {name!r}; allowed names are {list(CONTEXT_SET_NAMES)}")
-        # One stream per set name, so the sets are independent draws.
         rng = np.random.default_rng([seed, CONTEXT_SET_NAMES.index(name)])
         draws = {f.name: rng.uniform(*f.train, size=num_contexts) for f in varied[name]}
         return cls(task, [{k: float(v[i]) for k, v in draws.items()} for i in range(num_contexts)])
 
     @classmethod
     def evaluation_grid(cls, task: str) -> ContextSet:
-        """The reference protocol's grid (84 contexts for two-factor tasks).
-
-        The first feature's sweep (its interpolate and extrapolate values, the
-        default included, the other feature at default), the second feature's
-        sweep without its default, then the product of both coarse value sets.
-        """
+        """The reference protocol's 84 contexts: the first feature's sweep (default included), the second's
+        without its default, then the product of both coarse value sets."""
         first, second = task_features(task)
         contexts = [{first.name: v} for v in first.grid_values]
         contexts += [{second.name: v} for v in second.grid_values if v != second.default]
@@ -441,9 +422,6 @@ class ContextSet(Sequence):
 
     def __len__(self) -> int:
         return len(self._contexts)
-
-    def __iter__(self) -> Iterator[dict[str, float]]:
-        return (dict(c) for c in self._contexts)
 
     def __eq__(self, other) -> bool:
         return isinstance(other, ContextSet) and other.task == self.task and other._contexts == self._contexts

@@ -1,54 +1,13 @@
 """The one episode runner: ``num_envs`` envs stepped at once, one batched policy call per step.
 
-:func:`run_batched_episodes` takes a list of :class:`EpisodeJob` (context, episode) and yields
-``(job, return)`` as episodes finish. ``num_envs`` slots, each a :func:`~torchrl_dali.envs.make_env`
-env, run one job each; a slot whose episode ends starts the next pending job. Per step, the
-policy (or the uniform random policy) acts once on the ``[num_envs]`` batch.
-
-**A row depends only on (run, seed, context, episode).** Each job starts its slot from scratch:
-the slot's physics gets the job's context (set explicitly, not drawn), its env is seeded with
-``episode_seed(seed, context_index, episode)``, the recurrent entries are zeroed (``"is_init"``),
-and the slot gets its own ``torch.Generator`` seeded the same way. That generator draws the
-slot's random numbers: the uniform actions of the random policy, and the uniforms of
-:class:`~torchrl_dali.modules.policy.ContextPolicy`'s posterior sample (passed under
-``"posterior_uniform"``). With ``num_envs=1`` and ``min_rows=1`` this replays exactly the
-streams of the former one-env-per-context path (``tests/test_batched_episodes.py`` checks
-the rows are identical). One difference by design: ``env.set_seed`` resets the env once, and
-the former path's first episode in an env took that reset under the default physics; here
-it sees the job's context (Ball-in-Cup's initial-state rejection sampling depends on the
-string length, so such a first episode can start elsewhere than it did).
-
-**Batch-size invariance of the numerics.** CPU matrix products take a different kernel for
-1, 2-3 and >= 4 rows, which changes the last bits of a row's result (measured with torch
-2.13 / MKL; 4, 7, 8, 16, 33 and 64 rows agree bit for bit). The policy therefore always acts
-on at least ``min_rows`` (8) rows, idle slots padding the batch, so a row is bit-identical
-whatever ``num_envs`` and whichever jobs share its batch. A policy acting on more rows than
-``min_rows`` is exactly as deterministic; a stochastic actor (``deterministic=False``) draws
-from the global stream, seeded once, and is not invariant.
-
-**Why not ``SerialEnv``.** Each slot is an :class:`~torchrl_dali.envs.factory.EpisodeEnv`: a
-``make_env`` env reset through TorchRL and stepped by hand on the dm_control env under it, the
-observation assembled as ``make_env``'s transforms assemble it (that knowledge lives in
-``factory.py`` beside ``make_env``; tests check the rows equal the ``make_env`` path's bit for bit).
-TorchRL's per-env step cost set the pace otherwise: with random actions and no policy, a
-``SerialEnv`` of 16 ``make_env`` envs stepped 948 env steps/s (walker), about as many as one
-``make_env`` env (916) and half as many as this runner with a tiny Dreamer-DR policy (1811;
-``benchmarks/bench_evaluation.py --batched``, docs/evaluation.md).
-
-**One stream** (``seeding="stream"``): the probe's random-action datasets run their episodes one
-after the other in one env seeded once with ``seed``, their actions drawn from one generator seeded
-once, so each episode continues the env's and the generator's streams (the former
-``collect_random_episodes`` loop's arrays, bit for bit).
-
->>> from torchrl_dali.envs import ContextSet
->>> grid = ContextSet("walker-walk", [{}, {"gravity": 2.45}])
->>> jobs = [EpisodeJob(i, dict(c), e) for i, c in enumerate(grid) for e in range(2)]
->>> rows = dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=3))
->>> sorted((job.context_index, job.episode) for job in rows)
-[(0, 0), (0, 1), (1, 0), (1, 1)]
->>> again = dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=1))
->>> again == rows
-True
+:func:`run_batched_episodes` runs :class:`EpisodeJob` (context, episode) on ``num_envs`` slots (each an
+:class:`~torchrl_dali.envs.factory.EpisodeEnv`) and yields ``(job, return)`` as episodes finish; a slot
+whose episode ends starts the next pending job. A row depends only on (run, seed, context, episode):
+each job starts its slot from ``episode_seed(seed, context_index, episode)`` with its context set, its
+recurrent state zeroed and its own generator (random actions, ContextPolicy's posterior uniforms); the
+policy acts on at least ``min_rows`` rows (CPU matrix products round 1, 2-3 and >= 4 rows differently),
+so rows are bit-identical whatever the batch (docs/evaluation.md, "Batched episodes").
+``seeding="stream"`` runs the jobs in turn in one env seeded once (the probe's random-action datasets).
 """
 
 from __future__ import annotations
@@ -61,7 +20,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_dali.envs.contexts import ContextSet
+from torchrl_dali.envs.contexts import ContextSet, check_positive
 from torchrl_dali.envs.factory import DMC_CONTROL_STEPS, EpisodeEnv
 
 __all__ = [
@@ -75,15 +34,13 @@ __all__ = [
 ]
 
 RANDOM = "random"
-#: how episodes are seeded: each by its own ``episode_seed``, or all from one stream (see above)
-SEEDINGS = ("episode", "stream")
+SEEDINGS = ("episode", "stream")  # each episode by its own episode_seed, or all from one stream
 DEFAULT_NUM_ENVS = 16
-#: the fewest rows a policy call acts on (see "Batch-size invariance" above)
-MIN_ROWS = 8
+MIN_ROWS = 8  # the fewest rows a policy call acts on ("Batch-size invariance" above)
 
 
 def episode_seed(seed: int, context_index: int, episode: int) -> int:
-    """The env / latent seed of episode ``episode`` under context ``context_index`` (order independent)."""
+    """The env / latent seed of episode ``episode`` under context ``context_index``."""
     return int(np.random.SeedSequence([int(seed), int(context_index), int(episode)]).generate_state(1)[0] >> 1)
 
 
@@ -105,8 +62,7 @@ class EpisodeJob:
 
 
 def _random_actions(spec):
-    """A function of a generator: ``spec.rand()`` (Bounded, float) drawn from it, the same numbers from the same
-    stream (the spec is read once: a TorchRL env builds its ``action_spec`` anew at every access)."""
+    """``spec.rand()`` drawn from a given generator (the spec read once: TorchRL builds it at every access)."""
     low, high, shape, dtype = spec.space.low, spec.space.high, spec.shape, spec.dtype
 
     def draw(generator: torch.Generator) -> torch.Tensor:
@@ -140,17 +96,16 @@ def run_batched_episodes(
     """Runs ``jobs`` on ``num_envs`` envs at once; yields ``(job, return)`` as episodes finish.
 
     Args:
-        policy: a TorchRL policy (pass a recurrent policy's ``primer``), or ``"random"`` (uniform actions).
+        policy: a TorchRL policy, or ``"random"`` (uniform actions).
         jobs: the episodes to run (each ``(context_index, episode)`` at most once).
         task, modality, action_repeat, max_episode_steps: the envs (:func:`~torchrl_dali.envs.make_env`).
-        seed: the evaluation's seed (episode seeds derive from it, see :func:`episode_seed`).
-        primer: the recurrent policy's :class:`~torchrl.envs.transforms.TensorDictPrimer` (its entries are
-            zeroed when a slot starts an episode).
+        seed: the seed the episode seeds derive from (:func:`episode_seed`).
+        primer: a recurrent policy's ``TensorDictPrimer`` (its entries are zeroed when a slot starts an episode).
         num_envs: envs stepped together (fewer when there are fewer jobs).
         deterministic: act with the actor's mode (``False``: sample; not invariant to the batch).
         min_rows: the fewest rows a policy call acts on (idle rows pad it).
-        seeding: ``"episode"`` (each episode seeded by :func:`episode_seed`) or ``"stream"`` (the jobs in
-            order in one env seeded once by ``seed``, one generator: needs ``num_envs=1``; :data:`SEEDINGS`).
+        seeding: ``"episode"`` (:func:`episode_seed`) or ``"stream"`` (the jobs in turn in one env seeded once
+            by ``seed``, one generator: ``num_envs=1``).
 
     Raises:
         ValueError: an unknown policy name or seeding, ``num_envs`` / ``min_rows`` < 1, ``num_envs > 1`` with
@@ -165,22 +120,8 @@ def run_batched_episodes(
         >>> returns == dict(run_batched_episodes("random", jobs, task="walker-walk", max_episode_steps=5, num_envs=3))
         True
     """
-    runs = _batched(
-        policy,
-        jobs,
-        (),
-        task,
-        modality,
-        action_repeat,
-        max_episode_steps,
-        seed,
-        primer,
-        num_envs,
-        deterministic,
-        min_rows,
-        seeding,
-    )
-    for job, value, _ in runs:
+    env = dict(task=task, modality=modality, action_repeat=action_repeat, max_episode_steps=max_episode_steps)
+    for job, value, _ in _batched(policy, jobs, (), env, seed, primer, num_envs, deterministic, min_rows, seeding):
         yield job, value
 
 
@@ -202,14 +143,12 @@ def run_batched_trajectories(
 ) -> Iterator[tuple[EpisodeJob, float, TensorDict]]:
     """:func:`run_batched_episodes`, also keeping what the policy saw and computed at every step.
 
-    Yields ``(job, return, steps)``: ``steps`` is a ``[T]`` TensorDict of entries of the policy's
-    tensordict, read just after each call (the observation, ``"is_init"``, ``"action"``, the recurrent
-    state it computed, ``("next", window)``...), as ``env.rollout(..., policy)`` records them, and
-    ``("next", "observation")`` (or ``("next", "pixels")``): the observation the step returned.
-    ``keys`` names them (a sequence of keys), or maps each name of ``steps`` to a key or to a
-    function of the ``[rows]`` tensordict (e.g. ``lambda td: td["next", "context_window"][:, -1]``:
-    keep only what is needed; a kept entry lives until its episode ends). The episodes, their seeds
-    and their numerics are those of :func:`run_batched_episodes`, whose other arguments it takes.
+    Yields ``(job, return, steps)``, ``steps`` a ``[T]`` TensorDict of the policy's tensordict's entries read
+    after each call, as ``env.rollout(..., policy)`` records them (observation, ``"is_init"``, ``"action"``,
+    recurrent state, ...), and ``("next", <observation key>)``, the observation the step returned. ``keys``
+    names them, or maps each name of ``steps`` to a key or to a function of the ``[rows]`` tensordict (e.g.
+    ``lambda td: td["next", "context_window"][:, -1]``: keep only what is needed). Episodes, seeds and
+    numerics are :func:`run_batched_episodes`', whose other arguments it takes.
 
     Raises:
         ValueError: no entry to keep, or any of :func:`run_batched_episodes`' errors.
@@ -230,47 +169,19 @@ def run_batched_trajectories(
     keys = tuple(keys.items()) if isinstance(keys, Mapping) else tuple((key, key) for key in keys)
     if not keys:
         raise ValueError("keys must name at least one entry to keep (else use run_batched_episodes)")
-    yield from _batched(
-        policy,
-        jobs,
-        keys,
-        task,
-        modality,
-        action_repeat,
-        max_episode_steps,
-        seed,
-        primer,
-        num_envs,
-        deterministic,
-        min_rows,
-        seeding,
-    )
+    env = dict(task=task, modality=modality, action_repeat=action_repeat, max_episode_steps=max_episode_steps)
+    yield from _batched(policy, jobs, keys, env, seed, primer, num_envs, deterministic, min_rows, seeding)
 
 
-def _batched(
-    policy,
-    jobs,
-    keys,
-    task,
-    modality,
-    action_repeat,
-    max_episode_steps,
-    seed,
-    primer,
-    num_envs,
-    deterministic,
-    min_rows,
-    seeding,
-):
+def _batched(policy, jobs, keys, env: dict, seed, primer, num_envs, deterministic, min_rows, seeding):
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     if isinstance(policy, str) and policy != RANDOM:
         raise ValueError(f"unknown policy {policy!r}: pass a policy or {RANDOM!r}")
     if seeding not in SEEDINGS:
         raise ValueError(f"unknown seeding {seeding!r}; allowed values are {list(SEEDINGS)}")
-    for name, value in (("num_envs", num_envs), ("min_rows", min_rows)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    check_positive("num_envs", num_envs)
+    check_positive("min_rows", min_rows)
     if seeding == "stream" and num_envs != 1:
         raise ValueError(f'seeding="stream" runs the episodes in turn in one env: num_envs must be 1, got {num_envs}')
     if len(set(jobs)) != len(jobs):
@@ -284,23 +195,14 @@ def _batched(
                 f"context index {job.context_index} is given two contexts: {unique[job.context_index]} and "
                 f"{dict(job.context)}"
             )
-    contexts = ContextSet(task, list(unique.values()))
+    contexts = ContextSet(env["task"], list(unique.values()))
     positions = {index: k for k, index in enumerate(unique)}
     stream = seeding == "stream"
     n = min(num_envs, len(jobs))
     slots = []
     try:
         for _ in range(n):
-            slots.append(
-                EpisodeEnv(
-                    task,
-                    contexts,
-                    modality=modality,
-                    action_repeat=action_repeat,
-                    max_episode_steps=max_episode_steps,
-                    seed=seed if stream else None,
-                )
-            )
+            slots.append(EpisodeEnv(contexts=contexts, seed=seed if stream else None, **env))
         mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
         rows = max(n, 1 if isinstance(policy, str) else min_rows)
         with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(mode):
@@ -352,8 +254,7 @@ def _run(
     generators = [torch.Generator() for _ in slots]
     if stream:  # one generator for all the episodes, seeded once
         generators[0].manual_seed(seed)
-    queue = iter(pending)
-    next(queue)
+    queue = iter(pending[1:])
     names = [name for name, _ in keys] + next_names
     kept: list[dict] = [{name: [] for name in names} for _ in slots]  # per slot: each entry's per-step rows
 
@@ -430,7 +331,7 @@ def _keep(td: TensorDict, keys, active, kept) -> None:
 
 
 def _trajectory(kept: dict, names) -> TensorDict | None:
-    """The finished episode's ``[T]`` TensorDict (its lists emptied for the slot's next job)."""
+    """The finished episode's ``[T]`` TensorDict (emptying its lists for the slot's next job)."""
     if not names:
         return None
     steps = TensorDict({name: torch.stack(kept[name]) for name in names}, [len(kept[names[0]])])

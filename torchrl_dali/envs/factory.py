@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -21,14 +20,14 @@ from torchrl.envs import (
 )
 from torchrl.envs.libs.dm_control import DMControlWrapper
 
-from torchrl_dali.envs._checks import MAX_SEED, check_int
-from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, ContextSet, task_features
+from torchrl_dali import _constants
+from torchrl_dali.envs.contexts import CONTEXT_SET_NAMES, MAX_SEED, ContextSet, check_int, check_positive, task_features
 from torchrl_dali.envs.indexed_physics import index_physics
-from torchrl_dali.envs.transforms import CONTEXT_ORDERS, ContextTransform, RenderPixels
+from torchrl_dali.envs.transforms import ContextTransform, RenderPixels
 
 __all__ = ["make_env", "EpisodeEnv", "MODALITIES", "DMC_CONTROL_STEPS"]
 
-MODALITIES = ("featurized", "pixels")
+MODALITIES = _constants.MODALITIES
 """The observation modalities of :func:`make_env`.
 
 ``"featurized"`` is dm_control's state vector under ``"observation"``; ``"pixels"`` a ``[3, H, W]`` frame
@@ -52,14 +51,12 @@ Examples:
 # DreamerV3's cameras for the DeepMind Control suite.
 _CAMERAS = {"quadruped": 2}
 
-ContextsLike = str | ContextSet | Iterable[Mapping[str, float]]
-
 
 def make_env(
     task: str,
     *,
     modality: str = "featurized",
-    contexts: ContextsLike = "default",
+    contexts: str | ContextSet | Iterable[Mapping[str, float]] = "default",
     seed: int | None = None,
     action_repeat: int = 2,
     order: str = "cycle",
@@ -71,39 +68,30 @@ def make_env(
 ) -> TransformedEnv:
     """Builds a contextual dm_control environment as a TorchRL ``TransformedEnv``.
 
-    The output holds, at reset and at every step, ``"observation"`` (float32
-    state vector, featurized) or ``"pixels"`` (float32 ``[3, H, W]`` in
-    ``[0, 1]``, rendered directly at ``image_size`` once per agent step),
-    ``("context", <name>)`` (the ground truth, not part of the observation),
-    ``"is_init"``, ``"step_count"`` and ``"episode_reward"``.
+    At reset and at every step it holds ``"observation"`` (float32 state vector) or ``"pixels"`` (float32
+    ``[3, H, W]`` in ``[0, 1]``, rendered at ``image_size`` once per agent step), ``("context", <name>)``
+    (the ground truth, not part of the observation), ``"is_init"``, ``"step_count"`` and ``"episode_reward"``.
 
     Args:
         task: ``"ball_in_cup-catch"``, ``"walker-walk"`` or ``"quadruped-walk"``.
         modality: ``"featurized"`` or ``"pixels"``.
-        contexts: a set name (``"default"``, ``"single_0"``, ``"single_1"``,
-            ``"double"``, ``"evaluation"``), a :class:`ContextSet`, or a list of
-            (possibly partial) context mappings.
-        seed: seeds the task (initial states) and the context draws; ``None``
-            leaves them unseeded. ``env.set_seed`` reseeds both.
+        contexts: a set name (:data:`~torchrl_dali.envs.contexts.CONTEXT_SET_NAMES`), a :class:`ContextSet`,
+            or a list of (possibly partial) context mappings.
+        seed: seeds the task (initial states) and the context draws (``None``: unseeded); ``env.set_seed``
+            reseeds both.
         action_repeat: physics control steps per agent step (rewards summed).
         order: how contexts are drawn at reset, see :class:`ContextTransform`.
-        observe_context: append the ground-truth context to ``"observation"``
-            (featurized only), for context-aware agents that read it there.
+        observe_context: append the ground-truth context to ``"observation"`` (featurized only).
         image_size: side of the square frames (pixels only).
         fast_render: no multisampling, shadows or reflections (pixels only).
         context_seed: seed of the sampled context sets (``single_*``, ``double``).
-        max_episode_steps: truncate episodes after this many agent steps (``None``: the
-            task's own limit, 1000 control steps).
+        max_episode_steps: truncate episodes after this many agent steps (``None``: the task's 1000
+            control steps).
 
     Raises:
-        ValueError: unknown task, modality, set name, order or context feature,
-            a context value outside the feature's allowed range (see
-            :data:`~torchrl_dali.envs.contexts.TASKS`), a negative or
-            non-integer seed, ``context_seed``, ``image_size`` or
-            ``action_repeat``, before anything is built (a too large
-            ``image_size`` once the task is loaded, before any episode).
-        TypeError: ``contexts`` is neither a set name, a :class:`ContextSet`
-            nor a list of mappings.
+        ValueError: an unknown name or feature, a context value outside its allowed range
+            (:data:`~torchrl_dali.envs.contexts.TASKS`) or a bad integer, before the task is loaded.
+        TypeError: ``contexts`` is neither a set name, a :class:`ContextSet` nor a list of mappings.
 
     Examples:
         >>> from torchrl_dali.envs import make_env
@@ -114,34 +102,55 @@ def make_env(
         >>> sorted(td["context"].keys())
         ['gravity', 'string_length']
     """
-    return _build(
-        task,
-        modality=modality,
-        contexts=contexts,
-        seed=seed,
-        action_repeat=action_repeat,
-        order=order,
-        observe_context=observe_context,
-        image_size=image_size,
-        fast_render=fast_render,
-        context_seed=context_seed,
-        max_episode_steps=max_episode_steps,
-    ).env
+    task_features(task)  # validates the task name
+    if modality not in MODALITIES:
+        raise ValueError(f"unknown modality {modality!r}; allowed modalities are {list(MODALITIES)}")
+    if seed is not None:
+        check_int("seed", seed, minimum=0, maximum=MAX_SEED)
+    context_seed = check_int("context_seed", context_seed, minimum=0)
+    check_int("image_size", image_size, minimum=1)
+    check_positive("action_repeat", action_repeat)
+    check_positive("max_episode_steps", max_episode_steps, optional=True)
+    if observe_context and modality != "featurized":
+        raise ValueError("observe_context=True needs modality='featurized'")
+    context = ContextTransform(_as_context_set(task, contexts, context_seed), order=order)
+
+    from dm_control import suite
+
+    domain, task_name = task.split("-")
+    dm_env = suite.load(domain, task_name, task_kwargs={"random": seed})
+    index_physics(dm_env.physics, domain)  # the same rewards and observations, without per-step name lookups
+    if modality == "pixels":
+        # MuJoCo renders offscreen into a buffer of the model's offwidth x offheight: larger frames fail
+        limit = min(int(dm_env.physics.model.vis.global_.offwidth), int(dm_env.physics.model.vis.global_.offheight))
+        if image_size > limit:
+            raise ValueError(
+                f"image_size must be an integer in [1, {limit}] (the task's offscreen buffer), got {image_size}"
+            )
+    base = DMControlWrapper(dm_env, frame_skip=action_repeat)
+    state_keys = list(base.observation_spec.keys())
+    # EpisodeEnv steps this pipeline by hand: keep the two in step
+    if modality == "featurized":
+        context_keys = [("context", name) for name in context.contexts.names] if observe_context else []
+        cat = CatTensors(state_keys + context_keys, out_key="observation", del_keys=False, sort=False)
+        transforms = [context, cat, ExcludeTransform(*state_keys)]
+    else:
+        render = RenderPixels(image_size, image_size, camera_id=_CAMERAS.get(domain, 0), fast=fast_render)
+        transforms = [context, render, ExcludeTransform(*state_keys), ToTensorImage(in_keys=["pixels"])]
+    transforms += [DoubleToFloat(), InitTracker(), StepCounter(max_steps=max_episode_steps), RewardSum()]
+    env = TransformedEnv(base, Compose(*transforms))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
 
 
 class EpisodeEnv:
     """A :func:`make_env` env for whole episodes: reset through TorchRL, stepped by hand as its transforms would.
 
-    :meth:`start` makes a context of the set current (set, not drawn), optionally reseeds the env
-    (its reset then already sees the context) and resets through the TorchRL env, whose transforms
-    write the first observation, ``("context", <name>)`` and ``"is_init"``. :meth:`step` repeats an
-    action on the dm_control env under it as ``DMControlWrapper`` does and assembles the observation
-    as :func:`make_env`'s transforms do: featurized, dm_control's state vector cast to float32
-    (``CatTensors`` then ``DoubleToFloat``); pixels, the ``RenderPixels`` frame through
-    ``ToTensorImage``. The episode ends with dm_control's time limit or after ``max_episode_steps``
-    (``StepCounter``). Its observations and rewards equal the TorchRL env's bit for bit
-    (``tests/test_episode_runner.py``), at a fraction of TorchRL's per-step cost: this is what
-    :func:`~torchrl_dali.envs.episodes.run_batched_episodes` steps, one per slot.
+    :meth:`start` resets into a context of the set (not drawn); :meth:`step` repeats an action on the
+    dm_control env as ``DMControlWrapper`` does and assembles the observation as :func:`make_env`'s
+    transforms do: bit for bit the TorchRL env's, at a fraction of its per-step cost (the slots of
+    :func:`~torchrl_dali.envs.episodes.run_batched_episodes`).
 
     Args:
         task, modality, action_repeat, max_episode_steps, image_size: as :func:`make_env`.
@@ -173,23 +182,22 @@ class EpisodeEnv:
     ):
         if not isinstance(contexts, ContextSet):
             raise TypeError(f"contexts must be a ContextSet, got {type(contexts).__name__}")
-        built = _build(
+        self.env = make_env(
             task,
             modality=modality,
             contexts=contexts,
             seed=seed,
             action_repeat=action_repeat,
             order="sequential",
-            observe_context=False,
             image_size=image_size,
-            fast_render=True,
-            context_seed=0,
             max_episode_steps=max_episode_steps,
         )
-        self.env, self.contexts = built.env, contexts
-        self.action_repeat, self.max_episode_steps = action_repeat, max_episode_steps
+        self.contexts, self.action_repeat, self.max_episode_steps = contexts, action_repeat, max_episode_steps
         self.obs_key = "observation" if modality == "featurized" else "pixels"
-        self._built = built
+        transforms = self.env.transform  # make_env's: [context, cat or render, exclude, (to image,) ...]
+        self._context, self._dm_env = transforms[0], self.env.base_env._env
+        self._state_keys = list(self.env.base_env.observation_spec.keys())
+        self._render, self._to_image = (transforms[1], transforms[3]) if modality == "pixels" else (None, None)
         self.rewards: list[float] = []
         self.steps = 0
         self._running = False  # an episode was started and has not ended
@@ -201,7 +209,7 @@ class EpisodeEnv:
     @property
     def physics(self):
         """The dm_control physics the episodes run on (the context is applied to its model in place)."""
-        return self._built.dm_env.physics
+        return self._dm_env.physics
 
     def start(self, index: int, seed: int | None = None) -> TensorDictBase:
         """Resets into context ``index`` of :attr:`contexts`; ``seed``: reseed the env first (a TorchRL ``set_seed``).
@@ -214,12 +222,11 @@ class EpisodeEnv:
             raise ValueError(
                 f"index must be an integer in [0, {len(self.contexts)}) (a context of the set), got {index!r}"
             )
-        context = self._built.context
         if seed is not None:
             # set_seed resets the base env at once: give that reset the episode's physics too
-            context.physics.apply(self.contexts[int(index)])
+            self._context.physics.apply(self.contexts[int(index)])
             self.env.set_seed(seed)
-        context.load_draw_state({"queue": [int(index)], "restart": False})
+        self._context.load_draw_state({"queue": [int(index)], "restart": False})
         self.rewards, self.steps, self._running = [], 0, True
         return self.env.reset()
 
@@ -234,10 +241,9 @@ class EpisodeEnv:
         """
         if not self._running:
             raise RuntimeError("no episode is running: start() one before stepping (and after each episode ends)")
-        built = self._built
         reward, last = 0, False
         for _ in range(self.action_repeat):
-            timestep = built.dm_env.step(action)
+            timestep = self._dm_env.step(action)
             if timestep.reward is not None:
                 reward = reward + timestep.reward
             if timestep.last():
@@ -245,11 +251,11 @@ class EpisodeEnv:
                 break
         self.rewards.append(reward)
         self.steps += 1
-        if built.render is None:
-            parts = [np.asarray(timestep.observation[k], np.float64).reshape(-1) for k in built.state_keys]
+        if self._render is None:
+            parts = [np.asarray(timestep.observation[k], np.float64).reshape(-1) for k in self._state_keys]
             obs = np.concatenate(parts).astype(np.float32)
         else:
-            obs = built.to_image._apply_transform(built.render._render())
+            obs = self._to_image._apply_transform(self._render._render())
         last = last or (self.max_episode_steps is not None and self.steps >= self.max_episode_steps)
         self._running = not last
         return obs, last
@@ -262,92 +268,7 @@ class EpisodeEnv:
         self.env.close()
 
 
-class _Built(NamedTuple):
-    """A :func:`make_env` env and the pieces of its pipeline that :class:`EpisodeEnv` steps by hand."""
-
-    env: TransformedEnv
-    dm_env: object  # the dm_control environment under the TorchRL wrapper
-    context: ContextTransform
-    state_keys: list[str]  # dm_control's observation entries, concatenated in this order (featurized)
-    render: RenderPixels | None  # pixels: the frame, then ToTensorImage
-    to_image: ToTensorImage | None
-
-
-def _build(
-    task,
-    *,
-    modality,
-    contexts,
-    seed,
-    action_repeat,
-    order,
-    observe_context,
-    image_size,
-    fast_render,
-    context_seed,
-    max_episode_steps,
-) -> _Built:
-    task_features(task)  # validates the task name
-    if modality not in MODALITIES:
-        raise ValueError(f"unknown modality {modality!r}; allowed modalities are {list(MODALITIES)}")
-    if order not in CONTEXT_ORDERS:
-        raise ValueError(f"unknown context order {order!r}; allowed orders are {list(CONTEXT_ORDERS)}")
-    if seed is not None:
-        check_int("seed", seed, minimum=0, maximum=MAX_SEED)
-    context_seed = check_int("context_seed", context_seed, minimum=0)
-    check_int("image_size", image_size, minimum=1)
-    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) or action_repeat < 1:
-        raise ValueError(f"action_repeat must be a positive integer, got {action_repeat!r}")
-    if max_episode_steps is not None and (
-        isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1
-    ):
-        raise ValueError(f"max_episode_steps must be None or a positive integer, got {max_episode_steps!r}")
-    if observe_context and modality != "featurized":
-        raise ValueError("observe_context=True needs modality='featurized'")
-    contexts = _as_context_set(task, contexts, context_seed)
-
-    from dm_control import suite
-
-    domain, task_name = task.split("-")
-    dm_env = suite.load(domain, task_name, task_kwargs={"random": seed})
-    index_physics(dm_env.physics, domain)  # the same rewards and observations, without per-step name lookups
-    if modality == "pixels":
-        _check_frame_size(dm_env.physics, image_size)
-    base = DMControlWrapper(dm_env, frame_skip=action_repeat)
-    state_keys = list(base.observation_spec.keys())
-    context_keys = [("context", name) for name in contexts.names]
-
-    context = ContextTransform(contexts, order=order)
-    transforms = [context]
-    render = to_image = None
-    if modality == "featurized":
-        cat_keys = state_keys + (context_keys if observe_context else [])
-        transforms += [
-            CatTensors(cat_keys, out_key="observation", del_keys=False, sort=False),
-            ExcludeTransform(*state_keys),
-        ]
-    else:
-        camera = _CAMERAS.get(domain, 0)
-        render = RenderPixels(image_size, image_size, camera_id=camera, fast=fast_render)
-        to_image = ToTensorImage(in_keys=["pixels"])
-        transforms += [render, ExcludeTransform(*state_keys), to_image]
-    transforms += [DoubleToFloat(), InitTracker(), StepCounter(max_steps=max_episode_steps), RewardSum()]
-    env = TransformedEnv(base, Compose(*transforms))
-    if seed is not None:
-        env.set_seed(seed)
-    return _Built(env, dm_env, context, state_keys, render, to_image)
-
-
-def _check_frame_size(physics, image_size: int) -> None:
-    """MuJoCo renders offscreen into a buffer of the model's ``offwidth x offheight``: larger frames fail."""
-    limit = min(int(physics.model.vis.global_.offwidth), int(physics.model.vis.global_.offheight))
-    if image_size > limit:
-        raise ValueError(
-            f"image_size must be an integer in [1, {limit}] (the task's offscreen buffer), got {image_size}"
-        )
-
-
-def _as_context_set(task: str, contexts: ContextsLike, seed: int) -> ContextSet:
+def _as_context_set(task: str, contexts, seed: int) -> ContextSet:
     if not isinstance(contexts, (str, ContextSet, Iterable)):
         raise TypeError(
             f"contexts must be a set name {list(CONTEXT_SET_NAMES)}, a ContextSet or a list of "
@@ -358,7 +279,5 @@ def _as_context_set(task: str, contexts: ContextsLike, seed: int) -> ContextSet:
             raise ValueError(f"the context set is for task {contexts.task!r}, not {task!r}")
         return contexts
     if isinstance(contexts, str):
-        if contexts not in CONTEXT_SET_NAMES:
-            raise ValueError(f"unknown context set {contexts!r}; allowed names are {list(CONTEXT_SET_NAMES)}")
         return ContextSet.from_name(task, contexts, seed=seed)
     return ContextSet(task, contexts)

@@ -1,21 +1,8 @@
-"""dm_control's reward and observation accessors with the names resolved once.
+"""dm_control's reward and observation accessors with the names resolved once (docs/envs.md).
 
-dm_control's tasks read the state through ``physics.named`` (e.g.
-``named.data.xpos['ball', ['x', 'z']]``), which parses and validates the names on
-every call. Without them dm_control's own step runs 1.7x faster on ball_in_cup
-and 1.2x on walker (``benchmarks/bench_evaluation.py --floor`` prints the rate with
-and without them). :func:`index_physics` binds, on one physics instance, versions of the
-domain's accessors that read the same array entries by integer index, resolved
-once from the model's names. They return the same values of the same types, so
-rewards and observations do not change by a bit (``tests/test_indexed_physics.py``
-compares each with dm_control's own method on random states, and whole episodes).
-
-Only the accessors' name lookups are replaced: the physics, the tasks and their
-reward functions are dm_control's. A domain without an entry here keeps its own
-accessors. The bound functions read ``physics.data`` / ``physics.model`` at every
-call, so they stay correct when a context changes the model in place
-(:class:`~torchrl_dali.envs.physics.ContextualPhysics`); the integer indices hold
-for the task's model, whose elements a context never adds or removes.
+:func:`index_physics` binds, on one physics, accessors that read the entries ``physics.named`` would look up
+by name at every call, by integer index: the same values of the same types (``tests/test_indexed_physics.py``),
+read from ``physics.data`` / ``physics.model`` at every call, so they follow a context applied in place.
 """
 
 from __future__ import annotations
@@ -58,24 +45,11 @@ def _ball_in_cup(physics) -> dict[str, Callable]:
 def _walker(physics) -> dict[str, Callable]:
     torso = physics.model.name2id("torso", "body")
     velocity = _sensor_indices(physics.model, ["torso_subtreelinvel"])[0]  # its x component
-
-    def torso_upright():
-        return physics.data.xmat[torso, _ZZ]
-
-    def torso_height():
-        return physics.data.xpos[torso, 2]
-
-    def horizontal_velocity():
-        return physics.data.sensordata[velocity]
-
-    def orientations():
-        return physics.data.xmat[1:, _XX_XZ].ravel()
-
     return {
-        "torso_upright": torso_upright,
-        "torso_height": torso_height,
-        "horizontal_velocity": horizontal_velocity,
-        "orientations": orientations,
+        "torso_upright": lambda: physics.data.xmat[torso, _ZZ],
+        "torso_height": lambda: physics.data.xpos[torso, 2],
+        "horizontal_velocity": lambda: physics.data.sensordata[velocity],
+        "orientations": lambda: physics.data.xmat[1:, _XX_XZ].ravel(),
     }
 
 
@@ -95,28 +69,14 @@ def _quadruped(physics) -> dict[str, Callable]:
 
     imu = sensors(enums.mjtSensor.mjSENS_GYRO, enums.mjtSensor.mjSENS_ACCELEROMETER)
     force_torque = sensors(enums.mjtSensor.mjSENS_FORCE, enums.mjtSensor.mjSENS_TORQUE)
-
-    def torso_upright_():
-        return np.asarray(physics.data.xmat[torso, _ZZ])
-
-    def torso_velocity():
-        return physics.data.sensordata[velocimeter]
-
-    def egocentric_state():
-        return np.hstack((physics.data.qpos[hinge_qpos], physics.data.qvel[hinge_qvel], physics.data.act))
-
-    def imu_():
-        return physics.data.sensordata[imu]
-
-    def force_torque_():
-        return np.arcsinh(physics.data.sensordata[force_torque])
-
     return {
-        "torso_upright": torso_upright_,
-        "torso_velocity": torso_velocity,
-        "egocentric_state": egocentric_state,
-        "imu": imu_,
-        "force_torque": force_torque_,
+        "torso_upright": lambda: np.asarray(physics.data.xmat[torso, _ZZ]),
+        "torso_velocity": lambda: physics.data.sensordata[velocimeter],
+        "egocentric_state": lambda: np.hstack(
+            (physics.data.qpos[hinge_qpos], physics.data.qvel[hinge_qvel], physics.data.act)
+        ),
+        "imu": lambda: physics.data.sensordata[imu],
+        "force_torque": lambda: np.arcsinh(physics.data.sensordata[force_torque]),
     }
 
 

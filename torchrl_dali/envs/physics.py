@@ -1,23 +1,9 @@
-"""Writes a context into a live dm_control model, with CARL's semantics.
+"""Writes a context into a live dm_control model, with CARL's semantics (docs/envs.md, "Physics semantics").
 
-This is the only code in the package that changes MuJoCo's model. CARL rebuilds the
-model from rewritten XML on every context change; we change the compiled
-model in place (thousands of times cheaper, see
-``benchmarks/bench_envs.py``) and then let MuJoCo recompute the constants it
-derives at compile time, so the result equals a model compiled from the
-edited XML (``tests/test_physics.py`` checks this field by field):
-
-- ``gravity`` g: ``opt.gravity = (0, 0, -g)``.
-- ``actuator_strength`` s: every actuator's gear is the task's own gear times
-  s. (CARL's XML edit reads the ``gear`` attribute and falls back to 1 when an
-  actuator inherits it from a default class, which silently turns
-  ball_in_cup's gear 5 into s; we scale what the compiled model holds.)
-- ``string_length`` L (ball_in_cup): the string tendon's range is ``[0, L]``
-  and the ball's body is shifted up by ``L_default - L``, so that at rest it
-  hangs at the end of the shorter string.
-
-The contexts are always applied relative to the unmodified task, so nothing
-of one episode's context leaks into the next.
+The only code that changes MuJoCo's model: in place, then ``mj_setConst``, equal to a model compiled from
+CARL's edited XML (``tests/test_physics.py``) and thousands of times cheaper. Gravity g: ``opt.gravity =
+(0, 0, -g)``; actuator strength s: the task's own gears times s; string length L (ball_in_cup): the tendon's
+range ``[0, L]``, the ball's body raised by ``L_default - L``. Always relative to the unmodified task.
 """
 
 from __future__ import annotations
@@ -75,12 +61,8 @@ class ContextualPhysics:
             _keep_ball_within_reach(env.task, self)
 
     def apply(self, context: Mapping[str, float]) -> None:
-        """Writes ``context`` (missing features: default) into the model.
-
-        Everything is validated before anything is written. The simulation
-        state (positions, velocities, actuator activations) is kept, so a
-        context can also change mid-episode.
-        """
+        """Writes ``context`` (missing features: default) into the model, validated first; the simulation
+        state is kept (a context can change mid-episode)."""
         context = validate_context(self.task, context)
         model = self._physics.model.ptr
         model.opt.gravity[:] = (0.0, 0.0, -context["gravity"])
@@ -102,50 +84,20 @@ class ContextualPhysics:
             model.tendon_lengthspring[self._string] = model.tendon_length0[self._string]
         self.context = context
 
-    @property
-    def string_length_ratio(self) -> float:
-        return self.context["string_length"] / self._length0
-
-    @property
-    def ball_shift(self) -> float:
-        """How far the ball's body is raised above its default position."""
-        return self._length0 - self.context["string_length"]
-
 
 def use_fast_rendering(physics) -> None:
-    """Turns off multisample anti-aliasing for ``physics``' offscreen frames.
-
-    Must run before the first frame: MuJoCo sizes the offscreen buffer when
-    the render context is created. Shadows and reflections are turned off per
-    frame with :data:`FAST_RENDER_FLAGS`.
-    """
+    """Turns off multisampling for ``physics``' offscreen frames (before the first frame: MuJoCo sizes the
+    buffer when the render context is created); :data:`FAST_RENDER_FLAGS` turn off the rest per frame."""
     physics.model.vis.quality.offsamples = 0
 
 
 def _keep_ball_within_reach(task, setter: ContextualPhysics) -> None:
-    """Makes ball_in_cup's initial ball position reachable by the string, in a bounded number of draws.
-
-    dm_control's ``BallInCup.initialize_episode`` draws the ball's position
-    until it touches nothing, without bound: with a long string the ball's body
-    sits lower, and from ``L = 0.975`` every draw is under the floor, so reset
-    never returns. :func:`_draw_ball` is that draw (same random numbers, same
-    order) with at most ``_MAX_PLACEMENT_DRAWS`` tries.
-
-    dm_control draws the ball's initial position in a box that a string of the
-    default length 0.3 always reaches; a shorter string would snap the ball
-    back in the first step. After the task's own draw (its random state, its
-    collision check), when the string is shorter than the default, the ball is
-    placed at its drawn offset from the cup's string anchor (as in the default
-    model) scaled by ``L / L_default``: the initial distribution keeps its
-    shape and every initial state is reachable. If the scaled ball would sink
-    into the cup by more than a few millimetres, the task draws again; strings
-    of a few centimetres leave almost no room beside the cup, and after
-    ``_MAX_DRAWS`` failed draws the ball starts at rest, hanging from the cup.
-    """
+    """ball_in_cup's initial ball position: dm_control's draw with bounded tries (:func:`_draw_ball`), its offset
+    from the cup scaled by ``L / L_default`` for a shorter string (docs/envs.md, "Physics semantics")."""
 
     def initialize_episode(physics):
         _draw_ball(task, physics, setter.context)
-        ratio = setter.string_length_ratio
+        ratio = setter.context["string_length"] / setter._length0
         if ratio >= 1.0:
             return
         qpos = physics.named.data.qpos
@@ -153,7 +105,7 @@ def _keep_ball_within_reach(task, setter: ContextualPhysics) -> None:
             anchor = physics.named.data.site_xpos["cup", ["x", "z"]]
             ball = physics.named.data.site_xpos["ball", ["x", "z"]]
             # Where the task's draw puts the ball in the unmodified model.
-            drawn = ball - (0.0, setter.ball_shift)
+            drawn = ball - (0.0, setter._length0 - setter.context["string_length"])
             qpos[["ball_x", "ball_z"]] += anchor + ratio * (drawn - anchor) - ball
             physics.after_reset()
             if _penetration(physics) < _MAX_PENETRATION:

@@ -40,33 +40,15 @@ def _dm_control_env(transform: Transform):
 class ContextTransform(Transform):
     """Draws a context from a set at every reset and applies it in place.
 
-    The context is written into the live MuJoCo model of the parent
-    dm_control environment *before* the base environment resets, so the
-    episode's initial state and first observation already come from the new
-    physics. The ground truth is written under ``("context", <name>)`` (float32,
-    shape ``[1]``) at reset and at every step, and declared in the observation
-    spec; it is not part of the agent's ``"observation"``.
+    The context is written into the live MuJoCo model *before* the base environment resets, so the
+    episode's initial state and first observation already come from the new physics. The ground truth
+    goes under ``("context", <name>)`` (float32, shape ``[1]``, declared in the observation spec) at reset
+    and at every step; it is not part of the agent's ``"observation"``.
 
-    Order of the contexts:
-
-    - ``"cycle"`` (default): every context once per pass, in a fresh random
-      order each pass (balanced coverage of the set);
-    - ``"uniform"``: an independent uniform draw at every reset;
-    - ``"sequential"``: the set's own order, repeated (for evaluation).
-
-    Random draws use the dm_control task's random state, which
-    ``env.set_seed(seed)`` replaces: the same seed replays the same context
-    sequence and initial states, and the workers of a ``ParallelEnv`` (worker
-    0 seeded ``seed``, each next worker the next seed of TorchRL's seed chain)
-    each get their own sequence. Reseeding restarts the sequence.
-
-    The transform must sit directly on a (non-batched) dm_control env; build
-    ``ParallelEnv(n, lambda: make_env(...))`` to run several, each worker with
-    its own transform.
-
-    Args:
-        contexts: the contexts to draw from.
-        order: one of ``"cycle"``, ``"uniform"``, ``"sequential"``.
+    ``contexts`` are drawn in ``order`` (:data:`CONTEXT_ORDERS`) from the dm_control task's random state,
+    which ``env.set_seed(seed)`` replaces (the same seed replays the same contexts; reseeding restarts them).
+    The transform must sit directly on a non-batched dm_control env: ``ParallelEnv(n, lambda: make_env(...))``
+    runs several (docs/envs.md, "ContextTransform").
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
@@ -107,7 +89,6 @@ class ContextTransform(Transform):
         """The context of the current episode (``None`` before the first reset)."""
         return None if self._index is None else self.contexts[self._index]
 
-    # Drawing -----------------------------------------------------------------
     def _next_index(self) -> int:
         rng = _dm_control_env(self).task.random
         if rng is not self._rng:  # new env, or reseeded: restart the sequence
@@ -120,9 +101,8 @@ class ContextTransform(Transform):
         return self._queue.pop(0)
 
     def draw_state(self) -> dict:
-        """Where the context sequence stands: the pending draws of this pass,
-        and whether the next reset restarts the sequence (new or reseeded env).
-        With the task's random state, it fixes what the next reset draws."""
+        """The pending draws of this pass and whether the next reset restarts the sequence (new or reseeded
+        env): with the task's random state, what the next reset draws."""
         restart = self._rng is None or self._rng is not _dm_control_env(self).task.random
         return {"queue": list(self._queue), "restart": restart}
 
@@ -143,7 +123,6 @@ class ContextTransform(Transform):
         # One tensor per feature and episode, shared by all its steps.
         self._current = self._values[self._index].clone().unbind(0)
 
-    # Transform hooks ---------------------------------------------------------
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
         self.set_context_index(self._next_index())
         return tensordict
@@ -162,38 +141,22 @@ class ContextTransform(Transform):
         return self._write(next_tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec["context"] = Composite(
-            {
-                name: Unbounded(shape=(1,), dtype=torch.float32, device=observation_spec.device)
-                for name in self.contexts.names
-            },
-            device=observation_spec.device,
-        )
+        device = observation_spec.device
+        spec = {name: Unbounded(shape=(1,), dtype=torch.float32, device=device) for name in self.contexts.names}
+        observation_spec["context"] = Composite(spec, device=device)
         return observation_spec
 
     def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(task={self.contexts.task!r}, "
-            f"num_contexts={len(self.contexts)}, order={self.order!r})"
-        )
+        task, n = self.contexts.task, len(self.contexts)
+        return f"{type(self).__name__}(task={task!r}, num_contexts={n}, order={self.order!r})"
 
 
 class RenderPixels(Transform):
-    """Renders the dm_control scene under ``"pixels"`` once per agent step.
+    """Renders the dm_control scene under ``out_key`` once per agent step (after the action repeat).
 
-    Rendering after the action repeat, not inside it (as dm_control's pixel
-    wrapper under a repeating env would), costs one frame per agent step.
-    The frame is ``uint8`` of shape ``[height, width, 3]``, rendered directly
-    at that size; ``fast=True`` turns off multisampling, shadows and
-    reflections (about 7x faster on a software renderer, see
+    The frame is ``uint8`` ``[height, width, 3]``, rendered at that size from ``camera_id``; ``fast=True``
+    turns off multisampling, shadows and reflections (about 7x faster on a software renderer,
     ``benchmarks/bench_envs.py``).
-
-    Args:
-        height: frame height in pixels.
-        width: frame width in pixels.
-        camera_id: the dm_control camera.
-        fast: use the fast render settings.
-        out_key: where the frame goes.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
@@ -204,14 +167,7 @@ class RenderPixels(Transform):
         torch.Size([64, 64, 3])
     """
 
-    def __init__(
-        self,
-        height: int = 64,
-        width: int = 64,
-        camera_id: int = 0,
-        fast: bool = True,
-        out_key: str = "pixels",
-    ):
+    def __init__(self, height: int = 64, width: int = 64, camera_id: int = 0, fast: bool = True, out_key="pixels"):
         super().__init__(in_keys=[], out_keys=[out_key])
         self.height, self.width, self.camera_id, self.fast = height, width, camera_id, fast
         self._physics = None
@@ -221,12 +177,8 @@ class RenderPixels(Transform):
             self._physics = _dm_control_env(self).physics
             if self.fast:
                 use_fast_rendering(self._physics)
-        frame = self._physics.render(
-            self.height,
-            self.width,
-            camera_id=self.camera_id,
-            render_flag_overrides=FAST_RENDER_FLAGS if self.fast else None,
-        )
+        flags = FAST_RENDER_FLAGS if self.fast else None
+        frame = self._physics.render(self.height, self.width, camera_id=self.camera_id, render_flag_overrides=flags)
         return torch.from_numpy(frame.copy())
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -236,11 +188,6 @@ class RenderPixels(Transform):
         return next_tensordict.set(self.out_keys[0], self._render())
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        observation_spec[self.out_keys[0]] = Bounded(
-            low=0,
-            high=255,
-            shape=(self.height, self.width, 3),
-            dtype=torch.uint8,
-            device=observation_spec.device,
-        )
+        shape, device = (self.height, self.width, 3), observation_spec.device
+        observation_spec[self.out_keys[0]] = Bounded(low=0, high=255, shape=shape, dtype=torch.uint8, device=device)
         return observation_spec
