@@ -1,8 +1,5 @@
-"""Names the commands need before any work (argparse choices and defaults), in a module free of torch.
-
-``torchrl-dali <command> --help`` and argument errors must answer without importing torch or
-torchrl (seconds on a loaded machine). The modules that own these names re-export them:
-:data:`torchrl_dali.envs.contexts.REGIMES`, :data:`torchrl_dali.evaluation.aggregate.DEFAULT_REPS`, ...
+"""Names the commands need before any work (argparse choices and defaults), in a module free of torch, so that
+``torchrl-dali <command> --help`` answers without importing torch; the modules that own them re-export them.
 
 >>> from torchrl_dali._constants import TRAIN_PRESETS, REGIMES
 >>> TRAIN_PRESETS, REGIMES
@@ -10,19 +7,6 @@ torchrl (seconds on a loaded machine). The modules that own these names re-expor
 """
 
 from __future__ import annotations
-
-__all__ = [
-    "ACTIONS",
-    "CONTEXT_SET_NAMES",
-    "DECODER_CONTEXTS",
-    "DEFAULT_REPS",
-    "MODALITIES",
-    "REGIMES",
-    "SIGNS",
-    "TASK_NAMES",
-    "TRAIN_PRESETS",
-    "VARIANT_NAMES",
-]
 
 #: Evaluation regimes of a context (see :func:`torchrl_dali.envs.contexts.regime`).
 REGIMES = ("interpolate", "extrapolate", "mixed")

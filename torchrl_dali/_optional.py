@@ -29,21 +29,6 @@ def checkout_root() -> Path | None:
     return None
 
 
-def install_hint(extra: str) -> str:
-    """How to install ``extra``: an editable install from a checkout (the package need not be on an index).
-
-    Examples:
-        >>> from torchrl_dali._optional import checkout_root, install_hint
-        >>> install_hint("eval") == (f'pip install -e "{checkout_root()}[eval]"' if checkout_root() else
-        ...                          'pip install "torchrl-dali[eval]"')
-        True
-    """
-    root = checkout_root()
-    if root is None:
-        return f'pip install "torchrl-dali[{extra}]"'
-    return f'pip install -e "{root}[{extra}]"'
-
-
 def require(module: str) -> ModuleType:
     """Imports ``module`` or raises an ``ImportError`` saying how to install it.
 
@@ -56,17 +41,21 @@ def require(module: str) -> ModuleType:
         return importlib.import_module(module)
     except ImportError as error:
         top = module.split(".")[0]
-        extra = EXTRAS.get(top)
-        hint = install_hint(extra) if extra else f"pip install {top}"
+        extra, root = EXTRAS.get(top), checkout_root()
+        if extra is None:
+            hint = f"pip install {top}"
+        elif root is None:
+            hint = f'pip install "torchrl-dali[{extra}]"'
+        else:  # a checkout: an editable install (the package need not be on an index)
+            hint = f'pip install -e "{root}[{extra}]"'
         raise ImportError(f"{module!r} is needed for this feature but is not installed: {hint}") from error
 
 
 def require_extra(extra: str) -> None:
-    """Imports every module of the extra ``extra`` now, so that a missing one stops a command before any work.
+    """Imports every module of the extra ``extra`` now (a missing one stops a command before any work).
 
     Raises:
-        ValueError: an unknown extra.
-        ImportError: a module of the extra is not installed (the message says how to install it).
+        ValueError: an unknown extra. ImportError: a missing module (the message says how to install it).
     """
     modules = [module for module, owner in EXTRAS.items() if owner == extra]
     if not modules:

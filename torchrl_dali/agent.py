@@ -61,36 +61,24 @@ CROSS_CONTEXT_WEIGHT = 0.1
 class AgentConfig:
     """Hyper-parameters (DreamerV3 paper values unless noted; every field is a ``make_agent`` override).
 
-    Context (DALI, paper Appendix C): ``context_dim`` 8, ``encoder_hidden`` 256,
-    ``forward_hidden`` 128 x ``forward_layers`` 2 (``None``: the size preset's
-    ``context_hidden`` / ``forward_hidden``: the paper's for ``"small"``), ``lambda_cross`` (``None``:
-    the variant's 0 or 1), ``history`` / ``fd_targets`` / ``cross_targets`` (``None``: the loss's
-    defaults, see :class:`DALIWorldModelLoss`: L_FD at every step and, for the χ variants, L_cross at the
-    segment end only; ``"all"`` / ``"end"`` choose), ``cross_context_norm`` (``None``: ĉ as it is,
-    Eq. 2; ``"batch"``: standardised over the batch) and ``cross_context_weight`` (the weight of L_cross's
-    ĉ-term; ``None``: :data:`CROSS_CONTEXT_WEIGHT` = 0.1, not Eq. 2's 1: with weight 1 L_cross shrinks ĉ into
-    ``W_z`` and the trained encoder reads the context worse than its initial weights; the encoder study,
-    docs/results/encoder_learning/README.md), ``shallow_input`` where a shallow
-    variant feeds its context: ``"posterior"`` (the paper, §4) or ``"recurrence"`` (the GRU input at every
-    step instead, as the authors' code does; docs/index.md), ``posterior_context_gradient`` False (True:
-    L_cross also trains φ through the shallow posterior, θ frozen, one reading of §4.3; see
-    :class:`DALIWorldModelLoss` and docs/results.md), ``freeze_context`` False (True: the context group,
-    φ with the forward model and the cross-modal maps, keeps its initial weights, as in the authors'
-    published code, where no optimizer holds them; the encoder's token statistics still follow the
-    data; an ablation, docs/results.md). World model: ``unimix`` 0.01,
-    ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
-    Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95,
-    ``entropy_bonus`` 3e-4, ``use_reinforce`` False (dynamics backprop for
-    continuous actions), ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1,
-    ``imagination_starts`` ``None`` (imagine from every posterior state of the
-    replay sample, as DreamerV3; an integer: from a random subset of that many,
-    drawn anew at each update: cheaper, not in the paper).
-    Recurrence: ``rollout_backend`` ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"``
-    (its ``compile_rollout("scan")``: the same values and draws, compiled at the first update;
-    :meth:`ContextWorldModel.set_rollout_backend`).
-    Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
-    given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
-    1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
+    Context (DALI, Appendix C): ``context_dim`` 8; ``encoder_hidden`` / ``forward_hidden`` (``None``: the size
+    preset's, the paper's 256 / 128 for ``"small"``), ``forward_layers`` 2; ``lambda_cross`` (``None``: the
+    variant's 0 or 1); ``history``, ``fd_targets``, ``cross_targets`` (``None``: :class:`DALIWorldModelLoss`'s
+    defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``cross_context_norm``
+    (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
+    ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
+    docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
+    GRU input, as the authors' code); ``posterior_context_gradient`` False (True: L_cross also trains φ
+    through the shallow posterior, θ frozen); ``freeze_context`` False (True: φ, the forward model and the
+    cross maps keep their initial weights, as in the authors' code); docs/index.md.
+    World model: ``unimix`` 0.01, ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
+    Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95, ``entropy_bonus`` 3e-4, ``use_reinforce``
+    False, ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1, ``imagination_starts`` ``None`` (every
+    posterior state, as DreamerV3; an integer: a random subset of that many per update, not in the paper).
+    ``rollout_backend`` ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"`` (its compiled
+    ``compile_rollout("scan")``, the same values). Adam: ``lr_world_model`` 1e-4, ``lr_context`` (α_g) 1e-4,
+    ``lr_actor`` / ``lr_critic`` 3e-5, ``eps_model`` / ``eps_behaviour`` 1e-8 / 1e-5, gradient-norm clips
+    ``clip_model`` / ``clip_behaviour`` 1000 / 100. ``task``: cRSSM's task (``None``: read from the env).
 
     Examples:
         >>> from torchrl_dali import AgentConfig, make_agent, make_env
@@ -144,17 +132,15 @@ class Agent:
 
     Attributes:
         variant, config, size: what was built.
-        world_model: the :class:`ContextWorldModel` (θ).
-        context: the context source (``None``, :class:`GroundTruthContext`, :class:`InferredContext`).
-        forward_model, cross_maps: DALI's ``f^w_φ`` and ``W_z, W_ĉ`` (or ``None``).
-        actor, critic: the behaviour networks.
+        world_model: the :class:`ContextWorldModel` (θ); context: the context source (``None``,
+            :class:`GroundTruthContext`, :class:`InferredContext`); forward_model, cross_maps: DALI's ``f^w_φ``
+            and ``W_z, W_ĉ`` (or ``None``); actor, critic: the behaviour networks.
         policy: the acting :class:`ContextPolicy` (a TensorDictModule for collectors).
-        world_model_loss: :class:`DALIWorldModelLoss` (world model + context losses).
-        actor_loss: :class:`DALIActorLoss`; value_loss: TorchRL's ``DreamerV3ValueLoss``.
-        target_updater: the slow critic's ``SoftUpdate``.
-        param_groups: ``{"world_model", "context", "actor", "critic"}`` -> parameters (disjoint; with
-            ``freeze_context`` the context group's do not require gradients and no optimizer gets them).
-        learning_rates: the learning rate of each group.
+        world_model_loss, actor_loss, value_loss, target_updater: :class:`DALIWorldModelLoss` (world model +
+            context losses), :class:`DALIActorLoss`, TorchRL's ``DreamerV3ValueLoss`` and the slow critic's
+            ``SoftUpdate``.
+        param_groups, learning_rates: ``{"world_model", "context", "actor", "critic"}`` -> disjoint parameters
+            (``freeze_context``: the context group's require no gradients), and each group's learning rate.
 
     Examples:
         One update of a tiny DALI-S-χ on random walker-like sequences (:mod:`torchrl_dali.testing`):
@@ -195,16 +181,9 @@ class Agent:
 
     def modules(self) -> nn.ModuleDict:
         """Every module of the agent in one :class:`~torch.nn.ModuleDict` (shared parameters appear once)."""
-        return nn.ModuleDict(
-            {
-                "world_model_loss": self.world_model_loss,  # world model, context source, forward model, cross maps
-                "actor_loss": self.actor_loss,
-                "value_loss": self.value_loss,  # critic and slow critic
-                "policy": self.policy,
-                "actor": self.actor,
-                "critic": self.critic,
-            }
-        )
+        # the world-model loss holds the world model and the context pieces; the value loss the (slow) critic
+        names = ("world_model_loss", "actor_loss", "value_loss", "policy", "actor", "critic")
+        return nn.ModuleDict({name: getattr(self, name) for name in names})
 
     @property
     def device(self) -> torch.device:
@@ -214,8 +193,8 @@ class Agent:
     def to(self, device: str | torch.device) -> Agent:
         """Moves every module, parameter and buffer (slow critic, running statistics included) to ``device``.
 
-        The parameters keep their identity (their data moves), so :attr:`param_groups` and an optimizer
-        built from them stay valid; build optimizers after the move all the same (their state is not moved).
+        The parameters keep their identity, so :attr:`param_groups` stay valid (build optimizers after the move:
+        their state is not moved).
 
         Raises:
             RuntimeError: a parameter did not move (a module that replaces its parameters on a device
@@ -223,7 +202,6 @@ class Agent:
                 or the update was recorded as a CUDA graph on another device.
 
         Examples:
-            >>> import torch
             >>> from torchrl_dali.envs import make_env
             >>> agent = make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4)
             >>> agent.to("cpu").device
@@ -250,9 +228,8 @@ class Agent:
         return self
 
     def _refresh_target_updater(self) -> None:
-        # TorchRL's SoftUpdate caches the tensors of the slow critic and of its source when it is built (private
-        # `_sources_val` / `_targets_val`): after a device move they are the old device's. Re-read them from the
-        # loss (a new SoftUpdate would also copy critic -> slow critic, resetting the slow critic).
+        # SoftUpdate caches the slow critic's and its source's tensors (private `_sources_val` / `_targets_val`):
+        # re-read them after a device move (a new SoftUpdate would also reset the slow critic to the critic).
         updater = self.target_updater
         for attr, prop in (("_sources_val", "_sources"), ("_targets_val", "_targets")):
             cached = updater.__dict__.get(attr)
@@ -267,13 +244,9 @@ class Agent:
         return self.policy.primer()
 
     def prime_env(self, env: EnvBase) -> TransformedEnv:
-        """``env`` with the primer appended (what a collector for :attr:`policy` needs).
-
-        A :class:`~torchrl.envs.TransformedEnv` gets the primer appended in place (and is returned).
-        """
+        """``env`` (in place for a ``TransformedEnv``) with the primer that collecting with :attr:`policy` needs."""
         if isinstance(env, TransformedEnv):
-            env.append_transform(self.primer())
-            return env
+            return env.append_transform(self.primer())
         return TransformedEnv(env, self.primer())
 
     def sample_length(self, sequence_length: int) -> int:
@@ -282,11 +255,8 @@ class Agent:
 
     @property
     def history(self) -> int:
-        """The leading steps of a replay sample that only feed context windows (``K - 1`` for DALI, else 0).
-
-        A replay buffer pads them with zeros before an episode start
-        (``make_replay_buffer(..., history=agent.history)``), so world-model steps start anywhere.
-        """
+        """The leading steps of a replay sample that only feed context windows (``K - 1`` for DALI, else 0), which
+        ``make_replay_buffer(..., history=agent.history)`` zero-pads before an episode start."""
         return self.world_model_loss.history
 
     def optimizer(self, optimizer_class=torch.optim.Adam, **kwargs) -> torch.optim.Optimizer:
@@ -339,24 +309,17 @@ class Agent:
         """Opt-in :func:`torch.compile` (eager by default).
 
         Args:
-            scope: ``"steps"`` compiles one step of the world-model rollout
-                (TorchRL's ``compile_rollout("step")``) and one imagination step
-                (:meth:`DALIActorLoss.compile_imagination`): quick to compile;
-                ``"update"`` compiles the whole :meth:`forward_backward` (faster,
-                but it took minutes to compile on a 2-core CPU);
-                ``"update+cudagraphs"`` (CUDA only) as TorchRL 0.15's DreamerV3 recipe
-                (``DreamerV3OptimizationStepper``): the compiled forward + backward recorded as one
-                CUDA graph (tensordict's ``CudaGraphModule``) and replayed at each update; the gradient
-                clipping, optimizer step and slow-critic update run after it. The gradients become the
-                graph's static buffers (zeroed inside it, never set to ``None``), and the samples must
-                keep their shapes (``[B, T]`` of the replay buffer).
-            warmup: ``"update+cudagraphs"``: the call that records the graph (the calls before it run
-                the compiled function, and compile it).
+            scope: ``"steps"`` compiles one rollout step (TorchRL's ``compile_rollout("step")``) and one
+                imagination step (:meth:`DALIActorLoss.compile_imagination`): quick to compile; ``"update"``
+                the whole :meth:`forward_backward` (faster; minutes to compile on a 2-core CPU);
+                ``"update+cudagraphs"`` (CUDA), as TorchRL 0.15's ``DreamerV3OptimizationStepper``: the compiled
+                forward + backward recorded as one CUDA graph (``CudaGraphModule``) and replayed at each update,
+                its gradients static buffers (zeroed inside it), the samples of fixed shape.
+            warmup: ``"update+cudagraphs"``: the call that records the graph (the calls before compile it).
             **compile_kwargs: forwarded to :func:`torch.compile`.
 
         Raises:
-            ValueError: an unknown scope, or ``"update+cudagraphs"`` for an agent that is not on a CUDA
-                device (move it first: :meth:`to`).
+            ValueError: an unknown scope, or ``"update+cudagraphs"`` off a CUDA device (:meth:`to` it first).
         """
         if scope == "steps":
             if self.world_model.rollout_backend == "loop":  # the "scan" backend is compiled already
@@ -401,21 +364,10 @@ def _find_task(env: EnvBase) -> str | None:
     return None
 
 
-def _spec_shape(spec, batch_dims: int) -> tuple[int, ...]:
-    return tuple(spec.shape[batch_dims:])
-
-
 def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str = "") -> None:
-    """The one check of an :class:`AgentConfig`'s choices and their fit to ``variant``, run by :func:`make_agent`
-    and by a run's config (``TrainConfig.validate``, with ``prefix="agent."``, so errors name ``agent.<field>``).
-
-    It checks the named choices (``fd_targets``, ``cross_targets``, ``cross_context_norm``, ``task``,
-    ``rollout_backend``) and what the
-    variant can act on (:func:`~torchrl_dali.modules.variants.check_shallow_input`,
-    :func:`~torchrl_dali.modules.variants.check_posterior_context_gradient`,
-    :func:`~torchrl_dali.modules.variants.check_freeze_context`,
-    :func:`~torchrl_dali.modules.variants.check_context_settings`). The numeric ranges of a run's ``agent.*``
-    are :data:`~torchrl_dali.training.config_checks.AGENT_BOUNDS`.
+    """The one check of an :class:`AgentConfig`'s choices and their fit to ``variant`` (the ``check_*`` of
+    :mod:`torchrl_dali.modules.variants`), run by :func:`make_agent` and a run's config (``prefix="agent."``);
+    a run's numeric ranges are :data:`~torchrl_dali.training.config_checks.AGENT_BOUNDS`.
 
     Raises:
         ValueError: the first bad option, named (with ``prefix``) with what is allowed.
@@ -470,11 +422,9 @@ def make_agent(
     """Builds the world model, context pieces, actor, critic, acting policy and losses of a variant.
 
     Args:
-        variant: one of ``dreamer-dr``, ``crssm-s``, ``crssm-d``, ``dali-s``,
-            ``dali-s-x``, ``dali-d``, ``dali-d-x``.
-        env: the environment (e.g. :func:`torchrl_dali.envs.make_env`); its specs
-            give the observation (``"observation"``: featurized, ``"pixels"``)
-            and action sizes, its :class:`ContextTransform` the task of cRSSM.
+        variant: one of ``dreamer-dr``, ``crssm-s``, ``crssm-d``, ``dali-s``, ``dali-s-x``, ``dali-d``, ``dali-d-x``.
+        env: e.g. :func:`torchrl_dali.envs.make_env`'s; its specs give the observation (``"observation"`` or
+            ``"pixels"``) and action sizes, its :class:`ContextTransform` cRSSM's task.
         size: ``"small"`` (the paper's), ``"tiny"`` or a :class:`ModelSize`.
         window: the context history ``K``.
         device: where the agent lives (``None``: the CPU, where it is built; else :meth:`Agent.to` it,
@@ -510,15 +460,11 @@ def make_agent(
     config = AgentConfig(**overrides)
     check_agent_options(variant, config)
     size = get_preset(size)
-    batch_dims = len(env.batch_size)
     spec = env.observation_spec
-    if "observation" in spec.keys():
-        obs_key = "observation"
-    elif "pixels" in spec.keys():
-        obs_key = "pixels"
-    else:
+    obs_key = next((key for key in ("observation", "pixels") if key in spec.keys()), None)
+    if obs_key is None:
         raise ValueError(f"the env has neither an 'observation' nor a 'pixels' entry: {list(spec.keys())}")
-    obs_shape = _spec_shape(spec[obs_key], batch_dims)
+    obs_shape = tuple(spec[obs_key].shape[len(env.batch_size) :])
     action_spec = env.action_spec
     action_dim = action_spec.shape[-1]
     low = high = None
@@ -527,6 +473,7 @@ def make_agent(
         high = action_spec.space.high.reshape(-1, action_dim)[0].float()
 
     context = None
+    context_dim = config.context_dim if variant.learns_context else 0
     if variant.source == "ground_truth":
         task = config.task or _find_task(env)
         if task is None:
@@ -535,10 +482,7 @@ def make_agent(
                 f"pass task=... (the env has no ContextTransform to read it from)"
             )
         context = GroundTruthContext(task, variant.name)
-    if variant.source == "ground_truth":
         context_dim = context.dim
-    else:
-        context_dim = config.context_dim if variant.learns_context else 0
     world_model = ContextWorldModel(
         obs_shape,
         action_dim,
@@ -552,20 +496,11 @@ def make_agent(
     forward_model = cross_maps = None
     if variant.learns_context:
         token_features = world_model.embed_dim if world_model.pixels else obs_shape[0]
-        encoder = ContextEncoder(
-            token_features + action_dim,
-            config.context_dim,
-            config.encoder_hidden or size.context_hidden,
-            max_window=max(256, window),
-        )
+        hidden = config.encoder_hidden or size.context_hidden
+        encoder = ContextEncoder(token_features + action_dim, config.context_dim, hidden, max_window=max(256, window))
         context = InferredContext(encoder, window)
-        forward_model = ForwardModel(
-            token_features,
-            action_dim,
-            config.context_dim,
-            config.forward_hidden or size.forward_hidden,
-            config.forward_layers,
-        )
+        hidden = config.forward_hidden or size.forward_hidden
+        forward_model = ForwardModel(token_features, action_dim, config.context_dim, hidden, config.forward_layers)
     lambda_cross = variant.lambda_cross if config.lambda_cross is None else config.lambda_cross
     if variant.learns_context and lambda_cross:
         cross_maps = CrossModalMaps(config.context_dim, size.state_dim)
@@ -622,10 +557,7 @@ def make_agent(
     )
     target_updater = SoftUpdate(value_loss, tau=config.slow_critic_tau)
 
-    context_params = []
-    for module in (context, forward_model, cross_maps):
-        if module is not None:
-            context_params += list(module.parameters())
+    context_params = [p for m in (context, forward_model, cross_maps) if m is not None for p in m.parameters()]
     if config.freeze_context:
         for p in context_params:
             p.requires_grad_(False)
@@ -635,12 +567,7 @@ def make_agent(
         "actor": list(actor.parameters()),
         "critic": [p for p in value_loss.parameters() if p.requires_grad],
     }
-    learning_rates = {
-        "world_model": config.lr_world_model,
-        "context": config.lr_context,
-        "actor": config.lr_actor,
-        "critic": config.lr_critic,
-    }
+    learning_rates = {name: getattr(config, f"lr_{name}") for name in param_groups}
     agent = Agent(
         variant=variant,
         config=config,

@@ -1,20 +1,8 @@
 """The one place where a run's ``device`` is checked: :func:`resolve_device`.
 
-A run (``TrainConfig.device``, ``--set device=...``), :func:`~torchrl_dali.agent.make_agent` (``device=``)
-and :func:`~torchrl_dali.evaluation.runs.load_run` (``device=``) all resolve their device here, before any
-work is done, so that ``device=cuda`` on a machine without CUDA fails at once with a message that says so
-(instead of deep inside the first update).
-
->>> resolve_device("cpu")
-device(type='cpu')
->>> resolve_device("cuda:99")  # without CUDA: "... CUDA is not available on this machine ..."
-Traceback (most recent call last):
-...
-ValueError: device 'cuda:99' is not available: ...
->>> resolve_device("gpu")
-Traceback (most recent call last):
-...
-ValueError: invalid device 'gpu' ...
+A run (``TrainConfig.device``), :func:`~torchrl_dali.agent.make_agent` and
+:func:`~torchrl_dali.evaluation.runs.load_run` resolve their ``device=`` here, before any work, so that
+``device=cuda`` on a machine without CUDA fails at once with a message that says so.
 """
 
 from __future__ import annotations
@@ -33,6 +21,14 @@ def resolve_device(device: str | torch.device) -> torch.device:
     Raises:
         ValueError: not a device name (e.g. ``"gpu"``), a type other than :data:`DEVICE_TYPES`, CUDA (or MPS)
             not available, or a CUDA index beyond the visible devices; the message names the device.
+
+    Examples:
+        >>> resolve_device("cpu")
+        device(type='cpu')
+        >>> resolve_device("gpu")
+        Traceback (most recent call last):
+        ...
+        ValueError: invalid device 'gpu' ...
     """
     try:
         resolved = torch.device(device)
@@ -64,6 +60,4 @@ def resolve_device(device: str | torch.device) -> torch.device:
 def same_device(actual: torch.device, wanted: torch.device) -> bool:
     """Whether a tensor on ``actual`` is on ``wanted`` (``cuda`` without an index matches every ``cuda:i``)."""
     actual, wanted = torch.device(actual), torch.device(wanted)
-    if actual.type != wanted.type:
-        return False
-    return wanted.index is None or actual.index is None or actual.index == wanted.index
+    return actual.type == wanted.type and (wanted.index is None or actual.index in (None, wanted.index))

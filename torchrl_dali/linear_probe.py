@@ -1,17 +1,7 @@
 """The linear probe's statistics: a closed-form ridge fit (:func:`ridge_probe`) and R² (:func:`r2_score`).
 
-A leaf (torch only), shared by the training-time probe of ĉ
-(:mod:`~torchrl_dali.training.context_monitor`) and the evaluation's probes
-(:mod:`~torchrl_dali.evaluation.probe`, :mod:`~torchrl_dali.evaluation.identifiability`,
-:mod:`~torchrl_dali.evaluation.encoder_instrument`), so that every figure of "how well does ĉ
-read the context" comes from the same fit and the same score.
-
->>> import torch
->>> x = torch.randn(200, 4, generator=torch.Generator().manual_seed(0))
->>> y = x[:, :2] * 3.0 - 1.0
->>> probe = ridge_probe(x[:100], y[:100], l2=1e-6)
->>> r2_score(probe(x[100:]), y[100:]).gt(0.999).tolist()
-[True, True]
+A leaf (torch only) shared by the training-time probe of ĉ and the evaluation's probes, so that every
+figure of "how well does ĉ read the context" comes from the same fit and the same score.
 """
 
 from __future__ import annotations
@@ -36,16 +26,9 @@ class LinearProbe:
 
 
 def ridge_probe(features: Tensor, targets: Tensor, l2: float = 1e-3) -> LinearProbe:
-    """Closed-form ridge regression (float64), the penalty scaled to standardised features.
-
-    Minimises ``mean ||y - x W - b||² + l2 * ||W diag(std_x)||²``: features
-    are centred and scaled before the solve so ``l2`` does not depend on
-    their units; the bias is not penalised.
-
-    Args:
-        features: ``[N, F]``.
-        targets: ``[N, P]``.
-        l2: ridge penalty, ``>= 0``.
+    """Closed-form ridge regression (float64): minimises ``mean ||y - x W - b||² + l2 * ||W diag(std_x)||²``
+    from ``features`` ``[N, F]`` to ``targets`` ``[N, P]`` (the penalty ``l2 >= 0`` on standardised features, so it
+    does not depend on their units; the bias is free).
 
     Examples:
         >>> import torch
@@ -92,10 +75,8 @@ def r2_score(prediction: Tensor, target: Tensor) -> Tensor:
 
 
 def r2_or_nan(prediction: Tensor, target: Tensor) -> Tensor:
-    """:func:`r2_score`, NaN for a column whose target does not vary, and for all columns under 2 rows.
-
-    An R² relative to no spread means nothing (:func:`r2_score` would divide by its floor of 1e-12):
-    the probes report such a factor as NaN (not logged, not plotted).
+    """:func:`r2_score`, NaN for a column whose target does not vary (an R² relative to no spread means
+    nothing: not logged, not plotted), and for all columns under 2 rows.
 
     Examples:
         >>> import torch

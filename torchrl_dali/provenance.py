@@ -1,11 +1,8 @@
 """Where a result came from: this package's version and commit, the libraries, the machine.
 
-Training records :func:`code_provenance` in each session's line of ``config_history.jsonl``;
-``torchrl-dali evaluate`` and ``analyse`` append one line per invocation to
-``<out>/provenance.jsonl`` (:func:`append_provenance`). ``commit`` and ``dirty`` come from
-git when this package is imported from a git checkout of its repository (an editable
-install), and are ``None`` otherwise (an installed wheel has no commit to report);
-``dirty`` is whether tracked files differ from that commit.
+Training records :func:`code_provenance` in ``config_history.jsonl``; ``evaluate`` and ``analyse`` append a
+line per invocation to ``<out>/provenance.jsonl`` (:func:`append_provenance`). ``commit`` and ``dirty`` (tracked
+files differ from it) come from git in a checkout of this package, else ``None`` (an installed wheel).
 
 >>> record = code_provenance()
 >>> sorted(record) == sorted(PROVENANCE_KEYS)
@@ -27,30 +24,17 @@ from typing import Any
 __all__ = ["PROVENANCE_KEYS", "PROVENANCE_FILE", "append_provenance", "code_provenance", "git_state"]
 
 PROVENANCE_FILE = "provenance.jsonl"
-PROVENANCE_KEYS = (
-    "torchrl_dali",
-    "commit",
-    "dirty",
-    "python",
-    "torch",
-    "torchrl",
-    "tensordict",
-    "platform",
-    "cpus",
-    "torch_threads",
-    "cuda_device",
+#: the keys of :func:`code_provenance`'s record
+PROVENANCE_KEYS = tuple(
+    "torchrl_dali commit dirty python torch torchrl tensordict platform cpus torch_threads cuda_device".split()
 )
 #: the checkout this package is imported from, if it is one (``<root>/torchrl_dali/__init__.py``)
 _SOURCE_ROOT = Path(__file__).resolve().parents[1]
 
 
 def git_state(root: str | os.PathLike) -> tuple[str | None, bool | None]:
-    """``(commit, dirty)`` of the git checkout at ``root``, or ``(None, None)`` when ``root`` is none.
-
-    Only ``root`` itself counts: a folder inside some other repository (a virtual environment
-    kept in a project's checkout) is not a checkout of this package. ``dirty``: tracked files
-    differ from the commit (untracked files do not count).
-    """
+    """``(commit, dirty)`` of the git checkout at ``root`` itself (not a repository above it), else ``(None, None)``;
+    ``dirty``: tracked files differ from the commit."""
     root = Path(root)
     if not (root / ".git").exists():
         return None, None

@@ -1,28 +1,16 @@
 """The torch thread count the commands use when the user does not choose one.
 
-torch's default (one thread per core) made a tiny model's policy stepping 11-15x slower
-than one thread on a loaded 2-core machine (41.5 s against 2.8-3.6 s for 200 walker
-steps) and the whole ``cpu``-preset job 2.7x slower (874 s against 330 s): the small
-matrix products of the ``test`` / ``cpu`` presets and of evaluation (one env step at a
-time) gain nothing from intra-op threads and lose a lot when the cores are shared. The
-rule: one thread for those; torch's default for the ``paper`` preset (large matrices,
-usually on a GPU). An explicit ``--threads`` wins, and so does ``OMP_NUM_THREADS`` set
-in the environment (torch reads it at start-up).
+torch's default (one thread per core) made a tiny model's policy stepping 11-15x slower than one
+thread on a loaded 2-core machine, and the whole ``cpu``-preset job 2.7x slower (874 s against 330 s):
+the small matrix products of the ``test`` / ``cpu`` presets and of evaluation gain nothing from
+intra-op threads and lose a lot when the cores are shared. So: one thread for those, torch's default
+for ``paper``; an explicit ``--threads`` or ``OMP_NUM_THREADS`` wins.
 
-Library code changes no global state: ``import torchrl_dali`` leaves torch's threads alone.
-Instead :func:`~torchrl_dali.agent.make_agent` calls :func:`warn_if_oversubscribed` once per
-process, which warns (:class:`ThreadOversubscriptionWarning`) when all of these hold:
-
-- the agent is on the CPU and small (fewer than :data:`SMALL_MODEL_PARAMETERS` parameters: the
-  ``tiny`` size is, the paper's ``small`` is not);
-- ``OMP_NUM_THREADS`` is not set and :func:`set_threads` (``--threads``) was not given a count (a
-  thread count chosen that way is the user's choice);
-- torch would use more threads than the process has CPUs free, rounded to the nearest whole CPU
-  and at least 1 (:func:`free_cpus`: the CPUs it may run on, ``os.sched_getaffinity``, less their
-  share of the 1-minute load average, ``os.getloadavg``).
-
-The fix it names: ``torch.set_num_threads(1)`` (or :func:`set_threads`) before training.
-``benchmarks/bench_threads.py --compose-loss`` measures the cost of not doing so.
+Library code changes no global state. :func:`~torchrl_dali.agent.make_agent` calls
+:func:`warn_if_oversubscribed`, which warns once per process when the agent is on the CPU, has fewer
+than :data:`SMALL_MODEL_PARAMETERS` parameters, no thread count was chosen (``OMP_NUM_THREADS``,
+:func:`set_threads`), and torch would use more threads than :func:`free_cpus` (rounded, at least 1).
+``benchmarks/bench_threads.py --compose-loss`` measures the cost.
 
 >>> from torchrl_dali.threads import default_threads
 >>> default_threads("cpu"), default_threads("paper"), default_threads(None)
@@ -50,17 +38,13 @@ SMALL_PRESETS = ("test", "cpu")
 
 
 def default_threads(preset: str | None) -> int | None:
-    """The thread count for a command on ``preset`` (``None``: an analysis / evaluation command): 1, or ``None``.
-
-    ``None`` means: leave torch's default (the ``paper`` preset).
-    """
+    """The thread count for a command on ``preset`` (``None``: evaluation / analysis): 1, or ``None`` (torch's)."""
     return None if preset is not None and preset not in SMALL_PRESETS else 1
 
 
 def set_threads(explicit: int | None, preset: str | None = None) -> int:
-    """Applies ``explicit`` if given, else :func:`default_threads` unless ``OMP_NUM_THREADS`` is set; returns the count.
-
-    An ``explicit`` count is the user's choice: :func:`warn_if_oversubscribed` then stays silent.
+    """Applies ``explicit`` (the user's choice: no warning), else :func:`default_threads` unless
+    ``OMP_NUM_THREADS`` is set; returns the count.
 
     Examples:
         >>> import torch
@@ -106,11 +90,7 @@ def load_average() -> float:
 
 
 def free_cpus() -> float:
-    """The usable CPUs less their share of the machine's 1-minute load average (>= 0).
-
-    The load is spread over the machine's cores, so the usable CPUs carry ``load * usable / cores`` of it
-    (all of it when the process may run everywhere). It counts this process too, which at
-    :func:`~torchrl_dali.agent.make_agent` has usually just started.
+    """The usable CPUs less their share ``load * usable / cores`` of the 1-minute load average (>= 0).
 
     Examples:
         >>> 0.0 <= free_cpus() <= usable_cpus()
@@ -122,14 +102,8 @@ def free_cpus() -> float:
 
 
 def warn_if_oversubscribed(parameters: int, *, device: str = "cpu", stacklevel: int = 3) -> bool:
-    """Warns once per process when torch would run a small CPU model on more threads than there are CPUs free.
-
-    The rule is in this module's docstring. Returns whether it warned.
-
-    Args:
-        parameters: the model's parameter count.
-        device: where the model lives (only ``"cpu"`` can warn).
-        stacklevel: as for :func:`warnings.warn` (3: the caller of :func:`~torchrl_dali.agent.make_agent`).
+    """Warns once per process when torch would run a small CPU model on more threads than there are CPUs free
+    (the rule: this module's docstring); returns whether it warned. ``stacklevel`` as :func:`warnings.warn`.
 
     Examples:
         >>> warn_if_oversubscribed(10_141_507)  # the paper's size: threads help it
@@ -138,9 +112,8 @@ def warn_if_oversubscribed(parameters: int, *, device: str = "cpu", stacklevel: 
         False
     """
     global _warned
-    if _warned or not str(device).startswith("cpu") or parameters >= SMALL_MODEL_PARAMETERS:
-        return False
-    if _chosen or "OMP_NUM_THREADS" in os.environ:
+    chosen = _chosen or "OMP_NUM_THREADS" in os.environ  # a thread count chosen is the user's choice
+    if _warned or chosen or not str(device).startswith("cpu") or parameters >= SMALL_MODEL_PARAMETERS:
         return False
     import torch
 

@@ -1,62 +1,10 @@
 """Replay slices that start anywhere in an episode, with zero-padded window history before them.
 
-DALI's losses read a replay sample ``[B, H + L]``: ``L`` world-model steps and,
-before them, the ``H`` steps (``K - 1`` by default) that the context windows of
-those steps look back on. A plain :class:`~torchrl.data.SliceSampler` of
-``H + L`` steps never starts before an episode's first step, so the first ``H``
-steps of every episode would never be world-model targets and the zero-padded
-windows the policy acts with at steps ``0 .. K - 2`` would never be trained.
-Algorithms 1-4 pad inside the sampled sequence instead ("if t < K: pad with zeros").
-
-- :class:`HistorySliceSampler` samples the ``L``-step slices exactly as
-  TorchRL's ``SliceSampler(slice_len=L)`` does (same trajectories, same uniform
-  start over every valid position, step 0 included, same random draws: every
-  variant sees the same distribution of world-model steps), then prepends the
-  ``H`` storage positions before each slice's first step in the same stored
-  trajectory run (contiguous storage, or TorchRL's ``fragmented`` index of
-  several envs). Positions before the run's first step are padding: they read
-  the slice's first step and are flagged ``False`` in TorchRL's
-  ``("collector", "mask")``.
-- :func:`pad_history` (applied by :class:`HistoryReplayBuffer` to every sample)
-  zeroes the padded steps and sets ``is_init`` on the first real step after
-  padding. That step is an episode start whenever the episode's first step is
-  still stored (then its stored ``is_init`` is already set), so nothing
-  changes there; it only marks the oldest remaining step of an episode whose
-  beginning was overwritten in a full circular storage. A zero token is
-  the context encoder's padding token, so the windows over a padded slice are
-  exactly the windows the policy acts with (zeros before ``is_init``), and a
-  sample that touches no episode start is returned unchanged.
-
-Samples stay a function of the stored data and the sampler's random state, so a
-resumed run samples what the uninterrupted one does.
-
->>> import torch
->>> from tensordict import TensorDict
->>> from torchrl.data import LazyTensorStorage
->>> rb = HistoryReplayBuffer(
-...     storage=LazyTensorStorage(100),
-...     sampler=HistorySliceSampler(slice_len=3, history=2, end_key=("next", "done"), traj_key=None),
-...     batch_size=4 * 3)
->>> steps = torch.arange(10.0).unsqueeze(-1)
->>> _ = rb.extend(TensorDict({"observation": steps + 1, "is_init": steps.eq(0),
-...     "next": {"done": steps.eq(9)}}, [10]))
->>> _ = torch.manual_seed(5)
->>> sample = rb.sample()
->>> sample.shape  # 2 steps of history + 3 slice steps
-torch.Size([4, 5])
->>> sample["observation"][..., 0]  # observation k + 1 at episode step k; zeros before the episode start
-tensor([[ 6.,  7.,  8.,  9., 10.],
-        [ 0.,  0.,  1.,  2.,  3.],
-        [ 0.,  1.,  2.,  3.,  4.],
-        [ 4.,  5.,  6.,  7.,  8.]])
->>> sample["collector", "mask"][1:3]
-tensor([[False, False,  True,  True,  True],
-        [False,  True,  True,  True,  True]])
->>> sample["is_init"][..., 0].int()  # the stored episode start only
-tensor([[0, 0, 0, 0, 0],
-        [0, 0, 1, 0, 0],
-        [0, 1, 0, 0, 0],
-        [0, 0, 0, 0, 0]], dtype=torch.int32)
+A sample ``[B, H + L]`` holds ``L`` world-model steps drawn as TorchRL's ``SliceSampler(slice_len=L)``
+draws them (step 0 included) and the ``H`` steps (``K - 1``) their context windows look back on, taken
+from the same stored trajectory run; steps before its start are padding (``("collector", "mask")``
+``False``), zeroed by :func:`pad_history` as the policy's windows are (Algorithms 1-4 pad with zeros).
+docs/training.md, "Replay slices and the window history".
 """
 
 from __future__ import annotations
@@ -76,18 +24,15 @@ class HistorySliceSampler(SliceSampler):
 
     Args:
         history: steps prepended to every slice (``0``: exactly TorchRL's sampler).
-        **kwargs: :class:`~torchrl.data.SliceSampler` keywords; ``slice_len`` is the number of
-            steps *after* the history (the world-model steps), ``strict_length`` must stay ``True``
-            and ``span`` unset. Two defaults differ from TorchRL's: ``output_layout="batch_time"`` and
-            ``init_key=None`` (keep the stored episode starts: the models reset wherever ``is_init`` is set).
+        **kwargs: :class:`~torchrl.data.SliceSampler` keywords; ``slice_len`` counts the world-model steps
+            after the history; defaults ``output_layout="batch_time"`` and ``init_key=None`` (the stored
+            episode starts).
 
-    The replay buffer's ``batch_size`` counts slice steps only (``B * slice_len``); a sample is
-    ``[B, history + slice_len]``, with ``("collector", "mask")`` ``False`` on padded history steps.
-    Use it inside a :class:`HistoryReplayBuffer` (which zeroes those steps).
+    The buffer's ``batch_size`` counts slice steps (``B * slice_len``); a sample is ``[B, history + slice_len]``.
+    Use it in a :class:`HistoryReplayBuffer` (which zeroes the padded steps).
 
     Raises:
-        ValueError: a negative ``history``, ``num_slices`` instead of ``slice_len``,
-            ``strict_length=False`` or ``span``.
+        ValueError: a negative ``history``, ``num_slices`` (not ``slice_len``), ``strict_length=False`` or ``span``.
 
     Examples:
         >>> from torchrl_dali.data import HistorySliceSampler
@@ -161,11 +106,8 @@ class HistorySliceSampler(SliceSampler):
 
 
 def pad_history(sample: TensorDictBase, *, is_init_key="is_init", skip=("index", "collector")) -> TensorDictBase:
-    """Zeroes the padded steps of a ``[B, T]`` sample (``("collector", "mask")`` ``False``), in place.
-
-    It also sets ``is_init`` at the first real step after padding. The entries under ``skip``
-    (the sampler's metadata) are kept. A sample without a mask, or with no padding, is returned
-    unchanged.
+    """Zeroes the padded steps of a ``[B, T]`` sample (``("collector", "mask")`` ``False``) in place, and sets
+    ``is_init`` at the first real step after them; the entries under ``skip`` (the sampler's metadata) are kept.
 
     Examples:
         >>> import torch
@@ -195,10 +137,8 @@ def pad_history(sample: TensorDictBase, *, is_init_key="is_init", skip=("index",
 
 
 class HistoryReplayBuffer(TensorDictReplayBuffer):
-    """A :class:`~torchrl.data.TensorDictReplayBuffer` whose samples go through :func:`pad_history`.
-
-    TorchRL writes the sampler's mask into a sample after the buffer's transforms, so the
-    padding happens here, right after :meth:`sample`.
+    """A :class:`~torchrl.data.TensorDictReplayBuffer` whose samples go through :func:`pad_history`
+    (here, after :meth:`sample`: TorchRL writes the sampler's mask after the buffer's transforms).
 
     Examples:
         >>> import torch
@@ -208,16 +148,22 @@ class HistoryReplayBuffer(TensorDictReplayBuffer):
         >>> rb = HistoryReplayBuffer(
         ...     storage=LazyTensorStorage(100),
         ...     sampler=HistorySliceSampler(slice_len=3, history=2, end_key=("next", "done"), traj_key=None),
-        ...     batch_size=2 * 3)  # 2 slices of 3 world-model steps
+        ...     batch_size=4 * 3)  # 4 slices of 3 world-model steps
         >>> steps = torch.arange(10.0).unsqueeze(-1)  # one 10-step episode
         >>> _ = rb.extend(TensorDict({"observation": steps + 1, "is_init": steps.eq(0),
         ...     "next": {"done": steps.eq(9)}}, [10]))
+        >>> _ = torch.manual_seed(5)
         >>> sample = rb.sample()
         >>> sample.shape  # 2 steps of history + 3
-        torch.Size([2, 5])
-        >>> padded = ~sample["collector", "mask"]  # history steps before the episode start
-        >>> bool(sample["observation"][padded].eq(0).all())
-        True
+        torch.Size([4, 5])
+        >>> sample["observation"][..., 0]  # observation k + 1 at episode step k; zeros before the episode start
+        tensor([[ 6.,  7.,  8.,  9., 10.],
+                [ 0.,  0.,  1.,  2.,  3.],
+                [ 0.,  1.,  2.,  3.,  4.],
+                [ 4.,  5.,  6.,  7.,  8.]])
+        >>> sample["collector", "mask"][1:3]
+        tensor([[False, False,  True,  True,  True],
+                [False,  True,  True,  True,  True]])
     """
 
     def sample(self, *args, **kwargs):

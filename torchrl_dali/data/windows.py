@@ -1,18 +1,13 @@
 """Context windows: the K-token histories the context encoder reads.
 
-A token is ``[o_τ, a_{τ-1}]``: the observation and the action that led to it
-(zeros at an episode start). The window ending at ``t`` holds the tokens
-``t-K+1 .. t`` in order, the last slot being ``t``; slots before the latest
-episode start ``<= t`` (or before the start of the stored sequence) are zeros,
-so a window never spans two episodes (Algorithm 1 pads with zeros).
+A token is ``[o_τ, a_{τ-1}]``, the observation and the action that led to it (zeros at an episode
+start). The window ending at ``t`` holds the tokens ``t-K+1 .. t``; slots before the latest episode
+start ``<= t`` (or the stored sequence's start) are zeros, so a window never spans two episodes.
 
-Training builds all windows of a stored ``[..., T]`` sequence at once
-(:func:`context_tokens` + :func:`sliding_windows`), or only says where each
-slot reads its token (:func:`window_index`, for encoders that project every
-token once and gather: no ``[..., T, K, D]`` windows); acting keeps one window per
-environment and updates it step by step (:func:`online_token` +
-:func:`push_token`). Both give the same windows for the same trajectory, so the
-``ĉ_t`` a policy computed online equals the one a loss recomputes.
+Training builds all windows of a stored ``[..., T]`` sequence (:func:`context_tokens` +
+:func:`sliding_windows`, or :func:`window_index`: where each slot reads its token); acting updates one
+window per env step by step (:func:`online_token` + :func:`push_token`). Both give the same windows, so
+the ``ĉ_t`` a policy computed online equals the one a loss recomputes.
 """
 
 from __future__ import annotations
@@ -21,6 +16,11 @@ import torch
 from torch import Tensor
 
 __all__ = ["context_tokens", "online_token", "sliding_windows", "window_index", "push_token"]
+
+
+def _check_window(window) -> None:
+    if not isinstance(window, int) or isinstance(window, bool) or window < 1:
+        raise ValueError(f"window must be a positive integer, got {window!r}")
 
 
 def _check_is_init(is_init: Tensor, batch_time: torch.Size, what: str) -> Tensor:
@@ -33,19 +33,9 @@ def _check_is_init(is_init: Tensor, batch_time: torch.Size, what: str) -> Tensor
 
 
 def context_tokens(observation: Tensor, action: Tensor, is_init: Tensor) -> Tensor:
-    """Tokens ``[o_t, a_{t-1}]`` of stored sequences.
-
-    ``td[t]`` of a TorchRL trajectory holds ``o_t`` and the action ``a_t``
-    taken at ``o_t``; the token of step ``t`` pairs ``o_t`` with the previous
-    action, which is zero at ``t == 0`` and wherever ``is_init[t]``.
-
-    Args:
-        observation: ``[..., T, Do]``.
-        action: ``[..., T, Da]``.
-        is_init: ``[..., T, 1]`` (bool), first step of an episode.
-
-    Returns:
-        ``[..., T, Do + Da]``.
+    """Tokens ``[o_t, a_{t-1}]`` ``[..., T, Do + Da]`` of stored sequences: ``observation`` ``[..., T, Do]``,
+    ``action`` ``[..., T, Da]`` (``td[t]`` holds ``o_t`` and the ``a_t`` taken there) and ``is_init``
+    ``[..., T, 1]`` (bool); the previous action is zero at ``t == 0`` and wherever ``is_init[t]``.
 
     Raises:
         ValueError: mismatched leading shapes or an ``is_init`` that is not ``[..., T, 1]``.
@@ -69,23 +59,13 @@ def context_tokens(observation: Tensor, action: Tensor, is_init: Tensor) -> Tens
             f"observation {tuple(observation.shape)} and action {tuple(action.shape)} must share "
             f"their leading [..., T] dimensions"
         )
-    is_init = _check_is_init(is_init, observation.shape[:-1], "observation")
     prev_action = torch.cat([torch.zeros_like(action[..., :1, :]), action[..., :-1, :]], dim=-2)
-    prev_action = torch.where(is_init, torch.zeros_like(prev_action), prev_action)
-    return torch.cat([observation, prev_action.to(observation.dtype)], dim=-1)
+    return online_token(observation, prev_action, is_init)
 
 
 def online_token(observation: Tensor, prev_action: Tensor, is_init: Tensor) -> Tensor:
-    """The token of one acting step: ``[o_t, a_{t-1}]``, the action zeroed where ``is_init``.
-
-    Args:
-        observation: ``[..., Do]``, the current observation ``o_t``.
-        prev_action: ``[..., Da]``, the action taken at the previous step
-            (any value at an episode start: it is replaced by zeros).
-        is_init: ``[..., 1]`` (bool).
-
-    Returns:
-        ``[..., Do + Da]``.
+    """The token ``[o_t, a_{t-1}]`` ``[..., Do + Da]`` of one acting step from ``observation`` ``[..., Do]`` and
+    ``prev_action`` ``[..., Da]``, the action zeroed where ``is_init`` ``[..., 1]`` (bool).
 
     Examples:
         >>> import torch
@@ -104,21 +84,11 @@ def online_token(observation: Tensor, prev_action: Tensor, is_init: Tensor) -> T
 
 
 def sliding_windows(tokens: Tensor, is_init: Tensor, window: int, *, return_mask: bool = False):
-    """All K-token windows of stored sequences, one per time step.
+    """All ``window``-token windows ``[..., T, K, D]`` of stored ``tokens`` ``[..., T, D]``, one per step.
 
-    Vectorised (``unfold`` + mask); memory is ``[..., T, K, D]``.
-
-    Args:
-        tokens: ``[..., T, D]``.
-        is_init: ``[..., T, 1]`` (bool).
-        window: ``K >= 1``.
-        return_mask: also return the ``[..., T, K]`` bool mask of the slots
-            that hold a real token (``True``) rather than zero padding.
-
-    Returns:
-        ``[..., T, K, D]``: entry ``[..., t, j, :]`` is the token of step
-        ``t - K + 1 + j`` if that step lies in the same episode as ``t`` and in
-        the sequence, else zeros. With ``return_mask``: ``(windows, mask)``.
+    Entry ``[..., t, j, :]`` is the token of step ``t - K + 1 + j`` if that step is in the sequence and in
+    ``t``'s episode (``is_init`` ``[..., T, 1]``), else zeros. ``return_mask``: also the ``[..., T, K]`` mask
+    of the real (not padding) slots, ``(windows, mask)``.
 
     Examples:
         >>> import torch
@@ -130,8 +100,7 @@ def sliding_windows(tokens: Tensor, is_init: Tensor, window: int, *, return_mask
                 [0., 0., 3.],
                 [0., 3., 4.]])
     """
-    if not isinstance(window, int) or isinstance(window, bool) or window < 1:
-        raise ValueError(f"window must be a positive integer, got {window!r}")
+    _check_window(window)
     if tokens.dim() < 2:
         raise ValueError(f"tokens need a time and a feature dimension, got shape {tuple(tokens.shape)}")
     is_init = _check_is_init(is_init, tokens.shape[:-1], "tokens")
@@ -157,27 +126,14 @@ def window_index(
 ) -> Tensor:
     """Where each slot of the windows of stored sequences reads its token: windows as indices, not copies.
 
-    The rows index a table of ``1 + N*T`` (``1 + 2*N*T`` with ``shifted``)
-    tokens: row 0 is the zero padding, rows ``1 + n*T + τ`` the token of step
-    ``τ`` of sequence ``n`` (the ``N`` leading sequences flattened), and with
-    ``shifted`` rows ``1 + N*T + n*T + t`` the *next* token of step ``t``. So
-    ``table[window_index(...)]`` with
-    ``table = cat([zeros(1, D), tokens.reshape(-1, D)(, next_tokens.reshape(-1, D))])``
-    is exactly
+    The rows index a table of ``1 + N*T`` (``1 + 2*N*T`` with ``shifted``) tokens: row 0 is the zero
+    padding, row ``1 + n*T + τ`` the token of step ``τ`` of sequence ``n`` (the leading dimensions
+    flattened), and with ``shifted`` row ``1 + N*T + n*T + t`` the *next* token of step ``t``. So
+    ``table[window_index(...)]``, ``table = cat([zeros(1, D), tokens.reshape(-1, D)(, next_tokens...)])``,
+    is ``sliding_windows(tokens, is_init, window)[..., start:stop, :, :]``, or with ``shifted`` the windows
+    ending at each next token (the window at ``t`` shifted by one slot, ``next_tokens[t]`` appended).
 
-    - ``sliding_windows(tokens, is_init, window)[..., start:stop, :, :]``, or
-    - with ``shifted``, the windows ending at each next token
-      (:meth:`~torchrl_dali.modules.context_source.InferredContext.sequence_windows`):
-      the window at ``t`` shifted by one slot, ``next_tokens[t]`` appended.
-
-    Args:
-        is_init: ``[..., T, 1]`` (bool), first step of an episode.
-        window: ``K >= 1``.
-        start, stop: the window ends ``start <= t < stop`` (default: all ``T``).
-        shifted: windows ending at the next tokens.
-
-    Returns:
-        ``[..., stop - start, K]`` (long).
+    Returns ``[..., stop - start, K]`` (long) for the window ends ``start <= t < stop`` (default: all ``T``).
 
     Raises:
         ValueError: a bad ``window``, ``is_init`` shape or ``start`` / ``stop``.
@@ -196,8 +152,7 @@ def window_index(
                 [0, 0, 3],
                 [0, 3, 4]])
     """
-    if not isinstance(window, int) or isinstance(window, bool) or window < 1:
-        raise ValueError(f"window must be a positive integer, got {window!r}")
+    _check_window(window)
     if is_init.dim() < 2:
         raise ValueError(f"is_init must be [..., T, 1], got shape {tuple(is_init.shape)}")
     is_init = _check_is_init(is_init, is_init.shape[:-1], "is_init")
@@ -224,17 +179,8 @@ def window_index(
 def push_token(window: Tensor, token: Tensor, is_init: Tensor) -> Tensor:
     """The acting update of a window: reset where ``is_init``, drop the oldest slot, append ``token``.
 
-    A pure function (no hidden state): keep the window in the tensordict and
-    pass it back in. Pushing a stored trajectory's tokens one by one from a
-    zero window reproduces :func:`sliding_windows` exactly.
-
-    Args:
-        window: ``[..., K, D]``.
-        token: ``[..., D]``.
-        is_init: ``[..., 1]`` (bool).
-
-    Returns:
-        ``[..., K, D]``, the window ending at the new token.
+    ``window`` ``[..., K, D]``, ``token`` ``[..., D]``, ``is_init`` ``[..., 1]``. Pushing a stored trajectory's
+    tokens one by one from a zero window reproduces :func:`sliding_windows` exactly.
 
     Examples:
         >>> import torch

@@ -21,15 +21,9 @@ __all__ = ["random_sequences", "trained_run"]
 
 @functools.cache
 def trained_run(variant: str = "dali-s", task: str = "ball_in_cup-catch", total_steps: int = 80) -> Path:
-    """The run directory of a ``test``-preset run, trained once per process (seconds) and removed at exit.
-
-    For examples and tests that need a trained run (:func:`~torchrl_dali.evaluation.load_run` and what
-    takes its output). The run is trained on first use; later calls with the same arguments return it again:
-    treat it as read-only.
-
-    Args:
-        variant, task: as in :func:`~torchrl_dali.training.make_config`.
-        total_steps: env steps (a multiple of the ``test`` preset's 40-step episodes).
+    """The directory of a ``test``-preset run (``variant``, ``task``, ``total_steps`` env steps: a multiple of its
+    40-step episodes), trained in seconds on first use, returned again by later calls (treat it as read-only)
+    and removed at exit: for examples and tests that need a trained run (:func:`~torchrl_dali.evaluation.load_run`).
 
     Examples:
         >>> from torchrl_dali.testing import trained_run
@@ -64,11 +58,9 @@ def random_sequences(
 ) -> TensorDict:
     """Random featurized walker-like sequences ``[batch, time]`` (walker-walk's 24 / 6 dims by default).
 
-    Args:
-        boundary: the step at which a new episode starts (``is_init``; the step before it is ``done``);
-            ``None``: the middle.
-        context: also the ground-truth ``("context", ...)`` entries (gravity 7, actuator strength 0.8).
-        seed: the generator seed of the observations, actions and rewards.
+    A new episode starts at ``boundary`` (``is_init``; ``done`` the step before; ``None``: the middle);
+    ``context``: with ground-truth ``("context", ...)`` entries (gravity 7, actuator strength 0.8); ``seed``:
+    of the observations, actions and rewards.
 
     Examples:
         >>> from torchrl_dali.testing import random_sequences
