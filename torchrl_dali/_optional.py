@@ -55,7 +55,8 @@ def require_extra(extra: str) -> None:
     """Imports every module of the extra ``extra`` now (a missing one stops a command before any work).
 
     Raises:
-        ValueError: an unknown extra. ImportError: a missing module (the message says how to install it).
+        ValueError: an unknown extra.
+        ImportError: a missing module (the message says how to install it).
     """
     modules = [module for module, owner in EXTRAS.items() if owner == extra]
     if not modules:

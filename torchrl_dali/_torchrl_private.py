@@ -1,21 +1,12 @@
 """The private TorchRL names this package uses, in one place (TorchRL 0.15); nothing else imports one.
 
 Each could break with any TorchRL release; what TorchRL would have to make public for it to go:
-
-- ``_DreamerV3BlockGRU``, ``_DreamerV3BlockLinear``, ``_dreamer_v3_block_gru_update``: the block GRU of
-  :class:`~torchrl.modules.RSSMPriorV3`, which :class:`~torchrl_dali.modules.contextual_rssm.ContextBlockGRU`
-  extends with a fourth input projection (the context, deep integration), its first layer rebuilt wider:
-  a public block GRU with extra named inputs (or ``RSSMPriorV3(extra_input_dim=...)``).
-- ``_DreamerV3RMSNorm``, ``_dreamer_v3_init``: the context projection is laid out and initialised as
-  TorchRL's own (the same parameter names in checkpoints): an exported ``DreamerV3Linear`` block.
-- ``_unimix_probs``: L_cross's posterior-context gradient rebuilds the straight-through sample from them:
-  an export (as ``two_hot_encode`` is).
-
-Private *methods* of public TorchRL classes used elsewhere: ``RSSMRolloutV3._check_fast_path``
-(overridden by :class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMRolloutV3`: TorchRL's accepts
-the exact class ``RSSMPriorV3`` only), ``RSSMPriorV3._update_belief`` (the acting step, as TorchRL's
-``RSSMStateEstimatorV3`` uses it), ``DreamerV3ActorLoss._return_scale`` (called by
-:class:`~torchrl_dali.objectives.behaviour.DALIActorLoss`, which needs an imagination hook).
+``_DreamerV3BlockGRU``, ``_DreamerV3BlockLinear``, ``_dreamer_v3_block_gru_update`` (extended by
+:class:`~torchrl_dali.modules.contextual_rssm.ContextBlockGRU` with a context input: a block GRU with extra
+inputs), ``_DreamerV3RMSNorm``, ``_dreamer_v3_init`` (the context projection laid out and initialised as
+TorchRL's own) and ``_unimix_probs`` (L_cross's posterior-context gradient): exports. Private methods used
+elsewhere: ``RSSMRolloutV3._check_fast_path`` (it accepts the exact ``RSSMPriorV3`` only),
+``RSSMPriorV3._update_belief`` (the acting step) and ``DreamerV3ActorLoss._return_scale``.
 
 Examples:
     >>> import torch

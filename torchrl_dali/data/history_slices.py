@@ -161,9 +161,6 @@ class HistoryReplayBuffer(TensorDictReplayBuffer):
                 [ 0.,  0.,  1.,  2.,  3.],
                 [ 0.,  1.,  2.,  3.,  4.],
                 [ 4.,  5.,  6.,  7.,  8.]])
-        >>> sample["collector", "mask"][1:3]
-        tensor([[False, False,  True,  True,  True],
-                [False,  True,  True,  True,  True]])
     """
 
     def sample(self, *args, **kwargs):

@@ -133,10 +133,8 @@ def window_index(
     is ``sliding_windows(tokens, is_init, window)[..., start:stop, :, :]``, or with ``shifted`` the windows
     ending at each next token (the window at ``t`` shifted by one slot, ``next_tokens[t]`` appended).
 
-    Returns ``[..., stop - start, K]`` (long) for the window ends ``start <= t < stop`` (default: all ``T``).
-
-    Raises:
-        ValueError: a bad ``window``, ``is_init`` shape or ``start`` / ``stop``.
+    Returns ``[..., stop - start, K]`` (long) for the window ends ``start <= t < stop`` (default: all ``T``);
+    a bad ``window``, ``is_init`` shape or ``start`` / ``stop`` is a ``ValueError``.
 
     Examples:
         >>> import torch
@@ -144,13 +142,8 @@ def window_index(
         >>> is_init = torch.tensor([[False], [False], [True], [False]])
         >>> table = torch.cat([torch.zeros(1, 1), tokens])
         >>> index = window_index(is_init, 3)
-        >>> torch.equal(table[index], sliding_windows(tokens, is_init, 3))
-        True
-        >>> index
-        tensor([[0, 0, 1],
-                [0, 1, 2],
-                [0, 0, 3],
-                [0, 3, 4]])
+        >>> index[2], torch.equal(table[index], sliding_windows(tokens, is_init, 3))
+        (tensor([0, 0, 3]), True)
     """
     _check_window(window)
     if is_init.dim() < 2:

@@ -40,10 +40,7 @@ _TOLERANCE = 1e-6  # relative; float32 has about 7 significant digits
 #: dm_control seeds a ``numpy.random.RandomState``, which takes ``[0, 2**32 - 1]``.
 MAX_SEED = 2**32 - 1
 CONTEXT_SET_NAMES = _constants.CONTEXT_SET_NAMES
-"""The names :meth:`ContextSet.from_name` (and ``make_env(contexts=...)``) accepts.
-
-``"default"`` is the unmodified task, ``"single_0"`` / ``"single_1"`` vary one feature, ``"double"`` both
-(100 contexts each, drawn in the training ranges), ``"evaluation"`` is the 84-context grid.
+"""The names :meth:`ContextSet.from_name` (and ``make_env(contexts=...)``) accepts (docs/envs.md, "Context sets").
 
 Examples:
     >>> from torchrl_dali.envs import CONTEXT_SET_NAMES, ContextSet
@@ -74,19 +71,10 @@ def check_positive(name: str, value, *, optional: bool = False):
 
 @dataclass(frozen=True)
 class ContextFeature:
-    """One physical context feature and its ranges.
-
-    Attributes:
-        name: key of the feature, e.g. ``"gravity"``.
-        default: the value of the unmodified dm_control task.
-        train: closed training / interpolation range ``(low, high)``.
-        extrapolate: outer bounds of ``[extrapolate[0], train[0]) ∪ (train[1], extrapolate[1]]``.
-        lower_bound, lower_bound_inclusive: the smallest allowed value, and whether it is allowed itself
-            (actuator strength 0 switches motors off; gravity 0 is not a physical setting of these tasks).
-        grid_interpolate, grid_extrapolate: evaluation values inside / outside ``train`` (reference protocol).
-        grid_coarse: the values of the grid's two-factor product.
-        upper_bound: largest allowed value (inclusive): what the task's simulation runs (docs/envs.md).
-        bounds_reason: why the allowed range ends where it does (quoted in errors).
+    """One physical context feature: its default, closed ``train`` range, ``extrapolate`` bounds (the range is
+    ``[extrapolate[0], train[0]) ∪ (train[1], extrapolate[1]]``), allowed values (``lower_bound``, included or
+    not, to ``upper_bound``: what the task's simulation runs, ``bounds_reason`` says why) and evaluation grid
+    values (inside / outside ``train``, and the two-factor product's coarse ones); docs/envs.md.
 
     Examples:
         >>> from torchrl_dali.envs import task_features
@@ -201,10 +189,7 @@ TASKS: dict[str, tuple[ContextFeature, ...]] = {
     "walker-walk": (GRAVITY, ACTUATOR_STRENGTH),
     "quadruped-walk": (GRAVITY, QUADRUPED_ACTUATOR_STRENGTH),
 }
-"""The contextual tasks, ``"<domain>-<task>"``, and their features in order.
-
-Every feature's ``[lower_bound, upper_bound]`` is what that task's simulation runs
-(``benchmarks/probe_context_limits.py``); :func:`validate_context` rejects values outside.
+"""The contextual tasks, ``"<domain>-<task>"``, and their features in order (docs/envs.md).
 
 Examples:
     >>> from torchrl_dali.envs import TASKS
@@ -259,8 +244,7 @@ def validate_context(task: str, context: Mapping[str, float]) -> dict[str, float
 
     Raises:
         TypeError: ``context`` is not a mapping.
-        ValueError: a feature the task does not have, or a value that is not a
-            number or lies outside the feature's allowed range.
+        ValueError: a feature the task does not have, or a value that is not an allowed number.
 
     Examples:
         >>> from torchrl_dali.envs import validate_context

@@ -36,7 +36,7 @@ __all__ = [
 RANDOM = "random"
 SEEDINGS = ("episode", "stream")  # each episode by its own episode_seed, or all from one stream
 DEFAULT_NUM_ENVS = 16
-MIN_ROWS = 8  # the fewest rows a policy call acts on ("Batch-size invariance" above)
+MIN_ROWS = 8  # the fewest rows a policy call acts on (see above)
 
 
 def episode_seed(seed: int, context_index: int, episode: int) -> int:
@@ -221,21 +221,36 @@ def _uniform_size(policy) -> int | None:
     return getattr(posterior, "num_categoricals", None)
 
 
-def _run(
-    policy, slots, pending, positions, seed, stream, primer, rows, keys
-) -> Iterator[tuple[EpisodeJob, float, TensorDict | None]]:
+def _run(policy, slots, pending, positions, seed, stream, primer, rows, keys):
     random = isinstance(policy, str)
     random_action = _random_actions(slots[0].action_spec) if random else None
     obs_key = slots[0].obs_key
     next_names = [name for name, read in keys if read == ("next", obs_key)]  # the step's observation
     keys = tuple((name, read) for name, read in keys if name not in next_names)
+    names = [name for name, _ in keys] + next_names
+    kept: list[dict] = [{name: [] for name in names} for _ in slots]  # per slot: each entry's per-step rows
     device = torch.device("cpu") if random else _policy_device(policy)
+    categoricals = _uniform_size(policy)
+    primer_keys = list(primer.primers.keys(True, True)) if primer is not None else []
+    generators = [torch.Generator() for _ in slots]
+    if stream:  # one generator for all the episodes, seeded once
+        generators[0].manual_seed(seed)
     jobs: list[EpisodeJob | None] = [None] * len(slots)
 
     def start(i: int, job: EpisodeJob):
         jobs[i] = job
         episode = None if stream else episode_seed(seed, job.context_index, job.episode)
+        if not stream:
+            generators[i].manual_seed(episode)
         return slots[i].start(positions[job.context_index], seed=episode)
+
+    def load(i: int, out) -> None:
+        host[i] = out[obs_key]
+        td["is_init"][i] = True
+        if "context" in out.keys():
+            td["context"][i] = out["context"].to(device)
+        for key in primer_keys:
+            td.get(key)[i].zero_()
 
     first = start(0, pending[0])
     # the observations are gathered on the host, row by row, and go to the policy's device once per step
@@ -249,40 +264,18 @@ def _run(
     if primer is not None:
         td.update(primer.primers.zero((rows,)))
     td = td.to(device)
-    categoricals = _uniform_size(policy)
-    primer_keys = list(primer.primers.keys(True, True)) if primer is not None else []
-    generators = [torch.Generator() for _ in slots]
-    if stream:  # one generator for all the episodes, seeded once
-        generators[0].manual_seed(seed)
+    load(0, first)
     queue = iter(pending[1:])
-    names = [name for name, _ in keys] + next_names
-    kept: list[dict] = [{name: [] for name in names} for _ in slots]  # per slot: each entry's per-step rows
-
-    def load(i: int, job: EpisodeJob, out) -> None:
-        if not stream:
-            generators[i].manual_seed(episode_seed(seed, job.context_index, job.episode))
-        host[i] = out[obs_key]
-        td["is_init"][i] = True
-        if "context" in out.keys():
-            td["context"][i] = out["context"].to(device)
-        for key in primer_keys:
-            td.get(key)[i].zero_()
-
-    load(0, pending[0], first)
     for i in range(1, len(slots)):
-        job = next(queue)
-        load(i, job, start(i, job))
+        load(i, start(i, next(queue)))
     td.set(obs_key, host.to(device))
     active = list(range(len(slots)))
     while active:  # every episode ends: dm_control's time limit, or max_episode_steps
         if random:
             action = torch.stack([random_action(generators[i]) for i in active])
-            actions = dict(zip(active, action.double().numpy(), strict=True))
-            if keys:
-                full = torch.zeros(rows, *action.shape[1:], dtype=action.dtype)
-                full[active] = action
-                td.set("action", full)
-            _keep(td, keys, active, kept)
+            full = torch.zeros(rows, *action.shape[1:], dtype=action.dtype)
+            full[active] = action
+            td.set("action", full)
         else:
             if categoricals is not None:
                 uniform = torch.zeros(rows, categoricals)
@@ -290,28 +283,26 @@ def _run(
                     torch.rand(categoricals, generator=generators[i], out=uniform[i])
                 td.set(policy.uniform_key, uniform.to(device))
             td = policy(td)
-            action = td.get("action").detach().to("cpu", torch.float64).numpy()
-            actions = {i: action[i] for i in active}
-            _keep(td, keys, active, kept)
-            nxt = td.get("next", None)
-            if nxt is not None:  # the recurrent entries the policy carries to the next step
-                for key in nxt.keys(True, True):
-                    td.set(key, nxt.get(key))
+        action = td.get("action").detach().to("cpu", torch.float64).numpy()
+        _keep(td, keys, active, kept)
+        nxt = td.get("next", None)
+        if nxt is not None:  # the recurrent entries the policy carries to the next step
+            for key in nxt.keys(True, True):
+                td.set(key, nxt.get(key))
         td["is_init"].zero_()
         still = []
         for i in active:
-            slot = slots[i]
-            obs, done = slot.step(actions[i])
+            obs, done = slots[i].step(action[i])
             for name in next_names:
                 kept[i][name].append(torch.as_tensor(obs))
             if not done:
                 step_rows[i] = obs
                 still.append(i)
                 continue
-            yield jobs[i], slot.episode_return(), _trajectory(kept[i], names)
+            yield jobs[i], slots[i].episode_return(), _trajectory(kept[i], names)
             job = next(queue, None)
             if job is not None:
-                load(i, job, start(i, job))
+                load(i, start(i, job))
                 still.append(i)
         td.set(obs_key, host.to(device))
         active = still

@@ -28,10 +28,8 @@ from torchrl_dali.envs.transforms import ContextTransform, RenderPixels
 __all__ = ["make_env", "EpisodeEnv", "MODALITIES", "DMC_CONTROL_STEPS"]
 
 MODALITIES = _constants.MODALITIES
-"""The observation modalities of :func:`make_env`.
-
-``"featurized"`` is dm_control's state vector under ``"observation"``; ``"pixels"`` a ``[3, H, W]`` frame
-in [0, 1] under ``"pixels"``.
+"""The observation modalities of :func:`make_env`: ``"featurized"`` (dm_control's state vector under
+``"observation"``) or ``"pixels"`` (a ``[3, H, W]`` frame in [0, 1] under ``"pixels"``).
 
 Examples:
     >>> from torchrl_dali.envs import MODALITIES
@@ -39,9 +37,7 @@ Examples:
     ('featurized', 'pixels')
 """
 DMC_CONTROL_STEPS = 1000
-"""The control steps of a DeepMind Control episode (every task here has 1000).
-
-An episode is ``DMC_CONTROL_STEPS // action_repeat`` agent steps.
+"""The control steps of a DeepMind Control episode (every task here has 1000; ``// action_repeat`` agent steps).
 
 Examples:
     >>> from torchrl_dali.envs import DMC_CONTROL_STEPS
@@ -68,9 +64,8 @@ def make_env(
 ) -> TransformedEnv:
     """Builds a contextual dm_control environment as a TorchRL ``TransformedEnv``.
 
-    At reset and at every step it holds ``"observation"`` (float32 state vector) or ``"pixels"`` (float32
-    ``[3, H, W]`` in ``[0, 1]``, rendered at ``image_size`` once per agent step), ``("context", <name>)``
-    (the ground truth, not part of the observation), ``"is_init"``, ``"step_count"`` and ``"episode_reward"``.
+    Its entries, ``"observation"`` or ``"pixels"`` and the ground truth ``("context", <name>)`` among them:
+    docs/envs.md, "What make_env returns".
 
     Args:
         task: ``"ball_in_cup-catch"``, ``"walker-walk"`` or ``"quadruped-walk"``.

@@ -85,9 +85,8 @@ INDEXED_DOMAINS: dict[str, Callable] = {"ball_in_cup": _ball_in_cup, "walker": _
 
 
 def index_physics(physics, domain: str) -> list[str]:
-    """Binds the indexed accessors of ``domain`` on ``physics`` (a dm_control suite physics); returns their names.
-
-    A domain without indexed accessors is left as it is (returns ``[]``).
+    """Binds the indexed accessors of ``domain`` on ``physics`` (a dm_control suite physics); returns their names
+    (``[]`` for a domain without them: left as it is).
 
     >>> from dm_control import suite
     >>> env = suite.load("ball_in_cup", "catch", task_kwargs={"random": 0})

@@ -22,18 +22,12 @@ FAST_RENDER_FLAGS = {"shadow": False, "reflection": False}
 
 _MAX_PENETRATION = 0.005  # metres
 _MAX_DRAWS = 20
-# Each draw succeeds with probability (0.975 - L) / 0.3 for L >= 0.675, so at
-# the largest allowed string (0.9) 1000 draws all fail with probability 0.75**1000.
-_MAX_PLACEMENT_DRAWS = 1000
+_MAX_PLACEMENT_DRAWS = 1000  # a draw succeeds with probability (0.975 - L) / 0.3: at L = 0.9, 0.75**1000 fail
 
 
 class ContextualPhysics:
-    """Applies contexts to one dm_control ``control.Environment`` in place.
-
-    Args:
-        env: the dm_control environment (or a wrapper exposing ``physics`` and
-            ``task``), freshly loaded, with its model unmodified.
-        task: the task name, e.g. ``"ball_in_cup-catch"``.
+    """Applies contexts of ``task`` in place to a freshly loaded dm_control ``env`` (anything with ``physics``
+    and ``task``).
 
     Examples:
         >>> from dm_control import suite

@@ -14,10 +14,8 @@ from torchrl_dali.envs.physics import FAST_RENDER_FLAGS, ContextualPhysics, use_
 __all__ = ["ContextTransform", "RenderPixels", "CONTEXT_ORDERS"]
 
 CONTEXT_ORDERS = ("cycle", "uniform", "sequential")
-"""The orders in which :class:`ContextTransform` draws contexts.
-
-``"cycle"`` (every context once per pass, a fresh random order each pass), ``"uniform"`` (an independent
-draw at every reset) or ``"sequential"`` (the set's own order, repeated: for evaluation).
+"""The orders in which :class:`ContextTransform` draws contexts: ``"cycle"`` (every context once per pass, a fresh
+random order each pass), ``"uniform"`` (an independent draw per reset), ``"sequential"`` (the set's order, repeated).
 
 Examples:
     >>> from torchrl_dali.envs import CONTEXT_ORDERS
@@ -38,12 +36,9 @@ def _dm_control_env(transform: Transform):
 
 
 class ContextTransform(Transform):
-    """Draws a context from a set at every reset and applies it in place.
-
-    The context is written into the live MuJoCo model *before* the base environment resets, so the
-    episode's initial state and first observation already come from the new physics. The ground truth
-    goes under ``("context", <name>)`` (float32, shape ``[1]``, declared in the observation spec) at reset
-    and at every step; it is not part of the agent's ``"observation"``.
+    """Draws a context from a set at every reset and applies it in place, *before* the base env resets (the
+    initial state already sees it); the ground truth goes under ``("context", <name>)`` (float32 ``[1]``, not
+    part of the ``"observation"``) at reset and at every step.
 
     ``contexts`` are drawn in ``order`` (:data:`CONTEXT_ORDERS`) from the dm_control task's random state,
     which ``env.set_seed(seed)`` replaces (the same seed replays the same contexts; reseeding restarts them).
@@ -152,11 +147,8 @@ class ContextTransform(Transform):
 
 
 class RenderPixels(Transform):
-    """Renders the dm_control scene under ``out_key`` once per agent step (after the action repeat).
-
-    The frame is ``uint8`` ``[height, width, 3]``, rendered at that size from ``camera_id``; ``fast=True``
-    turns off multisampling, shadows and reflections (about 7x faster on a software renderer,
-    ``benchmarks/bench_envs.py``).
+    """Renders the dm_control scene under ``out_key`` once per agent step (after the action repeat): ``uint8``
+    ``[height, width, 3]`` from ``camera_id``; ``fast``: no multisampling, shadows or reflections (~7x faster).
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
