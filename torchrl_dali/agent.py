@@ -70,11 +70,12 @@ class AgentConfig:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
     GRU input, as the authors' code); ``posterior_context_gradient`` False (True: L_cross also trains φ
     through the shallow posterior, θ frozen); ``freeze_context`` False (True: φ, the forward model and the
-    cross maps keep their initial weights, as in the authors' code); docs/index.md.
+    cross maps keep their initial weights, as in the authors' code; the token statistics still follow the data).
     World model: ``unimix`` 0.01, ``free_bits`` 1, ``lambda_dynamic`` 0.5, ``lambda_representation`` 0.1.
     Behaviour: ``horizon`` 15, ``gamma`` 1 - 1/333, ``lmbda`` 0.95, ``entropy_bonus`` 3e-4, ``use_reinforce``
-    False, ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1, ``imagination_starts`` ``None`` (every
-    posterior state, as DreamerV3; an integer: a random subset of that many per update, not in the paper).
+    False (dynamics backprop), ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1,
+    ``imagination_starts`` ``None`` (every posterior state, as DreamerV3; an integer: a random subset of that many
+    per update, not in the paper).
     ``rollout_backend`` ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"`` (its compiled
     ``compile_rollout("scan")``, the same values). Adam: ``lr_world_model`` 1e-4, ``lr_context`` (α_g) 1e-4,
     ``lr_actor`` / ``lr_critic`` 3e-5, ``eps_model`` / ``eps_behaviour`` 1e-8 / 1e-5, gradient-norm clips
@@ -386,28 +387,14 @@ def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str
             raise ValueError(f"unknown {prefix}{name} {value!r}; allowed values are None or {list(allowed)}")
     if config.task is not None and not isinstance(config.task, str):
         raise ValueError(f"{prefix}task must be None or a task name, got {config.task!r}")
-    check_rollout_backend(config.rollout_backend, name=f"{prefix}rollout_backend")
-    check_shallow_input(variant, config.shallow_input, name=f"{prefix}shallow_input")
-    check_posterior_context_gradient(
-        variant,
-        config.posterior_context_gradient,
-        config.shallow_input,
-        config.lambda_cross,
-        name=f"{prefix}posterior_context_gradient",
-    )
-    check_freeze_context(
-        variant, config.freeze_context, config.posterior_context_gradient, name=f"{prefix}freeze_context"
-    )
-    check_context_settings(
-        variant,
-        config.lambda_cross,
-        config.history,
-        config.fd_targets,
-        config.cross_targets,
-        prefix=prefix,
-        cross_context_norm=config.cross_context_norm,
-        cross_context_weight=config.cross_context_weight,
-    )
+    c, p = config, prefix
+    check_rollout_backend(c.rollout_backend, name=f"{p}rollout_backend")
+    check_shallow_input(variant, c.shallow_input, name=f"{p}shallow_input")
+    name = f"{p}posterior_context_gradient"
+    check_posterior_context_gradient(variant, c.posterior_context_gradient, c.shallow_input, c.lambda_cross, name=name)
+    check_freeze_context(variant, c.freeze_context, c.posterior_context_gradient, name=f"{p}freeze_context")
+    cross = dict(cross_context_norm=c.cross_context_norm, cross_context_weight=c.cross_context_weight)
+    check_context_settings(variant, c.lambda_cross, c.history, c.fd_targets, c.cross_targets, p, **cross)
 
 
 def make_agent(

@@ -5,10 +5,8 @@ line per invocation to ``<out>/provenance.jsonl`` (:func:`append_provenance`). `
 files differ from it) come from git in a checkout of this package, else ``None`` (an installed wheel).
 
 >>> record = code_provenance()
->>> sorted(record) == sorted(PROVENANCE_KEYS)
-True
->>> record["commit"] is None or len(record["commit"]) == 40
-True
+>>> sorted(record) == sorted(PROVENANCE_KEYS), record["commit"] is None or len(record["commit"]) == 40
+(True, True)
 """
 
 from __future__ import annotations

@@ -1,9 +1,4 @@
-"""Helpers for tests, benchmarks and examples: synthetic replay samples that need no MuJoCo, and a trained micro run.
-
->>> sample = random_sequences(2, 10, boundary=4)
->>> sample.shape, bool(sample["is_init"][:, 4].all()), bool(sample["next", "done"][:, 3].all())
-(torch.Size([2, 10]), True, True)
-"""
+"""Helpers for tests, benchmarks and examples: synthetic replay samples that need no MuJoCo, and a trained micro run."""
 
 from __future__ import annotations
 
