@@ -584,9 +584,8 @@ def make_agent(
 def make_torchrl_actor_loss(agent: Agent):
     """TorchRL's own DreamerV3 actor loss (imagination through ``DreamerEnv``) on a Dreamer-DR agent's modules.
 
-    The wiring of TorchRL's DreamerV3 recipe: a :class:`~torchrl.envs.model_based.DreamerEnv` over the
-    prior and the reward head, the continue head as continuation model. Used as the reference that
-    :class:`DALIActorLoss` reproduces, and as the baseline of ``benchmarks/bench_update.py``.
+    TorchRL's recipe (a :class:`~torchrl.envs.model_based.DreamerEnv` over the prior and the reward head, the
+    continue head as continuation model): the reference :class:`DALIActorLoss` reproduces, ``bench_update``'s baseline.
 
     Raises:
         ValueError: the agent integrates a context (TorchRL's actor loss keeps only state and belief).

@@ -1,13 +1,10 @@
 """Context windows: the K-token histories the context encoder reads.
 
-A token is ``[o_τ, a_{τ-1}]``, the observation and the action that led to it (zeros at an episode
-start). The window ending at ``t`` holds the tokens ``t-K+1 .. t``; slots before the latest episode
-start ``<= t`` (or the stored sequence's start) are zeros, so a window never spans two episodes.
-
-Training builds all windows of a stored ``[..., T]`` sequence (:func:`context_tokens` +
-:func:`sliding_windows`, or :func:`window_index`: where each slot reads its token); acting updates one
-window per env step by step (:func:`online_token` + :func:`push_token`). Both give the same windows, so
-the ``ĉ_t`` a policy computed online equals the one a loss recomputes.
+A token is ``[o_τ, a_{τ-1}]`` (zero action at an episode start); the window ending at ``t`` holds tokens
+``t-K+1 .. t``, zeros before the latest episode start, so it never spans two episodes. Training builds all
+windows of a stored sequence (:func:`context_tokens` + :func:`sliding_windows` or :func:`window_index`),
+acting one per step (:func:`online_token` + :func:`push_token`): the same windows, so the ``ĉ_t`` a policy
+computed online equals the one a loss recomputes.
 """
 
 from __future__ import annotations

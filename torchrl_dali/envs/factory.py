@@ -226,10 +226,8 @@ class EpisodeEnv:
         return self.env.reset()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray | torch.Tensor, bool]:
-        """Steps ``action`` (float64) ``action_repeat`` times; returns the observation and whether the episode ended.
-
-        The observation is the float32 state vector (featurized, a NumPy array) or the ``[3, H, W]`` float32 frame
-        (pixels, a tensor); the reward is appended to :attr:`rewards`.
+        """Steps ``action`` (float64) ``action_repeat`` times; returns the observation (float32: a NumPy state vector
+        or a ``[3, H, W]`` frame tensor) and whether the episode ended; the reward goes to :attr:`rewards`.
 
         Raises:
             RuntimeError: no episode running (none started, or it ended: :meth:`start` the next one).
