@@ -156,8 +156,10 @@ def test_prior_input_shapes_and_detach():
 
 
 def test_rollout_backend_is_checked(deep):
-    with pytest.raises(ValueError, match=r"unknown rollout_backend 'fused'; allowed values are \['loop', 'scan'\]"):
-        deep.set_rollout_backend("fused")
+    with pytest.raises(
+        ValueError, match=r"unknown rollout_backend 'triton'; allowed values are \['loop', 'scan', 'fused'\]"
+    ):
+        deep.set_rollout_backend("triton")
     assert deep.rollout_backend == "loop"
 
 

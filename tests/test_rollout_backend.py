@@ -42,8 +42,10 @@ def _sample(batch: int, time: int) -> TensorDict:
 
 def test_rollout_backend_is_a_config_field_and_a_training_override():
     env = make_env("walker-walk")
-    agent = make_agent("dali-d", env, size="tiny", window=4)
+    agent = make_agent("dali-d", env, size="tiny", window=4, rollout_backend="loop")
     assert agent.config.rollout_backend == "loop" and agent.world_model.rollout_backend == "loop"
+    default = make_agent("dali-d", env, size="tiny", window=4)
+    assert default.config.rollout_backend == "fused" and default.world_model.rollout_backend == "fused"
     scan = make_agent("dali-d", env, size="tiny", window=4, rollout_backend="scan")
     assert scan.world_model.rollout_backend == "scan"
     assert scan.world_model.rollout._scan_fn is not None  # TorchRL's compile_rollout("scan") chose its scan
@@ -53,9 +55,9 @@ def test_rollout_backend_is_a_config_field_and_a_training_override():
 
 
 def test_a_bad_rollout_backend_is_refused_naming_the_allowed_ones():
-    allowed = r"allowed values are \['loop', 'scan'\]"
-    with pytest.raises(ValueError, match=rf"unknown agent.rollout_backend 'fused'; {allowed}"):
-        make_config("dali-s-x", "walker-walk", preset="test", overrides=["agent.rollout_backend=fused"])
+    allowed = r"allowed values are \['loop', 'scan', 'fused'\]"
+    with pytest.raises(ValueError, match=rf"unknown agent.rollout_backend 'triton'; {allowed}"):
+        make_config("dali-s-x", "walker-walk", preset="test", overrides=["agent.rollout_backend=triton"])
     with pytest.raises(ValueError, match=rf"unknown rollout_backend 'lean'; {allowed}"):
         make_agent("dali-s-x", make_env("walker-walk"), size="tiny", window=4, rollout_backend="lean")
 

@@ -85,9 +85,11 @@ class AgentConfig:
     ``imagination_starts`` ``None`` (imagine from every posterior state of the
     replay sample, as DreamerV3; an integer: from a random subset of that many,
     drawn anew at each update: cheaper, not in the paper).
-    Recurrence: ``rollout_backend`` ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"``
-    (its ``compile_rollout("scan")``: the same values and draws, compiled at the first update;
-    :meth:`ContextWorldModel.set_rollout_backend`).
+    Recurrence: ``rollout_backend`` ``"fused"`` (the default: TorchRL's recurrence on its modules,
+    eager, with fewer operators per step, :mod:`~torchrl_dali.modules.fused_rollout`), ``"loop"``
+    (TorchRL's ``RSSMRolloutV3`` loop, eager) or ``"scan"`` (its ``compile_rollout("scan")``, compiled
+    at the first update); all three give the same values and draws
+    (:meth:`ContextWorldModel.set_rollout_backend`).
     Optimisation (Adam): ``lr_world_model`` 1e-4, ``lr_context`` (α_g, not
     given in the paper) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps``
     1e-8 / 1e-5 and gradient-norm clips 1000 / 100 for the model / behaviour groups.
@@ -126,7 +128,7 @@ class AgentConfig:
     slow_critic_tau: float = 0.02
     slow_critic_regularization: float = 1.0
     imagination_starts: int | None = None
-    rollout_backend: str = "loop"
+    rollout_backend: str = "fused"
     lr_world_model: float = 1e-4
     lr_context: float = 1e-4
     lr_actor: float = 3e-5

@@ -37,6 +37,7 @@ reconstruction, ``("next", "reward_logits")``, ``("next", "reward")`` and
 
 from __future__ import annotations
 
+import functools
 from types import SimpleNamespace
 
 import torch
@@ -56,14 +57,16 @@ from torchrl.objectives import symexp, symlog
 
 from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.contextual_rssm import ContextRSSMPriorV3, ContextRSSMRolloutV3, prior_input
+from torchrl_dali.modules.fused_rollout import fused_rollout, supports_fused_rollout
 from torchrl_dali.modules.presets import ModelSize, get_preset
 from torchrl_dali.modules.variants import SHALLOW_INPUTS
 
 __all__ = ["ContextWorldModel", "SymlogMLPEncoder", "INTEGRATIONS", "ROLLOUT_BACKENDS", "SHALLOW_INPUTS"]
 
 INTEGRATIONS = ("none", "shallow", "deep")
-#: How TorchRL's ``RSSMRolloutV3`` runs the recurrence: its eager loop, or ``compile_rollout("scan")``.
-ROLLOUT_BACKENDS = ("loop", "scan")
+#: How the posterior rollout runs the recurrence: TorchRL's eager loop, TorchRL's ``compile_rollout("scan")``,
+#: or :func:`~torchrl_dali.modules.fused_rollout.fused_rollout` (eager, fewer operators).
+ROLLOUT_BACKENDS = ("loop", "scan", "fused")
 _CNN_MULTS = (2, 3, 4, 4)
 
 
@@ -331,7 +334,8 @@ class ContextWorldModel(TensorDictSequential):
         return self.__dict__.get("_rollout_backend", "loop")
 
     def set_rollout_backend(self, backend: str) -> None:
-        """Runs the posterior rollout as TorchRL's eager loop (``"loop"``) or ``compile_rollout("scan")``.
+        """Runs the posterior rollout as TorchRL's eager loop (``"loop"``), ``compile_rollout("scan")``
+        or :func:`~torchrl_dali.modules.fused_rollout.fused_rollout` (``"fused"``: eager, the same values).
 
         ``"scan"`` compiles TorchRL's higher-order scan (minutes on a CPU at the first call) with
         inductor's ``fallback_random``, so that the compiled scan draws the eager loop's uniforms:
@@ -347,13 +351,20 @@ class ContextWorldModel(TensorDictSequential):
             >>> wm.set_rollout_backend("triton")
             Traceback (most recent call last):
             ...
-            ValueError: unknown rollout_backend 'triton'; allowed values are ['loop', 'scan']
+            ValueError: unknown rollout_backend 'triton'; allowed values are ['loop', 'scan', 'fused']
         """
         check_rollout_backend(backend)
+        rollout = self.rollout
+        rollout.__dict__.pop("_loop", None)  # TorchRL's own loop again
         if backend == "scan":
-            self.rollout.compile_rollout("scan", options={"fallback_random": True})
+            rollout.compile_rollout("scan", options={"fallback_random": True})
         elif self.rollout_backend == "scan":
-            self.rollout.compile_rollout("step", compile=False)  # back to TorchRL's eager loop, uncompiled
+            rollout.compile_rollout("step", compile=False)  # back to TorchRL's eager loop, uncompiled
+        if backend == "fused":
+            if not supports_fused_rollout(rollout):
+                raise ValueError(f"rollout_backend='fused' needs a block-GRU RSSM on TorchRL's tensor path: {rollout}")
+            # TorchRL's tensor path runs `self._scan_fn or self._loop`: the fused loop takes the loop's place.
+            rollout._loop = functools.partial(fused_rollout, rollout)
         self.__dict__["_rollout_backend"] = backend
 
     # Tensor-level helpers (acting policy, imagination, context unroll) -------

@@ -45,6 +45,7 @@ from torchrl.objectives.utils import hold_out_net
 
 from torchrl_dali.modules.actor_critic import _at_least_float32
 from torchrl_dali.modules.contextual_rssm import prior_input
+from torchrl_dali.modules.fused_rollout import FusedPrior
 from torchrl_dali.modules.world_model import ContextWorldModel
 
 __all__ = ["DALIActorLoss", "Imagination"]
@@ -86,14 +87,20 @@ class Imagination(nn.Module):
         self.deep = world_model.deep
         self.recurrent_context = world_model.context_in_recurrence
         self.use_continuation = use_continuation
+        self.__dict__["_world_model"] = world_model  # for its rollout_backend (not a second registration)
         self._step_fn = None
 
-    def step(self, state, belief, action, context=None):
-        """One imagined step: a prior sample ``(z', h')``."""
+    def transition(self):
+        """The prior network to imagine with: TorchRL's, or its :class:`FusedPrior` (``rollout_backend="fused"``)."""
+        return FusedPrior(self.prior) if self._world_model.rollout_backend == "fused" else self.prior
+
+    def step(self, state, belief, action, context=None, prior=None):
+        """One imagined step: a prior sample ``(z', h')`` (of ``prior``, by default the world model's)."""
+        prior = self.prior if prior is None else prior
         if self.recurrent_context:
-            _, state, belief = self.prior(state, belief, prior_input(action, context))
+            _, state, belief = prior(state, belief, prior_input(action, context))
         else:
-            _, state, belief = self.prior(state, belief, action)
+            _, state, belief = prior(state, belief, action)
         return state, belief
 
     def _inputs(self, state, belief, context):
@@ -199,14 +206,14 @@ class DALIActorLoss(DreamerV3ActorLoss):
             start = start[index]
         return start
 
-    def _imagine_step(self, state, belief, context):
+    def _imagine_step(self, state, belief, context, prior=None):
         """One imagined step: the actor's sample at ``(z, h[, c])``, then the prior's ``(z', h')``."""
         keys = self.tensor_keys
         step = TensorDict({keys.state: state, keys.belief: belief}, state.shape[:-1])
         if context is not None:
             step.set(keys.context_embedding, context)
         step = self.actor_model(step)
-        state, belief = self.imagination.step(state, belief, step.get(keys.action), context)
+        state, belief = self.imagination.step(state, belief, step.get(keys.action), context, prior)
         return step, state, belief
 
     def compile_imagination(self, **compile_kwargs) -> None:
@@ -234,8 +241,9 @@ class DALIActorLoss(DreamerV3ActorLoss):
         steps, states, beliefs = [], [state], [belief]
         step_fn = self._step_fn or self._imagine_step
         with hold_out_net(self.imagination), set_exploration_type(ExplorationType.RANDOM):
+            prior = self.imagination.transition()
             for _ in range(self.imagination_horizon):
-                step, state, belief = step_fn(state, belief, context)
+                step, state, belief = step_fn(state, belief, context, prior)
                 steps.append(step)
                 states.append(state)
                 beliefs.append(belief)
