@@ -116,7 +116,7 @@ class FusedPrior:
         projected = [rnn.action_projection(action / action.detach().abs().clamp_min(1))]
         if context is not None:
             projected.append(rnn.context_projection(context.detach().to(self.first_bias.dtype)))
-        return self.first_bias + sum(p @ w for p, w in zip(projected, self.input_weights))
+        return self.first_bias + sum(p @ w for p, w in zip(projected, self.input_weights, strict=True))
 
     def belief(self, state: torch.Tensor, belief: torch.Tensor, input_share: torch.Tensor) -> torch.Tensor:
         """The block GRU's ``h' = f(h, z, a[, c])``."""
@@ -179,7 +179,7 @@ def fused_rollout(rollout, state, belief, action, embedding, reset):
         logits = _run(torch.addmm(post_embedding[:, t], belief, post_weight), post_layers)
         logits = logits.view(*logits.shape[:-1], posterior.num_categoricals, posterior.num_classes)
         state = _straight_through(logits, posterior.unimix, uniforms[t, 1]).flatten(-2)
-        for values, value in zip(outputs[2:], (logits, state, belief)):
+        for values, value in zip(outputs[2:], (logits, state, belief), strict=True):
             values.append(value)
     states, beliefs, posterior_logits, next_states, next_beliefs = (
         torch.stack(values, -3 if i == 2 else -2) for i, values in enumerate(outputs)
