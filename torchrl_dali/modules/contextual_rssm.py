@@ -1,31 +1,14 @@
 """TorchRL's DreamerV3 RSSM with a context input to the recurrence (deep integration).
 
-Deep integration feeds the context to the sequence model,
-``h_t = f_θ(h_{t-1}, z_{t-1}, a_{t-1}, c_t)`` (paper §4.3, Appendix A.3); so
-does shallow integration with ``shallow_input="recurrence"`` (the authors'
-placement, instead of the posterior).
-TorchRL's :class:`~torchrl.modules.RSSMPriorV3` has no such input, so the
-context travels as part of the prior's per-step input: the prior reads
-``[a_t, c_t]`` (:func:`prior_input`) where TorchRL's reads ``a_t``. TorchRL's
-:class:`~torchrl.modules.RSSMRolloutV3` then runs the recurrence unchanged,
-eager or under ``compile_rollout("scan")``; like the action, the context input
-is zeroed at an episode's first step (``"is_init"``), where the state, the
-belief and the action are.
-
-- :class:`ContextBlockGRU` is TorchRL's block GRU with a fourth input
-  projection (``Linear -> RMSNorm -> SiLU``, like the belief, state and action
-  projections) for the context; the context is **detached** there (the paper
-  stops ``ĉ``'s gradient in the recurrence), and it skips TorchRL's action
-  squashing ``a / max(|a|, 1)``, which would saturate context values beyond
-  ``±1`` (e.g. extrapolation contexts);
-- :class:`ContextRSSMPriorV3` is :class:`~torchrl.modules.RSSMPriorV3` with
-  that GRU, its input ``[a, c]``;
-- :class:`ContextRSSMRolloutV3` is :class:`~torchrl.modules.RSSMRolloutV3`
-  that accepts that prior on its tensor path.
-
-The paper's shallow integration needs none of this: the context is concatenated to the
-observation embedding, and TorchRL's posterior and rollout are used as they are.
-The private TorchRL names come from :mod:`torchrl_dali._torchrl_private`.
+Deep integration, and shallow integration with ``shallow_input="recurrence"`` (the authors'
+placement), feed the context to the sequence model, ``h_t = f_θ(h_{t-1}, z_{t-1}, a_{t-1}, c_t)``
+(paper §4.3). TorchRL's :class:`~torchrl.modules.RSSMPriorV3` has no such input, so the context
+travels in the prior's per-step input ``[a_t, c_t]`` (:func:`prior_input`) and TorchRL's
+:class:`~torchrl.modules.RSSMRolloutV3` runs the recurrence unchanged (zeroing it at ``"is_init"``
+like the action). :class:`ContextBlockGRU` is TorchRL's block GRU with a fourth input projection
+for the **detached** context (without TorchRL's action squashing, which would saturate contexts
+beyond ``±1``); :class:`ContextRSSMPriorV3` is the prior with that GRU;
+:class:`ContextRSSMRolloutV3` is the rollout that accepts it on its tensor path.
 """
 
 from __future__ import annotations
@@ -61,15 +44,11 @@ def prior_input(action: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
 
 
 class ContextBlockGRU(DreamerV3BlockGRUBase):
-    """TorchRL's DreamerV3 block GRU with a detached context input.
-
-    Its third input is :func:`prior_input`'s ``[a, c]``: the first ``action_dim`` features
-    are the action, the last ``context_dim`` the context.
+    """TorchRL's DreamerV3 block GRU whose third input is :func:`prior_input`'s ``[a, c]`` (``c`` detached).
 
     Args:
         context_dim: size of the context vector.
-        state_dim, action_dim, hidden_dim, belief_dim, num_blocks, num_layers,
-        norm_eps: as in TorchRL's block GRU.
+        state_dim, action_dim, hidden_dim, belief_dim, num_blocks, num_layers, norm_eps: as TorchRL's.
 
     Examples:
         >>> import torch
@@ -133,17 +112,12 @@ class ContextBlockGRU(DreamerV3BlockGRUBase):
 
 
 class ContextRSSMPriorV3(RSSMPriorV3):
-    """:class:`~torchrl.modules.RSSMPriorV3` (block GRU) whose recurrence also reads a context.
-
-    ``prior(state, belief, prior_input(action, context)) -> (prior_logits, state, belief)``,
-    TorchRL's call with ``[a, c]`` (:func:`prior_input`) in place of ``a``; the context is
-    detached inside the GRU.
+    """:class:`~torchrl.modules.RSSMPriorV3` (block GRU) whose recurrence also reads a context:
+    TorchRL's call with :func:`prior_input`'s ``[a, c]`` in place of ``a``.
 
     Args:
         context_dim: size of the context vector.
-        action_dim: as in :class:`~torchrl.modules.RSSMPriorV3` (always ``recurrent_model="block_gru"``), and
-            so are ``hidden_dim``, ``rnn_hidden_dim``, ``num_categoricals``, ``num_classes``, ``num_blocks``,
-            ``num_layers``, ``prior_num_layers``, ``norm_eps`` and ``unimix``.
+        action_dim: and the other keywords, as :class:`~torchrl.modules.RSSMPriorV3`'s (block GRU).
 
     Examples:
         >>> import torch
@@ -201,15 +175,11 @@ class ContextRSSMPriorV3(RSSMPriorV3):
 
 
 class ContextRSSMRolloutV3(RSSMRolloutV3):
-    """:class:`~torchrl.modules.RSSMRolloutV3` for a :class:`ContextRSSMPriorV3`.
+    """:class:`~torchrl.modules.RSSMRolloutV3` for a :class:`ContextRSSMPriorV3`, eager or compiled.
 
-    TorchRL's rollout, eager (its tensor loop) or compiled
-    (:meth:`~torchrl.modules.RSSMRolloutV3.compile_rollout`, ``"step"`` or
-    ``"scan"``): the prior's third in_key holds :func:`prior_input`'s ``[a_t, c_t]``
-    (by default ``"action_context"``: the action of step ``t`` and the context of
-    the observation whose latent step ``t`` computes, ``("next", "context_embedding")``),
-    zeroed at a reset step as TorchRL zeroes the action. The one change to TorchRL's
-    class: its tensor path also accepts a subclass of ``RSSMPriorV3``.
+    The prior's third in_key (``"action_context"``) holds :func:`prior_input`'s ``[a_t, c_t]``, zeroed
+    at a reset step like TorchRL's action. The one change to TorchRL's class: its tensor path
+    accepts the ``RSSMPriorV3`` subclass.
 
     Examples:
         >>> import torch
@@ -245,7 +215,7 @@ class ContextRSSMRolloutV3(RSSMRolloutV3):
         super().__init__(rssm_prior, rssm_posterior, reset_key=reset_key, action_key=action_key)
 
     def _check_fast_path(self) -> bool:
-        # TorchRL's test, with isinstance in place of `type(prior) is RSSMPriorV3` (see torchrl_dali._torchrl_private).
+        # TorchRL's test, with isinstance in place of `type(prior) is RSSMPriorV3`.
         def keys(module_keys):
             return [unravel_key(key) for key in module_keys]
 

@@ -27,10 +27,8 @@ class Variant:
 
     Attributes:
         name: the variant's name.
-        source: ``"none"`` (Dreamer-DR), ``"ground_truth"`` (cRSSM: the env's
-            normalised context) or ``"inferred"`` (DALI: ``ĉ`` from the context encoder).
-        integration: ``"none"``, ``"shallow"`` (posterior input only) or
-            ``"deep"`` (GRU input, reward / continue / decoder, actor and critic).
+        source: ``"none"`` (Dreamer-DR), ``"ground_truth"`` (cRSSM) or ``"inferred"`` (DALI's ``ĉ``).
+        integration: ``"none"``, ``"shallow"`` (posterior input) or ``"deep"`` (GRU, heads, actor, critic).
         lambda_cross: weight of the cross-modal loss (DALI only).
 
     Examples:
@@ -88,10 +86,7 @@ Examples:
 
 
 def get_variant(name: str | Variant) -> Variant:
-    """The :class:`Variant` called ``name``.
-
-    Raises:
-        ValueError: unknown name.
+    """The :class:`Variant` called ``name`` (``ValueError`` if unknown).
 
     Examples:
         >>> get_variant("dali-s-x")
@@ -105,10 +100,7 @@ def get_variant(name: str | Variant) -> Variant:
 
 
 def check_shallow_input(variant: str | Variant, shallow_input: str, name: str = "shallow_input") -> None:
-    """Checks ``shallow_input`` (``AgentConfig.shallow_input``, called ``name`` in errors) for ``variant``.
-
-    Raises:
-        ValueError: an unknown value, or ``"recurrence"`` for a variant without shallow integration.
+    """Refuses (``ValueError``) an unknown ``shallow_input`` (called ``name``), or ``"recurrence"`` off shallow variants.
 
     Examples:
         >>> check_shallow_input("dali-s-x", "recurrence")
@@ -130,7 +122,6 @@ def check_shallow_input(variant: str | Variant, shallow_input: str, name: str = 
 
 
 def _switch(name: str, value: object) -> bool:
-    """``value``, an on / off setting called ``name``; anything but a bool is refused."""
     if not isinstance(value, bool):
         raise ValueError(f"{name} must be True or False, got {value!r}")
     return value
@@ -143,15 +134,8 @@ def check_posterior_context_gradient(
     lambda_cross: float | None = None,
     name: str = "posterior_context_gradient",
 ) -> None:
-    """Checks ``posterior_context_gradient`` (``AgentConfig``'s, called ``name`` in errors) for ``variant``.
-
-    The option keeps ``ĉ``'s gradient through the shallow posterior in L_cross
-    (:class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss`), so it needs a
-    variant that learns ``ĉ`` with shallow integration, ``shallow_input="posterior"`` and
-    ``lambda_cross > 0`` (``None``: the variant's).
-
-    Raises:
-        ValueError: not a bool, or a variant / placement / λ_cross the option cannot act on.
+    """Refuses (``ValueError``) ``posterior_context_gradient`` (called ``name``) unless a bool, and ``True``
+    unless ``variant`` learns ``ĉ`` shallowly, in the posterior, with ``lambda_cross > 0`` (``None``: the variant's).
 
     Examples:
         >>> check_posterior_context_gradient("dali-s-x", True)
@@ -186,14 +170,8 @@ def check_freeze_context(
     posterior_context_gradient: bool = False,
     name: str = "freeze_context",
 ) -> None:
-    """Checks ``freeze_context`` (``AgentConfig``'s, called ``name`` in errors) for ``variant``.
-
-    The option keeps the context group (the encoder φ, the forward model and the cross-modal maps) at
-    its initial weights, so it needs a variant that learns ``ĉ``, and contradicts
-    ``posterior_context_gradient`` (which only adds a gradient to φ).
-
-    Raises:
-        ValueError: not a bool, a variant without a context encoder, or both options on.
+    """Refuses (``ValueError``) ``freeze_context`` (called ``name``) unless a bool, and ``True`` for a variant
+    without a context encoder or with ``posterior_context_gradient`` (which only trains φ).
 
     Examples:
         >>> check_freeze_context("dali-s-x", True)
@@ -218,7 +196,7 @@ def check_freeze_context(
         )
 
 
-#: What each DALI-only ``AgentConfig`` setting does (for :func:`check_context_settings`' errors).
+#: What each DALI-only ``AgentConfig`` setting does (in :func:`check_context_settings`' order and errors).
 _CONTEXT_SETTINGS = {
     "lambda_cross": "weighs L_cross",
     "history": "sets how many steps of window history precede the world-model steps",
@@ -240,15 +218,8 @@ def check_context_settings(
     cross_context_norm: str | None = None,
     cross_context_weight: float | None = None,
 ) -> None:
-    """Refuses a setting of the context encoder's losses that ``variant`` has nothing for (``None``: unset).
-
-    ``lambda_cross`` > 0, ``history``, ``fd_targets`` and ``cross_targets`` need a variant that learns
-    ``ĉ``, and ``cross_targets``, ``cross_context_norm`` and ``cross_context_weight`` also need
-    ``lambda_cross > 0``: without this check they would be
-    ignored without a word. ``prefix`` (``"agent."``) goes before the names in errors.
-
-    Raises:
-        ValueError: the first such setting, named with the reason.
+    """Refuses (``ValueError``, names prefixed by ``prefix``) a context-loss setting ``variant`` would ignore
+    (``None``: unset): all need a variant that learns ``ĉ``, the ``cross_*`` ones also ``lambda_cross > 0``.
 
     Examples:
         >>> check_context_settings("dali-s", fd_targets="end")
@@ -259,15 +230,8 @@ def check_context_settings(
         variant 'crssm-s' has source 'ground_truth' and no context encoder
     """
     variant = get_variant(variant)
-    settings = dict(
-        lambda_cross=lambda_cross,
-        history=history,
-        fd_targets=fd_targets,
-        cross_targets=cross_targets,
-        cross_context_norm=cross_context_norm,
-        cross_context_weight=cross_context_weight,
-    )
-    for key, value in settings.items():
+    values = (lambda_cross, history, fd_targets, cross_targets, cross_context_norm, cross_context_weight)
+    for key, value in zip(_CONTEXT_SETTINGS, values, strict=True):
         if value is None or (key == "lambda_cross" and value == 0):
             continue
         reason = None

@@ -1,53 +1,28 @@
 """``DALIWorldModelLoss``: TorchRL's DreamerV3 world-model loss with the context inside.
 
-What one call does, for a replay sample ``[*B, T]`` (time last, at least one
-batch dimension: :meth:`DALIWorldModelLoss.check_sample`) whose first
-``history`` steps are used only to build context windows (``T = history + L``):
+One call on a replay sample ``[*B, T]`` (``T = history + L``; the first ``history`` steps only feed
+context windows) runs three phases:
 
-1. **Context** of every world-model step. DALI: ``ĉ`` of the window ending
-   at each step's next observation (the observation whose latent the step
-   computes), from the K-token windows of the whole sample
-   (:meth:`InferredContext.sequence_windows`), so a window at the first
-   world-model step still sees its ``K - 1`` predecessors: the ``ĉ`` the
-   loss feeds the world model is the ``ĉ`` the acting policy computed online
-   for the same trajectory. The encoder reads the windows without building
-   them (:meth:`InferredContext.sequence_contexts`). cRSSM: the normalised ground truth
-   ``("next", "context", <name>)``. It is written, **detached**, under
-   ``("next", "context_embedding")`` of the last ``L`` steps.
-2. **World model** (θ): TorchRL's :class:`~torchrl.objectives.DreamerV3ModelLoss`
-   terms (reconstruction, two-hot reward, continue, dynamics / representation
-   KL with free bits) on the last ``L`` steps, ``h`` and ``z`` starting at zero
-   at the first of them (Algorithms 1-4: ``h_0 = 0``). φ gets no gradient:
-   ``ĉ`` is detached. The terms are TorchRL's own: this class is a
-   :class:`~torchrl.objectives.DreamerV3ModelLoss` and calls its ``forward``.
-3. **Context learning** (φ = encoder + forward model, and ``W_z``, ``W_ĉ``):
-   ``loss_forward_dynamics`` = L_FD (:meth:`ForwardDynamicsLoss.transition_loss
-   <torchrl_dali.objectives.context_losses.ForwardDynamicsLoss.transition_loss>`) and
-   ``loss_cross_z`` + ``loss_cross_context`` = λ_cross · L_cross
-   (:meth:`CrossModalLoss.pair_loss <torchrl_dali.objectives.context_losses.CrossModalLoss.pair_loss>`),
-   the unroll of Algorithms 2 / 4. θ gets no gradient.
+1. **Context**: the context of every world-model step, the one of the window ending at the step's
+   next observation (DALI's ``ĉ`` from :meth:`InferredContext.sequence_contexts`, so it equals the
+   ``ĉ`` the acting policy computed online; cRSSM's normalised ground truth), written **detached**
+   under ``("next", "context_embedding")``.
+2. **World model** (θ): TorchRL's :class:`~torchrl.objectives.DreamerV3ModelLoss` ``forward`` on the
+   last ``L`` steps, ``h`` and ``z`` from zero (Algorithms 1-4).
+3. **Context learning** (φ, ``W_z``, ``W_ĉ``): L_FD (:meth:`ForwardDynamicsLoss.transition_loss`)
+   and λ_cross · L_cross (:meth:`CrossModalLoss.pair_loss`); θ gets no gradient.
 
-Which steps get ``ĉ``, with or without gradient, is :class:`~torchrl_dali.objectives.context_steps.ContextSteps`'
-answer (:attr:`DALIWorldModelLoss.steps`): L_FD at every world-model step whose next transition is in
-the sample (``fd_targets="all"``, the default: the encoder study's choice,
-docs/results/encoder_learning/README.md) or at the segment end ``t = T - 2`` (``"end"``); L_cross at
-the segment end (``cross_targets="end"``, the default) against the posterior sample ``z_t`` of an
-RSSM started at zero ``K`` steps back, or at every such step (``"all"``, as the authors' code does)
-against the world-model pass's own ``z``. In the ``K``-step unroll every use of ``h_τ``, ``z_τ`` is
-detached and ``z_t`` enters L_cross detached, so no gradient can flow through it: it runs under
-``torch.no_grad`` (same values, same gradients). If the world-model pass starts exactly ``K`` steps
-before ``t`` (``history = T - 1 - K``) it *is* that unroll, and its posterior sample is reused.
-With ``posterior_context_gradient=True`` (shallow integration with ĉ in the posterior; not the
-default) L_cross reads §4.3's "ĉ gradients are preserved in the world model's encoder" literally:
-``z_t`` is that same sample, but as the straight-through function of ``ĉ_t`` through
-``q_θ(z_t | h_t, o_t, ĉ_t)`` with θ frozen (``h_t`` and ``e(o_t)`` detached), so L_cross also trains
-φ through the posterior; its values do not change and θ still gets nothing.
+:class:`~torchrl_dali.objectives.context_steps.ContextSteps` says which steps get ``ĉ``, with or
+without gradient: L_FD at every world-model step whose next transition is in the sample
+(``fd_targets="all"``) or at the segment end ``t = T - 2`` (``"end"``); L_cross at the segment end
+(``cross_targets="end"``) against the posterior sample of an RSSM started at zero ``K`` steps back
+(a no-grad unroll; the world-model pass itself when ``history = T - 1 - K``), or at every such step
+(``"all"``) against the world-model pass's ``z``. ``posterior_context_gradient=True`` (shallow, ĉ in
+the posterior) makes L_cross's ``z_t`` the straight-through function of ``ĉ_t`` through ``q_θ`` with θ
+frozen (§4.3 read literally): same values, and φ also trained through the posterior.
 
-Padded history: a sample from :func:`~torchrl_dali.training.replay.make_replay_buffer`
-may start before an episode start, its history steps there zeros and ``False`` in
-``("collector", "mask")`` (key ``mask``). The windows and the unroll reset at the
-episode's ``is_init`` so they never read those steps; only the encoder's token
-statistics need the mask, and they skip the padded steps.
+Padded history (``make_replay_buffer``): windows and the unroll reset at ``is_init`` and never read
+the zero steps; the encoder's token statistics skip them (``("collector", "mask")``).
 """
 
 from __future__ import annotations
@@ -75,9 +50,11 @@ def _next(key: NestedKey) -> tuple:
     return unravel_key(("next", key))
 
 
-def _parameter_dtype(module: nn.Module) -> torch.dtype:
-    """The dtype of the zero initial ``h`` and ``z``: the world model's (float64 models stay float64)."""
-    return next(module.parameters()).dtype
+def _zero_state(sample: TensorDictBase, keys, wm: nn.Module) -> None:
+    """Zero ``"state"`` and ``"belief"`` in ``sample``, in the world model's dtype."""
+    zeros = {"device": sample.device, "dtype": next(wm.parameters()).dtype}
+    sample.set(keys.state, torch.zeros(*sample.shape, wm.size.state_dim, **zeros))
+    sample.set(keys.belief, torch.zeros(*sample.shape, wm.size.deter, **zeros))
 
 
 class ContextLosses(NamedTuple):
@@ -99,10 +76,9 @@ class _Contexts(NamedTuple):
 class DALIWorldModelLoss(DreamerV3ModelLoss):
     """DreamerV3 world-model loss of a context-conditioned world model, plus DALI's context losses.
 
-    A drop-in for :class:`~torchrl.objectives.DreamerV3ModelLoss` (a subclass:
-    same constructor keywords, same ``(losses, world_model_output)`` return);
-    with ``context=None`` and ``history=0`` it computes exactly TorchRL's loss
-    (after zeroing ``"state"`` / ``"belief"``, see ``zero_initial_state``).
+    A drop-in subclass of :class:`~torchrl.objectives.DreamerV3ModelLoss` (same keywords, same
+    ``(losses, world_model_output)``); with ``context=None`` and ``history=0`` it is TorchRL's loss
+    (after zeroing ``"state"`` / ``"belief"``).
 
     Args:
         world_model: the world model (reads ``("next", context_embedding)`` when it integrates a context).
@@ -112,24 +88,17 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         cross_maps: the :class:`CrossModalMaps` ``W_z``, ``W_ĉ`` (DALI with ``lambda_cross > 0``).
         lambda_cross: weight of L_cross.
         lambda_fd: weight of L_FD.
-        history: leading steps of each sample used only for context windows
-            (default: ``K - 1`` for DALI, 0 otherwise).
-        fd_targets: ``"all"`` (the default) or ``"end"``.
-        cross_targets: L_cross at the segment end (``"end"``, default) or at every world-model step
-            whose next transition is in the sample (``"all"``).
-        cross_context_norm: how L_cross reads ``ĉ``: ``"none"`` (Eq. 2 as written, the default)
-            or ``"batch"`` (standardised over the batch: no pull on ``ĉ``'s scale; see
-            :func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
-        cross_context_weight: weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` relative to its
-            z-term (default 1, Eq. 2; :func:`~torchrl_dali.agent.make_agent` defaults to
-            :data:`~torchrl_dali.agent.CROSS_CONTEXT_WEIGHT`, 0.1).
-        posterior_context_gradient: let ``ĉ_t``'s gradient through the shallow posterior
-            reach L_cross (θ frozen; see the module docstring). Default False: Algorithm 2's
-            ``z_t.detach()``. Needs ``lambda_cross > 0`` and a world model with
-            :attr:`~ContextWorldModel.context_in_posterior`.
+        history: leading steps of a sample that only feed context windows (default ``K - 1`` for DALI, else 0).
+        fd_targets: ``"all"`` (default) or ``"end"``.
+        cross_targets: ``"end"`` (default) or ``"all"``.
+        cross_context_norm: ``"none"`` (Eq. 2, default) or ``"batch"``
+            (:func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
+        cross_context_weight: weight of L_cross's ĉ-term relative to its z-term (Eq. 2: 1;
+            :func:`~torchrl_dali.agent.make_agent` uses :data:`~torchrl_dali.agent.CROSS_CONTEXT_WEIGHT`).
+        posterior_context_gradient: ĉ's gradient through the shallow posterior into L_cross (module
+            docstring); needs ``lambda_cross > 0`` and :attr:`~ContextWorldModel.context_in_posterior`.
         fd_feature_reduction: ``"sum"`` (squared L2 norm, the paper) or ``"mean"``.
-        zero_initial_state: zero ``"state"`` and ``"belief"`` of the input
-            (``h`` and ``z`` start at zero at the first world-model step).
+        zero_initial_state: start ``h`` and ``z`` at zero at the first world-model step.
         variant: the variant's name, for error messages.
         **kwargs: :class:`~torchrl.objectives.DreamerV3ModelLoss` keywords.
 
@@ -159,21 +128,9 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
 
     @dataclass
     class _AcceptedKeys(DreamerV3ModelLoss._AcceptedKeys):
-        """Configurable tensordict keys (TorchRL's, plus the following).
-
-        Attributes:
-            observation (NestedKey): the observation the context windows read
-                (root ``o_t`` and ``("next", ·)``). Defaults to ``"observation"``.
-            action (NestedKey): ``a_t``. Defaults to ``"action"``.
-            is_init (NestedKey): first step of an episode. Defaults to ``"is_init"``.
-            state (NestedKey): RSSM stochastic state input. Defaults to ``"state"``.
-            belief (NestedKey): RSSM deterministic state input. Defaults to ``"belief"``.
-            context_embedding (NestedKey): the context the world model reads
-                (under ``"next"``). Defaults to ``"context_embedding"``; it must
-                be the key the world model was built with.
-            mask (NestedKey): real (``True``) vs zero-padded history steps of the
-                sample (optional). Defaults to TorchRL's ``("collector", "mask")``.
-        """
+        """TorchRL's keys, plus ``observation`` (what the windows read), ``action``, ``is_init``, ``state``,
+        ``belief``, ``context_embedding`` (under ``"next"``: the world model's context key) and ``mask``
+        (real vs zero-padded history steps, optional)."""
 
         observation: NestedKey = "observation"
         action: NestedKey = "action"
@@ -220,17 +177,14 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             raise ValueError(
                 f"variant {variant!r}: lambda_cross={lambda_cross} needs an inferred context and cross_maps"
             )
-        if fd_targets is None:
-            fd_targets = "all"
-        if fd_targets not in FD_TARGETS:
-            raise ValueError(f"unknown fd_targets {fd_targets!r}; allowed values are {list(FD_TARGETS)}")
-        cross_targets = "end" if cross_targets is None else cross_targets
-        if cross_targets not in CROSS_TARGETS:
-            raise ValueError(f"unknown cross_targets {cross_targets!r}; allowed values are {list(CROSS_TARGETS)}")
-        if cross_context_norm not in CONTEXT_NORMS:
-            raise ValueError(
-                f"unknown cross_context_norm {cross_context_norm!r}; allowed values are {list(CONTEXT_NORMS)}"
-            )
+        fd_targets, cross_targets = fd_targets or "all", cross_targets or "end"
+        for name, value, allowed in (
+            ("fd_targets", fd_targets, FD_TARGETS),
+            ("cross_targets", cross_targets, CROSS_TARGETS),
+            ("cross_context_norm", cross_context_norm, CONTEXT_NORMS),
+        ):
+            if value not in allowed:
+                raise ValueError(f"unknown {name} {value!r}; allowed values are {list(allowed)}")
         if not cross_context_weight >= 0:
             raise ValueError(f"cross_context_weight must be >= 0, got {cross_context_weight!r}")
         if posterior_context_gradient and not (lambda_cross and getattr(world_model, "context_in_posterior", False)):
@@ -270,8 +224,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             cross_targets if inferred and lambda_cross else None,
         )
         """Which steps get ``ĉ``, with or without gradient."""
-        # The context losses hold this loss's own modules; a tuple keeps them out of the module tree, so the
-        # state_dict keeps one entry per tensor ("forward_model.*", ...) as before.
+        # A tuple keeps the context losses (which hold this loss's own modules) out of the module tree, so
+        # the state_dict keeps one entry per tensor ("forward_model.*", ...).
         fd_loss = cross_loss = None
         if inferred:
             fd_loss = ForwardDynamicsLoss(
@@ -286,11 +240,9 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                 context_weight=cross_context_weight,
             )
         self.context_losses = ContextLosses(fd_loss, cross_loss)
-        """The :class:`ForwardDynamicsLoss` (DALI) and :class:`CrossModalLoss` (``lambda_cross > 0``) it calls."""
         if integration != "none":
             self.set_keys(context_embedding=world_model.context_key)
 
-    # ------------------------------------------------------------------ helpers
     def min_length(self, sequence_length: int = 1) -> int:
         """The sample length needed for ``sequence_length`` world-model steps."""
         return self.steps.min_length(sequence_length)
@@ -313,11 +265,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         return observation.detach(), next_observation.detach()
 
     def context_embeddings(self, tensordict: TensorDictBase, start: int | None = None) -> torch.Tensor:
-        """The context the world model reads at steps ``start..T-1`` of a sample (default: ``history``).
-
-        Entry ``j`` is the context of ``("next", observation)[j]``: DALI's ``ĉ``
-        of the window ending there (no gradient), or the normalised ground truth.
-        """
+        """The context the world model reads at steps ``start..T-1`` (default ``history``): entry ``j`` is the
+        context of ``("next", observation)[j]`` (DALI's ``ĉ``, no gradient, or the normalised ground truth)."""
         start = self.history if start is None else start
         if isinstance(self.context, GroundTruthContext):
             return self.context.read(tensordict[..., start:], prefix=("next",))
@@ -332,9 +281,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         observation, next_observation = self._token_inputs(tensordict)
         action = self._get(tensordict, keys.action).detach()
         is_init = self._get(tensordict, keys.is_init)
-        if update_statistics:
-            # The encoder standardises tokens with running statistics (buffers):
-            # they move in training mode, before this batch is encoded, over the real steps.
+        if update_statistics:  # the encoder's token statistics move before this batch is encoded
             mask = tensordict.get(keys.mask, None)
             self.context.update_statistics(observation, action, is_init, mask=mask)
         return observation, action, is_init, next_observation
@@ -344,37 +291,23 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         return self.context.sequence_contexts(*inputs, start=start, stop=stop)
 
     def unroll_segment(self, tensordict: TensorDictBase, contexts: torch.Tensor) -> TensorDictBase:
-        """The no-grad K-step RSSM unroll of the context segment ending at ``T - 2`` (Algorithms 2 / 4).
-
-        Args:
-            tensordict: the sample ``[*B, T]``.
-            contexts: the detached world-model context of steps ``T-1-K .. T-2``, ``[*B, K, C]``.
-
-        Returns:
-            The world model's latent outputs on those ``K`` steps (``("next", "state")``, logits, ...).
-        """
+        """The no-grad K-step RSSM unroll (Algorithms 2 / 4) of steps ``T-1-K .. T-2`` of a sample ``[*B, T]``,
+        with their detached context ``[*B, K, C]``: the world model's latent outputs on those steps."""
         T, K = tensordict.shape[-1], self.window
         keys = self.tensor_keys
         segment = tensordict[..., T - 1 - K : T - 1].select(
             keys.action, keys.is_init, _next(keys.observation), strict=False
         )
-        wm = self.world_model
-        zeros = {"device": segment.device, "dtype": _parameter_dtype(wm)}
-        segment.set(keys.state, torch.zeros(*segment.shape, wm.size.state_dim, **zeros))
-        segment.set(keys.belief, torch.zeros(*segment.shape, wm.size.deter, **zeros))
+        _zero_state(segment, keys, self.world_model)
         segment.set(_next(keys.context_embedding), contexts)
         with torch.no_grad():
-            return wm.latent_model(segment)
+            return self.world_model.latent_model(segment)
 
     def frozen_posterior_logits(
         self, belief: torch.Tensor, embedding: torch.Tensor, context: torch.Tensor
     ) -> torch.Tensor:
-        """``q_θ``'s logits ``[..., stoch, classes]`` at ``(h, [e(o), ĉ])``, θ frozen: gradient to ``context`` only.
-
-        ``h`` and ``e(o)`` are detached. It evaluates what TorchRL's
-        :class:`~torchrl.modules.RSSMPosteriorV3` computes before its draw (its
-        projector on ``[h, e]``), so no random number is drawn.
-        """
+        """``q_θ``'s logits ``[..., stoch, classes]`` at ``(h, [e(o), ĉ])`` (TorchRL's posterior projector, no
+        draw), θ frozen and ``h``, ``e(o)`` detached: gradient to ``context`` only."""
         posterior = self.world_model.nets.posterior
         projector = posterior.obs_rnn_to_post_projector
         frozen = {name: value.detach() for name, value in projector.named_parameters()}
@@ -385,23 +318,15 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
     def posterior_sample_through_context(
         self, belief: torch.Tensor, embedding: torch.Tensor, context: torch.Tensor, sample: torch.Tensor
     ) -> torch.Tensor:
-        """``sample`` (a flat one-hot posterior sample) as the straight-through function of ``context``.
-
-        The value is ``sample``'s (up to rounding); the gradient is the straight-through
-        gradient of the unimix probabilities of :meth:`frozen_posterior_logits`, as
-        TorchRL's posterior passes it to its logits.
-        """
+        """``sample`` (a flat one-hot posterior sample, its value kept) as the straight-through function of
+        ``context`` through the unimix probabilities of :meth:`frozen_posterior_logits`, as TorchRL's posterior."""
         logits = self.frozen_posterior_logits(belief, embedding, context)
         probs = unimix_probs(logits, self.world_model.nets.posterior.unimix).reshape(sample.shape)
         return probs + (sample.detach() - probs).detach()
 
-    # ------------------------------------------------------------------ forward
     def check_sample(self, tensordict: TensorDictBase) -> None:
-        """Raises, before any work, on a sample this loss cannot read: not ``[B, T]``, or too short.
-
-        A flat ``[B * T]`` sample (``SliceSampler``'s default ``output_layout``)
-        would be read as one sequence running across the slice boundaries.
-        """
+        """Raises, before any work, on a sample this loss cannot read: not ``[B, T]`` (a flat ``[B * T]`` one
+        would be read as one sequence across slices), or too short."""
         name = f"{type(self).__name__} (variant {self.variant!r})"
         if tensordict.batch_dims < 2:
             raise ValueError(
@@ -459,11 +384,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         """Phase 2: TorchRL's :meth:`DreamerV3ModelLoss.forward` on the world-model steps, ``h``, ``z`` from zero."""
         keys, wm, H = self.tensor_keys, self.world_model, self.history
         sample = (tensordict[..., H:] if H else tensordict).copy()
-        size = getattr(wm, "size", None)
-        if self.zero_initial_state and size is not None:
-            zeros = {"device": sample.device, "dtype": _parameter_dtype(wm)}
-            sample.set(keys.state, torch.zeros(*sample.shape, size.state_dim, **zeros))
-            sample.set(keys.belief, torch.zeros(*sample.shape, size.deter, **zeros))
+        if self.zero_initial_state and getattr(wm, "size", None) is not None:
+            _zero_state(sample, keys, wm)
         if contexts.world_model is not None:
             sample.set(_next(keys.context_embedding), contexts.world_model.detach())
         return super().forward(sample)
