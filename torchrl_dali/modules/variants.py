@@ -100,7 +100,7 @@ def get_variant(name: str | Variant) -> Variant:
 
 
 def check_shallow_input(variant: str | Variant, shallow_input: str, name: str = "shallow_input") -> None:
-    """Refuses (``ValueError``) an unknown ``shallow_input`` (called ``name``), or ``"recurrence"`` off shallow variants.
+    """Refuses (``ValueError``) an unknown ``shallow_input`` (called ``name``), or ``"recurrence"`` off shallow ones.
 
     Examples:
         >>> check_shallow_input("dali-s-x", "recurrence")

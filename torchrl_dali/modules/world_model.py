@@ -1,38 +1,19 @@
 """The context-conditioned DreamerV3 world model, built from TorchRL's DreamerV3 pieces.
 
-One class covers the seven variants: the context (``ĉ`` for DALI, the
-normalised ground truth for cRSSM, nothing for Dreamer-DR) is read from one
-key, ``("next", "context_embedding")`` by default, and enters
+One class covers the seven variants. The context (DALI's ``ĉ``, cRSSM's normalised ground truth,
+nothing for Dreamer-DR) is read from ``("next", "context_embedding")``, **detached** where it
+enters (world-model losses never train the encoder), and enters
 
-- nowhere (``integration="none"``): the model *is* TorchRL's DreamerV3 world
-  model (its encoder, :class:`~torchrl.modules.RSSMPriorV3`,
-  :class:`~torchrl.modules.RSSMPosteriorV3`, :class:`~torchrl.modules.RSSMRolloutV3`,
-  DreamerV3 MLP / image heads, two-hot reward);
-- the posterior only (``"shallow"``): ``q(z_t | h_t, o_t, c_t)``, by
-  concatenating the context to the observation embedding; TorchRL's posterior
-  and rollout are used unchanged. ``shallow_input="recurrence"`` instead feeds
-  it to the recurrence only, ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1}, c_t)``, as
-  the authors' code does for its shallow DALI (docs/index.md);
-- the recurrence and the heads (``"deep"``): ``h_t = f(h_{t-1}, z_{t-1},
-  a_{t-1}, c_t)`` (:class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMPriorV3`,
-  its per-step input ``"action_context"`` = ``[a_t, c_t]``, rolled out by TorchRL's
-  :class:`~torchrl.modules.RSSMRolloutV3`) and the reward, continue and decoder inputs
-  ``[z_t, h_t, c_t]``.
+- nowhere (``integration="none"``): TorchRL's DreamerV3 world model as it is;
+- the posterior (``"shallow"``): ``q(z_t | h_t, o_t, c_t)``, concatenated to the observation
+  embedding; ``shallow_input="recurrence"`` feeds the recurrence instead (the authors' code);
+- the recurrence and the heads (``"deep"``): ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1}, c_t)``
+  (:class:`~torchrl_dali.modules.contextual_rssm.ContextRSSMPriorV3`, per-step input
+  ``"action_context"``) and reward / continue / decoder inputs ``[z_t, h_t, c_t]``.
 
-:meth:`ContextWorldModel.set_rollout_backend` picks how TorchRL's rollout runs the
-recurrence: its eager tensor loop (``"loop"``, the default) or its compiled
-higher-order scan (``"scan"``, ``compile_rollout("scan")``).
-
-The context is detached where it enters (the first module of the sequence
-replaces it by a detached copy, and the deep GRU detaches it again): world-model
-losses never train the context encoder.
-
-Key layout (TorchRL's): entry ``t`` of a sequence holds ``o_t``, ``a_t`` and
-under ``"next"`` the latent of ``o_{t+1}``: ``("next", "state")`` (``z``),
-``("next", "belief")`` (``h``), the prior / posterior logits, the
-reconstruction, ``("next", "reward_logits")``, ``("next", "reward")`` and
-``("next", "continue_pred")``. The context of that latent is the context of
-``o_{t+1}``, hence ``("next", "context_embedding")``.
+Key layout (TorchRL's): entry ``t`` holds ``o_t``, ``a_t`` and under ``"next"`` the latent of
+``o_{t+1}`` (``"state"``, ``"belief"``, logits, reconstruction, ``"reward"``, ``"continue_pred"``),
+hence the context of ``o_{t+1}`` under ``"next"``.
 """
 
 from __future__ import annotations
@@ -110,25 +91,19 @@ def _concat_detached(embedding: torch.Tensor, context: torch.Tensor) -> torch.Te
 class ContextWorldModel(TensorDictSequential):
     """DreamerV3 world model (TorchRL pieces) with an optional context input.
 
-    A :class:`~tensordict.nn.TensorDictSequential`, so it drops into
-    :class:`~torchrl.objectives.DreamerV3ModelLoss` (with
-    ``set_keys(pixels=obs_key, reco_pixels=model.reco_key)``). The networks are
-    also reachable as plain modules under :attr:`nets` (``encoder``, ``prior``,
-    ``posterior``, ``decoder``, ``reward``, ``reward_decoder``, ``cont``) for
-    the acting policy and for imagination.
+    A :class:`~tensordict.nn.TensorDictSequential` for :class:`~torchrl.objectives.DreamerV3ModelLoss`
+    (``set_keys(pixels=obs_key, reco_pixels=model.reco_key)``); the networks are also plain modules
+    under :attr:`nets` (``encoder``, ``prior``, ``posterior``, ``decoder``, ``reward``,
+    ``reward_decoder``, ``cont``) for acting and imagination.
 
     Args:
-        obs_shape: ``(D,)`` (featurized: symlog-MLP encoder, MLP decoder with
-            symexp output) or ``(3, H, W)`` (pixels: DreamerV3 CNNs).
+        obs_shape: ``(D,)`` (symlog-MLP encoder, symexp MLP decoder) or ``(3, H, W)`` (DreamerV3 CNNs).
         action_dim: size of the action.
         size: a preset name (``"small"``, ``"tiny"``) or a :class:`ModelSize`.
         integration: ``"none"``, ``"shallow"`` or ``"deep"``.
         context_dim: size of the context (0 iff ``integration="none"``).
-        shallow_input: where shallow integration feeds the context, ``"posterior"`` (the paper) or
-            ``"recurrence"`` (the GRU input at every step, not the posterior: the authors' code);
-            ``"recurrence"`` needs ``integration="shallow"``.
-        obs_key: observation key (read under ``"next"``).
-        context_key: context key (read under ``"next"``).
+        shallow_input: ``"posterior"`` (the paper) or ``"recurrence"`` (shallow only: the authors' code).
+        obs_key, context_key: read under ``"next"``.
         action_key: action key (root).
         reset_key: episode-start key (root), where the rollout zeroes ``z``, ``h`` and ``a``.
         unimix: uniform mixture of the categorical latents (DreamerV3: 0.01).
@@ -334,15 +309,10 @@ class ContextWorldModel(TensorDictSequential):
         return self.__dict__.get("_rollout_backend", "loop")
 
     def set_rollout_backend(self, backend: str) -> None:
-        """Runs the posterior rollout as TorchRL's eager loop (``"loop"``), ``compile_rollout("scan")``
-        or :func:`~torchrl_dali.modules.fused_rollout.fused_rollout` (``"fused"``: eager, the same values).
-
-        ``"scan"`` compiles TorchRL's higher-order scan (minutes on a CPU at the first call) with
-        inductor's ``fallback_random``, so that the compiled scan draws the eager loop's uniforms:
-        both backends give the same samples and values, up to float rounding.
-
-        Raises:
-            ValueError: a backend not in :data:`ROLLOUT_BACKENDS`.
+        """Runs the recurrence as TorchRL's eager loop (``"loop"``), its ``compile_rollout("scan")`` (compiled at
+        the first call, minutes on a CPU; inductor's ``fallback_random`` keeps the loop's draws) or
+        :func:`~torchrl_dali.modules.fused_rollout.fused_rollout` (``"fused"``, eager; also the imagined prior).
+        All give the same samples and values up to float rounding; another name raises ``ValueError``.
 
         Examples:
             >>> wm = ContextWorldModel((5,), 2, size="tiny")
@@ -367,7 +337,6 @@ class ContextWorldModel(TensorDictSequential):
             rollout._loop = functools.partial(fused_rollout, rollout)
         self.__dict__["_rollout_backend"] = backend
 
-    # Tensor-level helpers (acting policy, imagination, context unroll) -------
     @property
     def deep(self) -> bool:
         return self.integration == "deep"

@@ -1,32 +1,18 @@
 """Behaviour learning in imagination: TorchRL's DreamerV3 actor loss with a fixed context.
 
-:class:`DALIActorLoss` *is* a :class:`~torchrl.objectives.DreamerV3ActorLoss`
-(its return normalisation, TD(λ) value estimator, discount weights,
-REINFORCE / reparameterisation gradient and entropy bonus, its output keys),
-with one method replaced: the imagination. TorchRL's actor loss keeps only
-``"state"`` and ``"belief"`` of its input and imagines through
-:class:`~torchrl.envs.model_based.DreamerEnv` (``EnvBase.rollout``: several
-TensorDict operations per step). Here the imagination is one tensor loop that
+:class:`DALIActorLoss` *is* a :class:`~torchrl.objectives.DreamerV3ActorLoss` (return
+normalisation, TD(λ), discount weights, REINFORCE / reparameterisation, entropy bonus, output keys)
+with one method replaced: the imagination. Instead of :class:`~torchrl.envs.model_based.DreamerEnv`
+(several TensorDict operations per step) it is one tensor loop that holds the start state's ``ĉ``
+(detached) fixed over the horizon for the prior, heads, actor and critic of deep variants
+(Algorithms 3 / 4; the prior alone for ``shallow_input="recurrence"``), draws the actor's and the
+prior's samples in ``DreamerEnv.rollout``'s order, and computes the rewards and continuations of all
+imagined states in one batched call. For Dreamer-DR it is TorchRL's loss exactly (tests/test_agent.py).
+The value loss is TorchRL's :class:`~torchrl.objectives.DreamerV3ValueLoss` as it is.
 
-- holds the start state's context ``ĉ`` (detached) fixed over the horizon and
-  feeds it to the prior, reward, continue, actor and critic of deep variants
-  (Algorithms 3 / 4: ``a_τ ~ π(a_τ | s_τ, ĉ_t)``, ``h_{τ+1} = f(h_τ, z_τ, a_τ, ĉ_t)``),
-  and to the prior alone of a shallow model with ``shallow_input="recurrence"``;
-- draws the actor's and the prior's samples in the same order as
-  ``DreamerEnv.rollout`` (one actor sample, then one prior sample per step),
-  and computes rewards and continuations of all imagined states in one batched
-  call each (they depend on the state only);
-- evaluates the actor, the prior and the held-out critic as TorchRL's modules
-  (the actor and critic TensorDict modules, the prior network per step).
-
-For Dreamer-DR it gives TorchRL's loss exactly (tests/test_agent.py). The value
-loss is TorchRL's :class:`~torchrl.objectives.DreamerV3ValueLoss` as it is: the
-imagined data hold the critic's inputs (context included).
-
-Gradient rules: the world model is held out (``hold_out_net``) during
-imagination, the start states and ``ĉ`` are detached, and the critic is held
-out inside the actor loss: the actor loss trains the actor only, the value
-loss (on detached imagined data) the critic only.
+Gradients: the world model is held out (``hold_out_net``), the start states and ``ĉ`` are detached,
+and the critic is held out inside the actor loss: the actor loss trains the actor only, the value
+loss the critic only.
 """
 
 from __future__ import annotations
@@ -123,14 +109,9 @@ class DALIActorLoss(DreamerV3ActorLoss):
         world_model: the :class:`ContextWorldModel` whose prior, reward and continue heads imagine.
         imagination_horizon: the horizon ``H`` (DreamerV3: 15).
         use_continuation: weight returns by the predicted continuation (DreamerV3: yes).
-        imagination_starts: how many start states :meth:`start_states` keeps:
-            ``None`` (DreamerV3, the paper) keeps every posterior state of the
-            replay sample, an integer ``n`` a random subset of ``n`` of them
-            (without replacement, drawn anew at each call; all of them when
-            the sample has fewer). Behaviour learning costs about in
-            proportion to the number of starts.
-        **kwargs: :class:`~torchrl.objectives.DreamerV3ActorLoss` keywords
-            (``use_reinforce``, ``entropy_bonus``, ``return_normalization*``, ...).
+        imagination_starts: ``None`` (DreamerV3) imagines from every posterior state of the sample, ``n``
+            from a random subset of ``n`` (drawn anew at each call; the cost is about proportional).
+        **kwargs: :class:`~torchrl.objectives.DreamerV3ActorLoss` keywords.
 
     Call :meth:`make_value_estimator` (TD(λ)) before use, as for TorchRL's loss.
 
@@ -191,10 +172,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
         return self.model_based_env
 
     def start_states(self, world_model_output: TensorDictBase) -> TensorDictBase:
-        """The flattened, detached posterior states of a world-model pass, as imagination starts.
-
-        All of them, or a random subset of :attr:`imagination_starts` (without replacement).
-        """
+        """The flat, detached posterior states of a world-model pass (or :attr:`imagination_starts` of them)."""
         keys = self.tensor_keys
         selected = [("next", keys.state), ("next", keys.belief)]
         if self.recurrent_context:
@@ -217,10 +195,7 @@ class DALIActorLoss(DreamerV3ActorLoss):
         return step, state, belief
 
     def compile_imagination(self, **compile_kwargs) -> None:
-        """Compiles one imagination step (actor + prior) with :func:`torch.compile` (``dynamic=False`` by default).
-
-        The compiled step draws its random numbers differently from eager mode.
-        """
+        """Compiles one imagination step (actor + prior; ``dynamic=False`` by default): its draws differ from eager."""
         compile_kwargs.setdefault("dynamic", False)
         self._step_fn = torch.compile(self._imagine_step, **compile_kwargs)
 

@@ -16,6 +16,11 @@ from torchrl_dali.objectives.functional import CONTEXT_NORMS, cross_modal_loss, 
 __all__ = ["ForwardDynamicsLoss", "CrossModalLoss"]
 
 
+def _check_reduction(feature_reduction: str) -> None:
+    if feature_reduction not in ("sum", "mean"):
+        raise ValueError(f"unknown feature_reduction {feature_reduction!r}; allowed values are ['sum', 'mean']")
+
+
 def _get(loss: LossModule, tensordict: TensorDictBase, key: NestedKey, field: str) -> torch.Tensor:
     value = tensordict.get(key, None)
     if value is None:
@@ -29,32 +34,20 @@ def _get(loss: LossModule, tensordict: TensorDictBase, key: NestedKey, field: st
 class ForwardDynamicsLoss(LossModule):
     """L_FD: the context encoder and forward model predict the next observation (paper, Eq. 1).
 
-    The input is a ``[*B, T]`` tensordict of stored sequences (time is the
-    last batch dimension). For every step the loss builds the token window
-    ending at ``t`` (:func:`~torchrl_dali.data.windows.sliding_windows`:
-    zeros before the episode start or the sequence start), computes
-    ``ĉ_t = g_φ(window_t)`` and writes it, **with its graph**, under
-    ``context_embedding`` in the input tensordict (so a
-    :class:`CrossModalLoss` on the same tensordict trains the encoder too;
-    detach it before feeding the world model). The forward model predicts
-    the standardised delta ``o_{t+1} - o_t`` from ``(o_t, a_t, ĉ_t)``. In
-    training mode (and ``update_statistics``) the encoder's token statistics
-    and the forward model's input / delta statistics first move towards the
-    batch; in eval mode they stay fixed.
-
-    Observations, next observations and actions are detached: for pixel
-    models, set ``observation`` / ``next_observation`` to the world model's
-    embedding and θ still gets no gradient.
+    On a ``[*B, T]`` tensordict (time last) it encodes ``ĉ_t = g_φ(window_t)`` over the token window
+    ending at each step (zeros before the episode or sequence start), writes it **with its graph**
+    under ``context_embedding`` (so a :class:`CrossModalLoss` on the same tensordict trains the
+    encoder too), and predicts the standardised delta ``o_{t+1} - o_t`` from ``(o_t, a_t, ĉ_t)``.
+    Observations and actions are detached (pixels: pass the world model's embedding). In training
+    mode the encoder's and the forward model's statistics first move towards the batch.
 
     Args:
         context_encoder: ``[..., K, token_dim] -> [..., context_dim]``, e.g.
             :class:`~torchrl_dali.modules.context_encoder.ContextEncoder`.
         forward_model: a :class:`~torchrl_dali.modules.forward_model.ForwardModel`.
         window: the context history ``K`` (paper default 64).
-        feature_reduction: ``"sum"`` (squared L2 norm, the paper) or
-            ``"mean"`` over observation dimensions.
-        update_statistics: update the moving statistics of the encoder (if it
-            has ``update_statistics``) and of the forward model in training mode.
+        feature_reduction: ``"sum"`` (squared L2 norm, the paper) or ``"mean"``.
+        update_statistics: move the statistics in training mode.
 
     Examples:
         >>> import torch
@@ -76,18 +69,8 @@ class ForwardDynamicsLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys.
-
-        Attributes:
-            observation (NestedKey): ``o_t`` (or the detached world-model
-                embedding). Defaults to ``"observation"``.
-            action (NestedKey): ``a_t``, taken at ``o_t``. Defaults to ``"action"``.
-            is_init (NestedKey): first step of an episode. Defaults to ``"is_init"``.
-            next_observation (NestedKey): ``o_{t+1}``. Defaults to ``None``,
-                meaning ``("next", observation)``.
-            context_embedding (NestedKey): where ``ĉ_t`` is written.
-                Defaults to ``"context_embedding"``.
-        """
+        """Keys: ``observation`` (``o_t``), ``action`` (``a_t``), ``is_init``, ``next_observation`` (``None``:
+        ``("next", observation)``) and ``context_embedding`` (where ``ĉ_t`` is written)."""
 
         observation: NestedKey = "observation"
         action: NestedKey = "action"
@@ -113,8 +96,7 @@ class ForwardDynamicsLoss(LossModule):
         max_window = getattr(context_encoder, "max_window", None)
         if max_window is not None and window > max_window:
             raise ValueError(f"window={window} exceeds the context encoder's max_window={max_window}")
-        if feature_reduction not in ("sum", "mean"):
-            raise ValueError(f"unknown feature_reduction {feature_reduction!r}; allowed values are ['sum', 'mean']")
+        _check_reduction(feature_reduction)
         self.context_encoder = context_encoder
         self.forward_model = forward_model
         self.window = window
@@ -130,12 +112,8 @@ class ForwardDynamicsLoss(LossModule):
         return unravel_key(("next", self.tensor_keys.observation)) if key is None else key
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Computes ``ĉ`` for every step, writes it into ``tensordict`` and returns ``loss_forward_dynamics``.
-
-        Diagnostics (detached): ``forward_dynamics_mse_raw`` (the error in the
-        observation's own units) and ``context_std`` (the spread of ``ĉ``
-        over the batch, averaged over its dimensions; near 0 means collapse).
-        """
+        """Writes ``ĉ`` of every step into ``tensordict``; returns ``loss_forward_dynamics`` and, detached,
+        ``forward_dynamics_mse_raw`` (in the observation's units) and ``context_std`` (ĉ's spread; ~0: collapse)."""
         if tensordict.batch_dims < 1:
             raise ValueError(
                 f"{type(self).__name__} needs a [*B, T] tensordict (time last), got batch_size "
@@ -171,24 +149,18 @@ class ForwardDynamicsLoss(LossModule):
         *,
         update_statistics: bool | None = None,
     ) -> TensorDictBase:
-        """L_FD of given transitions ``(o_t, a_t, ĉ_t) -> o_{t+1}`` (``[..., ·]`` tensors, ``ĉ`` with its graph).
-
-        Every L_FD of the package is computed here: :meth:`forward` (after encoding its windows),
-        :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` (on the world-model
-        steps of a replay sample) and the probe's
-        :func:`~torchrl_dali.evaluation.probe.train_forward_dynamics` (on random windows).
+        """L_FD of transitions ``(o_t, a_t, ĉ_t) -> o_{t+1}`` (``[..., ·]``, ``ĉ`` with its graph): every L_FD of
+        the package (:meth:`forward`, :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss`, the
+        probe's :func:`~torchrl_dali.evaluation.probe.train_forward_dynamics`).
 
         Args:
-            observation, action, next_observation: the transitions (detached by the caller for pixels).
-            context: ``ĉ_t``, ``[..., context_dim]``.
-            mask: optional ``[...]`` bool, the transitions that count (e.g. ``o_t`` and ``o_{t+1}``
-                in one episode); the forward model's statistics move over them only.
-            update_statistics: move the forward model's input / delta statistics towards these
-                transitions first (default: in training mode, when :attr:`update_statistics`).
+            observation, action, next_observation, context: the transitions.
+            mask: optional ``[...]`` bool, the transitions that count (the statistics move over them only).
+            update_statistics: move the forward model's statistics first (default: training mode and
+                :attr:`update_statistics`).
 
         Returns:
-            ``loss_forward_dynamics`` (a scalar) and, detached, ``forward_dynamics_mse_raw`` (the
-            mean squared error in the observation's own units).
+            ``loss_forward_dynamics`` and, detached, ``forward_dynamics_mse_raw``.
         """
         if update_statistics is None:
             update_statistics = self.training and self.update_statistics
@@ -207,11 +179,8 @@ class ForwardDynamicsLoss(LossModule):
 class CrossModalLoss(LossModule):
     """L_cross: bidirectional linear alignment of ``ĉ_t`` and the posterior sample ``z_t`` (paper, Eq. 2).
 
-    ``z`` is detached (θ gets nothing); ``ĉ`` and both maps get gradients.
-    ``ĉ`` and ``z`` must describe the same observation: in TorchRL's RSSM
-    rollout ``("next", "state")[t]`` is the posterior of the next observation
-    ``o_{t+1}`` (the root ``"state"`` is the rollout's input), so pair it with
-    a ``ĉ`` whose window ends at ``t + 1``; :meth:`set_keys` renames both.
+    ``z`` is detached (θ gets nothing). ``ĉ`` and ``z`` must describe the same observation: TorchRL's
+    ``("next", "state")[t]`` is the posterior of ``o_{t+1}``, so pair it with the ``ĉ`` whose window ends there.
 
     Args:
         maps: a :class:`~torchrl_dali.modules.cross_modal.CrossModalMaps`.
@@ -233,13 +202,7 @@ class CrossModalLoss(LossModule):
 
     @dataclass
     class _AcceptedKeys:
-        """Configurable tensordict keys.
-
-        Attributes:
-            context_embedding (NestedKey): ``ĉ_t``. Defaults to ``"context_embedding"``.
-            state (NestedKey): the flattened one-hot posterior sample ``z_t``.
-                Defaults to ``"state"``.
-        """
+        """Keys: ``context_embedding`` (``ĉ_t``) and ``state`` (the flat one-hot posterior sample ``z_t``)."""
 
         context_embedding: NestedKey = "context_embedding"
         state: NestedKey = "state"
@@ -257,8 +220,7 @@ class CrossModalLoss(LossModule):
         context_weight: float = 1.0,
     ):
         super().__init__()
-        if feature_reduction not in ("sum", "mean"):
-            raise ValueError(f"unknown feature_reduction {feature_reduction!r}; allowed values are ['sum', 'mean']")
+        _check_reduction(feature_reduction)
         if context_norm not in CONTEXT_NORMS:
             raise ValueError(f"unknown context_norm {context_norm!r}; allowed values are {list(CONTEXT_NORMS)}")
         if not context_weight >= 0:
@@ -279,13 +241,9 @@ class CrossModalLoss(LossModule):
         return self.pair_loss(context, latent)
 
     def pair_loss(self, context: torch.Tensor, latent: torch.Tensor, *, detach_latent: bool = True) -> TensorDictBase:
-        """L_cross of given pairs ``ĉ_t`` ``[..., context_dim]`` and ``z_t`` ``[..., latent_dim]``.
-
-        Every L_cross of the package is computed here (:meth:`forward` and
-        :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss`).
-        ``detach_latent=False`` keeps ``z``'s own graph, for a ``z`` that is already a function of
-        ``ĉ`` alone (the world-model loss's ``posterior_context_gradient``).
-        """
+        """L_cross of pairs ``ĉ_t`` ``[..., C]``, ``z_t`` ``[..., Z]``: every L_cross of the package.
+        ``detach_latent=False`` keeps the graph of a ``z`` that is a function of ``ĉ`` alone
+        (``posterior_context_gradient``)."""
         loss_z, loss_c = cross_modal_loss(
             context,
             latent,

@@ -1,14 +1,8 @@
 """Which steps of a replay sample get a context, and which of them with gradient (Algorithms 1-4).
 
-A replay sample ``[*B, T]`` holds ``history`` steps that only feed context windows, then the
-world-model steps. Entry ``j`` of a TorchRL sequence holds ``o_j``, ``a_j`` and the next
-observation ``o_{j+1}``; the context of step ``j`` is the one of the window ending at ``o_{j+1}``
-(the observation whose latent the step computes), so L_FD at step ``j`` is the transition
-``(o_{j+1}, a_{j+1}) -> o_{j+2}``: only steps ``j <= T - 2`` have it in the sample.
-
-:class:`ContextSteps` turns the variant's options into those steps (as slices of the sample's
-time axis): what the world model reads (always detached), what L_FD and L_cross read (with
-gradient), and the ``K``-step unroll of Algorithms 2 / 4 for L_cross at the segment end.
+A sample ``[*B, T]`` holds ``history`` window-only steps, then the world-model steps. Step ``j``'s
+context is the window's ending at ``o_{j+1}`` (the observation whose latent it computes), so its
+L_FD transition is ``(o_{j+1}, a_{j+1}) -> o_{j+2}``: only steps ``j <= T - 2`` have one.
 """
 
 from __future__ import annotations
@@ -29,15 +23,13 @@ class Spans(NamedTuple):
     """The steps of one ``T``-step sample (slices of its time axis; ``None``: not computed).
 
     Attributes:
-        world_model: the world-model steps; their context is read detached.
-        gradient: the steps whose ``ĉ`` is encoded with gradient (a superset of ``fd`` and ``cross``).
-        no_gradient: the other steps whose ``ĉ`` is encoded, under ``torch.no_grad``; with
-            ``gradient`` it covers ``world_model`` and ``unroll``.
+        world_model: the world-model steps (context read detached).
+        gradient: the steps whose ``ĉ`` is encoded with gradient (covers ``fd`` and ``cross``).
+        no_gradient: the other encoded steps (no grad; with ``gradient`` they cover ``world_model``, ``unroll``).
         fd: the steps of L_FD.
-        cross: the steps of L_cross: a slice, one step (an int: the segment end) or None.
-        unroll: the steps of the extra no-gradient unroll that gives L_cross's ``z_t``, or None.
-        reuse: L_cross at the segment end reads ``z_t`` from the world-model pass (it starts
-            exactly ``K`` steps before the segment end, so it *is* that unroll).
+        cross: the steps of L_cross: a slice, the segment end (an int) or None.
+        unroll: the extra no-grad unroll that gives L_cross's ``z_t``, or None.
+        reuse: the world-model pass starts ``K`` steps before the segment end, so it *is* that unroll.
     """
 
     world_model: slice | None
@@ -63,16 +55,12 @@ def position(steps: slice | int, span: slice) -> slice | int:
 
 @dataclass(frozen=True)
 class ContextSteps:
-    """Where a variant's context enters the world-model loss, with or without gradient.
+    """Where a variant's context enters the world-model loss, with or without gradient (Algorithms 1-4).
 
-    The rules (Algorithms 1-4, docs/index.md "Decisions the paper leaves open"): the world model
-    reads the context of every world-model step detached (DALI's ``ĉ``, or cRSSM's ground truth);
-    L_FD trains φ on ``ĉ`` with gradient at every world-model step whose next transition is in the
-    sample (``fd_targets="all"``, Algorithms 1 / 3) or at the segment end ``T - 2`` only
-    (``"end"``, Algorithm 2's literal reading); L_cross aligns ``ĉ`` (with gradient) with the
-    posterior sample ``z`` at the segment end (``cross_targets="end"``: ``z`` from an RSSM unrolled
-    from zero over the ``K`` steps ending there, ``ĉ`` detached in it) or at every world-model step
-    whose next transition is in the sample (``"all"``: ``z`` from the world-model pass).
+    The world model reads every world-model step's context detached; L_FD trains φ at every step
+    with a next transition (``fd_targets="all"``) or at the segment end ``T - 2`` (``"end"``);
+    L_cross aligns ``ĉ`` with ``z`` at the segment end (``cross_targets="end"``: ``z`` of an RSSM
+    unrolled from zero over the ``K`` steps ending there) or at every such step (``"all"``).
 
     Args:
         source: ``"none"`` (Dreamer-DR), ``"ground_truth"`` (cRSSM) or ``"inferred"`` (DALI).
@@ -124,10 +112,8 @@ class ContextSteps:
         cross_targets: str | None = None,
         lambda_cross: float | None = None,
     ) -> ContextSteps:
-        """The steps of a :class:`~torchrl_dali.modules.variants.Variant` (or its name) with the
-        :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` defaults: ``history``
-        ``K - 1`` (DALI) or 0, ``fd_targets="all"``, ``cross_targets="end"`` when ``lambda_cross > 0``
-        (``None``: the variant's).
+        """The steps of a :class:`~torchrl_dali.modules.variants.Variant` (or name) with the world-model loss's
+        defaults (``history`` ``K - 1`` or 0, ``"all"``, ``"end"`` when ``lambda_cross > 0``; ``None``: the variant's).
 
         Examples:
             >>> ContextSteps.for_variant("dali-s-x", window=64)
@@ -149,7 +135,6 @@ class ContextSteps:
 
     @property
     def cross_at_end(self) -> bool:
-        """L_cross at the segment end (the ``K``-step unroll of Algorithms 2 / 4)."""
         return self.cross_targets == "end"
 
     @property
@@ -165,9 +150,8 @@ class ContextSteps:
         return length
 
     def shortest(self) -> int:
-        """The shortest sample the loss reads: one world-model step, two for L_cross at every step
-        (a world-model step whose next transition is in the sample), and two steps for L_FD at the
-        segment end ``T - 2`` (with one world-model step, that is the last history step)."""
+        """The shortest sample the loss reads (L_cross at every step needs two world-model steps, L_FD at
+        ``T - 2`` two steps)."""
         length = self.min_length(2 if self.cross_targets == "all" else 1)
         return max(length, 2) if self.fd_targets == "end" else length
 

@@ -1,9 +1,7 @@
 """Pure tensor maths of DALI's context losses (paper, Eqs. 1-2, Algorithms 2 and 4).
 
-Reduction: each term is the squared L2 norm over the feature dimension
-(``feature_reduction="sum"``, the paper's ``||.||_2^2``; ``"mean"`` divides it
-by the number of features), then a mean over every leading (batch / time)
-entry, optionally masked (the ``1/B`` of Algorithms 2 and 4).
+Each term is the squared L2 norm over features (``feature_reduction="sum"``; ``"mean"`` divides by
+their number), then a (masked) mean over every leading entry (the ``1/B`` of Algorithms 2 and 4).
 """
 
 from __future__ import annotations
@@ -18,9 +16,7 @@ CONTEXT_NORMS = ("none", "batch")
 
 
 def masked_mean(values: Tensor, mask: Tensor | None = None) -> Tensor:
-    """Mean of ``values`` (``[...]``) over the entries where ``mask`` (``[...]`` or ``[..., 1]``) is true.
-
-    An all-false mask gives 0 (not NaN).
+    """Mean of ``values`` ``[...]`` where ``mask`` (``[...]`` or ``[..., 1]``) is true (all false: 0, not NaN).
 
     Examples:
         >>> import torch
@@ -53,20 +49,8 @@ def forward_dynamics_loss(
     *,
     feature_reduction: str = "sum",
 ) -> Tensor:
-    """L_FD = E ||target - prediction||², Eq. 1.
-
-    The target is data and is detached here (for pixels it is the world
-    model's embedding, from which θ must get no gradient). Standardising it
-    (e.g. :meth:`ForwardModel.standardize_delta`) is the caller's job.
-
-    Args:
-        prediction: ``[..., D]``, ``f^w_φ(o_t, a_t, ĉ_t)``.
-        target: ``[..., D]``.
-        mask: optional ``[...]`` bool, the entries to average.
-        feature_reduction: ``"sum"`` (squared L2 norm) or ``"mean"`` over D.
-
-    Returns:
-        A scalar.
+    """L_FD = E ||target - prediction||² (Eq. 1), a scalar; ``target`` ``[..., D]`` is detached (pixels: θ gets
+    nothing), ``mask`` ``[...]`` selects the entries to average.
 
     Examples:
         >>> import torch
@@ -81,10 +65,8 @@ def forward_dynamics_loss(
 
 
 def standardize_context(context: Tensor, mask: Tensor | None = None, eps: float = 1e-6) -> Tensor:
-    """``ĉ`` standardised per dimension over every leading entry (where ``mask``), gradient through the statistics.
-
-    The result's scale is fixed whatever ``ĉ``'s: a loss on it gets no gradient along ``ĉ``'s overall
-    scale (shrinking ``ĉ`` cannot lower it).
+    """``ĉ`` standardised per dimension over every leading entry (where ``mask``), gradient through the
+    statistics: a loss on it gets no gradient along ``ĉ``'s overall scale.
 
     Examples:
         >>> import torch
@@ -94,10 +76,7 @@ def standardize_context(context: Tensor, mask: Tensor | None = None, eps: float 
                 [ 1.0000,  1.0000]])
     """
     flat = context.reshape(-1, context.shape[-1])
-    if mask is None:
-        weight = flat.new_ones(flat.shape[0], 1)
-    else:
-        weight = mask.reshape(-1, 1).to(flat.dtype)
+    weight = flat.new_ones(flat.shape[0], 1) if mask is None else mask.reshape(-1, 1).to(flat.dtype)
     n = weight.sum().clamp_min(1.0)
     mean = (weight * flat).sum(0) / n
     var = (weight * (flat - mean).pow(2)).sum(0) / n
@@ -114,32 +93,21 @@ def cross_modal_loss(
     detach_latent: bool = True,
     context_norm: str = "none",
 ) -> tuple[Tensor, Tensor]:
-    """L_cross's two terms, Eq. 2: ``(E||z - W_z ĉ||², E||ĉ - W_ĉ z||²)``.
+    """L_cross's two terms, Eq. 2: ``(E||z - W_z ĉ||², E||ĉ - W_ĉ z||²)``, two scalars.
 
-    ``z`` is detached inside both terms (θ gets nothing from context
-    learning); ``ĉ`` and both maps get gradients, as in Algorithms 2 and 4.
-    ``detach_latent=False`` keeps ``z``'s own graph, for a ``z`` that is
-    already a function of ``ĉ`` alone (``DALIWorldModelLoss``'s
-    ``posterior_context_gradient``).
-
-    With free linear maps Eq. 2 is not scale-invariant: the ĉ-term falls as
-    ``ĉ`` shrinks while ``W_z`` grows to keep the z-term, so the loss pulls
-    ``ĉ``'s scale towards 0. ``context_norm="batch"`` (not in the paper) reads
-    ``ĉ`` standardised over the batch (:func:`standardize_context`) in both
-    terms, which removes that pull; ``"none"`` is Eq. 2 as written.
+    ``z`` is detached (``detach_latent``; Algorithms 2 and 4); ``ĉ`` and both maps get gradients. Eq. 2
+    pulls ``ĉ``'s scale towards 0 (the ĉ-term falls as ``ĉ`` shrinks while ``W_z`` grows);
+    ``context_norm="batch"`` (not in the paper) reads ``ĉ`` standardised over the batch
+    (:func:`standardize_context`), which removes that pull; ``"none"`` is Eq. 2 as written.
 
     Args:
         context: ``[..., context_dim]``, ``ĉ_t``.
-        latent: ``[..., latent_dim]``, the flattened one-hot posterior sample ``z_t``.
-        maps: a :class:`~torchrl_dali.modules.cross_modal.CrossModalMaps`
-            (anything with ``to_latent`` and ``to_context``).
+        latent: ``[..., latent_dim]``, the flat one-hot posterior sample ``z_t``.
+        maps: with ``to_latent`` and ``to_context`` (:class:`~torchrl_dali.modules.cross_modal.CrossModalMaps`).
         mask: optional ``[...]`` bool, the entries to average.
-        feature_reduction: ``"sum"`` (squared L2 norm) or ``"mean"`` over features.
-        detach_latent: detach ``z`` (default, Algorithms 2 and 4).
-        context_norm: ``"none"`` (Eq. 2) or ``"batch"``.
-
-    Returns:
-        ``(loss_z, loss_c)``, two scalars.
+        feature_reduction: ``"sum"`` or ``"mean"``.
+        detach_latent: detach ``z`` (default).
+        context_norm: ``"none"`` or ``"batch"``.
 
     Examples:
         >>> import torch
