@@ -1,12 +1,8 @@
-"""DreamerV3 actor and critic on the model state ``[z, h]`` (plus the context for deep variants).
+"""DreamerV3 actor and critic on the model state ``[z, h]`` (deep variants: plus the detached context).
 
-The actor is the one of TorchRL's DreamerV3 recipe (a DreamerV3 MLP, a
-``tanh`` mean and a bounded standard deviation, an
-:class:`~torchrl.modules.IndependentNormal`); the critic is a DreamerV3 MLP
-with a zero-initialised two-hot output (:class:`~torchrl.modules.SymExpTwoHot`),
-as TorchRL's :class:`~torchrl.objectives.DreamerV3ValueLoss` expects
-(``"state_value_logits"`` and ``"state_value"``). Deep variants append
-``"context_embedding"`` to their in_keys, detached.
+The actor is TorchRL's DreamerV3 recipe's (DreamerV3 MLP, ``tanh`` mean, bounded standard deviation,
+:class:`~torchrl.modules.IndependentNormal`); the critic a DreamerV3 MLP with a zero-initialised
+two-hot output (:class:`~torchrl.modules.SymExpTwoHot`), as :class:`~torchrl.objectives.DreamerV3ValueLoss` expects.
 """
 
 from __future__ import annotations
@@ -42,10 +38,7 @@ class DreamerV3Actor(nn.Module):
     """``(z, h[, c]) -> (loc, scale)``: ``loc = tanh(.)``, ``scale ∈ [min_std, max_std]``.
 
     Args:
-        in_features: total input size.
-        action_dim: action size.
-        hidden: MLP width.
-        layers: MLP hidden layers.
+        in_features, action_dim, hidden, layers: sizes (input, action, MLP width and hidden layers).
         min_std, max_std: bounds of the standard deviation (DreamerV3: 0.1, 1.0).
         detach_context: detach the last input (the context of deep variants).
 
@@ -130,10 +123,9 @@ def make_actor(
 
     Args:
         in_features: ``state_dim + deter (+ context_dim)``.
-        action_dim: action size.
-        hidden, layers: MLP size.
+        action_dim, hidden, layers: action size, MLP size.
         context_key: the context key for deep variants (``None``: no context input).
-        **kwargs: forwarded to :class:`DreamerV3Actor`.
+        **kwargs: :class:`DreamerV3Actor` keywords.
 
     Examples:
         >>> import torch

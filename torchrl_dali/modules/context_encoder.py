@@ -15,31 +15,15 @@ __all__ = ["ContextEncoder"]
 class ContextEncoder(nn.Module):
     """One transformer block over a window of tokens, mean-pooled to ``ĉ`` (paper, Appendix C).
 
-    ``x = dense(norm(tokens)) + pos``; ``y = x + attn(LN(x))`` (one head, no
-    mask); ``u = LN(y)``; ``v = u + MLP(u)`` (two 256-unit SiLU layers);
-    ``ĉ = dense(mean_K(v))``.
-
-    Pooling, which the paper leaves open, is a mean over the K slots, and the
-    learned positional embedding is indexed by a slot's distance from the
-    window end (0 for the newest token), so the same weights read any window
-    length ``K <= max_window``. It starts at the scale of the token projection
-    (``position_init_std``), not near zero: telling neighbouring slots apart
-    is what lets attention compare consecutive steps (accelerations), and a
-    near-zero start learned that much more slowly in our identifiability runs.
-
-    ``norm`` standardises each token feature with moving statistics
-    (:class:`~torchrl_dali.modules.forward_model.RunningNorm`, updated only by
-    :meth:`update_statistics`, which :class:`ForwardDynamicsLoss` calls in
-    training mode): raw state features differ in scale by 10x or more, and
-    without it the context was learned several times more slowly. Zero-padded
-    slots (before an episode start) are not masked, as in the paper: they are
-    encoded like any token, the same way online and in training.
-
-    :meth:`forward` reads windows ``[..., K, token_dim]`` (acting);
-    :meth:`encode_sequence` computes the same ``ĉ`` for every window of stored
-    sequences without building them (training): the token norm and the input
-    projection act on each token once, and the projected tokens are gathered
-    into the windows (a padded slot gets the constant ``input(norm(0))``).
+    ``x = dense(norm(tokens)) + pos``; ``y = x + attn(LN(x))`` (one head, no mask); ``u = LN(y)``;
+    ``v = u + MLP(u)`` (two SiLU layers); ``ĉ = dense(mean_K(v))``. The paper leaves pooling open:
+    a mean over the K slots. The learned positional embedding is indexed by a slot's distance from
+    the window end, so the weights read any ``K <= max_window``; it starts at the token projection's
+    scale (``position_init_std``: a near-zero start learned much more slowly). ``norm`` standardises
+    token features with moving statistics (:meth:`update_statistics`, training mode only: raw
+    features differ in scale by 10x or more). Zero-padded slots are not masked, as in the paper.
+    :meth:`forward` reads windows ``[..., K, token_dim]`` (acting); :meth:`encode_sequence` gives the
+    same ``ĉ`` for every window of stored sequences without building them (training).
 
     Args:
         token_dim: size of one token ``[o_τ, a_{τ-1}]``.
@@ -64,9 +48,7 @@ class ContextEncoder(nn.Module):
         True
     """
 
-    #: Size (slots x hidden) of one chunk of the no-grad :meth:`encode_sequence`:
-    #: its intermediates then stay in the CPU cache and reuse the same buffers
-    #: (fresh [B, T, K, ·] tensors cost a page fault per 4 KiB on CPU).
+    #: Size (slots x hidden) of one chunk of the no-grad :meth:`encode_sequence` (its buffers stay in cache).
     chunk_elements = 2**18
 
     def __init__(
@@ -145,26 +127,18 @@ class ContextEncoder(nn.Module):
         start: int = 0,
         stop: int | None = None,
     ) -> Tensor:
-        """``ĉ`` of the K-token windows of stored sequences, without building the windows.
+        """``ĉ`` of the K-token windows of stored sequences ``[..., stop - start, context_dim]``, no windows built.
 
-        Equals ``self(sliding_windows(tokens, is_init, window)[..., start:stop, :, :])``,
-        or with ``next_tokens`` ``self(windows)`` for the windows ending at each
-        next token (:meth:`InferredContext.sequence_windows`: the window at
-        ``t`` shifted by one slot, ``next_tokens[t]`` appended), up to float
-        rounding. With gradients enabled it builds the same graph over the
-        gathered slots (same parameter gradients); without, it runs in chunks
-        of about :attr:`chunk_elements` values that reuse their buffers. The token
-        statistics are not updated here (:meth:`update_statistics`).
+        Equals ``self(sliding_windows(tokens, is_init, window)[..., start:stop, :, :])`` (with ``next_tokens``:
+        the windows ending at each next token, :meth:`InferredContext.sequence_windows`) up to rounding, with
+        the same gradients; without gradients it runs in chunks of about :attr:`chunk_elements` values.
 
         Args:
             tokens: ``[..., T, token_dim]``, e.g. :func:`~torchrl_dali.data.windows.context_tokens`.
             is_init: ``[..., T, 1]`` (bool).
             window: ``K``, at most :attr:`max_window`.
-            next_tokens: ``[..., T, token_dim]``, the token of each next observation ``[o_{t+1}, a_t]``.
+            next_tokens: ``[..., T, token_dim]``, the token ``[o_{t+1}, a_t]`` of each next observation.
             start, stop: the window ends (default: all ``T``).
-
-        Returns:
-            ``[..., stop - start, context_dim]``.
         """
         if tokens.dim() < 2 or tokens.shape[-1] != self.token_dim:
             raise ValueError(

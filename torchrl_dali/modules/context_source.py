@@ -1,17 +1,10 @@
 """Where the context embedding comes from: the ground truth (cRSSM) or the context encoder (DALI).
 
-Both write one vector per step, ``"context_embedding"``, that the world model,
-the actor and the critic read.
-
-- :class:`GroundTruthContext`: the env's ``("context", <name>)`` entries,
-  normalised to ``[-1, 1]`` over the training range
-  (:func:`torchrl_dali.envs.normalize_context`); no parameters.
-- :class:`InferredContext`: ``ĉ_t = g_φ(window_t)`` over the K-token window
-  ending at ``t`` (tokens ``[o_τ, a_{τ-1}]``, zeros before the episode
-  start, :mod:`torchrl_dali.data.windows`). For pixels the tokens hold the
-  world model's CNN embedding (detached) instead of ``o_τ``. Training reads
-  :meth:`InferredContext.sequence_contexts` (no windows built), acting
-  :meth:`InferredContext.online`.
+Both give one vector per step, ``"context_embedding"``, for the world model, actor and critic:
+:class:`GroundTruthContext` the env's ``("context", <name>)`` entries normalised to ``[-1, 1]`` over
+the training range; :class:`InferredContext` ``ĉ_t = g_φ(window_t)`` over the K tokens
+``[o_τ, a_{τ-1}]`` ending at ``t`` (zeros before the episode start; pixels: the detached CNN
+embedding), :meth:`~InferredContext.sequence_contexts` in training, :meth:`~InferredContext.online` when acting.
 """
 
 from __future__ import annotations
@@ -60,11 +53,7 @@ class GroundTruthContext(nn.Module):
         return normalize_context(self.task, torch.cat([v.float() for v in values], -1))
 
     def read(self, tensordict: TensorDictBase, prefix: tuple = ()) -> torch.Tensor:
-        """Reads and normalises the context under ``prefix``.
-
-        Raises:
-            KeyError: a ground-truth key is missing; the message names the key and the variant.
-        """
+        """Reads and normalises the context under ``prefix`` (``KeyError`` naming a missing key and the variant)."""
         values = []
         for key in self.keys(prefix):
             value = tensordict.get(key, None)
@@ -108,22 +97,14 @@ class InferredContext(nn.Module):
     def online(
         self, window: torch.Tensor, observation: torch.Tensor, prev_action: torch.Tensor, is_init: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """One acting step: push ``[o_t, a_{t-1}]`` (reset where ``is_init``) and encode.
-
-        Returns:
-            ``(ĉ_t, window_t)``.
-        """
+        """One acting step: push ``[o_t, a_{t-1}]`` (reset where ``is_init``) and encode: ``(ĉ_t, window_t)``."""
         window = push_token(window, online_token(observation, prev_action, is_init), is_init)
         return self.encoder(window), window
 
     def update_statistics(
         self, observation: torch.Tensor, action: torch.Tensor, is_init: torch.Tensor, mask: torch.Tensor | None = None
     ) -> None:
-        """Moves the encoder's token statistics towards the real tokens of stored sequences.
-
-        ``mask`` (``[..., T]`` or ``[..., T, 1]``, optional): the real steps; zero-padded history
-        steps (``False``) are left out.
-        """
+        """Moves the encoder's token statistics towards the real (``mask``, optional) tokens of stored sequences."""
         if hasattr(self.encoder, "update_statistics"):
             tokens = context_tokens(observation, action, is_init)
             if mask is not None:
@@ -133,21 +114,9 @@ class InferredContext(nn.Module):
     def sequence_windows(
         self, observation: torch.Tensor, action: torch.Tensor, is_init: torch.Tensor, next_observation: torch.Tensor
     ) -> torch.Tensor:
-        """The windows ending at each *next* observation of stored sequences.
-
-        Entry ``t`` of a TorchRL sequence holds ``o_t``, ``a_t`` and
-        ``("next", o)`` = ``o_{t+1}`` (or the terminal observation). The window
-        ending at ``o_{t+1}`` is the window ending at ``o_t`` shifted by one
-        slot, with the token ``[o_{t+1}, a_t]`` appended: exact also at the
-        last step of an episode (the terminal observation is never a root
-        observation) and at the last step of the sequence.
-
-        Args:
-            observation, action, is_init, next_observation: ``[..., T, ·]``.
-
-        Returns:
-            ``[..., T, K, token_dim]``.
-        """
+        """The windows ``[..., T, K, token_dim]`` ending at each next observation ``o_{t+1}`` of stored sequences
+        ``[..., T, ·]``: the window ending at ``o_t`` shifted by one slot, ``[o_{t+1}, a_t]`` appended (exact at an
+        episode's last step too)."""
         tokens = context_tokens(observation, action, is_init)
         windows = sliding_windows(tokens, is_init, self.window)
         next_tokens = torch.cat([next_observation, action.to(next_observation.dtype)], -1)
@@ -163,19 +132,9 @@ class InferredContext(nn.Module):
         start: int = 0,
         stop: int | None = None,
     ) -> torch.Tensor:
-        """``ĉ`` of the windows ending at each next observation, steps ``start .. stop - 1``.
-
-        The same values (up to float rounding) and gradients as
-        ``self(self.sequence_windows(...)[..., start:stop, :, :])``, without
-        building the windows when the encoder has ``encode_sequence``
-        (:meth:`ContextEncoder.encode_sequence`).
-
-        Args:
-            observation, action, is_init, next_observation: ``[..., T, ·]``.
-            start, stop: the steps (default: all ``T``).
-
-        Returns:
-            ``[..., stop - start, context_dim]``.
+        """``ĉ`` ``[..., stop - start, context_dim]`` of the windows ending at each next observation, steps
+        ``start .. stop - 1``: ``self(self.sequence_windows(...)[..., start:stop, :, :])`` up to rounding, without
+        building the windows (:meth:`ContextEncoder.encode_sequence`).
 
         Examples:
             >>> import torch

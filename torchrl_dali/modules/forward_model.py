@@ -14,12 +14,10 @@ def _positive_int(name: str, value) -> None:
 
 
 class RunningNorm(nn.Module):
-    """Per-feature standardisation with moving statistics kept as buffers.
+    """Per-feature standardisation ``(x - mean) / std`` with moving statistics kept as buffers.
 
-    :meth:`forward` maps ``x`` to ``(x - mean) / std``; the statistics change
-    only through explicit :meth:`update` calls (the first call sets them,
-    later ones move them by ``momentum``), never in ``forward``, so acting and
-    training read the same statistics whatever the module's mode.
+    They change only through :meth:`update` (the first call sets them, later ones move them by
+    ``momentum``), never in ``forward``: acting and training read the same statistics.
 
     Args:
         dim: number of features (the last dimension).
@@ -60,10 +58,7 @@ class RunningNorm(nn.Module):
         if x.shape[-1] != self.dim:
             raise ValueError(f"expected a last dimension of {self.dim}, got shape {tuple(x.shape)}")
         x = x.detach().reshape(-1, self.dim)
-        if mask is None:
-            weight = x.new_ones(x.shape[0], 1)
-        else:
-            weight = mask.detach().reshape(-1, 1).to(x.dtype)
+        weight = x.new_ones(x.shape[0], 1) if mask is None else mask.detach().reshape(-1, 1).to(x.dtype)
         n = weight.sum().clamp_min(1.0)
         mean = (weight * x).sum(0) / n
         var = (weight * (x - mean) ** 2).sum(0) / n
@@ -76,15 +71,10 @@ class RunningNorm(nn.Module):
 class ForwardModel(nn.Module):
     """A SiLU MLP on ``[o_t, a_t, ĉ_t]`` predicting the standardised delta ``o_{t+1} - o_t``.
 
-    The network outputs ``(Δ - mean) / std`` with ``Δ = o_{t+1} - o_t`` and
-    per-dimension statistics kept as buffers (a moving average of the targets
-    the loss sees, :meth:`update_statistics`). L_FD is then measured in
-    standardised units: every observation dimension counts alike whatever its
-    scale (ball_in_cup's velocities are ~10x its positions), the targets keep
-    fixed units between batches so :meth:`predict` is well defined, and the
-    loss is not rescaled by each batch's own spread (noisy for small or
-    single-context batches). The observation input is standardised the same
-    way (``normalize_input``); the action and ``ĉ`` enter as they are.
+    The statistics of ``Δ = o_{t+1} - o_t`` are moving averages over the targets the loss sees
+    (:meth:`update_statistics`), so L_FD counts every observation dimension alike whatever its scale
+    and keeps fixed units between batches (:meth:`predict` is well defined). ``o_t`` is standardised
+    the same way (``normalize_input``); the action and ``ĉ`` enter as they are.
 
     Args:
         obs_dim: size of ``o`` (or of the detached world-model embedding for pixels).
@@ -118,13 +108,8 @@ class ForwardModel(nn.Module):
         eps: float = 1e-4,
     ):
         super().__init__()
-        for name, value in (
-            ("obs_dim", obs_dim),
-            ("action_dim", action_dim),
-            ("context_dim", context_dim),
-            ("hidden", hidden),
-            ("layers", layers),
-        ):
+        sizes = dict(obs_dim=obs_dim, action_dim=action_dim, context_dim=context_dim, hidden=hidden, layers=layers)
+        for name, value in sizes.items():
             _positive_int(name, value)
         self.obs_dim, self.action_dim, self.context_dim = obs_dim, action_dim, context_dim
         self.normalize_input = normalize_input
@@ -170,15 +155,8 @@ class ForwardModel(nn.Module):
 
     @torch.no_grad()
     def update_statistics(self, delta: Tensor, mask: Tensor | None = None, observation: Tensor | None = None) -> None:
-        """Moves the target (and input) statistics towards a batch (the first batch sets them).
-
-        Args:
-            delta: ``[..., obs_dim]``, raw ``o_{t+1} - o_t``.
-            mask: optional ``[...]`` bool, the entries to use.
-            observation: ``[..., obs_dim]``, ``o_t``, for the input
-                statistics; pass it whenever ``normalize_input`` is on (without
-                it the input statistics stay where they are).
-        """
+        """Moves the statistics of raw deltas ``[..., obs_dim]`` (and of ``observation`` ``o_t``, for the input
+        standardisation) towards a batch, over the ``mask`` entries (the first batch sets them)."""
         self.delta_norm.update(delta, mask)
         if observation is not None:
             self.obs_norm.update(observation, mask)

@@ -1,20 +1,13 @@
 """``rollout_backend="fused"``: TorchRL's RSSM recurrence with fewer, larger operators per step.
 
-:func:`fused_rollout` computes what :meth:`RSSMRolloutV3._loop <torchrl.modules.RSSMRolloutV3>`
-computes, on the same TorchRL modules and parameters, and returns the same seven tensors; results
-and gradients equal TorchRL's up to float summation order, and it draws the same uniforms (so the
-same samples). It differs only in how the work is grouped:
-
-- what does not depend on the recurrence runs once over all steps: the reset-masked, squashed
-  actions and their projection (and the context's, deep integration), their share of the GRU's
-  first layer, the observation embedding's share of the posterior's first layer, and the prior
-  head (the prior logits do not feed the posterior rollout);
-- the block GRU's first layer and gates run as one dense matmul each (their block weights laid
-  out once per call, so autograd still reaches every parameter);
-- TorchRL's discarded prior draw is skipped (its uniforms are still drawn).
-
-At the ``cpu`` preset nearly all of TorchRL's per-step time is operator overhead, which this cuts
-(benchmarks/README.md). Autograd is PyTorch's: there is no hand-written backward.
+:func:`fused_rollout` computes :meth:`RSSMRolloutV3._loop <torchrl.modules.RSSMRolloutV3>`'s seven
+tensors on the same TorchRL modules, and :class:`FusedPrior` the imagined prior step: the same
+values and gradients up to float summation order, the same uniforms drawn. What does not depend on
+the recurrence runs once over all steps (the masked actions' projection and their share of the
+GRU's first layer, the embedding's share of the posterior's first layer, the prior head); the
+block GRU's first layer and gates run as one dense matmul each (laid out per call, so autograd
+reaches every parameter); TorchRL's discarded prior draw is skipped. At the ``cpu`` preset that
+cuts most of the per-step operator overhead (benchmarks/README.md). No hand-written backward.
 """
 
 from __future__ import annotations

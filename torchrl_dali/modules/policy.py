@@ -1,21 +1,12 @@
 """The recurrent acting policy of all seven variants (a TensorDictModule for TorchRL collectors).
 
-One step at time ``t`` (Algorithms 1-4, "Environment interaction"), with the
-recurrent state carried in the tensordict the way TorchRL's DreamerV3 recipe
-carries it (``"state"``, ``"belief"``, ``"previous_action"``, reset where
-``"is_init"``):
-
-1. context: DALI pushes the token ``[o_t, a_{t-1}]`` into its K-step window
-   ``"context_window"`` (zeroed where ``is_init``) and computes
-   ``ĉ_t = g_φ(window)``; cRSSM normalises the ground truth ``("context", ·)``;
-   the result goes to ``"context_embedding"``;
-2. filter: ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1}[, c_t])``,
-   ``z_t ~ q(h_t, e(o_t)[, c_t])`` (TorchRL's acting path: no prior sample);
-3. act: ``a_t ~ π(z_t, h_t[, c_t])``, clipped to the action bounds;
-4. carry ``z_t, h_t, a_t`` and the window to ``("next", ·)`` for ``step_mdp``.
-
-The window and ``ĉ_t`` are exactly what :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss`
-recomputes from the stored trajectory (tests/test_agent.py checks it).
+One step (Algorithms 1-4), the recurrent state carried as TorchRL's DreamerV3 recipe carries it
+(``"state"``, ``"belief"``, ``"previous_action"``, reset where ``"is_init"``): the context (DALI
+pushes ``[o_t, a_{t-1}]`` into its window ``"context_window"`` and encodes ``ĉ_t``; cRSSM normalises
+the ground truth) into ``"context_embedding"``; the filter ``h_t = f(h_{t-1}, z_{t-1}, a_{t-1}[, c_t])``,
+``z_t ~ q(h_t, e(o_t)[, c_t])``; the action ``a_t ~ π(z_t, h_t[, c_t])``, clipped; ``z_t, h_t, a_t``
+and the window carried to ``("next", ·)``. The window and ``ĉ_t`` are exactly what
+:class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` recomputes (tests/test_agent.py).
 """
 
 from __future__ import annotations

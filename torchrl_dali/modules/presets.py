@@ -1,13 +1,9 @@
 """Network sizes of the DreamerV3 world model and actor-critic.
 
-``"small"`` is DreamerV3's *small* model (Hafner et al. 2023, Table B.1), the
-size the DALI paper uses (Appendix C): a 512-unit block-GRU recurrent state,
-512-unit 2-layer MLPs, 32 categoricals with 32 classes and a CNN of depth 32.
-``"tiny"`` keeps every piece but shrinks it, the context encoder included, for
-tests and CPU runs (about 0.2M parameters for Dreamer-DR on featurized walker,
-critic and slow critic included). Its forward model keeps the paper's 128 units:
-32 units made ĉ extra capacity for the current state instead of a context
-(docs/results/encoder_learning/README.md).
+``"small"`` is DreamerV3's *small* model (Table B.1), the DALI paper's (Appendix C). ``"tiny"``
+shrinks every piece for tests and CPU runs (about 0.2M parameters for Dreamer-DR on featurized
+walker), except the forward model's 128 units (32 made ĉ capacity for the state instead of a
+context: docs/results/encoder_learning/README.md).
 """
 
 from __future__ import annotations

@@ -1,18 +1,11 @@
 """Does the forward model use ``ĉ`` as a context? The context-swap test and ĉ's spread (torch only).
 
-A forward model ``f^w_φ(o_t, a_t, ĉ_t)`` that learnt to read the context predicts the next
-observation of an episode worse when it is handed *another* context's ``ĉ``; one that ignores
-``ĉ``, or reads it as a constant or as a feature of the current state, does not care whose
-episode-mean ``ĉ`` it gets. :func:`context_swap_test` measures L_FD on whole episodes with four
-inputs: each step's own ``ĉ_t``, the episode's own mean ``ĉ``, the mean ``ĉ`` of each episode
-of another context (averaged over them), and zero. The **swap ratio** is L_FD with another
-context's ``ĉ`` over L_FD with the episode's own mean: 1.0 means the forward model ignores the
-context. :func:`context_spread` compares ``ĉ``'s spread within episodes with its spread between
-them (a context feature moves between episodes, a state feature within them).
-
-Both take the rows of :func:`forward_dynamics_rows`: L_FD's ``(o_t, a_t, o_{t+1}, ĉ_t)`` along
-stored episodes, as :class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` pairs
-them (``ĉ_t`` of the window ending at ``o_t``).
+A forward model that reads the context predicts an episode worse with *another* context's ``ĉ``.
+:func:`context_swap_test` measures L_FD on whole episodes with each step's own ``ĉ_t``, the
+episode's mean ``ĉ``, other contexts' mean ``ĉ`` and zero; the **swap ratio** (other / own mean) is
+1.0 for a forward model that ignores the context. :func:`context_spread` compares ``ĉ``'s spread
+within and between episodes. Both read :func:`forward_dynamics_rows` (L_FD's rows, paired as
+:class:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss` pairs them).
 """
 
 from __future__ import annotations
@@ -47,11 +40,8 @@ def forward_dynamics_rows(
 ) -> FDRows:
     """L_FD's rows of whole stored episodes ``[E, T]``, ``ĉ`` from ``context_source`` (no gradient).
 
-    Entry ``j`` of a stored sequence holds ``o_j``, ``a_j`` and ``o_{j+1}``; the ``ĉ`` of the
-    window ending at ``o_{j+1}`` is :meth:`~torchrl_dali.modules.context_source.InferredContext.sequence_contexts`'s
-    entry ``j``. Row ``j`` (``j < T - 1``) is then ``(o_{j+1}, a_{j+1}, o_{j+2}, ĉ_{j+1})``, the
-    pairing of the world-model loss. A row counts when its window is full (``j + 2 >= K``: no
-    zero padding) and ``o_{j+1}``, ``o_{j+2}`` lie in one episode.
+    Row ``j < T - 1`` is ``(o_{j+1}, a_{j+1}, o_{j+2}, ĉ_{j+1})``; it counts when its window is full
+    (``j + 2 >= K``) and ``o_{j+1}``, ``o_{j+2}`` lie in one episode.
 
     Args:
         context_source: an :class:`~torchrl_dali.modules.context_source.InferredContext`.
@@ -101,9 +91,8 @@ def context_swap_test(forward_model: nn.Module, rows: FDRows, episode_context: T
             episodes share a context).
 
     Returns:
-        ``own_step`` (each row's own ``ĉ_t``), ``own_mean`` (the episode's mean ``ĉ`` on every row),
-        ``other`` (the mean ``ĉ`` of an episode of another context, averaged over every such episode),
-        ``zero`` (``ĉ = 0``): mean L_FD over episodes, in the forward model's standardised units;
+        Mean L_FD over episodes (standardised units) with ``own_step`` (each row's ``ĉ_t``), ``own_mean``
+        (the episode's mean ``ĉ``), ``other`` (other contexts' episode means, averaged), ``zero``;
         ``swap_ratio`` = ``other / own_mean`` and ``zero_ratio`` = ``zero / own_mean``.
 
     Raises:
@@ -160,10 +149,9 @@ def context_spread(rows: FDRows) -> dict[str, float]:
     """``ĉ``'s spread within episodes against between them, averaged over its dimensions.
 
     Returns:
-        ``within`` (the root mean over episodes of each dimension's variance over the episode's
-        rows), ``between`` (the standard deviation over episodes of each dimension's episode mean)
-        and ``between_within`` (their ratio: above 1, ``ĉ`` moves more between contexts than along
-        an episode).
+        ``within`` (root mean over episodes of the per-episode variance), ``between`` (standard
+        deviation of the episode means) and ``between_within`` (above 1: ``ĉ`` moves more between
+        contexts than along an episode).
 
     Examples:
         >>> import torch
