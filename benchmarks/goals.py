@@ -134,7 +134,7 @@ GOALS: tuple[dict[str, str], ...] = (
         kind="timing",
         goal="`cpu`-preset update of this checkout against a baseline checkout, CPU time (the lean stack's retirement)",
         threshold="≤ 1.25×",
-        last="1.62× DALI-S-χ, 1.61× Dreamer-DR, `rollout_backend=loop` (not met); `scan` 1.15-1.19× in step 1",
+        last="1.31× DALI-S-χ, 1.37× Dreamer-DR with the default `fused` backend (not met; `loop` 1.62×, 1.61×)",
         where="benchmarks/README.md",
     ),
     dict(

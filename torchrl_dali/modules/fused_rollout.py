@@ -44,14 +44,15 @@ def supports_fused_rollout(rollout: nn.Module) -> bool:
 
 
 def _run(value: torch.Tensor, layers) -> torch.Tensor:
-    """A ``Linear / RMSNorm / SiLU`` stack, as TorchRL evaluates it (RMSNorm in float32)."""
+    """A ``Linear / RMSNorm / SiLU`` stack (RMSNorm in the input's dtype: TorchRL's for float32, which casts to it)."""
     for layer in layers:
         if type(layer) is nn.Linear:
             value = F.linear(value, layer.weight, layer.bias)
         elif type(layer) is nn.SiLU:
             value = F.silu(value)
         elif type(layer) is DreamerV3RMSNorm:
-            value = F.rms_norm(value.float(), (layer.weight.shape[0],), layer.weight.float(), layer.eps).to(value.dtype)
+            # F.rms_norm's formula, written out: on CPU it dispatches about three times as many operators.
+            value = value * torch.rsqrt(value.pow(2).mean(-1, keepdim=True) + layer.eps) * layer.weight.to(value.dtype)
         else:  # a further block linear of the GRU
             value = layer(value)
     return value
