@@ -76,8 +76,9 @@ class AgentConfig:
     False (dynamics backprop), ``slow_critic_tau`` 0.02, ``slow_critic_regularization`` 1,
     ``imagination_starts`` ``None`` (every posterior state, as DreamerV3; an integer: a random subset of that many
     per update, not in the paper).
-    ``rollout_backend`` ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"`` (its compiled
-    ``compile_rollout("scan")``, the same values). Adam: ``lr_world_model`` 1e-4, ``lr_context`` (α_g) 1e-4,
+    ``rollout_backend`` ``"fused"`` (TorchRL's recurrence on its modules, eager, fewer operators per step:
+    :mod:`~torchrl_dali.modules.fused_rollout`), ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"``
+    (its ``compile_rollout("scan")``), all with the same values and draws. Adam: ``lr_world_model`` 1e-4, ``lr_context`` (α_g) 1e-4,
     ``lr_actor`` / ``lr_critic`` 3e-5, ``eps_model`` / ``eps_behaviour`` 1e-8 / 1e-5, gradient-norm clips
     ``clip_model`` / ``clip_behaviour`` 1000 / 100. ``task``: cRSSM's task (``None``: read from the env).
 
@@ -115,7 +116,7 @@ class AgentConfig:
     slow_critic_tau: float = 0.02
     slow_critic_regularization: float = 1.0
     imagination_starts: int | None = None
-    rollout_backend: str = "loop"
+    rollout_backend: str = "fused"
     lr_world_model: float = 1e-4
     lr_context: float = 1e-4
     lr_actor: float = 3e-5
