@@ -1,23 +1,13 @@
-"""Every hyper-parameter of a training run in one dataclass, with presets per model size and task.
+"""Every hyper-parameter of a training run in one dataclass, with presets per model size.
 
-:func:`make_config` builds a :class:`TrainConfig` in layers, each overriding the one before:
-
-1. the dataclass defaults: the paper's setting (DreamerV3 *small*, batch 16 x 64,
-   train ratio 512, imagination horizon 15, ``K = 64``, no action repeat: 1000-step episodes, as the
-   authors' CARL path, see ``_paper``);
-2. the task: 200K env steps for ``ball_in_cup-catch``, 500K for ``walker-walk`` and ``quadruped-walk``;
-3. the preset: ``"paper"`` (nothing more), ``"cpu"`` (a tiny model and a few thousand steps,
-   minutes on a laptop CPU), ``"test"`` (a micro model and 40-step episodes, seconds);
-4. ``overrides``: ``{"batch_size": 8, "agent.lr_context": 3e-4, "model.deter": 128}`` or the
-   command line's ``["batch_size=8", ...]``.
-
-The variant's own switches (context source, integration, λ_cross) come from
-:func:`torchrl_dali.modules.variants.get_variant`; the world-model sizes are a
-:class:`~torchrl_dali.modules.presets.ModelSize` under ``model.*``, and the
-loss / optimiser settings an :class:`~torchrl_dali.agent.AgentConfig` under ``agent.*``.
-
-Everything is validated before any work starts: an unknown variant, task, preset
-or key raises a ``ValueError`` that names it and lists what is allowed.
+:func:`make_config` builds a :class:`TrainConfig` in layers, each overriding the one before: the
+dataclass defaults (the paper's setting: DreamerV3 *small*, batch 16 x 64, train ratio 512, ``K = 64``,
+1000-step episodes), the task's budget (:data:`TASK_STEPS`), the preset (``"paper"``: nothing more,
+``"cpu"``: a tiny model, minutes on a laptop CPU, ``"test"``: a micro model, seconds) and ``overrides``
+(``{"batch_size": 8, "agent.lr_context": 3e-4}`` or the command line's ``["batch_size=8", ...]``).
+The world-model sizes are a :class:`~torchrl_dali.modules.presets.ModelSize` under ``model.*``, the
+loss / optimiser settings an :class:`~torchrl_dali.agent.AgentConfig` under ``agent.*``. Everything is
+validated before any work: an unknown name or a bad value raises a ``ValueError`` naming it and what is allowed.
 
 >>> from torchrl_dali.training.config import make_config
 >>> cfg = make_config("dali-s-x", "walker-walk", preset="cpu", overrides=["batch_size=8", "agent.horizon=10"])
@@ -77,37 +67,14 @@ COMPILE_SCOPES = ("none", "steps", "update", "update+cudagraphs")
 CUDA_COMPILE_SCOPES = ("update+cudagraphs",)
 #: Keys that may change when a run is resumed (everything else must match the saved config).
 RESUMABLE_KEYS = frozenset(
-    {
-        "total_steps",
-        "eval_every",
-        "eval_episodes",
-        "eval_contexts",
-        "log_every",
-        "checkpoint_every",
-        "progress",
-        "logger",
-        "wandb_project",
-        "wandb_online",
-        "zero_shot_per_regime",
-        "zero_shot_episodes",
-        "env_backend",
-        "probe_every",
-    }
+    "total_steps eval_every eval_episodes eval_contexts log_every checkpoint_every progress logger wandb_project "
+    "wandb_online zero_shot_per_regime zero_shot_episodes env_backend probe_every".split()
 )
 #: Optimiser settings that may change on resume too (e.g. a lower learning rate after a NaN / inf stop): the
 #: restored optimiser takes the new values and ``config_history.jsonl`` in the run directory records the change.
 OPTIMIZER_KEYS = frozenset(
     f"agent.{name}"
-    for name in (
-        "lr_world_model",
-        "lr_context",
-        "lr_actor",
-        "lr_critic",
-        "eps_model",
-        "eps_behaviour",
-        "clip_model",
-        "clip_behaviour",
-    )
+    for name in "lr_world_model lr_context lr_actor lr_critic eps_model eps_behaviour clip_model clip_behaviour".split()
 )
 RESUMABLE_KEYS = RESUMABLE_KEYS | OPTIMIZER_KEYS
 
@@ -117,51 +84,38 @@ class TrainConfig:
     """All settings of one run (env steps count agent steps, i.e. after the action repeat).
 
     Experiment:
-        variant, task, modality (``featurized`` / ``pixels``), contexts (training set name:
-        ``default``, ``single_0``, ``single_1``, ``double``), context_seed (seed of the sampled
-        set), seed (env, initial states, context draws, network init, sampling), preset (recorded).
+        variant, task, modality (``featurized`` / ``pixels``), contexts (training set: ``default``,
+        ``single_0``, ``single_1``, ``double``), context_seed (of the sampled set), seed (env, initial
+        states, context draws, network init, sampling), preset (recorded).
     Environment:
-        action_repeat (1, as the authors' CARL path; the ``cpu`` and ``test`` presets use 2);
-        max_episode_steps (``None``: the task's 1000 control steps / action_repeat; set it to
-        truncate episodes, e.g. in tests); num_envs (envs collected from in lockstep by one batched
-        policy, 1; env 0 is seeded ``seed``, env ``i`` a seed derived from ``(seed, i)``);
-        env_backend (``serial``: TorchRL ``SerialEnv`` in this process, ``parallel``:
-        ``ParallelEnv``, one worker process per env; used when ``num_envs > 1``, may change on resume).
+        action_repeat (1, as the authors' CARL path; ``cpu`` / ``test``: 2); max_episode_steps (``None``: the
+        task's 1000 control steps / action_repeat); num_envs (envs collected in lockstep by one batched policy;
+        env ``i > 0`` gets a seed derived from ``(seed, i)``); env_backend (``serial``: TorchRL ``SerialEnv``,
+        ``parallel``: ``ParallelEnv``, a worker process per env; may change on resume).
     Model:
-        model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64),
-        agent (:class:`AgentConfig`: context sizes, KL / behaviour settings, learning rates
-        incl. the context encoder's ``lr_context`` = α_g, gradient clips), compile (``none``: eager;
-        ``steps`` / ``update``: :meth:`Agent.compile`, opt-in; ``update`` took about 6 min to compile on a
-        2-core CPU; compiled random draws differ from eager ones;
-        ``update+cudagraphs``: CUDA only, the compiled update recorded as a CUDA graph).
+        model (:class:`ModelSize`, DreamerV3 *small*), window (the context history ``K``, 64), agent
+        (:class:`AgentConfig`: context sizes, KL / behaviour settings, learning rates incl. ``lr_context`` = α_g,
+        gradient clips), compile (``none``: eager; ``steps`` / ``update``: :meth:`Agent.compile`, opt-in, slow to
+        compile on a CPU, compiled random draws differ from eager ones; ``update+cudagraphs``: CUDA only).
     Schedule (Algorithm 1):
-        total_steps (``None``: per task, :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes),
-        prefill_episodes (``S`` random-policy seed episodes, 5; with several envs rounded up to a
-        multiple of ``num_envs``), frames_per_batch (env steps of all envs between two update phases;
-        ``None``: ``num_envs`` times the largest divisor of the episode length up to 100; each env
-        collects ``frames_per_batch / num_envs`` steps, which must divide the episode length),
-        batch_size (``B`` = 16),
-        sequence_length (``L`` = 64 world-model steps; a replay slice adds the K - 1 steps of
-        window history, :meth:`Agent.sample_length`), train_ratio (replayed world-model steps per
-        env step, 512: ``train_ratio / (B * L)`` updates per env step), pretrain_updates (an
-        extra burst right after the prefill, 0).
+        total_steps (``None``: :data:`TASK_STEPS`; a multiple of ``num_envs`` episodes), prefill_episodes (``S``
+        random-policy episodes, 5, rounded up to a multiple of ``num_envs``), frames_per_batch (env steps of all
+        envs between two update phases; ``None``: ``num_envs`` times the largest divisor of the episode length up
+        to 100; ``frames_per_batch / num_envs`` must divide the episode length), batch_size (``B`` = 16),
+        sequence_length (``L`` = 64 world-model steps; a slice adds the K - 1 steps of window history),
+        train_ratio (replayed world-model steps per env step, 512), pretrain_updates (a burst after the prefill, 0).
     Replay:
-        replay_capacity (``None``: total_steps, nothing is ever overwritten),
-        replay_storage (``memory``: ``LazyTensorStorage``; ``memmap``: ``LazyMemmapStorage``
-        under the run directory, for long runs).
+        replay_capacity (``None``: total_steps), replay_storage (``memory`` or ``memmap`` under the run directory).
     Evaluation:
-        eval_every (env steps between evaluations on the training contexts; 0: never),
-        eval_episodes (per context), eval_contexts (how many training contexts),
-        zero_shot_per_regime / zero_shot_episodes (the final zero-shot evaluation of
-        ``examples/train.py``: contexts per regime of the evaluation grid, episodes each),
-        probe_every (env steps between two probes of ``ĉ`` on recent replay episodes,
-        :mod:`~torchrl_dali.training.context_monitor`; ``None``: ``eval_every``, or ``log_every`` when
-        that is 0, for DALI variants, off for the others; 0: off; may change on resume).
+        eval_every (env steps between evaluations on the training contexts; 0: never), eval_episodes (per
+        context), eval_contexts (how many), zero_shot_per_regime / zero_shot_episodes (the final zero-shot
+        evaluation of ``torchrl-dali train``), probe_every (env steps between probes of ``ĉ``,
+        :mod:`~torchrl_dali.training.context_monitor`; ``None``: ``eval_every``, or ``log_every`` when that is 0,
+        for DALI variants, off for the others; 0: off; may change on resume).
     Logging and checkpoints:
-        logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project,
-        wandb_online (``False``: wandb runs offline unless you opt in), log_every (env steps),
-        checkpoint_every (env steps; 0: only at the end), progress (progress bar), device (of the agent and
-        the updates: ``cpu``, ``cuda``, ``cuda:<i>``, ``mps``; it must exist on this machine, see
+        logger (``csv``, ``tensorboard``, ``wandb``, ``none``), wandb_project, wandb_online (``False``: offline),
+        log_every (env steps), checkpoint_every (env steps; 0: only at the end), progress (progress bar), device
+        (of the agent and updates: ``cpu``, ``cuda``, ``cuda:<i>``, ``mps``; it must exist here,
         :func:`~torchrl_dali.devices.resolve_device`; envs and replay stay on the CPU).
 
     Examples:
@@ -216,7 +170,6 @@ class TrainConfig:
     progress: bool = True
     device: str = "cpu"
 
-    # ------------------------------------------------------------ derived values
     @property
     def episode_length(self) -> int:
         """Env steps of one episode (the task's time limit, or ``max_episode_steps``)."""
@@ -240,7 +193,6 @@ class TrainConfig:
         """``train_ratio / (batch_size * sequence_length)`` (paper: 512 / (16 * 64) = 0.5)."""
         return self.train_ratio / (self.batch_size * self.sequence_length)
 
-    # ------------------------------------------------------------ (de)serialisation
     def to_dict(self) -> dict[str, Any]:
         """A JSON-friendly nested dict (``model`` and ``agent`` as dicts)."""
         return dataclasses.asdict(self)
@@ -256,8 +208,7 @@ class TrainConfig:
             raise ValueError(f"a run config must be a mapping of keys to values, got {type(data).__name__}")
         data = dict(data)
         _check_keys("config key", data, cls)
-        model = data.pop("model", None)
-        agent = data.pop("agent", None)
+        model, agent = data.pop("model", None), data.pop("agent", None)
         config = cls(**data)
         if isinstance(agent, Mapping) and "cross_context_weight" not in agent:
             # Written before the encoder study's defaults: a χ run trained with Eq. 2's weight 1 on L_cross's
@@ -282,40 +233,34 @@ class TrainConfig:
     def differences(self, other: TrainConfig) -> dict[str, tuple[Any, Any]]:
         """``{dotted key: (self's value, other's value)}`` where the two configs differ."""
         mine, theirs = _flatten(self.to_dict()), _flatten(other.to_dict())
-        keys = sorted(set(mine) | set(theirs))
-        return {k: (mine.get(k), theirs.get(k)) for k in keys if mine.get(k) != theirs.get(k)}
+        return {
+            k: (mine.get(k), theirs.get(k)) for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)
+        }
 
-    # ------------------------------------------------------------ validation
     def validate(self, *, check_device: bool = True) -> TrainConfig:
-        """Checks every value (names, ranges, divisibility); returns ``self``.
+        """Checks every value (names, ranges, divisibility); fills in the ``None`` defaults; returns ``self``.
 
         Args:
-            check_device: also check that ``device`` exists on this machine
-                (:func:`~torchrl_dali.devices.resolve_device`; ``False``: only that it is a device
-                name, e.g. to read the config of a CUDA run on a CPU machine).
+            check_device: also check that ``device`` exists on this machine (``False``: only that it is a
+                device name, e.g. to read the config of a CUDA run on a CPU machine).
 
         Raises:
             ValueError: the first bad value, with what is allowed.
         """
         get_variant(self.variant)
         task_features(self.task)
-        _choice("modality", self.modality, MODALITIES)
-        _choice("contexts", self.contexts, CONTEXT_SET_NAMES)
-        _choice("logger", self.logger, LOGGERS)
-        _choice("replay_storage", self.replay_storage, REPLAY_STORAGES)
-        _choice("env_backend", self.env_backend, ENV_BACKENDS)
-        _choice("compile", self.compile, COMPILE_SCOPES)
-        if self.preset not in PRESETS:
-            _choice("preset", self.preset, tuple(PRESETS))
+        for name, allowed in (("modality", MODALITIES), ("contexts", CONTEXT_SET_NAMES), ("logger", LOGGERS),
+                              ("replay_storage", REPLAY_STORAGES), ("env_backend", ENV_BACKENDS),
+                              ("compile", COMPILE_SCOPES), ("preset", tuple(PRESETS))):  # fmt: skip
+            _choice(name, getattr(self, name), allowed)
         if self.probe_every and not get_variant(self.variant).learns_context:  # (its range: config_checks)
             raise ValueError(
                 f"probe_every={self.probe_every}: the context probe watches an inferred ĉ, which variant "
                 f"{self.variant!r} does not have; use probe_every=0 (or none) with it"
             )
-        if not isinstance(self.model, ModelSize):
-            raise ValueError(f"model must be a ModelSize, got {type(self.model).__name__}")
-        if not isinstance(self.agent, AgentConfig):
-            raise ValueError(f"agent must be an AgentConfig, got {type(self.agent).__name__}")
+        for name, kind in (("model", ModelSize), ("agent", AgentConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
         check_ranges(self)  # every numeric / boolean field, model.* and agent.* included
         get_preset(self.model)  # deter divisible by blocks
         _check_device(self.device, available=check_device)
@@ -323,12 +268,9 @@ class TrainConfig:
             raise ValueError(f"compile={self.compile!r} needs a CUDA device (CUDA graphs); device is {self.device!r}")
         if self.total_steps is None:
             self.total_steps = TASK_STEPS[self.task]
-        n = self.num_envs
+        n, episode = self.num_envs, self.episode_length
         if self.frames_per_batch is None:
-            self.frames_per_batch = n * max(
-                d for d in range(1, min(100, self.episode_length) + 1) if self.episode_length % d == 0
-            )
-        episode = self.episode_length
+            self.frames_per_batch = n * max(d for d in range(1, min(100, episode) + 1) if episode % d == 0)
         if self.frames_per_batch % n:
             raise ValueError(
                 f"frames_per_batch={self.frames_per_batch} must be a multiple of num_envs={n} "
@@ -357,17 +299,12 @@ class TrainConfig:
 
 # ---------------------------------------------------------------- presets
 def _paper(task: str) -> dict[str, Any]:
-    # The dataclass defaults. Control rate: the paper does not state one, and the authors' CARL path has no
-    # frame skip (github.com/frankroeder/DALI @ 34374fb: contextual_mbrl/dreamer/envs.py lines 307-310 send
-    # `carl_*` tasks to make_carl_env, and create_wrapped_carl_env, lines 567-603, passes CARL's env, one
-    # dm_control step per action, straight to dreamerv3.wrap_env, dreamerv3_compat/dreamerv3/train.py
-    # lines 183-202, which repeats nothing; the `repeat: 2` of contextual_mbrl/dreamer/configs.yaml line 54
-    # only reaches the plain `dmc_*` suite). Hence action_repeat = 1 and 1000-step episodes (docs/index.md).
+    # The dataclass defaults: action repeat 1, as the authors' CARL path (no frame skip there: docs/index.md).
     return {}
 
 
 def _cpu(task: str) -> dict[str, Any]:
-    # A tiny model and a short run: minutes on a laptop CPU (examples/train.py --preset cpu).
+    # A tiny model and a short run: minutes on a laptop CPU (torchrl-dali train --preset cpu).
     return {
         "action_repeat": 2,  # kept from before the paper preset's change to 1: not yet measured per CPU-second
         "model": get_preset("tiny"),
@@ -395,16 +332,14 @@ def _cpu(task: str) -> dict[str, Any]:
 
 def _test(task: str) -> dict[str, Any]:
     # A micro model on 40-step episodes: a few seconds per run (tests).
+    rates = {f"agent.lr_{name}": 1e-3 for name in ("world_model", "context", "actor", "critic")}
     return {
         "action_repeat": 2,
         "model": get_preset("tiny", deter=32, hidden=32, stoch=4, classes=4, cnn_depth=4, blocks=4, num_bins=41),
         "window": 4,
         "agent.encoder_hidden": 16,
         "agent.horizon": 5,
-        "agent.lr_world_model": 1e-3,
-        "agent.lr_context": 1e-3,
-        "agent.lr_actor": 1e-3,
-        "agent.lr_critic": 1e-3,
+        **rates,
         "max_episode_steps": 40,
         "batch_size": 4,
         "sequence_length": 8,
@@ -461,35 +396,26 @@ def make_config(
     """
     get_variant(variant)
     task_features(task)
-    if preset not in PRESETS:
-        _choice("preset", preset, tuple(PRESETS))
-    if overrides is None:
-        overrides = {}
-    elif not isinstance(overrides, Mapping):
-        overrides = parse_overrides(overrides)
+    _choice("preset", preset, tuple(PRESETS))
     config = TrainConfig(variant=variant, task=task, modality=modality, contexts=contexts, seed=seed, preset=preset)
-    layers = [PRESETS[preset](task), dict(overrides)]
-    for layer in layers:
-        for key, value in layer.items():
-            _set(config, key, value)
-    return config.validate()
+    for key, value in PRESETS[preset](task).items():
+        _set(config, key, value)
+    return apply_overrides(config, overrides or {})
 
 
 def apply_overrides(config: TrainConfig, overrides: Mapping[str, Any] | Sequence[str]) -> TrainConfig:
     """``config`` with ``overrides`` applied (in place) and validated (see :func:`make_config`)."""
-    if not isinstance(overrides, Mapping):
-        overrides = parse_overrides(overrides)
-    for key, value in overrides.items():
+    for key, value in (overrides if isinstance(overrides, Mapping) else parse_overrides(overrides)).items():
         _set(config, key, value)
     return config.validate()
 
 
 def load_config_file(path: str | os.PathLike, *, check_device: bool = True) -> TrainConfig:
-    """The validated :class:`TrainConfig` a run directory's ``config.json`` holds (``check_device``:
-    as in :meth:`TrainConfig.validate`; off to read a CUDA run's config on a CPU machine).
+    """The validated :class:`TrainConfig` of a run directory's ``config.json`` (``check_device``: as in
+    :meth:`TrainConfig.validate`).
 
     Raises:
-        ValueError: the message names the file: unreadable, not JSON, or not a valid config.
+        ValueError: naming the file: unreadable, not JSON, or not a valid config.
     """
     path = Path(path)
     try:
@@ -508,13 +434,9 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     Raises:
         ValueError: an item without ``=``.
     """
-    result = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} must look like key=value (e.g. batch_size=8)")
-        key, value = item.split("=", 1)
-        result[key.strip()] = value.strip()
-    return result
+    if bad := [item for item in items if "=" not in item]:
+        raise ValueError(f"override {bad[0]!r} must look like key=value (e.g. batch_size=8)")
+    return {key.strip(): value.strip() for key, value in (item.split("=", 1) for item in items)}
 
 
 def _set(config: TrainConfig, key: str, value: Any) -> None:
@@ -522,22 +444,17 @@ def _set(config: TrainConfig, key: str, value: Any) -> None:
     if key in ("model", "agent") and not isinstance(value, str):
         setattr(config, key, value)
         return
-    if "." in key:
-        head, name = key.split(".", 1)
-        targets = {"model": ModelSize, "agent": AgentConfig}
-        if head not in targets:
-            _unknown("config key", key, TrainConfig)
-        cls = targets[head]
-        hints = typing.get_type_hints(cls)
-        if name not in hints or name not in {f.name for f in dataclasses.fields(cls)}:
-            _unknown(f"{head} key", name, cls, prefix=f"{head}.")
-        parsed = _parse(key, value, hints[name])
-        setattr(config, head, dataclasses.replace(getattr(config, head), **{name: parsed}))
-        return
-    hints = typing.get_type_hints(TrainConfig)
-    if key not in {f.name for f in dataclasses.fields(TrainConfig)}:
+    head, name = key.split(".", 1) if "." in key else ("", key)
+    cls = {"": TrainConfig, "model": ModelSize, "agent": AgentConfig}.get(head)
+    if cls is None or (not head and name not in {f.name for f in dataclasses.fields(cls)}):
         _unknown("config key", key, TrainConfig)
-    setattr(config, key, _parse(key, value, hints[key]))
+    if name not in {f.name for f in dataclasses.fields(cls)}:
+        _unknown(f"{head} key", name, cls, prefix=f"{head}.")
+    parsed = _parse(key, value, typing.get_type_hints(cls)[name])
+    if head:
+        setattr(config, head, dataclasses.replace(getattr(config, head), **{name: parsed}))
+    else:
+        setattr(config, key, parsed)
 
 
 def _parse(key: str, value: Any, hint: Any) -> Any:
@@ -548,22 +465,14 @@ def _parse(key: str, value: Any, hint: Any) -> Any:
     if type(None) in args and text.lower() in ("none", "null"):
         return None
     for kind in args:
-        if kind is bool:
-            if text.lower() in ("true", "1", "yes", "on"):
-                return True
-            if text.lower() in ("false", "0", "no", "off"):
-                return False
-        elif kind is int:
+        if kind is bool and text.lower() in ("true", "1", "yes", "on", "false", "0", "no", "off"):
+            return text.lower() in ("true", "1", "yes", "on")
+        if kind in (int, float):
             try:
-                return int(text.replace("_", ""))
+                return int(text.replace("_", "")) if kind is int else float(text)
             except ValueError:
                 continue
-        elif kind is float:
-            try:
-                return float(text)
-            except ValueError:
-                continue
-        elif kind is str:
+        if kind is str:
             return text
     names = [getattr(a, "__name__", str(a)) for a in args]
     raise ValueError(f"cannot parse {key}={value!r}: expected {' or '.join(names)}")
@@ -591,10 +500,7 @@ def _choice(name: str, value: Any, allowed: Sequence[str]) -> None:
 def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     flat = {}
     for key, value in data.items():
-        if isinstance(value, Mapping):
-            flat.update(_flatten(value, f"{prefix}{key}."))
-        else:
-            flat[prefix + key] = value
+        flat.update(_flatten(value, f"{prefix}{key}.") if isinstance(value, Mapping) else {prefix + key: value})
     return flat
 
 
@@ -605,10 +511,10 @@ def _check_device(device: Any, *, available: bool) -> None:
         raise ValueError(f"device must be a string such as 'cpu' or 'cuda', got {device!r}")
     if available:
         resolve_device(device)
-    else:
-        import torch
+        return
+    import torch
 
-        try:
-            torch.device(device)
-        except RuntimeError as error:
-            raise ValueError(f"invalid device {device!r}: {error}") from None
+    try:
+        torch.device(device)
+    except RuntimeError as error:
+        raise ValueError(f"invalid device {device!r}: {error}") from None

@@ -1,53 +1,20 @@
 """The training loop of Algorithm 1 on TorchRL parts, with exact checkpoint / resume.
 
-:class:`Training` wires, for a :class:`~torchrl_dali.training.config.TrainConfig`:
+:class:`Training` wires, for a :class:`~torchrl_dali.training.config.TrainConfig`: the env
+(:func:`~torchrl_dali.envs.make_env`; with ``num_envs > 1`` a TorchRL ``SerialEnv`` / ``ParallelEnv``,
+:func:`build_training_env`), a TorchRL :class:`~torchrl.collectors.Collector` driven by the agent's policy
+(random for the first ``prefill_episodes``), the sequence replay buffer (:mod:`~torchrl_dali.training.replay`),
+:meth:`Agent.update <torchrl_dali.agent.Agent.update>` with one Adam of a parameter group per module,
+TorchRL's :class:`~torchrl.trainers.algorithms.DreamerV3UpdateRatio` (``train_ratio / (B * L)`` updates
+per env step), logging, the periodic evaluation by the evaluator it is handed, NaN / inf detection and
+checkpoints.
 
-- the env (:func:`~torchrl_dali.envs.make_env`, primed with the policy's recurrent entries;
-  with ``num_envs > 1``, a TorchRL ``SerialEnv`` or ``ParallelEnv`` of them, each with its own
-  seed, :func:`build_training_env`) and a TorchRL :class:`~torchrl.collectors.Collector` (0.15's
-  name for ``SyncDataCollector``) driven by the agent's context-inferring policy, batched over
-  the envs; its first ``prefill_episodes`` episodes use a random policy (``init_random_frames``);
-- the sequence replay buffer (:mod:`torchrl_dali.training.replay`);
-- the agent's losses and one Adam optimiser with a parameter group per module
-  (world model, context encoder + forward model + cross maps at their own
-  learning rate α_g, actor, critic), gradient clipping per group and the slow critic
-  (:meth:`Agent.update`);
-- the train-ratio schedule: after each collected batch, TorchRL's
-  :class:`~torchrl.trainers.algorithms.DreamerV3UpdateRatio` grants
-  ``train_ratio / (B * L)`` updates per env step collected since the prefill (the
-  fractional remainder carries over);
-- logging, periodic evaluation on training contexts (by the evaluator ``Training`` is handed:
-  :func:`torchrl_dali.evaluation.evaluate`, as ``torchrl-dali train`` passes; training sits below
-  evaluation and imports none of it), a progress display, NaN / inf detection, and checkpoints.
-
-**Resume semantics.** The periodic checkpoints (``checkpoint_every``) are written at
-the end of a collected batch that ends an episode (``frames_per_batch`` divides the
-episode length, so every few batches do). One holds the models, optimiser, schedule,
-counters, logging accumulators, the global random states, the replay contents
-(incremental chunks, :mod:`torchrl_dali.training.checkpoint`, which keeps the previous
-generation too) and the env's *draw state*: the task random state and context queue as
-they were just before the reset that opened the next episode
-(:mod:`torchrl_dali.training.env_state`), one per env. With several envs the episodes run
-in lockstep (dm_control episodes have a fixed length and no terminal states), so a batch
-that ends an episode ends one in every env. Resuming builds everything afresh, loads that
-state, restores the draw state so that the new collector's first reset opens the very same
-episode (same context, same initial state), then restores the random states: the resumed
-run continues the interrupted one step for step (same buffer, same samples, same losses on
-one CPU thread), no collected step is lost and no episode is counted twice. The steps
-collected after the last checkpoint by a killed process are collected again, identically.
-
-**Stop signals** (``run(handle_signals=True)``, as ``torchrl-dali train`` does): SIGTERM or
-SIGINT stops the run at the next safe point, before the next update or at the end of the
-batch being collected, so within a scheduler's grace period (SLURM and submitit kill about
-30 s after their SIGTERM), and writes a checkpoint *there*, mid-episode and mid-way through
-a batch's updates if need be. Besides the above, it then holds the episode in progress:
-each env's MuJoCo integration state, step counter and context
-(:func:`~torchrl_dali.training.env_state.episode_state`), and the collector's carried
-tensordict (the policy's recurrent state and context window, step counts, returns so far);
-the counters record what is left of the batch's work (:attr:`Counters.phase`: updates still
-owed, an evaluation or probe abandoned by the signal). A resume restores the episode into
-the fresh envs and collector, finishes that batch's work, and goes on: the same run, step for
-step, as the uninterrupted one. The periodic checkpoints keep their schedule.
+**Resume** (docs/training.md, "Checkpoint and resume"): a periodic checkpoint ends an episode in every env
+and holds the models, optimiser, schedule, counters, random states, replay chunks and each env's draw state
+(:mod:`~torchrl_dali.training.env_state`), so that the resumed run continues the interrupted one step for
+step. **Stop signals** (``run(handle_signals=True)``): SIGTERM / SIGINT stop at the next update or batch end
+with a checkpoint there, mid-episode if need be (the envs' physics and the collector's carried tensordict);
+:attr:`Counters.phase` records what is left of the batch's work, which a resume finishes first.
 
 >>> import tempfile
 >>> from torchrl_dali.training.config import make_config
@@ -86,23 +53,10 @@ from torchrl.trainers.algorithms import DreamerV3UpdateRatio
 from torchrl_dali.agent import Agent, make_agent
 from torchrl_dali.devices import resolve_device
 from torchrl_dali.envs import ContextSet, make_env
+from torchrl_dali.training import env_state
 from torchrl_dali.training.checkpoint import CheckpointManager
 from torchrl_dali.training.config import TrainConfig
 from torchrl_dali.training.context_monitor import ContextMonitor, progress_text
-from torchrl_dali.training.env_state import (
-    DrawStateEnv,
-    ResetSnapshot,
-    capture_rng,
-    draw_snapshots,
-    episode_state,
-    episode_states,
-    preserve_rng,
-    restore_draw_snapshots,
-    restore_draw_state,
-    restore_episode_state,
-    restore_episode_states,
-    restore_rng,
-)
 from torchrl_dali.training.faults import no_space_guard
 from torchrl_dali.training.loggers import Progress, make_logger, truncate_csv_logs
 from torchrl_dali.training.replay import from_storage, make_replay_buffer, stored_keys, to_storage
@@ -121,8 +75,7 @@ __all__ = [
     "env_seeds",
 ]
 
-#: An evaluator of :class:`Training`: called as :func:`torchrl_dali.evaluation.evaluate`, returning results with a
-#: ``.mean`` return each.
+#: An evaluator of :class:`Training`, called as :func:`torchrl_dali.evaluation.evaluate` (results with ``.mean``).
 Evaluator = Callable[..., Sequence[Any]]
 
 #: The losses shown on the progress bar (when present).
@@ -133,9 +86,7 @@ class NonFiniteLossError(RuntimeError):
     """A loss became NaN or inf; training stopped before writing another checkpoint.
 
     Attributes:
-        loss: the loss's name (e.g. ``"loss_model_reco"``).
-        update: the update (1-based, over the whole run) that produced it.
-        env_steps: env steps collected when it happened.
+        loss: the loss's name; update: the update (1-based) that produced it; env_steps: env steps collected;
         checkpoint_steps: env steps of the last good checkpoint (``None``: none written yet).
 
     Examples:
@@ -147,16 +98,7 @@ class NonFiniteLossError(RuntimeError):
         loss_model_reco is nan at update 12 (env step 600); training stopped, no checkpoint had been written yet: ...
     """
 
-    def __init__(
-        self,
-        loss: str,
-        value: float,
-        update: int,
-        env_steps: int,
-        checkpoint_steps: int | None,
-        checkpoint_path: Path,
-        config: TrainConfig | None = None,
-    ):
+    def __init__(self, loss, value, update, env_steps, checkpoint_steps, checkpoint_path, config=None):
         self.loss, self.value, self.update, self.env_steps = loss, value, update, env_steps
         self.checkpoint_steps = checkpoint_steps
         key = lr_key_of(loss)
@@ -165,27 +107,27 @@ class NonFiniteLossError(RuntimeError):
             now = getattr(config.agent, key.removeprefix("agent."))
             lower = f" --set {key}={now / 10:.3g} (now {now:g})"
         if checkpoint_steps is not None:
-            run_dir = Path(checkpoint_path).parent.parent
             kept = (
                 f"the last good checkpoint ({checkpoint_path}, env step {checkpoint_steps}) is kept: resume from it "
-                f"with a lower learning rate, e.g. torchrl-dali train --run-dir {run_dir} --resume{lower} "
-                f"(learning rates, Adam eps and gradient clips may change on resume)"
+                f"with a lower learning rate, e.g. torchrl-dali train --run-dir {Path(checkpoint_path).parent.parent} "
+                f"--resume{lower} (learning rates, Adam eps and gradient clips may change on resume)"
             )
         else:
-            example = lower or f" {key}"
-            kept = f"no checkpoint had been written yet: start again with a lower learning rate, e.g.{example}"
+            kept = (
+                f"no checkpoint had been written yet: start again with a lower learning rate, e.g.{lower or ' ' + key}"
+            )
         super().__init__(f"{loss} is {value} at update {update} (env step {env_steps}); training stopped, {kept}")
 
 
 def lr_key_of(loss: str) -> str:
     """The learning rate of the parameters a loss trains (``loss_actor`` -> ``agent.lr_actor``, ...)."""
-    if loss.startswith("loss_actor"):
-        return "agent.lr_actor"
-    if loss.startswith("loss_value"):
-        return "agent.lr_critic"
-    if loss.startswith(("loss_forward_dynamics", "loss_cross")):
-        return "agent.lr_context"
-    return "agent.lr_world_model"
+    groups = {
+        "loss_actor": "actor",
+        "loss_value": "critic",
+        "loss_forward_dynamics": "context",
+        "loss_cross": "context",
+    }
+    return next((f"agent.lr_{g}" for prefix, g in groups.items() if loss.startswith(prefix)), "agent.lr_world_model")
 
 
 @dataclass
@@ -204,8 +146,7 @@ class Counters:
     next_episode: int = 0  # the next replay episode id (num_envs > 1)
     next_probe: int = 0  # env step of the next probe of ĉ (context_monitor)
     # Where the work on the latest collected batch stands ("": done; "train", "evaluate", "probe": a signal stopped
-    # it there and a resume finishes it first), its updates still to do, its update count and whether it ended an
-    # episode.
+    # it there and a resume finishes it first), its updates still owed, its update count, whether it ended an episode.
     phase: str = ""
     owed_updates: int = 0
     batch_updates: int = 0
@@ -213,34 +154,25 @@ class Counters:
 
 
 def build_env(config: TrainConfig, seed: int | None = None):
-    """The training env of ``config`` (``make_env`` plus the episode truncation of ``max_episode_steps``)."""
-    env = make_env(
-        config.task,
-        modality=config.modality,
-        contexts=config.contexts,
-        seed=config.seed if seed is None else seed,
-        action_repeat=config.action_repeat,
-        context_seed=config.context_seed,
-        max_episode_steps=config.max_episode_steps,
-    )
-    return env
+    """The training env of ``config`` (``make_env`` with its task, modality, contexts, action repeat, truncation)."""
+    seed = config.seed if seed is None else seed
+    return make_env(config.task, modality=config.modality, contexts=config.contexts, seed=seed,
+                    action_repeat=config.action_repeat, context_seed=config.context_seed,
+                    max_episode_steps=config.max_episode_steps)  # fmt: skip
 
 
 def env_seeds(config: TrainConfig) -> list[int]:
-    """The seed of each of the ``num_envs`` envs: ``seed`` for env 0 (the single-env run's env), then
-    independent streams derived from ``(seed, i)`` (no overlap with the envs of runs with other seeds)."""
+    """The seed of each of the ``num_envs`` envs: ``seed`` for env 0, then streams derived from ``(seed, i)``."""
     derived = [int(np.random.SeedSequence([config.seed, i]).generate_state(1)[0]) for i in range(1, config.num_envs)]
     return [config.seed, *derived]
 
 
-def _draw_state_env(config: TrainConfig, seed: int) -> DrawStateEnv:
-    return DrawStateEnv(build_env(config, seed=seed))
+def _draw_state_env(config: TrainConfig, seed: int) -> env_state.DrawStateEnv:
+    return env_state.DrawStateEnv(build_env(config, seed=seed))
 
 
 def build_training_env(config: TrainConfig):
-    """The ``num_envs`` training envs as one TorchRL batched env (``SerialEnv`` or ``ParallelEnv``,
-    ``env_backend``) of :class:`~torchrl_dali.training.env_state.DrawStateEnv`, seeded by :func:`env_seeds`
-    (for ``num_envs == 1``, :class:`Training` drives :func:`build_env` directly)."""
+    """The ``num_envs`` envs as one ``SerialEnv`` / ``ParallelEnv`` (``env_backend``) of ``DrawStateEnv``s."""
     makers = [functools.partial(_draw_state_env, config, seed) for seed in env_seeds(config)]
     if config.env_backend == "serial":
         return SerialEnv(config.num_envs, makers)
@@ -250,7 +182,7 @@ def build_training_env(config: TrainConfig):
 
 def build_agent(config: TrainConfig, env, *, device: str | torch.device | None = None, compile: bool = True) -> Agent:
     """``make_agent`` with the config's variant, model size, window and agent settings, on ``device`` (``None``:
-    the CPU), compiled as ``config.compile`` asks unless ``compile=False`` (e.g. to evaluate a trained agent)."""
+    the CPU), compiled as ``config.compile`` asks unless ``compile=False``."""
     overrides = dataclasses.asdict(config.agent)
     agent = make_agent(config.variant, env, size=config.model, window=config.window, device=device, **overrides)
     if compile and config.compile != "none":
@@ -259,8 +191,7 @@ def build_agent(config: TrainConfig, env, *, device: str | torch.device | None =
 
 
 def seeded_env_and_agent(config: TrainConfig, *, device: str | torch.device | None = None) -> tuple[Any, Agent]:
-    """The env and the agent a new run of ``config`` starts from: torch, NumPy and ``random`` seeded with
-    ``config.seed``, then :func:`build_env` and :func:`build_agent` (the initial weights of that run)."""
+    """The env and agent a new run starts from (torch, NumPy and ``random`` seeded with ``config.seed`` first)."""
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     random.seed(config.seed)
@@ -269,31 +200,25 @@ def seeded_env_and_agent(config: TrainConfig, *, device: str | torch.device | No
 
 
 class Training:
-    """One training run (see the module docstring for what it wires and how it resumes).
+    """One training run (the module docstring says what it wires and how it resumes).
 
     Args:
         config: the run's :class:`TrainConfig`.
         run_dir: where ``config.json``, ``checkpoints/``, ``logs/`` (and a memmap replay) go.
-        resume: continue the run saved in ``run_dir`` (its config must match ``config`` except
-            :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`, e.g. ``total_steps`` or a learning
-            rate: :mod:`~torchrl_dali.training.resume`).
+        resume: continue the run saved in ``run_dir`` (its config may differ only in
+            :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`: :mod:`~torchrl_dali.training.resume`).
         record_losses: keep every update's losses in :attr:`loss_history` (tests).
-        evaluate: the evaluator of the periodic evaluation on training contexts (every ``eval_every`` env
-            steps), called as :func:`torchrl_dali.evaluation.evaluate` is (pass that one):
-            ``evaluate(agent, task, contexts, episodes=, modality=, action_repeat=, max_episode_steps=,
-            seed=)``, returning one result per context with a ``.mean`` return. Needed when
-            ``config.eval_every > 0``; ``torchrl-dali train`` and ``study`` pass it.
+        evaluate: the evaluator of the periodic evaluation on training contexts, called as
+            :func:`torchrl_dali.evaluation.evaluate` (pass that one); needed when ``config.eval_every > 0``.
 
     Raises:
         FileNotFoundError: ``resume`` without a checkpoint in ``run_dir``.
         FileExistsError: a fresh run in a directory that holds a checkpoint.
         ValueError: a bad config, ``eval_every > 0`` without ``evaluate``, a config that differs from the
-            saved one, episodes shorter than a replay slice, or (naming the file) an unreadable or foreign
-            ``state.pt`` or replay chunk.
+            saved one, episodes shorter than a replay slice, or (naming the file) a bad ``state.pt`` or chunk.
         ImportError: the configured logger's backend is not installed.
-        NoSpaceError: the disk is full (also from :meth:`run`, at a checkpoint or log write).
-        RunLockedError: another process holds ``run_dir``'s lock (:mod:`~torchrl_dali.training.run_lock`),
-            which a ``Training`` holds from its construction until :meth:`close`.
+        NoSpaceError: the disk is full (also from :meth:`run`).
+        RunLockedError: another process holds ``run_dir``'s lock (held from construction until :meth:`close`).
 
     Examples:
         Train a micro Dreamer-DR for 80 env steps, then resume it with a larger budget:
@@ -314,29 +239,19 @@ class Training:
     """
 
     @release_on_error
-    def __init__(
-        self,
-        config: TrainConfig,
-        run_dir: str | os.PathLike,
-        *,
-        resume: bool = False,
-        record_losses: bool = False,
-        evaluate: Evaluator | None = None,
-    ):
-        self.config = config.validate()
-        cfg = self.config
+    def __init__(self, config: TrainConfig, run_dir: str | os.PathLike, *, resume: bool = False,
+                 record_losses: bool = False, evaluate: Evaluator | None = None):  # fmt: skip
+        self.config = cfg = config.validate()
         if cfg.eval_every and evaluate is None:
             raise ValueError(
                 f"eval_every={cfg.eval_every} evaluates the agent on training contexts, which needs an evaluator: "
                 "pass evaluate=torchrl_dali.evaluation.evaluate (deterministic zero-shot episodes), or set eval_every=0"
             )
-        #: the evaluator of the periodic evaluation (``None``: ``eval_every`` is 0)
-        self.evaluator = evaluate
+        self.evaluator = evaluate  #: the evaluator of the periodic evaluation (``None``: ``eval_every`` is 0)
         self.run_dir = Path(run_dir)
         self._run_lock = RunLock(self.run_dir, purpose="training").acquire()  # before anything is read or written
         self.checkpoints = CheckpointManager(self.run_dir / "checkpoints")
-        state = None
-        changes: dict[str, list] = {}  # resumable keys changed on resume (recorded in config_history.jsonl)
+        state, changes = None, {}  # changes: resumable keys changed on resume (config_history.jsonl)
         if resume:
             state = self.checkpoints.load()  # (state.pt unreadable: state.prev.pt and a warning; both: a ValueError)
             changes = resumed_config_changes(state, self.checkpoints.loaded_path, cfg, self.run_dir)
@@ -346,36 +261,27 @@ class Training:
             )
         #: the state file this run continues from (``None``: a fresh start)
         self.resumed_from: Path | None = self.checkpoints.loaded_path if state is not None else None
-        self.counters = Counters(
-            next_log=cfg.log_every,
-            next_eval=cfg.eval_every or 0,
-            next_checkpoint=cfg.checkpoint_every,
-            next_probe=cfg.probe_interval,
-        )
+        self.counters = Counters(next_log=cfg.log_every, next_eval=cfg.eval_every or 0,
+                                 next_checkpoint=cfg.checkpoint_every, next_probe=cfg.probe_interval)  # fmt: skip
         if state is not None:
             try:
                 self.counters = Counters(**state["counters"])
             except TypeError as error:
-                where = self.checkpoints.loaded_path
-                raise ValueError(f"{where}: invalid counters in the checkpoint: {error}") from None
-        saved_id = (state or {}).get("logger", {}).get("run_id")
-        self._run_id = saved_id or f"{self.run_dir.name}-{os.getpid()}-{int(time.time())}"
-        self.logger = make_logger(
-            cfg.logger,
-            self.run_dir,
-            config=cfg.to_dict(),
-            project=cfg.wandb_project,
-            online=cfg.wandb_online,
-            run_id=self._run_id,
-            resume_step=self.counters.env_steps,
+                raise ValueError(
+                    f"{self.checkpoints.loaded_path}: invalid counters in the checkpoint: {error}"
+                ) from None
+        self._run_id = (state or {}).get("logger", {}).get("run_id") or (
+            f"{self.run_dir.name}-{os.getpid()}-{int(time.time())}"
         )
-
+        self.logger = make_logger(cfg.logger, self.run_dir, config=cfg.to_dict(), project=cfg.wandb_project,
+                                  online=cfg.wandb_online, run_id=self._run_id,
+                                  resume_step=self.counters.env_steps)  # fmt: skip
         self.device = resolve_device(cfg.device)
         env, self.agent = seeded_env_and_agent(cfg, device=self.device)  # on its device before an optimizer
-        self.snapshot: ResetSnapshot | None = None
+        self.snapshot: env_state.ResetSnapshot | None = None
         if cfg.num_envs == 1:
             self.env = self.agent.prime_env(env)
-            self.snapshot = ResetSnapshot()
+            self.snapshot = env_state.ResetSnapshot()
             self.env.append_transform(self.snapshot)
         else:  # the single env above only gave the agent its specs
             env.close()
@@ -383,53 +289,42 @@ class Training:
             primer.expand_specs = True  # the policy's entries, per env of the batch
             self.env = TransformedEnv(build_training_env(cfg), primer)
         self._episode_ids = torch.full((cfg.num_envs,), -1, dtype=torch.long)  # each env's current episode
+        agent = self.agent
         self.modules = nn.ModuleDict(
-            {
-                "world_model_loss": self.agent.world_model_loss,
-                "actor_loss": self.agent.actor_loss,
-                "value_loss": self.agent.value_loss,
-            }
+            {"world_model_loss": agent.world_model_loss, "actor_loss": agent.actor_loss, "value_loss": agent.value_loss}
         )
-        self.sample_length = self.agent.sample_length(cfg.sequence_length)
-        if cfg.episode_length < self.sample_length - self.agent.history:  # the history may be zero-padded
+        self.sample_length = agent.sample_length(cfg.sequence_length)
+        if cfg.episode_length < self.sample_length - agent.history:  # the history may be zero-padded
             raise ValueError(
                 f"episodes of {cfg.episode_length} steps are shorter than a replay slice of "
-                f"{self.sample_length - self.agent.history} world-model steps "
+                f"{self.sample_length - agent.history} world-model steps "
                 f"(sequence_length={cfg.sequence_length}): lower sequence_length, or raise max_episode_steps"
             )
-        self.optimizer = self.agent.optimizer()
+        self.optimizer = agent.optimizer()
         self.schedule = DreamerV3UpdateRatio(cfg.updates_per_env_step)
-        obs_key = self.agent.policy.obs_key
-        context_names = ContextSet.from_name(cfg.task, "default").names
         interleaved = cfg.num_envs > 1  # the envs' episodes interleave in the storage
-        self.keys = stored_keys(obs_key, context_names, episode_keys=interleaved)
-        self.replay = make_replay_buffer(
-            sample_length=self.sample_length,
-            batch_size=cfg.batch_size,
-            capacity=cfg.replay_capacity or cfg.total_steps,
-            storage=cfg.replay_storage,
-            scratch_dir=self.run_dir / "replay_storage",
-            interleaved=interleaved,
-            history=self.agent.history,
-        )
+        names = ContextSet.from_name(cfg.task, "default").names
+        self.keys = stored_keys(agent.policy.obs_key, names, episode_keys=interleaved)
+        self.replay = make_replay_buffer(sample_length=self.sample_length, batch_size=cfg.batch_size,
+                                         capacity=cfg.replay_capacity or cfg.total_steps, storage=cfg.replay_storage,
+                                         scratch_dir=self.run_dir / "replay_storage", interleaved=interleaved,
+                                         history=agent.history)  # fmt: skip
         self.pending: list[TensorDictBase] = []  # stored steps since the last checkpoint
         self.loss_keys: list[str] | None = None
         self._loss_sum: torch.Tensor | None = None
         self._loss_count = 0
+        self._last_losses: torch.Tensor | None = None
         self.loss_history: list[torch.Tensor] | None = [] if record_losses else None
         self.eval_history: list[tuple[int, float]] = []
         self._rng: dict[str, Any] | None = None  # to restore after building the collector
-        self._collected = False
-        self._stop_requested = False
+        self._collected = self._stop_requested = self._mid_episode = self._warned_lockstep = False
         self._abort_ok = False  # a stop signal may abandon the work in progress (an evaluation, a probe)
-        self._mid_episode = False
         self._episode_state: dict[str, Any] | None = None  # the episode in progress at a signal's checkpoint
         self._session_updates = self._session_batches = 0  # (this process's counts: the stop time estimate)
-        self._warned_lockstep = False
         #: wall seconds per phase of the loop in this process (collect, store, update, log_eval, checkpoint)
         self.timings = dict.fromkeys(("collect", "store", "update", "log_eval", "checkpoint"), 0.0)
         #: the in-training probe of ĉ (DALI variants, ``probe_every``); its wall seconds (within log_eval)
-        self.monitor = ContextMonitor(self.agent, cfg.task, seed=cfg.seed) if cfg.probe_interval else None
+        self.monitor = ContextMonitor(agent, cfg.task, seed=cfg.seed) if cfg.probe_interval else None
         self.monitor_time, self.probe_scores, self._probe_text = 0.0, {}, ""
         if state is not None:
             try:
@@ -437,16 +332,14 @@ class Training:
             except BaseException:
                 self.close()
                 raise
-        # On every start (resume, auto-resume, a fresh start over a run killed before its first checkpoint) drop
-        # the CSV rows logged after the step this session starts from: the logs read as one uninterrupted run.
+        # On every start drop the CSV rows logged after the step this session starts from (one uninterrupted log).
         truncate_csv_logs(self.run_dir, self.counters.env_steps if state is not None else None)
         self._write_config()
         record_session(self.run_dir, "resume" if state is not None else "start", self.counters.env_steps, changes)
 
     # ------------------------------------------------------------------ state
     def start_text(self) -> str:
-        """One line saying where this run starts: the checkpoint file, env step and update count it continues
-        from (and where in an episode or a batch's updates, for a run a signal stopped), or that it starts fresh."""
+        """One line: the checkpoint file, env step and update count this run continues from, or a fresh start."""
         c = self.counters
         if self.resumed_from is None:
             return f"starting fresh: no checkpoint in {self.checkpoints.directory}"
@@ -479,7 +372,7 @@ class Training:
             "modules": self.modules.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "schedule": self.schedule.state_dict(),
-            "rng": capture_rng(),
+            "rng": env_state.capture_rng(),
             "env": self._draw_states(),
             "log": {"keys": self.loss_keys, "sum": self._loss_sum, "count": self._loss_count},
             "eval_history": [list(e) for e in self.eval_history],
@@ -488,7 +381,7 @@ class Training:
         }
 
     def _load(self, state: dict[str, Any]) -> None:
-        path = self.checkpoints.loaded_path
+        path, n = self.checkpoints.loaded_path, self.config.num_envs
         try:
             self.modules.load_state_dict(state["modules"])
             load_optimizer_state(self.optimizer, state["optimizer"])  # the config's lr / eps (may change on resume)
@@ -503,16 +396,13 @@ class Training:
                 f"{path}: replay restored {len(self.replay)} steps, the checkpoint lists {state['replay']['count']}"
             )
         envs = state["env"]
-        if isinstance(envs, dict):  # (checkpoints of single-env runs before num_envs existed)
-            envs = [envs]
+        envs = [envs] if isinstance(envs, dict) else envs  # (single-env checkpoints before num_envs existed)
         self._episode_state = state.get("episode")  # a run stopped mid-episode: restored by _make_collector
         if self._episode_state is not None:
             self._episode_ids = self._episode_state["episode_ids"].clone()
         elif envs is not None and all(e is not None for e in envs):
-            if len(envs) != self.config.num_envs:
-                raise ValueError(
-                    f"the checkpoint holds the draw states of {len(envs)} envs, not {self.config.num_envs}"
-                )
+            if len(envs) != n:
+                raise ValueError(f"the checkpoint holds the draw states of {len(envs)} envs, not {n}")
             self._restore_draw_states(envs)
             self._collected = False
         log = state["log"]
@@ -522,7 +412,7 @@ class Training:
 
     def save(self, collector: Collector | None = None) -> Path:
         """Writes a checkpoint: at an episode boundary, or (``collector``: the one running) where the loop stands,
-        with the episode in progress (:meth:`run` calls it)."""
+        with the episode in progress."""
         self._episode_state = None if collector is None else self._capture_episode(collector)
         self.counters.checkpoint_steps = self.counters.env_steps
         self.counters.elapsed += time.monotonic() - self._session_start
@@ -532,10 +422,10 @@ class Training:
         return path
 
     def _capture_episode(self, collector: Collector) -> dict[str, Any]:
-        """The episode in progress: each env's (:mod:`~torchrl_dali.training.env_state`), the collector's carried
-        tensordict (the policy's recurrent state and window, step counts, returns so far) and the episode ids."""
+        """Each env's episode in progress, the collector's carried tensordict and the episode ids."""
         carrier = collector._carrier  # (TorchRL's name for the tensordict carried from one step to the next)
-        envs = [episode_state(self.env)] if self.snapshot is not None else episode_states(self.env.base_env)
+        single = self.snapshot is not None
+        envs = [env_state.episode_state(self.env)] if single else list(self.env.base_env.episode_state())
         return {
             "envs": envs,
             "carrier": {"batch_size": list(carrier.batch_size), "data": carrier.to_dict()},
@@ -549,9 +439,9 @@ class Training:
         if len(envs) != self.config.num_envs:
             raise ValueError(f"the checkpoint holds the episodes of {len(envs)} envs, not {self.config.num_envs}")
         if self.snapshot is not None:
-            restore_episode_state(self.env, envs[0])
+            env_state.restore_episode_state(self.env, envs[0])
         else:
-            restore_episode_states(self.env.base_env, envs)
+            env_state.restore_episode_states(self.env.base_env, envs)
         carrier = TensorDict.from_dict(saved["carrier"]["data"], batch_size=saved["carrier"]["batch_size"])
         missing = set(collector._carrier.keys(True, True)) - set(carrier.keys(True, True))
         if missing:
@@ -567,18 +457,17 @@ class Training:
             return None if self.snapshot.snapshot is None else [self.snapshot.snapshot]
         if self.env.base_env.is_closed:
             return None
-        states = draw_snapshots(self.env.base_env)
+        states = list(self.env.base_env.draw_snapshot())
         return None if any(s is None for s in states) else states
 
     def _restore_draw_states(self, states: list[dict[str, Any]]) -> None:
         if self.snapshot is not None:
-            restore_draw_state(self.env, states[0])
+            env_state.restore_draw_state(self.env, states[0])
         else:
-            restore_draw_snapshots(self.env.base_env, states)
+            env_state.restore_draw_snapshots(self.env.base_env, states)
 
     def close(self) -> None:
-        """Closes the envs (stops the worker processes of ``env_backend="parallel"``) and releases the run
-        directory's lock."""
+        """Closes the envs (stops the workers of ``env_backend="parallel"``) and releases the run directory's lock."""
         if not self.env.is_closed:
             self.env.close()
         self._run_lock.release()
@@ -591,42 +480,30 @@ class Training:
             # A previous run() left the envs reset into their next episodes: the new collector resets them
             # again, so make that reset draw the same episodes.
             self._restore_draw_states(states)
-        rng = self._rng if self._rng is not None else capture_rng()
+        rng = self._rng if self._rng is not None else env_state.capture_rng()
         prefill = max(0, cfg.prefill_steps - c.env_steps)
-        collector = Collector(
-            self.env,
-            self.agent.policy,
-            frames_per_batch=cfg.frames_per_batch,
-            total_frames=cfg.total_steps - c.env_steps,
-            init_random_frames=prefill or None,
-            exploration_type=ExplorationType.RANDOM,
-            policy_device=self.device,
-            env_device="cpu",
-            storing_device="cpu",
-        )
+        collector = Collector(self.env, self.agent.policy, frames_per_batch=cfg.frames_per_batch,
+                              total_frames=cfg.total_steps - c.env_steps, init_random_frames=prefill or None,
+                              exploration_type=ExplorationType.RANDOM, policy_device=self.device, env_device="cpu",
+                              storing_device="cpu")  # fmt: skip
         if self._episode_state is not None:  # a run stopped mid-episode: continue that episode, not the new one
             self._restore_episode(collector)
-        restore_rng(rng)  # building the collector (a reset, a policy probe) must not move the streams
-        self._rng = None
-        self._collected = True
+        env_state.restore_rng(rng)  # building the collector (a reset, a policy probe) must not move the streams
+        self._rng, self._collected = None, True
         return collector
 
-    def run(
-        self, max_env_steps: int | None = None, *, time_limit: float | None = None, handle_signals: bool = False
-    ) -> dict[str, Any]:
+    def run(self, max_env_steps: int | None = None, *, time_limit: float | None = None,
+            handle_signals: bool = False) -> dict[str, Any]:  # fmt: skip
         """Collects and trains until ``total_steps`` (or ``max_env_steps``, at an episode boundary).
 
         Args:
             max_env_steps: stop (with a checkpoint) at the first episode boundary at or after this many
                 env steps; ``None``: run to ``total_steps``.
-            time_limit: stop after the collected batch during which this many seconds have passed, at
-                once (a checkpoint is written only if that batch ends an episode; the last one stays
-                valid otherwise). For time-budgeted benchmarks.
-            handle_signals: on SIGINT / SIGTERM, stop at the next safe point, write a checkpoint there
-                (mid-episode if need be) and return; a resume continues exactly as the uninterrupted run.
-                The safe points: before each update, and after each collected batch; an evaluation or
-                probe in progress is abandoned (and redone on resume). A second signal interrupts at
-                once (``KeyboardInterrupt``), keeping the last checkpoint. See the module docstring.
+            time_limit: stop after the collected batch during which this many seconds have passed (a
+                checkpoint only if that batch ends an episode). For time-budgeted benchmarks.
+            handle_signals: on SIGINT / SIGTERM, stop before the next update or after the batch being collected
+                (an evaluation or probe in progress is abandoned and redone on resume), write a checkpoint there,
+                mid-episode if need be, and return; a second signal raises ``KeyboardInterrupt`` at once.
 
         Returns:
             A summary: ``env_steps``, ``updates``, ``episodes``, ``last_return``, ``finished``,
@@ -635,7 +512,7 @@ class Training:
         Raises:
             NonFiniteLossError: a loss became NaN or inf (no checkpoint is written after it).
         """
-        cfg, c = self.config, self.counters
+        cfg, c, timings, clock = self.config, self.counters, self.timings, time.perf_counter
         self._session_start = time.monotonic()
         deadline = None if time_limit is None else time.monotonic() + time_limit
         if self._mid_episode:
@@ -646,12 +523,10 @@ class Training:
         if c.env_steps >= cfg.total_steps and not c.phase:
             return self.summary(stopped=False)
         self._stop_requested = False
-        previous_handlers = self._install_signals() if handle_signals else None
+        previous_handlers = self._install_signals() if handle_signals else {}
         progress = Progress(cfg.total_steps, c.env_steps, enabled=cfg.progress)
         collector = self._make_collector() if c.env_steps < cfg.total_steps else None
         stopped = False
-        timings = self.timings
-        clock = time.perf_counter
         try:
             batch_start = clock()
             if c.phase:  # a signal stopped the work on the last batch: finish it first
@@ -674,22 +549,13 @@ class Training:
             if collector is not None:
                 collector.shutdown(close_env=False)
             progress.close()
-            if previous_handlers is not None:
-                for sig, handler in previous_handlers.items():
-                    signal.signal(sig, handler)
+            for sig, handler in previous_handlers.items():
+                signal.signal(sig, handler)
         return self.summary(stopped=stopped)
 
-    def _finish_batch(
-        self,
-        collector: Collector | None,
-        progress: Progress,
-        max_env_steps: int | None,
-        deadline: float | None,
-        batch_start: float,
-    ) -> bool:
-        """The work on the latest collected batch, from where :attr:`Counters.phase` says it stands: the owed
-        updates, logging, evaluation, probe, checkpoint. ``True``: the run stops here (a signal, ``max_env_steps``
-        or ``time_limit``), with a checkpoint where it stands if a signal asked for the stop."""
+    def _finish_batch(self, collector, progress: Progress, max_env_steps, deadline, batch_start: float) -> bool:
+        """The latest batch's work from where :attr:`Counters.phase` stands (owed updates, logging, evaluation,
+        probe, checkpoint); ``True``: the run stops here (a signal, ``max_env_steps`` or ``time_limit``)."""
         cfg, c, timings, clock = self.config, self.counters, self.timings, time.perf_counter
         at_boundary = c.batch_boundary
         t_start = clock()
@@ -734,8 +600,7 @@ class Training:
         return False
 
     def _stop_here(self, collector: Collector | None, at_boundary: bool) -> bool:
-        """The checkpoint of a stop asked for by a signal, where the loop stands (the episode in progress with it,
-        unless the latest batch ended one); ``next_checkpoint`` stays, as in the uninterrupted run."""
+        """A signal's checkpoint where the loop stands (``next_checkpoint`` stays, as in the uninterrupted run)."""
         start = time.perf_counter()
         self.save(None if at_boundary else collector)
         self.timings["checkpoint"] += time.perf_counter() - start
@@ -755,22 +620,18 @@ class Training:
         }
 
     def _observe(self, data: TensorDictBase) -> bool:
-        """Counts the batch's steps and finished episodes, stores the steps; ``True`` if it ends an episode
-        (in every env)."""
-        c = self.counters
-        n = self.config.num_envs
+        """Counts and stores the batch's steps; ``True`` if it ends an episode (in every env)."""
+        c, n = self.counters, self.config.num_envs
         start = c.env_steps
         c.env_steps += data.numel()
         done = data.get(("next", "done")).reshape(n, -1)
         ends = done.t().nonzero().tolist()  # (time, env), in the order the episodes ended
-        if ends:
-            returns = data.get(("next", "episode_reward")).reshape(n, -1)
-            for t, i in ends:
-                value = float(returns[i, t])
-                c.episodes += 1
-                c.last_return = value
-                if self.logger is not None:  # the env step counts every env's steps up to time t
-                    self.logger.log_scalar("train/episode_return", value, step=start + (t + 1) * n)
+        returns = data.get(("next", "episode_reward")).reshape(n, -1) if ends else None
+        for t, i in ends:
+            c.episodes += 1
+            c.last_return = value = float(returns[i, t])
+            if self.logger is not None:  # the env step counts every env's steps up to time t
+                self.logger.log_scalar("train/episode_return", value, step=start + (t + 1) * n)
         if n > 1:
             data = data.reshape(n, -1)
             data.set("episode", self._episode_ids_of(data))
@@ -791,8 +652,7 @@ class Training:
         return bool(last.all())
 
     def _episode_ids_of(self, data: TensorDictBase) -> torch.Tensor:
-        """A run-wide unique id per episode, for every step of ``data`` ``[num_envs, T]``: episodes get
-        consecutive ids in the order they start (time, then env), continuing the previous batch's."""
+        """A run-wide unique id per episode for every step of ``data`` ``[num_envs, T]``, in order of start."""
         c = self.counters
         starts = data.get("is_init").reshape(data.shape).t().nonzero()  # (time, env)
         ids = torch.full(data.shape, -1, dtype=torch.long)
@@ -806,33 +666,24 @@ class Training:
         return ids
 
     def _train(self, n: int) -> int:
-        """Up to ``n`` updates, fewer if a stop signal comes before one; one finiteness check over all their losses.
-        Returns the updates done."""
+        """Up to ``n`` updates (fewer after a stop signal), one finiteness check over all; returns the updates done."""
         rows = []
         for _ in range(max(n, 0)):
             if self._stop_requested:
                 break
-            sample = from_storage(self.replay.sample()).to(self.device)
-            losses = self.agent.update(sample, self.optimizer)
+            losses = self.agent.update(from_storage(self.replay.sample()).to(self.device), self.optimizer)
             if self.loss_keys is None:
                 self.loss_keys = [k for k in losses.keys() if k.startswith("loss_")]
             rows.append(torch.stack([losses.get(k).reshape(()) for k in self.loss_keys]))
         if not rows:
             return 0
-        n = len(rows)
+        n, c = len(rows), self.counters
         stacked = torch.stack(rows).cpu()
         if not torch.isfinite(stacked).all():
-            bad = (~torch.isfinite(stacked)).nonzero()[0].tolist()
-            raise NonFiniteLossError(
-                self.loss_keys[bad[1]],
-                float(stacked[bad[0], bad[1]]),
-                self.counters.updates + bad[0] + 1,
-                self.counters.env_steps,
-                self.counters.checkpoint_steps,
-                self.checkpoints.state_path,
-                self.config,
-            )
-        self.counters.updates += n
+            step, k = (~torch.isfinite(stacked)).nonzero()[0].tolist()
+            raise NonFiniteLossError(self.loss_keys[k], float(stacked[step, k]), c.updates + step + 1, c.env_steps,
+                                     c.checkpoint_steps, self.checkpoints.state_path, self.config)  # fmt: skip
+        c.updates += n
         for row in stacked:  # row by row: the same sums whether a signal split the batch's updates or not
             self._loss_sum = row.clone() if self._loss_sum is None else self._loss_sum + row
         self._loss_count += n
@@ -842,11 +693,8 @@ class Training:
         self._session_updates += n
         return n
 
-    def _maybe_log(
-        self, progress: Progress, batch_updates: int, done: int, update_time: float, batch_time: float
-    ) -> None:
-        """Progress, and every ``log_every`` env steps the logger's rows; ``batch_updates``: the batch's updates,
-        ``done``: those this session ran, in ``update_time`` seconds (fewer after a resume mid-way through)."""
+    def _maybe_log(self, progress: Progress, batch_updates: int, done: int, update_time: float, batch_time: float):
+        """Progress, and every ``log_every`` env steps the logger's rows (``done``: updates run in this session)."""
         cfg, c = self.config, self.counters
         fields: dict[str, Any] = {"upd": c.updates}
         if batch_updates and done and update_time > 0:
@@ -855,28 +703,25 @@ class Training:
             fields["return"] = c.last_return
         if self._probe_text:
             fields["c_r2"] = self._probe_text  # mean per-episode R² of the probe of ĉ
-        last = getattr(self, "_last_losses", None)
-        if last is not None and self.loss_keys is not None:
-            values = dict(zip(self.loss_keys, last.tolist(), strict=True))
-            for key in MAIN_LOSSES:
-                if key in values:
-                    fields[key.removeprefix("loss_")] = values[key]
+        if self._last_losses is not None and self.loss_keys is not None:
+            values = dict(zip(self.loss_keys, self._last_losses.tolist(), strict=True))
+            fields.update({key.removeprefix("loss_"): values[key] for key in MAIN_LOSSES if key in values})
         progress.update(c.env_steps, fields)
         if c.env_steps < c.next_log:
             return
         c.next_log = c.env_steps + cfg.log_every
         if self.logger is None:
             return
-        log = self.logger.log_scalar
-        log("train/updates", c.updates, step=c.env_steps)
-        log("train/episodes", c.episodes, step=c.env_steps)
+        log, step = self.logger.log_scalar, c.env_steps
+        log("train/updates", c.updates, step=step)
+        log("train/episodes", c.episodes, step=step)
         if batch_time > 0:
-            log("train/env_steps_per_s", cfg.frames_per_batch / batch_time, step=c.env_steps)
+            log("train/env_steps_per_s", cfg.frames_per_batch / batch_time, step=step)
         if "upd/s" in fields:
-            log("train/updates_per_s", fields["upd/s"], step=c.env_steps)
+            log("train/updates_per_s", fields["upd/s"], step=step)
         if self._loss_count:
             for key, value in zip(self.loss_keys, (self._loss_sum / self._loss_count).tolist(), strict=True):
-                log(f"train/{key}", value, step=c.env_steps)
+                log(f"train/{key}", value, step=step)
             self._loss_sum, self._loss_count = None, 0
 
     def _maybe_evaluate(self, progress: Progress) -> None:
@@ -912,22 +757,14 @@ class Training:
         """Mean deterministic return on the first ``eval_contexts`` training contexts (random streams untouched)."""
         cfg = self.config
         contexts = ContextSet.from_name(cfg.task, cfg.contexts, seed=cfg.context_seed)[: cfg.eval_contexts]
-        with preserve_rng():
-            results = self.evaluator(
-                self.agent,
-                cfg.task,
-                contexts,
-                episodes=cfg.eval_episodes,
-                modality=cfg.modality,
-                action_repeat=cfg.action_repeat,
-                max_episode_steps=cfg.max_episode_steps,
-                seed=cfg.seed + 10_000,
-            )
+        with env_state.preserve_rng():
+            results = self.evaluator(self.agent, cfg.task, contexts, episodes=cfg.eval_episodes, modality=cfg.modality,
+                                     action_repeat=cfg.action_repeat, max_episode_steps=cfg.max_episode_steps,
+                                     seed=cfg.seed + 10_000)  # fmt: skip
         return float(np.mean([r.mean for r in results]))
 
     def _abortable(self, work, *args):
-        """``work(*args)``, abandoned (:class:`_Abandoned`) if a stop signal comes before or during it; record its
-        result only after this returns (a signal then finds nothing half-recorded)."""
+        """``work(*args)``, abandoned (:class:`_Abandoned`) by a stop signal before or during it."""
         if self._stop_requested:
             raise _Abandoned
         self._abort_ok = True
@@ -937,8 +774,6 @@ class Training:
             self._abort_ok = False
 
     def _install_signals(self) -> dict:
-        previous = {}
-
         def handler(signum, frame):
             if self._stop_requested:
                 raise KeyboardInterrupt
@@ -949,9 +784,7 @@ class Training:
                 self._abort_ok = False
                 raise _Abandoned
 
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, handler)
-        return previous
+        return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def _stop_text(self, name: str) -> str:
         """What a first stop signal does, and what a second one loses."""
