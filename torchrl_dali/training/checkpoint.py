@@ -1,32 +1,13 @@
 """Crash-safe checkpoints: two generations of an atomically replaced state file plus immutable replay chunks.
 
-Layout of ``<run_dir>/checkpoints/``::
-
-    state.pt                      the newest generation: models, optimiser, schedule, counters, RNG and
-                                  env state, and the list of replay chunks it covers (the commit point)
-    state.prev.pt                 the generation before it (same content, one checkpoint older)
-    replay/chunk_<start>_<end>.pt the steps stored in [start, end), written once, never changed
-
-Every file is written to a temporary file in the same directory, flushed,
-``fsync``-ed and moved into place with ``os.replace`` (then the directory is
-``fsync``-ed). A checkpoint first writes the chunk of the steps collected since
-the previous one, then the new state to a temporary file; only then does
-``state.pt`` become ``state.prev.pt`` and the temporary file ``state.pt``. At
-every instant at least one complete generation is on disk, and a process killed
-at any moment leaves no torn state file.
-
-**Falling back.** When ``state.pt`` is unreadable (truncated, zero bytes, missing
-after a kill between the two renames), :meth:`CheckpointManager.load` warns, naming
-both files, and returns ``state.prev.pt``; the next checkpoint then replaces the bad
-``state.pt`` and keeps the good one. Both unreadable: a :class:`CheckpointError`
-naming both. A generation is self-consistent: its replay list is a prefix of the
-newer one's (chunks are only ever appended), and the run's logs are cut back to the
-env step of whichever generation is loaded (:func:`~torchrl_dali.training.loggers.truncate_csv_logs`),
-so a resume from the previous generation reads as an uninterrupted run from there.
-A chunk that no kept generation lists (the process died in between, or it belongs to
-the unreadable generation) is ignored and removed on the next load. Replay is thus
-saved incrementally (each step once), and restored by extending a fresh buffer with
-the chunks in order, which reproduces its storage and write cursor.
+Layout of ``<run_dir>/checkpoints/``: ``state.pt`` (the newest generation: models, optimiser, schedule,
+counters, random and env states, and the replay chunks it covers: the commit point), ``state.prev.pt`` (the
+generation before it) and ``replay/chunk_<start>_<end>.pt`` (the steps stored in [start, end), written once).
+Every file is written to a temporary file beside it, fsync-ed and moved into place with ``os.replace``; a save
+writes the new chunk, then the new state, and only then rotates ``state.pt`` to ``state.prev.pt``, so a
+process killed at any moment leaves one complete generation. An unreadable ``state.pt`` makes
+:meth:`CheckpointManager.load` warn and fall back to ``state.prev.pt`` (whose chunks are a prefix of the
+newer one's); chunks no kept generation lists are removed on load. See docs/training.md, "Checkpoint and resume".
 
 >>> import tempfile, torch
 >>> from tensordict import TensorDict
@@ -49,6 +30,7 @@ True
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import warnings
@@ -84,12 +66,9 @@ def _fsync_dir(directory: Path) -> None:
         fd = os.open(directory, os.O_RDONLY)
     except OSError:  # e.g. directories cannot be opened on this platform
         return
-    try:
+    with contextlib.suppress(OSError):
         os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    os.close(fd)
 
 
 class CheckpointError(ValueError):
@@ -210,11 +189,8 @@ class CheckpointManager:
         return self.state_path.is_file() or self.previous_path.is_file()
 
     def save(self, state: dict[str, Any], new_steps: Sequence[TensorDictBase] = ()) -> Path:
-        """Commits ``state`` and the replay steps collected since the previous save (or load) as the newest
-        generation; the generation it replaces becomes ``state.prev.pt``.
-
-        ``state["replay"]`` is filled in: ``{"count": steps stored so far, "chunks": [file names]}``.
-        """
+        """Commits ``state`` and the replay steps since the previous save (or load) as the newest generation
+        (``state["replay"]``: ``{"count": steps stored so far, "chunks": [file names]}``)."""
         chunks, count = list(self.chunks), self.count
         if new_steps:
             data = torch.cat(list(new_steps), 0) if len(new_steps) > 1 else new_steps[0]
@@ -239,17 +215,12 @@ class CheckpointManager:
         return path
 
     def load(self) -> dict[str, Any]:
-        """The newest readable generation (``torch.load(weights_only=True)``, onto the CPU); removes orphan chunks
-        and temp files.
-
-        Warns (``RuntimeWarning``, naming both files) when ``state.pt`` is unreadable or missing and
-        ``state.prev.pt`` is used instead.
+        """The newest readable generation (onto the CPU); removes orphan chunks and temp files. Warns
+        (``RuntimeWarning``, naming both files) when it falls back to ``state.prev.pt``.
 
         Raises:
             FileNotFoundError: no checkpoint in the directory.
-            CheckpointError: no readable generation (the message names both files and what is wrong with each):
-                an unreadable file (truncated, zero bytes, random bytes), a checkpoint of another format
-                version or without its replay list.
+            CheckpointError: no readable generation (naming both files and what is wrong with each).
         """
         if not self.exists():
             raise FileNotFoundError(f"no checkpoint in {self.directory} (expected {self.state_path})")
@@ -277,7 +248,6 @@ class CheckpointManager:
         return state
 
     def _read(self, path: Path) -> dict[str, Any]:
-        """One generation, checked: a dict of a readable format with a replay list (else a CheckpointError)."""
         state = read_file(path)
         if not isinstance(state, dict):
             raise CheckpointError(f"{path}: not a torchrl_dali checkpoint (it holds a {type(state).__name__})")
@@ -301,7 +271,6 @@ class CheckpointManager:
                 what = f"{type(error).__name__}: {error}"
                 raise CheckpointError(f"{path}: not a torchrl_dali replay chunk ({what})") from None
 
-    # ------------------------------------------------------------------ helpers
     def _remove_orphans(self, keep: set[str]) -> None:
         for directory in (self.directory, self.replay_dir):
             if not directory.is_dir():

@@ -1,23 +1,12 @@
 """The allowed range of every numeric and boolean setting of a run, checked before any work.
 
-:meth:`TrainConfig.validate <torchrl_dali.training.config.TrainConfig.validate>` (so
-``make_config``, ``apply_overrides``, ``TrainConfig.from_dict`` and ``Training``) calls
-:func:`check_ranges`; a value out of range raises a ``ValueError`` naming the key, the
-allowed range and the value. The bounds (why, where not obvious):
-
-- seeds: integers in [0, 2**31 - 1] (NumPy seeds stop at 2**32 - 1; evaluation seeds add offsets);
-- ``action_repeat`` in [1, 1000] (a DMC episode has 1000 control steps); counts of steps,
-  envs, episodes, contexts, batch and window sizes >= 1; intervals (``eval_every``,
-  ``log_every``, ``checkpoint_every``: 0 means never / only at the end) and
-  ``pretrain_updates`` >= 0; ``train_ratio`` a finite number > 0;
-- ``agent.gamma`` in (0, 1] (1: undiscounted over the finite horizon), ``agent.lmbda`` in [0, 1],
-  ``agent.unimix`` in [0, 1) (1 would be a uniform, untrainable latent), ``agent.slow_critic_tau``
-  in (0, 1]; loss weights and ``free_bits``, ``entropy_bonus``, ``lambda_cross`` finite and >= 0;
-- learning rates in (0, 1] (Adam moves each weight by about ``lr`` per step: above 1 training
-  diverges at once; 1e39 is not even a float32); Adam ``eps_*`` in (0, 1] (0 divides 0 by 0
-  for a parameter without gradient); gradient clips ``clip_*`` > 0, ``inf`` for none;
-- model sizes (``model.*``) >= 1, ``model.num_bins`` >= 2 (two-hot needs two bins);
-  ``model.layers`` and ``model.dyn_layers`` >= 1 (the MLPs and the block GRU need a layer).
+:meth:`TrainConfig.validate <torchrl_dali.training.config.TrainConfig.validate>` calls :func:`check_ranges`; a
+value out of range raises a ``ValueError`` naming the key, the allowed range and the value. The bounds, where
+not obvious: seeds in [0, 2**31 - 1] (NumPy's limit, less the evaluation seeds' offsets); ``action_repeat`` in
+[1, 1000] (a DMC episode's control steps); ``agent.gamma`` in (0, 1]; ``agent.unimix`` in [0, 1) (1: a uniform,
+untrainable latent); learning rates in (0, 1] (above 1 training diverges at once); Adam ``eps_*`` in (0, 1]
+(0 divides 0 by 0 for a parameter without gradient); gradient clips > 0, ``inf`` for none; ``model.num_bins``
+>= 2 (two-hot needs two bins).
 
 >>> from torchrl_dali.training.config import make_config
 >>> make_config("dali-s", "walker-walk", preset="test", overrides=["agent.gamma=2"])
@@ -40,15 +29,9 @@ SEED_MAX = 2**31 - 1
 
 @dataclass(frozen=True)
 class Bound:
-    """``low <= value <= high`` (``<`` where open) for an ``int``, ``float`` or ``bool`` setting.
-
-    Attributes:
-        kind: ``int``, ``float`` (ints accepted) or ``bool``.
-        low, high: the limits (``None``: unbounded; a float's ``high`` ``None`` still means finite).
-        low_open, high_open: exclusive limits.
-        optional: ``None`` is allowed too.
-        note: what the setting is, for the message.
-    """
+    """``low <= value <= high`` (``<`` where open; ``None``: unbounded, but a float stays finite unless
+    ``high`` is ``inf``) for an ``int``, ``float`` (ints accepted) or ``bool`` setting, ``None`` too if
+    ``optional``; ``note`` says what the setting is."""
 
     kind: type
     low: float | None = None
@@ -60,19 +43,18 @@ class Bound:
 
     def describe(self) -> str:
         """``"a positive integer"``, ``"a number in (0, 1]"``, ..."""
+        low, high = self.low, self.high
         if self.kind is bool:
             text = "true or false"
-        elif self.kind is int and self.high is None and self.low in (0, 1):
-            text = "a positive integer" if self.low == 1 else "a non-negative integer"
-        elif self.kind is int and self.high is None:
-            text = f"an integer >= {self.low}"
+        elif self.kind is int and high is None:
+            text = {0: "a non-negative integer", 1: "a positive integer"}.get(low, f"an integer >= {low}")
         elif self.kind is int:
-            text = f"an integer in [{self.low}, {self.high}]"
-        elif self.high is None:
-            text = f"a finite number {'>' if self.low_open else '>='} {self.low:g}"
+            text = f"an integer in [{low}, {high}]"
+        elif high is None:
+            text = f"a finite number {'>' if self.low_open else '>='} {low:g}"
         else:
-            high = "inf" if self.high == math.inf else f"{self.high:g}"
-            text = f"a number in {'(' if self.low_open else '['}{self.low:g}, {high}{')' if self.high_open else ']'}"
+            high = "inf" if high == math.inf else f"{high:g}"
+            text = f"a number in {'(' if self.low_open else '['}{low:g}, {high}{')' if self.high_open else ']'}"
         text = f"None or {text}" if self.optional else text
         return f"{text} ({self.note})" if self.note else text
 
@@ -187,9 +169,8 @@ MODEL_BOUNDS: dict[str, Bound] = {
 
 
 def check_ranges(config) -> None:
-    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then the agent's
-    choices and their fit to the variant: :func:`~torchrl_dali.agent.check_agent_options`, the check
-    :func:`~torchrl_dali.agent.make_agent` runs too.
+    """Checks every field of ``config`` (a ``TrainConfig``) that has a :class:`Bound`, then the agent's choices
+    and their fit to the variant (:func:`~torchrl_dali.agent.check_agent_options`, which ``make_agent`` runs too).
 
     Raises:
         ValueError: the first value out of its range, e.g. ``agent.gamma must be a number in (0, 1] ..., got 2``.
@@ -197,9 +178,7 @@ def check_ranges(config) -> None:
     for name, bound in TRAIN_BOUNDS.items():
         bound.check(name, getattr(config, name))
     for prefix, part, bounds in (("agent.", config.agent, AGENT_BOUNDS), ("model.", config.model, MODEL_BOUNDS)):
-        if not dataclasses.is_dataclass(part):
-            continue  # (TrainConfig.validate names the wrong type)
-        for name, bound in bounds.items():
+        for name, bound in bounds.items() if dataclasses.is_dataclass(part) else ():  # (else validate names the type)
             bound.check(prefix + name, getattr(part, name))
     from torchrl_dali.agent import AgentConfig, check_agent_options  # (here: the agent imports torch)
 

@@ -1,31 +1,16 @@
 """Watch the context encoder while a run trains: a ridge probe from ``ĉ`` to the true context.
 
 Every ``probe_every`` env steps (:attr:`~torchrl_dali.training.config.TrainConfig.probe_interval`),
-:class:`ContextMonitor` takes the last whole episodes of the replay storage (read by index: no
-sampler, no random draw), recomputes ``ĉ_t`` for every step with the agent's encoder (no grad,
-:meth:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss.context_embeddings`, the
-world model's view: the window ending at each next observation), and fits the closed-form ridge
-probe of :func:`~torchrl_dali.linear_probe.ridge_probe` (torch only) from ``ĉ`` to the
-normalised ground-truth context, cross-fitted over contexts: the distinct contexts are dealt
-into ``folds`` groups, and each group's episodes are predicted by a probe fit on the episodes
-of the other groups only. The R² of these out-of-fold predictions, pooled over all episodes,
-is what it reports:
-
-- ``r2_<feature>``: per step (every step of every episode),
-- ``r2_<feature>_episode``: per episode (each episode's mean ``ĉ`` through its fold's probe).
-
-Scoring every context, not one held-out draw of a few, keeps the figure from swinging with
-the draw: on 16 episodes a single 30 % hold-out scores 5 contexts, and when their true
-values happen to lie close together the R² (relative to their own spread) falls far below
-zero. The folds are dealt by a generator seeded from the run's seed and the env step, so the
-monitor never touches the training random streams and the trained weights do not depend on
-whether it runs. An R² where a factor does not vary among the episodes is NaN (not logged).
-
-The R² alone cannot show learning (random features of a window already predict the context), so
-the monitor also reports ``swap_ratio``: the run's forward model on the same episodes, L_FD with
-another context's mean ``ĉ`` over L_FD with the episode's own
-(:func:`~torchrl_dali.objectives.context_diagnostics.context_swap_test`; 1.0: the forward model
-ignores the context).
+:class:`ContextMonitor` takes the last whole episodes of the replay storage (by index: no random draw),
+recomputes ``ĉ_t`` with the agent's encoder (no grad, the world model's view:
+:meth:`~torchrl_dali.objectives.world_model_loss.DALIWorldModelLoss.context_embeddings`) and scores ridge
+probes (:func:`~torchrl_dali.linear_probe.ridge_probe`) to the normalised true context, cross-fitted over
+contexts (:func:`probe_scores`: each fold of contexts predicted by a probe fit on the others; one small
+hold-out swings with its draw). It reports ``r2_<feature>`` (per step), ``r2_<feature>_episode`` (per
+episode mean) and ``swap_ratio`` (L_FD with another context's ĉ over L_FD with the episode's own,
+:func:`~torchrl_dali.objectives.context_diagnostics.context_swap_test`; 1.0: the forward model ignores the
+context), since random window features alone already predict the context. Its folds are seeded from the
+run's seed and env step: the training random streams, hence the trained weights, do not depend on it.
 
 >>> import torch
 >>> g = torch.Generator().manual_seed(0)
@@ -76,13 +61,11 @@ def probe_scores(
         features: ``[E, T, D]`` per-step features of ``E`` episodes.
         contexts: ``[E, T, F]`` (normalised) context of each step (constant within an episode).
         names: the ``F`` factor names.
-        folds: groups the distinct contexts are dealt into (more when a probe would otherwise be
-            fit on fewer than ``min_contexts - 2`` contexts); each group is predicted by a probe fit
-            on the others.
+        folds: groups the distinct contexts are dealt into (more when a probe would be fit on fewer than
+            ``min_contexts - 2`` contexts).
         seed: seed of the deal.
         l2: ridge penalty (on standardised features).
-        min_contexts: fewer distinct contexts give no score (a probe fit on 2 contexts
-            extrapolates wildly: R² of -40 was seen).
+        min_contexts: fewer distinct contexts give no score (a probe fit on 2 extrapolates wildly).
 
     Returns:
         ``{"r2_<name>": per-step R², "r2_<name>_episode": per-episode-mean R²}``, finite values only;
@@ -134,17 +117,11 @@ def probe_scores(
 def recent_episodes(
     storage, written: int, *, episode_length: int, num_envs: int = 1, max_episodes: int = 16
 ) -> TensorDictBase | None:
-    """The last whole episodes of a replay storage, ``[E, episode_length]`` (``None``: none complete).
+    """The last whole episodes of a replay ``storage``, ``[E, episode_length]`` (``None``: none complete).
 
-    The loop writes every collected step, in order, to a round-robin storage; with ``num_envs``
-    lockstep envs, episode boundaries fall on multiples of ``num_envs * episode_length`` written steps
-    and the envs' steps are interleaved batch by batch (grouped back by their ``"episode"`` ids).
-
-    Args:
-        storage: the replay buffer's storage (``replay.storage``).
-        written: steps written so far (the run's env steps).
-        episode_length, num_envs: as in the run's config.
-        max_episodes: at most this many episodes (rounded up to whole rounds of ``num_envs``).
+    ``written``: steps written so far (the run's env steps), in order, round-robin; with ``num_envs`` lockstep
+    envs, episodes end on multiples of ``num_envs * episode_length`` and the envs' steps are grouped back by
+    their ``"episode"`` ids. At most ``max_episodes`` (rounded up to whole rounds of ``num_envs``).
     """
     round_steps = num_envs * episode_length
     complete = written - written % round_steps  # the last episode boundary
@@ -163,33 +140,16 @@ class ContextMonitor:
     """The probe of ``ĉ`` on recent replay data of one run (see the module docstring).
 
     Args:
-        agent: the run's :class:`~torchrl_dali.agent.Agent` (a DALI variant: an inferred context).
+        agent: the run's :class:`~torchrl_dali.agent.Agent` (a DALI variant; else a ``ValueError``).
         task: the task (context factor names and normalisation).
-        seed: the run's seed (with the env step, seeds the held-out draw).
+        seed: the run's seed (with the env step, seeds the folds).
         max_episodes: the most recent episodes probed.
-        folds: groups their distinct contexts are dealt into (:func:`probe_scores`).
-        chunk: episodes encoded at a time (bounds the memory of the no-grad encoder pass).
-        swap: also report ``swap_ratio``.
-
-    Attributes:
-        swap_time: seconds spent in the swap test so far (its share of the loop:
-            ``benchmarks/bench_context_monitor.py``).
-
-    Raises:
-        ValueError: the agent's variant does not infer its context.
+        folds: as in :func:`probe_scores`.
+        chunk: episodes encoded at a time (bounds the memory of the encoder pass).
+        swap: also report ``swap_ratio`` (its seconds so far: :attr:`swap_time`).
     """
 
-    def __init__(
-        self,
-        agent,
-        task: str,
-        *,
-        seed: int = 0,
-        max_episodes: int = 16,
-        folds: int = 4,
-        chunk: int = 4,
-        swap: bool = True,
-    ):
+    def __init__(self, agent, task: str, *, seed=0, max_episodes=16, folds=4, chunk=4, swap=True):
         if not getattr(agent.world_model_loss, "inferred", False):
             raise ValueError(
                 f"the context monitor probes an inferred ĉ; variant {agent.variant.name!r} has none (set probe_every=0)"
@@ -235,7 +195,7 @@ class ContextMonitor:
                 part = episodes[first : first + self.chunk]
                 if device is not None:
                     part = part.to(device)
-                part = _float_pixels(part)
+                part = from_storage(part.clone(recurse=False))  # a shallow copy: the stored uint8 pixels stay
                 context = self.loss.context_embeddings(part, start=0)  # the window ending at each next observation
                 parts.append(context.float().cpu())
                 if rows:
@@ -246,15 +206,10 @@ class ContextMonitor:
         return torch.cat(parts), contexts, (_cat_rows(row_parts) if rows else None)
 
     def replay_episodes(self, replay, env_steps: int, config, max_episodes: int | None = None):
-        """The last ``max_episodes`` (default: the monitor's) whole episodes of a run's ``replay`` buffer
-        (:func:`recent_episodes`; ``config``: the run's :class:`~torchrl_dali.training.config.TrainConfig`)."""
-        return recent_episodes(
-            replay.storage,
-            env_steps,
-            episode_length=config.episode_length,
-            num_envs=config.num_envs,
-            max_episodes=max_episodes or self.max_episodes,
-        )
+        """The last ``max_episodes`` (default: the monitor's) whole episodes of a run's ``replay`` buffer."""
+        length, n = config.episode_length, config.num_envs
+        return recent_episodes(replay.storage, env_steps, episode_length=length, num_envs=n,
+                               max_episodes=max_episodes or self.max_episodes)  # fmt: skip
 
     def probe_replay(self, replay, env_steps: int, config, device=None) -> dict[str, float]:
         """The scores of :meth:`replay_episodes` (random streams untouched)."""
@@ -267,10 +222,6 @@ def _cat_rows(parts: list[FDRows]) -> FDRows:
     if len(parts) == 1:
         return parts[0]
     return FDRows(*(torch.cat([getattr(p, f.name) for p in parts]) for f in dataclasses.fields(FDRows)))
-
-
-def _float_pixels(data: TensorDictBase) -> TensorDictBase:
-    return from_storage(data.clone(recurse=False))  # a shallow copy: the stored uint8 pixels stay
 
 
 def progress_text(scores: dict[str, float]) -> str:

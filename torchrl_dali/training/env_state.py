@@ -1,25 +1,13 @@
 """What a resumed run needs to replay the environment and the random streams exactly.
 
-A periodic checkpoint is taken at an episode boundary (see :mod:`torchrl_dali.training.loop`).
-By then the collector has already reset the env for the next episode: that reset
-drew the next context (``ContextTransform``) and the initial state (dm_control's
-task) from the task's random state. :class:`ResetSnapshot` records that random
-state and the context queue *just before* every reset; restoring it into a
-freshly built env (:func:`restore_draw_state`) before the new collector's first
-reset makes that reset draw the same context and initial state. The physics
-needs nothing else: a dm_control reset clears the simulation, and contexts are
-applied relative to the unmodified model.
-
-A run stopped by a signal checkpoints where it stands, mid-episode: :func:`episode_state`
-records the episode in progress (MuJoCo's full integration state, ``mjSTATE_INTEGRATION``,
-which restores bitwise identical dynamics; dm_control's step counter; the episode's context;
-the task's random state and context queue as they are now), and :func:`restore_episode_state`
-puts it into a freshly built env, which then continues the episode step for step.
-
-With several envs (TorchRL ``SerialEnv`` / ``ParallelEnv``), each sub-env is a
-:class:`DrawStateEnv`: its own ``ResetSnapshot``, read and restored through the
-batched env's method dispatch (:func:`draw_snapshots`, :func:`restore_draw_snapshots`),
-which reaches the envs of ``ParallelEnv`` workers in their processes too.
+A periodic checkpoint follows the collector's reset into the next episode, which drew its context
+(``ContextTransform``) and initial state from the task's random state. :class:`ResetSnapshot` records that
+random state and the context queue just before every reset (:func:`draw_state`);
+:func:`restore_draw_state` makes a fresh env's next reset draw the same (a dm_control reset clears the
+simulation). A signal's checkpoint holds the episode in progress (:func:`episode_state`: MuJoCo's
+``mjSTATE_INTEGRATION`` state, the step counter, the context), which :func:`restore_episode_state` continues
+bitwise. With several envs each sub-env is a :class:`DrawStateEnv`, reached through the batched env's method
+dispatch (``ParallelEnv`` workers too): :func:`draw_snapshots`, :func:`episode_states` and their restores.
 
 >>> from torchrl_dali.envs import make_env
 >>> env = make_env("walker-walk", contexts="double", seed=0)
@@ -72,9 +60,9 @@ def find_transform(env: EnvBase, kind: type) -> Transform | None:
     """The first transform of type ``kind`` in ``env``'s transforms (nested envs included), or ``None``."""
     while isinstance(env, TransformedEnv):
         transforms = getattr(env.transform, "transforms", [env.transform])
-        for transform in transforms:
-            if isinstance(transform, kind):
-                return transform
+        found = next((t for t in transforms if isinstance(t, kind)), None)
+        if found is not None:
+            return found
         env = env.base_env
     return None
 
@@ -89,19 +77,10 @@ def _dm_env(env: EnvBase):
     return dm_env
 
 
-def _base(env: EnvBase):
-    return _dm_env(env).task
-
-
 def _np_state(state: tuple) -> dict[str, Any]:
     name, keys, pos, has_gauss, cached = state
-    return {
-        "name": name,
-        "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
-        "pos": int(pos),
-        "has_gauss": int(has_gauss),
-        "cached_gaussian": float(cached),
-    }
+    keys = torch.from_numpy(np.asarray(keys, dtype=np.int64))
+    return {"name": name, "keys": keys, "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)}
 
 
 def _np_tuple(state: dict[str, Any]) -> tuple:
@@ -111,9 +90,8 @@ def _np_tuple(state: dict[str, Any]) -> tuple:
 
 def draw_state(env: EnvBase) -> dict[str, Any]:
     """The state the next reset draws from: the task's random state and the context queue."""
-    task = _base(env)
+    state = {"random": _np_state(_dm_env(env).task.random.get_state()), "queue": [], "restart": True}
     contexts = find_transform(env, ContextTransform)
-    state = {"random": _np_state(task.random.get_state()), "queue": [], "restart": True}
     if contexts is not None:
         state.update(contexts.draw_state())
     return state
@@ -121,8 +99,7 @@ def draw_state(env: EnvBase) -> dict[str, Any]:
 
 def restore_draw_state(env: EnvBase, state: dict[str, Any]) -> None:
     """Makes ``env``'s next reset draw exactly what the recorded one drew (same context, same initial state)."""
-    task = _base(env)
-    task.random.set_state(_np_tuple(state["random"]))
+    _dm_env(env).task.random.set_state(_np_tuple(state["random"]))
     contexts = find_transform(env, ContextTransform)
     if contexts is not None:
         contexts.load_draw_state(state)
@@ -151,9 +128,8 @@ def episode_state(env: EnvBase) -> dict[str, Any]:
 
     dm_env = _dm_env(env)
     model, data = dm_env.physics.model.ptr, dm_env.physics.data.ptr
-    spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    physics = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, data, physics, spec)
+    physics = np.empty(mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_INTEGRATION))
+    mujoco.mj_getState(model, data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
     contexts = find_transform(env, ContextTransform)
     return {
         "physics": torch.from_numpy(physics),
@@ -190,21 +166,17 @@ def restore_episode_state(env: EnvBase, state: dict[str, Any]) -> None:
 
 
 class ResetSnapshot(Transform):
-    """Records :func:`draw_state` before every reset (append it last: resets preprocess outermost first).
-
-    Attributes:
-        snapshot: the state recorded before the latest reset (``None`` before the first).
-    """
+    """Records :func:`draw_state` before every reset in :attr:`snapshot` (``None`` before the first); append it
+    last (resets preprocess outermost first)."""
 
     def __init__(self):
         super().__init__(in_keys=[], out_keys=[])
         self.snapshot: dict[str, Any] | None = None
 
     def _reset_env_preprocess(self, tensordict: TensorDictBase | None) -> TensorDictBase | None:
-        env = self.container
-        if env is None:
+        if self.container is None:
             raise RuntimeError("ResetSnapshot must be part of a TransformedEnv")
-        self.snapshot = draw_state(env)
+        self.snapshot = draw_state(self.container)
         return tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
@@ -235,17 +207,9 @@ class DrawStateEnv(TransformedEnv):
         """The draw state recorded before this env's latest reset (``None`` before the first)."""
         return find_transform(self, ResetSnapshot).snapshot
 
-    def load_draw_snapshot(self, state: dict[str, Any]) -> None:
-        """Makes the next reset draw what the recorded one drew (:func:`restore_draw_state`)."""
-        restore_draw_state(self, state)
-
-    def episode_state(self) -> dict[str, Any]:
-        """This env's episode in progress (:func:`episode_state`)."""
-        return episode_state(self)
-
-    def load_episode_state(self, state: dict[str, Any]) -> None:
-        """Continues the recorded episode (:func:`restore_episode_state`)."""
-        restore_episode_state(self, state)
+    load_draw_snapshot = restore_draw_state
+    episode_state = episode_state
+    load_episode_state = restore_episode_state
 
 
 def draw_snapshots(env: BatchedEnvBase) -> list[dict[str, Any] | None]:
@@ -254,11 +218,7 @@ def draw_snapshots(env: BatchedEnvBase) -> list[dict[str, Any] | None]:
 
 
 def restore_draw_snapshots(env: BatchedEnvBase, states: list[dict[str, Any]]) -> None:
-    """Restores each sub-env's draw state (the batched env is started if needed).
-
-    Raises:
-        ValueError: not one state per env.
-    """
+    """Restores each sub-env's draw state (the batched env is started if needed); ``ValueError``: not one per env."""
     if len(states) != env.num_workers:
         raise ValueError(f"got {len(states)} draw states for {env.num_workers} envs")
     if env.is_closed:
@@ -268,16 +228,12 @@ def restore_draw_snapshots(env: BatchedEnvBase, states: list[dict[str, Any]]) ->
 
 
 def episode_states(env: BatchedEnvBase) -> list[dict[str, Any]]:
-    """Every sub-env's :meth:`DrawStateEnv.episode_state`, in env order."""
+    """Every sub-env's episode in progress (:func:`episode_state`), in env order."""
     return list(env.episode_state())
 
 
 def restore_episode_states(env: BatchedEnvBase, states: list[dict[str, Any]]) -> None:
-    """Restores each sub-env's episode in progress (:func:`restore_episode_state`).
-
-    Raises:
-        ValueError: not one state per env.
-    """
+    """Restores each sub-env's episode in progress; ``ValueError``: not one state per env."""
     if len(states) != env.num_workers:
         raise ValueError(f"got {len(states)} episode states for {env.num_workers} envs")
     for index, state in enumerate(states):
@@ -294,8 +250,7 @@ def capture_rng() -> dict[str, Any]:
 
 
 def restore_rng(state: dict[str, Any]) -> None:
-    """Restores what :func:`capture_rng` recorded (CUDA states only where CUDA is available: a state saved
-    on a GPU machine restores its CPU, numpy and Python streams on a CPU one)."""
+    """Restores what :func:`capture_rng` recorded (CUDA states only where CUDA is available)."""
     torch.set_rng_state(state["torch"].cpu())
     cuda = state.get("cuda")
     if cuda and torch.cuda.is_available():

@@ -1,10 +1,8 @@
 """A full disk during a checkpoint or log write, as one clear error.
 
-A full disk surfaces in two shapes: ``OSError(ENOSPC)`` from a plain file write (the CSV
-logger, ``config.json``), and, from ``torch.save``, a ``RuntimeError: [enforce fail at
-inline_container.cc:...] . unexpected pos ...`` raised by its zip writer after the file's
-``write`` failed with ``ENOSPC`` (that ``OSError`` is kept as the ``RuntimeError``'s context).
-:func:`no_space_guard` turns both into a :class:`NoSpaceError` that names the file.
+A full disk surfaces as ``OSError(ENOSPC)`` from a plain write, or from ``torch.save`` as a ``RuntimeError``
+of its zip writer whose context is that ``OSError``; :func:`no_space_guard` turns both into a
+:class:`NoSpaceError` that names the file.
 
 >>> import errno
 >>> try:
@@ -29,10 +27,7 @@ NO_SPACE_ERRNOS = frozenset(code for code in (errno.ENOSPC, getattr(errno, "EDQU
 
 
 class NoSpaceError(OSError):
-    """A write hit a full disk (or quota); ``filename`` is the file being written.
-
-    What was committed before (the last good checkpoint, the log rows up to it) is kept.
-    """
+    """A write hit a full disk (or quota); ``filename`` is the file being written (what was committed is kept)."""
 
     def __init__(self, path: str | os.PathLike):
         super().__init__(errno.ENOSPC, "no space left", str(path))

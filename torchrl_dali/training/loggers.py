@@ -1,19 +1,12 @@
 """Loggers (TorchRL's CSV / TensorBoard / wandb loggers) and the progress display of a run.
 
-- ``csv`` (default, needs nothing): TorchRL's :class:`~torchrl.record.loggers.CSVLogger`,
-  one ``<run_dir>/logs/scalars/<name>.csv`` file per scalar (``step,value`` rows, the step
-  being the env step). Whenever a run starts in a run directory, rows after the step it
-  starts from are dropped first (:func:`truncate_csv_logs`: the checkpoint's env step on
-  resume, every row on a fresh start, e.g. a run killed before its first checkpoint and
-  restarted by ``--auto-resume``), and so is a row torn by a full disk: the logs then
-  read as those of an uninterrupted run. A full disk raises
+- ``csv`` (default): TorchRL's :class:`~torchrl.record.loggers.CSVLogger`, ``<run_dir>/logs/scalars/<name>.csv``
+  (``step,value`` rows, the env step). Every start drops the rows after the step it starts from
+  (:func:`truncate_csv_logs`) and any torn row, so the logs read as one uninterrupted run; a full disk raises
   :class:`~torchrl_dali.training.faults.NoSpaceError` naming the file.
-- ``tensorboard``: TorchRL's :class:`~torchrl.record.loggers.TensorboardLogger` (needs
-  ``tensorboard``); ``resume_step`` becomes the ``SummaryWriter``'s ``purge_step``, so
-  TensorBoard hides the events a previous session wrote after it.
-- ``wandb``: TorchRL's :class:`~torchrl.record.loggers.WandbLogger`, **offline** unless
-  ``online=True`` (the ``wandb`` extra: ``pip install "torchrl-dali[wandb]"``); a resumed
-  run continues the same wandb run id.
+- ``tensorboard``: TorchRL's ``TensorboardLogger``; ``resume_step`` becomes the ``SummaryWriter``'s ``purge_step``.
+- ``wandb``: TorchRL's ``WandbLogger``, **offline** unless ``online=True`` (``pip install "torchrl-dali[wandb]"``);
+  a resumed run continues the same wandb run id.
 
 >>> import tempfile
 >>> run_dir = tempfile.mkdtemp()
@@ -59,12 +52,9 @@ def make_logger(
     Args:
         kind: ``"csv"``, ``"tensorboard"``, ``"wandb"`` or ``"none"``.
         run_dir: the run directory.
-        config: wandb only: the run's config (``run_dir/config.json`` records it for every logger).
-        project: the wandb project.
-        online: wandb only: sync to the server (default: offline).
-        run_id: wandb only: the run id to continue (resume).
-        resume_step: tensorboard only: the env step the run continues from (0: a fresh start); events a
-            previous session logged after it are purged. (CSV files: :func:`truncate_csv_logs`.)
+        config, project, online, run_id: wandb only: the run's config, the project, sync to the server
+            (default: offline), the run id to continue.
+        resume_step: tensorboard only: the env step the run continues from; later events are purged.
 
     Raises:
         ValueError: unknown kind.
@@ -120,16 +110,14 @@ class _TensorboardLogger(TensorboardLogger):
 
 def _row_step(row: str) -> int | None:
     """The step of a complete ``step,value`` row; ``None`` for a torn or foreign one (no newline, bad digits)."""
-    if not row.endswith("\n"):
-        return None
     parts = row.rstrip("\n").split(",")
-    if len(parts) != 2:
+    if not row.endswith("\n") or len(parts) != 2:
         return None
     try:
-        step, _ = int(parts[0]), float(parts[1])
+        float(parts[1])
+        return int(parts[0])
     except ValueError:
         return None
-    return step
 
 
 def truncate_csv_logs(run_dir: str | Path, step: int | None) -> int:
@@ -145,11 +133,9 @@ def truncate_csv_logs(run_dir: str | Path, step: int | None) -> int:
         return 0
     for path in root.rglob("*.csv"):
         rows = path.read_text(errors="replace").splitlines(keepends=True)
-        keep = []
-        for row in rows:
-            row_step = _row_step(row)
-            if row_step is not None and step is not None and row_step <= step:
-                keep.append(row)
+        keep = [
+            row for row in rows if step is not None and (row_step := _row_step(row)) is not None and row_step <= step
+        ]
         dropped += len(rows) - len(keep)
         if len(keep) != len(rows):
             tmp = path.with_name(f".{path.name}.tmp")
@@ -160,15 +146,8 @@ def truncate_csv_logs(run_dir: str | Path, step: int | None) -> int:
 
 
 class Progress:
-    """A progress bar over env steps (tqdm if installed, else a plain line every ``interval`` seconds).
-
-    Args:
-        total: env steps of the run.
-        initial: env steps already done (resume).
-        enabled: ``False`` shows nothing.
-        interval: seconds between two plain lines (without tqdm).
-        stream: where plain lines go (default ``sys.stderr``).
-    """
+    """A progress bar over ``total`` env steps from ``initial`` (tqdm if installed, else a plain line to
+    ``stream``, default ``sys.stderr``, every ``interval`` seconds); ``enabled=False`` shows nothing."""
 
     def __init__(self, total: int, initial: int = 0, *, enabled: bool = True, interval: float = 10.0, stream=None):
         self.total, self.enabled, self.interval = total, enabled, interval

@@ -425,7 +425,7 @@ class Training:
         """Each env's episode in progress, the collector's carried tensordict and the episode ids."""
         carrier = collector._carrier  # (TorchRL's name for the tensordict carried from one step to the next)
         single = self.snapshot is not None
-        envs = [env_state.episode_state(self.env)] if single else list(self.env.base_env.episode_state())
+        envs = [env_state.episode_state(self.env)] if single else env_state.episode_states(self.env.base_env)
         return {
             "envs": envs,
             "carrier": {"batch_size": list(carrier.batch_size), "data": carrier.to_dict()},
@@ -457,7 +457,7 @@ class Training:
             return None if self.snapshot.snapshot is None else [self.snapshot.snapshot]
         if self.env.base_env.is_closed:
             return None
-        states = list(self.env.base_env.draw_snapshot())
+        states = env_state.draw_snapshots(self.env.base_env)
         return None if any(s is None for s in states) else states
 
     def _restore_draw_states(self, states: list[dict[str, Any]]) -> None:

@@ -1,61 +1,14 @@
 """The replay buffer of sequences: TorchRL's ``TensorDictReplayBuffer`` + ``SliceSampler``.
 
-- **What is stored**: only what the losses read (:func:`stored_keys`): the observation,
-  the action, ``is_init``, the ground-truth context and, under ``"next"``, the next
-  observation, reward, ``done`` / ``terminated`` / ``truncated`` and context. The
-  policy's recurrent entries (``state``, ``belief``, the K-token ``context_window``)
-  are dropped: the world-model loss restarts ``h`` and ``z`` at zero and rebuilds
-  every window from the stored observations and actions. Pixels are stored as
-  ``uint8`` (exact: the env's frames are ``k / 255``) and turned back into floats on
-  sampling.
-- **Slices** (:class:`~torchrl_dali.data.history_slices.HistorySliceSampler`, a TorchRL
-  ``SliceSampler`` subclass): ``slice_len = T - history`` world-model steps
-  (``T = agent.sample_length(L)``, ``history = agent.history``) with ``end_key=("next", "done")``
-  and ``strict_length=True``, drawn exactly as TorchRL draws them: uniformly over every
-  start of an episode, its first step included, never across an episode end (nor a
-  truncation). Before them come the ``history`` steps (``K - 1`` for DALI, 0 otherwise)
-  the context windows look back on; those before the episode start are zero-padded and
-  ``False`` in ``("collector", "mask")`` (:func:`~torchrl_dali.data.history_slices.pad_history`),
-  so the windows of a slice at an episode start are the zero-padded windows the policy
-  acts with, and every variant sees the same distribution of world-model steps.
-- **Several envs** (``interleaved=True``): a batch of ``N`` envs is stored env by env, so
-  the steps of one episode are not contiguous in the storage and ``done`` flags alone
-  would glue the end of one env's chunk to the start of another's. The loop then stores
-  a run-wide unique ``"episode"`` id and the ``"step_count"`` of every step, and the
-  sampler runs in TorchRL's ``fragmented`` mode (``traj_key="episode"``,
-  ``step_key="step_count"``): a slice (history included) is consecutive steps of one
-  episode of one env, wherever they lie in the storage (its packing is a function of the
-  stored ids, so samples do not depend on the write history: a resumed run samples what
-  the uninterrupted one does).
-- **``init_key=None``**: TorchRL's default (``"is_init"``) marks every slice start as an
-  episode start. The models here reset where ``is_init`` is set (the RSSM rollout also
-  zeroes the action there) and zero-pad windows before an episode start: a mid-episode
-  slice start marked ``is_init`` would cut the action of the first world-model step.
-  The loss zeroes ``h`` and ``z`` at the first world-model step itself, and the window
-  history lies *inside* the sample, so the stored, true episode starts are exactly what
-  the models need.
-- **Storage**: ``LazyTensorStorage`` (memory) or ``LazyMemmapStorage`` (files under the
-  run directory, for long runs), both with ``output_layout="batch_time"`` samples ``[B, T]``.
-
->>> import torch
->>> from tensordict import TensorDict
->>> rb = make_replay_buffer(sample_length=4, batch_size=2, capacity=100)  # no history (Dreamer-DR)
->>> episode = TensorDict({"observation": torch.arange(10.0).unsqueeze(-1), "action": torch.zeros(10, 1),
-...     "is_init": torch.arange(10).eq(0).unsqueeze(-1),
-...     "next": {"observation": torch.arange(1.0, 11.0).unsqueeze(-1), "reward": torch.zeros(10, 1),
-...              "done": torch.arange(10).eq(9).unsqueeze(-1), "terminated": torch.zeros(10, 1, dtype=torch.bool),
-...              "truncated": torch.arange(10).eq(9).unsqueeze(-1)}}, [10])
->>> _ = rb.extend(torch.cat([episode, episode]))
->>> sample = rb.sample()
->>> sample.shape
-torch.Size([2, 4])
->>> bool((sample["observation"].diff(dim=1) == 1).all())  # consecutive steps of one episode
-True
->>> rb = make_replay_buffer(sample_length=4, history=2, batch_size=2, capacity=100)  # 2 steps of history
->>> _ = rb.extend(torch.cat([episode, episode]))
->>> sample = rb.sample()
->>> sample.shape, sample["collector", "mask"].shape  # steps before an episode start: zeros, mask False
-(torch.Size([2, 4]), torch.Size([2, 4]))
+Only what the losses read is stored (:func:`stored_keys`; the policy's recurrent entries are rebuilt by the
+losses), pixels as exact ``uint8`` (:func:`to_storage`). A sample is ``history`` steps of context-window
+history (``K - 1`` for DALI, zero-padded before an episode start and ``False`` in ``("collector", "mask")``)
+then ``T - history`` world-model steps drawn as TorchRL's ``SliceSampler`` draws them: uniformly over every
+start in an episode, never across an episode end
+(:class:`~torchrl_dali.data.history_slices.HistorySliceSampler`, ``init_key=None``: only the stored, true
+episode starts are ``is_init``). With several envs (``interleaved``) the steps of an episode are not contiguous
+in the storage: slices follow the stored ``"episode"`` ids and ``"step_count"`` (``fragmented`` mode). See
+docs/training.md, "Replay slices and the window history".
 """
 
 from __future__ import annotations
@@ -78,10 +31,7 @@ PIXEL_KEYS = ("pixels", ("next", "pixels"))
 def stored_keys(
     obs_key: NestedKey = "observation", context_names: Sequence[str] = (), *, episode_keys: bool = False
 ) -> list[NestedKey]:
-    """The entries a replay buffer keeps for the losses of every variant.
-
-    The policy's recurrent entries (``state``, ``belief``, the ``context_window``) are left out: the losses
-    rebuild them from the stored observations and actions.
+    """The entries a replay buffer keeps for the losses of every variant (not the policy's recurrent ones).
 
     Args:
         obs_key: ``"observation"`` (featurized) or ``"pixels"``.
@@ -97,21 +47,10 @@ def stored_keys(
          ('next', 'terminated'), ('next', 'truncated'), ('context', 'gravity'), ('next', 'context', 'gravity'),
          ('context', 'actuator_strength'), ('next', 'context', 'actuator_strength')]
     """
-    keys: list[NestedKey] = [
-        obs_key,
-        "action",
-        "is_init",
-        ("next", obs_key),
-        ("next", "reward"),
-        ("next", "done"),
-        ("next", "terminated"),
-        ("next", "truncated"),
-    ]
-    for name in context_names:
-        keys += [("context", name), ("next", "context", name)]
-    if episode_keys:
-        keys += ["episode", "step_count"]
-    return keys
+    keys: list[NestedKey] = [obs_key, "action", "is_init"]
+    keys += [("next", key) for key in (obs_key, "reward", "done", "terminated", "truncated")]
+    keys += [key for name in context_names for key in (("context", name), ("next", "context", name))]
+    return keys + (["episode", "step_count"] if episode_keys else [])
 
 
 def to_storage(batch: TensorDictBase, keys: Sequence[NestedKey]) -> TensorDictBase:

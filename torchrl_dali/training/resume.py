@@ -1,20 +1,13 @@
 """What a resumed run may change, how the change reaches the restored optimiser, and where it is recorded.
 
-A resume must continue the saved run, so its config must equal the checkpoint's, except the
-keys in :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`: the schedule and reporting keys
-(``total_steps``, ``eval_every``, ``logger``, ...) and the optimiser settings
-(:data:`~torchrl_dali.training.config.OPTIMIZER_KEYS`: learning rates, Adam ``eps``, gradient
-clips), the usual fix after a NaN / inf stop::
-
-    torchrl-dali train --run-dir runs/r --resume --set agent.lr_world_model=3e-5
-
-The restored optimiser keeps its moments and step counts but takes the new config's
-hyper-parameters (:func:`load_optimizer_state`); the clips are read from the config at each
-update. Every session appends a line to ``<run_dir>/config_history.jsonl``
-(:func:`record_session`): ``{"session": "start" | "resume", "env_steps": ..., "time": ...,
-"changes": {key: [before, after]}, "code": {...}}`` (``code``: the package version and commit,
-the libraries and the machine, :func:`~torchrl_dali.provenance.code_provenance`); a fresh start
-begins a new file.
+A resume's config must equal the checkpoint's except :data:`~torchrl_dali.training.config.RESUMABLE_KEYS`: the
+schedule and reporting keys and the optimiser settings (``OPTIMIZER_KEYS``: learning rates, Adam ``eps``,
+gradient clips), the usual fix after a NaN / inf stop (``torchrl-dali train --run-dir runs/r --resume --set
+agent.lr_world_model=3e-5``). The restored optimiser keeps its moments and step counts but takes the new
+hyper-parameters (:func:`load_optimizer_state`). Every session appends a line to
+``<run_dir>/config_history.jsonl`` (:func:`record_session`: session, env steps, time, the changes
+``{key: [before, after]}`` and the code's provenance, :func:`~torchrl_dali.provenance.code_provenance`); a
+fresh start begins a new file.
 
 >>> import torch
 >>> net = torch.nn.Linear(2, 1)
@@ -73,12 +66,8 @@ def resumed_config_changes(state: Mapping[str, Any], state_path: Path, config, r
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state_dict: Mapping[str, Any]) -> None:
-    """``optimizer.load_state_dict(state_dict)`` (moments, step counts) keeping ``optimizer``'s own
-    hyper-parameters (``lr``, ``eps``, ... of each group: those of the resumed run's config).
-
-    Raises:
-        ValueError: the saved state does not fit ``optimizer`` (other groups or sizes).
-    """
+    """``optimizer.load_state_dict(state_dict)`` keeping ``optimizer``'s own hyper-parameters (``lr``, ``eps``,
+    ... of each group: the resumed run's config); ``ValueError``: the saved state does not fit."""
     settings = [{k: v for k, v in group.items() if k != "params"} for group in optimizer.param_groups]
     optimizer.load_state_dict(state_dict)
     for group, own in zip(optimizer.param_groups, settings, strict=True):
@@ -86,16 +75,14 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, state_dict: Mapping[s
 
 
 def record_session(run_dir: Path, session: str, env_steps: int, changes: Mapping[str, Any]) -> Path:
-    """Appends this session's line to ``run_dir/config_history.jsonl`` (``session="start"``: a new file).
-
-    Raises:
-        NoSpaceError: the disk is full.
-    """
+    """Appends this session's line to ``run_dir/config_history.jsonl`` (``"start"``: a new file; a full disk:
+    ``NoSpaceError``)."""
     path = Path(run_dir) / HISTORY_FILE
+    when = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     line = {
         "session": session,
         "env_steps": env_steps,
-        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "time": when,
         "changes": dict(changes),
         "code": code_provenance(),
     }

@@ -1,25 +1,12 @@
 """One process per run directory: an exclusive ``flock`` on ``<dir>/.lock`` that records its holder.
 
-:class:`~torchrl_dali.training.loop.Training` holds the lock of its run directory from before it
-writes anything until :meth:`~torchrl_dali.training.loop.Training.close`, ``torchrl-dali train``
-for the whole command (training, zero-shot evaluation, ``summary.json``), and
-:func:`~torchrl_dali.evaluation.grid_evaluation.evaluate_runs` on its output folder while it
-appends to ``results.jsonl``. A second process gets :class:`RunLockedError` naming the holder
-(PID, host, start time); ``torchrl-dali sweep`` reports such a run as running instead of
-launching it again.
-
-**Dead holders.** The kernel drops an ``flock`` when the last file descriptor on it closes,
-so the lock of a killed process (``kill -9``, a crash, a preempted node) is simply free again.
-The holder record is emptied on a clean release; a record still present when the lock is taken
-means its holder ended without releasing, and :attr:`RunLock.taken_over` (and a warning) says so.
-
-**Caveats.** The lock file stays in place (deleting it would let two processes lock two
-different files of the same name). Forked children share the descriptor: the lock lasts until
-they have exited too. On NFS, Linux emulates ``flock`` with the server's byte-range locks
-(NFSv4, or NFSv3 with a working lock manager), which span hosts; a mount with
-``local_lock=flock`` or ``local_lock=all``, or ``nolock``, keeps locks local to one host, and
-then two hosts can both hold the lock; the lock of a host that died is freed when the server's
-lease on it expires (NFSv4: about 90 s). Locks are advisory: they stop only processes that ask.
+``Training`` holds its run directory's lock from before it writes anything until ``close()``,
+``torchrl-dali train`` for the whole command, and ``evaluate_runs`` its output folder; a second process gets
+:class:`RunLockedError` naming the holder (PID, host, start time), and ``torchrl-dali sweep`` reports such a run
+as running. The kernel drops the ``flock`` of a killed process; a holder record still present when the lock is
+taken means its holder ended without releasing (:attr:`RunLock.taken_over`, and a warning). The lock file stays
+in place; forked children share the lock; locks are advisory, and on NFS they span hosts only where the mount
+does not keep them local (docs/training.md, "Scale").
 
 >>> import tempfile
 >>> folder = tempfile.mkdtemp()
@@ -64,12 +51,8 @@ _HELD: dict[str, _Hold] = {}
 
 
 class RunLockedError(RuntimeError):
-    """The directory is locked by another process.
-
-    Attributes:
-        directory: the locked directory.
-        holder: its holder's record (``pid``, ``host``, ``started``, ``purpose``), ``{}`` if unreadable.
-    """
+    """The ``directory`` is locked by another process (``holder``: its record, ``pid``, ``host``, ``started``,
+    ``purpose``; ``{}`` if unreadable)."""
 
     def __init__(self, directory: Path, holder: dict[str, Any]):
         self.directory, self.holder = directory, holder
@@ -97,8 +80,8 @@ def _pid_alive(pid) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except PermissionError:  # alive, someone else's
+        pass
     return True
 
 
@@ -113,15 +96,9 @@ def _read(fd: int) -> dict[str, Any]:
 
 
 class RunLock:
-    """An exclusive, non-blocking lock on a directory (created if missing), re-entrant within a process.
-
-    Args:
-        directory: the directory to lock (its lock file is ``directory / LOCK_FILE``).
-        purpose: recorded for the error message of the next process (``"training"``, ``"evaluation"``).
-
-    Attributes:
-        taken_over: the record of a previous holder that ended without releasing, or ``None``.
-    """
+    """An exclusive, non-blocking lock on ``directory`` (created if missing), re-entrant within a process;
+    ``purpose`` is recorded for the next process's error; :attr:`taken_over`: the record of a previous holder
+    that ended without releasing, or ``None``."""
 
     def __init__(self, directory: str | os.PathLike, *, purpose: str = "training"):
         self.directory = Path(directory)
@@ -136,11 +113,7 @@ class RunLock:
         return self._hold is not None
 
     def acquire(self) -> RunLock:
-        """Takes the lock (a no-op if this object holds it already).
-
-        Raises:
-            RunLockedError: another process holds it.
-        """
+        """Takes the lock (a no-op if this object holds it already); ``RunLockedError``: another process holds it."""
         if self._hold is not None:
             return self
         hold = _HELD.get(self._key)
@@ -170,12 +143,8 @@ class RunLock:
                     RuntimeWarning,
                     stacklevel=2,
                 )
-            record = {
-                "pid": os.getpid(),
-                "host": socket.gethostname(),
-                "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "purpose": self.purpose,
-            }
+            started = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            record = {"pid": os.getpid(), "host": socket.gethostname(), "started": started, "purpose": self.purpose}
             os.ftruncate(fd, 0)
             os.pwrite(fd, json.dumps(record).encode(), 0)
             os.fsync(fd)
@@ -214,10 +183,7 @@ class RunLock:
 
 
 def lock_holder(directory: str | os.PathLike) -> dict[str, Any] | None:
-    """The record of the process holding ``directory``'s lock, or ``None`` if nobody holds it.
-
-    This process's own hold counts (its record is returned). Creates nothing.
-    """
+    """The record of the process holding ``directory``'s lock (this one's too), or ``None``; creates nothing."""
     path = Path(directory) / LOCK_FILE
     hold = _HELD.get(os.path.realpath(path))
     if hold is not None and hold.pid == os.getpid():

@@ -1,24 +1,11 @@
 """Hooks that plug an agent into TorchRL's generic :class:`~torchrl.trainers.Trainer`.
 
-The Trainer sums the ``loss_*`` entries of one loss module and steps one optimiser;
-an agent has four losses on disjoint parameter groups, per-group gradient clipping and
-a slow critic. :class:`AgentOptimizationStepper` replaces the Trainer's optimisation
-step by :meth:`Agent.update` (all of that); :class:`SelectStoredKeys` keeps only what
-the replay buffer needs. :class:`SliceReplayBufferTrainer` (TorchRL's own
-:class:`~torchrl.trainers.ReplayBufferTrainer` without its priority hook, whose ``post_loss``
-stage TorchRL deprecates) does the extend / sample, and the Trainer waits for
-``collector.init_random_frames`` (the random prefill) before the first update.
-:class:`ProgressLine` says one line per collected batch; the Trainer's own progress bar
-(``progress_bar=True``) redraws every update twice, which a log file or a notebook shows as
-every line twice::
-
-    trainer = Trainer(collector=collector, total_frames=N, frame_skip=1, optim_steps_per_batch=50,
-                      loss_module=agent.world_model_loss, optimizer=agent.optimizer(),
-                      optimization_stepper=AgentOptimizationStepper(agent), progress_bar=False)
-    SelectStoredKeys(stored_keys("observation", ["gravity", "actuator_strength"])).register(trainer)
-    SliceReplayBufferTrainer(replay, batch_size=None).register(trainer)
-    ProgressLine(print).register(trainer)
-    trainer.train()
+The Trainer sums one loss module's ``loss_*`` and steps one optimiser; an agent has four losses on disjoint
+parameter groups, per-group clipping and a slow critic. :class:`AgentOptimizationStepper` makes
+:meth:`Agent.update` the Trainer's optimisation step; :class:`SelectStoredKeys` keeps what the replay buffer
+needs; :class:`SliceReplayBufferTrainer` is TorchRL's ``ReplayBufferTrainer`` without its priority hook (whose
+``post_loss`` stage TorchRL deprecates); :class:`ProgressLine` says one line per collected batch (the Trainer's
+own bar redraws every update twice). The recipe is in docs/training.md, "Inside TorchRL's Trainer".
 
 >>> import torch
 >>> from tensordict import TensorDict
@@ -42,12 +29,8 @@ __all__ = ["AgentOptimizationStepper", "ProgressLine", "SelectStoredKeys", "Slic
 
 
 class AgentOptimizationStepper(OptimizationStepper):
-    """One Trainer optimisation step = :meth:`Agent.update` on the sampled ``[B, T]`` sequences.
-
-    Args:
-        agent: the :class:`~torchrl_dali.agent.Agent`; the Trainer's ``optimizer`` must be
-            ``agent.optimizer()`` (its parameter groups).
-    """
+    """One Trainer optimisation step = :meth:`Agent.update` of ``agent`` on the sampled ``[B, T]`` sequences
+    (the Trainer's ``optimizer`` must be ``agent.optimizer()``)."""
 
     def __init__(self, agent):
         self.agent = agent
@@ -62,12 +45,8 @@ class AgentOptimizationStepper(OptimizationStepper):
 
 
 class SliceReplayBufferTrainer(ReplayBufferTrainer):
-    """TorchRL's :class:`~torchrl.trainers.ReplayBufferTrainer` (``batch_process``: extend, ``process_optim_batch``:
-    sample) without its priority update.
-
-    The parent also registers ``update_priority`` at the ``post_loss`` stage, which TorchRL deprecates
-    (a ``FutureWarning`` at every registration); the slice samplers of this package have no priorities.
-    """
+    """TorchRL's ``ReplayBufferTrainer`` (``batch_process``: extend, ``process_optim_batch``: sample) without
+    its deprecated ``post_loss`` priority update (the slice samplers here have no priorities)."""
 
     def register(self, trainer, name: str = "replay_buffer") -> None:
         trainer.register_op("batch_process", self.extend)
@@ -75,17 +54,26 @@ class SliceReplayBufferTrainer(ReplayBufferTrainer):
         trainer.register_module(name, self)
 
 
-class ProgressLine(TrainerHookBase):
-    """A ``post_steps`` hook: one line per collected batch through ``say`` (e.g. ``print``).
+class _StatelessHook(TrainerHookBase):
+    stage, default_name = "", ""
 
-    The line: frames collected of the total, optimisation steps, the latest update's losses (with an
-    :class:`AgentOptimizationStepper`) and the seconds since :meth:`register`. Use it with the
-    Trainer's ``progress_bar=False``.
+    def state_dict(self) -> dict:
+        return {}
 
-    Args:
-        say: called with each line.
-        every: say every ``every``-th batch.
-    """
+    def load_state_dict(self, state_dict) -> None:
+        return None
+
+    def register(self, trainer, name: str | None = None) -> None:
+        trainer.register_op(self.stage, self)
+        trainer.register_module(name or self.default_name, self)
+
+
+class ProgressLine(_StatelessHook):
+    """A ``post_steps`` hook: every ``every``-th collected batch, one line through ``say`` (e.g. ``print``):
+    frames, optimisation steps, the latest losses (with an :class:`AgentOptimizationStepper`), seconds since
+    :meth:`register`. Use it with the Trainer's ``progress_bar=False``."""
+
+    stage = "post_steps"
 
     def __init__(self, say: Callable[[str], None], every: int = 1):
         if every < 1:
@@ -107,33 +95,18 @@ class ProgressLine(TrainerHookBase):
             line += "".join(f", {k} {float(losses[k]):.3f}" for k in ("loss_actor", "loss_value") if k in losses)
         self.say(f"{line} ({time.monotonic() - self._start:.0f} s)")
 
-    def state_dict(self) -> dict:
-        return {}
-
-    def load_state_dict(self, state_dict) -> None:
-        return None
-
     def register(self, trainer, name: str = "progress_line") -> None:
         self.trainer, self._start = trainer, time.monotonic()
-        trainer.register_op("post_steps", self)
-        trainer.register_module(name, self)
+        super().register(trainer, name)
 
 
-class SelectStoredKeys(TrainerHookBase):
+class SelectStoredKeys(_StatelessHook):
     """A ``batch_process`` hook: the collected batch reduced to the stored keys (pixels as ``uint8``)."""
+
+    stage, default_name = "batch_process", "select_stored_keys"
 
     def __init__(self, keys: Sequence[NestedKey]):
         self.keys = list(keys)
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
         return to_storage(batch, self.keys)
-
-    def state_dict(self) -> dict:
-        return {}
-
-    def load_state_dict(self, state_dict) -> None:
-        return None
-
-    def register(self, trainer, name: str = "select_stored_keys") -> None:
-        trainer.register_op("batch_process", self)
-        trainer.register_module(name, self)
