@@ -2,13 +2,6 @@
 
 Installed as a console script (``torchrl-dali train --preset cpu``) and runnable as
 ``python -m torchrl_dali ...``; ``examples/<command>.py`` call the same ``main``.
-
->>> from torchrl_dali.cli import COMMANDS, main
->>> sorted(COMMANDS)
-['analyse', 'evaluate', 'study', 'sweep', 'train']
->>> main(["fly"])
-torchrl-dali: unknown command 'fly'; allowed commands are analyse, evaluate, study, sweep, train
-2
 """
 
 from __future__ import annotations
@@ -49,16 +42,14 @@ def main(argv: list[str] | None = None) -> int:
     Examples:
         >>> from torchrl_dali.cli import main
         >>> main(["fly"])  # bad input: a message naming it, exit status 2
-        torchrl-dali: unknown command 'fly'; allowed commands are ...
+        torchrl-dali: unknown command 'fly'; allowed commands are analyse, evaluate, study, sweep, train
         2
     """
     argv = sys.argv[1:] if argv is None else list(argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
-    command, rest = argv[0], argv[1:]
-    if command not in COMMANDS:
-        print(f"torchrl-dali: unknown command {command!r}; allowed commands are {', '.join(sorted(COMMANDS))}")
+    if argv[0] not in COMMANDS:
+        print(f"torchrl-dali: unknown command {argv[0]!r}; allowed commands are {', '.join(sorted(COMMANDS))}")
         return 2
-    module = importlib.import_module(f"torchrl_dali.cli.{command}")
-    return module.main(rest)
+    return importlib.import_module(f"torchrl_dali.cli.{argv[0]}").main(argv[1:])

@@ -16,56 +16,54 @@ argparse.ArgumentError: argument --episodes: must be an integer >= 1, got '0'
 from __future__ import annotations
 
 import argparse
+import sys
 
-__all__ = ["at_least", "fraction", "max_episode_steps", "threads"]
+__all__ = ["add_overrides", "at_least", "fail", "fraction", "max_episode_steps", "threads"]
+
+
+def _checked(convert, ok, allowed: str, name: str):
+    """A ``type=`` function: ``convert(value)`` if it succeeds and is ``ok``, else an error naming ``allowed``."""
+
+    def parse(value: str):
+        try:
+            result = convert(value)
+        except ValueError:
+            result = None
+        if result is None or not ok(result):
+            raise argparse.ArgumentTypeError(f"must be {allowed}, got {value!r}")
+        return result
+
+    parse.__name__ = name
+    return parse
 
 
 def at_least(minimum: int):
     """An ``int`` type that refuses values below ``minimum``."""
-
-    def parse(value: str) -> int:
-        try:
-            number = int(value)
-        except ValueError:
-            number = None
-        if number is None or number < minimum:
-            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value!r}")
-        return number
-
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
+    return _checked(int, lambda n: n >= minimum, f"an integer >= {minimum}", f"integer >= {minimum}")
 
 
-def threads(value: str) -> int:
-    """``--threads``: a positive integer (torch threads of this process)."""
-    try:
-        number = int(value)
-    except ValueError:
-        number = None
-    if number is None or number < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive number of threads (>= 1), got {value!r}")
-    return number
+#: ``--threads``: a positive integer (torch threads of this process).
+threads = _checked(int, lambda n: n >= 1, "a positive number of threads (>= 1)", "threads")
+#: A float strictly between 0 and 1.
+fraction = _checked(float, lambda x: 0.0 < x < 1.0, "a fraction in (0, 1)", "fraction")
 
 
-def fraction(value: str) -> float:
-    """A float strictly between 0 and 1."""
-    try:
-        number = float(value)
-    except ValueError:
-        number = None
-    if number is None or not 0.0 < number < 1.0:
-        raise argparse.ArgumentTypeError(f"must be a fraction in (0, 1), got {value!r}")
-    return number
+_steps = _checked(lambda v: v if v == "run" else int(v), lambda s: s == "run" or s >= 1,
+                  "'run', 'full' or a positive integer", "steps")  # fmt: skip
 
 
 def max_episode_steps(value: str):
     """``'run'`` (as the run was trained), ``'full'`` (``None``: the task's full episodes) or a positive int."""
-    if value in ("run", "full"):
-        return "run" if value == "run" else None
-    try:
-        steps = int(value)
-    except ValueError:
-        steps = None
-    if steps is None or steps < 1:
-        raise argparse.ArgumentTypeError(f"must be 'run', 'full' or a positive integer, got {value!r}")
-    return steps
+    return None if value == "full" else _steps(value)
+
+
+def add_overrides(parser: argparse.ArgumentParser) -> None:
+    """``--set KEY=VALUE`` (repeatable) into ``args.overrides``: config fields of the runs."""
+    text = "override a config field, e.g. --set agent.horizon=10"
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=text)
+
+
+def fail(error, code: int = 2) -> int:
+    """Prints ``error: <error>`` to stderr; returns the exit status ``code`` (2: bad input)."""
+    print(f"error: {error}", file=sys.stderr)
+    return code

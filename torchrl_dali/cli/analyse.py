@@ -7,8 +7,8 @@
     torchrl-dali analyse counterfactual runs/walker --out analyses/w --actions policy
 
 ``encoder`` measures whether the run's context encoder learnt the context: its trained and initial
-weights on a fixed dataset of random-action episodes (probe R², the forward model's context-swap
-ratio, ĉ's spread; :mod:`torchrl_dali.cli.analyse_encoder`).
+weights on the fixed random-action dataset of :mod:`torchrl_dali.evaluation.encoder_instrument` (probe R², the
+forward model's context-swap ratio, ĉ's spread); writes OUT/encoder.csv and OUT/encoder.json (the headline figures).
 
 ``probe`` runs the trained acting policy along evaluation episodes, keeps ``ĉ_t`` (DALI) and the
 recurrent state ``h_t`` (every variant), fits ridge probes to the ground-truth context on
@@ -34,6 +34,7 @@ checkpoint and weights digest, and the code and machine it ran on (:mod:`torchrl
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -42,8 +43,7 @@ from typing import TYPE_CHECKING
 
 from torchrl_dali._constants import ACTIONS, DECODER_CONTEXTS, REGIMES, SIGNS
 from torchrl_dali._optional import require_extra
-from torchrl_dali.cli import analyse_encoder
-from torchrl_dali.cli._args import at_least, fraction, max_episode_steps, threads
+from torchrl_dali.cli._args import at_least, fail, fraction, max_episode_steps, threads
 from torchrl_dali.provenance import append_provenance
 from torchrl_dali.threads import set_threads
 
@@ -63,88 +63,58 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="torchrl-dali analyse", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="analysis", required=True)
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("run", help="run directory or checkpoint file")
-    common.add_argument("--out", required=True, help="output folder")
-    common.add_argument("--task", default=None, help="refuse a run of another task")
-    common.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse another modality")
-    common.add_argument(
-        "--contexts",
-        default=None,
-        help="evaluation, quick, a set name or a .json / .csv grid (default: probe the 84-context grid, "
-        "counterfactual the task's default context)",
-    )
-    common.add_argument(
-        "--quick",
-        action="store_true",
-        help="CPU preset: probe 4 contexts per regime; counterfactual every 50th step, 120 start states, 100 resamples",
-    )
-    common.add_argument(
-        "--episodes",
-        type=at_least(1),
-        default=None,
-        help="episodes per context (default: probe 1; counterfactual enough for 2,500 start states, --quick 120)",
-    )
-    common.add_argument(
-        "--max-episode-steps", default="run", type=max_episode_steps, help="'run' (default), 'full' or agent steps"
-    )
-    common.add_argument("--seed", type=int, default=0)
-    common.add_argument("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
+    add = common.add_argument
+    add("run", help="run directory or checkpoint file")
+    add("--out", required=True, help="output folder")
+    add("--task", default=None, help="refuse a run of another task")
+    add("--modality", default=None, choices=["featurized", "pixels"], help="refuse another modality")
+    contexts = "evaluation, quick, a set name or a .json / .csv grid (default: probe the 84-context grid, "
+    add("--contexts", default=None, help=contexts + "counterfactual the task's default context)")
+    quick = "CPU preset: probe 4 contexts per regime; counterfactual every 50th step, 120 start states, 100 resamples"
+    add("--quick", action="store_true", help=quick)
+    episodes = "episodes per context (default: probe 1; counterfactual enough for 2,500 start states, --quick 120)"
+    add("--episodes", type=at_least(1), default=None, help=episodes)
+    add("--max-episode-steps", default="run", type=max_episode_steps, help="'run' (default), 'full' or agent steps")
+    add("--seed", type=int, default=0)
+    add("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     probe = sub.add_parser("probe", parents=[common], help="ridge probes of ĉ_t and h_t", description=_about("probe"))
-    probe.add_argument("--windows", type=at_least(1), nargs="+", default=None, help="K' to re-encode ĉ with")
-    probe.add_argument(
-        "--fit-contexts",
-        type=at_least(0),
-        default=None,
-        help="fit the probes on this many of the run's training contexts and evaluate on every grid context "
-        "(default 20, --quick 4; 0: fit on a split of the grid's Interpolate contexts, see --holdout)",
-    )
-    probe.add_argument(
-        "--holdout", type=fraction, default=0.3, help="held-out fraction of Interpolate contexts, in (0, 1)"
-    )
-    probe.add_argument(
-        "--initial-encoder",
-        action="store_true",
-        help="also probe c_hat_initial: ĉ from the run's encoder with its initial weights, same windows (DALI)",
-    )
-    cf = sub.add_parser(
-        "counterfactual",
-        parents=[common],
-        help="counterfactual imagination, classifier AUCs",
-        description=_about("counterfactual"),
-    )
-    cf.add_argument("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
-    cf.add_argument(
-        "--actions",
-        default="zero",
-        choices=list(ACTIONS),
-        help="imagined actions: zeros, the trained actor's, or the episode's recorded ones (the authors' code)",
-    )
-    cf.add_argument("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
-    cf.add_argument(
-        "--sign",
-        default="constant",
-        choices=list(SIGNS),
-        help="constant: ĉ_j + Δ (the paper); random: ĉ_j ± Δ with a random sign per imagined step (the authors' code)",
-    )
-    cf.add_argument(
-        "--decoder-context",
-        default="shifted",
-        choices=list(DECODER_CONTEXTS),
-        help="what a deep model's decoder reads: the shifted ĉ (the paper) or the start state's own ĉ, so that the "
-        "shift acts through the imagined dynamics only (shallow models: the same)",
-    )
-    cf.add_argument(
-        "--stride", type=at_least(1), default=None, help="steps between start states of an episode (10; --quick 50)"
-    )
-    cf.add_argument("--first-step", type=at_least(0), default=None, help="first start step (default K - 1)")
-    cf.add_argument("--folds", type=at_least(2), default=5, help="cross-validation folds (default 5)")
-    cf.add_argument(
-        "--bootstrap", type=at_least(1), default=None, help="bootstrap resamples of the AUC (500; --quick 100)"
-    )
-    cf.add_argument(
-        "--permutations", type=at_least(1), default=None, help="permutation-test iterations (1000; --quick 100)"
-    )
-    analyse_encoder.add_parser(sub, at_least, threads)
+    add = probe.add_argument
+    add("--windows", type=at_least(1), nargs="+", default=None, help="K' to re-encode ĉ with")
+    fit = "fit the probes on this many of the run's training contexts and evaluate on every grid context "
+    fit += "(default 20, --quick 4; 0: fit on a split of the grid's Interpolate contexts, see --holdout)"
+    add("--fit-contexts", type=at_least(0), default=None, help=fit)
+    add("--holdout", type=fraction, default=0.3, help="held-out fraction of Interpolate contexts, in (0, 1)")
+    initial = "also probe c_hat_initial: ĉ from the run's encoder with its initial weights, same windows (DALI)"
+    add("--initial-encoder", action="store_true", help=initial)
+    about = "counterfactual imagination, classifier AUCs"
+    cf = sub.add_parser("counterfactual", parents=[common], help=about, description=_about("counterfactual"))
+    add = cf.add_argument
+    add("--horizon", type=at_least(1), default=64, help="imagined steps H (default 64)")
+    actions = "imagined actions: zeros, the trained actor's, or the episode's recorded ones (the authors' code)"
+    add("--actions", default="zero", choices=list(ACTIONS), help=actions)
+    add("--multiples", type=float, nargs="+", default=[1.0], help="Δ in units of σ(ĉ_j)")
+    sign = "constant: ĉ_j + Δ (the paper); random: ĉ_j ± Δ with a random sign per imagined step (the authors' code)"
+    add("--sign", default="constant", choices=list(SIGNS), help=sign)
+    decoder = "what a deep model's decoder reads: the shifted ĉ (the paper) or the start state's own ĉ, so that the "
+    decoder += "shift acts through the imagined dynamics only (shallow models: the same)"
+    add("--decoder-context", default="shifted", choices=list(DECODER_CONTEXTS), help=decoder)
+    add("--stride", type=at_least(1), default=None, help="steps between start states of an episode (10; --quick 50)")
+    add("--first-step", type=at_least(0), default=None, help="first start step (default K - 1)")
+    add("--folds", type=at_least(2), default=5, help="cross-validation folds (default 5)")
+    add("--bootstrap", type=at_least(1), default=None, help="bootstrap resamples of the AUC (500; --quick 100)")
+    add("--permutations", type=at_least(1), default=None, help="permutation-test iterations (1000; --quick 100)")
+    about = "the encoder instrument: trained vs initial weights on fixed random-action episodes"
+    description = "Has the run's context encoder learnt the context? Its trained and initial weights on fixed "
+    encoder = sub.add_parser("encoder", help=about, description=description + "random-action episodes.")
+    add = encoder.add_argument
+    add("run", help="run directory or checkpoint file (a featurized DALI run)")
+    add("--out", required=True, help="output folder")
+    add("--task", default=None, help="refuse a run of another task")
+    add("--fit-contexts", type=at_least(4), default=40, help="training-range contexts the probe is fit on (40)")
+    add("--episodes", type=at_least(1), default=2, help="episodes per held-out grid context (2)")
+    add("--seed", type=int, default=0, help="seed of the dataset's actions (0)")
+    add("--cache", default=None, help="dataset cache folder (default $TORCHRL_DALI_CACHE or ~/.cache/torchrl_dali)")
+    add("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     return parser.parse_args(argv)
 
 
@@ -176,10 +146,8 @@ def check_run(run, args) -> None:
 
 
 def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
-    """Start states per episode the counterfactual will take, its first start step and the episode length.
-
-    The rule of :func:`~torchrl_dali.evaluation.agent_counterfactual.counterfactual_starts`, known before any episode.
-    """
+    """Start states per episode the counterfactual will take, its first start step and the episode length (the
+    rule of ``counterfactual_starts``, known before any episode)."""
     from torchrl_dali.envs.factory import DMC_CONTROL_STEPS
 
     config, policy = run.config, run.agent.policy
@@ -194,15 +162,10 @@ def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
 
 
 def plan(run, args) -> tuple[ContextSet, int, int | None]:
-    """The contexts, episodes per context and (counterfactual) start-state stride the analysis will run.
-
-    Probe: the 84-context grid (``--quick``: 4 per regime), one episode each. Counterfactual: the
-    task's default context, enough episodes for :data:`CF_STARTS` start states (``--quick``:
-    :data:`CF_STARTS_QUICK`), one every 10 steps (``--quick``: 50).
-
-    Raises:
-        ValueError: counterfactual start states too few for the cross-validation folds.
-    """
+    """The contexts, episodes per context and (counterfactual) start-state stride the analysis will run: for the
+    probe the grid (``--quick``: 4 per regime), one episode each; for the counterfactual the default context,
+    enough episodes for :data:`CF_STARTS` start states, one every 10 steps (``--quick``: 120, every 50).
+    ``ValueError``: too few start states for the folds."""
     from torchrl_dali.evaluation.grid_evaluation import load_contexts
     from torchrl_dali.evaluation.zero_shot import select_contexts
 
@@ -267,12 +230,11 @@ def training_contexts(run, args) -> list[dict[str, float]]:
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.analysis == "encoder":
-        return analyse_encoder.main(args)
+        return encoder_main(args)
     try:
         require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
     except ImportError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     from torchrl_dali.envs.contexts import ContextSet
     from torchrl_dali.evaluation.agent_counterfactual import analyse_counterfactuals
     from torchrl_dali.evaluation.agent_probe import plot_agent_probe, probe_agent
@@ -293,15 +255,9 @@ def main(argv=None) -> int:
         if fit_contexts:
             contexts = ContextSet(run.task, [*fit_contexts, *contexts])
             indices = [FIT_SEED_OFFSET + i for i in range(len(fit_contexts))] + indices
-        rollouts = collect_agent_rollouts(
-            run,
-            contexts,
-            episodes=episodes,
-            max_episode_steps=args.max_episode_steps,
-            seed=args.seed,
-            keep_observations=args.analysis == "counterfactual",
-            context_indices=indices,
-        )
+        rollouts = collect_agent_rollouts(run, contexts, episodes=episodes, max_episode_steps=args.max_episode_steps,
+                                          seed=args.seed, keep_observations=args.analysis == "counterfactual",
+                                          context_indices=indices)  # fmt: skip
         print(
             f"{run.label} ({run.task}, {run.modality}): {rollouts.num_episodes} episodes of {rollouts.num_steps} "
             f"steps in {time.monotonic() - start:.0f} s",
@@ -310,14 +266,8 @@ def main(argv=None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         if args.analysis == "probe":
             fit = [i >= FIT_SEED_OFFSET for i in rollouts.context_index] if fit_contexts else None
-            report = probe_agent(
-                rollouts,
-                windows=args.windows,
-                holdout=args.holdout,
-                seed=args.seed,
-                fit_episodes=fit,
-                initial_encoder=initial,
-            )
+            report = probe_agent(rollouts, windows=args.windows, holdout=args.holdout, seed=args.seed,
+                                 fit_episodes=fit, initial_encoder=initial)  # fmt: skip
             where = f"{len(fit_contexts)} training contexts" if fit_contexts else "a split of the Interpolate contexts"
             print(f"probes fit on {where}")
             report.scores.to_csv(out / "probe.csv", index=False)
@@ -331,22 +281,13 @@ def main(argv=None) -> int:
             print(R2_NOTE)
             print(f"wrote {out / 'probe.csv'}, {out / 'probe_by_step.csv'}, {figure}")
         else:
-            analysis = analyse_counterfactuals(
-                run,
-                rollouts,
-                out,
-                horizon=args.horizon,
-                actions=args.actions,
-                multiples=tuple(args.multiples),
-                sign=args.sign,
-                decoder_context=args.decoder_context,
-                first_step=args.first_step,
-                stride=stride,
-                folds=args.folds,
-                bootstrap=_or(args.bootstrap, 100 if args.quick else 500),
-                permutations=_or(args.permutations, 100 if args.quick else 1000),
-                seed=args.seed,
-            )
+            resamples = dict(bootstrap=_or(args.bootstrap, 100 if args.quick else 500),
+                             permutations=_or(args.permutations, 100 if args.quick else 1000))  # fmt: skip
+            analysis = analyse_counterfactuals(run, rollouts, out, horizon=args.horizon, actions=args.actions,
+                                               multiples=tuple(args.multiples), sign=args.sign,
+                                               decoder_context=args.decoder_context, first_step=args.first_step,
+                                               stride=stride, folds=args.folds, seed=args.seed,
+                                               **resamples)  # fmt: skip
             print(
                 f"{len(analysis.starts.context)} start states, horizon {args.horizon}, actions {args.actions}, "
                 f"sign {args.sign}, decoder context {args.decoder_context}"
@@ -356,9 +297,75 @@ def main(argv=None) -> int:
         argv = list(sys.argv[1:] if argv is None else argv)
         append_provenance(out, "analyse", argv=argv, run=str(run.state_path), weights=weights_digest(run.agent))
     except (RunLoadError, ValueError, KeyError) as error:
-        print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
-        return 2
+        return fail(error.args[0] if error.args else error)
     print(f"done in {time.monotonic() - start:.0f} s")
+    return 0
+
+
+#: The encoder instrument's figures printed and kept in encoder.json (Interpolate and Extrapolate each).
+ENCODER_HEADLINE = ("r2_episode", "swap_ratio", "zero_ratio", "spread_between_within")
+
+
+def encoder_summary(rows: list[dict]) -> dict:
+    """``{weights: {split: {metric[/factor]: value}}}`` of the headline figures."""
+    out: dict = {}
+    for row in rows:
+        if row["metric"] not in ENCODER_HEADLINE:
+            continue
+        name = row["metric"] + (f"/{row['factor']}" if row["factor"] else "")
+        out.setdefault(row["weights"], {}).setdefault(row["split"], {})[name] = row["value"]
+    return out
+
+
+def encoder_table(rows: list[dict]) -> str:
+    """The headline figures, trained next to initial, one line per split and figure."""
+    figures = encoder_summary(rows)
+    lines = [f"{'split':<12} {'figure':<32} {'trained':>9} {'initial':>9}"]
+    for split, values in figures.get("trained", {}).items():
+        for name, value in values.items():
+            initial = figures.get("initial", {}).get(split, {}).get(name, float("nan"))
+            lines.append(f"{split:<12} {name:<32} {value:>9.3f} {initial:>9.3f}")
+    return "\n".join(lines)
+
+
+ENCODER_NOTE = """\
+r2_episode: per-episode ridge R² of the probe ĉ -> context, fit on training-range contexts (0: a constant guess).
+swap_ratio: L_FD with another context's mean ĉ / with the episode's own (1.0: the forward model ignores the context).
+spread_between_within: ĉ's std between episodes / within them (above 1: ĉ follows the context more than the state).
+initial: the same run's encoder and forward model at their initial weights, same token and delta statistics."""
+
+
+def encoder_main(args) -> int:
+    """``torchrl-dali analyse encoder``: the run's context group, trained and initial, on the fixed dataset."""
+    from torchrl_dali.evaluation.encoder_instrument import EncoderDataSpec, analyse_encoder, encoder_dataset
+    from torchrl_dali.evaluation.runs import RunLoadError, load_run, weights_digest
+
+    set_threads(args.threads)
+    start = time.monotonic()
+    out = Path(args.out)
+    try:
+        run = load_run(args.run, task=args.task)
+        spec = EncoderDataSpec.of_run(run.config, fit_contexts=args.fit_contexts, heldout_episodes=args.episodes,
+                                      seed=args.seed)  # fmt: skip
+        data = None
+        if run.agent.forward_model is not None and run.modality == "featurized":  # else analyse_encoder says why
+            data = encoder_dataset(spec, cache_dir=args.cache)
+        rows = analyse_encoder(run, data, spec=spec)
+    except (RunLoadError, ValueError, KeyError) as error:
+        return fail(error.args[0] if error.args else error)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "encoder.csv", "w") as f:
+        f.write("weights,split,metric,factor,value\n")
+        for row in rows:
+            f.write(f"{row['weights']},{row['split']},{row['metric']},{row['factor']},{row['value']!r}\n")
+    figures = {"run": str(run.path), "env_steps": run.env_steps, "dataset": spec.key(), **encoder_summary(rows)}
+    (out / "encoder.json").write_text(json.dumps(figures, indent=2) + "\n")
+    print(f"{run.label} ({run.task}) at {run.env_steps} env steps; dataset {spec.key()}")
+    print(encoder_table(rows))
+    print(ENCODER_NOTE)
+    argv = list(sys.argv[1:])
+    append_provenance(out, "analyse", argv=argv, run=str(run.state_path), weights=weights_digest(run.agent))
+    print(f"wrote {out / 'encoder.csv'}, {out / 'encoder.json'} in {time.monotonic() - start:.0f} s")
     return 0
 
 

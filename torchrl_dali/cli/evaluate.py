@@ -25,7 +25,7 @@ from pathlib import Path
 
 from torchrl_dali._constants import DEFAULT_REPS, REGIMES
 from torchrl_dali._optional import require_extra
-from torchrl_dali.cli._args import at_least, max_episode_steps, threads
+from torchrl_dali.cli._args import at_least, fail, max_episode_steps, threads
 from torchrl_dali.threads import set_threads
 
 # torch, torchrl and the evaluation load in main: --help and bad arguments answer at once.
@@ -33,42 +33,33 @@ from torchrl_dali.threads import set_threads
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="torchrl-dali evaluate", description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="*", metavar="RUN", help="run directory, checkpoint file, or LABEL=PATH")
-    parser.add_argument("--out", required=True, help="output folder (an evaluation there is resumed)")
-    parser.add_argument("--task", default=None, help="refuse runs of another task (default: the runs')")
-    parser.add_argument("--modality", default=None, choices=["featurized", "pixels"], help="refuse other modalities")
-    parser.add_argument(
-        "--contexts", default=None, help="evaluation (default, 84 contexts), quick, a set name, or a .json / .csv grid"
-    )
-    parser.add_argument(
-        "--episodes", type=at_least(1), default=None, help="episodes per context (default 50; --quick: 2)"
-    )
-    parser.add_argument("--quick", action="store_true", help="CPU preset: 2 contexts per regime, 2 episodes")
-    parser.add_argument(
-        "--max-episode-steps",
-        default="run",
-        type=max_episode_steps,
-        help="'run' (default: as the runs were trained; full episodes for paper runs), 'full', or agent steps",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
-    parser.add_argument("--workers", type=at_least(1), default=1, help="processes (default 1; see docs/evaluation.md)")
-    parser.add_argument("--envs", type=at_least(1), default=16, help="envs per process stepped together (default 16)")
-    parser.add_argument("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
-    parser.add_argument(
+    add = parser.add_argument
+    add("runs", nargs="*", metavar="RUN", help="run directory, checkpoint file, or LABEL=PATH")
+    add("--out", required=True, help="output folder (an evaluation there is resumed)")
+    add("--task", default=None, help="refuse runs of another task (default: the runs')")
+    add("--modality", default=None, choices=["featurized", "pixels"], help="refuse other modalities")
+    add("--contexts", default=None, help="evaluation (default, 84 contexts), quick, a set name, or a .json / .csv grid")
+    add("--episodes", type=at_least(1), default=None, help="episodes per context (default 50; --quick: 2)")
+    add("--quick", action="store_true", help="CPU preset: 2 contexts per regime, 2 episodes")
+    steps = "'run' (default: as the runs were trained; full episodes for paper runs), 'full', or agent steps"
+    add("--max-episode-steps", default="run", type=max_episode_steps, help=steps)
+    add("--seed", type=int, default=0, help="evaluation seed (episode seeds derive from it)")
+    add("--workers", type=at_least(1), default=1, help="processes (default 1; see docs/evaluation.md)")
+    add("--envs", type=at_least(1), default=16, help="envs per process stepped together (default 16)")
+    add("--no-random", action="store_true", help="skip the random policy (no normalised scores)")
+    reference = "the normalised score's reference return: a number (default 1000) or a .csv / .json of per-context "
+    add(
         "--reference",
         default="1000",
-        help="the normalised score's reference return: a number (default 1000) or a .csv / .json of per-context "
-        "expert returns (columns task, the context features, reference_return)",
+        help=reference + "expert returns (columns task, the context features, reference_return)",
     )
-    parser.add_argument(
-        "--reps", type=at_least(1), default=DEFAULT_REPS, help=f"bootstrap resamples (default {DEFAULT_REPS})"
-    )
-    parser.add_argument("--variants", nargs="+", default=None, help="variants (labels) to report, in plot order")
-    parser.add_argument("--regimes", nargs="+", default=None, choices=list(REGIMES), help="regimes to report")
-    parser.add_argument("--poi-variant", default=None, help="PoI of this variant against the others (default: pairs)")
-    parser.add_argument("--report-only", action="store_true", help="no episodes: report OUT/results.jsonl")
-    parser.add_argument("--no-report", action="store_true", help="evaluate only")
-    parser.add_argument("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
+    add("--reps", type=at_least(1), default=DEFAULT_REPS, help=f"bootstrap resamples (default {DEFAULT_REPS})")
+    add("--variants", nargs="+", default=None, help="variants (labels) to report, in plot order")
+    add("--regimes", nargs="+", default=None, choices=list(REGIMES), help="regimes to report")
+    add("--poi-variant", default=None, help="PoI of this variant against the others (default: pairs)")
+    add("--report-only", action="store_true", help="no episodes: report OUT/results.jsonl")
+    add("--no-report", action="store_true", help="evaluate only")
+    add("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     return parser.parse_args(argv)
 
 
@@ -80,7 +71,7 @@ def _split_run(spec: str) -> tuple[str | None, str]:
 
 
 def _reference(value: str):
-    """A number, or the per-context expert returns of a ``.csv`` / ``.json`` file."""
+    """``--reference``: a number, or the per-context expert returns of a ``.csv`` / ``.json`` file."""
     try:
         return float(value)
     except ValueError:
@@ -101,8 +92,7 @@ def main(argv=None) -> int:
     try:
         require_extra("eval")  # the tables, reports and classifiers: fail now, not after the episodes
     except ImportError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     from torchrl_dali.evaluation.grid_evaluation import LOG_FILE, evaluate_runs, load_contexts
     from torchrl_dali.evaluation.reports import check_planned_report, report_from_file, write_reports
     from torchrl_dali.evaluation.runs import RunLoadError, load_run, training_logs
@@ -113,37 +103,31 @@ def main(argv=None) -> int:
     try:
         reference = _reference(args.reference)
     except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     report_kwargs = dict(variants=args.variants, regimes=args.regimes, poi_variant=args.poi_variant, reps=args.reps)
     set_threads(args.threads)
     if args.report_only:
         try:
             files = report_from_file(out / LOG_FILE, out, reference=reference, **report_kwargs)
         except (FileNotFoundError, KeyError, ValueError) as error:
-            print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
-            return 2
+            return fail(error.args[0] if error.args else error)
         print("\n".join(f"wrote {path}" for path in files.values()))
         return 0
     start = time.monotonic()
     try:
-        runs = []
-        for spec in args.runs:
-            label, path = _split_run(spec)
-            runs.append(load_run(path, task=args.task, modality=args.modality, label=label))
+        runs = [
+            load_run(path, task=args.task, modality=args.modality, label=label)
+            for label, path in map(_split_run, args.runs)
+        ]
         task = args.task or (runs[0].task if runs else None)
         if task is None:
             raise ValueError("give at least one RUN (or --task to evaluate the random policy only)")
         contexts = load_contexts(task, "quick" if args.quick and args.contexts is None else args.contexts)
         episodes = args.episodes or (2 if args.quick else 50)
         if not args.no_report:
-            check_planned_report(
-                labels=[r.label for r in runs],
-                regimes=contexts.regimes,
-                variants=args.variants,
-                asked_regimes=args.regimes,
-                poi_variant=args.poi_variant,
-            )
+            labels = [r.label for r in runs]
+            check_planned_report(labels=labels, regimes=contexts.regimes, variants=args.variants,
+                                 asked_regimes=args.regimes, poi_variant=args.poi_variant)  # fmt: skip
             if not runs or args.no_random:
                 raise ValueError("the report needs at least one run and the random policy (drop --no-random)")
         print(
@@ -151,26 +135,14 @@ def main(argv=None) -> int:
             f"{episodes} episodes{'' if args.no_random else ' (+ the random policy)'} -> {out}",
             flush=True,
         )
-        result = evaluate_runs(
-            runs,
-            out,
-            task=task,
-            contexts=contexts,
-            episodes=episodes,
-            max_episode_steps=args.max_episode_steps,
-            seed=args.seed,
-            random_policy=not args.no_random,
-            reference=reference,
-            workers=args.workers,
-            envs=args.envs,
-            progress=lambda line: print(line, flush=True),
-        )
+        result = evaluate_runs(runs, out, task=task, contexts=contexts, episodes=episodes, seed=args.seed,
+                               max_episode_steps=args.max_episode_steps, random_policy=not args.no_random,
+                               reference=reference, workers=args.workers, envs=args.envs,
+                               progress=lambda line: print(line, flush=True))  # fmt: skip
     except RunLockedError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return EXIT_LOCKED
+        return fail(error, EXIT_LOCKED)
     except (RunLoadError, ValueError, KeyError, FileNotFoundError) as error:
-        print(f"error: {error.args[0] if error.args else error}", file=sys.stderr)
-        return 2
+        return fail(error.args[0] if error.args else error)
     elapsed = time.monotonic() - start
     print(f"ran {result.ran} episodes in {elapsed:.0f} s; the table has {len(result.table)} rows")
     table = result.table
@@ -182,14 +154,12 @@ def main(argv=None) -> int:
         return 0
     curves: dict[str, list] = {}
     for run in runs:
-        log = training_logs(run)
-        if log is not None:
+        if (log := training_logs(run)) is not None:
             curves.setdefault(run.label, []).append(log)
     try:
         files = write_reports(table, out, learning_curves=curves, **report_kwargs)
     except (KeyError, ValueError) as error:
-        print(f"error: {result.log.path}: {error.args[0] if error.args else error}", file=sys.stderr)
-        return 2
+        return fail(f"{result.log.path}: {error.args[0] if error.args else error}")
     print("\n".join(f"wrote {path}" for path in result.files.values()))
     print("\n".join(f"wrote {path}" for path in files.values()))
     return 0

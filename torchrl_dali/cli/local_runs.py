@@ -1,23 +1,17 @@
 """The local sweep's children: each run in its own process group, none outliving the driver.
 
-- every command starts in a new session (``start_new_session``): a Ctrl-C in the terminal reaches
-  the driver only, which passes it on;
-- on Linux, the child asks the kernel (``prctl(PR_SET_PDEATHSIG)``) for a SIGTERM when the driver
-  dies, ``kill -9`` included: ``torchrl-dali train`` then stops before its next update or at the end of
-  the batch it collects, with a checkpoint there (mid-episode if need be), and a rerun of the sweep
-  finds no orphan (while the child is still stopping, the rerun sees its run directory locked and
-  reports it as running);
-- the driver's first SIGINT / SIGTERM / SIGHUP sends SIGTERM to each running command and waits for
-  them (no new command starts); a second one kills their process groups; when a command exits, what
-  it left in its group is killed too.
-
-A command that exits may bring follow-up jobs (``then``), which run before those not yet started:
-the study evaluates each run as soon as it is trained. Jobs of one ``group`` run one at a time
-(an evaluation folder has a single writer).
+Every command starts in a new session (a Ctrl-C in the terminal reaches the driver only, which passes it on)
+and, on Linux, asks the kernel (``prctl(PR_SET_PDEATHSIG)``) for a SIGTERM when the driver dies, ``kill -9``
+included: ``torchrl-dali train`` then stops at its next checkpoint and a rerun of the sweep finds no orphan.
+The driver's first SIGINT / SIGTERM / SIGHUP sends SIGTERM to each running command and waits (no new command
+starts); a second one kills their process groups; what an exited command left in its group is killed too.
+A command that exits may bring follow-up jobs (``then``), run before those not yet started (the study
+evaluates each run as soon as it is trained); jobs of one ``group`` run one at a time.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -56,10 +50,8 @@ def parent_death_signal(sig: int = signal.SIGTERM) -> Callable[[], None] | None:
 
 
 def _kill_group(pgid: int, sig: int = signal.SIGKILL) -> None:
-    try:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
         os.killpg(pgid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
 
 
 class Job(NamedTuple):
@@ -71,29 +63,14 @@ class Job(NamedTuple):
 
 
 class LocalRuns:
-    """Runs ``(run_dir, command[, group])`` items, ``jobs`` at a time, each appending to ``run_dir/stdout.log``.
+    """Runs ``(run_dir, command[, group])`` items (:class:`Job` or tuples), ``jobs`` at a time, each appending
+    to ``run_dir/stdout.log``; ``say`` gets lines for the user, ``poll``: seconds between checks; ``then(run_dir,
+    exit status)`` may return jobs to run next (none after a stop signal). After :meth:`run`, :attr:`codes` maps
+    each run_dir to its exit status (negative: killed by that signal), :attr:`stopped_by` is the first stop
+    signal or ``None``."""
 
-    Args:
-        items: the runs (:class:`Job` or plain tuples).
-        jobs: how many run at once.
-        say: called with a line of text for the user.
-        poll: seconds between checks of the children.
-        then: called with ``(run_dir, exit status)`` when a command exits; the jobs it returns run
-            next, before the items not started yet (none after a stop signal).
-
-    Attributes:
-        codes: ``run_dir -> exit status`` of each command that ran (negative: killed by that signal).
-        stopped_by: the first stop signal received, or ``None``.
-    """
-
-    def __init__(
-        self,
-        items: Sequence[tuple],
-        jobs: int,
-        say: Callable[[str], None] = print,
-        poll: float = 0.2,
-        then: Callable[[Path, int], Sequence[tuple]] | None = None,
-    ):
+    def __init__(self, items: Sequence[tuple], jobs: int, say: Callable[[str], None] = print, poll: float = 0.2,
+                 then: Callable[[Path, int], Sequence[tuple]] | None = None):  # fmt: skip
         self.items, self.jobs, self.say, self.poll = [Job(*item) for item in items], max(1, jobs), say, poll
         self.then = then
         self.codes: dict[Path, int] = {}
@@ -108,25 +85,17 @@ class LocalRuns:
     def _start(self, run_dir: Path, command: list[str]) -> subprocess.Popen:
         run_dir.mkdir(parents=True, exist_ok=True)
         with open(run_dir / "stdout.log", "a") as log:
-            return subprocess.Popen(
-                command,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                start_new_session=True,
-                preexec_fn=parent_death_signal(signal.SIGTERM),
-            )
+            return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, preexec_fn=parent_death_signal(signal.SIGTERM))  # fmt: skip
 
     def _on_signal(self, signum, frame) -> None:
         self._signals.append(signum)
         for _, proc in self._running.values():
-            if len(self._signals) == 1:
-                try:
-                    proc.send_signal(signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-            else:
+            if len(self._signals) > 1:
                 _kill_group(proc.pid)
+                continue
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGTERM)
 
     def run(self) -> LocalRuns:
         pending = list(self.items)
@@ -142,13 +111,9 @@ class LocalRuns:
                 if self._signals and told < len(self._signals):
                     told = len(self._signals)
                     name = signal.Signals(self._signals[-1]).name
-                    if told == 1:
-                        self.say(
-                            f"{name}: stopping {len(self._running)} running run(s) at their next checkpoint "
-                            f"(again to kill them); {len(pending)} not started"
-                        )
-                    else:
-                        self.say(f"{name}: killing {len(self._running)} run(s)")
+                    stopping = f"stopping {len(self._running)} running run(s) at their next checkpoint (again to "
+                    stopping += f"kill them); {len(pending)} not started"
+                    self.say(f"{name}: {stopping if told == 1 else f'killing {len(self._running)} run(s)'}")
                 for run_dir, (_, proc) in list(self._running.items()):
                     code = proc.poll()
                     if code is not None:

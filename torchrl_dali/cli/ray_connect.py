@@ -1,9 +1,7 @@
 """``ray.init`` for the sweep, with a bounded wait and errors that say what to do.
 
-Ray's own behaviour: ``address="auto"`` without a running cluster raises ``ConnectionError``
-("Could not find any running Ray instance"), and an address where no Ray answers is retried
-for a long time. Here an address ``host:port`` (or ``ray://host:port``) is first checked with
-a plain TCP connection, and the whole connection attempt is bounded by ``timeout`` seconds.
+Ray retries an address where no Ray answers for a long time; here an address ``[ray://]host:port`` is first
+checked with a plain TCP connection, and the whole attempt is bounded by ``timeout`` seconds.
 """
 
 from __future__ import annotations
@@ -46,12 +44,8 @@ def _host_port(address: str) -> tuple[str, int] | None:
 
 
 def connect(ray: ModuleType, address: str | None, timeout: float) -> None:
-    """``ray.init(address=address)``; an address other than ``None`` must answer within ``timeout`` s.
-
-    Raises:
-        RayConnectError: no cluster at ``address`` (refused, unreachable, no answer in time, or Ray's
-            own ``ConnectionError``).
-    """
+    """``ray.init(address=address)``; an address other than ``None`` must answer within ``timeout`` s (else a
+    :class:`RayConnectError`: refused, unreachable, no answer in time, or Ray's own ``ConnectionError``)."""
     if address is None:  # start a local Ray: no cluster to reach
         ray.init()
         return

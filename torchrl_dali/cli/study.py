@@ -40,10 +40,12 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from torchrl_dali.cli._args import add_overrides, fail
+from torchrl_dali.provenance import git_state
 
 # the training code (torch, torchrl) loads in the functions that use it: --help answers at once.
 
@@ -64,57 +66,43 @@ JOB_LOGS = "study_jobs"  # under RUNS_DIR: the logs of the evaluations and probe
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="ball_in_cup-catch")
-    parser.add_argument("--contexts", default="double", help="training context set")
-    parser.add_argument("--variants", nargs="+", default=list(STUDY_VARIANTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--phases", nargs="+", default=list(PHASES), choices=PHASES)
-    parser.add_argument("--runs-dir", default=None, help="checkpoints (default runs/study_<task>)")
-    parser.add_argument("--out", default=None, help="results (default docs/results/<domain>_cpu)")
-    parser.add_argument("--budget-minutes", type=float, default=60.0, help="training time of the budget run")
-    parser.add_argument("--budget-interval", type=int, default=5000, help="env steps between budget evaluations")
-    parser.add_argument("--budget-max-steps", type=int, default=200_000, help="env steps the budget run may reach")
-    parser.add_argument("--budget-contexts", type=int, default=5, help="training contexts of the budget evaluations")
-    parser.add_argument("--budget-episodes", type=int, default=2, help="episodes per context there")
-    parser.add_argument("--target", type=float, default=600.0, help="the return the budget run must reach")
-    parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: budget.json's)")
-    parser.add_argument("--eval-contexts", default=None, help="as evaluate --contexts (default: the 84 grid)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per context")
-    parser.add_argument("--reps", type=int, default=None, help="bootstrap resamples (default evaluate's)")
-    parser.add_argument("--probe-episodes", type=int, default=1, help="probe episodes per context")
-    parser.add_argument("--probe-fit-contexts", type=int, default=20, help="training contexts the probe fits on")
-    parser.add_argument("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
-    parser.add_argument("--cf-actions", default="policy", choices=["zero", "policy"])
-    parser.add_argument(
-        "--cf-contexts",
-        default="default",
-        help="as analyse counterfactual --contexts (default: the task's default context, as the authors' code)",
-    )
-    parser.add_argument(
-        "--cf-variants",
-        nargs="+",
-        default=[HEADLINE],
-        help=f"the counterfactual runs on the best seed of these variants (default {HEADLINE})",
-    )
-    parser.add_argument("--cf-episodes", type=int, default=84, help="counterfactual episodes per context")
-    parser.add_argument(
-        "--cf-stride",
-        type=int,
-        default=CF_STRIDE,
-        help=f"steps between start states (default {CF_STRIDE}: with 84 episodes 840 on ball_in_cup's cpu preset, "
-        "the paper 2,500)",
-    )
-    parser.add_argument(
-        "--encoder",
-        action="store_true",
-        help="the report adds the encoder instrument (analyse encoder) of every run with a context encoder",
-    )
-    parser.add_argument("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
-    parser.add_argument("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
-    parser.add_argument("--dry-run", action="store_true", help="print the plan and what is done; run nothing")
+    add = parser.add_argument
+    add("--task", default="ball_in_cup-catch")
+    add("--contexts", default="double", help="training context set")
+    add("--variants", nargs="+", default=list(STUDY_VARIANTS))
+    add("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    add("--preset", default="cpu")
+    add_overrides(parser)
+    add("--phases", nargs="+", default=list(PHASES), choices=PHASES)
+    add("--runs-dir", default=None, help="checkpoints (default runs/study_<task>)")
+    add("--out", default=None, help="results (default docs/results/<domain>_cpu)")
+    add("--budget-minutes", type=float, default=60.0, help="training time of the budget run")
+    add("--budget-interval", type=int, default=5000, help="env steps between budget evaluations")
+    add("--budget-max-steps", type=int, default=200_000, help="env steps the budget run may reach")
+    add("--budget-contexts", type=int, default=5, help="training contexts of the budget evaluations")
+    add("--budget-episodes", type=int, default=2, help="episodes per context there")
+    add("--target", type=float, default=600.0, help="the return the budget run must reach")
+    add("--steps", type=int, default=None, help="env steps per run (default: budget.json's)")
+    add("--eval-contexts", default=None, help="as evaluate --contexts (default: the 84 grid)")
+    add("--episodes", type=int, default=10, help="evaluation episodes per context")
+    add("--reps", type=int, default=None, help="bootstrap resamples (default evaluate's)")
+    add("--probe-episodes", type=int, default=1, help="probe episodes per context")
+    add("--probe-fit-contexts", type=int, default=20, help="training contexts the probe fits on")
+    add("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
+    add("--cf-actions", default="policy", choices=["zero", "policy"])
+    cf = "as analyse counterfactual --contexts (default: the task's default context, as the authors' code)"
+    add("--cf-contexts", default="default", help=cf)
+    cf = f"the counterfactual runs on the best seed of these variants (default {HEADLINE})"
+    add("--cf-variants", nargs="+", default=[HEADLINE], help=cf)
+    add("--cf-episodes", type=int, default=84, help="counterfactual episodes per context")
+    cf = f"steps between start states (default {CF_STRIDE}: with 84 episodes 840 on ball_in_cup's cpu preset, "
+    add("--cf-stride", type=int, default=CF_STRIDE, help=cf + "the paper 2,500)")
+    encoder = "the report adds the encoder instrument (analyse encoder) of every run with a context encoder"
+    add("--encoder", action="store_true", help=encoder)
+    add("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
+    add("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
+    add("--threads", type=int, default=1, help="torch threads per process")
+    add("--dry-run", action="store_true", help="print the plan and what is done; run nothing")
     args = parser.parse_args(argv)
     args.runs_dir = Path(args.runs_dir or f"runs/study_{args.task}")
     args.out = Path(args.out or f"docs/results/{args.task.split('-')[0]}_cpu")  # e.g. docs/results/ball_in_cup_cpu
@@ -129,28 +117,16 @@ def machine() -> dict:
 
 
 def commit() -> dict:
-    """The git commit of this checkout (``None`` outside git) and whether it has uncommitted changes."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, check=True)  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    """The git commit of this checkout (``None`` outside one) and whether it has uncommitted changes."""
+    head, dirty = git_state(Path(__file__).resolve().parents[2])
+    return {"commit": head, "dirty": dirty}
 
 
 def log_phase(out: Path, phase: str, started: float, **extra) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    record = {
-        "phase": phase,
-        "argv": sys.argv,
-        "started": datetime.datetime.fromtimestamp(started, datetime.timezone.utc).isoformat(timespec="seconds"),
-        "seconds": round(time.time() - started, 1),
-        **commit(),
-        **machine(),
-        **extra,
-    }
+    start = datetime.datetime.fromtimestamp(started, datetime.timezone.utc).isoformat(timespec="seconds")
+    seconds = round(time.time() - started, 1)
+    record = {"phase": phase, "argv": sys.argv, "started": start, "seconds": seconds, **commit(), **machine(), **extra}
     with open(out / LOG, "a") as f:
         f.write(json.dumps(record, default=str) + "\n")
 
@@ -159,14 +135,10 @@ def log_phase(out: Path, phase: str, started: float, **extra) -> None:
 def budget_config(args):
     from torchrl_dali.training.config import make_config
 
-    overrides = [
-        f"total_steps={args.budget_max_steps}",
-        f"eval_every={args.budget_interval}",
-        f"eval_contexts={args.budget_contexts}",
-        f"eval_episodes={args.budget_episodes}",
-        f"checkpoint_every={args.budget_interval}",
-        *args.overrides,
-    ]
+    budget = dict(total_steps=args.budget_max_steps, eval_every=args.budget_interval,
+                  eval_contexts=args.budget_contexts, eval_episodes=args.budget_episodes,
+                  checkpoint_every=args.budget_interval)  # fmt: skip
+    overrides = [f"{key}={value}" for key, value in budget.items()] + args.overrides
     return make_config(BASELINE, args.task, contexts=args.contexts, preset=args.preset, seed=0, overrides=overrides)
 
 
@@ -197,20 +169,11 @@ def run_budget(args) -> dict:
     if "random_return" not in budget:
         random = evaluate("random", cfg.task, contexts, episodes=cfg.eval_episodes, action_repeat=cfg.action_repeat,
                           max_episode_steps=cfg.max_episode_steps, seed=cfg.seed + 10_000)  # fmt: skip
-        budget = {
-            "task": cfg.task,
-            "contexts": cfg.contexts,
-            "preset": cfg.preset,
-            "variant": BASELINE,
-            "target": args.target,
-            "budget_minutes": args.budget_minutes,
-            "eval_contexts": cfg.eval_contexts,
-            "eval_episodes": cfg.eval_episodes,
-            "action_repeat": cfg.action_repeat,
-            "random_return": float(sum(r.mean for r in random) / len(random)),
-            "curve": [],
-            "run_dir": str(run_dir),
-        }
+        random_return = float(sum(r.mean for r in random) / len(random))
+        budget = {"task": cfg.task, "contexts": cfg.contexts, "preset": cfg.preset, "variant": BASELINE,
+                  "target": args.target, "budget_minutes": args.budget_minutes, "eval_contexts": cfg.eval_contexts,
+                  "eval_episodes": cfg.eval_episodes, "action_repeat": cfg.action_repeat,
+                  "random_return": random_return, "curve": [], "run_dir": str(run_dir)}  # fmt: skip
     resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
     run = Training(cfg, run_dir, resume=resume, evaluate=evaluate)
     try:
@@ -512,10 +475,9 @@ def _count_lines(path: Path) -> int:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        for name, value in (("--episodes", args.episodes), ("--jobs", args.jobs), ("--budget-interval",
-                            args.budget_interval)):  # fmt: skip
-            if value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
+        for name in ("episodes", "jobs", "budget_interval"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
         if args.budget_minutes <= 0:
             raise ValueError(f"--budget-minutes must be positive, got {args.budget_minutes}")
         known = (*STUDY_VARIANTS, "crssm-d", "dali-d", "dali-d-x", *CONTROLS)
@@ -527,8 +489,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--cf-variants {stray} are not among --variants {args.variants}")
         lines = plan(args)
     except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     print("\n".join(lines), flush=True)
     if args.dry_run:
         return 0
@@ -537,18 +498,11 @@ def main(argv=None) -> int:
             started = time.time()
             budget = run_budget(args)
             log_phase(args.out, "budget", started, reached_at=budget.get("reached_at"), steps=budget.get("steps"))
-            reached = budget.get("reached_at")
-            print(
-                f"budget: random {budget['random_return']:.1f}; "
-                + (
-                    f"reached {args.target:g} at {reached} env steps"
-                    if reached
-                    else f"did not reach {args.target:g} (last: {budget['curve'][-1] if budget['curve'] else None}): "
-                    f"consider --task walker-walk"
-                )  # fmt: skip
-            )
-        rest = [p for p in ("train", "evaluate", "report") if p in args.phases]
-        if not rest:
+            reached, last = budget.get("reached_at"), budget["curve"][-1] if budget["curve"] else None
+            outcome = f"did not reach {args.target:g} (last: {last}): consider --task walker-walk"
+            print(f"budget: random {budget['random_return']:.1f}; " + (
+                f"reached {args.target:g} at {reached} env steps" if reached else outcome))  # fmt: skip
+        if not {"train", "evaluate", "report"} & set(args.phases):
             return 0
         steps = train_steps(args)
         runs = planned_runs(args, steps)
@@ -580,8 +534,7 @@ def main(argv=None) -> int:
             log_phase(args.out, "report", started)
             print("\n".join(f"wrote {path}" for path in files))
     except (ValueError, RuntimeError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to continue", file=sys.stderr)
         return 130

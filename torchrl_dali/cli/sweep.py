@@ -27,7 +27,7 @@ import sys
 from pathlib import Path
 
 from torchrl_dali._optional import require
-from torchrl_dali.cli._args import threads
+from torchrl_dali.cli._args import add_overrides, fail, threads
 from torchrl_dali.cli.local_runs import LocalRuns
 from torchrl_dali.cli.ray_connect import RayConnectError, connect
 
@@ -39,32 +39,27 @@ TRAIN = ["-m", "torchrl_dali.cli.train"]
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="torchrl-dali sweep", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="ball_in_cup-catch")
-    parser.add_argument("--variants", nargs="+", default=["dali-s-x"])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0])
-    parser.add_argument("--contexts", nargs="+", default=["double"])
-    parser.add_argument("--modalities", nargs="+", default=["featurized"])
-    parser.add_argument("--preset", default="paper")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--sweep-dir", default="runs/sweep")
-    parser.add_argument(
-        "--label",
-        default=None,
-        help="the name of the run directories in place of the variant's (one variant only; e.g. a control "
-        "run with --set)",
-    )
-    parser.add_argument("--launcher", choices=["local", "submitit", "ray"], default="local")
-    parser.add_argument("--jobs", type=int, default=1, help="local: runs at a time")
-    parser.add_argument("--threads", type=threads, default=1, help="torch threads per run (default 1)")
-    parser.add_argument("--partition", default=None, help="submitit: Slurm partition")
-    parser.add_argument("--timeout-min", type=int, default=60 * 48, help="submitit: job time limit")
-    parser.add_argument("--gpus", type=int, default=0, help="submitit: GPUs per run")
-    parser.add_argument("--cpus-per-run", type=int, default=2, help="submitit / ray: CPUs per run")
-    parser.add_argument("--address", default=None, help="ray: cluster address (None: a local Ray)")
-    parser.add_argument(
-        "--connect-timeout", type=float, default=30.0, help="ray: seconds to wait for the cluster at --address"
-    )
-    parser.add_argument("--dry-run", action="store_true")
+    add = parser.add_argument
+    add("--task", default="ball_in_cup-catch")
+    add("--variants", nargs="+", default=["dali-s-x"])
+    add("--seeds", nargs="+", type=int, default=[0])
+    add("--contexts", nargs="+", default=["double"])
+    add("--modalities", nargs="+", default=["featurized"])
+    add("--preset", default="paper")
+    add_overrides(parser)
+    add("--sweep-dir", default="runs/sweep")
+    label = "the name of the run directories in place of the variant's (one variant only; e.g. a control with --set)"
+    add("--label", default=None, help=label)
+    add("--launcher", choices=["local", "submitit", "ray"], default="local")
+    add("--jobs", type=int, default=1, help="local: runs at a time")
+    add("--threads", type=threads, default=1, help="torch threads per run (default 1)")
+    add("--partition", default=None, help="submitit: Slurm partition")
+    add("--timeout-min", type=int, default=60 * 48, help="submitit: job time limit")
+    add("--gpus", type=int, default=0, help="submitit: GPUs per run")
+    add("--cpus-per-run", type=int, default=2, help="submitit / ray: CPUs per run")
+    add("--address", default=None, help="ray: cluster address (None: a local Ray)")
+    add("--connect-timeout", type=float, default=30.0, help="ray: seconds to wait for the cluster at --address")
+    add("--dry-run", action="store_true")
     return parser.parse_args(argv)
 
 
@@ -78,40 +73,13 @@ def runs(args) -> list[tuple[Path, list[str]]]:
     for variant, contexts, modality, seed in itertools.product(
         args.variants, args.contexts, args.modalities, args.seeds
     ):
-        make_config(
-            variant,
-            args.task,
-            modality=modality,
-            contexts=contexts,
-            preset=args.preset,
-            seed=seed,
-            overrides=args.overrides,
-        )
+        make_config(variant, args.task, modality=modality, contexts=contexts, preset=args.preset, seed=seed,
+                    overrides=args.overrides)  # fmt: skip
         run_dir = Path(args.sweep_dir) / f"{args.task}_{args.label or variant}_{modality}_{contexts}_s{seed}"
-        command = [
-            sys.executable,
-            *TRAIN,
-            "--variant",
-            variant,
-            "--task",
-            args.task,
-            "--modality",
-            modality,
-            "--contexts",
-            contexts,
-            "--seed",
-            str(seed),
-            "--preset",
-            args.preset,
-            "--run-dir",
-            str(run_dir),
-            "--auto-resume",
-            "--threads",
-            str(args.threads),
-        ]
-        for item in args.overrides:
-            command += ["--set", item]
-        result.append((run_dir, command))
+        command = [sys.executable, *TRAIN, "--variant", variant, "--task", args.task, "--modality", modality,
+                   "--contexts", contexts, "--seed", str(seed), "--preset", args.preset, "--run-dir", str(run_dir),
+                   "--auto-resume", "--threads", str(args.threads)]  # fmt: skip
+        result.append((run_dir, command + [word for item in args.overrides for word in ("--set", item)]))
     return result
 
 
@@ -144,8 +112,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--connect-timeout must be positive, got {args.connect_timeout:g}")
         every = runs(args)
     except (ValueError, ImportError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     todo, running = to_launch(every)
     if not todo:
         if running:
@@ -164,12 +131,9 @@ def main(argv=None) -> int:
     if args.launcher == "submitit":
         submitit = require("submitit")
         executor = submitit.AutoExecutor(folder=str(Path(args.sweep_dir) / "submitit"))
-        params = dict(
-            timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_run, gpus_per_node=args.gpus, name="torchrl_dali"
-        )
-        if args.partition:
-            params["slurm_partition"] = args.partition
-        executor.update_parameters(**params)
+        partition = {"slurm_partition": args.partition} if args.partition else {}
+        executor.update_parameters(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_run,
+                                   gpus_per_node=args.gpus, name="torchrl_dali", **partition)  # fmt: skip
         with executor.batch():
             jobs = [executor.submit(submitit.helpers.CommandFunction(command)) for _, command in todo]
         print("submitted:", " ".join(job.job_id for job in jobs))
@@ -178,8 +142,7 @@ def main(argv=None) -> int:
     try:
         connect(ray, args.address, args.connect_timeout)
     except RayConnectError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
 
     @ray.remote(num_cpus=args.cpus_per_run, num_gpus=args.gpus)
     def remote(command: list[str]) -> int:

@@ -6,20 +6,13 @@
     torchrl-dali train --run-dir runs/my_run --resume          # continue a killed run
     torchrl-dali train --preset cpu --set num_envs=2 --set total_steps=3000   # two envs in lockstep
 
-Every hyper-parameter lives in ``torchrl_dali.training.config.TrainConfig``; ``--preset``
-picks a size (``paper``: DreamerV3 small with the paper's schedule, for a GPU; ``cpu``: a tiny model,
-minutes on a laptop; ``test``: seconds; without ``--preset``: ``paper`` where CUDA is available, else
-``cpu``, and a line on stderr says which) and ``--set key=value`` changes any field
-(``model.<field>``, ``agent.<field>`` for the nested ones). ``--show-config`` prints the
-resolved config and exits. Ctrl-C (or SIGTERM) stops before the next update or at the end of
-the batch being collected, writing a checkpoint there, mid-episode if need be (a second signal
-stops at once, keeping the last checkpoint); ``--resume`` continues from the last one (and says
-which file and env step), exactly as the uninterrupted run would have, and may change the optimiser
-settings (``--resume --set agent.lr_world_model=3e-5`` after a NaN / inf stop; see
-``torchrl_dali.training.resume``). Bad input exits with status 2, a NaN / inf loss or a full disk with 1.
-
-After training, the policy runs deterministically on a few Interpolate and Extrapolate
-contexts of the task's evaluation grid and the returns are printed per regime.
+Every hyper-parameter lives in ``torchrl_dali.training.config.TrainConfig`` (``--set key=value``,
+``model.<field>`` / ``agent.<field>`` for the nested ones; ``--show-config`` prints them and exits). Without
+``--preset``: ``paper`` where CUDA is available, else ``cpu`` (stderr says which). Ctrl-C or SIGTERM stops at
+the next update or batch end with a checkpoint there (a second signal: at once); ``--resume`` continues exactly
+and may change the optimiser settings (``torchrl_dali.training.resume``). Bad input exits with status 2, a NaN /
+inf loss or a full disk with 1. After training, the policy runs deterministically on a few Interpolate and
+Extrapolate contexts of the task's evaluation grid and the returns are printed per regime (docs/training.md).
 """
 
 from __future__ import annotations
@@ -32,7 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from torchrl_dali._constants import CONTEXT_SET_NAMES, MODALITIES, TASK_NAMES, TRAIN_PRESETS, VARIANT_NAMES
-from torchrl_dali.cli._args import threads
+from torchrl_dali.cli._args import add_overrides, fail, threads
 
 if TYPE_CHECKING:
     from torchrl_dali.training.config import TrainConfig
@@ -42,50 +35,21 @@ if TYPE_CHECKING:
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="torchrl-dali train", description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "--variant",
-        default=None,
-        help="dreamer-dr, crssm-s, crssm-d, dali-s, dali-s-x, dali-d, dali-d-x (default dali-s-x)",
-    )
-    parser.add_argument("--task", default=None, help="ball_in_cup-catch, walker-walk, quadruped-walk")
-    parser.add_argument("--modality", default=None, help="featurized or pixels")
-    parser.add_argument("--contexts", default=None, help="training contexts: default, single_0, single_1, double")
-    parser.add_argument(
-        "--preset",
-        default=None,
-        choices=TRAIN_PRESETS,
-        help="model size and schedule (default: paper where CUDA is available, else cpu)",
-    )
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set batch_size=8 --set agent.horizon=10",
-    )
-    parser.add_argument("--run-dir", default=None, help="default: runs/TASK_VARIANT_MODALITY_CONTEXTS_sSEED_PRESET")
-    parser.add_argument("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
-    parser.add_argument(
-        "--auto-resume",
-        action="store_true",
-        help="resume if --run-dir holds a checkpoint, else start (sweeps, requeued jobs)",
-    )
-    parser.add_argument(
-        "--threads",
-        type=threads,
-        default=None,
-        help="torch threads (default: 1 for the test and cpu presets, torch's default for paper; "
-        "OMP_NUM_THREADS, if set, is kept)",
-    )
-    parser.add_argument(
-        "--random-baseline",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="evaluate the uniform random policy on the same contexts and print its return beside each (default: on)",
-    )
-    parser.add_argument("--show-config", action="store_true", help="print the resolved config and exit")
+    add = parser.add_argument
+    add("--variant", help=f"{', '.join(VARIANT_NAMES)} (default dali-s-x)")
+    add("--task", help=", ".join(TASK_NAMES))
+    add("--modality", help="featurized or pixels")
+    add("--contexts", help="training contexts: default, single_0, single_1, double")
+    add("--preset", choices=TRAIN_PRESETS, help="model size and schedule (default: paper with CUDA, else cpu)")
+    add("--seed", type=int)
+    add_overrides(parser)
+    add("--run-dir", help="default: runs/TASK_VARIANT_MODALITY_CONTEXTS_sSEED_PRESET")
+    add("--resume", action="store_true", help="continue the run in --run-dir from its last checkpoint")
+    add("--auto-resume", action="store_true", help="resume if --run-dir holds a checkpoint, else start (sweeps)")
+    add("--threads", type=threads, help="torch threads (default: 1 for test / cpu, else torch's; OMP_NUM_THREADS kept)")
+    baseline = "evaluate the uniform random policy on the same contexts, its return beside each (default: on)"
+    add("--random-baseline", action=argparse.BooleanOptionalAction, default=True, help=baseline)
+    add("--show-config", action="store_true", help="print the resolved config and exit")
     return parser.parse_args(argv)
 
 
@@ -104,12 +68,8 @@ def unknown_name(args: argparse.Namespace) -> str | None:
 
 
 def default_preset() -> tuple[str, str]:
-    """The preset of a run started without ``--preset``, and the line that says why.
-
-    ``paper`` (DreamerV3 small, 200,000-500,000 env steps) is made for a GPU; on a machine without CUDA
-    the default is ``cpu`` (a tiny model, 2,500 env steps), so that a bare ``torchrl-dali train`` is a
-    run of minutes, not of days.
-    """
+    """The preset of a run started without ``--preset`` (``paper`` is made for a GPU: ``cpu`` without CUDA, so
+    that a bare ``torchrl-dali train`` takes minutes, not days), and the line that says why."""
     import torch
 
     if torch.cuda.is_available():
@@ -137,11 +97,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
 
     if args.auto_resume and args.run_dir:  # (either generation: training.checkpoint.STATE_FILES, not imported here)
         args.resume = any((Path(args.run_dir) / "checkpoints" / n).is_file() for n in ("state.pt", "state.prev.pt"))
-    explicit = {
-        k: getattr(args, k)
-        for k in ("variant", "task", "modality", "contexts", "preset", "seed")
-        if getattr(args, k) is not None
-    }
+    names = ("variant", "task", "modality", "contexts", "preset", "seed")
+    explicit = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     if args.resume and args.run_dir and (Path(args.run_dir) / "config.json").is_file():
         config = load_config_file(Path(args.run_dir) / "config.json")  # (a ValueError naming the file)
         clash = {k: (getattr(config, k), v) for k, v in explicit.items() if getattr(config, k) != v}
@@ -152,29 +109,17 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     if preset is None:
         preset, why = default_preset()
         print(why, file=sys.stderr)
-    config = make_config(
-        explicit.get("variant", "dali-s-x"),
-        explicit.get("task", "ball_in_cup-catch"),
-        modality=explicit.get("modality", "featurized"),
-        contexts=explicit.get("contexts", "double"),
-        preset=preset,
-        seed=explicit.get("seed", 0),
-        overrides=args.overrides,
-    )
+    given = {k: explicit[k] for k in ("modality", "contexts", "seed") if k in explicit}
+    variant, task = explicit.get("variant", "dali-s-x"), explicit.get("task", "ball_in_cup-catch")
+    config = make_config(variant, task, preset=preset, overrides=args.overrides, **given)
     name = f"{config.task}_{config.variant}_{config.modality}_{config.contexts}_s{config.seed}_{config.preset}"
     return config, Path(args.run_dir or Path("runs") / name)
 
 
-def _rounded(value) -> str:
-    return "none yet" if value is None else f"{value:.1f}"
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
-    bad = unknown_name(args)
-    if bad:
-        print(f"error: {bad}", file=sys.stderr)
-        return 2
+    if bad := unknown_name(args):
+        return fail(bad)
     from torchrl_dali.evaluation.zero_shot import evaluate, format_summary, select_contexts, summarize
     from torchrl_dali.threads import set_threads
     from torchrl_dali.training.faults import NoSpaceError, no_space_guard
@@ -184,20 +129,17 @@ def main(argv=None) -> int:
     try:
         config, run_dir = resolve_config(args)
     except ValueError as error:  # bad input: before any work
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     if args.show_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0
-    warning = paper_on_cpu_warning(config)
-    if warning:
+    if warning := paper_on_cpu_warning(config):
         print(warning, file=sys.stderr, flush=True)
     threads_used = set_threads(args.threads, config.preset)
     try:  # one process per run directory, for the whole command (training, zero-shot, summary.json)
         _lock = RunLock(run_dir, purpose="training").acquire()  # released when main returns
     except RunLockedError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return EXIT_LOCKED
+        return fail(error, EXIT_LOCKED)
     print(
         f"{config.variant} on {config.task} ({config.modality}, contexts {config.contexts}, seed {config.seed}), "
         f"preset {config.preset}: {config.total_steps} env steps, {config.updates_per_env_step:g} updates per env "
@@ -212,12 +154,9 @@ def main(argv=None) -> int:
             summary = training.run(handle_signals=True)
         finally:
             training.close()  # (the worker processes of --set env_backend=parallel)
-    except (ValueError, FileExistsError, FileNotFoundError, ImportError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except (NonFiniteLossError, NoSpaceError) as error:  # the last good checkpoint is kept
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+    except (ValueError, FileExistsError, FileNotFoundError, ImportError, NonFiniteLossError, NoSpaceError) as error:
+        # a NaN / inf loss, a full disk: exit status 1, the last good checkpoint is kept
+        return fail(error, 1 if isinstance(error, (NonFiniteLossError, NoSpaceError)) else 2)
     except KeyboardInterrupt:  # a second stop signal (or Ctrl-C before training started): at once
         print(
             f"interrupted: the last checkpoint in {run_dir / 'checkpoints'} is kept (if any); continue with: "
@@ -225,9 +164,10 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 130
+    last = summary["last_return"]
     print(
         f"trained: {summary['env_steps']} env steps, {summary['updates']} updates, {summary['episodes']} episodes "
-        f"in {time.monotonic() - start:.0f} s (last training return {_rounded(summary['last_return'])})",
+        f"in {time.monotonic() - start:.0f} s (last training return {'none yet' if last is None else f'{last:.1f}'})",
         flush=True,
     )
     if summary["stopped"]:
@@ -236,13 +176,8 @@ def main(argv=None) -> int:
     report = {**summary, "zero_shot": {}, "random": {}}
     if config.zero_shot_per_regime and config.zero_shot_episodes:
         contexts = select_contexts(config.task, config.zero_shot_per_regime, ("interpolate", "extrapolate"))
-        kwargs = dict(
-            episodes=config.zero_shot_episodes,
-            modality=config.modality,
-            action_repeat=config.action_repeat,
-            max_episode_steps=config.max_episode_steps,
-            seed=config.seed + 20_000,
-        )
+        kwargs = dict(episodes=config.zero_shot_episodes, modality=config.modality, seed=config.seed + 20_000,
+                      action_repeat=config.action_repeat, max_episode_steps=config.max_episode_steps)  # fmt: skip
         results = evaluate(training.agent, config.task, contexts, **kwargs)
         baseline = evaluate("random", config.task, contexts, **kwargs) if args.random_baseline else None
         print(format_summary(results, f"zero-shot returns of {config.variant} (deterministic policy)", baseline))
@@ -253,8 +188,7 @@ def main(argv=None) -> int:
         with no_space_guard(run_dir / "summary.json"):
             (run_dir / "summary.json").write_text(json.dumps(report, indent=2))
     except NoSpaceError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
+        return fail(error, 1)
     print(f"done in {time.monotonic() - start:.0f} s")
     return 0
 
