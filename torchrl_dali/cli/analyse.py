@@ -34,6 +34,7 @@ checkpoint and weights digest, and the code and machine it ran on (:mod:`torchrl
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -148,12 +149,9 @@ def check_run(run, args) -> None:
 def planned_starts(run, args, stride: int) -> tuple[int, int, int]:
     """Start states per episode the counterfactual will take, its first start step and the episode length (the
     rule of ``counterfactual_starts``, known before any episode)."""
-    from torchrl_dali.envs.factory import DMC_CONTROL_STEPS
-
     config, policy = run.config, run.agent.policy
     limit = config.max_episode_steps if args.max_episode_steps == "run" else args.max_episode_steps
-    steps = math.ceil(DMC_CONTROL_STEPS / config.action_repeat)
-    steps = steps if limit is None else min(steps, limit)
+    steps = dataclasses.replace(config, max_episode_steps=limit).episode_length
     window = policy.context.window if policy.inferred else None
     first = (window - 1 if window else 0) if args.first_step is None else args.first_step
     first = min(first, steps - 1)
@@ -215,9 +213,7 @@ def training_contexts(run, args) -> list[dict[str, float]]:
     """The first ``--fit-contexts`` contexts of the run's training set (none for ``0`` or a one-context set)."""
     from torchrl_dali.envs.contexts import ContextSet
 
-    count = args.fit_contexts if args.fit_contexts is not None else (4 if args.quick else 20)
-    if count < 0:
-        raise ValueError(f"--fit-contexts must be >= 0, got {count}")
+    count = args.fit_contexts if args.fit_contexts is not None else (4 if args.quick else 20)  # (>= 0: argparse)
     config = run.config
     train = ContextSet.from_name(run.task, config.contexts, seed=config.context_seed)
     if count == 0 or len(train) < 2:

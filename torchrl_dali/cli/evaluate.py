@@ -5,14 +5,10 @@
     torchrl-dali evaluate dali=runs/a dreamer=runs/b --out evals/x --workers 8 --poi-variant dali
     torchrl-dali evaluate --out evals/ball_in_cup --report-only --reps 5000   # reports of a finished table
 
-Each RUN is a run directory of torchrl-dali train (config.json + checkpoints/state.pt), a
-checkpoint file, or LABEL=PATH (the label replaces the variant name in the tables). Every run
-is loaded and checked (task, modality, readable checkpoint, physical contexts, the report's
-variants and regimes) before any episode runs. Episodes are appended to OUT/results.jsonl as
-they finish: rerun the same command after an interruption and it continues where it stopped.
-The uniform-random policy is evaluated on the same contexts (the normalised score needs it).
-At the end: OUT/results.csv / results.json (the tidy table, normalised), OUT/iqm.csv, OUT/poi.csv
-and OUT/figures/*.png (IQM per regime, PoI, heat-maps over the two-factor grid, learning curves).
+Each RUN is a run directory of torchrl-dali train, a checkpoint file, or LABEL=PATH (the label replaces the
+variant name in the tables); every run is loaded and checked before any episode runs. Episodes are appended to
+OUT/results.jsonl as they finish (rerun the same command to continue), with the uniform-random policy on the
+same contexts; then OUT/results.csv / .json, iqm.csv, poi.csv and figures/*.png (docs/evaluation.md).
 """
 
 from __future__ import annotations
@@ -65,9 +61,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def _split_run(spec: str) -> tuple[str | None, str]:
     label, sep, path = spec.partition("=")
-    if sep and label and not os.path.exists(spec):
-        return label, path
-    return None, spec
+    return (label, path) if sep and label and not os.path.exists(spec) else (None, spec)
 
 
 def _reference(value: str):

@@ -5,31 +5,23 @@
     torchrl-dali study --phases train evaluate report --jobs 2    # the rest (skips what is done)
     torchrl-dali study --task walker-walk --steps 40000           # another task, a fixed budget
 
-Phases (each skips what is done, so rerunning the same command after an interruption continues):
+Phases (each skips what is done: rerunning the same command after an interruption continues):
 
-- ``budget``: the ``cpu``-preset Dreamer-DR on ``--task`` under ``--contexts``, evaluated every
-  ``--budget-interval`` env steps on ``--budget-contexts`` training contexts (``--budget-episodes``
-  each), until its mean return reaches ``--target`` or ``--budget-minutes`` of training time
-  pass; the uniform-random policy is measured on the same contexts. Writes OUT/budget.json
-  (the curve, the random return, the env steps at which the target was reached, if it was).
-- ``train``: ``--variants`` x ``--seeds`` through :mod:`torchrl_dali.cli.sweep` with equal env
-  steps (``--steps``, default: budget.json's, rounded up to whole episodes); checkpoints go to
-  ``--runs-dir`` (outside git).
-- ``evaluate``: every run on ``--eval-contexts`` (default the 84-context grid) x ``--episodes``,
-  the random policy alongside, through :mod:`torchrl_dali.cli.evaluate` (resumable
-  OUT/results.jsonl; OUT/results.csv, iqm.csv with 95 % stratified-bootstrap CIs per regime,
-  poi.csv of DALI-S-χ against each other variant, figures/iqm_*.png in Figure 2's layout).
-  With ``train`` in the same command, each run is evaluated as soon as it is trained, in one of
-  the ``--jobs`` slots (one evaluation at a time: OUT has a single writer), and probed too when
-  ``report`` is asked for; this phase then adds what is missing and writes the reports. The logs
-  of those jobs go to RUNS_DIR/study_jobs/.
-- ``report``: per run, the in-agent ridge probe (:mod:`torchrl_dali.cli.analyse` ``probe``: ĉ
-  for DALI, h for every variant, fit on the run's training contexts, scored per regime) under
-  OUT/probe/<run>/; the counterfactual AUC of the best DALI-S-χ seed (highest mean normalised
-  score) under OUT/counterfactual/; then OUT/probe.csv and OUT/summary.md (the tables).
+- ``budget``: the ``cpu``-preset Dreamer-DR on ``--task`` / ``--contexts``, evaluated every ``--budget-interval``
+  env steps on ``--budget-contexts`` training contexts x ``--budget-episodes``, until its mean return reaches
+  ``--target`` or ``--budget-minutes`` of training pass (the random policy on the same contexts alongside);
+  writes OUT/budget.json (the curve, the random return, where the target was reached).
+- ``train``: ``--variants`` x ``--seeds`` through ``torchrl-dali sweep`` with equal env steps (``--steps``,
+  default budget.json's, in whole episodes), checkpoints under ``--runs-dir``.
+- ``evaluate``: every run on ``--eval-contexts`` (default the 84-context grid) x ``--episodes`` with the random
+  policy, through ``torchrl-dali evaluate`` (resumable OUT/results.jsonl; results.csv, iqm.csv, poi.csv of
+  DALI-S-χ against each other variant, figures). With ``train`` in the same command each run is evaluated (and,
+  with ``report``, probed) as soon as it is trained, in one of the ``--jobs`` slots (logs: RUNS_DIR/study_jobs/).
+- ``report``: per run the in-agent ridge probe (``torchrl-dali analyse probe``) under OUT/probe/<run>/, the
+  counterfactual AUC of the best DALI-S-χ seed under OUT/counterfactual/, then OUT/probe.csv and OUT/summary.md.
 
-Every phase appends a record to OUT/study_log.jsonl: the command, the git commit, the machine
-(cores, load from ``uptime``), start and end times.
+Every phase appends a record to OUT/study_log.jsonl: the command, the git commit, the machine (cores, load),
+start and end times.
 """
 
 from __future__ import annotations
@@ -44,7 +36,9 @@ import sys
 import time
 from pathlib import Path
 
+from torchrl_dali.cli import sweep
 from torchrl_dali.cli._args import add_overrides, fail
+from torchrl_dali.cli.local_runs import Job, LocalRuns
 from torchrl_dali.provenance import git_state
 
 # the training code (torch, torchrl) loads in the functions that use it: --help answers at once.
@@ -226,8 +220,7 @@ def sweep_argv(args, steps: int, control: str | None = None) -> list[str]:
     argv = ["--task", args.task, "--variants", *variants, "--seeds", *map(str, args.seeds)]
     argv += ["--contexts", args.contexts, "--preset", args.preset, "--sweep-dir", str(args.runs_dir)]
     argv += ["--jobs", str(args.jobs), "--threads", str(args.threads), "--set", f"total_steps={steps}"]
-    for item in (*args.overrides, *extra):
-        argv += ["--set", item]
+    argv += [word for item in (*args.overrides, *extra) for word in ("--set", item)]
     return argv + (["--label", control] if control else [])
 
 
@@ -239,8 +232,6 @@ def sweeps(args, steps: int) -> list[list[str]]:
 
 def sweep_runs(args, steps: int) -> list[tuple[Path, list[str]]]:
     """``(run_dir, command)`` of every run of the train phase, in the order of :func:`sweeps`."""
-    from torchrl_dali.cli import sweep
-
     return [run for argv in sweeps(args, steps) for run in sweep.runs(sweep.parse_args(argv))]
 
 
@@ -258,23 +249,15 @@ def evaluate_argv(args, runs, workers: int | None = None, report: bool = True) -
     argv = [f"{v}={d}" if v in CONTROLS else str(d) for v, _, d in runs]  # a control's rows under its label
     argv += ["--out", str(args.out), "--episodes", str(args.episodes)]
     argv += ["--workers", str(workers or args.jobs), "--threads", str(args.threads), "--variants", *args.variants]
-    if not report:
-        argv += ["--no-report"]
-    if HEADLINE in args.variants:
-        argv += ["--poi-variant", HEADLINE]
-    if args.eval_contexts:
-        argv += ["--contexts", args.eval_contexts]
-    if args.reps:
-        argv += ["--reps", str(args.reps)]
-    return argv
+    argv += ([] if report else ["--no-report"]) + (["--poi-variant", HEADLINE] if HEADLINE in args.variants else [])
+    argv += ["--contexts", args.eval_contexts] if args.eval_contexts else []
+    return argv + (["--reps", str(args.reps)] if args.reps else [])
 
 
 def probe_argv(args, run_dir: Path) -> list[str]:
     argv = ["probe", str(run_dir), "--out", str(args.out / "probe" / run_dir.name)]
     argv += ["--episodes", str(args.probe_episodes), "--fit-contexts", str(args.probe_fit_contexts)]
-    argv += ["--threads", str(args.threads)]
-    if args.eval_contexts:
-        argv += ["--contexts", args.eval_contexts]
+    argv += ["--threads", str(args.threads)] + (["--contexts", args.eval_contexts] if args.eval_contexts else [])
     return argv + (["--quick"] if args.quick_analyses else [])
 
 
@@ -311,8 +294,6 @@ def _module(name: str, argv: list[str]) -> list[str]:
 
 def analysis_jobs(args, runs, probes: bool) -> list:
     """The evaluation of trained ``runs`` (group ``evaluate``: one writer of OUT) and their probes if ``probes``."""
-    from torchrl_dali.cli.local_runs import Job
-
     logs = args.runs_dir / JOB_LOGS
     name = runs[0][2].name if len(runs) == 1 else "trained_before"
     evaluation = _module("evaluate", evaluate_argv(args, runs, workers=1, report=False))
@@ -334,20 +315,17 @@ def train_and_analyse(args, steps: int, runs) -> int:
     train). Returns the sweep's exit status; a failed evaluation or probe is only reported, since
     the evaluate / report phases redo it.
     """
-    from torchrl_dali.cli import sweep
-    from torchrl_dali.cli.local_runs import LocalRuns
-
     probes = "report" in args.phases
     todo, _ = sweep.to_launch(sweep_runs(args, steps))
     by_dir = {run[2]: run for run in runs}
 
     def then(run_dir: Path, code: int) -> list:
-        if run_dir not in by_dir or code != 0 or not finished_run(run_dir):
+        if run_dir not in by_dir or code != 0 or not sweep.finished(run_dir):
             return []
         print(f"trained {run_dir.name}: its evaluation{' and probe' if probes else ''} start next", flush=True)
         return analysis_jobs(args, [by_dir[run_dir]], probes)
 
-    trained = [run for run in runs if finished_run(run[2])]
+    trained = [run for run in runs if sweep.finished(run[2])]
     # With nothing left to train there is nothing to overlap: the evaluate and report phases that follow do the
     # same in this process, without a subprocess that imports torch to find its episodes done.
     first = analysis_jobs(args, trained, probes) if trained and todo else []
@@ -358,12 +336,6 @@ def train_and_analyse(args, steps: int, runs) -> int:
             print(f"warning: {log_dir.name} exited with {code} (log: {log_dir / 'stdout.log'}); the next phases "
                   f"redo it", file=sys.stderr)  # fmt: skip
     return sweep.report_local(result, todo)
-
-
-def finished_run(run_dir: Path) -> bool:
-    from torchrl_dali.cli.sweep import finished
-
-    return finished(run_dir)
 
 
 def best_seed_run(table, variants, runs) -> Path | None:
@@ -439,7 +411,7 @@ def plan(args) -> list[str]:
         lines.append("train / evaluate / report: wait for the budget (or pass --steps)")
         return lines
     runs = planned_runs(args, steps)
-    done = [d for _, _, d in runs if finished_run(d)]
+    done = [d for _, _, d in runs if sweep.finished(d)]
     if "train" in args.phases:
         lines.append(f"train: {len(runs)} runs of {steps} env steps, {len(done)} finished")
         for variant, seed, run_dir in runs:
@@ -507,8 +479,6 @@ def main(argv=None) -> int:
         steps = train_steps(args)
         runs = planned_runs(args, steps)
         if "train" in args.phases:
-            from torchrl_dali.cli import sweep
-
             started = time.time()
             if "evaluate" in args.phases:  # each run evaluated as soon as it is trained
                 code = train_and_analyse(args, steps, runs)
@@ -518,7 +488,7 @@ def main(argv=None) -> int:
                 for argv in sweeps(args, steps):
                     _call(sweep.main, argv, "the sweep")
             log_phase(args.out, "train", started, steps=steps, runs=[str(d) for _, _, d in runs])
-        missing = [str(d) for _, _, d in runs if not finished_run(d)]
+        missing = [str(d) for _, _, d in runs if not sweep.finished(d)]
         if missing and ("evaluate" in args.phases or "report" in args.phases):
             raise ValueError(f"runs not finished yet (run --phases train): {missing}")
         if "evaluate" in args.phases:

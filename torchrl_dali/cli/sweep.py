@@ -6,15 +6,11 @@
     torchrl-dali sweep ... --launcher ray --address auto --cpus-per-run 2
     torchrl-dali sweep ... --dry-run           # print the commands only
 
-Every run gets its own directory ``<sweep-dir>/<task>_<variant>_<modality>_<contexts>_s<seed>``
-(``--label`` in place of the variant) and is started with ``--auto-resume``: launching the
-same sweep again (or a cluster requeueing a preempted job) resumes the runs that have a checkpoint and skips the
-finished ones. A run whose directory another process holds (its lock, see
-``torchrl_dali.training.run_lock``) is reported as running and not launched again. The local
-launcher runs each command in its own process group, tied to the driver: Ctrl-C or SIGTERM
-stops the runs at their next checkpoint, and they stop too if the driver is killed
-(``torchrl_dali.cli.local_runs``). ``submitit`` and ``ray`` are imported only when asked for;
-neither is a dependency of torchrl_dali (``pip install submitit`` / ``pip install ray``).
+Every run gets its own directory ``<sweep-dir>/<task>_<variant>_<modality>_<contexts>_s<seed>`` (``--label`` in
+place of the variant) and starts with ``--auto-resume``: launching the same sweep again resumes the runs with a
+checkpoint and skips the finished ones; a run whose directory another process holds (its lock) is reported as
+running. The local launcher ties each run to the driver (Ctrl-C or SIGTERM stops them at their next checkpoint:
+``torchrl_dali.cli.local_runs``); ``submitit`` and ``ray`` are optional, imported only when asked for.
 """
 
 from __future__ import annotations
@@ -116,7 +112,7 @@ def main(argv=None) -> int:
     todo, running = to_launch(every)
     if not todo:
         if running:
-            done = len(every) - len(todo) - len(running)
+            done = len(every) - len(running)
             print(f"nothing to run: {done} of {len(every)} runs are finished, {len(running)} running")
         else:
             print(f"nothing to run: all {len(every)} runs are finished ({args.sweep_dir})")

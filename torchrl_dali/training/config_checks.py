@@ -85,86 +85,49 @@ def _float(low: float, high: float | None = None, **kwargs) -> Bound:
     return Bound(float, low, high, **kwargs)
 
 
-_RATE = _float(0, 1, low_open=True, note="a learning rate")
-_EPS = _float(0, 1, low_open=True, note="Adam's epsilon")
-_CLIP = _float(0, math.inf, low_open=True, note="a gradient-norm clip, inf for none")
 _WEIGHT = _float(0, note="a loss weight")
+
+
+def _each(names: str, bound: Bound) -> dict[str, Bound]:
+    return dict.fromkeys(names.split(), bound)
+
 
 #: Bounds of the top-level :class:`~torchrl_dali.training.config.TrainConfig` fields.
 TRAIN_BOUNDS: dict[str, Bound] = {
-    "context_seed": _int(0, SEED_MAX),
-    "seed": _int(0, SEED_MAX),
+    **_each("context_seed seed", _int(0, SEED_MAX)),
     "action_repeat": _int(1, 1000),
-    "max_episode_steps": _int(1, optional=True),
-    "num_envs": _int(1),
-    "window": _int(1),
-    "total_steps": _int(1, optional=True),
-    "prefill_episodes": _int(1),
-    "frames_per_batch": _int(1, optional=True),
-    "batch_size": _int(1),
-    "sequence_length": _int(1),
+    **_each("num_envs window prefill_episodes batch_size sequence_length eval_episodes eval_contexts", _int(1)),
+    **_each("max_episode_steps total_steps frames_per_batch replay_capacity", _int(1, optional=True)),
     "train_ratio": _float(0, low_open=True),
-    "pretrain_updates": _int(0),
-    "replay_capacity": _int(1, optional=True),
-    "eval_every": _int(0),
+    **_each("pretrain_updates eval_every zero_shot_per_regime zero_shot_episodes log_every checkpoint_every", _int(0)),
     "probe_every": _int(0, optional=True),
-    "eval_episodes": _int(1),
-    "eval_contexts": _int(1),
-    "zero_shot_per_regime": _int(0),
-    "zero_shot_episodes": _int(0),
-    "wandb_online": Bound(bool),
-    "log_every": _int(0),
-    "checkpoint_every": _int(0),
-    "progress": Bound(bool),
+    **_each("wandb_online progress", Bound(bool)),
 }
 
 #: Bounds of the :class:`~torchrl_dali.agent.AgentConfig` fields (``agent.*``).
 AGENT_BOUNDS: dict[str, Bound] = {
-    "context_dim": _int(1),
-    "encoder_hidden": _int(1, optional=True),
-    "forward_hidden": _int(1, optional=True),
-    "forward_layers": _int(1),
-    "lambda_cross": _float(0, optional=True, note="the weight of L_cross"),
+    **_each("context_dim forward_layers horizon", _int(1)),
+    **_each("encoder_hidden forward_hidden imagination_starts", _int(1, optional=True)),
     "history": _int(0, optional=True),
+    "lambda_cross": _float(0, optional=True, note="the weight of L_cross"),
     "cross_context_weight": _float(0, optional=True, note="the weight of L_cross's ĉ-term"),
-    "posterior_context_gradient": Bound(bool),
-    "freeze_context": Bound(bool),
+    **_each("posterior_context_gradient freeze_context use_reinforce", Bound(bool)),
     "unimix": _float(0, 1, high_open=True),
-    "free_bits": _float(0),
-    "lambda_dynamic": _WEIGHT,
-    "lambda_representation": _WEIGHT,
-    "horizon": _int(1),
+    **_each("free_bits entropy_bonus", _float(0)),
+    **_each("lambda_dynamic lambda_representation slow_critic_regularization", _WEIGHT),
     "gamma": _float(0, 1, low_open=True, note="the discount factor"),
     "lmbda": _float(0, 1, note="the lambda of the lambda-returns"),
-    "entropy_bonus": _float(0),
-    "use_reinforce": Bound(bool),
     "slow_critic_tau": _float(0, 1, low_open=True),
-    "slow_critic_regularization": _WEIGHT,
-    "imagination_starts": _int(1, optional=True),
-    "lr_world_model": _RATE,
-    "lr_context": _RATE,
-    "lr_actor": _RATE,
-    "lr_critic": _RATE,
-    "eps_model": _EPS,
-    "eps_behaviour": _EPS,
-    "clip_model": _CLIP,
-    "clip_behaviour": _CLIP,
+    **_each("lr_world_model lr_context lr_actor lr_critic", _float(0, 1, low_open=True, note="a learning rate")),
+    **_each("eps_model eps_behaviour", _float(0, 1, low_open=True, note="Adam's epsilon")),
+    **_each("clip_model clip_behaviour", _float(0, math.inf, low_open=True, note="a gradient-norm clip, inf for none")),
 }
 
 #: Bounds of the :class:`~torchrl_dali.modules.presets.ModelSize` fields (``model.*``).
 MODEL_BOUNDS: dict[str, Bound] = {
-    "deter": _int(1),
-    "hidden": _int(1),
-    "layers": _int(1),
-    "stoch": _int(1),
-    "classes": _int(1),
-    "cnn_depth": _int(1),
-    "blocks": _int(1),
-    "dyn_layers": _int(1),
+    **_each("deter hidden layers stoch classes cnn_depth blocks dyn_layers context_hidden forward_hidden", _int(1)),
     "posterior_layers": _int(0),
     "num_bins": _int(2, note="two-hot bins"),
-    "context_hidden": _int(1),
-    "forward_hidden": _int(1),
 }
 
 
