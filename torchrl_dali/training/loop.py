@@ -113,21 +113,20 @@ class NonFiniteLossError(RuntimeError):
                 f"--resume{lower} (learning rates, Adam eps and gradient clips may change on resume)"
             )
         else:
-            kept = (
-                f"no checkpoint had been written yet: start again with a lower learning rate, e.g.{lower or ' ' + key}"
-            )
+            example = lower or f" {key}"
+            kept = f"no checkpoint had been written yet: start again with a lower learning rate, e.g.{example}"
         super().__init__(f"{loss} is {value} at update {update} (env step {env_steps}); training stopped, {kept}")
 
 
 def lr_key_of(loss: str) -> str:
     """The learning rate of the parameters a loss trains (``loss_actor`` -> ``agent.lr_actor``, ...)."""
-    groups = {
-        "loss_actor": "actor",
-        "loss_value": "critic",
-        "loss_forward_dynamics": "context",
-        "loss_cross": "context",
-    }
-    return next((f"agent.lr_{g}" for prefix, g in groups.items() if loss.startswith(prefix)), "agent.lr_world_model")
+    if loss.startswith("loss_actor"):
+        return "agent.lr_actor"
+    if loss.startswith("loss_value"):
+        return "agent.lr_critic"
+    if loss.startswith(("loss_forward_dynamics", "loss_cross")):
+        return "agent.lr_context"
+    return "agent.lr_world_model"
 
 
 @dataclass
@@ -764,7 +763,8 @@ class Training:
         return float(np.mean([r.mean for r in results]))
 
     def _abortable(self, work, *args):
-        """``work(*args)``, abandoned (:class:`_Abandoned`) by a stop signal before or during it."""
+        """``work(*args)``, abandoned (:class:`_Abandoned`) by a stop signal before or during it (callers record
+        its result after it returns: a signal finds nothing half-recorded)."""
         if self._stop_requested:
             raise _Abandoned
         self._abort_ok = True
