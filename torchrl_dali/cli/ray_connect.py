@@ -25,15 +25,6 @@ class RayConnectError(ConnectionError):
     """No Ray cluster could be reached (the message says why and what to do)."""
 
 
-class _DropMessage(logging.Filter):
-    def __init__(self, start: str):
-        super().__init__()
-        self.start = start
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith(self.start)
-
-
 def _host_port(address: str) -> tuple[str, int] | None:
     """``(host, port)`` of ``[ray://]host:port``, ``None`` for anything else (``auto``, ``local``)."""
     bare = address.removeprefix("ray://")
@@ -69,7 +60,9 @@ def connect(ray: ModuleType, address: str | None, timeout: float) -> None:
             outcome["error"] = error
 
     # Off the main thread ray.init skips its SIGTERM handler (and logs so): set the same one here.
-    quiet = _DropMessage("SIGTERM handler is not set")
+    def quiet(record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("SIGTERM handler is not set")
+
     ray_log = logging.getLogger("ray._private.worker")
     ray_log.addFilter(quiet)
     try:

@@ -406,8 +406,6 @@ def plan(args) -> list[str]:
     try:
         steps = train_steps(args)
     except ValueError:
-        steps = None
-    if steps is None:
         lines.append("train / evaluate / report: wait for the budget (or pass --steps)")
         return lines
     runs = planned_runs(args, steps)

@@ -394,9 +394,7 @@ def make_config(
         ...
         ValueError: agent.gamma must be a number in (0, 1] ...
     """
-    get_variant(variant)
-    task_features(task)
-    _choice("preset", preset, tuple(PRESETS))
+    _choice("preset", preset, tuple(PRESETS))  # (the rest: validate, at the end)
     config = TrainConfig(variant=variant, task=task, modality=modality, contexts=contexts, seed=seed, preset=preset)
     for key, value in PRESETS[preset](task).items():
         _set(config, key, value)
