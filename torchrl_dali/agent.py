@@ -78,9 +78,10 @@ class AgentConfig:
     per update, not in the paper).
     ``rollout_backend`` ``"fused"`` (TorchRL's recurrence on its modules, eager, fewer operators per step:
     :mod:`~torchrl_dali.modules.fused_rollout`), ``"loop"`` (TorchRL's ``RSSMRolloutV3``, eager) or ``"scan"``
-    (its ``compile_rollout("scan")``), all with the same values and draws. Adam: ``lr_world_model`` 1e-4, ``lr_context`` (α_g) 1e-4,
-    ``lr_actor`` / ``lr_critic`` 3e-5, ``eps_model`` / ``eps_behaviour`` 1e-8 / 1e-5, gradient-norm clips
-    ``clip_model`` / ``clip_behaviour`` 1000 / 100. ``task``: cRSSM's task (``None``: read from the env).
+    (its ``compile_rollout("scan")``), all with the same values and draws. Adam: ``lr_world_model`` 1e-4,
+    ``lr_context`` (α_g) 1e-4, ``lr_actor`` / ``lr_critic`` 3e-5, ``eps_model`` / ``eps_behaviour`` 1e-8 / 1e-5,
+    gradient-norm clips ``clip_model`` / ``clip_behaviour`` 1000 / 100. ``task``: cRSSM's task
+    (``None``: read from the env).
 
     Examples:
         >>> from torchrl_dali import AgentConfig, make_agent, make_env

@@ -1,9 +1,7 @@
 """``ray.init`` for the sweep, with a bounded wait and errors that say what to do.
 
-Ray's own behaviour: ``address="auto"`` without a running cluster raises ``ConnectionError``
-("Could not find any running Ray instance"), and an address where no Ray answers is retried
-for a long time. Here an address ``host:port`` (or ``ray://host:port``) is first checked with
-a plain TCP connection, and the whole connection attempt is bounded by ``timeout`` seconds.
+Ray retries an address where no Ray answers for a long time; here an address ``[ray://]host:port`` is first
+checked with a plain TCP connection, and the whole attempt is bounded by ``timeout`` seconds.
 """
 
 from __future__ import annotations
@@ -27,15 +25,6 @@ class RayConnectError(ConnectionError):
     """No Ray cluster could be reached (the message says why and what to do)."""
 
 
-class _DropMessage(logging.Filter):
-    def __init__(self, start: str):
-        super().__init__()
-        self.start = start
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith(self.start)
-
-
 def _host_port(address: str) -> tuple[str, int] | None:
     """``(host, port)`` of ``[ray://]host:port``, ``None`` for anything else (``auto``, ``local``)."""
     bare = address.removeprefix("ray://")
@@ -46,12 +35,8 @@ def _host_port(address: str) -> tuple[str, int] | None:
 
 
 def connect(ray: ModuleType, address: str | None, timeout: float) -> None:
-    """``ray.init(address=address)``; an address other than ``None`` must answer within ``timeout`` s.
-
-    Raises:
-        RayConnectError: no cluster at ``address`` (refused, unreachable, no answer in time, or Ray's
-            own ``ConnectionError``).
-    """
+    """``ray.init(address=address)``; an address other than ``None`` must answer within ``timeout`` s (else a
+    :class:`RayConnectError`: refused, unreachable, no answer in time, or Ray's own ``ConnectionError``)."""
     if address is None:  # start a local Ray: no cluster to reach
         ray.init()
         return
@@ -75,7 +60,9 @@ def connect(ray: ModuleType, address: str | None, timeout: float) -> None:
             outcome["error"] = error
 
     # Off the main thread ray.init skips its SIGTERM handler (and logs so): set the same one here.
-    quiet = _DropMessage("SIGTERM handler is not set")
+    def quiet(record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("SIGTERM handler is not set")
+
     ray_log = logging.getLogger("ray._private.worker")
     ray_log.addFilter(quiet)
     try:

@@ -5,31 +5,23 @@
     torchrl-dali study --phases train evaluate report --jobs 2    # the rest (skips what is done)
     torchrl-dali study --task walker-walk --steps 40000           # another task, a fixed budget
 
-Phases (each skips what is done, so rerunning the same command after an interruption continues):
+Phases (each skips what is done: rerunning the same command after an interruption continues):
 
-- ``budget``: the ``cpu``-preset Dreamer-DR on ``--task`` under ``--contexts``, evaluated every
-  ``--budget-interval`` env steps on ``--budget-contexts`` training contexts (``--budget-episodes``
-  each), until its mean return reaches ``--target`` or ``--budget-minutes`` of training time
-  pass; the uniform-random policy is measured on the same contexts. Writes OUT/budget.json
-  (the curve, the random return, the env steps at which the target was reached, if it was).
-- ``train``: ``--variants`` x ``--seeds`` through :mod:`torchrl_dali.cli.sweep` with equal env
-  steps (``--steps``, default: budget.json's, rounded up to whole episodes); checkpoints go to
-  ``--runs-dir`` (outside git).
-- ``evaluate``: every run on ``--eval-contexts`` (default the 84-context grid) x ``--episodes``,
-  the random policy alongside, through :mod:`torchrl_dali.cli.evaluate` (resumable
-  OUT/results.jsonl; OUT/results.csv, iqm.csv with 95 % stratified-bootstrap CIs per regime,
-  poi.csv of DALI-S-χ against each other variant, figures/iqm_*.png in Figure 2's layout).
-  With ``train`` in the same command, each run is evaluated as soon as it is trained, in one of
-  the ``--jobs`` slots (one evaluation at a time: OUT has a single writer), and probed too when
-  ``report`` is asked for; this phase then adds what is missing and writes the reports. The logs
-  of those jobs go to RUNS_DIR/study_jobs/.
-- ``report``: per run, the in-agent ridge probe (:mod:`torchrl_dali.cli.analyse` ``probe``: ĉ
-  for DALI, h for every variant, fit on the run's training contexts, scored per regime) under
-  OUT/probe/<run>/; the counterfactual AUC of the best DALI-S-χ seed (highest mean normalised
-  score) under OUT/counterfactual/; then OUT/probe.csv and OUT/summary.md (the tables).
+- ``budget``: the ``cpu``-preset Dreamer-DR on ``--task`` / ``--contexts``, evaluated every ``--budget-interval``
+  env steps on ``--budget-contexts`` training contexts x ``--budget-episodes``, until its mean return reaches
+  ``--target`` or ``--budget-minutes`` of training pass (the random policy on the same contexts alongside);
+  writes OUT/budget.json (the curve, the random return, where the target was reached).
+- ``train``: ``--variants`` x ``--seeds`` through ``torchrl-dali sweep`` with equal env steps (``--steps``,
+  default budget.json's, in whole episodes), checkpoints under ``--runs-dir``.
+- ``evaluate``: every run on ``--eval-contexts`` (default the 84-context grid) x ``--episodes`` with the random
+  policy, through ``torchrl-dali evaluate`` (resumable OUT/results.jsonl; results.csv, iqm.csv, poi.csv of
+  DALI-S-χ against each other variant, figures). With ``train`` in the same command each run is evaluated (and,
+  with ``report``, probed) as soon as it is trained, in one of the ``--jobs`` slots (logs: RUNS_DIR/study_jobs/).
+- ``report``: per run the in-agent ridge probe (``torchrl-dali analyse probe``) under OUT/probe/<run>/, the
+  counterfactual AUC of the best DALI-S-χ seed under OUT/counterfactual/, then OUT/probe.csv and OUT/summary.md.
 
-Every phase appends a record to OUT/study_log.jsonl: the command, the git commit, the machine
-(cores, load from ``uptime``), start and end times.
+Every phase appends a record to OUT/study_log.jsonl: the command, the git commit, the machine (cores, load),
+start and end times.
 """
 
 from __future__ import annotations
@@ -40,10 +32,14 @@ import json
 import math
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from torchrl_dali.cli import sweep
+from torchrl_dali.cli._args import add_overrides, fail
+from torchrl_dali.cli.local_runs import Job, LocalRuns
+from torchrl_dali.provenance import git_state
 
 # the training code (torch, torchrl) loads in the functions that use it: --help answers at once.
 
@@ -64,57 +60,43 @@ JOB_LOGS = "study_jobs"  # under RUNS_DIR: the logs of the evaluations and probe
 
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="ball_in_cup-catch")
-    parser.add_argument("--contexts", default="double", help="training context set")
-    parser.add_argument("--variants", nargs="+", default=list(STUDY_VARIANTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--phases", nargs="+", default=list(PHASES), choices=PHASES)
-    parser.add_argument("--runs-dir", default=None, help="checkpoints (default runs/study_<task>)")
-    parser.add_argument("--out", default=None, help="results (default docs/results/<domain>_cpu)")
-    parser.add_argument("--budget-minutes", type=float, default=60.0, help="training time of the budget run")
-    parser.add_argument("--budget-interval", type=int, default=5000, help="env steps between budget evaluations")
-    parser.add_argument("--budget-max-steps", type=int, default=200_000, help="env steps the budget run may reach")
-    parser.add_argument("--budget-contexts", type=int, default=5, help="training contexts of the budget evaluations")
-    parser.add_argument("--budget-episodes", type=int, default=2, help="episodes per context there")
-    parser.add_argument("--target", type=float, default=600.0, help="the return the budget run must reach")
-    parser.add_argument("--steps", type=int, default=None, help="env steps per run (default: budget.json's)")
-    parser.add_argument("--eval-contexts", default=None, help="as evaluate --contexts (default: the 84 grid)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes per context")
-    parser.add_argument("--reps", type=int, default=None, help="bootstrap resamples (default evaluate's)")
-    parser.add_argument("--probe-episodes", type=int, default=1, help="probe episodes per context")
-    parser.add_argument("--probe-fit-contexts", type=int, default=20, help="training contexts the probe fits on")
-    parser.add_argument("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
-    parser.add_argument("--cf-actions", default="policy", choices=["zero", "policy"])
-    parser.add_argument(
-        "--cf-contexts",
-        default="default",
-        help="as analyse counterfactual --contexts (default: the task's default context, as the authors' code)",
-    )
-    parser.add_argument(
-        "--cf-variants",
-        nargs="+",
-        default=[HEADLINE],
-        help=f"the counterfactual runs on the best seed of these variants (default {HEADLINE})",
-    )
-    parser.add_argument("--cf-episodes", type=int, default=84, help="counterfactual episodes per context")
-    parser.add_argument(
-        "--cf-stride",
-        type=int,
-        default=CF_STRIDE,
-        help=f"steps between start states (default {CF_STRIDE}: with 84 episodes 840 on ball_in_cup's cpu preset, "
-        "the paper 2,500)",
-    )
-    parser.add_argument(
-        "--encoder",
-        action="store_true",
-        help="the report adds the encoder instrument (analyse encoder) of every run with a context encoder",
-    )
-    parser.add_argument("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
-    parser.add_argument("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
-    parser.add_argument("--dry-run", action="store_true", help="print the plan and what is done; run nothing")
+    add = parser.add_argument
+    add("--task", default="ball_in_cup-catch")
+    add("--contexts", default="double", help="training context set")
+    add("--variants", nargs="+", default=list(STUDY_VARIANTS))
+    add("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    add("--preset", default="cpu")
+    add_overrides(parser)
+    add("--phases", nargs="+", default=list(PHASES), choices=PHASES)
+    add("--runs-dir", default=None, help="checkpoints (default runs/study_<task>)")
+    add("--out", default=None, help="results (default docs/results/<domain>_cpu)")
+    add("--budget-minutes", type=float, default=60.0, help="training time of the budget run")
+    add("--budget-interval", type=int, default=5000, help="env steps between budget evaluations")
+    add("--budget-max-steps", type=int, default=200_000, help="env steps the budget run may reach")
+    add("--budget-contexts", type=int, default=5, help="training contexts of the budget evaluations")
+    add("--budget-episodes", type=int, default=2, help="episodes per context there")
+    add("--target", type=float, default=600.0, help="the return the budget run must reach")
+    add("--steps", type=int, default=None, help="env steps per run (default: budget.json's)")
+    add("--eval-contexts", default=None, help="as evaluate --contexts (default: the 84 grid)")
+    add("--episodes", type=int, default=10, help="evaluation episodes per context")
+    add("--reps", type=int, default=None, help="bootstrap resamples (default evaluate's)")
+    add("--probe-episodes", type=int, default=1, help="probe episodes per context")
+    add("--probe-fit-contexts", type=int, default=20, help="training contexts the probe fits on")
+    add("--cf-horizon", type=int, default=50, help="counterfactual horizon H (paper 5.3: 50)")
+    add("--cf-actions", default="policy", choices=["zero", "policy"])
+    cf = "as analyse counterfactual --contexts (default: the task's default context, as the authors' code)"
+    add("--cf-contexts", default="default", help=cf)
+    cf = f"the counterfactual runs on the best seed of these variants (default {HEADLINE})"
+    add("--cf-variants", nargs="+", default=[HEADLINE], help=cf)
+    add("--cf-episodes", type=int, default=84, help="counterfactual episodes per context")
+    cf = f"steps between start states (default {CF_STRIDE}: with 84 episodes 840 on ball_in_cup's cpu preset, "
+    add("--cf-stride", type=int, default=CF_STRIDE, help=cf + "the paper 2,500)")
+    encoder = "the report adds the encoder instrument (analyse encoder) of every run with a context encoder"
+    add("--encoder", action="store_true", help=encoder)
+    add("--quick-analyses", action="store_true", help="analyse --quick (tests, smoke runs)")
+    add("--jobs", type=int, default=2, help="runs / evaluation workers at a time")
+    add("--threads", type=int, default=1, help="torch threads per process")
+    add("--dry-run", action="store_true", help="print the plan and what is done; run nothing")
     args = parser.parse_args(argv)
     args.runs_dir = Path(args.runs_dir or f"runs/study_{args.task}")
     args.out = Path(args.out or f"docs/results/{args.task.split('-')[0]}_cpu")  # e.g. docs/results/ball_in_cup_cpu
@@ -129,28 +111,16 @@ def machine() -> dict:
 
 
 def commit() -> dict:
-    """The git commit of this checkout (``None`` outside git) and whether it has uncommitted changes."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, check=True)  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    """The git commit of this checkout (``None`` outside one) and whether it has uncommitted changes."""
+    head, dirty = git_state(Path(__file__).resolve().parents[2])
+    return {"commit": head, "dirty": dirty}
 
 
 def log_phase(out: Path, phase: str, started: float, **extra) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    record = {
-        "phase": phase,
-        "argv": sys.argv,
-        "started": datetime.datetime.fromtimestamp(started, datetime.timezone.utc).isoformat(timespec="seconds"),
-        "seconds": round(time.time() - started, 1),
-        **commit(),
-        **machine(),
-        **extra,
-    }
+    start = datetime.datetime.fromtimestamp(started, datetime.timezone.utc).isoformat(timespec="seconds")
+    seconds = round(time.time() - started, 1)
+    record = {"phase": phase, "argv": sys.argv, "started": start, "seconds": seconds, **commit(), **machine(), **extra}
     with open(out / LOG, "a") as f:
         f.write(json.dumps(record, default=str) + "\n")
 
@@ -159,14 +129,10 @@ def log_phase(out: Path, phase: str, started: float, **extra) -> None:
 def budget_config(args):
     from torchrl_dali.training.config import make_config
 
-    overrides = [
-        f"total_steps={args.budget_max_steps}",
-        f"eval_every={args.budget_interval}",
-        f"eval_contexts={args.budget_contexts}",
-        f"eval_episodes={args.budget_episodes}",
-        f"checkpoint_every={args.budget_interval}",
-        *args.overrides,
-    ]
+    budget = dict(total_steps=args.budget_max_steps, eval_every=args.budget_interval,
+                  eval_contexts=args.budget_contexts, eval_episodes=args.budget_episodes,
+                  checkpoint_every=args.budget_interval)  # fmt: skip
+    overrides = [f"{key}={value}" for key, value in budget.items()] + args.overrides
     return make_config(BASELINE, args.task, contexts=args.contexts, preset=args.preset, seed=0, overrides=overrides)
 
 
@@ -197,20 +163,11 @@ def run_budget(args) -> dict:
     if "random_return" not in budget:
         random = evaluate("random", cfg.task, contexts, episodes=cfg.eval_episodes, action_repeat=cfg.action_repeat,
                           max_episode_steps=cfg.max_episode_steps, seed=cfg.seed + 10_000)  # fmt: skip
-        budget = {
-            "task": cfg.task,
-            "contexts": cfg.contexts,
-            "preset": cfg.preset,
-            "variant": BASELINE,
-            "target": args.target,
-            "budget_minutes": args.budget_minutes,
-            "eval_contexts": cfg.eval_contexts,
-            "eval_episodes": cfg.eval_episodes,
-            "action_repeat": cfg.action_repeat,
-            "random_return": float(sum(r.mean for r in random) / len(random)),
-            "curve": [],
-            "run_dir": str(run_dir),
-        }
+        random_return = float(sum(r.mean for r in random) / len(random))
+        budget = {"task": cfg.task, "contexts": cfg.contexts, "preset": cfg.preset, "variant": BASELINE,
+                  "target": args.target, "budget_minutes": args.budget_minutes, "eval_contexts": cfg.eval_contexts,
+                  "eval_episodes": cfg.eval_episodes, "action_repeat": cfg.action_repeat,
+                  "random_return": random_return, "curve": [], "run_dir": str(run_dir)}  # fmt: skip
     resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
     run = Training(cfg, run_dir, resume=resume, evaluate=evaluate)
     try:
@@ -263,8 +220,7 @@ def sweep_argv(args, steps: int, control: str | None = None) -> list[str]:
     argv = ["--task", args.task, "--variants", *variants, "--seeds", *map(str, args.seeds)]
     argv += ["--contexts", args.contexts, "--preset", args.preset, "--sweep-dir", str(args.runs_dir)]
     argv += ["--jobs", str(args.jobs), "--threads", str(args.threads), "--set", f"total_steps={steps}"]
-    for item in (*args.overrides, *extra):
-        argv += ["--set", item]
+    argv += [word for item in (*args.overrides, *extra) for word in ("--set", item)]
     return argv + (["--label", control] if control else [])
 
 
@@ -276,8 +232,6 @@ def sweeps(args, steps: int) -> list[list[str]]:
 
 def sweep_runs(args, steps: int) -> list[tuple[Path, list[str]]]:
     """``(run_dir, command)`` of every run of the train phase, in the order of :func:`sweeps`."""
-    from torchrl_dali.cli import sweep
-
     return [run for argv in sweeps(args, steps) for run in sweep.runs(sweep.parse_args(argv))]
 
 
@@ -295,23 +249,15 @@ def evaluate_argv(args, runs, workers: int | None = None, report: bool = True) -
     argv = [f"{v}={d}" if v in CONTROLS else str(d) for v, _, d in runs]  # a control's rows under its label
     argv += ["--out", str(args.out), "--episodes", str(args.episodes)]
     argv += ["--workers", str(workers or args.jobs), "--threads", str(args.threads), "--variants", *args.variants]
-    if not report:
-        argv += ["--no-report"]
-    if HEADLINE in args.variants:
-        argv += ["--poi-variant", HEADLINE]
-    if args.eval_contexts:
-        argv += ["--contexts", args.eval_contexts]
-    if args.reps:
-        argv += ["--reps", str(args.reps)]
-    return argv
+    argv += ([] if report else ["--no-report"]) + (["--poi-variant", HEADLINE] if HEADLINE in args.variants else [])
+    argv += ["--contexts", args.eval_contexts] if args.eval_contexts else []
+    return argv + (["--reps", str(args.reps)] if args.reps else [])
 
 
 def probe_argv(args, run_dir: Path) -> list[str]:
     argv = ["probe", str(run_dir), "--out", str(args.out / "probe" / run_dir.name)]
     argv += ["--episodes", str(args.probe_episodes), "--fit-contexts", str(args.probe_fit_contexts)]
-    argv += ["--threads", str(args.threads)]
-    if args.eval_contexts:
-        argv += ["--contexts", args.eval_contexts]
+    argv += ["--threads", str(args.threads)] + (["--contexts", args.eval_contexts] if args.eval_contexts else [])
     return argv + (["--quick"] if args.quick_analyses else [])
 
 
@@ -348,8 +294,6 @@ def _module(name: str, argv: list[str]) -> list[str]:
 
 def analysis_jobs(args, runs, probes: bool) -> list:
     """The evaluation of trained ``runs`` (group ``evaluate``: one writer of OUT) and their probes if ``probes``."""
-    from torchrl_dali.cli.local_runs import Job
-
     logs = args.runs_dir / JOB_LOGS
     name = runs[0][2].name if len(runs) == 1 else "trained_before"
     evaluation = _module("evaluate", evaluate_argv(args, runs, workers=1, report=False))
@@ -371,20 +315,17 @@ def train_and_analyse(args, steps: int, runs) -> int:
     train). Returns the sweep's exit status; a failed evaluation or probe is only reported, since
     the evaluate / report phases redo it.
     """
-    from torchrl_dali.cli import sweep
-    from torchrl_dali.cli.local_runs import LocalRuns
-
     probes = "report" in args.phases
     todo, _ = sweep.to_launch(sweep_runs(args, steps))
     by_dir = {run[2]: run for run in runs}
 
     def then(run_dir: Path, code: int) -> list:
-        if run_dir not in by_dir or code != 0 or not finished_run(run_dir):
+        if run_dir not in by_dir or code != 0 or not sweep.finished(run_dir):
             return []
         print(f"trained {run_dir.name}: its evaluation{' and probe' if probes else ''} start next", flush=True)
         return analysis_jobs(args, [by_dir[run_dir]], probes)
 
-    trained = [run for run in runs if finished_run(run[2])]
+    trained = [run for run in runs if sweep.finished(run[2])]
     # With nothing left to train there is nothing to overlap: the evaluate and report phases that follow do the
     # same in this process, without a subprocess that imports torch to find its episodes done.
     first = analysis_jobs(args, trained, probes) if trained and todo else []
@@ -395,12 +336,6 @@ def train_and_analyse(args, steps: int, runs) -> int:
             print(f"warning: {log_dir.name} exited with {code} (log: {log_dir / 'stdout.log'}); the next phases "
                   f"redo it", file=sys.stderr)  # fmt: skip
     return sweep.report_local(result, todo)
-
-
-def finished_run(run_dir: Path) -> bool:
-    from torchrl_dali.cli.sweep import finished
-
-    return finished(run_dir)
 
 
 def best_seed_run(table, variants, runs) -> Path | None:
@@ -475,12 +410,10 @@ def plan(args) -> list[str]:
     try:
         steps = train_steps(args)
     except ValueError:
-        steps = None
-    if steps is None:
         lines.append("train / evaluate / report: wait for the budget (or pass --steps)")
         return lines
     runs = planned_runs(args, steps)
-    done = [d for _, _, d in runs if finished_run(d)]
+    done = [d for _, _, d in runs if sweep.finished(d)]
     if "train" in args.phases:
         lines.append(f"train: {len(runs)} runs of {steps} env steps, {len(done)} finished")
         for variant, seed, run_dir in runs:
@@ -516,10 +449,9 @@ def _count_lines(path: Path) -> int:
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
-        for name, value in (("--episodes", args.episodes), ("--jobs", args.jobs), ("--budget-interval",
-                            args.budget_interval)):  # fmt: skip
-            if value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value}")
+        for name in ("episodes", "jobs", "budget_interval"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
         if args.budget_minutes <= 0:
             raise ValueError(f"--budget-minutes must be positive, got {args.budget_minutes}")
         known = (*STUDY_VARIANTS, "crssm-d", "dali-d", "dali-d-x", *CONTROLS)
@@ -531,8 +463,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--cf-variants {stray} are not among --variants {args.variants}")
         lines = plan(args)
     except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     print("\n".join(lines), flush=True)
     if args.dry_run:
         return 0
@@ -541,24 +472,15 @@ def main(argv=None) -> int:
             started = time.time()
             budget = run_budget(args)
             log_phase(args.out, "budget", started, reached_at=budget.get("reached_at"), steps=budget.get("steps"))
-            reached = budget.get("reached_at")
-            print(
-                f"budget: random {budget['random_return']:.1f}; "
-                + (
-                    f"reached {args.target:g} at {reached} env steps"
-                    if reached
-                    else f"did not reach {args.target:g} (last: {budget['curve'][-1] if budget['curve'] else None}): "
-                    f"consider --task walker-walk"
-                )  # fmt: skip
-            )
-        rest = [p for p in ("train", "evaluate", "report") if p in args.phases]
-        if not rest:
+            reached, last = budget.get("reached_at"), budget["curve"][-1] if budget["curve"] else None
+            outcome = f"did not reach {args.target:g} (last: {last}): consider --task walker-walk"
+            print(f"budget: random {budget['random_return']:.1f}; " + (
+                f"reached {args.target:g} at {reached} env steps" if reached else outcome))  # fmt: skip
+        if not {"train", "evaluate", "report"} & set(args.phases):
             return 0
         steps = train_steps(args)
         runs = planned_runs(args, steps)
         if "train" in args.phases:
-            from torchrl_dali.cli import sweep
-
             started = time.time()
             if "evaluate" in args.phases:  # each run evaluated as soon as it is trained
                 code = train_and_analyse(args, steps, runs)
@@ -568,7 +490,7 @@ def main(argv=None) -> int:
                 for argv in sweeps(args, steps):
                     _call(sweep.main, argv, "the sweep")
             log_phase(args.out, "train", started, steps=steps, runs=[str(d) for _, _, d in runs])
-        missing = [str(d) for _, _, d in runs if not finished_run(d)]
+        missing = [str(d) for _, _, d in runs if not sweep.finished(d)]
         if missing and ("evaluate" in args.phases or "report" in args.phases):
             raise ValueError(f"runs not finished yet (run --phases train): {missing}")
         if "evaluate" in args.phases:
@@ -584,8 +506,7 @@ def main(argv=None) -> int:
             log_phase(args.out, "report", started)
             print("\n".join(f"wrote {path}" for path in files))
     except (ValueError, RuntimeError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        return fail(error)
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to continue", file=sys.stderr)
         return 130
