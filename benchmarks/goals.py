@@ -134,7 +134,7 @@ GOALS: tuple[dict[str, str], ...] = (
         kind="timing",
         goal="`cpu`-preset update of this checkout against a baseline checkout, CPU time (the lean stack's retirement)",
         threshold="≤ 1.25×",
-        last="1.31× DALI-S-χ, 1.37× Dreamer-DR with the default `fused` backend (not met; `loop` 1.62×, 1.61×)",
+        last="merged code: 1.12× DALI-S-χ (met), 1.37× Dreamer-DR (not met), default `fused` backend; `loop` 1.62×, 1.61×",
         where="benchmarks/README.md",
     ),
     dict(
@@ -198,8 +198,8 @@ GOALS: tuple[dict[str, str], ...] = (
         kind="check",
         goal="a rerun's results against the committed ones",
         threshold="equal within `--tol`",
-        last="48 of 48 episodes; probes to 4e-14 (met)",
-        where="docs/results/recurrence.md",
+        last="840 of 840 episodes after issue 27's refactor; 48 of 48, probes to 4e-14 before (met)",
+        where="benchmarks/README.md",
     ),
     dict(
         script="same_gradients.py",
