@@ -3,7 +3,9 @@
 # checkout, for committing: its OUT folder (episode log gzip-compressed; the study itself keeps
 # appending to the uncompressed one; results.json, the rows of results.csv again, is left out) and
 # the record of every finished run (config, scalar logs, the training log without its progress bar). Checkpoints stay under the runs folder, not committed.
-# Usage: studies/encoder_learning/sync_study.sh [STUDY_CHECKOUT] [RUNS_DIR]
+# A run retrained after its record was lost has other weights than the evaluated one: its record goes under
+# OUT/retrained_<variant>_s<seed>/run instead (RETRAINED: run names, space-separated).
+# Usage: [RETRAINED="NAME ..."] studies/encoder_learning/sync_study.sh [STUDY_CHECKOUT] [RUNS_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 src="${1:-/work/wt-study}/docs/results/encoder_learning/study" runs="${2:-/work/runs/encoder_study}"
@@ -18,6 +20,8 @@ for run in "$runs"/*/; do
   name=$(basename "$run")
   grep -q '"finished": true' "$run/summary.json" 2>/dev/null || continue
   record="$out/runs/$name"
+  case " ${RETRAINED:-} " in *" $name "*)
+    short=${name#ball_in_cup-catch_}; short=${short/_featurized_double/}; record="$out/retrained_${short//-/_}/run";; esac
   mkdir -p "$record"
   cp "$run/config.json" "$run/config_history.jsonl" "$run/summary.json" "$record/"
   rm -rf "$record/scalars" && cp -r "$run/logs/scalars" "$record/"
