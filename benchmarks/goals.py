@@ -154,6 +154,14 @@ GOALS: tuple[dict[str, str], ...] = (
         where="benchmarks/README.md",
     ),
     dict(
+        script="count_lines.py",
+        kind="check",
+        goal="the library's `.py` lines (`torchrl_dali/`, `wc -l`)",
+        threshold="≤ 14,000",
+        last="16,260 (not met)",
+        where="benchmarks/README.md",
+    ),
+    dict(
         script="bench_identifiability.py",
         kind="quality",
         goal="per-episode R² of gravity / string length from ĉ, held-out interpolation",
