@@ -1,0 +1,76 @@
+"""Post hoc, not part of the plan: the encoder study on two codes as one table.
+
+The study ran at ``d897ff6`` (``docs/results/encoder_learning/study``) and again on the final code ``f631341``
+(``final_code``), also on another machine (a restart between them). For every variant present in both, this
+prints the IQM per regime on each code with 95 % stratified-bootstrap CIs and the probability that a run on
+the final code scores above a run on ``d897ff6`` (PoI, with its CI): a CI that holds 0.5 means the two codes'
+runs cannot be told apart. The study's own statistics (``iqm_report`` / ``poi_report``, 2,000 resamples) on the
+episodes of both folders; scores are normalised with the ``d897ff6`` study's random-policy episodes for both
+(the two random policies ran the same seeded episodes).
+
+    python studies/encoder_learning/compare_codes.py [STUDY_OUT FINAL_OUT] [--out FILE.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from torchrl_dali.evaluation.statistics.aggregate import iqm_report, poi_report
+from torchrl_dali.evaluation.statistics.scores import normalize_scores, random_returns, read_results
+
+FINAL = "@final"
+REGIMES = ("interpolate", "extrapolate", "mixed")
+
+
+def compare(study: Path, final: Path):
+    import pandas as pd
+
+    before, after = read_results(study / "results.jsonl"), read_results(final / "results.jsonl")
+    random = random_returns(before)
+    after = after[after.variant != "random"].assign(variant=lambda t: t.variant + FINAL)
+    table = normalize_scores(pd.concat([before, after], ignore_index=True), random=random)
+    variants = sorted(v for v in set(before.variant) - {"random"} if v + FINAL in set(after.variant))
+    if not variants:
+        raise SystemExit(f"no variant is in both {study} and {final}")
+    names = variants + [v + FINAL for v in variants]
+    iqm = iqm_report(table, variants=names, regimes=REGIMES)
+    poi = poi_report(table, pairs=[(v + FINAL, v) for v in variants], regimes=REGIMES)
+    return variants, iqm, poi, table
+
+
+def markdown(variants, iqm, poi, table) -> str:
+    def cell(frame, value="value"):
+        row = frame.iloc[0]
+        return f"{row[value]:.3f} ({row.ci_low:.3f}–{row.ci_high:.3f})"
+
+    seeds = lambda v: len(set(table[table.variant == v].seed))  # noqa: E731
+    lines = [
+        "| variant (seeds d897ff6 / final) | regime | IQM d897ff6 | IQM final code | PoI final over d897ff6 |",
+        "|---|---|---|---|---|",
+    ]
+    for v in variants:
+        for regime in REGIMES:
+            before, after = (iqm[(iqm.variant == name) & (iqm.regime == regime)] for name in (v, v + FINAL))
+            p = poi[(poi.variant_y == v) & (poi.regime == regime)]
+            lines.append(
+                f"| {v} ({seeds(v)} / {seeds(v + FINAL)}) | {regime} | {cell(before)} | {cell(after)} | "
+                f"{cell(p, 'poi')} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("study", nargs="?", type=Path, default=Path("docs/results/encoder_learning/study"))
+    parser.add_argument("final", nargs="?", type=Path, default=Path("docs/results/encoder_learning/final_code"))
+    parser.add_argument("--out", type=Path, help="also write the table here")
+    args = parser.parse_args()
+    text = markdown(*compare(args.study, args.final))
+    print(text, end="")
+    if args.out:
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
