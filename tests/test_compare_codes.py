@@ -53,3 +53,14 @@ def test_no_shared_variant_is_an_error(tmp_path):
     final = write_folder(tmp_path / "final", {("b", 0): 1.0})
     with pytest.raises(SystemExit, match="no variant is in both"):
         compare_codes.compare(study, final)
+
+
+def test_pooled_runs_are_six_seeds_and_the_headline_is_compared_with_the_rest(tmp_path):
+    study = write_folder(tmp_path / "study", {("dali-s", s): 100.0 for s in range(3)} | {("b", 0): 500.0})
+    final = write_folder(tmp_path / "final", {("dali-s", s): 100.0 for s in range(3)} | {("b", 0): 50.0})
+    iqm, poi, table = compare_codes.pooled(study, final, headlines=("dali-s",))
+    assert sorted(set(table[table.variant == "dali-s"].seed)) == [0, 1, 2, 3, 4, 5]
+    assert sorted(set(table[table.variant == "b"].seed)) == [0, 3]
+    assert set(zip(poi.variant_x, poi.variant_y)) == {("dali-s", "b")} and set(iqm.variant) == {"dali-s", "b"}
+    text = compare_codes.pooled_markdown(iqm, poi, table)
+    assert "| dali-s (6) |" in text and "| b (2) |" in text and "| dali-s over b |" in text

@@ -8,7 +8,12 @@ runs cannot be told apart. The study's own statistics (``iqm_report`` / ``poi_re
 episodes of both folders; scores are normalised with the ``d897ff6`` study's random-policy episodes for both
 (the two random policies ran the same seeded episodes).
 
-    python studies/encoder_learning/compare_codes.py [STUDY_OUT FINAL_OUT] [--out FILE.md]
+``--pooled``: both codes' runs as one study of six seeds per variant (the final code's seeds renumbered 3-5),
+with the IQM per regime and the PoI of DALI-S-χ and of DALI-S against every other variant. Whether that is
+fair rests on the two codes computing the same update (``final_code/same_gradients.txt``); it is an estimate
+with more seeds, not the plan's test.
+
+    python studies/encoder_learning/compare_codes.py [STUDY_OUT FINAL_OUT] [--out FILE.md] [--pooled]
 """
 
 from __future__ import annotations
@@ -39,6 +44,36 @@ def compare(study: Path, final: Path):
     return variants, iqm, poi, table
 
 
+def pooled(study: Path, final: Path, headlines=("dali-s-x", "dali-s")):
+    """Both folders' runs as six seeds per variant: ``(iqm, poi)`` with ``poi`` of each headline against the rest."""
+    import pandas as pd
+
+    before, after = read_results(study / "results.jsonl"), read_results(final / "results.jsonl")
+    offset = int(before.seed.max()) + 1
+    after = after[after.variant != "random"].assign(seed=lambda t: t.seed + offset)
+    table = normalize_scores(pd.concat([before, after], ignore_index=True), random=random_returns(before))
+    variants = sorted(set(table.variant) - {"random"})
+    iqm = iqm_report(table, variants=variants, regimes=REGIMES)
+    pairs = [(h, v) for h in headlines if h in variants for v in variants if v != h]
+    return iqm, poi_report(table, pairs=pairs, regimes=REGIMES), table
+
+
+def pooled_markdown(iqm, poi, table) -> str:
+    def cell(row, value="value"):
+        return f"{row[value]:.3f} ({row.ci_low:.3f}–{row.ci_high:.3f})"
+
+    runs = table[table.variant != "random"].groupby("variant").seed.nunique()
+    lines = ["| variant (seeds) | " + " | ".join(REGIMES) + " |", "|---|---|---|---|"]
+    for v, frame in iqm.groupby("variant", sort=True):
+        cells = [cell(frame[frame.regime == r].iloc[0]) for r in REGIMES]
+        lines.append(f"| {v} ({runs[v]}) | " + " | ".join(cells) + " |")
+    lines += ["", "| X over Y (PoI) | " + " | ".join(REGIMES) + " |", "|---|---|---|---|"]
+    for (x, y), frame in poi.groupby(["variant_x", "variant_y"], sort=False):
+        cells = [cell(frame[frame.regime == r].iloc[0], "poi") for r in REGIMES]
+        lines.append(f"| {x} over {y} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(variants, iqm, poi, table) -> str:
     def cell(frame, value="value"):
         row = frame.iloc[0]
@@ -65,8 +100,12 @@ def main() -> None:
     parser.add_argument("study", nargs="?", type=Path, default=Path("docs/results/encoder_learning/study"))
     parser.add_argument("final", nargs="?", type=Path, default=Path("docs/results/encoder_learning/final_code"))
     parser.add_argument("--out", type=Path, help="also write the table here")
+    parser.add_argument("--pooled", action="store_true", help="both codes' runs as one six-seed study instead")
     args = parser.parse_args()
-    text = markdown(*compare(args.study, args.final))
+    if args.pooled:
+        text = pooled_markdown(*pooled(args.study, args.final))
+    else:
+        text = markdown(*compare(args.study, args.final))
     print(text, end="")
     if args.out:
         args.out.write_text(text)
