@@ -1,4 +1,4 @@
-"""Post hoc: the context-swap ratio of trained runs on three kinds of data, to see where the forward model uses ĉ.
+"""Post hoc: the context-swap ratio of trained runs on four kinds of data, to see where the forward model uses ĉ.
 
 The goal's swap ratio (the instrument, ``analyse encoder``) is measured on random-action episodes of held-out
 Interpolate contexts; the in-training monitor's (``context/swap_ratio``) on the agent's own recent replay, in
