@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import ast
 import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 
@@ -115,7 +114,6 @@ def main() -> None:
     if len(revs) > 2:
         parser.error(f"--rev: at most two revisions, got {len(revs)}: {revs}")
     print(table(revs))
-    sys.exit(0)
 
 
 if __name__ == "__main__":

@@ -28,13 +28,21 @@ FINAL = "@final"
 REGIMES = ("interpolate", "extrapolate", "mixed")
 
 
-def compare(study: Path, final: Path):
+def _both(study: Path, final: Path, relabel):
+    """Both folders' episodes as one normalised table: the final code's agent rows passed through
+    ``relabel(rows, study_table)``, the ``d897ff6`` study's random-policy returns the normaliser of all.
+    Returns ``(table, before, after)``."""
     import pandas as pd
 
     before, after = read_results(study / "results.jsonl"), read_results(final / "results.jsonl")
-    random = random_returns(before)
-    after = after[after.variant != "random"].assign(variant=lambda t: t.variant + FINAL)
-    table = normalize_scores(pd.concat([before, after], ignore_index=True), random=random)
+    after = relabel(after[after.variant != "random"], before)
+    table = normalize_scores(pd.concat([before, after], ignore_index=True), random=random_returns(before))
+    return table, before, after
+
+
+def compare(study: Path, final: Path):
+    """Each variant on both codes (the final code's as ``<variant>@final``): ``(variants, iqm, poi, table)``."""
+    table, before, after = _both(study, final, lambda t, _: t.assign(variant=t.variant + FINAL))
     variants = sorted(v for v in set(before.variant) - {"random"} if v + FINAL in set(after.variant))
     if not variants:
         raise SystemExit(f"no variant is in both {study} and {final}")
@@ -45,40 +53,33 @@ def compare(study: Path, final: Path):
 
 
 def pooled(study: Path, final: Path, headlines=("dali-s-x", "dali-s")):
-    """Both folders' runs as six seeds per variant: ``(iqm, poi)`` with ``poi`` of each headline against the rest."""
-    import pandas as pd
-
-    before, after = read_results(study / "results.jsonl"), read_results(final / "results.jsonl")
-    offset = int(before.seed.max()) + 1
-    after = after[after.variant != "random"].assign(seed=lambda t: t.seed + offset)
-    table = normalize_scores(pd.concat([before, after], ignore_index=True), random=random_returns(before))
+    """Both folders' runs as one study, the final code's seeds renumbered after the study's (six per variant):
+    ``(iqm, poi, table)`` with ``poi`` of each headline against every other variant."""
+    table, _, _ = _both(study, final, lambda t, before: t.assign(seed=t.seed + int(before.seed.max()) + 1))
     variants = sorted(set(table.variant) - {"random"})
     iqm = iqm_report(table, variants=variants, regimes=REGIMES)
     pairs = [(h, v) for h in headlines if h in variants for v in variants if v != h]
     return iqm, poi_report(table, pairs=pairs, regimes=REGIMES), table
 
 
-def pooled_markdown(iqm, poi, table) -> str:
-    def cell(row, value="value"):
-        return f"{row[value]:.3f} ({row.ci_low:.3f}–{row.ci_high:.3f})"
+def _cell(row, value: str = "value") -> str:
+    return f"{row[value]:.3f} ({row.ci_low:.3f}–{row.ci_high:.3f})"
 
+
+def pooled_markdown(iqm, poi, table) -> str:
     runs = table[table.variant != "random"].groupby("variant").seed.nunique()
     lines = ["| variant (seeds) | " + " | ".join(REGIMES) + " |", "|---|---|---|---|"]
     for v, frame in iqm.groupby("variant", sort=True):
-        cells = [cell(frame[frame.regime == r].iloc[0]) for r in REGIMES]
+        cells = [_cell(frame[frame.regime == r].iloc[0]) for r in REGIMES]
         lines.append(f"| {v} ({runs[v]}) | " + " | ".join(cells) + " |")
     lines += ["", "| X over Y (PoI) | " + " | ".join(REGIMES) + " |", "|---|---|---|---|"]
     for (x, y), frame in poi.groupby(["variant_x", "variant_y"], sort=False):
-        cells = [cell(frame[frame.regime == r].iloc[0], "poi") for r in REGIMES]
+        cells = [_cell(frame[frame.regime == r].iloc[0], "poi") for r in REGIMES]
         lines.append(f"| {x} over {y} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def markdown(variants, iqm, poi, table) -> str:
-    def cell(frame, value="value"):
-        row = frame.iloc[0]
-        return f"{row[value]:.3f} ({row.ci_low:.3f}–{row.ci_high:.3f})"
-
     seeds = lambda v: len(set(table[table.variant == v].seed))  # noqa: E731
     lines = [
         "| variant (seeds d897ff6 / final) | regime | IQM d897ff6 | IQM final code | PoI final over d897ff6 |",
@@ -86,11 +87,11 @@ def markdown(variants, iqm, poi, table) -> str:
     ]
     for v in variants:
         for regime in REGIMES:
-            before, after = (iqm[(iqm.variant == name) & (iqm.regime == regime)] for name in (v, v + FINAL))
-            p = poi[(poi.variant_y == v) & (poi.regime == regime)]
+            before, after = (iqm[(iqm.variant == name) & (iqm.regime == regime)].iloc[0] for name in (v, v + FINAL))
+            p = poi[(poi.variant_y == v) & (poi.regime == regime)].iloc[0]
             lines.append(
-                f"| {v} ({seeds(v)} / {seeds(v + FINAL)}) | {regime} | {cell(before)} | {cell(after)} | "
-                f"{cell(p, 'poi')} |"
+                f"| {v} ({seeds(v)} / {seeds(v + FINAL)}) | {regime} | {_cell(before)} | {_cell(after)} | "
+                f"{_cell(p, 'poi')} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -18,18 +18,18 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 from pathlib import Path
 
 import torch
 
 from torchrl_dali.envs.contexts import ContextSet
-from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec, _rows, _targets, encoder_dataset
+from torchrl_dali.evaluation.analysis.encoder_instrument import EncoderDataSpec, encoder_dataset
 from torchrl_dali.evaluation.analysis.probe import collect_random_episodes
 from torchrl_dali.evaluation.rollouts.runs import load_run
-from torchrl_dali.objectives.context_diagnostics import context_swap_test
+from torchrl_dali.objectives.context_diagnostics import context_swap_test, forward_dynamics_rows
 
 SPLITS = ("fit", "unseen", "interpolate", "extrapolate")
-_UNSEEN = {}
 
 
 def monitor_tail(scalars: Path, count: int = 3) -> list[float]:
@@ -41,30 +41,35 @@ def monitor_tail(scalars: Path, count: int = 3) -> list[float]:
     return [float(row[1]) for row in rows[-count:]]
 
 
+@functools.cache
+def unseen_episodes(spec: EncoderDataSpec):
+    """Random-action episodes of ``spec.fit_contexts`` contexts drawn as the runs' own (``double``), context seed 1."""
+    contexts = ContextSet.from_name(spec.task, "double", num_contexts=spec.fit_contexts, seed=1)
+    return collect_random_episodes(
+        spec.task,
+        contexts,
+        episodes_per_context=1,
+        max_steps=spec.max_steps,
+        seed=spec.seed + 3,
+        action_repeat=spec.action_repeat,
+    )
+
+
 def swap_ratios(run_dir: Path) -> dict[str, float]:
     run = load_run(run_dir)
     spec = EncoderDataSpec.of_run(run.config)
-    data = dict(encoder_dataset(spec))
-    if spec not in _UNSEEN:
-        contexts = ContextSet(
-            spec.task, list(ContextSet.from_name(spec.task, "double", num_contexts=spec.fit_contexts, seed=1))
-        )
-        _UNSEEN[spec] = collect_random_episodes(
-            spec.task,
-            contexts,
-            episodes_per_context=1,
-            max_steps=spec.max_steps,
-            seed=spec.seed + 3,
-            action_repeat=spec.action_repeat,
-        )
-    data["unseen"] = _UNSEEN[spec]
+    data = {**encoder_dataset(spec), "unseen": unseen_episodes(spec)}
     context, forward_model = run.agent.context, run.agent.forward_model
     context.eval()
     out = {}
     with torch.no_grad():
         for split in SPLITS:
-            rows = _rows(context, data[split])
-            out[split] = context_swap_test(forward_model, rows, _targets(run.task, data[split]))["swap_ratio"]
+            e = data[split]
+            rows = forward_dynamics_rows(
+                context, e["observation"].float(), e["action"].float(), e["is_init"], e["next", "observation"].float()
+            )
+            # the swap test compares episodes by which share a context: the raw values do
+            out[split] = context_swap_test(forward_model, rows, e["context_value"][:, 0])["swap_ratio"]
     return out
 
 
