@@ -30,7 +30,8 @@ Prints, for featurized walker-walk sizes (observation 24, action 6):
 
 Run with ``OMP_NUM_THREADS=1 python benchmarks/bench_update.py`` (about 5
 minutes on a 2-core CPU, longer when it is shared; ``--repeats 1`` or
-``--quick``, which skips the small-preset timings, for less).
+``--quick``, which skips the small-preset timings, for less). ``--phases VARIANT ... [--cheap]``: only the
+time split and operator profile of one tiny update of each variant (seconds).
 """
 
 from __future__ import annotations
@@ -468,8 +469,15 @@ def main() -> None:
     parser.add_argument("--compile-worker", help=argparse.SUPPRESS)
     parser.add_argument("--scope", default="steps", help=argparse.SUPPRESS)
     parser.add_argument("--length", type=int, default=64, help=argparse.SUPPRESS)
-    parser.add_argument("--cheap", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--cheap", action="store_true", help="--phases: cheap settings (128 starts)")
+    parser.add_argument(
+        "--phases", nargs="+", metavar="VARIANT", help="only the time split and profile of one tiny update of each"
+    )
     args = parser.parse_args()
+    if args.phases:
+        for variant in args.phases:
+            phases(variant, cheap=args.cheap)
+        return
     if args.compile_worker:
         repeats = 5 if args.scope == "none" else 3
         print(json.dumps(compile_worker(args.compile_worker, args.length, args.scope, args.cheap, repeats)))
