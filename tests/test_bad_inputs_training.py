@@ -49,6 +49,7 @@ BAD_VALUES = [
     ("agent.history=-1", r"agent.history must be None or a non-negative integer, got -1"),
     ("agent.imagination_starts=0", r"agent.imagination_starts must be None or a positive integer, got 0"),
     ("agent.fd_targets=middle", r"unknown agent.fd_targets 'middle'; allowed values are None or ['all', 'end']"),
+    ("agent.fd_context=mean", r"unknown agent.fd_context 'mean'; allowed values are None or ['window', 'held']"),
     ("agent.cross_targets=middle", r"unknown agent.cross_targets 'middle'; allowed values are None or ['end', 'all']"),
     (
         "agent.cross_context_norm=layer",
@@ -102,6 +103,7 @@ UNUSED_CONTEXT_SETTINGS = [
         "source 'ground_truth' and no context encoder (leave agent.history unset, or use a DALI variant)",
     ),
     ("crssm-d", "agent.fd_targets=all", "agent.fd_targets='all' chooses where L_FD is taken; variant 'crssm-d'"),
+    ("dreamer-dr", "agent.fd_context=held", "agent.fd_context='held' chooses which ĉ L_FD reads; variant 'dreamer-dr'"),
     (
         "dali-s",
         "agent.cross_targets=all",

@@ -41,7 +41,7 @@ from torchrl_dali.modules.variants import (
 from torchrl_dali.modules.world_model import ContextWorldModel, check_rollout_backend
 from torchrl_dali.objectives.behaviour import DALIActorLoss
 from torchrl_dali.objectives.functional import CONTEXT_NORMS
-from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_TARGETS, DALIWorldModelLoss
+from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_CONTEXTS, FD_TARGETS, DALIWorldModelLoss
 from torchrl_dali.threads import warn_if_oversubscribed
 
 __all__ = [
@@ -64,7 +64,9 @@ class AgentConfig:
     Context (DALI, Appendix C): ``context_dim`` 8; ``encoder_hidden`` / ``forward_hidden`` (``None``: the size
     preset's, the paper's 256 / 128 for ``"small"``), ``forward_layers`` 2; ``lambda_cross`` (``None``: the
     variant's 0 or 1); ``history``, ``fd_targets``, ``cross_targets`` (``None``: :class:`DALIWorldModelLoss`'s
-    defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``cross_context_norm``
+    defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context`` (``None``:
+    ``"window"``, Eq. 1's ``ĉ_t`` for each transition; ``"held"``, the segment's first ``ĉ`` for all, not in the
+    paper: docs/results/encoder_learning/held_context/); ``cross_context_norm``
     (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
     ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
@@ -99,6 +101,7 @@ class AgentConfig:
     lambda_cross: float | None = None
     history: int | None = None
     fd_targets: str | None = None
+    fd_context: str | None = None
     cross_targets: str | None = None
     cross_context_norm: str | None = None
     cross_context_weight: float | None = None
@@ -382,7 +385,12 @@ def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str
         ...
         ValueError: agent.freeze_context=True keeps the context encoder, ... (use a DALI variant)
     """
-    choices = (("fd_targets", FD_TARGETS), ("cross_targets", CROSS_TARGETS), ("cross_context_norm", CONTEXT_NORMS))
+    choices = (
+        ("fd_targets", FD_TARGETS),
+        ("fd_context", FD_CONTEXTS),
+        ("cross_targets", CROSS_TARGETS),
+        ("cross_context_norm", CONTEXT_NORMS),
+    )
     for name, allowed in choices:
         value = getattr(config, name)
         if value is not None and value not in allowed:
@@ -396,7 +404,9 @@ def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str
     check_posterior_context_gradient(variant, c.posterior_context_gradient, c.shallow_input, c.lambda_cross, name=name)
     check_freeze_context(variant, c.freeze_context, c.posterior_context_gradient, name=f"{p}freeze_context")
     cross = dict(cross_context_norm=c.cross_context_norm, cross_context_weight=c.cross_context_weight)
-    check_context_settings(variant, c.lambda_cross, c.history, c.fd_targets, c.cross_targets, p, **cross)
+    check_context_settings(
+        variant, c.lambda_cross, c.history, c.fd_targets, c.cross_targets, p, fd_context=c.fd_context, **cross
+    )
 
 
 def make_agent(
@@ -510,6 +520,7 @@ def make_agent(
         lambda_cross=lambda_cross if variant.learns_context else 0.0,
         history=config.history,
         fd_targets=config.fd_targets,
+        fd_context=config.fd_context or "window",
         cross_targets=config.cross_targets,
         cross_context_norm=config.cross_context_norm or "none",
         cross_context_weight=(

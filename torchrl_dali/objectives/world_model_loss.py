@@ -20,6 +20,8 @@ without gradient: L_FD at every world-model step whose next transition is in the
 (``"all"``) against the world-model pass's ``z``. ``posterior_context_gradient=True`` (shallow, ĉ in
 the posterior) makes L_cross's ``z_t`` the straight-through function of ``ĉ_t`` through ``q_θ`` with θ
 frozen (§4.3 read literally): same values, and φ also trained through the posterior.
+``fd_context="held"`` (not in the paper) gives every L_FD transition of a segment the segment's first
+``ĉ``, so only what holds along the segment (the context) lowers L_FD, not a summary of the state.
 
 Padded history (``make_replay_buffer``): windows and the unroll reset at ``is_init`` and never read
 the zero steps; the encoder's token statistics skip them (``("collector", "mask")``).
@@ -40,7 +42,7 @@ from torchrl_dali._torchrl_private import unimix_probs
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.context_losses import CrossModalLoss, ForwardDynamicsLoss
-from torchrl_dali.objectives.context_steps import CROSS_TARGETS, FD_TARGETS, ContextSteps, Spans, position
+from torchrl_dali.objectives.context_steps import CROSS_TARGETS, FD_CONTEXTS, FD_TARGETS, ContextSteps, Spans, position
 from torchrl_dali.objectives.functional import CONTEXT_NORMS
 
 __all__ = ["DALIWorldModelLoss", "ContextLosses"]
@@ -90,6 +92,9 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         lambda_fd: weight of L_FD.
         history: leading steps of a sample that only feed context windows (default ``K - 1`` for DALI, else 0).
         fd_targets: ``"all"`` (default) or ``"end"``.
+        fd_context: the ``ĉ`` L_FD reads: ``"window"`` (default, Eq. 1: each transition the one of the window
+            ending at its ``o_t``) or ``"held"`` (the first world-model step's, for every transition of the
+            segment in its episode; needs ``fd_targets="all"``).
         cross_targets: ``"end"`` (default) or ``"all"``.
         cross_context_norm: ``"none"`` (Eq. 2, default) or ``"batch"``
             (:func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
@@ -154,6 +159,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         lambda_fd: float = 1.0,
         history: int | None = None,
         fd_targets: str | None = None,
+        fd_context: str = "window",
         cross_targets: str | None = None,
         cross_context_norm: str = "none",
         cross_context_weight: float = 1.0,
@@ -180,11 +186,17 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         fd_targets, cross_targets = fd_targets or "all", cross_targets or "end"
         for name, value, allowed in (
             ("fd_targets", fd_targets, FD_TARGETS),
+            ("fd_context", fd_context, FD_CONTEXTS),
             ("cross_targets", cross_targets, CROSS_TARGETS),
             ("cross_context_norm", cross_context_norm, CONTEXT_NORMS),
         ):
             if value not in allowed:
                 raise ValueError(f"unknown {name} {value!r}; allowed values are {list(allowed)}")
+        if fd_context == "held" and fd_targets != "all":
+            raise ValueError(
+                f"variant {variant!r}: fd_context='held' gives the segment's first ĉ to every L_FD transition after "
+                f"it, which needs fd_targets='all' (got {fd_targets!r})"
+            )
         if not cross_context_weight >= 0:
             raise ValueError(f"cross_context_weight must be >= 0, got {cross_context_weight!r}")
         if posterior_context_gradient and not (lambda_cross and getattr(world_model, "context_in_posterior", False)):
@@ -207,6 +219,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.history = history
         self.window = window
         self.fd_targets = fd_targets
+        self.fd_context = fd_context
         self.cross_targets = cross_targets
         self.cross_context_norm = cross_context_norm
         self.cross_context_weight = float(cross_context_weight)
@@ -398,12 +411,18 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         _, action, _, next_observation = contexts.inputs  # detached (pixels: the CNN embedding)
         now, after = spans.fd, slice(spans.fd.start + 1, spans.fd.stop + 1)
         done = self._get(tensordict, _next(self.tensor_keys.done))[..., now, :]
+        done = done.reshape(done.shape[:-1]).bool()
+        context = contexts.gradient[..., position(now, spans.gradient), :]
+        valid = ~done  # o_{j+1} and o_{j+2} in one episode
+        if self.fd_context == "held":  # the first ĉ, for the transitions of its episode (no done since)
+            context = context[..., :1, :].expand_as(context)
+            valid = done.long().cumsum(-1) == 0
         terms = self.context_losses.forward_dynamics.transition_loss(
             next_observation[..., now, :],
             action[..., after, :],
             next_observation[..., after, :],
-            contexts.gradient[..., position(now, spans.gradient), :],
-            ~done.reshape(done.shape[:-1]).bool(),  # o_{j+1} and o_{j+2} in one episode
+            context,
+            valid,
             update_statistics=self.training,
         )
         losses.set("loss_forward_dynamics", self.lambda_fd * terms["loss_forward_dynamics"].reshape(1))

@@ -1,0 +1,76 @@
+"""``fd_context="held"``: every L_FD transition of a segment reads the segment's first ``ĉ`` (not in the paper)."""
+
+import re
+
+import pytest
+import torch
+
+from torchrl_dali.agent import make_agent
+from torchrl_dali.testing import random_sequences
+
+K, L = 4, 6  # window, world-model steps
+
+
+@pytest.fixture(scope="module")
+def env():
+    from torchrl_dali.envs import make_env
+
+    return make_env("walker-walk")
+
+
+def _loss(env, fd_context):
+    torch.manual_seed(0)
+    loss = make_agent("dali-s", env, size="tiny", window=K, fd_context=fd_context).world_model_loss
+    return loss.eval()  # no statistics move: two calls see the same normalisation
+
+
+def _fd(loss, sample):
+    return loss(sample)[0]["loss_forward_dynamics"]
+
+
+def test_held_l_fd_is_the_first_context_for_every_transition(env):
+    loss = _loss(env, "held")
+    sample = random_sequences(3, loss.min_length(L), boundary=1)  # the only episode start is in the history
+    H, T = loss.history, sample.shape[-1]
+    context = loss.context_embeddings(sample)  # steps H .. T-1, the window ending at ("next", observation)
+    next_obs, action = sample["next", "observation"], sample["action"]
+    n = T - 1 - H
+    manual = loss.context_losses.forward_dynamics.transition_loss(
+        next_obs[:, H : T - 1],
+        action[:, H + 1 :],
+        next_obs[:, H + 1 :],
+        context[:, :1].expand(-1, n, -1),
+        torch.ones(3, n, dtype=torch.bool),
+        update_statistics=False,
+    )["loss_forward_dynamics"]
+    torch.testing.assert_close(_fd(loss, sample), manual.reshape(1))
+    loss.fd_context = "window"
+    assert not torch.allclose(_fd(loss, sample), manual.reshape(1))
+
+
+def test_held_l_fd_stops_at_the_segments_first_done(env):
+    """Past a done the held ĉ is another episode's: those transitions must not count."""
+    held, window = _loss(env, "held"), _loss(env, "window")
+    T = held.min_length(L)
+    sample = random_sequences(2, T, boundary=held.history + 3)  # done at step H + 2: transitions H, H + 1 count
+    later = sample.clone()
+    later["next", "observation"][:, held.history + 3 :] += 5.0
+    later["observation"][:, held.history + 4 :] += 5.0
+    torch.testing.assert_close(_fd(held, later), _fd(held, sample))
+    assert not torch.allclose(_fd(window, later), _fd(window, sample))
+
+
+def test_held_needs_l_fd_at_every_step(env):
+    from torchrl_dali.training import make_config
+
+    message = "fd_context='held' chooses which ĉ L_FD reads; it gives the segment's first ĉ to every L_FD "
+    message += "transition, so it needs fd_targets='all' (got 'end')"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        make_agent("dali-s", env, size="tiny", window=K, fd_context="held", fd_targets="end")
+    with pytest.raises(ValueError, match=re.escape(message.replace("fd_", "agent.fd_"))):
+        make_config("dali-s", "walker-walk", preset="test", overrides=["agent.fd_context=held", "agent.fd_targets=end"])
+    assert make_config("dali-s", "walker-walk", preset="test", overrides=["agent.fd_context=held"]).agent.fd_context
+    wm = make_agent("dali-s", env, size="tiny", window=K).world_model_loss
+    with pytest.raises(ValueError, match=re.escape("fd_context='held' gives the segment's first ĉ to every L_FD")):
+        pieces = dict(context=wm.context, forward_model=wm.forward_model)
+        type(wm)(wm.world_model, **pieces, fd_context="held", fd_targets="end")
