@@ -145,7 +145,8 @@ def test_cross_modal_trains_encoder_and_maps_only(name, history, env, device):
     torch.manual_seed(0)
     agent = make_agent(name, env, size="tiny", window=K, horizon=4, device=device, **overrides)
     T = max(agent.sample_length(L), 2 * K - 1) if history is None else (K - 2) + K + 1
-    losses = agent.losses(synthetic_sample(B, T, boundary=5).to(device))
+    # The boundary after the first world-model step: L_FD's held ĉ (the default) has transitions before it.
+    losses = agent.losses(synthetic_sample(B, T, boundary=7).to(device))
     maps = agent.cross_maps
     _check(agent, losses, "loss_cross_z", gets=["context"], none=["world_model", "actor", "critic"])
     assert _gets(agent.context.encoder.parameters()) and _gets(maps.w_z.parameters())

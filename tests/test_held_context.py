@@ -74,3 +74,20 @@ def test_held_needs_l_fd_at_every_step(env):
     with pytest.raises(ValueError, match=re.escape("fd_context='held' gives the segment's first ĉ to every L_FD")):
         pieces = dict(context=wm.context, forward_model=wm.forward_model)
         type(wm)(wm.world_model, **pieces, fd_context="held", fd_targets="end")
+
+
+def test_the_agents_default_is_held_and_a_config_written_before_it_keeps_the_window(env):
+    from torchrl_dali.agent import FD_CONTEXT
+    from torchrl_dali.training import TrainConfig, make_config
+
+    assert FD_CONTEXT == "held"
+    assert make_agent("dali-s-x", env, size="tiny", window=K).world_model_loss.fd_context == "held"
+    # L_FD at the segment end has one transition: its own window (the "held" refusal is for an explicit choice).
+    assert make_agent("dali-s", env, size="tiny", window=K, fd_targets="end").world_model_loss.fd_context == "window"
+    data = make_config("dali-s", "ball_in_cup-catch", preset="test").to_dict()
+    assert data["agent"]["fd_context"] is None and TrainConfig.from_dict(data).agent.fd_context is None
+    del data["agent"]["fd_context"]  # a run written before the default: Eq. 1, what it trained with
+    assert TrainConfig.from_dict(data).agent.fd_context == "window"
+    data = make_config("dreamer-dr", "ball_in_cup-catch", preset="test").to_dict()
+    del data["agent"]["fd_context"]
+    assert TrainConfig.from_dict(data).agent.fd_context is None  # no context encoder: nothing to keep

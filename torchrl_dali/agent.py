@@ -51,10 +51,15 @@ __all__ = [
     "check_agent_options",
     "make_torchrl_actor_loss",
     "CROSS_CONTEXT_WEIGHT",
+    "FD_CONTEXT",
 ]
 
 #: The default weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` (Eq. 2: 1; chosen by the encoder study).
 CROSS_CONTEXT_WEIGHT = 0.1
+
+#: The default ``ĉ`` L_FD reads where it is taken at every step: the segment's first (Eq. 1: each
+#: transition's own window, ``"window"``; chosen by the encoder study, docs/results/encoder_learning/held_context/).
+FD_CONTEXT = "held"
 
 
 @dataclass(frozen=True)
@@ -65,8 +70,9 @@ class AgentConfig:
     preset's, the paper's 256 / 128 for ``"small"``), ``forward_layers`` 2; ``lambda_cross`` (``None``: the
     variant's 0 or 1); ``history``, ``fd_targets``, ``cross_targets`` (``None``: :class:`DALIWorldModelLoss`'s
     defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context`` (``None``:
-    ``"window"``, Eq. 1's ``ĉ_t`` for each transition; ``"held"``, the segment's first ``ĉ`` for all, not in the
-    paper: docs/results/encoder_learning/held_context/); ``cross_context_norm``
+    :data:`FD_CONTEXT`, ``"held"``, the segment's first ``ĉ`` for every L_FD transition, not in the paper, or
+    ``"window"`` where L_FD is taken at the segment end; ``"window"``: Eq. 1's ``ĉ_t`` for each transition);
+    ``cross_context_norm``
     (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
     ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
@@ -520,7 +526,7 @@ def make_agent(
         lambda_cross=lambda_cross if variant.learns_context else 0.0,
         history=config.history,
         fd_targets=config.fd_targets,
-        fd_context=config.fd_context or "window",
+        fd_context=config.fd_context or (FD_CONTEXT if config.fd_targets in (None, "all") else "window"),
         cross_targets=config.cross_targets,
         cross_context_norm=config.cross_context_norm or "none",
         cross_context_weight=(

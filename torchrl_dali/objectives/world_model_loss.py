@@ -21,7 +21,8 @@ without gradient: L_FD at every world-model step whose next transition is in the
 the posterior) makes L_cross's ``z_t`` the straight-through function of ``ĉ_t`` through ``q_θ`` with θ
 frozen (§4.3 read literally): same values, and φ also trained through the posterior.
 ``fd_context="held"`` (not in the paper) gives every L_FD transition of a segment the segment's first
-``ĉ``, so only what holds along the segment (the context) lowers L_FD, not a summary of the state.
+``ĉ`` (transitions after a done in the segment do not count), so only what holds along the segment (the
+context) lowers L_FD, not a summary of the state. Replay slices hold one episode, so no done falls there.
 
 Padded history (``make_replay_buffer``): windows and the unroll reset at ``is_init`` and never read
 the zero steps; the encoder's token statistics skip them (``("collector", "mask")``).

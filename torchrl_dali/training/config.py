@@ -218,6 +218,9 @@ class TrainConfig:
                 agent = {**agent, "cross_context_weight": 1.0}
                 if agent.get("fd_targets") is None:
                     agent["fd_targets"] = "end"
+        if isinstance(agent, Mapping) and "fd_context" not in agent and get_variant(config.variant).learns_context:
+            # Written before the held-ĉ default: its L_FD read each transition's own window (Eq. 1).
+            agent = {**agent, "fd_context": "window"}
         if isinstance(agent, Mapping) and "lean" in agent:
             # Written before the lean stack was retired (issue 27): it computed TorchRL's path's values.
             agent = {key: value for key, value in agent.items() if key != "lean"}
