@@ -176,6 +176,12 @@ def test_analyse_encoder_on_a_frozen_run_equals_its_initial_weights_and_a_traine
         assert main(["analyse", "encoder", str(path), "--out", str(tmp_path / f"out_{name}"), *args]) == 0
         figures[name] = json.loads((tmp_path / f"out_{name}" / "encoder.json").read_text())
     assert len(list((tmp_path / "cache").iterdir())) == 1  # built once, read the second time
+    # --episode-steps: another dataset (the runs' 40-step episodes cut to 20), named by its spec.
+    assert main(["analyse", "encoder", str(runs["trained"]), "--out", str(tmp_path / "short"), *args,
+                 "--episode-steps", "20"]) == 0  # fmt: skip
+    short = EncoderDataSpec("ball_in_cup-catch", max_steps=20, fit_contexts=4, heldout_episodes=1)
+    assert json.loads((tmp_path / "short" / "encoder.json").read_text())["dataset"] == short.key()
+    assert figures["trained"]["dataset"] != short.key() and len(list((tmp_path / "cache").iterdir())) == 2
 
     def flat(figure):
         return [value for split in ("interpolate", "extrapolate") for value in figure[split].values()]

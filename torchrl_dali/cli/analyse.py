@@ -114,6 +114,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     add("--fit-contexts", type=at_least(4), default=40, help="training-range contexts the probe is fit on (40)")
     add("--episodes", type=at_least(1), default=2, help="episodes per held-out grid context (2)")
     add("--seed", type=int, default=0, help="seed of the dataset's actions (0)")
+    steps = "steps of the dataset's episodes (default: the run's training episode length)"
+    add("--episode-steps", type=at_least(1), default=None, help=steps)
     add("--cache", default=None, help="dataset cache folder (default $TORCHRL_DALI_CACHE or ~/.cache/torchrl_dali)")
     add("--threads", type=threads, default=None, help="torch threads of this process (default 1)")
     return parser.parse_args(argv)
@@ -341,8 +343,10 @@ def encoder_main(args) -> int:
     out = Path(args.out)
     try:
         run = load_run(args.run, task=args.task)
-        spec = EncoderDataSpec.of_run(run.config, fit_contexts=args.fit_contexts, heldout_episodes=args.episodes,
-                                      seed=args.seed)  # fmt: skip
+        fields = {"fit_contexts": args.fit_contexts, "heldout_episodes": args.episodes, "seed": args.seed}
+        if args.episode_steps is not None:
+            fields["max_steps"] = args.episode_steps
+        spec = EncoderDataSpec.of_run(run.config, **fields)
         data = None
         if run.agent.forward_model is not None and run.modality == "featurized":  # else analyse_encoder says why
             data = encoder_dataset(spec, cache_dir=args.cache)

@@ -65,8 +65,10 @@ class EncoderDataSpec:
 
     @classmethod
     def of_run(cls, config, **overrides) -> EncoderDataSpec:
-        """The spec matching a run's control rate and episode length."""
-        return cls(task=config.task, action_repeat=config.action_repeat, max_steps=config.episode_length, **overrides)
+        """The spec matching a run's control rate and episode length (``overrides``: any field, e.g. ``max_steps``
+        to score runs trained on other episode lengths on the same data)."""
+        fields = {"task": config.task, "action_repeat": config.action_repeat, "max_steps": config.episode_length}
+        return cls(**{**fields, **overrides})
 
     def key(self) -> str:
         text = json.dumps({**asdict(self), "version": _VERSION}, sort_keys=True)
