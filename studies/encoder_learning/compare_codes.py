@@ -13,7 +13,10 @@ with the IQM per regime and the PoI of DALI-S-χ and of DALI-S against every oth
 fair rests on the two codes computing the same update (``final_code/same_gradients.txt``); it is an estimate
 with more seeds, not the plan's test.
 
-    python studies/encoder_learning/compare_codes.py [STUDY_OUT FINAL_OUT] [--out FILE.md] [--pooled]
+    python studies/encoder_learning/compare_codes.py [STUDY_OUT FINAL_OUT] [--out FILE.md] [--pooled] [--labels A B]
+
+Any two study folders compare this way (``--labels`` names them): e.g. ``final_code held_study --labels window
+held``, the study of record against its rerun with the held-ĉ default.
 """
 
 from __future__ import annotations
@@ -79,12 +82,10 @@ def pooled_markdown(iqm, poi, table) -> str:
     return "\n".join(lines) + "\n"
 
 
-def markdown(variants, iqm, poi, table) -> str:
+def markdown(variants, iqm, poi, table, labels=("d897ff6", "final code")) -> str:
     seeds = lambda v: len(set(table[table.variant == v].seed))  # noqa: E731
-    lines = [
-        "| variant (seeds d897ff6 / final) | regime | IQM d897ff6 | IQM final code | PoI final over d897ff6 |",
-        "|---|---|---|---|---|",
-    ]
+    a, b = labels
+    lines = [f"| variant (seeds {a} / {b}) | regime | IQM {a} | IQM {b} | PoI {b} over {a} |", "|---|---|---|---|---|"]
     for v in variants:
         for regime in REGIMES:
             before, after = (iqm[(iqm.variant == name) & (iqm.regime == regime)].iloc[0] for name in (v, v + FINAL))
@@ -102,11 +103,13 @@ def main() -> None:
     parser.add_argument("final", nargs="?", type=Path, default=Path("docs/results/encoder_learning/final_code"))
     parser.add_argument("--out", type=Path, help="also write the table here")
     parser.add_argument("--pooled", action="store_true", help="both codes' runs as one six-seed study instead")
+    names = "the two folders' names in the table (default: d897ff6, final code)"
+    parser.add_argument("--labels", nargs=2, default=("d897ff6", "final code"), metavar=("STUDY", "FINAL"), help=names)
     args = parser.parse_args()
     if args.pooled:
         text = pooled_markdown(*pooled(args.study, args.final))
     else:
-        text = markdown(*compare(args.study, args.final))
+        text = markdown(*compare(args.study, args.final), labels=tuple(args.labels))
     print(text, end="")
     if args.out:
         args.out.write_text(text)
