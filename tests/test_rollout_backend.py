@@ -11,12 +11,13 @@ from torchrl_dali.training.config import TrainConfig, make_config
 OBS, ACT = 24, 6
 
 
-def _sample(batch: int, time: int) -> TensorDict:
+def _sample(batch: int, time: int, boundary: int | None = None) -> TensorDict:
     g = torch.Generator().manual_seed(0)
     obs = torch.randn(batch, time + 1, OBS, generator=g, dtype=torch.float64)
     is_init = torch.zeros(batch, time, 1, dtype=torch.bool)
     done = torch.zeros(batch, time, 1, dtype=torch.bool)
-    is_init[:, time // 2], done[:, time // 2 - 1] = True, True
+    boundary = time // 2 if boundary is None else boundary
+    is_init[:, boundary], done[:, boundary - 1] = True, True
     f64 = {"dtype": torch.float64}
     context = {
         "gravity": torch.full((batch, time, 1), 7.0, **f64),
@@ -94,7 +95,8 @@ def test_compiled_update_equals_eager_where_it_is_deterministic():
         imagination_starts=8,
     )
     agent.world_model_loss.eval()  # the running statistics stay put between the two passes
-    sample = _sample(2, agent.sample_length(6)).apply(lambda x: x.float() if x.is_floating_point() else x)
+    # The episode ends after the second world-model step: L_FD's held ĉ (the default) has two transitions.
+    sample = _sample(2, agent.sample_length(6), boundary=6).apply(lambda x: x.float() if x.is_floating_point() else x)
     context = agent.param_groups["context"]
 
     def context_grads(fn):
