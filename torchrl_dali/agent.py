@@ -58,7 +58,7 @@ __all__ = [
 CROSS_CONTEXT_WEIGHT = 0.1
 
 #: The default ``ĉ`` L_FD reads where it is taken at every step: the segment's first (Eq. 1: each
-#: transition's own window, ``"window"``; chosen by the encoder study, docs/results/encoder_learning/held_context/).
+#: transition's own window, ``"window"``; chosen by the held-ĉ screen, docs/results/encoder_learning/held_context/).
 FD_CONTEXT = "held"
 
 
@@ -69,10 +69,9 @@ class AgentConfig:
     Context (DALI, Appendix C): ``context_dim`` 8; ``encoder_hidden`` / ``forward_hidden`` (``None``: the size
     preset's, the paper's 256 / 128 for ``"small"``), ``forward_layers`` 2; ``lambda_cross`` (``None``: the
     variant's 0 or 1); ``history``, ``fd_targets``, ``cross_targets`` (``None``: :class:`DALIWorldModelLoss`'s
-    defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context`` (``None``:
-    :data:`FD_CONTEXT`, ``"held"``, the segment's first ``ĉ`` for every L_FD transition, not in the paper, or
-    ``"window"`` where L_FD is taken at the segment end; ``"window"``: Eq. 1's ``ĉ_t`` for each transition);
-    ``cross_context_norm``
+    defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context``, the ``ĉ``
+    L_FD reads (``None``: :data:`FD_CONTEXT`, ``"held"``, the segment's first for every transition, not in the
+    paper; with ``fd_targets="end"``, ``"window"``: Eq. 1's own ``ĉ_t`` for each transition); ``cross_context_norm``
     (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
     ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
