@@ -5,6 +5,7 @@
 # Usage: studies/encoder_learning/held_seeds.sh [RUNS_DIR]   (default /work/runs/held_seeds)
 set -uo pipefail
 cd "$(dirname "$0")/../.."
+source studies/encoder_learning/screen_lanes.sh
 echo 10 > /proc/self/autogroup 2>/dev/null || true
 export OMP_NUM_THREADS=1
 runs="${1:-/work/runs/held_seeds}" out=docs/results/encoder_learning/held_seeds
@@ -15,8 +16,7 @@ one() {
   torchrl-dali train --variant dali-s --task ball_in_cup-catch --contexts double --preset cpu --seed "$seed" \
     --set total_steps=30000 --run-dir "$runs/$name" --auto-resume > "$runs/$name.log" 2>&1 || { echo "s$seed failed"; return; }
   torchrl-dali analyse encoder "$runs/$name" --out "$out/encoder/$name" --threads 1 > "$out/encoder/$name.log" 2>&1
-  mkdir -p "$out/runs/$name" && cp "$runs/$name/config.json" "$runs/$name/config_history.jsonl" "$out/runs/$name/"
-  tr -d '\000' < "$runs/$name.log" | tr '\r' '\n' | grep -v "step/s" > "$out/runs/$name/train.log"
+  record_run "$runs/$name" "$runs/$name.log" "$out/runs/$name"
   echo "$(date -u +%H:%M:%S) seed $seed done"
 }
 date -u

@@ -12,11 +12,9 @@ from typing import NamedTuple
 
 from torchrl_dali.modules.variants import Variant, get_variant
 
-__all__ = ["ContextSteps", "Spans", "FD_TARGETS", "FD_CONTEXTS", "CROSS_TARGETS", "SOURCES"]
+__all__ = ["ContextSteps", "Spans", "FD_TARGETS", "CROSS_TARGETS", "SOURCES"]
 
 FD_TARGETS = ("all", "end")
-#: Which ``ĉ`` L_FD reads: ``"window"``, each transition its own (Eq. 1); ``"held"``, the segment's first one.
-FD_CONTEXTS = ("window", "held")
 CROSS_TARGETS = ("end", "all")
 SOURCES = ("none", "ground_truth", "inferred")
 

@@ -43,10 +43,13 @@ from torchrl_dali._torchrl_private import unimix_probs
 from torchrl_dali.modules.context_source import GroundTruthContext, InferredContext
 from torchrl_dali.modules.world_model import ContextWorldModel
 from torchrl_dali.objectives.context_losses import CrossModalLoss, ForwardDynamicsLoss
-from torchrl_dali.objectives.context_steps import CROSS_TARGETS, FD_CONTEXTS, FD_TARGETS, ContextSteps, Spans, position
+from torchrl_dali.objectives.context_steps import CROSS_TARGETS, FD_TARGETS, ContextSteps, Spans, position
 from torchrl_dali.objectives.functional import CONTEXT_NORMS
 
-__all__ = ["DALIWorldModelLoss", "ContextLosses"]
+__all__ = ["DALIWorldModelLoss", "ContextLosses", "FD_CONTEXTS"]
+
+#: Which ``ĉ`` L_FD reads: ``"window"``, each transition its own (Eq. 1); ``"held"``, the segment's first one.
+FD_CONTEXTS = ("window", "held")
 
 
 def _next(key: NestedKey) -> tuple:
