@@ -1,4 +1,5 @@
-"""``fd_context="held"``: every L_FD transition of a segment reads the segment's first ``ĉ`` (not in the paper)."""
+"""``fd_context="held"`` / ``cross_context="held"``: every L_FD transition / L_cross pair of a segment reads the
+segment's first ``ĉ`` (not in the paper)."""
 
 import re
 
@@ -91,3 +92,67 @@ def test_the_agents_default_is_held_and_a_config_written_before_it_keeps_the_win
     data = make_config("dreamer-dr", "ball_in_cup-catch", preset="test").to_dict()
     del data["agent"]["fd_context"]
     assert TrainConfig.from_dict(data).agent.fd_context is None  # no context encoder: nothing to keep
+
+
+def _cross_loss(env, cross_context):
+    torch.manual_seed(0)
+    extra = dict(cross_targets="all", cross_context=cross_context)
+    return make_agent("dali-s-x", env, size="tiny", window=K, **extra).world_model_loss.eval()
+
+
+def _cross(loss, sample):
+    torch.manual_seed(1)  # the same posterior draws in every call
+    losses, output = loss(sample)
+    return losses["loss_cross_z"] + losses["loss_cross_context"], output
+
+
+def test_held_l_cross_pairs_the_first_context_with_every_steps_z(env):
+    loss = _cross_loss(env, "held")
+    sample = random_sequences(3, loss.min_length(L), boundary=1)
+    H, T = loss.history, sample.shape[-1]
+    total, output = _cross(loss, sample)
+    context = loss.context_embeddings(sample)[:, :1].expand(-1, T - 1 - H, -1)
+    latent = output["next", "state"][:, : T - 1 - H]
+    manual = loss.context_losses.cross_modal.pair_loss(context, latent)
+    torch.testing.assert_close(total, (manual["loss_cross_z"] + manual["loss_cross_context"]).reshape(1))
+    loss.cross_context = "window"
+    assert not torch.allclose(_cross(loss, sample)[0], total)
+
+
+def test_held_l_cross_stops_at_the_segments_first_done(env):
+    """``z`` of the episode's last observation counts; the steps after it belong to another episode."""
+    held, window = _cross_loss(env, "held"), _cross_loss(env, "window")
+    sample = random_sequences(2, held.min_length(L), boundary=held.history + 3)  # done at step H + 2
+    later = sample.clone()
+    later["next", "observation"][:, held.history + 3 :] += 5.0
+    later["observation"][:, held.history + 4 :] += 5.0
+    torch.testing.assert_close(_cross(held, later)[0], _cross(held, sample)[0])
+    assert not torch.allclose(_cross(window, later)[0], _cross(window, sample)[0])
+    earlier = sample.clone()
+    earlier["next", "observation"][:, held.history + 2] += 5.0  # the episode's last observation: its z counts
+    assert not torch.allclose(_cross(held, earlier)[0], _cross(held, sample)[0])
+
+
+def test_held_l_cross_needs_l_cross_at_every_step_and_its_own_posterior(env):
+    from torchrl_dali.training import make_config
+
+    message = "cross_context='held' chooses which ĉ L_cross reads; it gives the segment's first ĉ to every step's "
+    message += "z, so it needs cross_targets='all' (got None)"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        make_agent("dali-s-x", env, size="tiny", window=K, cross_context="held")
+    overrides = ["agent.cross_context=held", "agent.cross_targets=end"]
+    with pytest.raises(ValueError, match=re.escape("needs agent.cross_targets='all' (got 'end')")):
+        make_config("dali-s-x", "walker-walk", preset="test", overrides=overrides)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "agent.cross_context='held' chooses which ĉ L_cross reads; variant 'dali-s' has lambda_cross=0.0"
+        ),
+    ):
+        make_config("dali-s", "walker-walk", preset="test", overrides=["agent.cross_context=held"])
+    overrides = ["agent.cross_context=held", "agent.cross_targets=all"]
+    assert make_config("dali-s-x", "walker-walk", preset="test", overrides=overrides).agent.cross_context == "held"
+    wm = _cross_loss(env, "window")
+    pieces = dict(context=wm.context, forward_model=wm.forward_model, cross_maps=wm.cross_maps, lambda_cross=1.0)
+    with pytest.raises(ValueError, match=re.escape("needs cross_targets='all' (got 'end')")):
+        type(wm)(wm.world_model, **pieces, cross_context="held")

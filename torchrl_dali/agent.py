@@ -41,7 +41,13 @@ from torchrl_dali.modules.variants import (
 from torchrl_dali.modules.world_model import ContextWorldModel, check_rollout_backend
 from torchrl_dali.objectives.behaviour import DALIActorLoss
 from torchrl_dali.objectives.functional import CONTEXT_NORMS
-from torchrl_dali.objectives.world_model_loss import CROSS_TARGETS, FD_CONTEXTS, FD_TARGETS, DALIWorldModelLoss
+from torchrl_dali.objectives.world_model_loss import (
+    CROSS_CONTEXTS,
+    CROSS_TARGETS,
+    FD_CONTEXTS,
+    FD_TARGETS,
+    DALIWorldModelLoss,
+)
 from torchrl_dali.threads import warn_if_oversubscribed
 
 __all__ = [
@@ -71,7 +77,9 @@ class AgentConfig:
     variant's 0 or 1); ``history``, ``fd_targets``, ``cross_targets`` (``None``: :class:`DALIWorldModelLoss`'s
     defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context``, the ``ĉ``
     L_FD reads (``None``: :data:`FD_CONTEXT`, ``"held"``, the segment's first for every transition, not in the
-    paper; with ``fd_targets="end"``, ``"window"``: Eq. 1's own ``ĉ_t`` for each transition); ``cross_context_norm``
+    paper; with ``fd_targets="end"``, ``"window"``: Eq. 1's own ``ĉ_t`` for each transition); ``cross_context``, the
+    ``ĉ`` L_cross pairs with ``z_t`` (``None``: ``"window"``, Eq. 2's ``ĉ_t``; ``"held"``, the segment's first, not
+    in the paper, needs ``cross_targets="all"``); ``cross_context_norm``
     (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
     ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
@@ -108,6 +116,7 @@ class AgentConfig:
     fd_targets: str | None = None
     fd_context: str | None = None
     cross_targets: str | None = None
+    cross_context: str | None = None
     cross_context_norm: str | None = None
     cross_context_weight: float | None = None
     shallow_input: str = "posterior"
@@ -394,6 +403,7 @@ def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str
         ("fd_targets", FD_TARGETS),
         ("fd_context", FD_CONTEXTS),
         ("cross_targets", CROSS_TARGETS),
+        ("cross_context", CROSS_CONTEXTS),
         ("cross_context_norm", CONTEXT_NORMS),
     )
     for name, allowed in choices:
@@ -408,7 +418,11 @@ def check_agent_options(variant: str | Variant, config: AgentConfig, prefix: str
     name = f"{p}posterior_context_gradient"
     check_posterior_context_gradient(variant, c.posterior_context_gradient, c.shallow_input, c.lambda_cross, name=name)
     check_freeze_context(variant, c.freeze_context, c.posterior_context_gradient, name=f"{p}freeze_context")
-    cross = dict(cross_context_norm=c.cross_context_norm, cross_context_weight=c.cross_context_weight)
+    cross = dict(
+        cross_context=c.cross_context,
+        cross_context_norm=c.cross_context_norm,
+        cross_context_weight=c.cross_context_weight,
+    )
     check_context_settings(
         variant, c.lambda_cross, c.history, c.fd_targets, c.cross_targets, p, fd_context=c.fd_context, **cross
     )
@@ -527,6 +541,7 @@ def make_agent(
         fd_targets=config.fd_targets,
         fd_context=config.fd_context or (FD_CONTEXT if config.fd_targets in (None, "all") else "window"),
         cross_targets=config.cross_targets,
+        cross_context=config.cross_context or "window",
         cross_context_norm=config.cross_context_norm or "none",
         cross_context_weight=(
             CROSS_CONTEXT_WEIGHT if config.cross_context_weight is None else config.cross_context_weight

@@ -1,4 +1,5 @@
-# Sourced by the encoder screens' drivers (held_context.sh, contexts_per_run.sh; held_seeds.sh uses record_run).
+# Sourced by the encoder screens' drivers (held_context.sh, contexts_per_run.sh, held_cross.sh; held_seeds.sh
+# uses record_run).
 # screen_lanes RUNS OUT JOB...: two lanes, each taking the next unclaimed JOB (NAME_s<seed>) and running
 # `torchrl-dali train` (cpu preset, ball_in_cup-catch, `double`, 6,000 env steps, then $TRAIN_ARGS and the
 # caller's ${ARGS[NAME]}), then the instrument ($INSTRUMENT_ARGS) into OUT/encoder/JOB and the run's record into

@@ -203,6 +203,7 @@ _CONTEXT_SETTINGS = {
     "fd_targets": "chooses where L_FD is taken",
     "fd_context": "chooses which ĉ L_FD reads",
     "cross_targets": "chooses where L_cross is taken",
+    "cross_context": "chooses which ĉ L_cross reads",
     "cross_context_norm": "chooses how L_cross reads ĉ's scale",
     "cross_context_weight": "weighs L_cross's ĉ-term",
 }
@@ -217,12 +218,13 @@ def check_context_settings(
     prefix: str = "",
     *,
     fd_context: str | None = None,
+    cross_context: str | None = None,
     cross_context_norm: str | None = None,
     cross_context_weight: float | None = None,
 ) -> None:
     """Refuses (``ValueError``, names prefixed by ``prefix``) a context-loss setting ``variant`` would ignore
     (``None``: unset): all need a variant that learns ``ĉ``, the ``cross_*`` ones also ``lambda_cross > 0``,
-    ``fd_context="held"`` also ``fd_targets="all"``.
+    ``fd_context="held"`` also ``fd_targets="all"``, ``cross_context="held"`` also ``cross_targets="all"``.
 
     Examples:
         >>> check_context_settings("dali-s", fd_targets="end")
@@ -233,7 +235,16 @@ def check_context_settings(
         variant 'crssm-s' has source 'ground_truth' and no context encoder
     """
     variant = get_variant(variant)
-    values = (lambda_cross, history, fd_targets, fd_context, cross_targets, cross_context_norm, cross_context_weight)
+    values = (
+        lambda_cross,
+        history,
+        fd_targets,
+        fd_context,
+        cross_targets,
+        cross_context,
+        cross_context_norm,
+        cross_context_weight,
+    )
     for key, value in zip(_CONTEXT_SETTINGS, values, strict=True):
         if value is None or (key == "lambda_cross" and value == 0):
             continue
@@ -246,6 +257,9 @@ def check_context_settings(
             if not weight:
                 reason = f"variant {variant.name!r} has lambda_cross={weight}"
                 reason += f" (leave {prefix}{key} unset, or set {prefix}lambda_cross > 0)"
+            elif key == "cross_context" and value == "held" and cross_targets != "all":
+                reason = f"it gives the segment's first ĉ to every step's z, so it needs {prefix}cross_targets='all'"
+                reason += f" (got {cross_targets!r})"
         elif key == "fd_context" and value == "held" and fd_targets == "end":
             reason = f"it gives the segment's first ĉ to every L_FD transition, so it needs {prefix}fd_targets='all'"
             reason += f" (got {fd_targets!r})"

@@ -240,14 +240,17 @@ class CrossModalLoss(LossModule):
         latent = _get(self, tensordict, self.tensor_keys.state, "state")
         return self.pair_loss(context, latent)
 
-    def pair_loss(self, context: torch.Tensor, latent: torch.Tensor, *, detach_latent: bool = True) -> TensorDictBase:
-        """L_cross of pairs ``ĉ_t`` ``[..., C]``, ``z_t`` ``[..., Z]``: every L_cross of the package.
-        ``detach_latent=False`` keeps the graph of a ``z`` that is a function of ``ĉ`` alone
-        (``posterior_context_gradient``)."""
+    def pair_loss(
+        self, context: torch.Tensor, latent: torch.Tensor, mask: torch.Tensor | None = None, *, detach_latent=True
+    ) -> TensorDictBase:
+        """L_cross of pairs ``ĉ_t`` ``[..., C]``, ``z_t`` ``[..., Z]`` (``mask``: optional ``[...]`` bool, the
+        pairs that count): every L_cross of the package. ``detach_latent=False`` keeps the graph of a ``z`` that
+        is a function of ``ĉ`` alone (``posterior_context_gradient``)."""
         loss_z, loss_c = cross_modal_loss(
             context,
             latent,
             self.maps,
+            mask,
             feature_reduction=self.feature_reduction,
             detach_latent=detach_latent,
             context_norm=self.context_norm,

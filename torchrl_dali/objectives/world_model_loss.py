@@ -23,6 +23,8 @@ frozen (§4.3 read literally): same values, and φ also trained through the post
 ``fd_context="held"`` (not in the paper) gives every L_FD transition of a segment the segment's first
 ``ĉ`` (transitions after a done in the segment do not count), so only what holds along the segment (the
 context) lowers L_FD, not a summary of the state. Replay slices hold one episode, so no done falls there.
+``cross_context="held"`` (not in the paper; needs ``cross_targets="all"``) pairs that same first ``ĉ`` with
+every step's ``z`` in L_cross, so ``W_ĉ z_t`` can only match ``ĉ`` in what holds along the segment.
 
 Padded history (``make_replay_buffer``): windows and the unroll reset at ``is_init`` and never read
 the zero steps; the encoder's token statistics skip them (``("collector", "mask")``).
@@ -46,10 +48,12 @@ from torchrl_dali.objectives.context_losses import CrossModalLoss, ForwardDynami
 from torchrl_dali.objectives.context_steps import CROSS_TARGETS, FD_TARGETS, ContextSteps, Spans, position
 from torchrl_dali.objectives.functional import CONTEXT_NORMS
 
-__all__ = ["DALIWorldModelLoss", "ContextLosses", "FD_CONTEXTS"]
+__all__ = ["DALIWorldModelLoss", "ContextLosses", "FD_CONTEXTS", "CROSS_CONTEXTS"]
 
 #: Which ``ĉ`` L_FD reads: ``"window"``, each transition its own (Eq. 1); ``"held"``, the segment's first one.
 FD_CONTEXTS = ("window", "held")
+#: Which ``ĉ`` L_cross pairs with ``z_t``: ``"window"``, ``ĉ_t`` (Eq. 2); ``"held"``, the segment's first one.
+CROSS_CONTEXTS = ("window", "held")
 
 
 def _next(key: NestedKey) -> tuple:
@@ -100,6 +104,8 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             ending at its ``o_t``) or ``"held"`` (the first world-model step's, for every transition of the
             segment in its episode; needs ``fd_targets="all"``).
         cross_targets: ``"end"`` (default) or ``"all"``.
+        cross_context: the ``ĉ`` L_cross pairs with ``z_t``: ``"window"`` (default, Eq. 2: ``ĉ_t``) or
+            ``"held"`` (the first world-model step's, for every step of its episode; needs ``cross_targets="all"``).
         cross_context_norm: ``"none"`` (Eq. 2, default) or ``"batch"``
             (:func:`~torchrl_dali.objectives.functional.cross_modal_loss`).
         cross_context_weight: weight of L_cross's ĉ-term relative to its z-term (Eq. 2: 1;
@@ -165,6 +171,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         fd_targets: str | None = None,
         fd_context: str = "window",
         cross_targets: str | None = None,
+        cross_context: str = "window",
         cross_context_norm: str = "none",
         cross_context_weight: float = 1.0,
         posterior_context_gradient: bool = False,
@@ -192,6 +199,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             ("fd_targets", fd_targets, FD_TARGETS),
             ("fd_context", fd_context, FD_CONTEXTS),
             ("cross_targets", cross_targets, CROSS_TARGETS),
+            ("cross_context", cross_context, CROSS_CONTEXTS),
             ("cross_context_norm", cross_context_norm, CONTEXT_NORMS),
         ):
             if value not in allowed:
@@ -200,6 +208,12 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             raise ValueError(
                 f"variant {variant!r}: fd_context='held' gives the segment's first ĉ to every L_FD transition after "
                 f"it, which needs fd_targets='all' (got {fd_targets!r})"
+            )
+        if cross_context == "held" and (cross_targets != "all" or posterior_context_gradient):
+            raise ValueError(
+                f"variant {variant!r}: cross_context='held' pairs the segment's first ĉ with every step's z, which "
+                f"needs cross_targets='all' (got {cross_targets!r}) and posterior_context_gradient=False (got "
+                f"{posterior_context_gradient!r}: z_t is the posterior of its own ĉ_t)"
             )
         if not cross_context_weight >= 0:
             raise ValueError(f"cross_context_weight must be >= 0, got {cross_context_weight!r}")
@@ -225,6 +239,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.fd_targets = fd_targets
         self.fd_context = fd_context
         self.cross_targets = cross_targets
+        self.cross_context = cross_context
         self.cross_context_norm = cross_context_norm
         self.cross_context_weight = float(cross_context_weight)
         self.posterior_context_gradient = bool(posterior_context_gradient)
@@ -444,9 +459,14 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             latents, at = self.unroll_segment(tensordict, contexts.unroll), position(spans.cross, spans.unroll)
         context = contexts.gradient[..., position(spans.cross, spans.gradient), :]
         latent = latents.get(("next", self.tensor_keys.state))[..., at, :].detach()
+        mask = None
+        if self.cross_context == "held":  # the first ĉ, for the steps of its episode: no done before the step
+            done = self._get(tensordict, _next(self.tensor_keys.done))[..., spans.cross, :]
+            done = done.reshape(done.shape[:-1]).long()
+            context, mask = context[..., :1, :].expand_as(context), (done.cumsum(-1) - done) == 0
         if self.posterior_context_gradient:
             belief = latents.get(("next", self.tensor_keys.belief))[..., at, :]
             embedding = latents.get(("next", "obs_embedding"))[..., at, :]
             latent = self.posterior_sample_through_context(belief, embedding, context, latent)
         cross_modal = self.context_losses.cross_modal
-        return cross_modal.pair_loss(context, latent, detach_latent=not self.posterior_context_gradient)
+        return cross_modal.pair_loss(context, latent, mask, detach_latent=not self.posterior_context_gradient)
