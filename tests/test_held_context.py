@@ -137,9 +137,12 @@ def test_held_l_cross_needs_l_cross_at_every_step_and_its_own_posterior(env):
     from torchrl_dali.training import make_config
 
     message = "cross_context='held' chooses which ĉ L_cross reads; it gives the segment's first ĉ to every step's "
-    message += "z, so it needs cross_targets='all' (got None)"
+    message += "z, so it needs cross_targets='all' (got 'end')"
     with pytest.raises(ValueError, match=re.escape(message)):
-        make_agent("dali-s-x", env, size="tiny", window=K, cross_context="held")
+        make_agent("dali-s-x", env, size="tiny", window=K, cross_context="held", cross_targets="end")
+    assert (
+        make_agent("dali-s-x", env, size="tiny", window=K, cross_context="held").world_model_loss.cross_targets == "all"
+    )
     overrides = ["agent.cross_context=held", "agent.cross_targets=end"]
     with pytest.raises(ValueError, match=re.escape("needs agent.cross_targets='all' (got 'end')")):
         make_config("dali-s-x", "walker-walk", preset="test", overrides=overrides)
@@ -155,4 +158,6 @@ def test_held_l_cross_needs_l_cross_at_every_step_and_its_own_posterior(env):
     wm = _cross_loss(env, "window")
     pieces = dict(context=wm.context, forward_model=wm.forward_model, cross_maps=wm.cross_maps, lambda_cross=1.0)
     with pytest.raises(ValueError, match=re.escape("needs cross_targets='all' (got 'end')")):
-        type(wm)(wm.world_model, **pieces, cross_context="held")
+        type(wm)(wm.world_model, **pieces, cross_context="held", cross_targets="end")
+    with pytest.raises(ValueError, match=re.escape("needs posterior_context_gradient=False: z_t is the posterior")):
+        type(wm)(wm.world_model, **pieces, cross_context="held", posterior_context_gradient=True)

@@ -78,8 +78,8 @@ class AgentConfig:
     defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context``, the ``ĉ``
     L_FD reads (``None``: :data:`FD_CONTEXT`, ``"held"``, the segment's first for every transition, not in the
     paper; with ``fd_targets="end"``, ``"window"``: Eq. 1's own ``ĉ_t`` for each transition); ``cross_context``, the
-    ``ĉ`` L_cross pairs with ``z_t`` (``None``: ``"window"``, Eq. 2's ``ĉ_t``; ``"held"``, the segment's first, not
-    in the paper, needs ``cross_targets="all"``); ``cross_context_norm``
+    ``ĉ`` L_cross pairs with ``z_t`` (``None``: ``"window"``, Eq. 2's ``ĉ_t``; ``"held"``, the segment's first at
+    every step, not in the paper); ``cross_context_norm``
     (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
     ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the

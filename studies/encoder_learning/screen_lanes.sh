@@ -1,4 +1,4 @@
-# Sourced by the encoder screens' drivers (held_context.sh, contexts_per_run.sh, held_cross.sh; held_seeds.sh
+# Sourced by the encoder screens' drivers (held_context.sh, contexts_per_run.sh, held_cross.sh; long_runs.sh
 # uses record_run).
 # screen_lanes RUNS OUT JOB...: two lanes, each taking the next unclaimed JOB (NAME_s<seed>) and running
 # `torchrl-dali train` (cpu preset, ball_in_cup-catch, `double`, 6,000 env steps, then $TRAIN_ARGS and the

@@ -224,7 +224,7 @@ def check_context_settings(
 ) -> None:
     """Refuses (``ValueError``, names prefixed by ``prefix``) a context-loss setting ``variant`` would ignore
     (``None``: unset): all need a variant that learns ``ĉ``, the ``cross_*`` ones also ``lambda_cross > 0``,
-    ``fd_context="held"`` also ``fd_targets="all"``, ``cross_context="held"`` also ``cross_targets="all"``.
+    ``fd_context="held"`` also ``fd_targets="all"``, ``cross_context="held"`` also ``cross_targets="all"`` (or unset).
 
     Examples:
         >>> check_context_settings("dali-s", fd_targets="end")
@@ -257,7 +257,7 @@ def check_context_settings(
             if not weight:
                 reason = f"variant {variant.name!r} has lambda_cross={weight}"
                 reason += f" (leave {prefix}{key} unset, or set {prefix}lambda_cross > 0)"
-            elif key == "cross_context" and value == "held" and cross_targets != "all":
+            elif key == "cross_context" and value == "held" and cross_targets == "end":
                 reason = f"it gives the segment's first ĉ to every step's z, so it needs {prefix}cross_targets='all'"
                 reason += f" (got {cross_targets!r})"
         elif key == "fd_context" and value == "held" and fd_targets == "end":

@@ -103,7 +103,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         fd_context: the ``ĉ`` L_FD reads: ``"window"`` (default, Eq. 1: each transition the one of the window
             ending at its ``o_t``) or ``"held"`` (the first world-model step's, for every transition of the
             segment in its episode; needs ``fd_targets="all"``).
-        cross_targets: ``"end"`` (default) or ``"all"``.
+        cross_targets: ``"end"`` (default) or ``"all"`` (the default with ``cross_context="held"``).
         cross_context: the ``ĉ`` L_cross pairs with ``z_t``: ``"window"`` (default, Eq. 2: ``ĉ_t``) or
             ``"held"`` (the first world-model step's, for every step of its episode; needs ``cross_targets="all"``).
         cross_context_norm: ``"none"`` (Eq. 2, default) or ``"batch"``
@@ -194,7 +194,7 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             raise ValueError(
                 f"variant {variant!r}: lambda_cross={lambda_cross} needs an inferred context and cross_maps"
             )
-        fd_targets, cross_targets = fd_targets or "all", cross_targets or "end"
+        fd_targets, cross_targets = fd_targets or "all", cross_targets or ("all" if cross_context == "held" else "end")
         for name, value, allowed in (
             ("fd_targets", fd_targets, FD_TARGETS),
             ("fd_context", fd_context, FD_CONTEXTS),
@@ -209,11 +209,15 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
                 f"variant {variant!r}: fd_context='held' gives the segment's first ĉ to every L_FD transition after "
                 f"it, which needs fd_targets='all' (got {fd_targets!r})"
             )
-        if cross_context == "held" and (cross_targets != "all" or posterior_context_gradient):
+        if cross_context == "held" and cross_targets != "all":
             raise ValueError(
                 f"variant {variant!r}: cross_context='held' pairs the segment's first ĉ with every step's z, which "
-                f"needs cross_targets='all' (got {cross_targets!r}) and posterior_context_gradient=False (got "
-                f"{posterior_context_gradient!r}: z_t is the posterior of its own ĉ_t)"
+                f"needs cross_targets='all' (got {cross_targets!r})"
+            )
+        if cross_context == "held" and posterior_context_gradient:
+            raise ValueError(
+                f"variant {variant!r}: cross_context='held' needs posterior_context_gradient=False: z_t is the "
+                f"posterior of its own ĉ_t, not of the segment's first"
             )
         if not cross_context_weight >= 0:
             raise ValueError(f"cross_context_weight must be >= 0, got {cross_context_weight!r}")
