@@ -1,0 +1,48 @@
+"""The swap ratio's control (studies/encoder_learning/swap_ceiling.py) on a tiny instrument dataset."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_dali.objectives.context_diagnostics import context_swap_test
+
+ROOT = Path(__file__).parents[1]
+spec = importlib.util.spec_from_file_location("swap_ceiling", ROOT / "studies/encoder_learning/swap_ceiling.py")
+swap_ceiling = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(swap_ceiling)
+
+TINY = ["--max-steps", "40", "--fit-contexts", "4", "--seeds", "0", "--updates", "150", "--batch", "64"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ceiling")
+    swap_ceiling.main([*TINY, "--out", str(out), "--cache-dir", str(out / "cache")])
+    record = json.loads((out / "ceiling.json").read_text())
+    data = swap_ceiling.encoder_dataset(
+        swap_ceiling.EncoderDataSpec(max_steps=40, fit_contexts=4), cache_dir=out / "cache"
+    )
+    return record, data
+
+
+def test_a_forward_model_given_nothing_scores_exactly_one_and_every_arm_is_recorded(run):
+    record, _ = run
+    arms = {row["arm"] for row in record["rows"]}
+    assert arms == {"true context", "gravity only", "string_length only", "none"}
+    assert {row["split"] for row in record["rows"]} == {"interpolate", "extrapolate"}
+    for row in record["rows"]:
+        if row["arm"] == "none":
+            assert row["swap_ratio"] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_the_rows_carry_only_the_kept_factors_and_the_trained_model_reads_them(run):
+    _, data = run
+    rows, raw = swap_ceiling.true_context_rows(data["fit"], "ball_in_cup-catch", ("gravity",))
+    assert rows.context[..., 1].abs().max() == 0 and rows.context[..., 0].abs().max() > 0
+    assert torch.equal(rows.context[:, 0], rows.context[:, -1])  # constant along each episode
+    fit, raw = swap_ceiling.true_context_rows(data["fit"], "ball_in_cup-catch", ("gravity", "string_length"))
+    fm = swap_ceiling.train(fit, updates=300, batch=128, lr=1e-3, clip=1000.0, hidden=32, seed=0)
+    assert context_swap_test(fm, fit, raw)["swap_ratio"] > 1.05  # on its own training contexts it uses them
