@@ -46,3 +46,16 @@ def test_the_rows_carry_only_the_kept_factors_and_the_trained_model_reads_them(r
     fit, raw = swap_ceiling.true_context_rows(data["fit"], "ball_in_cup-catch", ("gravity", "string_length"))
     fm = swap_ceiling.train(fit, updates=300, batch=128, lr=1e-3, clip=1000.0, hidden=32, seed=0)
     assert context_swap_test(fm, fit, raw)["swap_ratio"] > 1.05  # on its own training contexts it uses them
+
+
+def test_the_noise_leaves_a_linear_probe_the_asked_r2(run):
+    from torchrl_dali.envs.contexts import normalize_context
+    from torchrl_dali.linear_probe import r2_score, ridge_probe
+
+    _, data = run
+    noise = swap_ceiling.noise_for_r2(data, "ball_in_cup-catch", 0.5)
+    truth = normalize_context("ball_in_cup-catch", data["fit"]["context_value"][:, 0].float()).repeat(500, 1)
+    noisy = truth + noise * torch.randn(truth.shape, generator=torch.Generator().manual_seed(0))
+    for f in range(truth.shape[-1]):  # each factor from its own noisy value
+        x, y = noisy[:, f : f + 1].double(), truth[:, f : f + 1].double()
+        assert float(r2_score(ridge_probe(x, y, l2=1e-6)(x), y)) == pytest.approx(0.5, abs=0.03)

@@ -7,8 +7,10 @@ the cpu preset's forward model (128 wide, 2 layers; Adam, lr 1e-3, the context g
 per update) with L_FD on the fit split's random-action episodes. Its context input is the normalised true context,
 all of it or part of it (the other factors zeroed), or nothing (``none``, all zeros: the swap ratio is 1 by
 construction). Then the instrument's swap test scores it on the Interpolate and Extrapolate episodes, with each
-episode's own true context and with other contexts'. Writes ``ceiling.json`` (every arm, seed and split) and
-prints the table.
+episode's own true context and with other contexts'. ``--noise-r2 R`` adds arms (post hoc, not in the plan)
+whose context carries Gaussian noise per episode, of the size that leaves a linear probe of it an R² of ``R``:
+what a ĉ that reads the context as well as a trained encoder does would give. Writes ``ceiling.json`` (every arm,
+seed and split) and prints the table.
 """
 
 from __future__ import annotations
@@ -28,11 +30,17 @@ from torchrl_dali.objectives.context_diagnostics import FDRows, context_swap_tes
 from torchrl_dali.objectives.context_losses import ForwardDynamicsLoss
 
 
-def true_context_rows(episodes, task: str, keep: tuple[str, ...]) -> tuple[FDRows, torch.Tensor]:
+def true_context_rows(
+    episodes, task: str, keep: tuple[str, ...], noise: torch.Tensor | None = None, seed: int = 0
+) -> tuple[FDRows, torch.Tensor]:
     """L_FD's rows of ``[E, T]`` episodes with the normalised true context as ``ĉ`` (factors not in ``keep``
-    zeroed), and each episode's raw context ``[E, F]``."""
+    zeroed; ``noise``: ``[F]`` standard deviations of a Gaussian draw per episode added first), and each episode's
+    raw context ``[E, F]``."""
     raw = episodes["context_value"][:, 0].float()
-    context = normalize_context(task, raw) * torch.tensor([name in keep for name in feature_names(task)])
+    context = normalize_context(task, raw)
+    if noise is not None:
+        context = context + noise * torch.randn(context.shape, generator=torch.Generator().manual_seed(seed))
+    context = context * torch.tensor([name in keep for name in feature_names(task)])
     nxt, T = episodes["next", "observation"].float(), episodes.shape[1]
     valid = torch.ones(episodes.shape[0], T - 1, dtype=torch.bool)  # random episodes hold no reset
     rows = FDRows(
@@ -59,15 +67,23 @@ def train(rows: FDRows, *, updates: int, batch: int, lr: float, clip: float, hid
     return fm
 
 
-def ceiling(data, task: str, arms: dict[str, tuple[str, ...]], seeds, **training) -> list[dict]:
-    """Rows ``{"arm", "seed", "split", swap test's figures}`` of every arm and seed."""
+def noise_for_r2(data, task: str, r2: float) -> torch.Tensor:
+    """``[F]`` noise standard deviations that leave a linear probe of the noisy context an R² of ``r2`` on the
+    fit split's contexts: ``var / (var + σ²) = r2``."""
+    variance = normalize_context(task, data["fit"]["context_value"][:, 0].float()).var(0, unbiased=False)
+    return (variance * (1 / r2 - 1)).sqrt()
+
+
+def ceiling(data, task: str, arms: dict[str, tuple], seeds, **training) -> list[dict]:
+    """Rows ``{"arm", "seed", "split", swap test's figures}`` of every arm (``name: (kept factors, noise or
+    None)``) and seed; the noise draws differ per split and seed."""
     out = []
-    for arm, keep in arms.items():
-        fit, _ = true_context_rows(data["fit"], task, keep)
+    for arm, (keep, noise) in arms.items():
         for seed in seeds:
+            fit, _ = true_context_rows(data["fit"], task, keep, noise, seed=seed)
             fm = train(fit, seed=seed, **training)
-            for split in HELD_OUT:
-                rows, raw = true_context_rows(data[split], task, keep)
+            for offset, split in enumerate(HELD_OUT, 1):
+                rows, raw = true_context_rows(data[split], task, keep, noise, seed=seed + 1000 * offset)
                 with torch.no_grad():
                     out.append({"arm": arm, "seed": seed, "split": split, **context_swap_test(fm, rows, raw)})
     return out
@@ -94,17 +110,25 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="shorter episodes (tests); default the spec's")
     parser.add_argument("--fit-contexts", type=int, default=None, help="(tests) default the spec's")
     parser.add_argument("--cache-dir", default=None)
+    parser.add_argument("--noise-r2", type=float, nargs="*", default=[], help="noisy-context arms (post hoc)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     fields = {"max_steps": args.max_steps, "fit_contexts": args.fit_contexts}
     spec = EncoderDataSpec(**{k: v for k, v in fields.items() if v is not None})
     data = encoder_dataset(spec, cache_dir=args.cache_dir)
     names = feature_names(spec.task)
-    arms = {"true context": tuple(names), **{f"{name} only": (name,) for name in names}, "none": ()}
+    arms = {"true context": (tuple(names), None), **{f"{name} only": ((name,), None) for name in names}}
+    arms["none"] = ((), None)
+    for r2 in args.noise_r2:
+        if not 0 < r2 < 1:
+            raise SystemExit(f"error: --noise-r2 values must lie in (0, 1), got {r2}")
+        noise = noise_for_r2(data, spec.task, r2)
+        arms[f"true, R² {r2:g}"] = (tuple(names), noise)
+        arms[f"{names[-1]}, R² {r2:g}"] = ((names[-1],), noise)
     training = dict(updates=args.updates, batch=args.batch, lr=1e-3, clip=1000.0, hidden=128)
     rows = ceiling(data, spec.task, arms, args.seeds, **training)
     args.out.mkdir(parents=True, exist_ok=True)
-    record = {"dataset": spec.key(), "training": training, "seeds": args.seeds, "rows": rows}
+    record = {"dataset": spec.key(), "training": training, "seeds": args.seeds, "noise_r2": args.noise_r2, "rows": rows}
     (args.out / "ceiling.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"dataset {spec.key()}; {training}")
     print(table(rows))
