@@ -10,8 +10,7 @@
 # Usage: studies/encoder_learning/contexts_per_run.sh [RUNS_DIR]   (default /work/runs/contexts_per_run)
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-source studies/encoder_learning/screen_lanes.sh
-echo 10 > /proc/self/autogroup 2>/dev/null || true
+source studies/encoder_learning/screen_lanes.sh  # (one torch thread, the lower CPU share)
 while pgrep -f "held_context.sh" > /dev/null; do sleep 20; done
 export OMP_NUM_THREADS=1
 declare -A ARGS=([s-ep100]="--variant dali-s" [x-ep100]="--variant dali-s-x")

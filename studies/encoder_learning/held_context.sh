@@ -5,9 +5,7 @@
 # Usage: studies/encoder_learning/held_context.sh [RUNS_DIR]   (default /work/runs/held_context)
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-source studies/encoder_learning/screen_lanes.sh
-echo 10 > /proc/self/autogroup 2>/dev/null || true
-export OMP_NUM_THREADS=1
+source studies/encoder_learning/screen_lanes.sh  # (one torch thread, the lower CPU share)
 declare -A ARGS=(
   [s-window]="--variant dali-s" [s-held]="--variant dali-s --set agent.fd_context=held"
   [x-window]="--variant dali-s-x" [x-held]="--variant dali-s-x --set agent.fd_context=held"

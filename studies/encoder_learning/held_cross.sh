@@ -5,9 +5,7 @@
 # Usage: studies/encoder_learning/held_cross.sh [RUNS_DIR]   (default /work/runs/held_cross)
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-source studies/encoder_learning/screen_lanes.sh
-echo 10 > /proc/self/autogroup 2>/dev/null || true
-export OMP_NUM_THREADS=1
+source studies/encoder_learning/screen_lanes.sh  # (one torch thread, the lower CPU share)
 declare -A ARGS=(
   [x-held]="--variant dali-s-x" [x-all]="--variant dali-s-x --set agent.cross_targets=all"
   [x-cross-held]="--variant dali-s-x --set agent.cross_targets=all --set agent.cross_context=held"

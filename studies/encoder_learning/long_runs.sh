@@ -6,9 +6,7 @@
 # Usage: studies/encoder_learning/long_runs.sh OUT RUNS_DIR VARIANT "ARGS" SEED...
 set -uo pipefail
 cd "$(dirname "$0")/../.."
-source studies/encoder_learning/screen_lanes.sh
-echo 10 > /proc/self/autogroup 2>/dev/null || true
-export OMP_NUM_THREADS=1
+source studies/encoder_learning/screen_lanes.sh  # (one torch thread, the lower CPU share)
 out=$1 runs=$2 variant=$3 args=$4
 shift 4
 mkdir -p "$runs" "$out/encoder" "$out/runs"

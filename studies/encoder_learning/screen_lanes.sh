@@ -4,7 +4,10 @@
 # `torchrl-dali train` (cpu preset, ball_in_cup-catch, `double`, 6,000 env steps, then $TRAIN_ARGS and the
 # caller's ${ARGS[NAME]}), then the instrument ($INSTRUMENT_ARGS) into OUT/encoder/JOB and the run's record into
 # OUT/runs/JOB. A job with its instrument output is skipped and a cut run resumes (--auto-resume), so a rerun
-# continues.
+# continues. Sourcing it sets one torch thread and gives the shell's processes the lower CPU share.
+
+echo 10 > /proc/self/autogroup 2>/dev/null || true
+export OMP_NUM_THREADS=1
 
 # record_run RUN_DIR LOG RECORD: a finished run's config, config history and training log without its progress bar.
 record_run() {
