@@ -12,7 +12,6 @@ set -uo pipefail
 cd "$(dirname "$0")/../.."
 source studies/encoder_learning/screen_lanes.sh  # (one torch thread, the lower CPU share)
 while pgrep -f "held_context.sh" > /dev/null; do sleep 20; done
-export OMP_NUM_THREADS=1
 declare -A ARGS=([s-ep100]="--variant dali-s" [x-ep100]="--variant dali-s-x")
 TRAIN_ARGS="--set max_episode_steps=100 --set prefill_episodes=10" INSTRUMENT_ARGS="--episode-steps 500"
 jobs=()
