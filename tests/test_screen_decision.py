@@ -48,3 +48,16 @@ def test_only_the_seeds_both_have_count_and_none_is_an_error(tmp_path, capsys):
     assert "over seeds [0]" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="no seed has both base and other"):
         decide.main([str(tmp_path), "base:other"])
+
+
+def test_unpaired_takes_each_sides_own_seeds(tmp_path, capsys):
+    for seed, gravity in enumerate((0.5, 0.4, 0.6)):
+        write(tmp_path, "base", seed, gravity, 1.5)
+    for seed, gravity in zip((3, 4, 5), (0.7, 0.6, 0.9), strict=True):
+        write(tmp_path, "cand", seed, gravity, 1.5)
+    with pytest.raises(SystemExit, match="no seed has both base and cand"):
+        decide.main([str(tmp_path), "base:cand"])
+    decide.main([str(tmp_path), "base:cand", "--unpaired"])
+    out = capsys.readouterr().out
+    assert "base over seeds [0, 1, 2], cand over [3, 4, 5]" in out
+    assert "+0.200" in out and "cand against base: passes" in out  # median Δ gravity 0.2 against 0.0

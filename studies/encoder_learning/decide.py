@@ -6,7 +6,8 @@
 ``BASELINE:CANDIDATE`` pair it prints, over the seeds both have, the medians (Interpolate, per episode) of
 Δ gravity R² (trained − initial weights), the swap ratio, Δ string-length R² and the spread ratio, then the
 verdict: the candidate *passes* if it is better on Δ gravity or the swap ratio by the tie margin (0.05;
-10 %) and not worse on the other beyond it.
+10 %) and not worse on the other beyond it. ``--unpaired``: each side's medians over all its own seeds (a
+candidate run on new seeds against a baseline's earlier ones).
 """
 
 from __future__ import annotations
@@ -54,14 +55,26 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folder", type=Path)
     parser.add_argument("pairs", nargs="+", help="BASELINE:CANDIDATE run names (without _s<seed>)")
+    parser.add_argument("--unpaired", action="store_true", help="each side over all its own seeds")
     args = parser.parse_args(argv)
     for pair in args.pairs:
         baseline, candidate = pair.split(":")
-        seeds = sorted(seeds_of(args.folder, baseline) & seeds_of(args.folder, candidate))
-        if not seeds:
-            raise SystemExit(f"error: no seed has both {baseline} and {candidate} under {args.folder}")
-        rows = {name: medians(args.folder, name, seeds) for name in (baseline, candidate)}
-        print(f"medians over seeds {seeds} (Interpolate)")
+        if args.unpaired:
+            seeds = {name: sorted(seeds_of(args.folder, name)) for name in (baseline, candidate)}
+            if not all(seeds.values()):
+                raise SystemExit(f"error: {baseline} or {candidate} has no seed under {args.folder}")
+        else:
+            both = sorted(seeds_of(args.folder, baseline) & seeds_of(args.folder, candidate))
+            if not both:
+                raise SystemExit(f"error: no seed has both {baseline} and {candidate} under {args.folder}")
+            seeds = dict.fromkeys((baseline, candidate), both)
+        rows = {name: medians(args.folder, name, seeds[name]) for name in (baseline, candidate)}
+        if args.unpaired:
+            print(
+                f"medians (Interpolate): {baseline} over seeds {seeds[baseline]}, {candidate} over {seeds[candidate]}"
+            )
+        else:
+            print(f"medians over seeds {seeds[baseline]} (Interpolate)")
         print(f"  {'run':<12} {'Δ gravity':>10} {'swap ratio':>11} {'Δ string':>10} {'spread':>8}")
         for name, row in rows.items():
             d, w, ds, sp = (row[key] for key in FIGURES)
