@@ -115,7 +115,8 @@ def env():
 
 @pytest.mark.parametrize(
     ("name", "options"),
-    [("dali-s-x", {}), ("dali-s-x", {"cross_targets": "all", "fd_targets": "end"}), ("dali-d", {"history": 2})]
+    [("dali-s-x", {"cross_context": "held"}), ("dali-s-x", {"cross_context": "window"})]
+    + [("dali-s-x", {"cross_targets": "all", "fd_targets": "end"}), ("dali-d", {"history": 2})]
     + [(name, {}) for name in ("dreamer-dr", "crssm-d")],
 )
 def test_the_agent_loss_uses_the_variants_steps(name, options, env):

@@ -233,10 +233,10 @@ def test_pixel_context_reads_the_detached_cnn_embedding():
 # Algorithm 2's, θ still gets nothing, and φ gets a gradient that does not exist without the option
 # (shown with W_z = 0, where L_cross's direct path to ĉ is zero).
 #: Where L_cross takes its z_t: the K-step unroll (end), the world-model pass reused (end), every step (all).
-SEGMENTS = {
-    "end-unroll": {},
-    "end-reuse": {"history": K - 2},
-    "all": {"cross_targets": "all"},
+SEGMENTS = {  # Eq. 2's ĉ_t (posterior_context_gradient needs it): the held default's off in both runs of a pair
+    "end-unroll": {"cross_targets": "end"},
+    "end-reuse": {"history": K - 2, "cross_targets": "end"},
+    "all": {"cross_targets": "all", "cross_context": "window"},
 }
 
 

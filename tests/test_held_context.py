@@ -161,3 +161,22 @@ def test_held_l_cross_needs_l_cross_at_every_step_and_its_own_posterior(env):
         type(wm)(wm.world_model, **pieces, cross_context="held", cross_targets="end")
     with pytest.raises(ValueError, match=re.escape("needs posterior_context_gradient=False: z_t is the posterior")):
         type(wm)(wm.world_model, **pieces, cross_context="held", posterior_context_gradient=True)
+
+
+def test_the_chi_default_is_held_at_every_step_and_a_config_written_before_it_keeps_eq_2(env):
+    from torchrl_dali.agent import CROSS_CONTEXT
+    from torchrl_dali.training import TrainConfig, make_config
+
+    assert CROSS_CONTEXT == "held"
+    loss = make_agent("dali-s-x", env, size="tiny", window=K).world_model_loss
+    assert (loss.cross_context, loss.cross_targets, loss.steps.cross_targets) == ("held", "all", "all")
+    for eq_2 in (dict(cross_targets="end"), dict(posterior_context_gradient=True)):  # an explicit choice of Eq. 2
+        loss = make_agent("dali-s-x", env, size="tiny", window=K, **eq_2).world_model_loss
+        assert (loss.cross_context, loss.cross_targets) == ("window", "end")
+    data = make_config("dali-s-x", "ball_in_cup-catch", preset="test").to_dict()
+    assert data["agent"]["cross_context"] is None and TrainConfig.from_dict(data).agent.cross_context is None
+    del data["agent"]["cross_context"]  # a run written before the default: Eq. 2, what it trained with
+    assert TrainConfig.from_dict(data).agent.cross_context == "window"
+    data = make_config("dali-s", "ball_in_cup-catch", preset="test").to_dict()
+    del data["agent"]["cross_context"]
+    assert TrainConfig.from_dict(data).agent.cross_context is None  # no L_cross: nothing to keep

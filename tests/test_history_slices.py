@@ -150,7 +150,8 @@ def test_the_losses_never_read_the_padded_steps_and_skip_them_in_the_token_stati
 
 def test_cross_targets_all_aligns_every_step_with_the_world_model_pass(env, monkeypatch):
     torch.manual_seed(0)
-    agent = make_agent("dali-s-x", env, size="tiny", window=6, horizon=2, cross_targets="all", fd_targets="end")
+    extra = dict(cross_targets="all", cross_context="window", fd_targets="end")  # Eq. 2's ĉ_t at every step
+    agent = make_agent("dali-s-x", env, size="tiny", window=6, horizon=2, **extra)
     loss = agent.world_model_loss
     assert loss.cross_targets == "all" and agent.sample_length(3) == agent.history + 3  # no 2K - 1 minimum
     monkeypatch.setattr(loss, "unroll_segment", None)  # "all" runs no extra unroll
@@ -166,7 +167,7 @@ def test_cross_targets_all_aligns_every_step_with_the_world_model_pass(env, monk
     monkeypatch.undo()
     # L_FD stays at the segment end: the value of the ("end", "end") loss.
     torch.manual_seed(0)
-    default = make_agent("dali-s-x", env, size="tiny", window=6, horizon=2, fd_targets="end")
+    default = make_agent("dali-s-x", env, size="tiny", window=6, horizon=2, fd_targets="end", cross_targets="end")
     default.world_model_loss.load_state_dict(loss.state_dict())
     reference = _losses(default, sample)
     torch.testing.assert_close(losses["loss_forward_dynamics"], reference["loss_forward_dynamics"])

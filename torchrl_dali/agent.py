@@ -58,6 +58,7 @@ __all__ = [
     "make_torchrl_actor_loss",
     "CROSS_CONTEXT_WEIGHT",
     "FD_CONTEXT",
+    "CROSS_CONTEXT",
 ]
 
 #: The default weight of L_cross's ĉ-term ``||ĉ - W_ĉ z||²`` (Eq. 2: 1; chosen by the encoder study).
@@ -67,6 +68,11 @@ CROSS_CONTEXT_WEIGHT = 0.1
 #: transition's own window, ``"window"``; chosen by the held-ĉ screen, docs/results/encoder_learning/held_context/).
 FD_CONTEXT = "held"
 
+#: The default ``ĉ`` L_cross pairs with each step's ``z_t`` where neither it nor ``cross_targets`` is set: the
+#: segment's first, at every step (Eq. 2: ``ĉ_t``, at the segment end by default; chosen by the held-ĉ L_cross
+#: confirmation at 30,000 steps, docs/results/encoder_learning/held_cross_confirm/).
+CROSS_CONTEXT = "held"
+
 
 @dataclass(frozen=True)
 class AgentConfig:
@@ -75,11 +81,13 @@ class AgentConfig:
     Context (DALI, Appendix C): ``context_dim`` 8; ``encoder_hidden`` / ``forward_hidden`` (``None``: the size
     preset's, the paper's 256 / 128 for ``"small"``), ``forward_layers`` 2; ``lambda_cross`` (``None``: the
     variant's 0 or 1); ``history``, ``fd_targets``, ``cross_targets`` (``None``: :class:`DALIWorldModelLoss`'s
-    defaults, L_FD at every step, L_cross at the segment end; ``"all"`` / ``"end"``); ``fd_context``, the ``ĉ``
+    defaults, L_FD at every step, L_cross at the segment end, or at every step with ``cross_context="held"``;
+    ``"all"`` / ``"end"``); ``fd_context``, the ``ĉ``
     L_FD reads (``None``: :data:`FD_CONTEXT`, ``"held"``, the segment's first for every transition, not in the
     paper; with ``fd_targets="end"``, ``"window"``: Eq. 1's own ``ĉ_t`` for each transition); ``cross_context``, the
-    ``ĉ`` L_cross pairs with ``z_t`` (``None``: ``"window"``, Eq. 2's ``ĉ_t``; ``"held"``, the segment's first at
-    every step, not in the paper); ``cross_context_norm``
+    ``ĉ`` L_cross pairs with ``z_t`` (``None``: :data:`CROSS_CONTEXT`, ``"held"``, the segment's first, at every
+    step, not in the paper; with ``cross_targets="end"`` or ``posterior_context_gradient``, ``"window"``: Eq. 2's
+    ``ĉ_t``); ``cross_context_norm``
     (``None``: ĉ as it is, Eq. 2; ``"batch"``: standardised over the batch); ``cross_context_weight``, L_cross's
     ĉ-term weight (``None``: :data:`CROSS_CONTEXT_WEIGHT`, not Eq. 2's 1, which shrinks ĉ into ``W_z``:
     docs/results/encoder_learning/README.md); ``shallow_input`` ``"posterior"`` (§4) or ``"recurrence"`` (the
@@ -531,6 +539,9 @@ def make_agent(
     )
     policy = ContextPolicy(world_model, actor, context, obs_key=obs_key, action_low=low, action_high=high)
 
+    cross_context = config.cross_context or "window"
+    if config.cross_context is None and variant.learns_context and lambda_cross and config.cross_targets != "end":
+        cross_context = "window" if config.posterior_context_gradient else CROSS_CONTEXT  # (z_t is ĉ_t's posterior)
     wm_loss = DALIWorldModelLoss(
         world_model,
         context=context,
@@ -541,7 +552,7 @@ def make_agent(
         fd_targets=config.fd_targets,
         fd_context=config.fd_context or (FD_CONTEXT if config.fd_targets in (None, "all") else "window"),
         cross_targets=config.cross_targets,
-        cross_context=config.cross_context or "window",
+        cross_context=cross_context,
         cross_context_norm=config.cross_context_norm or "none",
         cross_context_weight=(
             CROSS_CONTEXT_WEIGHT if config.cross_context_weight is None else config.cross_context_weight

@@ -111,9 +111,11 @@ class ContextSteps:
         fd_targets: str | None = None,
         cross_targets: str | None = None,
         lambda_cross: float | None = None,
+        cross_context: str | None = None,
     ) -> ContextSteps:
         """The steps of a :class:`~torchrl_dali.modules.variants.Variant` (or name) with the world-model loss's
-        defaults (``history`` ``K - 1`` or 0, ``"all"``, ``"end"`` when ``lambda_cross > 0``; ``None``: the variant's).
+        defaults (``history`` ``K - 1`` or 0, ``"all"``, ``"end"`` when ``lambda_cross > 0``, ``"all"`` with
+        ``cross_context="held"``; ``None``: the variant's).
 
         Examples:
             >>> ContextSteps.for_variant("dali-s-x", window=64)
@@ -130,7 +132,7 @@ class ContextSteps:
             window - 1 if history is None else history,
             window,
             fd_targets or "all",
-            (cross_targets or "end") if lambda_cross else None,
+            (cross_targets or ("all" if cross_context == "held" else "end")) if lambda_cross else None,
         )
 
     @property
@@ -143,17 +145,16 @@ class ContextSteps:
         return self.fd_targets == "all" or self.cross_targets == "all"
 
     def min_length(self, sequence_length: int = 1) -> int:
-        """The sample length ``T`` needed for ``sequence_length`` world-model steps."""
-        length = self.history + sequence_length
+        """The sample length ``T`` needed for ``sequence_length`` world-model steps (at least :meth:`shortest`'s:
+        L_cross at every step needs two world-model steps, L_FD at ``T - 2`` two steps)."""
+        length = self.history + max(sequence_length, 2 if self.cross_targets == "all" else 1)
         if self.cross_at_end:  # the K-step unroll ending at T - 2, whose windows reach K - 1 steps further back
             length = max(length, 2 * self.window - 1, self.window + 2)
-        return length
+        return max(length, 2) if self.fd_targets == "end" else length
 
     def shortest(self) -> int:
-        """The shortest sample the loss reads (L_cross at every step needs two world-model steps, L_FD at
-        ``T - 2`` two steps)."""
-        length = self.min_length(2 if self.cross_targets == "all" else 1)
-        return max(length, 2) if self.fd_targets == "end" else length
+        """The shortest sample the loss reads."""
+        return self.min_length(1)
 
     def spans(self, length: int) -> Spans:
         """The :class:`Spans` of a sample of ``length`` steps (at least :meth:`min_length`)."""

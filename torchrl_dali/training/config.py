@@ -221,6 +221,11 @@ class TrainConfig:
         if isinstance(agent, Mapping) and "fd_context" not in agent and get_variant(config.variant).learns_context:
             # Written before the held-ĉ default: its L_FD read each transition's own window (Eq. 1).
             agent = {**agent, "fd_context": "window"}
+        if isinstance(agent, Mapping) and "cross_context" not in agent:
+            # Written before the held-ĉ L_cross default: its L_cross paired each step's own ĉ with z (Eq. 2).
+            weight = agent.get("lambda_cross")
+            if get_variant(config.variant).lambda_cross if weight is None else weight:
+                agent = {**agent, "cross_context": "window"}
         if isinstance(agent, Mapping) and "lean" in agent:
             # Written before the lean stack was retired (issue 27): it computed TorchRL's path's values.
             agent = {key: value for key, value in agent.items() if key != "lean"}
