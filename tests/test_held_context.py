@@ -29,6 +29,18 @@ def _fd(loss, sample):
     return loss(sample)[0]["loss_forward_dynamics"]
 
 
+def _reloaded(variant, key, drop=True):
+    """``agent.<key>`` of a ``test``-preset config read back from its dict, ``drop``: without the key (a config
+    saved before the key existed). The saved dict itself holds ``None``."""
+    from torchrl_dali.training import TrainConfig, make_config
+
+    data = make_config(variant, "ball_in_cup-catch", preset="test").to_dict()
+    assert data["agent"][key] is None
+    if drop:
+        del data["agent"][key]
+    return getattr(TrainConfig.from_dict(data).agent, key)
+
+
 def test_held_l_fd_is_the_first_context_for_every_transition(env):
     loss = _loss(env, "held")
     sample = random_sequences(3, loss.min_length(L), boundary=1)  # the only episode start is in the history
@@ -79,19 +91,16 @@ def test_held_needs_l_fd_at_every_step(env):
 
 def test_the_agents_default_is_held_and_a_config_written_before_it_keeps_the_window(env):
     from torchrl_dali.agent import FD_CONTEXT
-    from torchrl_dali.training import TrainConfig, make_config
 
     assert FD_CONTEXT == "held"
     assert make_agent("dali-s-x", env, size="tiny", window=K).world_model_loss.fd_context == "held"
     # L_FD at the segment end has one transition: its own window (the "held" refusal is for an explicit choice).
     assert make_agent("dali-s", env, size="tiny", window=K, fd_targets="end").world_model_loss.fd_context == "window"
-    data = make_config("dali-s", "ball_in_cup-catch", preset="test").to_dict()
-    assert data["agent"]["fd_context"] is None and TrainConfig.from_dict(data).agent.fd_context is None
-    del data["agent"]["fd_context"]  # a run written before the default: Eq. 1, what it trained with
-    assert TrainConfig.from_dict(data).agent.fd_context == "window"
-    data = make_config("dreamer-dr", "ball_in_cup-catch", preset="test").to_dict()
-    del data["agent"]["fd_context"]
-    assert TrainConfig.from_dict(data).agent.fd_context is None  # no context encoder: nothing to keep
+    assert _reloaded("dali-s", "fd_context", drop=False) is None
+    assert (
+        _reloaded("dali-s", "fd_context") == "window"
+    )  # a run written before the default: Eq. 1, what it trained with
+    assert _reloaded("dreamer-dr", "fd_context") is None  # no context encoder: nothing to keep
 
 
 def _cross_loss(env, cross_context):
@@ -165,7 +174,6 @@ def test_held_l_cross_needs_l_cross_at_every_step_and_its_own_posterior(env):
 
 def test_the_chi_default_is_held_at_every_step_and_a_config_written_before_it_keeps_eq_2(env):
     from torchrl_dali.agent import CROSS_CONTEXT
-    from torchrl_dali.training import TrainConfig, make_config
 
     assert CROSS_CONTEXT == "held"
     loss = make_agent("dali-s-x", env, size="tiny", window=K).world_model_loss
@@ -173,10 +181,6 @@ def test_the_chi_default_is_held_at_every_step_and_a_config_written_before_it_ke
     for eq_2 in (dict(cross_targets="end"), dict(posterior_context_gradient=True)):  # an explicit choice of Eq. 2
         loss = make_agent("dali-s-x", env, size="tiny", window=K, **eq_2).world_model_loss
         assert (loss.cross_context, loss.cross_targets) == ("window", "end")
-    data = make_config("dali-s-x", "ball_in_cup-catch", preset="test").to_dict()
-    assert data["agent"]["cross_context"] is None and TrainConfig.from_dict(data).agent.cross_context is None
-    del data["agent"]["cross_context"]  # a run written before the default: Eq. 2, what it trained with
-    assert TrainConfig.from_dict(data).agent.cross_context == "window"
-    data = make_config("dali-s", "ball_in_cup-catch", preset="test").to_dict()
-    del data["agent"]["cross_context"]
-    assert TrainConfig.from_dict(data).agent.cross_context is None  # no L_cross: nothing to keep
+    assert _reloaded("dali-s-x", "cross_context", drop=False) is None
+    assert _reloaded("dali-s-x", "cross_context") == "window"  # written before the default: Eq. 2, what it trained with
+    assert _reloaded("dali-s", "cross_context") is None  # no L_cross: nothing to keep
