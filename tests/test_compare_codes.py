@@ -64,3 +64,13 @@ def test_pooled_runs_are_six_seeds_and_the_headline_is_compared_with_the_rest(tm
     assert set(zip(poi.variant_x, poi.variant_y)) == {("dali-s", "b")} and set(iqm.variant) == {"dali-s", "b"}
     text = compare_codes.pooled_markdown(iqm, poi, table)
     assert "| dali-s (6) |" in text and "| b (2) |" in text and "| dali-s over b |" in text
+
+
+def test_seeds_keep_only_those_runs_of_either_folder_and_the_random_policy(tmp_path):
+    study = write_folder(tmp_path / "study", {("a", 0): 100.0, ("a", 1): 900.0})
+    final = write_folder(tmp_path / "final", {("a", 0): 200.0, ("a", 2): 50.0})
+    _, iqm, poi, table = compare_codes.compare(study, final, seeds=[0])
+    assert set(table[table.variant != "random"].seed) == {0}
+    assert (poi.poi == 1.0).all()  # seed 0: 200 above 100; with every seed the final code would not win
+    _, _, every, _ = compare_codes.compare(study, final)
+    assert (every.poi < 1.0).all()

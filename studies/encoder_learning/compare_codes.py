@@ -16,7 +16,9 @@ with more seeds, not the plan's test.
     python studies/encoder_learning/compare_codes.py [STUDY_OUT FINAL_OUT] [--out FILE.md] [--pooled] [--labels A B]
 
 Any two study folders compare this way (``--labels`` names them): e.g. ``final_code held_study --labels window
-held``, the study of record against its rerun with the held-ĉ default.
+held``, the study of record against its rerun with the held-ĉ default. ``--seeds 0``: only those seeds of either
+folder, e.g. ``cross_study held_60k --labels 30k 60k --seeds 0``, one run at two lengths (one run a side has no
+runs to resample: each CI is its point).
 """
 
 from __future__ import annotations
@@ -31,21 +33,25 @@ FINAL = "@final"
 REGIMES = ("interpolate", "extrapolate", "mixed")
 
 
-def _both(study: Path, final: Path, relabel):
+def _both(study: Path, final: Path, relabel, seeds=None):
     """Both folders' episodes as one normalised table: the final code's agent rows passed through
-    ``relabel(rows, study_table)``, the ``d897ff6`` study's random-policy returns the normaliser of all.
-    Returns ``(table, before, after)``."""
+    ``relabel(rows, study_table)``, the ``d897ff6`` study's random-policy returns the normaliser of all;
+    ``seeds``: only those agent seeds. Returns ``(table, before, after)``."""
     import pandas as pd
 
     before, after = read_results(study / "results.jsonl"), read_results(final / "results.jsonl")
+    if seeds is not None:
+        keep = lambda t: t[(t.variant == "random") | t.seed.isin(list(seeds))]  # noqa: E731
+        before, after = keep(before), keep(after)
     after = relabel(after[after.variant != "random"], before)
     table = normalize_scores(pd.concat([before, after], ignore_index=True), random=random_returns(before))
     return table, before, after
 
 
-def compare(study: Path, final: Path):
-    """Each variant on both codes (the final code's as ``<variant>@final``): ``(variants, iqm, poi, table)``."""
-    table, before, after = _both(study, final, lambda t, _: t.assign(variant=t.variant + FINAL))
+def compare(study: Path, final: Path, seeds=None):
+    """Each variant on both codes (the final code's as ``<variant>@final``; ``seeds``: only those):
+    ``(variants, iqm, poi, table)``."""
+    table, before, after = _both(study, final, lambda t, _: t.assign(variant=t.variant + FINAL), seeds)
     variants = sorted(v for v in set(before.variant) - {"random"} if v + FINAL in set(after.variant))
     if not variants:
         raise SystemExit(f"no variant is in both {study} and {final}")
@@ -105,11 +111,14 @@ def main() -> None:
     parser.add_argument("--pooled", action="store_true", help="both codes' runs as one six-seed study instead")
     names = "the two folders' names in the table (default: d897ff6, final code)"
     parser.add_argument("--labels", nargs=2, default=("d897ff6", "final code"), metavar=("STUDY", "FINAL"), help=names)
+    parser.add_argument("--seeds", type=int, nargs="+", help="only these seeds of either folder (not with --pooled)")
     args = parser.parse_args()
+    if args.pooled and args.seeds:
+        parser.error("--seeds compares runs seed for seed; --pooled renumbers them")
     if args.pooled:
         text = pooled_markdown(*pooled(args.study, args.final))
     else:
-        text = markdown(*compare(args.study, args.final), labels=tuple(args.labels))
+        text = markdown(*compare(args.study, args.final, args.seeds), labels=tuple(args.labels))
     print(text, end="")
     if args.out:
         args.out.write_text(text)
