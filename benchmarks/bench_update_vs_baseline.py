@@ -17,7 +17,10 @@ Run (the goal's measurement; about 25 minutes on a loaded 2-core machine)::
         --today /path/to/today/checkout --new . --preset cpu --variants dali-s-x,dreamer-dr --budget 1500
 
 ``--backend scan`` runs the new checkout with ``agent.rollout_backend=scan`` (TorchRL's
-``compile_rollout("scan")``; each subprocess compiles it first, minutes on a CPU). ``--quick``: the ``test``
+``compile_rollout("scan")``; each subprocess compiles it first, minutes on a CPU). ``--new-set KEY=VALUE``
+(repeatable) gives the new side more ``make_config`` overrides: with ``--today .`` too, the cost of a setting
+on one code, e.g. ``--new-set window=64`` (the paper's K against the ``cpu`` preset's 32); such a run
+measures the setting, not issue 27's goal, and prints no verdict. ``--quick``: the ``test``
 preset, one round, one timed update (a check that both sides run, not a measurement).
 """
 
@@ -45,13 +48,13 @@ from torchrl_dali.envs import make_env
 from torchrl_dali.training.config import make_config
 from torchrl_dali.training.loop import build_agent
 
-preset, backend, warmup = sys.argv[1], sys.argv[2], int(sys.argv[3])
+preset, backend, warmup, extra = sys.argv[1], sys.argv[2], int(sys.argv[3]), json.loads(sys.argv[4])
 env = make_env("walker-walk")
 built = {}
 
 
 def build(variant):
-    overrides = [] if backend == "default" else [f"agent.rollout_backend={backend}"]
+    overrides = ([] if backend == "default" else [f"agent.rollout_backend={backend}"]) + extra
     config = make_config(variant, "walker-walk", preset=preset, overrides=overrides)
     torch.manual_seed(0)
     agent = build_agent(config, env, compile=False)
@@ -100,11 +103,11 @@ for line in sys.stdin:
 class Worker:
     """A subprocess that imports ``torchrl_dali`` from ``checkout`` once and times updates on request."""
 
-    def __init__(self, checkout: str, preset: str, backend: str, warmup: int):
+    def __init__(self, checkout: str, preset: str, backend: str, warmup: int, overrides: list[str] = ()):
         env = {**os.environ, "PYTHONPATH": os.path.abspath(checkout), "OMP_NUM_THREADS": "1"}
-        self.name = f"{checkout} ({backend})"
+        self.name = f"{checkout} ({backend}{''.join(' ' + o for o in overrides)})"
         self.process = subprocess.Popen(
-            [sys.executable, "-c", WORKER, preset, backend, str(warmup)],
+            [sys.executable, "-c", WORKER, preset, backend, str(warmup), json.dumps(list(overrides))],
             env=env,
             cwd=os.path.abspath(checkout),
             stdin=subprocess.PIPE,
@@ -150,6 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--preset", default="cpu", help="make_config preset (default cpu)")
     parser.add_argument("--variants", default="dali-s-x,dreamer-dr")
     parser.add_argument("--backend", default="default", help="the new checkout's agent.rollout_backend")
+    parser.add_argument("--new-set", action="append", default=[], metavar="KEY=VALUE", help="the new side's overrides")
     parser.add_argument("--rounds", type=int, default=8, help="rounds per variant (at most)")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--updates", type=int, default=6, help="timed updates per subprocess")
@@ -164,7 +168,7 @@ def main(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     workers = {
         "today": Worker(args.today, args.preset, "default", args.warmup),
-        "new": Worker(args.new, args.preset, args.backend, args.warmup),
+        "new": Worker(args.new, args.preset, args.backend, args.warmup, args.new_set),
     }
     results = {v: {"today": [], "new": []} for v in variants}
     try:
@@ -184,6 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
     payload = {
         "preset": args.preset,
         "backend": args.backend,
+        "new_set": args.new_set,
         "today": os.path.abspath(args.today),
         "new": os.path.abspath(args.new),
         "warmup": args.warmup,
@@ -195,17 +200,17 @@ def main(argv: list[str] | None = None) -> dict:
         "results": results,
     }
     print(
-        f"preset {args.preset}, new backend {args.backend}, one thread, {args.warmup} warm-up + {args.updates} timed "
-        f"updates per subprocess, rounds alternate the checkouts"
+        f"preset {args.preset}, new backend {args.backend}{''.join(' ' + o for o in args.new_set)}, one thread, "
+        f"{args.warmup} warm-up + {args.updates} timed updates per subprocess, rounds alternate the checkouts"
     )
     print(
         f"{'variant':<12} {'rounds':>6} {'today cpu s':>11} {'new cpu s':>9} {'x today':>7}  "
-        f"{'today wall s':>12} {'new wall s':>10} {'x today':>7}  goal (cpu) <= {GOAL}x"
+        f"{'today wall s':>12} {'new wall s':>10} {'x today':>7}" + ("" if args.new_set else f"  goal (cpu) <= {GOAL}x")
     )
     for variant, s in summary.items():
         if "ratio_cpu" not in s:
             continue
-        verdict = "met" if s["ratio_cpu"] <= GOAL else "NOT met"
+        verdict = "" if args.new_set else "met" if s["ratio_cpu"] <= GOAL else "NOT met"
         print(
             f"{variant:<12} {s['new']['rounds']:>6} {s['today']['cpu']:>11.3f} {s['new']['cpu']:>9.3f} "
             f"{s['ratio_cpu']:>7.2f}  {s['today']['wall']:>12.3f} {s['new']['wall']:>10.3f} {s['ratio_wall']:>7.2f}"

@@ -134,7 +134,10 @@ GOALS: tuple[dict[str, str], ...] = (
         kind="timing",
         goal="`cpu`-preset update of this checkout against a baseline checkout, CPU time (the lean stack's retirement)",
         threshold="≤ 1.25×",
-        last="merged code, idle machine: 1.19× DALI-S-χ (met), 1.30× Dreamer-DR (not met); at load 2-4: 1.12×, 1.37×; `loop` 1.62×, 1.61×",
+        last=(
+            "merged code, idle machine: 1.19× DALI-S-χ (met), 1.30× Dreamer-DR (not met); at load 2-4: 1.12×, 1.37×; "
+            "`loop` 1.62×, 1.61×"
+        ),
         where="benchmarks/README.md",
     ),
     dict(

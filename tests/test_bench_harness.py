@@ -147,3 +147,12 @@ def test_harness_examples_hold():
 
     result = doctest.testmod(harness)
     assert result.attempted >= 4 and result.failed == 0
+
+
+def test_update_vs_baseline_new_set_reaches_only_the_new_side():
+    # The test preset's K is 4; K = 8 adds 4 steps of window history to each replay slice.
+    payload = bench_update_vs_baseline.main(
+        ["--today", ".", "--quick", "--variants", "dali-s", "--new-set", "window=8", "--warmup", "0"]
+    )
+    today, new = (payload["results"]["dali-s"][side][0]["sample_length"] for side in ("today", "new"))
+    assert new == today + 4 and payload["new_set"] == ["window=8"]
