@@ -59,3 +59,45 @@ def test_the_noise_leaves_a_linear_probe_the_asked_r2(run):
     for f in range(truth.shape[-1]):  # each factor from its own noisy value
         x, y = noisy[:, f : f + 1].double(), truth[:, f : f + 1].double()
         assert float(r2_score(ridge_probe(x, y, l2=1e-6)(x), y)) == pytest.approx(0.5, abs=0.03)
+
+
+@pytest.fixture(scope="module")
+def replay_run():
+    from torchrl_dali.testing import trained_run
+
+    return trained_run("dali-s", "ball_in_cup-catch", total_steps=200)  # five 40-step episodes
+
+
+def test_replay_episodes_are_the_runs_episodes_in_order_each_under_one_context(replay_run):
+    from torchrl_dali.training.checkpoint import CheckpointManager
+
+    episodes = swap_ceiling.replay_episodes(replay_run, "ball_in_cup-catch")
+    assert episodes.batch_size == torch.Size([5, 40])
+    manager = CheckpointManager(replay_run / "checkpoints")
+    steps = torch.cat(list(manager.replay_chunks(manager.load())))
+    assert torch.equal(episodes["next", "observation"].reshape(200, -1), steps["next", "observation"])
+    context = episodes["context_value"]
+    assert torch.equal(context, context[:, :1].expand_as(context))  # constant along each episode
+    assert len({tuple(c.tolist()) for c in context[:, 0]}) == 5  # and a new draw per episode
+
+
+def test_the_held_out_contexts_are_never_fit_on(replay_run):
+    episodes = swap_ceiling.replay_episodes(replay_run, "ball_in_cup-catch")
+    split = swap_ceiling.split_by_context(episodes, every=2)
+    fit, test = ({tuple(c.tolist()) for c in split[k]["context_value"][:, 0]} for k in ("fit", "policy"))
+    assert len(test) == 2 and len(fit) == 3 and not fit & test
+    with pytest.raises(ValueError, match="5 distinct contexts leave no fit or no test episode with every=6"):
+        swap_ceiling.split_by_context(episodes, every=6)
+
+
+def test_the_replay_control_scores_the_held_out_policy_episodes(replay_run, tmp_path):
+    args = ["--replay", str(replay_run), "--hold-every", "2", "--seeds", "0", "--updates", "20"]
+    swap_ceiling.main([*args, "--out", str(tmp_path)])
+    record = json.loads((tmp_path / "ceiling.json").read_text())
+    (run,) = record["runs"].values()
+    assert run["episodes"] == {"fit": 3, "policy": 2}
+    assert {row["split"] for row in run["rows"]} == {"policy"}
+    none = [row for row in run["rows"] if row["arm"] == "none"]
+    assert len(none) == 1 and none[0]["swap_ratio"] == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(SystemExit, match="--replay takes none of"):
+        swap_ceiling.main(["--replay", str(replay_run), "--noise-r2", "0.5", "--out", str(tmp_path)])

@@ -11,6 +11,10 @@ episode's own true context and with other contexts'. ``--noise-r2 R`` adds arms 
 whose context carries Gaussian noise per episode, of the size that leaves a linear probe of it an R² of ``R``:
 what a ĉ that reads the context as well as a trained encoder does would give. Writes ``ceiling.json`` (every arm,
 seed and split) and prints the table.
+
+``--replay RUN_DIR ...`` (``swap_ceiling_policy/PLAN.md``): the same arms on each run's own replay instead, the
+policy episodes its L_FD trained on (:func:`replay_episodes`); every fifth distinct context is held out
+(:func:`split_by_context`, ``--hold-every``), and the table has one column, ``policy``, per run.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import statistics
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from torch import nn
 
 from torchrl_dali.envs.contexts import feature_names, normalize_context
@@ -28,6 +33,7 @@ from torchrl_dali.evaluation.analysis.encoder_instrument import HELD_OUT, Encode
 from torchrl_dali.modules.forward_model import ForwardModel
 from torchrl_dali.objectives.context_diagnostics import FDRows, context_swap_test
 from torchrl_dali.objectives.context_losses import ForwardDynamicsLoss
+from torchrl_dali.training.checkpoint import CheckpointManager
 
 
 def true_context_rows(
@@ -47,6 +53,39 @@ def true_context_rows(
         nxt[:, :-1], episodes["action"][:, 1:].float(), nxt[:, 1:], context[:, None].expand(-1, T - 1, -1), valid
     )
     return rows, raw
+
+
+def replay_episodes(run_dir: str | Path, task: str) -> TensorDict:
+    """The complete episodes of a run's checkpointed replay, ``[E, T]`` with ``action``, ``("next",
+    "observation")`` and ``context_value`` (``[E, T, F]``, the factors of :func:`feature_names`), as
+    :func:`encoder_dataset` holds them. A cut-off last episode is dropped; episodes of unequal length are an
+    error."""
+    manager = CheckpointManager(Path(run_dir) / "checkpoints")
+    steps = torch.cat(list(manager.replay_chunks(manager.load())))
+    starts = steps["is_init"].reshape(-1).nonzero().reshape(-1).tolist()
+    bounds = [(a, b) for a, b in zip(starts, [*starts[1:], len(steps)], strict=True) if steps["next", "done"][b - 1]]
+    lengths = {b - a for a, b in bounds}
+    if len(lengths) != 1:
+        raise ValueError(f"{run_dir}: the replay's complete episodes have lengths {sorted(lengths)}; expected one")
+    context = torch.cat([steps["context", name] for name in feature_names(task)], -1)
+    pick = lambda x: torch.stack([x[a:b] for a, b in bounds])  # noqa: E731
+    return TensorDict(
+        {"action": pick(steps["action"]), "next": {"observation": pick(steps["next", "observation"])},
+         "context_value": pick(context)},
+        [len(bounds), lengths.pop()],
+    )  # fmt: skip
+
+
+def split_by_context(episodes: TensorDict, every: int = 5) -> dict[str, TensorDict]:
+    """``{"fit", "policy"}``: the episodes whose context is, or is not, every ``every``-th distinct context in
+    order of first appearance."""
+    first = episodes["context_value"][:, 0]
+    distinct = list(dict.fromkeys(tuple(row.tolist()) for row in first))
+    held = {c for i, c in enumerate(distinct) if i % every == every - 1}
+    test = torch.tensor([tuple(row.tolist()) in held for row in first])
+    if not test.any() or test.all():
+        raise ValueError(f"{len(distinct)} distinct contexts leave no fit or no test episode with every={every}")
+    return {"fit": episodes[~test], "policy": episodes[test]}
 
 
 def train(rows: FDRows, *, updates: int, batch: int, lr: float, clip: float, hidden: int, seed: int) -> ForwardModel:
@@ -74,30 +113,32 @@ def noise_for_r2(data, task: str, r2: float) -> torch.Tensor:
     return (variance * (1 / r2 - 1)).sqrt()
 
 
-def ceiling(data, task: str, arms: dict[str, tuple], seeds, **training) -> list[dict]:
+def ceiling(data, task: str, arms: dict[str, tuple], seeds, splits=HELD_OUT, **training) -> list[dict]:
     """Rows ``{"arm", "seed", "split", swap test's figures}`` of every arm (``name: (kept factors, noise or
-    None)``) and seed; the noise draws differ per split and seed."""
+    None)``) and seed, trained on ``data["fit"]`` and scored on each of ``splits``; the noise draws differ per
+    split and seed."""
     out = []
     for arm, (keep, noise) in arms.items():
         for seed in seeds:
             fit, _ = true_context_rows(data["fit"], task, keep, noise, seed=seed)
             fm = train(fit, seed=seed, **training)
-            for offset, split in enumerate(HELD_OUT, 1):
+            for offset, split in enumerate(splits, 1):
                 rows, raw = true_context_rows(data[split], task, keep, noise, seed=seed + 1000 * offset)
                 with torch.no_grad():
                     out.append({"arm": arm, "seed": seed, "split": split, **context_swap_test(fm, rows, raw)})
     return out
 
 
-def table(rows: list[dict]) -> str:
+def table(rows: list[dict], splits=HELD_OUT) -> str:
     lines = ["median over seeds of the swap ratio (other context's L_FD / own), and L_FD with the own context"]
-    lines.append(f"{'arm':<20} {'interpolate':>11} {'extrapolate':>11} {'own L_FD int':>12} {'own L_FD ext':>12}")
+    heads = [*splits, *(f"own L_FD {split[:3]}" for split in splits)]
+    lines.append(f"{'arm':<20} " + " ".join(f"{h:>12}" for h in heads))
     for arm in dict.fromkeys(r["arm"] for r in rows):
         cells = []
         for key in ("swap_ratio", "own_mean"):
-            for split in HELD_OUT:
+            for split in splits:
                 cells.append(statistics.median(r[key] for r in rows if r["arm"] == arm and r["split"] == split))
-        lines.append(f"{arm:<20} {cells[0]:>11.3f} {cells[1]:>11.3f} {cells[2]:>12.3f} {cells[3]:>12.3f}")
+        lines.append(f"{arm:<20} " + " ".join(f"{c:>12.3f}" for c in cells))
     return "\n".join(lines)
 
 
@@ -111,7 +152,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fit-contexts", type=int, default=None, help="(tests) default the spec's")
     parser.add_argument("--cache-dir", default=None)
     parser.add_argument("--noise-r2", type=float, nargs="*", default=[], help="noisy-context arms (post hoc)")
+    parser.add_argument("--replay", nargs="+", default=[], metavar="RUN_DIR", help="each run's own replay instead")
+    parser.add_argument("--hold-every", type=int, default=5, help="--replay: hold out every n-th distinct context")
     args = parser.parse_args(argv)
+    if args.replay:
+        return main_replay(args)
     torch.set_num_threads(1)
     fields = {"max_steps": args.max_steps, "fit_contexts": args.fit_contexts}
     spec = EncoderDataSpec(**{k: v for k, v in fields.items() if v is not None})
@@ -132,6 +177,25 @@ def main(argv: list[str] | None = None) -> None:
     (args.out / "ceiling.json").write_text(json.dumps(record, indent=1) + "\n")
     print(f"dataset {spec.key()}; {training}")
     print(table(rows))
+
+
+def main_replay(args) -> None:
+    """``--replay``: the planned arms (no noise) on each run's replay, one table per run."""
+    if args.noise_r2 or args.max_steps or args.fit_contexts:
+        raise SystemExit("error: --replay takes none of --noise-r2, --max-steps, --fit-contexts")
+    training = dict(updates=args.updates, batch=args.batch, lr=1e-3, clip=1000.0, hidden=128)
+    record = {"training": training, "seeds": args.seeds, "runs": {}}
+    for run in args.replay:
+        task = json.loads((Path(run) / "config.json").read_text())["task"]
+        data = split_by_context(replay_episodes(run, task), every=args.hold_every)
+        names = feature_names(task)
+        arms = {"true context": (tuple(names), None), **{f"{n} only": ((n,), None) for n in names}, "none": ((), None)}
+        rows = ceiling(data, task, arms, args.seeds, splits=("policy",), **training)
+        record["runs"][str(run)] = {"episodes": {k: v.shape[0] for k, v in data.items()}, "rows": rows}
+        print(f"{run}: {record['runs'][str(run)]['episodes']} episodes of {data['fit'].shape[1]} steps; {training}")
+        print(table(rows, splits=("policy",)))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "ceiling.json").write_text(json.dumps(record, indent=1) + "\n")
 
 
 if __name__ == "__main__":
