@@ -75,3 +75,12 @@ def test_missing_study_seeds_are_an_error_not_a_verdict(tmp_path, capsys):
     final = write_folder(tmp_path / "final", {("random", 0): 0.0, ("dreamer-dr", 0): 0.45}, {})
     assert check.main([str(study(tmp_path)), str(final)]) == 2
     assert "dali-s-x: 3 study seeds and 0 reruns found" in capsys.readouterr().err
+
+
+def test_variants_checks_only_those_reruns(tmp_path, capsys):
+    final = write_folder(tmp_path / "final", {("random", 0): 0.0, ("dali-s-x", 0): 0.3}, {0: (0.62, 1.5)})
+    folder = str(study(tmp_path))
+    assert check.main([folder, str(final)]) == 2  # both by default: Dreamer-DR has no rerun
+    assert check.main([folder, str(final), "--variants", "dali-s-x"]) == 0
+    out = capsys.readouterr().out
+    assert "the tables hold: 5 of 5 inside" in out and "dreamer-dr" not in out

@@ -8,7 +8,8 @@ rule: Dreamer-DR and DALI-S-χ seed 0 rerun on the final code (``FINAL``, an eva
 same protocol), and the tables hold if each rerun's per-regime IQM of the normalised score, and
 DALI-S-χ's instrument figures (Interpolate gravity Δ over the initial weights, swap ratio), fall
 within the range of the three study seeds (``STUDY``). Prints one row per figure with the study's
-range, the rerun's value and whether it is inside; exits 1 if any is outside.
+range, the rerun's value and whether it is inside; exits 1 if any is outside. ``--variants dali-s-x``: only
+those reruns (a change that leaves Dreamer-DR's training bit for bit as it was).
 """
 
 from __future__ import annotations
@@ -64,9 +65,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("study", type=Path, help="the study's evaluation folder (its three seeds)")
     parser.add_argument("final", type=Path, help="the rerun's evaluation folder on the final code")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help="the rerun variants (default both)")
     args = parser.parse_args(argv)
     table = []
-    for variant in VARIANTS:
+    for variant in args.variants:
         study, final = seed_iqms(args.study, variant), seed_iqms(args.final, variant)
         if len(study) < 3 or not final:
             print(f"error: {variant}: {len(study)} study seeds and {len(final)} reruns found", file=sys.stderr)
