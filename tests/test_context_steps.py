@@ -123,16 +123,5 @@ def test_the_agent_loss_uses_the_variants_steps(name, options, env):
     torch.manual_seed(0)
     agent = make_agent(name, env, size="tiny", window=K, **options)
     # Field by field: --import-mode=importlib may load this module twice (its doctests), two ContextSteps classes.
-    loss = agent.world_model_loss  # (the agent's fd_context / cross_context defaults are not the loss's)
-    contexts = {"fd_context": loss.fd_context, "cross_context": loss.cross_context} if loss.inferred else {}
-    steps = ContextSteps.for_variant(name, K, **{**options, **contexts})
-    assert astuple(loss.steps) == astuple(steps)
+    assert astuple(agent.world_model_loss.steps) == astuple(ContextSteps.for_variant(name, K, **options))
     assert agent.sample_length(L) == agent.world_model_loss.steps.min_length(L)
-
-
-def test_held_needs_context_losses_at_every_step():
-    for kwargs in ({"fd_targets": "end"}, {"fd_targets": "all", "cross_targets": "end"}):
-        with pytest.raises(ValueError, match="held reads the first world-model step's ĉ for losses at every step"):
-            ContextSteps("inferred", history=3, window=4, held=True, **kwargs)
-    with pytest.raises(ValueError, match="it needs an inferred context"):
-        ContextSteps("ground_truth", held=True)

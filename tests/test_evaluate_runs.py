@@ -422,10 +422,9 @@ def test_counterfactual_on_the_checkpoint_perturbs_only_the_dimension_that_acts(
         shifted = context.clone()
         shifted[:, j] += float(delta[j])
         changed.append(float((imagine(starts.start, shifted) - original).abs().amax((1, 2)).gt(1e-6).float().mean()))
-    # The acting dimension changes the imagination from some starts, every inert one from none. Which share is the
-    # trained weights' (ĉ's spread sets the perturbation): 0.08-0.80 over training seeds 0-3 of this run, on this
-    # code and on the code before the held context's one-step gradient pass (0.24-0.80), so no share is asserted.
-    assert changed[1] > 0 and all(c == 0.0 for j, c in enumerate(changed) if j != 1), changed
+    # The acting dimension changes the imagination from a good share of the starts (which share depends on the
+    # trained weights: 0.22 with the 128-unit forward model, 0.25+ before); every inert one from none.
+    assert changed[1] > 0.1 and all(c == 0.0 for j, c in enumerate(changed) if j != 1), changed
     small = dict(horizon=8, multiples=(3.0,), stride=6, folds=3, bootstrap=50, permutations=20, top=2)
     fast = lambda: make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000))  # noqa: E731
     analysis = analyse_counterfactuals(run, rollouts, classifier=fast, **small)

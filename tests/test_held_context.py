@@ -184,38 +184,3 @@ def test_the_chi_default_is_held_at_every_step_and_a_config_written_before_it_ke
     assert _reloaded("dali-s-x", "cross_context", drop=False) is None
     assert _reloaded("dali-s-x", "cross_context") == "window"  # written before the default: Eq. 2, what it trained with
     assert _reloaded("dali-s", "cross_context") is None  # no L_cross: nothing to keep
-
-
-@pytest.mark.parametrize("variant", ["dali-s", "dali-s-x"])
-def test_held_encodes_only_the_first_context_with_gradient_and_trains_as_the_full_pass(variant, env):
-    import dataclasses
-
-    torch.manual_seed(0)
-    agent = make_agent(variant, env, size="tiny", window=K)
-    loss = agent.world_model_loss.eval()
-    sample = random_sequences(3, agent.sample_length(L), boundary=K + 3, context=False, seed=2)
-    spans = loss.steps.spans(sample.shape[-1])
-    assert spans.gradient == slice(K - 1, K) and spans.no_gradient.stop == sample.shape[-1]
-
-    class FullPass(type(loss)):  # every world-model step's ĉ encoded with gradient, as before `held` spans
-        @property
-        def steps(self):
-            return dataclasses.replace(super().steps, held=False)
-
-    def losses_and_gradients():
-        agent.world_model_loss.zero_grad()
-        torch.manual_seed(1)  # the same posterior draws
-        losses = loss(sample)[0]
-        sum(v for k, v in losses.items() if k.startswith("loss_")).backward()
-        grads = {n: p.grad.clone() for n, p in loss.named_parameters() if p.grad is not None}
-        return {k: v.detach() for k, v in losses.items()}, grads
-
-    held, held_grads = losses_and_gradients()
-    loss.__class__ = FullPass
-    full, full_grads = losses_and_gradients()
-    assert full_grads.keys() == held_grads.keys() and any(n.startswith("context.") for n in held_grads)
-    for key in full.keys():
-        torch.testing.assert_close(held[key], full[key], rtol=1e-5, atol=1e-6)
-    for name, grad in full_grads.items():
-        torch.testing.assert_close(held_grads[name], grad, rtol=1e-4, atol=1e-6 * grad.abs().max().item())
-    assert any(held_grads[n].abs().sum() > 0 for n in held_grads if n.startswith("context."))

@@ -2,6 +2,7 @@
 # docs/results/encoder_learning/one_step_gradient/PLAN.md: DALI-S-χ seed 0 trained and evaluated by the study's
 # command on this checkout's code (the held ĉ's one-step gradient pass), its encoder instrument, then
 # final_code_check.py against the study of record's three DALI-S-χ seeds (exit 1 if the tables do not hold).
+# It ran at 4b4feb9 (branch one-step-gradient); main has the change reverted (the README says why).
 # Resumable: rerun the same command. Usage: studies/encoder_learning/one_step_gradient.sh [RUNS_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/../.."

@@ -24,8 +24,7 @@ class Spans(NamedTuple):
 
     Attributes:
         world_model: the world-model steps (context read detached).
-        gradient: the steps whose ``ĉ`` is encoded with gradient (covers ``fd`` and ``cross``; ``held``: their
-            first).
+        gradient: the steps whose ``ĉ`` is encoded with gradient (covers ``fd`` and ``cross``).
         no_gradient: the other encoded steps (no grad; with ``gradient`` they cover ``world_model``, ``unroll``).
         fd: the steps of L_FD.
         cross: the steps of L_cross: a slice, the segment end (an int) or None.
@@ -61,9 +60,7 @@ class ContextSteps:
     The world model reads every world-model step's context detached; L_FD trains φ at every step
     with a next transition (``fd_targets="all"``) or at the segment end ``T - 2`` (``"end"``);
     L_cross aligns ``ĉ`` with ``z`` at the segment end (``cross_targets="end"``: ``z`` of an RSSM
-    unrolled from zero over the ``K`` steps ending there) or at every such step (``"all"``). With
-    ``held``, both losses read only the first world-model step's ``ĉ`` (the loss's ``fd_context`` and
-    ``cross_context`` ``"held"``), so only that step is encoded with gradient.
+    unrolled from zero over the ``K`` steps ending there) or at every such step (``"all"``).
 
     Args:
         source: ``"none"`` (Dreamer-DR), ``"ground_truth"`` (cRSSM) or ``"inferred"`` (DALI).
@@ -71,8 +68,6 @@ class ContextSteps:
         window: the context history ``K`` (DALI; 0 otherwise).
         fd_targets: ``"all"`` or ``"end"`` (DALI).
         cross_targets: ``"end"``, ``"all"``, or ``None`` for no L_cross (``lambda_cross = 0``).
-        held: the context losses read only the first world-model step's ``ĉ`` (needs ``fd_targets="all"``
-            and ``cross_targets`` ``"all"`` or ``None``).
 
     Examples:
         >>> steps = ContextSteps("inferred", history=3, window=4, fd_targets="all", cross_targets="end")
@@ -83,9 +78,6 @@ class ContextSteps:
         (slice(3, 10, None), slice(3, 9, None), 8, slice(5, 9, None), False)
         >>> steps.spans(8).reuse  # the world-model pass starts K steps before the segment end
         True
-        >>> held = ContextSteps("inferred", history=3, window=4, fd_targets="all", cross_targets="all", held=True)
-        >>> held.spans(10).gradient, held.spans(10).no_gradient
-        (slice(3, 4, None), slice(3, 10, None))
     """
 
     source: str
@@ -93,7 +85,6 @@ class ContextSteps:
     window: int = 0
     fd_targets: str | None = None
     cross_targets: str | None = None
-    held: bool = False
 
     def __post_init__(self):
         if self.source not in SOURCES:
@@ -109,12 +100,6 @@ class ContextSteps:
             raise ValueError(f"unknown cross_targets {self.cross_targets!r}; allowed values are {list(CROSS_TARGETS)}")
         if not inferred and (self.fd_targets is not None or self.cross_targets is not None):
             raise ValueError(f"context source {self.source!r} has no context losses (fd_targets / cross_targets)")
-        if self.held and not (inferred and self.fd_targets == "all" and self.cross_targets in (None, "all")):
-            raise ValueError(
-                f"held reads the first world-model step's ĉ for losses at every step: it needs an inferred context, "
-                f"fd_targets='all' and cross_targets 'all' or None, got {self.source!r}, {self.fd_targets!r}, "
-                f"{self.cross_targets!r}"
-            )
 
     @classmethod
     def for_variant(
@@ -127,16 +112,14 @@ class ContextSteps:
         cross_targets: str | None = None,
         lambda_cross: float | None = None,
         cross_context: str | None = None,
-        fd_context: str | None = None,
     ) -> ContextSteps:
         """The steps of a :class:`~torchrl_dali.modules.variants.Variant` (or name) with the world-model loss's
         defaults (``history`` ``K - 1`` or 0, ``"all"``, ``"end"`` when ``lambda_cross > 0``, ``"all"`` with
-        ``cross_context="held"``; ``None``: the variant's); ``held`` when ``fd_context="held"`` and L_cross, if
-        any, has ``cross_context="held"``.
+        ``cross_context="held"``; ``None``: the variant's).
 
         Examples:
             >>> ContextSteps.for_variant("dali-s-x", window=64)
-            ContextSteps(source='inferred', history=63, window=64, fd_targets='all', cross_targets='end', held=False)
+            ContextSteps(source='inferred', history=63, window=64, fd_targets='all', cross_targets='end')
             >>> ContextSteps.for_variant("crssm-d").spans(4).world_model
             slice(0, 4, None)
         """
@@ -150,7 +133,6 @@ class ContextSteps:
             window,
             fd_targets or "all",
             (cross_targets or ("all" if cross_context == "held" else "end")) if lambda_cross else None,
-            held=fd_context == "held" and (not lambda_cross or cross_context == "held"),
         )
 
     @property
@@ -187,9 +169,7 @@ class ContextSteps:
         reuse = self.cross_at_end and H == T - 1 - K
         unroll = slice(T - 1 - K, T - 1) if self.cross_at_end and not reuse else None
         first = min(H, unroll.start) if unroll is not None else H  # the first step whose ĉ is needed
-        if self.held:  # only the first world-model step's ĉ gets gradient; all of them are read detached
-            gradient, no_gradient = slice(H, H + 1), slice(first, T)
-        elif self.every_step:
+        if self.every_step:
             # One pass with gradient over the world-model steps (the world model reads it detached).
             gradient, no_gradient = slice(H, T), (slice(first, H) if first < H else None)
         else:

@@ -251,7 +251,15 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.zero_initial_state = zero_initial_state
         self.variant = variant
         self.inferred = inferred
-        self._source = "inferred" if inferred else "none" if context is None else "ground_truth"
+        source = "inferred" if inferred else "none" if context is None else "ground_truth"
+        self.steps = ContextSteps(
+            source,
+            history,
+            window,
+            fd_targets if inferred else None,
+            cross_targets if inferred and lambda_cross else None,
+        )
+        """Which steps get ``ĉ``, with or without gradient."""
         # A tuple keeps the context losses (which hold this loss's own modules) out of the module tree, so
         # the state_dict keeps one entry per tensor ("forward_model.*", ...).
         fd_loss = cross_loss = None
@@ -270,19 +278,6 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         self.context_losses = ContextLosses(fd_loss, cross_loss)
         if integration != "none":
             self.set_keys(context_embedding=world_model.context_key)
-
-    @property
-    def steps(self) -> ContextSteps:
-        """Which steps get ``ĉ``, with or without gradient (from the current settings)."""
-        inferred, cross = self.inferred, self.inferred and bool(self.lambda_cross)
-        return ContextSteps(
-            self._source,
-            self.history,
-            self.window,
-            self.fd_targets if inferred else None,
-            self.cross_targets if cross else None,
-            held=inferred and self.fd_context == "held" and (not cross or self.cross_context == "held"),
-        )
 
     def min_length(self, sequence_length: int = 1) -> int:
         """The sample length needed for ``sequence_length`` world-model steps."""
@@ -440,12 +435,11 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
         now, after = spans.fd, slice(spans.fd.start + 1, spans.fd.stop + 1)
         done = self._get(tensordict, _next(self.tensor_keys.done))[..., now, :]
         done = done.reshape(done.shape[:-1]).bool()
+        context = contexts.gradient[..., position(now, spans.gradient), :]
         valid = ~done  # o_{j+1} and o_{j+2} in one episode
-        if self.fd_context == "held":  # the first ĉ (the gradient span's), for the transitions of its episode
-            context = contexts.gradient[..., :1, :].expand(*done.shape, -1)
-            valid = done.long().cumsum(-1) == 0  # (no done since)
-        else:
-            context = contexts.gradient[..., position(now, spans.gradient), :]
+        if self.fd_context == "held":  # the first ĉ, for the transitions of its episode (no done since)
+            context = context[..., :1, :].expand_as(context)
+            valid = done.long().cumsum(-1) == 0
         terms = self.context_losses.forward_dynamics.transition_loss(
             next_observation[..., now, :],
             action[..., after, :],
@@ -467,15 +461,13 @@ class DALIWorldModelLoss(DreamerV3ModelLoss):
             latents, at = output, position(spans.cross, spans.world_model)
         else:
             latents, at = self.unroll_segment(tensordict, contexts.unroll), position(spans.cross, spans.unroll)
+        context = contexts.gradient[..., position(spans.cross, spans.gradient), :]
         latent = latents.get(("next", self.tensor_keys.state))[..., at, :].detach()
         mask = None
-        if self.cross_context == "held":  # the first ĉ (the gradient span's), for the steps of its episode
+        if self.cross_context == "held":  # the first ĉ, for the steps of its episode: no done before the step
             done = self._get(tensordict, _next(self.tensor_keys.done))[..., spans.cross, :]
             done = done.reshape(done.shape[:-1]).long()
-            context = contexts.gradient[..., :1, :].expand(*done.shape, -1)
-            mask = (done.cumsum(-1) - done) == 0  # no done before the step
-        else:
-            context = contexts.gradient[..., position(spans.cross, spans.gradient), :]
+            context, mask = context[..., :1, :].expand_as(context), (done.cumsum(-1) - done) == 0
         if self.posterior_context_gradient:
             belief = latents.get(("next", self.tensor_keys.belief))[..., at, :]
             embedding = latents.get(("next", "obs_embedding"))[..., at, :]
