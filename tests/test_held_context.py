@@ -97,9 +97,8 @@ def test_the_agents_default_is_held_and_a_config_written_before_it_keeps_the_win
     # L_FD at the segment end has one transition: its own window (the "held" refusal is for an explicit choice).
     assert make_agent("dali-s", env, size="tiny", window=K, fd_targets="end").world_model_loss.fd_context == "window"
     assert _reloaded("dali-s", "fd_context", drop=False) is None
-    assert (
-        _reloaded("dali-s", "fd_context") == "window"
-    )  # a run written before the default: Eq. 1, what it trained with
+    # A run written before the default: Eq. 1, what it trained with.
+    assert _reloaded("dali-s", "fd_context") == "window"
     assert _reloaded("dreamer-dr", "fd_context") is None  # no context encoder: nothing to keep
 
 

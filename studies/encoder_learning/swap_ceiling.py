@@ -113,6 +113,12 @@ def noise_for_r2(data, task: str, r2: float) -> torch.Tensor:
     return (variance * (1 / r2 - 1)).sqrt()
 
 
+def planned_arms(task: str) -> dict[str, tuple]:
+    """The plan's arms: the whole true context, each factor alone, and nothing (``name: (kept factors, None)``)."""
+    names = feature_names(task)
+    return {"true context": (names, None), **{f"{name} only": ((name,), None) for name in names}, "none": ((), None)}
+
+
 def ceiling(data, task: str, arms: dict[str, tuple], seeds, splits=HELD_OUT, **training) -> list[dict]:
     """Rows ``{"arm", "seed", "split", swap test's figures}`` of every arm (``name: (kept factors, noise or
     None)``) and seed, trained on ``data["fit"]`` and scored on each of ``splits``; the noise draws differ per
@@ -155,15 +161,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--replay", nargs="+", default=[], metavar="RUN_DIR", help="each run's own replay instead")
     parser.add_argument("--hold-every", type=int, default=5, help="--replay: hold out every n-th distinct context")
     args = parser.parse_args(argv)
+    torch.set_num_threads(1)
     if args.replay:
         return main_replay(args)
-    torch.set_num_threads(1)
     fields = {"max_steps": args.max_steps, "fit_contexts": args.fit_contexts}
     spec = EncoderDataSpec(**{k: v for k, v in fields.items() if v is not None})
     data = encoder_dataset(spec, cache_dir=args.cache_dir)
     names = feature_names(spec.task)
-    arms = {"true context": (tuple(names), None), **{f"{name} only": ((name,), None) for name in names}}
-    arms["none"] = ((), None)
+    arms = planned_arms(spec.task)
     for r2 in args.noise_r2:
         if not 0 < r2 < 1:
             raise SystemExit(f"error: --noise-r2 values must lie in (0, 1), got {r2}")
@@ -188,9 +193,7 @@ def main_replay(args) -> None:
     for run in args.replay:
         task = json.loads((Path(run) / "config.json").read_text())["task"]
         data = split_by_context(replay_episodes(run, task), every=args.hold_every)
-        names = feature_names(task)
-        arms = {"true context": (tuple(names), None), **{f"{n} only": ((n,), None) for n in names}, "none": ((), None)}
-        rows = ceiling(data, task, arms, args.seeds, splits=("policy",), **training)
+        rows = ceiling(data, task, planned_arms(task), args.seeds, splits=("policy",), **training)
         record["runs"][str(run)] = {"episodes": {k: v.shape[0] for k, v in data.items()}, "rows": rows}
         print(f"{run}: {record['runs'][str(run)]['episodes']} episodes of {data['fit'].shape[1]} steps; {training}")
         print(table(rows, splits=("policy",)))
