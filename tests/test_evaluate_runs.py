@@ -3,6 +3,7 @@
 import dataclasses
 import importlib.util
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -82,6 +83,23 @@ def test_truncated_checkpoint_is_named(copied_run):
     data = state.read_bytes()
     state.write_bytes(data[: len(data) // 2])
     with pytest.raises(RunLoadError, match=r"state\.pt: unreadable checkpoint .*truncated"):
+        load_run(copied_run)
+
+
+def test_a_bad_or_missing_state_points_to_the_previous_generation_without_taking_it(copied_run):
+    checkpoints = copied_run / "checkpoints"
+    previous = checkpoints / "state.prev.pt"
+    assert previous.is_file()  # (the test preset's run checkpoints more than once)
+    (checkpoints / "state.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(RunLoadError, match=rf"unreadable checkpoint .*previous generation {re.escape(str(previous))}"):
+        load_run(copied_run)
+    (checkpoints / "state.pt").unlink()  # (a run stopped between the two renames of a save)
+    with pytest.raises(RunLoadError, match=r"missing checkpoints/state\.pt \(the previous generation .*pass it"):
+        load_run(copied_run)
+    older = load_run(previous)
+    assert older.state_path == previous and 0 < older.env_steps < 200
+    previous.unlink()
+    with pytest.raises(RunLoadError, match=r"missing checkpoints/state\.pt \(the run wrote none yet"):
         load_run(copied_run)
 
 

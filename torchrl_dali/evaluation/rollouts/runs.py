@@ -29,6 +29,7 @@ __all__ = [
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.pt"
+PREVIOUS_FILE = "state.prev.pt"  # the generation before (training/checkpoint.py)
 CHECKPOINT_DIR = "checkpoints"
 
 
@@ -155,11 +156,23 @@ def resolve_run_paths(path: str | os.PathLike) -> tuple[Path, Path, Path | None]
         )
         raise RunLoadError(f"{path}: incomplete run directory, missing {CONFIG_FILE}{hint}")
     if not state_path.is_file():
-        raise RunLoadError(
-            f"{path}: no checkpoint, missing {CHECKPOINT_DIR}/{STATE_FILE} (the run wrote none yet: train it longer, "
-            f"or until its first checkpoint_every)"
+        hint = _previous_hint(state_path) or (
+            "(the run wrote none yet: train it longer, or until its first checkpoint_every)"
         )
+        raise RunLoadError(f"{path}: no checkpoint, missing {CHECKPOINT_DIR}/{STATE_FILE} {hint}")
     return path, state_path, config_path
+
+
+def _previous_hint(state_path: Path) -> str:
+    """Where ``state.pt`` is missing or bad but the previous generation is there: how to evaluate that one instead.
+
+    Not taken on its own (training's resume does): an evaluation of an older agent than the one asked for would
+    look like the final agent's.
+    """
+    previous = state_path.with_name(PREVIOUS_FILE)
+    if state_path.name != STATE_FILE or not previous.is_file():
+        return ""
+    return f"(the previous generation {previous} is there: pass it to evaluate that one)"
 
 
 def _read_state(state_path: Path) -> dict[str, Any]:
@@ -168,7 +181,7 @@ def _read_state(state_path: Path) -> dict[str, Any]:
     try:
         state = read_file(state_path)  # (training's --resume reports unreadable files with the same message)
     except CheckpointError as error:
-        raise RunLoadError(str(error)) from None
+        raise RunLoadError(f"{error} {_previous_hint(state_path)}".rstrip()) from None
     if not isinstance(state, dict) or "modules" not in state or "config" not in state:
         keys = sorted(state)[:8] if isinstance(state, dict) else type(state).__name__
         raise RunLoadError(f"{state_path}: not a torchrl_dali training checkpoint (it holds {keys})")
