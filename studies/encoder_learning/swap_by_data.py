@@ -55,10 +55,14 @@ def unseen_episodes(spec: EncoderDataSpec):
     )
 
 
-def swap_ratios(run_dir: Path) -> dict[str, float]:
-    run = load_run(run_dir)
-    spec = EncoderDataSpec.of_run(run.config)
-    data = {**encoder_dataset(spec), "unseen": unseen_episodes(spec)}
+def split_episodes(run, cache_dir=None, **spec_overrides) -> dict:
+    """The instrument's episodes of a run (``spec_overrides``: :class:`EncoderDataSpec` fields) and the unseen ones."""
+    spec = EncoderDataSpec.of_run(run.config, **spec_overrides)
+    return {**encoder_dataset(spec, cache_dir=cache_dir), "unseen": unseen_episodes(spec)}
+
+
+def swap_ratios(run, data: dict) -> dict[str, float]:
+    """The swap ratio of a loaded run's trained context encoder and forward model on each of :data:`SPLITS`."""
     context, forward_model = run.agent.context, run.agent.forward_model
     context.eval()
     out = {}
@@ -73,11 +77,11 @@ def swap_ratios(run_dir: Path) -> dict[str, float]:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--scalars", nargs="*", type=Path, default=None, help="the runs' records, in order")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.scalars is not None and len(args.scalars) != len(args.runs):
         parser.error(f"--scalars: one record per run, got {len(args.scalars)} for {len(args.runs)} runs")
     columns = ["training contexts", "unseen contexts", "Interpolate", "Extrapolate", "monitor, last three (own replay)"]
@@ -85,7 +89,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for index, run_dir in enumerate(args.runs):
         scalars = args.scalars[index] / "scalars" if args.scalars else run_dir / "logs" / "scalars"
-        ratios = swap_ratios(run_dir)
+        run = load_run(run_dir)
+        ratios = swap_ratios(run, split_episodes(run))
         tail = " / ".join(f"{v:.2f}" for v in monitor_tail(scalars)) or "-"
         cells = " | ".join(f"{ratios[s]:.2f}" for s in SPLITS)
         print(f"| {run_dir.name} | {cells} | {tail} |", flush=True)
