@@ -6,7 +6,8 @@ For each setting (1 env; ``num_envs`` = N with ``env_backend`` serial, i.e. Torc
 in this process, or parallel, ``ParallelEnv`` with one worker process per env), in one process:
 
 - **collection**: TorchRL's ``Collector`` with the acting policy (batched over the envs), no
-  updates: env steps/s over ``--acting-batches`` batches of ``50 x N`` steps after a warm-up batch;
+  updates: env steps/s over ``--acting-batches`` batches of ``50 x N`` steps after a warm-up batch (the
+  largest divisor of the episode length up to 50 in place of 50: 40 for the ``test`` preset's episodes);
 - **full loop** (unless ``--no-loop``): ``Training.run`` for one batch after the random prefill:
   collection, storing and the train-ratio updates (which do not depend on N: the schedule counts
   every env's steps).
@@ -14,8 +15,7 @@ in this process, or parallel, ``ParallelEnv`` with one worker process per env), 
 Ratios are against the single env measured in the same run; ``--json OUT`` also writes them and the load
 (``harness.py``). The settings run one after the other, not in rounds: each builds its own envs. ``--pixels``
 measures collection only, on pixels (rendering is the env's main cost there). The quickest run:
-``--envs 2 --backends serial --acting-batches 1 --no-loop`` (not ``--preset test``: its 40-step episodes
-do not fit the 50-step batches).
+``--envs 2 --backends serial --acting-batches 1 --no-loop``, with ``--preset test`` for micro models.
 """
 
 from __future__ import annotations
@@ -47,7 +47,9 @@ parser.add_argument("--set", dest="overrides", action="append", default=[])
 harness.add_json_argument(parser)
 args = parser.parse_args()
 
-PER_ENV = 50  # env steps per env and batch (divides every task's 500-step episode)
+_EPISODE = make_config(args.variant, args.task, preset=args.preset, overrides=args.overrides).episode_length
+# env steps per env and batch: 50 for every task's 500-step episode, what divides shorter ones
+PER_ENV = max(d for d in range(1, min(50, _EPISODE) + 1) if _EPISODE % d == 0)
 
 
 def config(num_envs: int, backend: str, total_steps: int | None = None):
