@@ -101,3 +101,9 @@ def test_the_replay_control_scores_the_held_out_policy_episodes(replay_run, tmp_
     assert len(none) == 1 and none[0]["swap_ratio"] == pytest.approx(1.0, abs=1e-6)
     with pytest.raises(SystemExit, match="--replay takes none of"):
         swap_ceiling.main(["--replay", str(replay_run), "--noise-r2", "0.5", "--out", str(tmp_path)])
+
+
+def test_a_bad_noise_r2_stops_before_any_episode_is_collected(tmp_path):
+    with pytest.raises(SystemExit, match=r"--noise-r2 values must lie in \(0, 1\), got 1.5"):
+        swap_ceiling.main([*TINY, "--noise-r2", "0.5", "1.5", "--out", str(tmp_path), "--cache-dir", f"{tmp_path}/c"])
+    assert not (tmp_path / "c").exists()  # no dataset was built

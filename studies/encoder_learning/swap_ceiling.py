@@ -161,21 +161,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--replay", nargs="+", default=[], metavar="RUN_DIR", help="each run's own replay instead")
     parser.add_argument("--hold-every", type=int, default=5, help="--replay: hold out every n-th distinct context")
     args = parser.parse_args(argv)
+    bad = [r2 for r2 in args.noise_r2 if not 0 < r2 < 1]
+    if bad:  # (before any episode is collected)
+        raise SystemExit(f"error: --noise-r2 values must lie in (0, 1), got {bad[0]}")
     torch.set_num_threads(1)
+    training = dict(updates=args.updates, batch=args.batch, lr=1e-3, clip=1000.0, hidden=128)
     if args.replay:
-        return main_replay(args)
+        return main_replay(args, training)
     fields = {"max_steps": args.max_steps, "fit_contexts": args.fit_contexts}
     spec = EncoderDataSpec(**{k: v for k, v in fields.items() if v is not None})
     data = encoder_dataset(spec, cache_dir=args.cache_dir)
     names = feature_names(spec.task)
     arms = planned_arms(spec.task)
     for r2 in args.noise_r2:
-        if not 0 < r2 < 1:
-            raise SystemExit(f"error: --noise-r2 values must lie in (0, 1), got {r2}")
         noise = noise_for_r2(data, spec.task, r2)
         arms[f"true, R² {r2:g}"] = (tuple(names), noise)
         arms[f"{names[-1]}, R² {r2:g}"] = ((names[-1],), noise)
-    training = dict(updates=args.updates, batch=args.batch, lr=1e-3, clip=1000.0, hidden=128)
     rows = ceiling(data, spec.task, arms, args.seeds, **training)
     args.out.mkdir(parents=True, exist_ok=True)
     record = {"dataset": spec.key(), "training": training, "seeds": args.seeds, "noise_r2": args.noise_r2, "rows": rows}
@@ -184,11 +185,10 @@ def main(argv: list[str] | None = None) -> None:
     print(table(rows))
 
 
-def main_replay(args) -> None:
+def main_replay(args, training: dict) -> None:
     """``--replay``: the planned arms (no noise) on each run's replay, one table per run."""
     if args.noise_r2 or args.max_steps or args.fit_contexts:
         raise SystemExit("error: --replay takes none of --noise-r2, --max-steps, --fit-contexts")
-    training = dict(updates=args.updates, batch=args.batch, lr=1e-3, clip=1000.0, hidden=128)
     record = {"training": training, "seeds": args.seeds, "runs": {}}
     for run in args.replay:
         task = json.loads((Path(run) / "config.json").read_text())["task"]

@@ -29,7 +29,6 @@ __all__ = [
 
 CONFIG_FILE = "config.json"
 STATE_FILE = "state.pt"
-PREVIOUS_FILE = "state.prev.pt"  # the generation before (training/checkpoint.py)
 CHECKPOINT_DIR = "checkpoints"
 
 
@@ -169,8 +168,10 @@ def _previous_hint(state_path: Path) -> str:
     Not taken on its own (training's resume does): an evaluation of an older agent than the one asked for would
     look like the final agent's.
     """
-    previous = state_path.with_name(PREVIOUS_FILE)
-    if state_path.name != STATE_FILE or not previous.is_file():
+    from torchrl_dali.training.checkpoint import CheckpointManager
+
+    previous = state_path.with_name(CheckpointManager.PREVIOUS)
+    if state_path.name != CheckpointManager.STATE or not previous.is_file():
         return ""
     return f"(the previous generation {previous} is there: pass it to evaluate that one)"
 
