@@ -23,26 +23,7 @@ if [ ! -e "$out/results.jsonl" ]; then
       [ -d "$record/encoder/$name" ] && cp -r "$record/encoder/$name" "$out/encoder/"
     done
   done
-  cp "$record/plan.json" "$out/"
-  python - "$record" "$out" "$runs" "${kept[@]}" <<'PY'
-import gzip
-import json
-import sys
-from pathlib import Path
-
-record, out, runs, kept = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3]), set(sys.argv[4:]) | {"random"}
-with gzip.open(record / "results.jsonl.gz", "rt") as lines:
-    rows = [line for line in lines if json.loads(line)["variant"] in kept]
-identities = {}
-for key, entry in json.loads((record / "runs.json").read_text()).items():
-    if key.split(" seed ")[0] in kept:
-        name = Path(entry["path"]).parents[1].name
-        identities[key] = {**entry, "path": str(runs / name / "checkpoints" / "state.pt")}
-(out / "runs.json").write_text(json.dumps(identities, indent=2) + "\n")
-(out / "results.jsonl.partial").write_text("".join(rows))
-(out / "results.jsonl.partial").rename(out / "results.jsonl")
-print(f"kept {len(rows)} episodes and {len(identities)} run identities of {sorted(kept)}")
-PY
+  python studies/encoder_learning/copy_record_rows.py "$record" "$out" "$runs" "${kept[@]}"
 fi
 date -u
 torchrl-dali study --variants dali-s-x dali-s dreamer-dr crssm-s dali-s-frozen \
