@@ -2,6 +2,7 @@
 committed data's (the headline IQMs, the settings the runs used)."""
 
 import csv
+import functools
 import json
 import re
 from pathlib import Path
@@ -71,22 +72,14 @@ def test_no_page_activates_a_development_machine_venv():
         assert "bin/activate" not in page.read_text(), page
 
 
-# the headline table's rows -> (the evaluation folder whose iqm.csv holds them, the variant label there)
+# the headline table: the study of record's variants (its iqm.csv), by the labels the page gives them
+RECORD = RESULTS / "encoder_learning" / "cross_study"
 HEADLINE = {
-    "Dreamer-DR": ("ball_in_cup_cpu", "dreamer-dr"),
-    "cRSSM-S (given the true context)": ("ball_in_cup_cpu", "crssm-s"),
-    "DALI-S": ("ball_in_cup_cpu", "dali-s"),
-    "DALI-S-χ": ("ball_in_cup_cpu", "dali-s-x"),
-    "DALI-S-χ, L_FD / L_cross at every step": ("ball_in_cup_cpu/chi_targets_all/evaluation", "dali-s-x-all"),
-    "DALI-S-χ, ĉ's gradient through the posterior": (
-        "ball_in_cup_cpu/posterior_gradient/evaluation",
-        "dali-s-x-posterior-gradient",
-    ),
-    "DALI-S-χ, context encoder frozen": ("ball_in_cup_cpu/frozen_context/evaluation", "dali-s-x-frozen-context"),
-    "DALI-S-χ, ĉ in the recurrence": ("ball_in_cup_cpu/recurrence/evaluation", "dali-s-x-recurrence"),
-    "DALI-D": ("ball_in_cup_cpu/dali_d/evaluation", "dali-d"),
-    "Dreamer-DR, 60,000 steps": ("ball_in_cup_cpu/budget_60k/evaluation", "dreamer-dr"),
-    "DALI-S-χ, 60,000 steps": ("ball_in_cup_cpu/budget_60k/evaluation", "dali-s-x"),
+    "Dreamer-DR": "dreamer-dr",
+    "cRSSM-S (given the true context)": "crssm-s",
+    "DALI-S": "dali-s",
+    "DALI-S-χ": "dali-s-x",
+    "control: DALI-S, encoder frozen at its initial weights": "dali-s-frozen",
 }
 
 
@@ -101,12 +94,12 @@ def table_rows(text: str, first_header: str) -> list[list[str]]:
     return rows
 
 
-def test_the_headline_table_is_the_committed_iqm():
+def test_the_headline_table_is_the_study_of_records_iqm():
     rows = table_rows((ROOT / "docs" / "results.md").read_text(), "variant")
     assert [r[0] for r in rows[:-1]] == list(HEADLINE)
-    for label, seeds, *cells, _page in rows[:-1]:
-        folder, variant = HEADLINE[label]
-        iqm = {r["regime"]: r for r in csv.DictReader((RESULTS / folder / "iqm.csv").open()) if r["variant"] == variant}
+    table = list(csv.DictReader((RECORD / "iqm.csv").open()))
+    for label, seeds, *cells in rows[:-1]:
+        iqm = {r["regime"]: r for r in table if r["variant"] == HEADLINE[label]}
         expected = [f"{float(r['value']):.3f} [{float(r['ci_low']):.3f}, {float(r['ci_high']):.3f}]" for r in (
             iqm["interpolate"], iqm["extrapolate"], iqm["mixed"])]  # fmt: skip
         assert cells == expected, label
@@ -114,6 +107,13 @@ def test_the_headline_table_is_the_committed_iqm():
     random_row = rows[-1]
     assert random_row[0].startswith("uniform-random")
     assert random_row[2:5] == ["0 (77.5)", "0 (66.9)", "0 (62.7)"]  # tests/test_table_files.py: from the episodes
+
+
+def the_one(configs: list[dict], get):
+    """The value ``get`` reads from every config, which must be the same in all."""
+    values = {get(c) for c in configs}
+    assert len(values) == 1, values
+    return values.pop()
 
 
 def run_configs() -> list[dict]:
@@ -125,12 +125,7 @@ def run_configs() -> list[dict]:
 
 def test_the_settings_the_pages_state_are_the_committed_runs():
     configs = run_configs()
-
-    def one(get):
-        values = {get(c) for c in configs}
-        assert len(values) == 1, values
-        return values.pop()
-
+    one = functools.partial(the_one, configs)
     encoder = one(lambda c: c["agent"]["encoder_hidden"] or c["model"]["context_hidden"])
     forward = one(lambda c: c["agent"]["forward_hidden"] or c["model"]["forward_hidden"])
     window = one(lambda c: c["window"])
@@ -149,10 +144,19 @@ def test_the_settings_the_pages_state_are_the_committed_runs():
     assert settings["imagination start states"] == f"{starts} of {size * length}"
     assert settings["action repeat"].startswith(f"{repeat} (")
 
+
+def test_the_results_pages_caveats_are_the_study_of_records_settings():
+    configs = [json.loads(p.read_text()) for p in sorted((RECORD / "runs").glob("*/config.json"))]
+    assert len(configs) == 15
+    one = functools.partial(the_one, configs)
+    encoder = one(lambda c: c["agent"]["encoder_hidden"] or c["model"]["context_hidden"])
+    forward = one(lambda c: c["agent"]["forward_hidden"] or c["model"]["forward_hidden"])
+    deter, hidden, layers = one(lambda c: tuple(c["model"][k] for k in ("deter", "hidden", "layers")))
     caveats = (ROOT / "docs" / "results.md").read_text()
     assert f"h {deter}, MLPs {hidden} x {layers}," in caveats
-    assert f"a context encoder {encoder} wide and a forward model {forward} wide" in caveats
-    assert f"K = {window} (paper" in caveats and f"action repeat {repeat} (paper" in caveats
+    assert f"a context encoder {encoder} wide (paper: 256; its forward model {forward} wide" in caveats
+    assert f"K = {one(lambda c: c['window'])} (paper" in caveats
+    assert f"action repeat {one(lambda c: c['action_repeat'])} (paper" in caveats
 
 
 def test_the_study_page_mean_returns_are_the_committed_episodes():
