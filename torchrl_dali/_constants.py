@@ -18,6 +18,10 @@ TASK_NAMES = ("ball_in_cup-catch", "walker-walk", "quadruped-walk")
 MODALITIES = ("featurized", "pixels")
 #: Named context sets of :class:`torchrl_dali.envs.ContextSet` (a test keeps them equal).
 CONTEXT_SET_NAMES = ("default", "single_0", "single_1", "double", "evaluation")
+#: A run directory's checkpoint folder and its state files, newest first
+#: (:class:`torchrl_dali.training.checkpoint.CheckpointManager`).
+CHECKPOINT_DIR = "checkpoints"
+STATE_FILES = ("state.pt", "state.prev.pt")
 #: Training presets of :func:`torchrl_dali.training.config.make_config`.
 TRAIN_PRESETS = ("paper", "cpu", "test")
 #: Default number of bootstrap resamples of the rliable intervals.

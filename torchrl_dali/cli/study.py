@@ -36,6 +36,7 @@ import sys
 import time
 from pathlib import Path
 
+from torchrl_dali._constants import CHECKPOINT_DIR
 from torchrl_dali.cli import sweep
 from torchrl_dali.cli._args import add_overrides, fail
 from torchrl_dali.cli.local_runs import Job, LocalRuns
@@ -168,7 +169,8 @@ def run_budget(args) -> dict:
                   "target": args.target, "budget_minutes": args.budget_minutes, "eval_contexts": cfg.eval_contexts,
                   "eval_episodes": cfg.eval_episodes, "action_repeat": cfg.action_repeat,
                   "random_return": random_return, "curve": [], "run_dir": str(run_dir)}  # fmt: skip
-    resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+    checkpoints = run_dir / CHECKPOINT_DIR
+    resume = checkpoints.is_dir() and any(checkpoints.iterdir())
     run = Training(cfg, run_dir, resume=resume, evaluate=evaluate)
     try:
         while True:

@@ -24,7 +24,15 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from torchrl_dali._constants import CONTEXT_SET_NAMES, MODALITIES, TASK_NAMES, TRAIN_PRESETS, VARIANT_NAMES
+from torchrl_dali._constants import (
+    CHECKPOINT_DIR,
+    CONTEXT_SET_NAMES,
+    MODALITIES,
+    STATE_FILES,
+    TASK_NAMES,
+    TRAIN_PRESETS,
+    VARIANT_NAMES,
+)
 from torchrl_dali.cli._args import add_overrides, fail, threads
 
 if TYPE_CHECKING:
@@ -95,8 +103,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The config and run directory: from the command line, or from the run directory when resuming."""
     from torchrl_dali.training.config import apply_overrides, load_config_file, make_config
 
-    if args.auto_resume and args.run_dir:  # (either generation: training.checkpoint.STATE_FILES, not imported here)
-        args.resume = any((Path(args.run_dir) / "checkpoints" / n).is_file() for n in ("state.pt", "state.prev.pt"))
+    if args.auto_resume and args.run_dir:  # either generation
+        args.resume = any((Path(args.run_dir) / CHECKPOINT_DIR / n).is_file() for n in STATE_FILES)
     names = ("variant", "task", "modality", "contexts", "preset", "seed")
     explicit = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     if args.resume and args.run_dir and (Path(args.run_dir) / "config.json").is_file():

@@ -41,6 +41,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_dali._constants import STATE_FILES
 from torchrl_dali.training.faults import no_space_guard
 
 __all__ = [
@@ -57,8 +58,6 @@ __all__ = [
 FORMAT_VERSION = 2
 #: The formats :meth:`CheckpointManager.load` reads (1: written before the mid-episode state existed).
 READABLE_FORMATS = (1, 2)
-#: The state files of a checkpoint directory, newest first.
-STATE_FILES = ("state.pt", "state.prev.pt")
 
 
 def _fsync_dir(directory: Path) -> None:

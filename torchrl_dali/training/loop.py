@@ -50,6 +50,7 @@ from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 from torchrl.trainers.algorithms import DreamerV3UpdateRatio
 
+from torchrl_dali._constants import CHECKPOINT_DIR
 from torchrl_dali.agent import Agent, make_agent
 from torchrl_dali.devices import resolve_device
 from torchrl_dali.envs import ContextSet, make_env
@@ -249,7 +250,7 @@ class Training:
         self.evaluator = evaluate  #: the evaluator of the periodic evaluation (``None``: ``eval_every`` is 0)
         self.run_dir = Path(run_dir)
         self._run_lock = RunLock(self.run_dir, purpose="training").acquire()  # before anything is read or written
-        self.checkpoints = CheckpointManager(self.run_dir / "checkpoints")
+        self.checkpoints = CheckpointManager(self.run_dir / CHECKPOINT_DIR)
         state, changes = None, {}  # changes: resumable keys changed on resume (config_history.jsonl)
         if resume:
             state = self.checkpoints.load()  # (state.pt unreadable: state.prev.pt and a warning; both: a ValueError)

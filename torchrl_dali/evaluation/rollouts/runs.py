@@ -15,6 +15,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from torchrl_dali._constants import CHECKPOINT_DIR, STATE_FILES
+
 __all__ = [
     "RunLoadError",
     "LoadedRun",
@@ -28,8 +30,7 @@ __all__ = [
 ]
 
 CONFIG_FILE = "config.json"
-STATE_FILE = "state.pt"
-CHECKPOINT_DIR = "checkpoints"
+STATE_FILE, PREVIOUS_FILE = STATE_FILES
 
 
 class RunLoadError(ValueError):
@@ -168,10 +169,8 @@ def _previous_hint(state_path: Path) -> str:
     Not taken on its own (training's resume does): an evaluation of an older agent than the one asked for would
     look like the final agent's.
     """
-    from torchrl_dali.training.checkpoint import CheckpointManager
-
-    previous = state_path.with_name(CheckpointManager.PREVIOUS)
-    if state_path.name != CheckpointManager.STATE or not previous.is_file():
+    previous = state_path.with_name(PREVIOUS_FILE)
+    if state_path.name != STATE_FILE or not previous.is_file():
         return ""
     return f"(the previous generation {previous} is there: pass it to evaluate that one)"
 
