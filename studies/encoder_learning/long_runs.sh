@@ -17,6 +17,8 @@ one() {
   torchrl-dali train --variant "$variant" --task ball_in_cup-catch --contexts double --preset cpu --seed "$seed" \
     --set total_steps=30000 $args --run-dir "$runs/$name" --auto-resume > "$runs/$name.log" 2>&1 \
     || { echo "s$seed failed"; return; }
+  # a run stopped by a signal exits 0 at its checkpoint: measure only a finished one (a rerun resumes the other)
+  grep -q '"finished": true' "$runs/$name/summary.json" 2>/dev/null || { echo "s$seed stopped before the end"; return; }
   torchrl-dali analyse encoder "$runs/$name" --out "$out/encoder/$name" --threads 1 > "$out/encoder/$name.log" 2>&1
   record_run "$runs/$name" "$runs/$name.log" "$out/runs/$name"
   echo "$(date -u +%H:%M:%S) seed $seed done"
