@@ -135,8 +135,8 @@ GOALS: tuple[dict[str, str], ...] = (
         goal="`cpu`-preset update of this checkout against a baseline checkout, CPU time (the lean stack's retirement)",
         threshold="≤ 1.25×",
         last=(
-            "merged code, idle machine: 1.19× DALI-S-χ (met), 1.30× Dreamer-DR (not met); at load 2-4: 1.12×, 1.37×; "
-            "`loop` 1.62×, 1.61×"
+            "merged code, idle machine: 1.19× DALI-S-χ (met), 1.30× Dreamer-DR (not met); at 6aafcd4, load 1-2: "
+            "1.05-1.09×, 1.26-1.33× (scan: 1.13×, 1.30×); `loop` 1.62×, 1.61×"
         ),
         where="benchmarks/README.md",
     ),
