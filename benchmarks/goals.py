@@ -161,7 +161,7 @@ GOALS: tuple[dict[str, str], ...] = (
         kind="check",
         goal="the library's `.py` lines (`torchrl_dali/`, `wc -l`)",
         threshold="≤ 14,000",
-        last="16,260 (not met)",
+        last="16,414 at 6aafcd4 (not met; 19,579 at 2dc3297)",
         where="benchmarks/README.md",
     ),
     dict(
