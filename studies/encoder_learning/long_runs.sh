@@ -2,7 +2,7 @@
 # Exploratory 30,000-step runs scored by the encoder instrument only (no zero-shot grid): the study's training
 # command (cpu preset, ball_in_cup-catch, `double`, one thread) for VARIANT with the extra `train` arguments ARGS,
 # two seeds at a time; then `analyse encoder` into OUT/encoder/NAME and the run's record into OUT/runs/NAME.
-# Resumable (--auto-resume; a run with its instrument output is skipped).
+# Resumable (--auto-resume, its log appended to; a run with its instrument output is skipped).
 # Usage: studies/encoder_learning/long_runs.sh OUT RUNS_DIR VARIANT "ARGS" SEED...
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -15,7 +15,7 @@ one() {
   [ -f "$out/encoder/$name/encoder.json" ] && return
   # shellcheck disable=SC2086
   torchrl-dali train --variant "$variant" --task ball_in_cup-catch --contexts double --preset cpu --seed "$seed" \
-    --set total_steps=30000 $args --run-dir "$runs/$name" --auto-resume > "$runs/$name.log" 2>&1 \
+    --set total_steps=30000 $args --run-dir "$runs/$name" --auto-resume >> "$runs/$name.log" 2>&1 \
     || { echo "s$seed failed"; return; }
   # a run stopped by a signal exits 0 at its checkpoint: measure only a finished one (a rerun resumes the other)
   grep -q '"finished": true' "$runs/$name/summary.json" 2>/dev/null || { echo "s$seed stopped before the end"; return; }

@@ -24,7 +24,7 @@ _screen_lane() {
     name=${job%_s*} seed=${job##*_s} run="$runs/$job"
     # shellcheck disable=SC2086
     torchrl-dali train --task ball_in_cup-catch --preset cpu --contexts double --seed "$seed" \
-      --set total_steps=6000 ${TRAIN_ARGS:-} ${ARGS[$name]} --run-dir "$run" --auto-resume > "$run.log" 2>&1 \
+      --set total_steps=6000 ${TRAIN_ARGS:-} ${ARGS[$name]} --run-dir "$run" --auto-resume >> "$run.log" 2>&1 \
       || { echo "$job: training failed"; continue; }
     # shellcheck disable=SC2086
     torchrl-dali analyse encoder "$run" --out "$out/encoder/$job" --threads 1 ${INSTRUMENT_ARGS:-} \
