@@ -153,6 +153,7 @@ def run_budget(args) -> dict:
     """Trains the budget run chunk by chunk (resumable) and writes OUT/budget.json after each evaluation."""
     from torchrl_dali.envs import ContextSet
     from torchrl_dali.evaluation.rollouts.zero_shot import evaluate
+    from torchrl_dali.training.checkpoint import CheckpointManager
     from torchrl_dali.training.loop import Training
 
     cfg = budget_config(args)
@@ -169,8 +170,7 @@ def run_budget(args) -> dict:
                   "target": args.target, "budget_minutes": args.budget_minutes, "eval_contexts": cfg.eval_contexts,
                   "eval_episodes": cfg.eval_episodes, "action_repeat": cfg.action_repeat,
                   "random_return": random_return, "curve": [], "run_dir": str(run_dir)}  # fmt: skip
-    checkpoints = run_dir / CHECKPOINT_DIR
-    resume = checkpoints.is_dir() and any(checkpoints.iterdir())
+    resume = CheckpointManager(run_dir / CHECKPOINT_DIR).exists()
     run = Training(cfg, run_dir, resume=resume, evaluate=evaluate)
     try:
         while True:

@@ -28,7 +28,6 @@ from torchrl_dali._constants import (
     CHECKPOINT_DIR,
     CONTEXT_SET_NAMES,
     MODALITIES,
-    STATE_FILES,
     TASK_NAMES,
     TRAIN_PRESETS,
     VARIANT_NAMES,
@@ -101,10 +100,11 @@ def paper_on_cpu_warning(config: TrainConfig) -> str | None:
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, Path]:
     """The config and run directory: from the command line, or from the run directory when resuming."""
+    from torchrl_dali.training.checkpoint import CheckpointManager
     from torchrl_dali.training.config import apply_overrides, load_config_file, make_config
 
-    if args.auto_resume and args.run_dir:  # either generation
-        args.resume = any((Path(args.run_dir) / CHECKPOINT_DIR / n).is_file() for n in STATE_FILES)
+    if args.auto_resume and args.run_dir:
+        args.resume = CheckpointManager(Path(args.run_dir) / CHECKPOINT_DIR).exists()
     names = ("variant", "task", "modality", "contexts", "preset", "seed")
     explicit = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     if args.resume and args.run_dir and (Path(args.run_dir) / "config.json").is_file():
